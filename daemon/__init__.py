@@ -1,0 +1,1 @@
+"""The slopemap daemon: configuration, recording, supervision and the command line."""

@@ -1,0 +1,155 @@
+"""The one console script, ``slopemap``, and its subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .config import ConfigError, load_config
+
+DESCRIPTION = """\
+slopemap: a field daemon that records a construction machine's IMU (and, later, a UAV's telemetry and
+photos) into MCAP files, and turns flights into metric, gravity-aligned terrain maps."""
+
+
+def _cmd_run(args) -> int:
+    from .logs import setup_logging
+    from .service import Service
+
+    setup_logging(args.log_level)
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return 2
+    service = Service(cfg, status_interval_s=args.status_interval, duration_s=args.duration)
+    service.install_signal_handlers()
+    return service.run()
+
+
+def _cmd_check_config(args) -> int:
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as e:
+        print(e, file=sys.stderr)
+        return 2
+    print(f"{args.config}: OK (site {cfg.site.name!r}, data in {cfg.storage.data_dir}, "
+          f"IMU {'on ' + cfg.imu.port if cfg.imu.enabled else 'off'}, digest {cfg.digest[:12]})")
+    return 0
+
+
+def _cmd_inspect(args) -> int:
+    from .inspect_mcap import format_report, inspect_file
+
+    status = 0
+    for path in args.files:
+        try:
+            print(format_report(inspect_file(Path(path))))
+        except (OSError, ValueError) as e:
+            print(f"{path}: cannot inspect: {e}", file=sys.stderr)
+            status = 1
+    return status
+
+
+def _cmd_sim_imu(args) -> int:
+    from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
+
+    settings = SimImuSettings(protocol=args.protocol, roll_deg=args.roll, pitch_deg=args.pitch, yaw_deg=args.yaw,
+                              seed=args.seed, drop_probability=args.drop, garbage_interval_s=args.garbage_every)
+    sim = SimulatedImu(args.link, settings).start()
+    print(f"simulated {args.protocol} IMU at {sim.rate_hz:g} Hz on {args.link} -> {sim.link.resolve()}",
+          flush=True)
+    import signal
+
+    stop = {"now": False}
+
+    def handler(*_):
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    t0 = time.monotonic()
+    next_disconnect = args.disconnect_every or None
+    try:
+        while not stop["now"] and (not args.duration or time.monotonic() - t0 < args.duration):
+            time.sleep(0.05)
+            if next_disconnect and time.monotonic() - t0 >= next_disconnect:
+                print(f"unplugging for {args.disconnect_for:g} s", flush=True)
+                sim.disconnect(args.disconnect_for)
+                next_disconnect += args.disconnect_every
+    finally:
+        sim.stop()
+    print(f"wrote {sim.frames_written} frames, dropped {sim.frames_dropped} on purpose, "
+          f"{sim.frames_unread} not taken by the pty", flush=True)
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    return run_demo(Path(args.data_dir), seconds=args.seconds)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="slopemap", description=DESCRIPTION,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser("run", help="run the daemon: record the IMU (and UAV) into MCAP until stopped",
+                       description="Run the daemon from a config file. Records until SIGTERM/SIGINT, then "
+                                   "finishes every file. Tells systemd it is ready and pets its watchdog "
+                                   "when NOTIFY_SOCKET is set.")
+    r.add_argument("--config", "-c", required=True, help="TOML config file (see fixtures/slopemap.toml)")
+    r.add_argument("--status-interval", type=float, default=None, metavar="S",
+                   help="print a live status line (rate, attitude, file) every S seconds")
+    r.add_argument("--duration", type=float, default=None, metavar="S", help="stop by itself after S seconds")
+    r.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    r.set_defaults(func=_cmd_run)
+
+    c = sub.add_parser("check-config", help="validate a config file and list every problem with its key",
+                       description="Validate a config without starting anything; exits 2 and prints each "
+                                   "problem (unknown keys, wrong types, missing port, bad rotation).")
+    c.add_argument("config")
+    c.set_defaults(func=_cmd_check_config)
+
+    i = sub.add_parser("inspect", help="summarise MCAP files: channels, counts, time span, rates, gaps",
+                       description="Summarise recordings; reads finished files from their index and "
+                                   "unfinished (.mcap.active or truncated) files as far as they go.")
+    i.add_argument("files", nargs="+")
+    i.set_defaults(func=_cmd_inspect)
+
+    s = sub.add_parser("sim-imu", help="run a simulated IMU on a pty (real frames at the real rate)",
+                       description="Create a pty linked at LINK and write IMU frames of the chosen protocol "
+                                   "for a machine standing at the given attitude, with noise and optional faults.")
+    s.add_argument("--link", required=True, help="path of the symlink to the pty (point imu.port here)")
+    s.add_argument("--protocol", default="rt-usb",
+                   choices=["rt-usb", "rt-bt", "rt-ascii", "witmotion", "vectornav"])
+    s.add_argument("--roll", type=float, default=0.0, help="machine roll, degrees")
+    s.add_argument("--pitch", type=float, default=0.0, help="machine pitch, degrees")
+    s.add_argument("--yaw", type=float, default=0.0, help="machine yaw, degrees")
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--drop", type=float, default=0.0, help="probability a frame is lost in the device")
+    s.add_argument("--garbage-every", type=float, default=0.0, metavar="S", help="garbage burst every S s")
+    s.add_argument("--disconnect-every", type=float, default=0.0, metavar="S", help="unplug every S s")
+    s.add_argument("--disconnect-for", type=float, default=2.0, metavar="S", help="stay unplugged S s")
+    s.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s (0: run on)")
+    s.set_defaults(func=_cmd_sim_imu)
+
+    d = sub.add_parser("demo", help="the main job on the built-in simulated site, end to end",
+                       description="Run the real daemon against the simulated site, print live progress, "
+                                   "then summarise what was recorded.")
+    d.add_argument("--data-dir", default="demo-data", help="where the demo's recordings go")
+    d.add_argument("--seconds", type=float, default=15.0, help="how long to record")
+    d.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

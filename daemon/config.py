@@ -1,0 +1,320 @@
+"""The daemon's one TOML configuration file, parsed into typed dataclasses.
+
+Parsing collects every problem instead of stopping at the first, because the person fixing a config
+on a site computer wants the whole list at once. Each problem names its dotted key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from slopemap.drivers.errors import SlopemapError
+
+IMU_PROTOCOLS = ("auto", "rt-binary", "rt-ascii", "witmotion", "vectornav")
+COMPRESSIONS = ("zstd", "lz4", "none")
+IMAGE_SOURCES = ("mavlink-ftp", "directory")
+ZENOH_MODES = ("peer", "client", "router")
+
+
+class ConfigError(SlopemapError):
+    """The configuration is invalid; `problems` lists each one as ``key: what is wrong``."""
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = problems
+        super().__init__(f"{source}: {len(problems)} problem(s):\n" + "\n".join(f"  {p}" for p in problems))
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    name: str = "site"
+    """Short site name; used in file names and the zenoh key prefix, so letters, digits, - and _."""
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    data_dir: Path = Path("/var/lib/slopemap")
+    split_seconds: float = 600.0
+    """Start a new recording file after this long, so a crash or a corrupt disk costs one file at most."""
+    split_mib: float = 256.0
+    compression: str = "zstd"
+    flush_interval_s: float = 1.0
+    """Flush and fsync the open file this often: the most a power cut can lose."""
+    max_disk_use_percent: float = 90.0
+    min_free_mib: float = 500.0
+    """Below this much free space recording refuses to start (issue 7 enforces retention)."""
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    enabled: bool = True
+    port: str = ""
+    """Serial device, ideally a stable udev name such as /dev/slopemap-imu."""
+    baud: int = 115200
+    protocol: str = "auto"
+    rate_hz: float = 0.0
+    """Sample rate the device is set to; 0 means the protocol's usual rate (RT USB 100 Hz, BT 20 Hz)."""
+    mounting_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Roll, pitch, yaw (degrees) of the IMU in the machine frame: R_machine_imu = Rz(y) Ry(p) Rx(r)."""
+    mounting_matrix: tuple[tuple[float, float, float], ...] | None = None
+    """Alternatively the full 3x3 rotation IMU→machine, row-major; overrides mounting_rotation_deg."""
+    reconnect_interval_s: float = 0.5
+    stationary_window_s: float = 2.0
+    stationary_gyro_dps: float = 0.5
+    """Gyro standard deviation (deg/s) below which the machine counts as stationary."""
+    stationary_accel_g: float = 0.01
+    """Accelerometer-magnitude standard deviation (g) below which the machine counts as stationary."""
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    enabled: bool = False
+    url: str = "udpin:127.0.0.1:14550"
+    system_id: int = 254
+    """Our own MAVLink system id as a ground station."""
+    component_id: int = 190
+    camera_component: int = 100
+
+
+@dataclass(frozen=True)
+class ImagesConfig:
+    source: str = "mavlink-ftp"
+    directory: Path | None = None
+
+
+@dataclass(frozen=True)
+class MachineConfig:
+    marker_layout: Path | None = None
+    climb_limit_deg: float = 20.0
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    enabled: bool = True
+    image_max_size: int = 1600
+    matcher: str = "spatial"
+    mapper: str = "incremental"
+    dem_cell_m: float = 0.25
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    enabled: bool = False
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    key_prefix: str = ""
+    """Defaults to ``slopemap/<site.name>``."""
+    multicast_scouting: bool = False
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Only for the simulated site: the daemon starts the simulated IMU itself."""
+
+    imu: bool = False
+    imu_protocol: str = "rt-usb"
+    imu_link: str = ""
+    """Path of the symlink to the simulated IMU's pty (what ``imu.port`` points at)."""
+    roll_deg: float = 3.0
+    pitch_deg: float = -7.0
+    yaw_deg: float = 30.0
+
+
+@dataclass(frozen=True)
+class Config:
+    site: SiteConfig = field(default_factory=SiteConfig)
+    storage: StorageConfig = field(default_factory=StorageConfig)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    images: ImagesConfig = field(default_factory=ImagesConfig)
+    machine: MachineConfig = field(default_factory=MachineConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    source: str = "<defaults>"
+    digest: str = ""
+    """SHA-256 of the config file's bytes, recorded in every MCAP file."""
+
+    @property
+    def key_prefix(self) -> str:
+        return self.zenoh.key_prefix or f"slopemap/{self.site.name}"
+
+
+_SECTIONS = {f.name: f.type for f in dataclasses.fields(Config) if f.name not in ("source", "digest")}
+
+
+def _type_name(tp) -> str:
+    names = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", Path: "a path string"}
+    return names.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+def _convert(value, tp, key: str, problems: list[str]):
+    """Check `value` against the annotation `tp`; return the converted value or None (problem noted)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(value, args[0], key, problems)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            problems.append(f"{key}: expected an array, got {type(value).__name__} {value!r}")
+            return None
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = [_convert(v, args[0], f"{key}[{i}]", problems) for i, v in enumerate(value)]
+        else:
+            if len(value) != len(args):
+                problems.append(f"{key}: expected an array of {len(args)} items, got {len(value)}")
+                return None
+            items = [_convert(v, a, f"{key}[{i}]", problems) for i, (v, a) in enumerate(zip(value, args))]
+        return None if any(i is None for i in items) else tuple(items)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+    elif tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if math.isfinite(value):
+                return float(value)
+            problems.append(f"{key}: expected a finite number, got {value!r}")
+            return None
+    elif tp is str:
+        if isinstance(value, str):
+            return value
+    elif tp is Path:
+        if isinstance(value, str) and value:
+            return Path(value)
+    problems.append(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
+    return None
+
+
+def _section(cls, data, name: str, problems: list[str]):
+    if not isinstance(data, dict):
+        problems.append(f"{name}: expected a table, got {type(data).__name__}")
+        return cls()
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in known:
+            problems.append(f"{name}.{k}: unknown key (known keys: {', '.join(sorted(known))})")
+    kwargs = {}
+    for k in known & data.keys():
+        v = _convert(data[k], hints[k], f"{name}.{k}", problems)
+        if v is not None:
+            kwargs[k] = v
+    return cls(**kwargs)
+
+
+def rotation_problem(m) -> str | None:
+    """Why the 3x3 `m` is not a proper rotation, or None when it is one."""
+    import numpy as np
+
+    a = np.asarray(m, dtype=float)
+    if a.shape != (3, 3):
+        return f"expected 3 rows of 3 numbers, got shape {a.shape}"
+    err = float(np.abs(a @ a.T - np.eye(3)).max())
+    if err > 1e-4:
+        return f"rows are not orthonormal (max |M·Mᵀ − I| = {err:.3g})"
+    det = float(np.linalg.det(a))
+    if det < 0:
+        return "determinant is −1: a reflection, not a rotation (check an axis sign)"
+    return None
+
+
+def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_-]+", cfg.site.name):
+        problems.append(f"site.name: expected letters, digits, '-' or '_', got {cfg.site.name!r}")
+    st = cfg.storage
+    for key, val, lo in (("split_seconds", st.split_seconds, 1.0), ("split_mib", st.split_mib, 1.0),
+                         ("flush_interval_s", st.flush_interval_s, 0.05), ("min_free_mib", st.min_free_mib, 0.0)):
+        if val < lo:
+            problems.append(f"storage.{key}: must be at least {lo}, got {val}")
+    if not 1 <= st.max_disk_use_percent <= 100:
+        problems.append(f"storage.max_disk_use_percent: must be within 1..100, got {st.max_disk_use_percent}")
+    if st.compression not in COMPRESSIONS:
+        problems.append(f"storage.compression: expected one of {', '.join(COMPRESSIONS)}, got {st.compression!r}")
+    imu = cfg.imu
+    if imu.enabled and not imu.port:
+        problems.append("imu.port: missing; the serial device of the IMU (e.g. /dev/slopemap-imu) is required "
+                        "when imu.enabled is true")
+    if imu.protocol not in IMU_PROTOCOLS:
+        problems.append(f"imu.protocol: expected one of {', '.join(IMU_PROTOCOLS)}, got {imu.protocol!r}")
+    if imu.rate_hz < 0:
+        problems.append(f"imu.rate_hz: must be 0 (the protocol's usual rate) or positive, got {imu.rate_hz}")
+    if imu.baud <= 0:
+        problems.append(f"imu.baud: must be positive, got {imu.baud}")
+    if imu.mounting_matrix is not None:
+        why = rotation_problem(imu.mounting_matrix)
+        if why:
+            problems.append(f"imu.mounting_matrix: not a rotation: {why}")
+    for k in ("reconnect_interval_s", "stationary_window_s", "stationary_gyro_dps", "stationary_accel_g"):
+        if getattr(imu, k) <= 0:
+            problems.append(f"imu.{k}: must be positive, got {getattr(imu, k)}")
+    if cfg.images.source not in IMAGE_SOURCES:
+        problems.append(f"images.source: expected one of {', '.join(IMAGE_SOURCES)}, got {cfg.images.source!r}")
+    if cfg.images.source == "directory" and cfg.images.directory is None:
+        problems.append("images.directory: missing; required when images.source = \"directory\"")
+    if cfg.zenoh.mode not in ZENOH_MODES:
+        problems.append(f"zenoh.mode: expected one of {', '.join(ZENOH_MODES)}, got {cfg.zenoh.mode!r}")
+    if not 1 <= cfg.mavlink.system_id <= 255:
+        problems.append(f"mavlink.system_id: must be within 1..255, got {cfg.mavlink.system_id}")
+    if cfg.sim.imu and not cfg.sim.imu_link:
+        problems.append("sim.imu_link: missing; the path the simulated IMU's pty is linked at")
+    if cfg.sim.imu and cfg.sim.imu_link and imu.port and cfg.sim.imu_link != imu.port:
+        problems.append(f"sim.imu_link: {cfg.sim.imu_link!r} differs from imu.port {imu.port!r}; "
+                        "the daemon would not read the simulated IMU")
+
+
+def parse_config(data: dict, source: str = "<dict>", digest: str = "") -> Config:
+    """Build a `Config` from parsed TOML; raise `ConfigError` listing every problem."""
+    problems: list[str] = []
+    sections = {}
+    for name in data:
+        if name not in _SECTIONS:
+            problems.append(f"{name}: unknown section (known sections: {', '.join(_SECTIONS)})")
+    for name, tp in _SECTIONS.items():
+        cls = typing.get_type_hints(Config)[name]
+        sections[name] = _section(cls, data.get(name, {}), name, problems)
+    cfg = Config(**sections, source=source, digest=digest)
+    _validate(cfg, data, problems)
+    if problems:
+        raise ConfigError(source, problems)
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML config file; relative paths inside it are relative to the file."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(str(path), [f"cannot read the file: {e.strerror or e}"]) from e
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(str(path), [f"not valid TOML: {e}"]) from e
+    cfg = parse_config(data, source=str(path), digest=hashlib.sha256(raw).hexdigest())
+    return _resolve_paths(cfg, path.parent)
+
+
+def _resolve_paths(cfg: Config, base: Path) -> Config:
+    def fix(p: Path | None) -> Path | None:
+        return None if p is None or p.is_absolute() else (base / p)
+
+    storage = dataclasses.replace(cfg.storage, data_dir=fix(cfg.storage.data_dir) or cfg.storage.data_dir)
+    images = dataclasses.replace(cfg.images, directory=fix(cfg.images.directory) or cfg.images.directory)
+    machine = dataclasses.replace(cfg.machine,
+                                  marker_layout=fix(cfg.machine.marker_layout) or cfg.machine.marker_layout)
+    return dataclasses.replace(cfg, storage=storage, images=images, machine=machine)

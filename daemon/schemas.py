@@ -1,0 +1,404 @@
+"""Channel definitions for the MCAP recording, so every channel opens in Foxglove.
+
+Every channel the recorder writes carries a schema (DESIGN.md §5): well-known foxglove protobuf
+schemas for geometry and images, JSON schema for our own messages (IMU samples, attitude, raw
+bytes, events). A :class:`ChannelSpec` is all the recorder needs to register a channel in each
+file it writes; the helpers below build them so callers never hand-write schema bytes.
+
+JSON messages follow one convention: an optional field that is unknown is *omitted*, never
+written as ``null``, so each field keeps the single type its schema names (Foxglove's plot and
+raw-message panels rely on that).
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from google.protobuf import descriptor_pb2
+from google.protobuf.descriptor import FileDescriptor
+
+from ..drivers.errors import SlopemapError
+
+__all__ = [
+    "ATTITUDE",
+    "EVENT",
+    "HEALTH",
+    "IMU_SAMPLE",
+    "RAW_BYTES",
+    "ChannelSpec",
+    "EncodingError",
+    "SchemaError",
+    "attitude_channel",
+    "attitude_schema",
+    "encode_json",
+    "event_channel",
+    "event_schema",
+    "frame_transform_channel",
+    "frame_transform_message",
+    "health_channel",
+    "health_schema",
+    "imu_sample_channel",
+    "imu_sample_schema",
+    "json_channel",
+    "protobuf_channel",
+    "raw_bytes_channel",
+    "raw_bytes_message",
+    "raw_bytes_schema",
+]
+
+IMU_SAMPLE = "slopemap.ImuSample"
+RAW_BYTES = "slopemap.RawBytes"
+ATTITUDE = "slopemap.Attitude"
+EVENT = "slopemap.Event"
+HEALTH = "slopemap.Health"
+
+
+class SchemaError(SlopemapError):
+    """A channel definition that cannot be turned into a valid MCAP schema."""
+
+
+class EncodingError(SlopemapError, ValueError):
+    """A message that cannot be encoded faithfully (e.g. it holds NaN, which JSON cannot carry)."""
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """Everything needed to register one channel (and its schema) in an MCAP file.
+
+    Frozen and hashable so the recorder can compare specs and re-register the same channel in
+    every split file.
+    """
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+
+    def __post_init__(self) -> None:
+        if not self.topic:
+            raise SchemaError("channel topic must not be empty")
+        if not self.message_encoding:
+            raise SchemaError(f"channel {self.topic!r}: message_encoding must not be empty")
+        if not isinstance(self.schema_data, bytes):
+            raise SchemaError(f"channel {self.topic!r}: schema_data must be bytes")
+        # Foxglove cannot decode a channel without a schema; we never write one.
+        if not self.schema_name or not self.schema_encoding or not self.schema_data:
+            raise SchemaError(f"channel {self.topic!r}: a schema (name, encoding, data) is required")
+
+
+# --------------------------------------------------------------------------------------------
+# Generic builders
+
+
+def json_channel(topic: str, schema_name: str, json_schema: Mapping[str, Any]) -> ChannelSpec:
+    """A JSON-encoded channel described by a JSON schema (MCAP ``jsonschema`` encoding)."""
+    if not isinstance(json_schema, Mapping) or json_schema.get("type") != "object":
+        raise SchemaError(f"channel {topic!r}: a JSON schema with \"type\": \"object\" is required")
+    # sort_keys makes the bytes deterministic, so identical specs compare equal.
+    data = json.dumps(json_schema, sort_keys=True, separators=(",", ":")).encode("utf-8")
+    return ChannelSpec(
+        topic=topic,
+        schema_name=schema_name,
+        schema_encoding="jsonschema",
+        schema_data=data,
+        message_encoding="json",
+    )
+
+
+def protobuf_channel(topic: str, message_class: type) -> ChannelSpec:
+    """A protobuf channel whose schema is the FileDescriptorSet of ``message_class``.
+
+    MCAP readers rebuild the message type from the schema alone, so the set must hold the
+    message's own .proto file and every file it imports (e.g. ``google/protobuf/timestamp.proto``),
+    dependencies first.
+    """
+    descriptor = getattr(message_class, "DESCRIPTOR", None)
+    if descriptor is None or not hasattr(descriptor, "file"):
+        raise SchemaError(f"channel {topic!r}: {message_class!r} is not a protobuf message class")
+    return ChannelSpec(
+        topic=topic,
+        schema_name=descriptor.full_name,
+        schema_encoding="protobuf",
+        schema_data=_file_descriptor_set(descriptor.file),
+        message_encoding="protobuf",
+    )
+
+
+def _file_descriptor_set(root: FileDescriptor) -> bytes:
+    fds = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(file: FileDescriptor) -> None:
+        if file.name in seen:
+            return
+        seen.add(file.name)
+        for dependency in file.dependencies:
+            add(dependency)
+        file.CopyToProto(fds.file.add())
+
+    add(root)
+    return fds.SerializeToString()
+
+
+def frame_transform_channel(topic: str = "/tf") -> ChannelSpec:
+    """foxglove.FrameTransform, which Foxglove's 3D panel uses to place frames."""
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    return protobuf_channel(topic, FrameTransform)
+
+
+# --------------------------------------------------------------------------------------------
+# JSON schemas of our own messages. Functions return fresh dicts so no caller can mutate a
+# shared schema and silently change what every later file records.
+
+
+def _number(description: str) -> dict[str, Any]:
+    return {"type": "number", "description": description}
+
+
+def _vector3(description: str, unit: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "description": description,
+        "properties": {axis: _number(f"{axis} [{unit}]") for axis in ("x", "y", "z")},
+        "required": ["x", "y", "z"],
+    }
+
+
+def imu_sample_schema() -> dict[str, Any]:
+    """Schema of one decoded IMU sample (device frame, units in the field names)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": IMU_SAMPLE,
+        "description": "One decoded IMU sample in the IMU's own frame.",
+        "type": "object",
+        "properties": {
+            "protocol": {
+                "type": "string",
+                "description": "Protocol the sample was decoded from (e.g. rt-binary, rt-ascii).",
+            },
+            "gyro_dps": _vector3("Angular rate", "deg/s"),
+            "accel_g": _vector3("Specific force", "g"),
+            "mag_ut": _vector3("Magnetic field", "uT"),
+            "temperature_c": _number("Sensor temperature [degC]"),
+            "counter": {"type": "integer", "description": "Device frame counter (wraps)."},
+            "battery_v": _number("Battery voltage [V] (Bluetooth units)"),
+            "device_euler_deg": {
+                "type": "object",
+                "description": "Attitude computed by the device itself, when it sends one [deg].",
+                "properties": {
+                    name: _number(f"{name} [deg]") for name in ("roll", "pitch", "yaw")
+                },
+                "required": ["roll", "pitch", "yaw"],
+            },
+        },
+        "required": ["protocol", "gyro_dps", "accel_g"],
+    }
+
+
+def raw_bytes_schema() -> dict[str, Any]:
+    """Schema of a raw byte chunk (serial IMU stream, MAVLink frame) kept beside parsed data."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": RAW_BYTES,
+        "description": "Bytes exactly as received, so nothing is lost to a parser bug.",
+        "type": "object",
+        "properties": {
+            "data": {
+                "type": "string",
+                "contentEncoding": "base64",
+                "description": "The received bytes, base64-encoded.",
+            },
+            "source": {"type": "string", "description": "Where the bytes came from (port, URL)."},
+            "bytes": {"type": "integer", "description": "Number of bytes in data (decoded)."},
+        },
+        "required": ["data", "source", "bytes"],
+    }
+
+
+def attitude_schema() -> dict[str, Any]:
+    """Schema of the machine attitude estimate (AHRS plus the stationary gravity average)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": ATTITUDE,
+        "description": "Machine attitude; roll/pitch/yaw in degrees, M = Rz(yaw) Ry(pitch) Rx(roll).",
+        "type": "object",
+        "properties": {
+            "roll_deg": _number("Roll [deg]"),
+            "pitch_deg": _number("Pitch [deg]"),
+            "yaw_deg": _number("Yaw [deg]"),
+            "quaternion": {
+                "type": "object",
+                "description": "Same attitude as a unit quaternion.",
+                "properties": {c: _number(c) for c in ("w", "x", "y", "z")},
+                "required": ["w", "x", "y", "z"],
+            },
+            "source": {"type": "string", "description": "Estimator, e.g. \"ahrs\"."},
+            "stationary": {"type": "boolean", "description": "Machine detected as stationary."},
+            "gravity": {
+                "type": "object",
+                "description": "Gravity direction averaged while stationary (the slope input).",
+                "properties": {
+                    "roll_deg": _number("Roll from gravity [deg]"),
+                    "pitch_deg": _number("Pitch from gravity [deg]"),
+                    "roll_std_deg": _number("Standard deviation of roll [deg]"),
+                    "pitch_std_deg": _number("Standard deviation of pitch [deg]"),
+                    "samples": {"type": "integer", "description": "Samples averaged."},
+                    "window_s": _number("Averaging window [s]"),
+                },
+                "required": ["roll_deg", "pitch_deg"],
+            },
+        },
+        "required": ["roll_deg", "pitch_deg", "yaw_deg", "quaternion", "source", "stationary"],
+    }
+
+
+def event_schema() -> dict[str, Any]:
+    """Schema of a daemon or link event (link lost, flight state change, recorder error...)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": EVENT,
+        "description": "A daemon or link event.",
+        "type": "object",
+        "properties": {
+            "level": {"type": "string", "description": "debug, info, warning or error."},
+            "event": {"type": "string", "description": "Machine-readable event name."},
+            "message": {"type": "string", "description": "Human-readable text."},
+            "fields": {
+                "type": "object",
+                "description": "Event-specific details.",
+                "additionalProperties": True,
+            },
+        },
+        "required": ["level", "event", "message"],
+    }
+
+
+def health_schema() -> dict[str, Any]:
+    """Schema of the daemon's 1 Hz health record (the same content it publishes on zenoh).
+
+    Open-ended on purpose (``additionalProperties``): health grows with the daemon, and an old
+    schema must not make newer fields invisible.
+    """
+    counter = {"type": "integer"}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": HEALTH,
+        "description": "Daemon health snapshot.",
+        "type": "object",
+        "properties": {
+            "uptime_s": _number("Seconds since the daemon started"),
+            "imu_rate_hz": _number("IMU samples per second over the last period"),
+            "disk_free_mib": _number("Free space in the recordings folder [MiB]"),
+            "recorder": {
+                "type": "object",
+                "description": "Recorder counters (McapRecorder.snapshot()).",
+                "properties": {
+                    "messages": counter,
+                    "bytes": counter,
+                    "dropped": counter,
+                    "queue_depth": counter,
+                    "file": {"type": "string"},
+                    "error": {"type": "string"},
+                },
+                "additionalProperties": True,
+            },
+            "imu": {"type": "object", "description": "IMU link counters.", "additionalProperties": True},
+        },
+        "required": ["uptime_s"],
+        "additionalProperties": True,
+    }
+
+
+def imu_sample_channel(topic: str = "/imu") -> ChannelSpec:
+    return json_channel(topic, IMU_SAMPLE, imu_sample_schema())
+
+
+def raw_bytes_channel(topic: str) -> ChannelSpec:
+    return json_channel(topic, RAW_BYTES, raw_bytes_schema())
+
+
+def attitude_channel(topic: str = "/machine/attitude") -> ChannelSpec:
+    return json_channel(topic, ATTITUDE, attitude_schema())
+
+
+def event_channel(topic: str = "/events") -> ChannelSpec:
+    return json_channel(topic, EVENT, event_schema())
+
+
+def health_channel(topic: str = "/daemon/health") -> ChannelSpec:
+    return json_channel(topic, HEALTH, health_schema())
+
+
+# --------------------------------------------------------------------------------------------
+# Message encoding
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact UTF-8 JSON for a JSON channel; dataclass instances are converted field by field.
+
+    NaN and infinity are refused (:class:`EncodingError`) rather than written: they are not JSON,
+    and Foxglove and most JSON parsers reject the whole message.
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        obj = dataclasses.asdict(obj)
+    try:
+        text = json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    except ValueError as exc:
+        raise EncodingError(f"cannot encode as JSON: {exc} (in {_find_non_finite(obj)})") from exc
+    except TypeError as exc:
+        raise EncodingError(f"cannot encode as JSON: {exc}") from exc
+    return text.encode("utf-8")
+
+
+def _find_non_finite(obj: Any, path: str = "$") -> str:
+    """Path of the first NaN/inf, so the error names the offending field."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return path
+    if isinstance(obj, Mapping):
+        for key, value in obj.items():
+            found = _find_non_finite(value, f"{path}.{key}")
+            if found:
+                return found
+    elif isinstance(obj, (list, tuple)):
+        for index, value in enumerate(obj):
+            found = _find_non_finite(value, f"{path}[{index}]")
+            if found:
+                return found
+    return ""
+
+
+def frame_transform_message(
+    log_time_ns: int,
+    parent_frame_id: str,
+    child_frame_id: str,
+    quaternion: tuple[float, float, float, float],
+    translation: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> bytes:
+    """Serialized foxglove.FrameTransform for :func:`frame_transform_channel`.
+
+    ``quaternion`` is (w, x, y, z), the order our attitude code uses; foxglove stores x, y, z, w
+    fields, so the order is spelled out here once rather than at every call site.
+    """
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    w, x, y, z = quaternion
+    message = FrameTransform(parent_frame_id=parent_frame_id, child_frame_id=child_frame_id)
+    message.timestamp.FromNanoseconds(int(log_time_ns))
+    message.translation.x, message.translation.y, message.translation.z = translation
+    message.rotation.w, message.rotation.x, message.rotation.y, message.rotation.z = w, x, y, z
+    return message.SerializeToString()
+
+
+def raw_bytes_message(data: bytes, source: str) -> bytes:
+    """Encode received bytes as a :data:`RAW_BYTES` message."""
+    return encode_json(
+        {"data": base64.b64encode(data).decode("ascii"), "source": source, "bytes": len(data)}
+    )

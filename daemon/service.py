@@ -1,0 +1,297 @@
+"""The daemon: starts the drivers and the recorder, supervises them, and stops cleanly.
+
+Concurrency model: threads. Each driver owns one reader thread; the recorder owns one writer thread;
+between them is the recorder's bounded queue, whose `write` never blocks. The main thread only
+supervises: health records, the status line, systemd's watchdog, and the shutdown path (SIGTERM or
+SIGINT set an event; the main loop then stops readers first and the recorder last, so every byte read
+is written and every file is finished).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import platform
+import shutil
+import signal
+import socket
+import sys
+import threading
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator, euler_to_matrix
+from slopemap.drivers.imu.protocols import make_parser
+from slopemap.drivers.imu.serial_reader import SerialImuReader
+
+from . import schemas
+from .config import Config
+from .logs import log_event
+from .recorder import McapRecorder, recover_active_files
+from .sdnotify import SystemdNotifier
+
+log = logging.getLogger("slopemap.daemon")
+
+NOMINAL_RATE_HZ = {"rt-usb": 100.0, "rt-bt": 20.0, "rt-ascii": 100.0, "witmotion": 100.0, "vectornav": 40.0}
+ATTITUDE_PERIOD_S = 0.1
+HEALTH_PERIOD_S = 1.0
+VERSIONED_PACKAGES = ("slopemap", "mcap", "pyserial", "pymavlink", "pycolmap", "numpy", "imufusion",
+                      "opencv-python-headless", "eclipse-zenoh")
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in VERSIONED_PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def recordings_dir(cfg: Config) -> Path:
+    return cfg.storage.data_dir / "recordings"
+
+
+class StartupError(Exception):
+    """The daemon cannot start; the message says why and what to do."""
+
+
+class Service:
+    """One daemon instance for one config. `run()` blocks until stopped and returns an exit code."""
+
+    def __init__(self, cfg: Config, *, status_interval_s: float | None = None,
+                 duration_s: float | None = None, status_out: TextIO | None = None):
+        self.cfg = cfg
+        self.status_interval_s = status_interval_s
+        self.duration_s = duration_s
+        self.status_out = status_out or sys.stdout
+        self._stop = threading.Event()
+        self.notifier = SystemdNotifier()
+        self.recorder: McapRecorder | None = None
+        self.reader: SerialImuReader | None = None
+        self.sim = None
+        self._estimator: AttitudeEstimator | None = None
+        self._last_attitude_t = 0.0
+        self.attitude: AttitudeEstimate | None = None
+        self._started = time.monotonic()
+        self._mounting = (euler_to_matrix(*cfg.imu.mounting_rotation_deg) if cfg.imu.mounting_matrix is None
+                          else np.asarray(cfg.imu.mounting_matrix, dtype=float))
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def request_stop(self, *_args) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+
+    def run(self) -> int:
+        try:
+            self._start()
+        except StartupError as e:
+            log_event(log, "error", "daemon.start_failed", str(e))
+            self._shutdown()
+            return 1
+        self.notifier.ready(f"recording to {recordings_dir(self.cfg)}")
+        log_event(log, "info", "daemon.ready", site=self.cfg.site.name, data_dir=str(self.cfg.storage.data_dir),
+                  systemd=self.notifier.enabled)
+        try:
+            self._supervise()
+        finally:
+            self.notifier.stopping()
+            self._shutdown()
+        return 0
+
+    def _start(self) -> None:
+        cfg = self.cfg
+        rec_dir = recordings_dir(cfg)
+        try:
+            rec_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StartupError(f"cannot create the recordings folder {rec_dir}: {e.strerror or e}") from e
+        free_mib = shutil.disk_usage(rec_dir).free / 2**20
+        if free_mib < cfg.storage.min_free_mib:
+            raise StartupError(f"only {free_mib:.0f} MiB free in {rec_dir}, below storage.min_free_mib = "
+                               f"{cfg.storage.min_free_mib:.0f}; refusing to record (free space or lower the floor)")
+        for res in recover_active_files(rec_dir):
+            level = "warning" if res.quarantined else "info"
+            log_event(log, level, "recorder.recovered", path=str(res.path), messages=res.messages,
+                      quarantined=res.quarantined, reason=res.reason or "")
+        versions = package_versions()
+        meta = {
+            "slopemap": {"site": cfg.site.name, "description": cfg.site.description,
+                         "config_source": cfg.source, "config_digest": cfg.digest,
+                         "host": socket.gethostname(), "version": versions.get("slopemap", "")},
+            "versions": versions,
+            "imu": {"port": cfg.imu.port, "protocol": cfg.imu.protocol, "baud": str(cfg.imu.baud),
+                    "mounting_matrix": repr(self._mounting.round(9).tolist())},
+        }
+        self.recorder = McapRecorder(
+            rec_dir, prefix=cfg.site.name, split_seconds=cfg.storage.split_seconds,
+            split_bytes=int(cfg.storage.split_mib * 2**20), compression=cfg.storage.compression,
+            flush_interval_s=cfg.storage.flush_interval_s, metadata=meta, profile="slopemap")
+        r = self.recorder
+        self.ch_events = r.add_channel(schemas.event_channel("/events"))
+        self.ch_health = r.add_channel(schemas.health_channel("/daemon/health"))
+        if cfg.imu.enabled:
+            self.ch_imu_raw = r.add_channel(schemas.raw_bytes_channel("/imu/raw"))
+            self.ch_imu = r.add_channel(schemas.imu_sample_channel("/imu"))
+            self.ch_attitude = r.add_channel(schemas.attitude_channel("/imu/attitude"))
+            self.ch_tf = r.add_channel(schemas.frame_transform_channel("/tf"))
+        r.start()
+        if cfg.sim.imu:
+            self._start_sim_imu()
+        if cfg.imu.enabled:
+            self.reader = SerialImuReader(
+                cfg.imu.port, cfg.imu.baud, make_parser(cfg.imu.protocol), on_bytes=self._on_imu_bytes,
+                on_samples=self._on_imu_samples, on_event=self.event,
+                reconnect_interval_s=cfg.imu.reconnect_interval_s)
+            self.reader.start()
+
+    def _start_sim_imu(self) -> None:
+        from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
+
+        s = self.cfg.sim
+        self.sim = SimulatedImu(s.imu_link, SimImuSettings(
+            protocol=s.imu_protocol, roll_deg=s.roll_deg, pitch_deg=s.pitch_deg, yaw_deg=s.yaw_deg)).start()
+        self.event("info", "sim.imu_started", {"link": s.imu_link, "protocol": s.imu_protocol,
+                                                "roll_deg": s.roll_deg, "pitch_deg": s.pitch_deg})
+
+    def _shutdown(self) -> None:
+        if self.reader is not None:
+            self.reader.stop()
+        if self.sim is not None:
+            self.sim.stop()
+        if self.recorder is not None:
+            if self.reader is not None:
+                self.event("info", "daemon.stopping", self._reader_fields())
+            self.recorder.stop()
+            snap = self.recorder.snapshot()
+            log_event(log, "info", "recorder.stopped", messages=snap.messages, dropped=snap.dropped,
+                      files=snap.files_finished, error=snap.error or "")
+
+    # -- data path (reader thread) -------------------------------------------------------------
+    def event(self, level: str, name: str, fields: dict) -> None:
+        log_event(log, level, name, **fields)
+        if self.recorder is not None:
+            msg = {"level": level, "event": name, "message": "", "fields": fields}
+            self.recorder.write(self.ch_events, time.time_ns(), schemas.encode_json(msg))
+
+    def _on_imu_bytes(self, data: bytes, t_ns: int) -> None:
+        self.recorder.write(self.ch_imu_raw, t_ns, schemas.raw_bytes_message(data, self.cfg.imu.port))
+
+    def _on_imu_samples(self, samples, t_ns: int) -> None:
+        rec = self.recorder
+        est = self._estimator
+        if est is None:
+            rate = self.cfg.imu.rate_hz or NOMINAL_RATE_HZ.get(samples[0].protocol, 100.0)
+            est = self._estimator = AttitudeEstimator(
+                rate, self._mounting, self.cfg.imu.stationary_window_s, self.cfg.imu.stationary_gyro_dps,
+                self.cfg.imu.stationary_accel_g)
+            self.event("info", "imu.protocol", {"protocol": samples[0].protocol, "rate_hz": rate})
+        for s in samples:
+            rec.write(self.ch_imu, t_ns, schemas.encode_json(s.to_json_dict()))
+            est.update(s)
+        now = time.monotonic()
+        if now - self._last_attitude_t >= ATTITUDE_PERIOD_S:
+            self._last_attitude_t = now
+            att = est.estimate()
+            if att is not None:
+                self.attitude = att
+                rec.write(self.ch_attitude, t_ns, schemas.encode_json(att.to_json_dict()))
+                rec.write(self.ch_tf, t_ns, schemas.frame_transform_message(t_ns, "world", "machine",
+                                                                             att.quaternion))
+
+    # -- supervision (main thread) -------------------------------------------------------------
+    def _reader_fields(self) -> dict:
+        rd = self.reader
+        if rd is None:
+            return {}
+        ps = rd.parser.stats
+        return {"imu_connected": rd.stats.connected, "imu_bytes": rd.stats.bytes, "imu_samples": rd.stats.samples,
+                "imu_dropped": ps.dropped, "imu_bad_frames": ps.bad_frames,
+                "imu_discarded_bytes": ps.discarded_bytes, "imu_disconnects": rd.stats.disconnects}
+
+    def healthy(self) -> tuple[bool, str]:
+        """Whether every worker is alive and making progress; the watchdog is petted only then."""
+        now = time.monotonic()
+        rec = self.recorder
+        if rec is None:
+            return False, "no recorder"
+        snap = rec.snapshot()
+        if not rec.alive:
+            return False, "recorder thread died"
+        if snap.last_write_monotonic and snap.queue_depth and now - snap.last_write_monotonic > 10:
+            return False, "recorder stalled (queue not draining for 10 s)"
+        if self.reader is not None:
+            if not self.reader.alive:
+                return False, "IMU reader thread died"
+            if now - self.reader.stats.last_loop_monotonic > 10:
+                return False, "IMU reader stalled for 10 s"
+        return True, "ok"
+
+    def _supervise(self) -> None:
+        next_health = next_status = next_watchdog = time.monotonic()
+        last_samples, last_t = 0, time.monotonic()
+        self.imu_rate_hz = 0.0
+        deadline = time.monotonic() + self.duration_s if self.duration_s else None
+        while not self._stop.wait(0.05):
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                log_event(log, "info", "daemon.duration_reached", seconds=self.duration_s)
+                break
+            if now >= next_health:
+                next_health += HEALTH_PERIOD_S
+                if self.reader is not None:
+                    n = self.reader.stats.samples
+                    self.imu_rate_hz = (n - last_samples) / max(1e-6, now - last_t)
+                    last_samples, last_t = n, now
+                self._write_health(now)
+            ok, why = self.healthy()
+            if self.notifier.watchdog_interval_s and now >= next_watchdog:
+                next_watchdog = now + self.notifier.watchdog_interval_s
+                if ok:
+                    self.notifier.watchdog()
+                else:
+                    log_event(log, "error", "daemon.unhealthy", why)
+            if self.status_interval_s and now >= next_status:
+                next_status = now + self.status_interval_s
+                self._print_status()
+
+    def _write_health(self, now: float) -> None:
+        snap = self.recorder.snapshot()
+        health = {"uptime_s": round(now - self._started, 3), "imu_rate_hz": round(self.imu_rate_hz, 2),
+                  "recorder": {"messages": snap.messages, "bytes": snap.bytes, "dropped": snap.dropped,
+                               "queue_depth": snap.queue_depth, "file": str(snap.current_path or ""),
+                               "error": snap.error or ""},
+                  "imu": self._reader_fields(),
+                  "disk_free_mib": round(shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20, 1)}
+        self.recorder.write(self.ch_health, time.time_ns(), schemas.encode_json(health))
+
+    def status_line(self) -> str:
+        snap = self.recorder.snapshot()
+        parts = []
+        if self.reader is not None:
+            rd = self.reader
+            state = "connected" if rd.stats.connected else "NOT CONNECTED"
+            parts.append(f"imu {state} {self.imu_rate_hz:6.1f} Hz drops {rd.parser.stats.dropped}")
+            att = self.attitude
+            if att is not None:
+                parts.append(f"ahrs roll {att.roll_deg:+6.2f}° pitch {att.pitch_deg:+6.2f}° yaw {att.yaw_deg:+7.2f}°")
+                g = att.gravity
+                if g is not None:
+                    parts.append(f"still: roll {g.roll_deg:+7.3f}±{g.roll_sem_deg:.3f}° "
+                                 f"pitch {g.pitch_deg:+7.3f}±{g.pitch_sem_deg:.3f}° ({g.window_s:.0f} s)")
+                else:
+                    parts.append("moving")
+        parts.append(f"rec {snap.messages} msgs → {snap.current_path}")
+        return " | ".join(parts)
+
+    def _print_status(self) -> None:
+        print(self.status_line(), file=self.status_out, flush=True)

@@ -1,0 +1,219 @@
+"""Machine attitude from the IMU: a continuous AHRS and a stationary gravity estimate for slope.
+
+Two estimates, for two uses. The AHRS (x-io Fusion via ``imufusion``) follows the machine as it moves
+and gives a heading; it is what operators watch live. The slope correction instead needs roll and
+pitch as exactly as the sensor allows, and the best estimate of those is the mean gravity direction
+while the machine stands still: averaging N samples beats any filter's steady state, and its spread
+tells how much to trust it. Stillness is judged from the gyro and accelerometer-magnitude spread over
+a sliding window.
+
+Conventions (the pipeline's too): machine frame x forward, y left, z up; world z up against gravity;
+``R = Rz(yaw) Ry(pitch) Rx(roll)`` turns machine vectors into world vectors. A stationary
+accelerometer measures specific force ``f = Rᵀ (0, 0, 1) g``, so roll = atan2(f_y, f_z) and
+pitch = atan2(−f_x, √(f_y² + f_z²)).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .sample import ImuSample
+
+
+def euler_to_matrix(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)``, angles in degrees (the study's eq. 7 rotation)."""
+    a, b, g = (math.radians(v) for v in (roll_deg, pitch_deg, yaw_deg))
+    ca, sa, cb, sb, cg, sg = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(g), math.sin(g)
+    rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    rz = np.array([[cg, -sg, 0], [sg, cg, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def matrix_to_euler(r: np.ndarray) -> tuple[float, float, float]:
+    """Inverse of `euler_to_matrix` (degrees); pitch is kept within ±90°."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(r[2, 0]))))
+    roll = math.atan2(float(r[2, 1]), float(r[2, 2]))
+    yaw = math.atan2(float(r[1, 0]), float(r[0, 0]))
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
+def roll_pitch_from_gravity(f) -> tuple[float, float]:
+    """Roll and pitch (degrees) of a body whose accelerometer reads specific force `f` at rest."""
+    fx, fy, fz = (float(v) for v in f)
+    return math.degrees(math.atan2(fy, fz)), math.degrees(math.atan2(-fx, math.hypot(fy, fz)))
+
+
+def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+@dataclass(frozen=True, slots=True)
+class GravityEstimate:
+    """Roll and pitch from the mean gravity direction over a stationary stretch."""
+
+    roll_deg: float
+    pitch_deg: float
+    roll_std_deg: float
+    """Spread of the per-sample roll: the sensor noise, not the error of the mean."""
+    pitch_std_deg: float
+    samples: int
+    window_s: float
+
+    @property
+    def roll_sem_deg(self) -> float:
+        """Standard error of the mean roll, assuming independent samples."""
+        return self.roll_std_deg / math.sqrt(max(1, self.samples))
+
+    @property
+    def pitch_sem_deg(self) -> float:
+        return self.pitch_std_deg / math.sqrt(max(1, self.samples))
+
+    def to_json_dict(self) -> dict:
+        return {"roll_deg": self.roll_deg, "pitch_deg": self.pitch_deg, "roll_std_deg": self.roll_std_deg,
+                "pitch_std_deg": self.pitch_std_deg, "samples": self.samples, "window_s": self.window_s}
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeEstimate:
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    quaternion: tuple[float, float, float, float]
+    """(w, x, y, z), machine → world."""
+    stationary: bool
+    gravity: GravityEstimate | None
+
+    def to_json_dict(self) -> dict:
+        w, x, y, z = self.quaternion
+        d = {"roll_deg": self.roll_deg, "pitch_deg": self.pitch_deg, "yaw_deg": self.yaw_deg,
+             "quaternion": {"w": w, "x": x, "y": y, "z": z}, "source": "ahrs", "stationary": self.stationary}
+        if self.gravity is not None:
+            d["gravity"] = self.gravity.to_json_dict()
+        return d
+
+
+class StationaryGravity:
+    """Detects stillness over a sliding window and averages gravity while the machine stays still.
+
+    Samples enter the running mean only once a full window around them has been judged still, so the
+    start of a movement does not leak into the estimate. The mean resets when the machine moves.
+    """
+
+    def __init__(self, rate_hz: float, window_s: float = 2.0, gyro_std_dps: float = 0.5,
+                 accel_std_g: float = 0.01, max_segment_s: float = 600.0):
+        self.window_n = max(5, int(round(window_s * rate_hz)))
+        self.window_s = window_s
+        self.rate_hz = rate_hz
+        self.gyro_std_dps = gyro_std_dps
+        self.accel_std_g = accel_std_g
+        self.max_n = int(max_segment_s * rate_hz)
+        self._acc: deque[tuple[float, float, float]] = deque(maxlen=self.window_n)
+        self._gyr: deque[tuple[float, float, float]] = deque(maxlen=self.window_n)
+        self._pending: list[tuple[float, float, float]] = []
+        self.stationary = False
+        self._reset_segment()
+
+    def _reset_segment(self) -> None:
+        self._n = 0
+        self._sum_f = np.zeros(3)
+        self._sum_rp = np.zeros(2)
+        self._sum_rp2 = np.zeros(2)
+
+    def add(self, accel_g, gyro_dps) -> None:
+        self._acc.append(tuple(accel_g))
+        self._gyr.append(tuple(gyro_dps))
+        self._pending.append(tuple(accel_g))
+
+    def evaluate(self) -> GravityEstimate | None:
+        """Judge the current window; fold the samples seen since the last call into the mean."""
+        pending, self._pending = self._pending, []
+        if len(self._acc) < self.window_n:
+            self.stationary = False
+            return None
+        acc = np.asarray(self._acc)
+        gyr = np.asarray(self._gyr)
+        still = (float(gyr.std(axis=0).max()) < self.gyro_std_dps
+                 and float(np.linalg.norm(acc, axis=1).std()) < self.accel_std_g)
+        if not still:
+            self.stationary = False
+            self._reset_segment()
+            return None
+        if not self.stationary:
+            # Newly still: the whole window qualifies, not just what arrived since the last call.
+            pending = list(self._acc)
+            self.stationary = True
+        if self._n < self.max_n and pending:
+            f = np.asarray(pending)
+            roll = np.degrees(np.arctan2(f[:, 1], f[:, 2]))
+            pitch = np.degrees(np.arctan2(-f[:, 0], np.hypot(f[:, 1], f[:, 2])))
+            rp = np.stack([roll, pitch], axis=1)
+            self._n += len(f)
+            self._sum_f += f.sum(axis=0)
+            self._sum_rp += rp.sum(axis=0)
+            self._sum_rp2 += (rp * rp).sum(axis=0)
+        return self.estimate()
+
+    def estimate(self) -> GravityEstimate | None:
+        if self._n == 0:
+            return None
+        roll, pitch = roll_pitch_from_gravity(self._sum_f / self._n)
+        mean = self._sum_rp / self._n
+        var = np.maximum(self._sum_rp2 / self._n - mean * mean, 0.0)
+        std = np.sqrt(var * self._n / max(1, self._n - 1))
+        return GravityEstimate(roll, pitch, float(std[0]), float(std[1]), self._n, self._n / self.rate_hz)
+
+
+class AttitudeEstimator:
+    """Feeds IMU samples, turned into the machine frame, to the AHRS and the gravity estimator."""
+
+    def __init__(self, rate_hz: float, mounting: np.ndarray | None = None, window_s: float = 2.0,
+                 gyro_std_dps: float = 0.5, accel_std_g: float = 0.01, ahrs_gain: float = 0.5):
+        import imufusion
+
+        self.rate_hz = rate_hz
+        self.mounting = np.eye(3) if mounting is None else np.asarray(mounting, dtype=float)
+        self._mount_is_identity = bool(np.allclose(self.mounting, np.eye(3)))
+        self._ahrs = imufusion.Ahrs()
+        settings = imufusion.AhrsSettings()
+        settings.convention = imufusion.CONVENTION_NWU  # x north/forward, y west/left, z up
+        settings.gain = ahrs_gain
+        settings.sample_rate = int(round(rate_hz))
+        self._ahrs.set_settings(settings)
+        self._ahrs.set_sample_period(1.0 / rate_hz)
+        self._quaternion_to_euler = imufusion.quaternion_to_euler
+        self.gravity = StationaryGravity(rate_hz, window_s, gyro_std_dps, accel_std_g)
+        self.samples = 0
+
+    def _to_machine(self, v) -> np.ndarray:
+        a = np.asarray(v, dtype=float)
+        return a if self._mount_is_identity else self.mounting @ a
+
+    def update(self, sample: ImuSample) -> None:
+        gyr = self._to_machine(sample.gyro_dps)
+        acc = self._to_machine(sample.accel_g)
+        if sample.mag_ut is not None:
+            self._ahrs.update(gyr, acc, self._to_machine(sample.mag_ut))
+        else:
+            self._ahrs.update_no_magnetometer(gyr, acc)
+        self.gravity.add(acc, gyr)
+        self.samples += 1
+
+    def estimate(self) -> AttitudeEstimate | None:
+        """The current attitude; call at the publish rate (it judges stillness each time)."""
+        if self.samples == 0:
+            return None
+        q = self._ahrs.get_quaternion()
+        roll, pitch, yaw = (float(v) for v in self._quaternion_to_euler(q))
+        grav = self.gravity.evaluate()
+        return AttitudeEstimate(roll, pitch, yaw, tuple(float(v) for v in q), self.gravity.stationary, grav)

@@ -1,0 +1,133 @@
+"""Reads an IMU from a serial port with pyserial, surviving the device vanishing and coming back.
+
+A USB IMU on a construction machine gets unplugged, shaken loose or reset. The reader therefore never
+gives up: when the port fails it reports ``imu.disconnected``, forgets partial frames, and reopens the
+same path (a stable udev name) until the device is back, reporting ``imu.connected`` again. The raw
+bytes go to the consumer before parsing, so a parser bug can never lose what came off the wire.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import serial
+
+from .parser import ImuParser
+from .sample import ImuSample
+
+log = logging.getLogger(__name__)
+
+BytesCallback = Callable[[bytes, int], None]
+SamplesCallback = Callable[[list[ImuSample], int], None]
+EventCallback = Callable[[str, str, dict], None]
+"""(level, event name, fields)"""
+
+
+@dataclass(slots=True)
+class ReaderStats:
+    connected: bool = False
+    connects: int = 0
+    disconnects: int = 0
+    bytes: int = 0
+    samples: int = 0
+    last_data_monotonic: float = 0.0
+    errors: int = 0
+    last_loop_monotonic: float = 0.0
+    """Updated every read loop, data or not: the watchdog's sign of life."""
+
+
+class SerialImuReader:
+    """One thread that owns the port: open, read, parse, hand out; reopen after a failure."""
+
+    def __init__(self, port: str, baud: int, parser: ImuParser, *, on_bytes: BytesCallback,
+                 on_samples: SamplesCallback, on_event: EventCallback, reconnect_interval_s: float = 0.5,
+                 read_timeout_s: float = 0.05):
+        self.port = port
+        self.baud = baud
+        self.parser = parser
+        self._on_bytes = on_bytes
+        self._on_samples = on_samples
+        self._on_event = on_event
+        self.reconnect_interval_s = reconnect_interval_s
+        self.read_timeout_s = read_timeout_s
+        self.stats = ReaderStats()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="imu-reader", daemon=True)
+        self._serial: serial.Serial | None = None
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def _open(self) -> serial.Serial | None:
+        try:
+            return serial.Serial(self.port, self.baud, timeout=self.read_timeout_s)
+        except (serial.SerialException, OSError, ValueError) as e:
+            return e  # type: ignore[return-value]
+
+    def _run(self) -> None:
+        waiting_reported = False
+        while not self._stop.is_set():
+            self.stats.last_loop_monotonic = time.monotonic()
+            ser = self._open()
+            if not isinstance(ser, serial.Serial):
+                if not waiting_reported:
+                    self._on_event("warning", "imu.waiting", {"port": self.port, "reason": str(ser)})
+                    waiting_reported = True
+                self._stop.wait(self.reconnect_interval_s)
+                continue
+            waiting_reported = False
+            self._serial = ser
+            self.stats.connected = True
+            self.stats.connects += 1
+            self._on_event("info", "imu.connected", {"port": self.port, "baud": self.baud,
+                                                      "connects": self.stats.connects})
+            reason = self._read_until_failure(ser)
+            self.stats.connected = False
+            try:
+                ser.close()
+            except Exception:  # closing a vanished device may fail too; nothing to save there
+                pass
+            self._serial = None
+            self.parser.reset()
+            if reason is not None:
+                self.stats.disconnects += 1
+                self._on_event("warning", "imu.disconnected", {"port": self.port, "reason": reason,
+                                                                "disconnects": self.stats.disconnects})
+                self._stop.wait(self.reconnect_interval_s)
+
+    def _read_until_failure(self, ser: serial.Serial) -> str | None:
+        """Read until stop (returns None) or until the port fails (returns why)."""
+        while not self._stop.is_set():
+            self.stats.last_loop_monotonic = time.monotonic()
+            try:
+                data = ser.read(max(1, ser.in_waiting))
+            except (serial.SerialException, OSError) as e:
+                return str(e) or type(e).__name__
+            if not data:
+                continue
+            t = time.time_ns()
+            self.stats.bytes += len(data)
+            self.stats.last_data_monotonic = time.monotonic()
+            try:
+                self._on_bytes(data, t)
+                samples = self.parser.feed(data)
+                if samples:
+                    self.stats.samples += len(samples)
+                    self._on_samples(samples, t)
+            except Exception:
+                # A bug downstream must not stop the reading: the raw bytes were handed out first.
+                self.stats.errors += 1
+                log.exception("IMU data handling failed; reading goes on")
+        return None

@@ -1,0 +1,1 @@
+"""Post-flight pipeline: flight record in, metric gravity-aligned map products out."""

@@ -1,0 +1,210 @@
+"""The real daemon (`slopemap run` in its own process) recording the simulated IMU on a real pty."""
+
+import base64
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from slopemap.drivers.imu.rt_binary import RtBinaryParser
+from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
+
+pytestmark = pytest.mark.slow
+
+
+def write_config(tmp_path: Path, link: Path, **storage) -> Path:
+    st = {"flush_interval_s": 1.0, "min_free_mib": 1, **storage}
+    lines = ["[site]", 'name = "test"', "[storage]", f'data_dir = "{tmp_path / "data"}"']
+    lines += [f"{k} = {v}" for k, v in st.items()]
+    lines += ["[imu]", f'port = "{link}"', 'protocol = "auto"', "reconnect_interval_s = 0.1"]
+    cfg = tmp_path / "slopemap.toml"
+    cfg.write_text("\n".join(lines) + "\n")
+    return cfg
+
+
+class Daemon:
+    """`slopemap run` as a child process, with its log lines collected as they come."""
+
+    def __init__(self, config: Path, env: dict | None = None):
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen([sys.executable, "-m", "slopemap.daemon.cli", "run", "--config", str(config)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env={**os.environ, **(env or {})})
+        self._t = threading.Thread(target=self._pump, daemon=True)
+        self._t.start()
+
+    def _pump(self):
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def wait_for(self, text: str, timeout: float = 20.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(text in l for l in self.lines):
+                return True
+            if self.proc.poll() is not None:
+                time.sleep(0.2)
+                return any(text in l for l in self.lines)
+            time.sleep(0.05)
+        return False
+
+    def terminate(self, timeout: float = 20.0) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(timeout)
+        self._t.join(2)
+        return rc
+
+    def kill(self):
+        self.proc.kill()
+        self.proc.wait(10)
+        self._t.join(2)
+
+    def log(self) -> str:
+        return "\n".join(self.lines)
+
+
+def read_topic(paths, topic):
+    out = []
+    for p in paths:
+        with open(p, "rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages(topics=[topic]):
+                out.append((message.log_time, json.loads(message.data)))
+    out.sort(key=lambda m: m[0])
+    return out
+
+
+def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
+    link = tmp_path / "imu"
+    sim = SimulatedImu(link, SimImuSettings(roll_deg=3, pitch_deg=-7), keep_bytes=True).start()
+    daemon = Daemon(write_config(tmp_path, link))
+    try:
+        assert daemon.wait_for("event=daemon.ready"), daemon.log()
+        assert daemon.wait_for("event=imu.connected"), daemon.log()
+        time.sleep(3.0)
+        sim.pause()
+        time.sleep(0.5)
+        assert daemon.terminate() == 0, daemon.log()
+    finally:
+        if daemon.proc.poll() is None:
+            daemon.kill()
+        sim.stop()
+    rec = tmp_path / "data" / "recordings"
+    files = sorted(rec.glob("*.mcap"))
+    assert files and not list(rec.glob("*.active")), list(rec.iterdir())
+    raw = b"".join(base64.b64decode(m["data"]) for _, m in read_topic(files, "/imu/raw"))
+    assert len(raw) >= 28 * 250
+    assert bytes(sim.written).endswith(raw), "recorded raw stream is not exactly what the device sent"
+    decoded = read_topic(files, "/imu")
+    expected = RtBinaryParser().feed(raw)
+    assert len(decoded) == len(expected) >= 250
+    counters = [m["counter"] for _, m in decoded]
+    assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:])), "a frame is missing"
+    att = read_topic(files, "/imu/attitude")
+    assert att and "gravity" in att[-1][1]
+    g = att[-1][1]["gravity"]
+    assert abs(g["roll_deg"] - 3) < 0.1 and abs(g["pitch_deg"] + 7) < 0.1
+    with open(files[0], "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        schemas = {s.name: s.encoding for s in reader.get_summary().schemas.values()}
+    assert meta["slopemap"]["site"] == "test" and len(meta["slopemap"]["config_digest"]) == 64
+    assert "mcap" in meta["versions"]
+    assert schemas["foxglove.FrameTransform"] == "protobuf"
+    assert all(enc in ("jsonschema", "protobuf") for enc in schemas.values())
+
+
+def test_sigkill_loses_at_most_about_a_second(tmp_path):
+    link = tmp_path / "imu"
+    sim = SimulatedImu(link, SimImuSettings()).start()
+    cfg = write_config(tmp_path, link)
+    try:
+        daemon = Daemon(cfg)
+        assert daemon.wait_for("event=imu.connected"), daemon.log()
+        time.sleep(3.5)
+        kill_ns = time.time_ns()
+        daemon.kill()
+        rec = tmp_path / "data" / "recordings"
+        assert list(rec.glob("*.mcap.active")), "the killed daemon should leave an .active file"
+        second = Daemon(cfg)
+        assert second.wait_for("event=recorder.recovered"), second.log()
+        assert second.wait_for("event=imu.connected"), second.log()
+        assert second.terminate() == 0, second.log()
+    finally:
+        sim.stop()
+    assert not list(rec.glob("*.active")) and not list(rec.glob("*.corrupt"))
+    files = sorted(rec.glob("*.mcap"))
+    assert len(files) == 2
+    first = read_topic(files[:1], "/imu")
+    assert len(first) > 200
+    lost_s = (kill_ns - first[-1][0]) / 1e9
+    assert lost_s < 1.5, f"recovered file ends {lost_s:.2f} s before the kill"
+
+
+def test_inspect_reads_a_file_still_being_written(tmp_path):
+    link = tmp_path / "imu"
+    sim = SimulatedImu(link, SimImuSettings()).start()
+    daemon = Daemon(write_config(tmp_path, link))
+    try:
+        assert daemon.wait_for("event=imu.connected"), daemon.log()
+        time.sleep(2.5)
+        active = list((tmp_path / "data" / "recordings").glob("*.mcap.active"))
+        assert active
+        r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "inspect", str(active[0])],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert "/imu/raw" in r.stdout and "/imu" in r.stdout and "unfinished" in r.stdout.lower()
+        assert daemon.terminate() == 0
+    finally:
+        if daemon.proc.poll() is None:
+            daemon.kill()
+        sim.stop()
+
+
+def test_tells_systemd_ready_and_pets_the_watchdog(tmp_path):
+    link = tmp_path / "imu"
+    sock_path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(sock_path)
+    sock.settimeout(0.2)
+    sim = SimulatedImu(link, SimImuSettings()).start()
+    daemon = Daemon(write_config(tmp_path, link), env={"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "1000000"})
+    got: list[str] = []
+    try:
+        end = time.monotonic() + 15
+        while time.monotonic() < end and got.count("WATCHDOG=1") < 3:
+            try:
+                got.extend(sock.recv(4096).decode().split("\n"))
+            except socket.timeout:
+                pass
+        assert "READY=1" in got, (got, daemon.log())
+        assert got.count("WATCHDOG=1") >= 3
+        assert daemon.terminate() == 0
+        end = time.monotonic() + 3
+        while time.monotonic() < end and "STOPPING=1" not in got:
+            try:
+                got.extend(sock.recv(4096).decode().split("\n"))
+            except socket.timeout:
+                pass
+        assert "STOPPING=1" in got
+    finally:
+        if daemon.proc.poll() is None:
+            daemon.kill()
+        sim.stop()
+        sock.close()
+
+
+def test_bad_config_does_not_start(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[imu]\nprotocol = \"nmea\"\n")
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "run", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "imu.protocol" in r.stderr and "imu.port" in r.stderr
