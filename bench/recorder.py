@@ -165,7 +165,65 @@ def throughput_section(args: argparse.Namespace) -> tuple[str, Sequence[str], li
     return title, headings, rows
 
 
-SECTIONS: list[Section] = [throughput_section]
+def _cpu_seconds(pid: int) -> float:
+    """utime + stime of a process, from /proc (Linux), in seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def daemon_cpu_run(directory: Path, protocol: str, seconds: float) -> tuple[float, int]:
+    """Run the real daemon (`slopemap run`) against a simulated IMU in another process; return the
+    daemon's CPU share of one core over `seconds` of steady recording and the IMU samples recorded."""
+    import subprocess
+
+    run_dir = Path(tempfile.mkdtemp(prefix="bench-daemon-", dir=directory))
+    link = run_dir / "imu"
+    cfg = run_dir / "slopemap.toml"
+    cfg.write_text(f'[site]\nname = "bench"\n[storage]\ndata_dir = "{run_dir}"\nmin_free_mib = 1\n'
+                   f'[imu]\nport = "{link}"\nprotocol = "auto"\n')
+    cli = [sys.executable, "-m", "slopemap.daemon.cli"]
+    sim = subprocess.Popen([*cli, "sim-imu", "--link", str(link), "--protocol", protocol, "--pitch", "-7"],
+                           stdout=subprocess.DEVNULL)
+    daemon = subprocess.Popen([*cli, "run", "--config", str(cfg)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(3.0)  # start-up (imports, first file) is not the steady state being measured
+        c0, t0 = _cpu_seconds(daemon.pid), time.monotonic()
+        time.sleep(seconds)
+        c1, t1 = _cpu_seconds(daemon.pid), time.monotonic()
+    finally:
+        daemon.terminate()
+        daemon.wait(30)
+        sim.terminate()
+        sim.wait(30)
+    from mcap.reader import make_reader
+
+    samples = 0
+    for path in (run_dir / "recordings").glob("*.mcap"):
+        with open(path, "rb") as f:
+            stats = make_reader(f).get_summary().statistics
+            samples += sum(n for cid, n in stats.channel_message_counts.items()
+                           if make_reader(open(path, "rb")).get_summary().channels[cid].topic == "/imu")
+    import shutil
+
+    shutil.rmtree(run_dir, ignore_errors=True)
+    return (c1 - c0) / (t1 - t0), samples
+
+
+def daemon_cpu_section(args: argparse.Namespace) -> tuple[str, Sequence[str], list[Row]]:
+    """The daemon's CPU share while recording a 100 Hz IMU (target: under 5 % of one core)."""
+    headings = ("device", "rate", "cpu % of one core", "samples recorded")
+    rows: list[Row] = []
+    seconds = max(10.0, args.seconds * 3)
+    for protocol, rate in (("rt-usb", "100 Hz"), ("rt-ascii", "100 Hz")):
+        runs = [daemon_cpu_run(args.dir, protocol, seconds) for _ in range(args.runs)]
+        rows.append((protocol, rate, f"{100 * statistics.median(r[0] for r in runs):.2f}",
+                     f"{statistics.median(r[1] for r in runs):,.0f}"))
+    title = f"Daemon CPU while recording (median of {args.runs} runs of {seconds:g} s, simulated IMU on a pty)"
+    return title, headings, rows
+
+
+SECTIONS: list[Section] = [throughput_section, daemon_cpu_section]
 
 
 def format_table(title: str, headings: Sequence[str], rows: list[Row]) -> str:

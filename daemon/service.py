@@ -288,8 +288,10 @@ class Service:
                 if g is not None:
                     parts.append(f"still: roll {g.roll_deg:+7.3f}±{g.roll_sem_deg:.3f}° "
                                  f"pitch {g.pitch_deg:+7.3f}±{g.pitch_sem_deg:.3f}° ({g.window_s:.0f} s)")
+                elif self._estimator is not None and self._estimator.gravity.warming_up:
+                    parts.append("settling (filling the stillness window)")
                 else:
-                    parts.append("moving")
+                    parts.append("MOVING: no stationary gravity estimate")
         parts.append(f"rec {snap.messages} msgs → {snap.current_path}")
         return " | ".join(parts)
 

@@ -414,7 +414,7 @@ def test_parser_resyncs_after_garbage(encoder_name):
 
 @pytest.mark.parametrize("encoder_name", ENCODER_NAMES)
 def test_frame_split_across_reads(encoder_name):
-    data = b"".join(encode_frames(encoder_name, 5, ))
+    data = b"".join(encode_frames(encoder_name, 5))
     whole, p_whole = parse(PARSER_FOR[encoder_name], data)
     p = make_parser(PARSER_FOR[encoder_name])
     assert feed_pieces(p, (data[i:i + 1] for i in range(len(data)))) == whole

@@ -124,6 +124,11 @@ class StationaryGravity:
         self.stationary = False
         self._reset_segment()
 
+    @property
+    def warming_up(self) -> bool:
+        """True until one full window has been seen: stillness cannot be judged yet."""
+        return len(self._acc) < self.window_n
+
     def _reset_segment(self) -> None:
         self._n = 0
         self._sum_f = np.zeros(3)
