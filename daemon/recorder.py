@@ -67,6 +67,7 @@ _COMPRESSION = {
 _DROP_WARNING_INTERVAL_S = 5.0
 # Items the writer thread takes per wake-up; bounds how long it goes without checking the clock.
 _BATCH = 512
+_COALESCE_S = 0.02
 
 
 class RecorderError(SlopemapError):
@@ -458,6 +459,10 @@ class McapRecorder:
                     batch.append(item)  # type: ignore[arg-type]
             if batch:
                 self._guarded(self._write_batch, batch)
+                if len(batch) < _BATCH and not self._stopping.is_set():
+                    # Let messages pile up briefly: waking per message costs far more CPU than the
+                    # writing does at sensor rates (100s of small messages per second).
+                    self._stopping.wait(_COALESCE_S)
             now = time.monotonic()
             if self._file is None and now >= self._retry_at and not self._stopping.is_set():
                 self._guarded(self._open_file)

@@ -195,8 +195,12 @@ class Service:
                 rate, self._mounting, self.cfg.imu.stationary_window_s, self.cfg.imu.stationary_gyro_dps,
                 self.cfg.imu.stationary_accel_g)
             self.event("info", "imu.protocol", {"protocol": samples[0].protocol, "rate_hz": rate})
-        for s in samples:
-            rec.write(self.ch_imu, t_ns, schemas.encode_json(s.to_json_dict()))
+        # A read can hold several frames; the device has no clock of its own, so the earlier ones
+        # are stamped back from the read time at the nominal rate rather than all at one instant.
+        period_ns = int(1e9 / est.rate_hz)
+        last = len(samples) - 1
+        for i, s in enumerate(samples):
+            rec.write(self.ch_imu, t_ns - (last - i) * period_ns, schemas.encode_json(s.to_json_dict()))
             est.update(s)
         now = time.monotonic()
         if now - self._last_attitude_t >= ATTITUDE_PERIOD_S:

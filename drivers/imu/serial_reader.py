@@ -45,7 +45,7 @@ class SerialImuReader:
 
     def __init__(self, port: str, baud: int, parser: ImuParser, *, on_bytes: BytesCallback,
                  on_samples: SamplesCallback, on_event: EventCallback, reconnect_interval_s: float = 0.5,
-                 read_timeout_s: float = 0.05, raw_batch_s: float = 0.05):
+                 read_timeout_s: float = 0.05, raw_batch_s: float = 0.05, read_coalesce_s: float = 0.02):
         self.port = port
         self.baud = baud
         self.parser = parser
@@ -55,6 +55,7 @@ class SerialImuReader:
         self.reconnect_interval_s = reconnect_interval_s
         self.read_timeout_s = read_timeout_s
         self.raw_batch_s = raw_batch_s
+        self.read_coalesce_s = read_coalesce_s
         self._pending_since = 0.0
         self.stats = ReaderStats()
         self._stop = threading.Event()
@@ -147,6 +148,9 @@ class SerialImuReader:
                     # A bug downstream must not stop the reading; the raw bytes are kept regardless.
                     self.stats.errors += 1
                     log.exception("IMU data handling failed; reading goes on")
+                # Bytes keep arriving in the kernel's buffer meanwhile; taking them in a few larger
+                # reads rather than one wake-up per frame is most of the reader's CPU saving.
+                self._stop.wait(self.read_coalesce_s)
             return None
         finally:
             if pending:

@@ -1,0 +1,1 @@
+"""The UAV over MAVLink: connection, telemetry decoding, camera capture events, MAVLink FTP."""

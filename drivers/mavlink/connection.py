@@ -1,0 +1,265 @@
+"""A MAVLink link to the UAV: one reader thread, a GCS heartbeat, stream-rate requests, clock sync.
+
+Works with any pymavlink URL (``udpin:0.0.0.0:14550``, ``udpout:host:port``, ``tcp:host:port``,
+``/dev/ttyUSB0,57600``). Every frame that arrives is handed out raw (the exact wire bytes, corrupt
+ones included) before it is interpreted, so a decoding bug never loses what was received.
+Vehicle and autopilot type are not filtered on: some autopilots say GENERIC.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from .mav import mavlink, mavutil
+from .telemetry import Heartbeat
+
+log = logging.getLogger(__name__)
+
+MessageCallback = Callable[[object, int], None]
+RawCallback = Callable[[bytes, int], None]
+EventCallback = Callable[[str, str, dict], None]
+
+DEFAULT_STREAM_RATES_HZ = {
+    "GLOBAL_POSITION_INT": 5.0, "ATTITUDE": 5.0, "GPS_RAW_INT": 2.0, "EXTENDED_SYS_STATE": 1.0,
+    "SYS_STATUS": 1.0, "BATTERY_STATUS": 1.0, "SYSTEM_TIME": 1.0,
+}
+
+
+def parse_url(url: str) -> tuple[str, dict]:
+    """pymavlink's device string and options from our URL (serial as ``DEVICE,BAUD``)."""
+    if url.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "udpbcast:")):
+        return url, {}
+    if "," in url:
+        dev, baud = url.rsplit(",", 1)
+        if not baud.isdigit():
+            raise ValueError(f"serial MAVLink URL {url!r}: baud {baud!r} is not a number")
+        return dev, {"baud": int(baud)}
+    if url.startswith("/dev/"):
+        return url, {"baud": 57600}
+    raise ValueError(f"MAVLink URL {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
+                     "or /dev/DEVICE,BAUD")
+
+
+@dataclass
+class UavClock:
+    """Maps the UAV's clocks onto host time (ns since the Unix epoch).
+
+    TIMESYNC gives the offset of the autopilot's timesync clock; SYSTEM_TIME ties its boot clock to
+    UTC. The estimate with the smallest round trip wins, because its midpoint is the least wrong.
+    """
+
+    timesync_offset_ns: int | None = None
+    timesync_rtt_ns: int | None = None
+    boot_epoch_host_ns: int | None = None
+    """Host time at which the autopilot's time_boot_ms was zero."""
+    utc_offset_ns: int | None = None
+    """UAV UTC minus host UTC (includes the link latency of SYSTEM_TIME: an upper bound)."""
+
+    def on_timesync_reply(self, tc1_ns: int, ts1_ns: int, now_ns: int) -> None:
+        rtt = now_ns - ts1_ns
+        if rtt < 0:
+            return
+        if self.timesync_rtt_ns is None or rtt <= self.timesync_rtt_ns * 1.5:
+            self.timesync_offset_ns = tc1_ns - (ts1_ns + now_ns) // 2
+            self.timesync_rtt_ns = rtt if self.timesync_rtt_ns is None else min(rtt, self.timesync_rtt_ns)
+
+    def on_system_time(self, time_unix_usec: int, time_boot_ms: int, now_ns: int) -> None:
+        if time_unix_usec:
+            off = time_unix_usec * 1000 - now_ns
+            self.utc_offset_ns = off if self.utc_offset_ns is None else min(self.utc_offset_ns, off)
+        epoch = now_ns - time_boot_ms * 1_000_000
+        # The smallest epoch corresponds to the least-delayed message.
+        self.boot_epoch_host_ns = epoch if self.boot_epoch_host_ns is None else min(self.boot_epoch_host_ns, epoch)
+
+    def boot_ms_to_host_ns(self, time_boot_ms: int) -> int | None:
+        return None if self.boot_epoch_host_ns is None else self.boot_epoch_host_ns + time_boot_ms * 1_000_000
+
+    def uav_utc_us_to_host_ns(self, time_utc_us: int) -> int:
+        return time_utc_us * 1000 - (self.utc_offset_ns or 0)
+
+
+@dataclass
+class LinkStats:
+    messages: int = 0
+    bad_data: int = 0
+    bytes: int = 0
+    sent: int = 0
+    send_errors: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+    last_message_monotonic: float = 0.0
+    last_loop_monotonic: float = 0.0
+
+
+class MavlinkLink:
+    """Owns one pymavlink connection. Callbacks run on the reader thread; `send_*` is thread-safe."""
+
+    def __init__(self, url: str, *, system_id: int = 254, component_id: int = 190,
+                 on_message: MessageCallback, on_raw: RawCallback, on_event: EventCallback,
+                 stream_rates_hz: dict[str, float] | None = None, heartbeat_interval_s: float = 1.0,
+                 timesync_interval_s: float = 5.0, link_timeout_s: float = 3.0):
+        self.url = url
+        self.device, self._opts = parse_url(url)
+        self.system_id = system_id
+        self.component_id = component_id
+        self._on_message = on_message
+        self._on_raw = on_raw
+        self._on_event = on_event
+        self.stream_rates_hz = DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz
+        self.heartbeat_interval_s = heartbeat_interval_s
+        self.timesync_interval_s = timesync_interval_s
+        self.link_timeout_s = link_timeout_s
+        self.clock = UavClock()
+        self.stats = LinkStats()
+        self.target_system: int | None = None
+        self.autopilot_component: int | None = None
+        self.last_autopilot_heartbeat_monotonic = 0.0
+        self.link_up = False
+        self._conn = None
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink-reader", daemon=True)
+        self._next_heartbeat = 0.0
+        self._next_timesync = 0.0
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the connection now, so a bad URL or a busy port fails at start-up, loudly."""
+        self._conn = mavutil.mavlink_connection(self.device, source_system=self.system_id,
+                                                source_component=self.component_id, **self._opts)
+        self._conn.mav.robust_parsing = True
+
+    def start(self) -> None:
+        if self._conn is None:
+            self.open()
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout)
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except Exception:
+                pass
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    # -- sending ----------------------------------------------------------------------------------
+    def send(self, msg) -> bool:
+        """Send a pymavlink message object; False (and counted) when the link cannot take it."""
+        with self._send_lock:
+            try:
+                self._conn.mav.send(msg)
+                self.stats.sent += 1
+                return True
+            except (OSError, ValueError) as e:
+                self.stats.send_errors += 1
+                log.debug("MAVLink send failed: %s", e)
+                return False
+
+    def send_command_long(self, target_system: int, target_component: int, command: int, *params: float) -> bool:
+        p = list(params) + [0.0] * (7 - len(params))
+        return self.send(mavlink.MAVLink_command_long_message(target_system, target_component, command, 0, *p))
+
+    def request_message(self, target_system: int, target_component: int, msg_id: int, param2: float = 0) -> bool:
+        return self.send_command_long(target_system, target_component, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                      float(msg_id), float(param2))
+
+    def send_ftp(self, target_system: int, target_component: int, payload: bytes) -> bool:
+        return self.send(mavlink.MAVLink_file_transfer_protocol_message(0, target_system, target_component,
+                                                                        list(payload)))
+
+    def _send_heartbeat(self) -> None:
+        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                    mavlink.MAV_STATE_ACTIVE, 3))
+
+    def request_streams(self) -> None:
+        if self.target_system is None:
+            return
+        comp = self.autopilot_component or 1
+        for name, hz in self.stream_rates_hz.items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            interval_us = -1 if hz <= 0 else 1e6 / hz
+            self.send_command_long(self.target_system, comp, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                   float(msg_id), float(interval_us))
+
+    # -- reading ----------------------------------------------------------------------------------
+    def _run(self) -> None:
+        conn = self._conn
+        while not self._stop.is_set():
+            now = time.monotonic()
+            self.stats.last_loop_monotonic = now
+            self._periodic(now)
+            try:
+                msg = conn.recv_match(blocking=True, timeout=0.05)
+            except Exception as e:  # a serial device unplugged, a socket error: report, wait, go on
+                self._on_event("warning", "mavlink.read_error", {"url": self.url, "reason": str(e)})
+                self._stop.wait(0.5)
+                continue
+            if msg is None:
+                continue
+            t = time.time_ns()
+            try:
+                self._handle(msg, t)
+            except Exception:
+                log.exception("MAVLink message handling failed; reading goes on")
+
+    def _periodic(self, now: float) -> None:
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self.heartbeat_interval_s
+            self._send_heartbeat()
+        if self.link_up and now - self.last_autopilot_heartbeat_monotonic > self.link_timeout_s:
+            self.link_up = False
+            self._on_event("warning", "uav.link_lost", {"system_id": self.target_system,
+                                                         "silent_s": round(now - self.last_autopilot_heartbeat_monotonic, 2)})
+        if self.link_up and now >= self._next_timesync:
+            self._next_timesync = now + self.timesync_interval_s
+            self.send(mavlink.MAVLink_timesync_message(0, time.time_ns()))
+
+    def _handle(self, msg, t_ns: int) -> None:
+        kind = msg.get_type()
+        st = self.stats
+        if kind == "BAD_DATA":
+            st.bad_data += 1
+            raw = bytes(msg.data) if isinstance(msg.data, (bytes, bytearray)) else bytes(bytearray(msg.data))
+            st.bytes += len(raw)
+            self._on_raw(raw, t_ns)
+            return
+        raw = bytes(msg.get_msgbuf())
+        st.messages += 1
+        st.bytes += len(raw)
+        st.by_type[kind] = st.by_type.get(kind, 0) + 1
+        st.last_message_monotonic = time.monotonic()
+        self._on_raw(raw, t_ns)
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(msg)
+        elif kind == "TIMESYNC" and msg.tc1 != 0 and msg.get_srcSystem() == self.target_system:
+            self.clock.on_timesync_reply(msg.tc1, msg.ts1, t_ns)
+        elif kind == "SYSTEM_TIME" and msg.get_srcSystem() == self.target_system:
+            self.clock.on_system_time(msg.time_unix_usec, msg.time_boot_ms, t_ns)
+        self._on_message(msg, t_ns)
+
+    def _on_heartbeat(self, msg) -> None:
+        hb = Heartbeat(msg.get_srcSystem(), msg.get_srcComponent(), msg.type, msg.autopilot, msg.base_mode,
+                       msg.custom_mode, msg.system_status)
+        if not hb.is_autopilot or hb.system_id == self.system_id:
+            return
+        if self.target_system is None:
+            self.target_system = hb.system_id
+            self.autopilot_component = hb.component_id
+            self._on_event("info", "uav.discovered", {"system_id": hb.system_id, "component_id": hb.component_id,
+                                                       "type": hb.type, "autopilot": hb.autopilot})
+        if hb.system_id != self.target_system:
+            return
+        self.last_autopilot_heartbeat_monotonic = time.monotonic()
+        if not self.link_up:
+            self.link_up = True
+            self._on_event("info", "uav.link_up", {"system_id": hb.system_id, "armed": hb.armed})
+            self.request_streams()
+            self._next_timesync = 0.0
