@@ -201,9 +201,9 @@ def daemon_cpu_run(directory: Path, protocol: str, seconds: float) -> tuple[floa
     samples = 0
     for path in (run_dir / "recordings").glob("*.mcap"):
         with open(path, "rb") as f:
-            stats = make_reader(f).get_summary().statistics
-            samples += sum(n for cid, n in stats.channel_message_counts.items()
-                           if make_reader(open(path, "rb")).get_summary().channels[cid].topic == "/imu")
+            summary = make_reader(f).get_summary()
+            samples += sum(n for cid, n in summary.statistics.channel_message_counts.items()
+                           if summary.channels[cid].topic == "/imu")
     import shutil
 
     shutil.rmtree(run_dir, ignore_errors=True)

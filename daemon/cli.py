@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from slopemap.drivers.sim.imu_frames import ENCODER_NAMES
+
 from .config import ConfigError, load_config
 
 DESCRIPTION = """\
@@ -115,8 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_check_config)
 
     i = sub.add_parser("inspect", help="summarise MCAP files: channels, counts, time span, rates, gaps",
-                       description="Summarise recordings; reads finished files from their index and "
-                                   "unfinished (.mcap.active or truncated) files as far as they go.")
+                       description="Summarise recordings by reading every record; unfinished (.mcap.active) "
+                                   "and truncated files are read as far as they go.")
     i.add_argument("files", nargs="+")
     i.set_defaults(func=_cmd_inspect)
 
@@ -124,8 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Create a pty linked at LINK and write IMU frames of the chosen protocol "
                                    "for a machine standing at the given attitude, with noise and optional faults.")
     s.add_argument("--link", required=True, help="path of the symlink to the pty (point imu.port here)")
-    s.add_argument("--protocol", default="rt-usb",
-                   choices=["rt-usb", "rt-bt", "rt-ascii", "witmotion", "vectornav"])
+    s.add_argument("--protocol", default="rt-usb", choices=ENCODER_NAMES)
     s.add_argument("--roll", type=float, default=0.0, help="machine roll, degrees")
     s.add_argument("--pitch", type=float, default=0.0, help="machine pitch, degrees")
     s.add_argument("--yaw", type=float, default=0.0, help="machine yaw, degrees")

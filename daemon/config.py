@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from slopemap.drivers.errors import SlopemapError
+from slopemap.drivers.imu.protocols import PROTOCOLS
+from slopemap.drivers.sim.imu_frames import ENCODER_NAMES
 
-IMU_PROTOCOLS = ("auto", "rt-binary", "rt-ascii", "witmotion", "vectornav")
+IMU_PROTOCOLS = tuple(PROTOCOLS)
 COMPRESSIONS = ("zstd", "lz4", "none")
 IMAGE_SOURCES = ("mavlink-ftp", "directory")
 ZENOH_MODES = ("peer", "client", "router")
@@ -270,6 +272,8 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"zenoh.mode: expected one of {', '.join(ZENOH_MODES)}, got {cfg.zenoh.mode!r}")
     if not 1 <= cfg.mavlink.system_id <= 255:
         problems.append(f"mavlink.system_id: must be within 1..255, got {cfg.mavlink.system_id}")
+    if cfg.sim.imu_protocol not in ENCODER_NAMES:
+        problems.append(f"sim.imu_protocol: expected one of {', '.join(ENCODER_NAMES)}, got {cfg.sim.imu_protocol!r}")
     if cfg.sim.imu and not cfg.sim.imu_link:
         problems.append("sim.imu_link: missing; the path the simulated IMU's pty is linked at")
     if cfg.sim.imu and cfg.sim.imu_link and imu.port and cfg.sim.imu_link != imu.port:

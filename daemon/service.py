@@ -25,8 +25,9 @@ from typing import TextIO
 
 import numpy as np
 
+from slopemap.drivers.errors import SlopemapError
 from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator, euler_to_matrix
-from slopemap.drivers.imu.protocols import make_parser
+from slopemap.drivers.imu.protocols import SAMPLE_RATES_HZ, make_parser
 from slopemap.drivers.imu.serial_reader import SerialImuReader
 
 from . import schemas
@@ -37,7 +38,6 @@ from .sdnotify import SystemdNotifier
 
 log = logging.getLogger("slopemap.daemon")
 
-NOMINAL_RATE_HZ = {"rt-usb": 100.0, "rt-bt": 20.0, "rt-ascii": 100.0, "witmotion": 100.0, "vectornav": 40.0}
 ATTITUDE_PERIOD_S = 0.1
 HEALTH_PERIOD_S = 1.0
 VERSIONED_PACKAGES = ("slopemap", "mcap", "pyserial", "pymavlink", "pycolmap", "numpy", "imufusion",
@@ -58,7 +58,7 @@ def recordings_dir(cfg: Config) -> Path:
     return cfg.storage.data_dir / "recordings"
 
 
-class StartupError(Exception):
+class StartupError(SlopemapError):
     """The daemon cannot start; the message says why and what to do."""
 
 
@@ -79,6 +79,7 @@ class Service:
         self._estimator: AttitudeEstimator | None = None
         self._last_attitude_t = 0.0
         self.attitude: AttitudeEstimate | None = None
+        self.bad_samples = 0
         self._started = time.monotonic()
         self._mounting = (euler_to_matrix(*cfg.imu.mounting_rotation_deg) if cfg.imu.mounting_matrix is None
                           else np.asarray(cfg.imu.mounting_matrix, dtype=float))
@@ -94,8 +95,10 @@ class Service:
     def run(self) -> int:
         try:
             self._start()
-        except StartupError as e:
-            log_event(log, "error", "daemon.start_failed", str(e))
+        except Exception as e:  # whatever failed, finish what was started and say why
+            if not isinstance(e, StartupError):
+                log.exception("start-up failed")
+            log_event(log, "error", "daemon.start_failed", str(e) or type(e).__name__)
             self._shutdown()
             return 1
         self.notifier.ready(f"recording to {recordings_dir(self.cfg)}")
@@ -119,6 +122,8 @@ class Service:
         if free_mib < cfg.storage.min_free_mib:
             raise StartupError(f"only {free_mib:.0f} MiB free in {rec_dir}, below storage.min_free_mib = "
                                f"{cfg.storage.min_free_mib:.0f}; refusing to record (free space or lower the floor)")
+        # Recovering big leftovers can take longer than systemd's start timeout: ask for more.
+        self.notifier.notify("EXTEND_TIMEOUT_USEC=120000000")
         for res in recover_active_files(rec_dir):
             level = "warning" if res.quarantined else "info"
             log_event(log, level, "recorder.recovered", path=str(res.path), messages=res.messages,
@@ -190,7 +195,7 @@ class Service:
         rec = self.recorder
         est = self._estimator
         if est is None:
-            rate = self.cfg.imu.rate_hz or NOMINAL_RATE_HZ.get(samples[0].protocol, 100.0)
+            rate = self.cfg.imu.rate_hz or SAMPLE_RATES_HZ.get(samples[0].protocol, 100.0)
             est = self._estimator = AttitudeEstimator(
                 rate, self._mounting, self.cfg.imu.stationary_window_s, self.cfg.imu.stationary_gyro_dps,
                 self.cfg.imu.stationary_accel_g)
@@ -200,7 +205,11 @@ class Service:
         period_ns = int(1e9 / est.rate_hz)
         last = len(samples) - 1
         for i, s in enumerate(samples):
-            rec.write(self.ch_imu, t_ns - (last - i) * period_ns, schemas.encode_json(s.to_json_dict()))
+            try:
+                rec.write(self.ch_imu, t_ns - (last - i) * period_ns, schemas.encode_json(s.to_json_dict()))
+            except schemas.EncodingError as e:
+                self.bad_samples += 1
+                log.warning("IMU sample not recordable (%s); its raw bytes are kept", e)
             est.update(s)
         now = time.monotonic()
         if now - self._last_attitude_t >= ATTITUDE_PERIOD_S:
@@ -292,7 +301,7 @@ class Service:
                 if g is not None:
                     parts.append(f"still: roll {g.roll_deg:+7.3f}±{g.roll_sem_deg:.3f}° "
                                  f"pitch {g.pitch_deg:+7.3f}±{g.pitch_sem_deg:.3f}° ({g.window_s:.0f} s)")
-                elif self._estimator is not None and self._estimator.gravity.warming_up:
+                elif att.warming_up:
                     parts.append("settling (filling the stillness window)")
                 else:
                     parts.append("MOVING: no stationary gravity estimate")

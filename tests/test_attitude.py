@@ -96,3 +96,27 @@ def test_simulated_imu_signal_decodes_to_true_roll_pitch():
     assert g is not None and g.samples > 1000
     assert abs(g.roll_deg - 3.0) < 0.05, g
     assert abs(g.pitch_deg + 7.0) < 0.05, g
+
+
+def test_a_poisoned_sample_is_ignored_not_propagated():
+    est = AttitudeEstimator(100, window_s=1.0)
+    bad = ImuSample("test", (float("inf"), 0.0, 0.0), (0.0, 0.0, float("nan")))
+    est.update(bad)
+    for i, s in enumerate(_samples(1, 2, 300)):
+        est.update(s)
+        if i % 10 == 0:
+            est.estimate()
+    att = est.estimate()
+    assert est.rejected == 1
+    assert all(math.isfinite(v) for v in att.quaternion)
+    assert abs(att.gravity.roll_deg - 1) < 0.05
+
+
+def test_roll_spread_is_sane_for_a_sensor_upside_down():
+    g = StationaryGravity(rate_hz=100, window_s=1.0)
+    for i, s in enumerate(_samples(180.0, 0.0, 500)):  # roll flips between +179.9 and -179.9
+        g.add(s.accel_g, s.gyro_dps)
+        if i % 10 == 9:
+            est = g.evaluate()
+    assert est.roll_std_deg < 0.5, est
+    assert abs(abs(est.roll_deg) - 180.0) < 0.05

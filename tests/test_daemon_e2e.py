@@ -20,11 +20,11 @@ from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 pytestmark = pytest.mark.slow
 
 
-def write_config(tmp_path: Path, link: Path, **storage) -> Path:
+def write_config(tmp_path: Path, link: Path, imu_extra: str = "", **storage) -> Path:
     st = {"flush_interval_s": 1.0, "min_free_mib": 1, **storage}
     lines = ["[site]", 'name = "test"', "[storage]", f'data_dir = "{tmp_path / "data"}"']
     lines += [f"{k} = {v}" for k, v in st.items()]
-    lines += ["[imu]", f'port = "{link}"', 'protocol = "auto"', "reconnect_interval_s = 0.1"]
+    lines += ["[imu]", f'port = "{link}"', 'protocol = "auto"', "reconnect_interval_s = 0.1", imu_extra]
     cfg = tmp_path / "slopemap.toml"
     cfg.write_text("\n".join(lines) + "\n")
     return cfg
@@ -110,7 +110,7 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     att = read_topic(files, "/imu/attitude")
     assert att and "gravity" in att[-1][1]
     g = att[-1][1]["gravity"]
-    assert abs(g["roll_deg"] - 3) < 0.1 and abs(g["pitch_deg"] + 7) < 0.1
+    assert abs(g["roll_deg"] - 3) < 0.05 and abs(g["pitch_deg"] + 7) < 0.05, g
     with open(files[0], "rb") as f:
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -125,8 +125,10 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path):
     link = tmp_path / "imu"
     sim = SimulatedImu(link, SimImuSettings()).start()
     cfg = write_config(tmp_path, link)
+    daemons = []
     try:
         daemon = Daemon(cfg)
+        daemons.append(daemon)
         assert daemon.wait_for("event=imu.connected"), daemon.log()
         time.sleep(3.5)
         kill_ns = time.time_ns()
@@ -134,10 +136,14 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path):
         rec = tmp_path / "data" / "recordings"
         assert list(rec.glob("*.mcap.active")), "the killed daemon should leave an .active file"
         second = Daemon(cfg)
+        daemons.append(second)
         assert second.wait_for("event=recorder.recovered"), second.log()
         assert second.wait_for("event=imu.connected"), second.log()
         assert second.terminate() == 0, second.log()
     finally:
+        for d in daemons:
+            if d.proc.poll() is None:
+                d.kill()
         sim.stop()
     assert not list(rec.glob("*.active")) and not list(rec.glob("*.corrupt"))
     files = sorted(rec.glob("*.mcap"))
@@ -145,7 +151,8 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path):
     first = read_topic(files[:1], "/imu")
     assert len(first) > 200
     lost_s = (kill_ns - first[-1][0]) / 1e9
-    assert lost_s < 1.5, f"recovered file ends {lost_s:.2f} s before the kill"
+    # flush_interval_s = 1: up to 1 s of samples may be in the open chunk, plus scheduling slack.
+    assert lost_s < 1.6, f"recovered file ends {lost_s:.2f} s before the kill"
 
 
 def test_inspect_reads_a_file_still_being_written(tmp_path):
@@ -208,3 +215,24 @@ def test_bad_config_does_not_start(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "imu.protocol" in r.stderr and "imu.port" in r.stderr
+
+
+def test_mounting_rotation_from_config_turns_the_imu_into_the_machine_frame(tmp_path):
+    """The IMU sits yawed 90° and rolled 180° (upside down) on the machine; with the matching config
+    the daemon still reports the machine's own roll and pitch."""
+    link = tmp_path / "imu"
+    sim = SimulatedImu(link, SimImuSettings(roll_deg=2.0, pitch_deg=-6.0, mounting_deg=(180.0, 0.0, 90.0),
+                                            seed=3)).start()
+    daemon = Daemon(write_config(tmp_path, link, imu_extra="mounting_rotation_deg = [180.0, 0.0, 90.0]"))
+    try:
+        assert daemon.wait_for("event=imu.connected"), daemon.log()
+        time.sleep(4.5)
+        assert daemon.terminate() == 0, daemon.log()
+    finally:
+        if daemon.proc.poll() is None:
+            daemon.kill()
+        sim.stop()
+    files = sorted((tmp_path / "data" / "recordings").glob("*.mcap"))
+    g = read_topic(files, "/imu/attitude")[-1][1]["gravity"]
+    assert abs(g["roll_deg"] - 2.0) < 0.05 and abs(g["pitch_deg"] + 6.0) < 0.05, g
+    assert g["roll_std_deg"] < 1.0, g

@@ -621,3 +621,12 @@ def test_property_chunking_does_not_change_samples(encoder_name, data):
     p = make_parser(PARSER_FOR[encoder_name])
     assert feed_pieces(p, pieces) == whole
     assert p.stats == p_whole.stats
+
+
+def test_rt_ascii_line_with_absurd_numbers_is_rejected():
+    from slopemap.drivers.imu.rt_ascii import RtAsciiParser
+
+    p = RtAsciiParser()
+    out = p.feed(b"1,1e308,0,0,0,0,1,30,-15,-45,25.0\r\n2,0.1,0,0,0,0,1,30,-15,-45,25.0\r\n")
+    assert len(out) == 1 and out[0].counter == 2
+    assert p.stats.bad_frames == 1

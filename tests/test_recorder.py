@@ -376,7 +376,8 @@ def test_write_never_blocks_when_the_writer_is_stalled_and_drops_are_counted(
     gate.set()
     recorder.stop()
 
-    assert slowest < 0.05
+    # Not a timing target: a blocking write() would take as long as the stalled writer (seconds).
+    assert slowest < 0.5
     assert 100 <= len(accepted) < 1000
     assert dropped == 1000 - len(accepted)
     assert any("dropped" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
@@ -404,7 +405,9 @@ def test_disk_full_is_reported_recording_resumes_and_finished_files_survive(
     imu = recorder.add_channel(imu_sample_channel())
     recorder.start()
     i = 0
+    deadline = time.monotonic() + 20
     while recorder.snapshot().files_finished < 1:
+        assert time.monotonic() < deadline, "no file was ever finished"
         recorder.write(imu, i, imu_payload(i))
         i += 1
         time.sleep(0.0005)
@@ -412,7 +415,9 @@ def test_disk_full_is_reported_recording_resumes_and_finished_files_survive(
     first_bytes = first.read_bytes()
 
     disk_full.set()
+    deadline = time.monotonic() + 20
     while recorder.snapshot().error is None:
+        assert time.monotonic() < deadline, "the full disk was never reported"
         recorder.write(imu, i, imu_payload(i))
         i += 1
         time.sleep(0.001)

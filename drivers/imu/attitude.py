@@ -93,6 +93,8 @@ class AttitudeEstimate:
     """(w, x, y, z), machine → world."""
     stationary: bool
     gravity: GravityEstimate | None
+    warming_up: bool = False
+    """True until a full stillness window has been seen."""
 
     def to_json_dict(self) -> dict:
         w, x, y, z = self.quaternion
@@ -106,8 +108,9 @@ class AttitudeEstimate:
 class StationaryGravity:
     """Detects stillness over a sliding window and averages gravity while the machine stays still.
 
-    Samples enter the running mean only once a full window around them has been judged still, so the
-    start of a movement does not leak into the estimate. The mean resets when the machine moves.
+    Samples enter the running mean only when the window ending at them is judged still, and the mean
+    resets as soon as a window is not: the first samples of a movement (less than one evaluation
+    period, 0.1 s) can leak in before the window notices; their effect is diluted by the many still ones.
     """
 
     def __init__(self, rate_hz: float, window_s: float = 2.0, gyro_std_dps: float = 0.5,
@@ -134,6 +137,7 @@ class StationaryGravity:
         self._sum_f = np.zeros(3)
         self._sum_rp = np.zeros(2)
         self._sum_rp2 = np.zeros(2)
+        self._roll_ref = 0.0
 
     def add(self, accel_g, gyro_dps) -> None:
         self._acc.append(tuple(accel_g))
@@ -162,7 +166,12 @@ class StationaryGravity:
             f = np.asarray(pending)
             roll = np.degrees(np.arctan2(f[:, 1], f[:, 2]))
             pitch = np.degrees(np.arctan2(-f[:, 0], np.hypot(f[:, 1], f[:, 2])))
-            rp = np.stack([roll, pitch], axis=1)
+            if self._n == 0:
+                self._roll_ref = roll_pitch_from_gravity(f.mean(axis=0))[0]
+            # Spread about a reference roll, wrapped: a sensor mounted upside down sits at ±180°,
+            # where raw angles jump between +179.9 and −179.9 and a plain variance is meaningless.
+            droll = (roll - self._roll_ref + 180.0) % 360.0 - 180.0
+            rp = np.stack([droll, pitch], axis=1)
             self._n += len(f)
             self._sum_f += f.sum(axis=0)
             self._sum_rp += rp.sum(axis=0)
@@ -199,6 +208,7 @@ class AttitudeEstimator:
         self._quaternion_to_euler = imufusion.quaternion_to_euler
         self.gravity = StationaryGravity(rate_hz, window_s, gyro_std_dps, accel_std_g)
         self.samples = 0
+        self.rejected = 0
 
     def _to_machine(self, v) -> np.ndarray:
         a = np.asarray(v, dtype=float)
@@ -207,8 +217,12 @@ class AttitudeEstimator:
     def update(self, sample: ImuSample) -> None:
         gyr = self._to_machine(sample.gyro_dps)
         acc = self._to_machine(sample.accel_g)
-        if sample.mag_ut is not None:
-            self._ahrs.update(gyr, acc, self._to_machine(sample.mag_ut))
+        if not (np.isfinite(gyr).all() and np.isfinite(acc).all()):
+            self.rejected += 1  # one NaN would poison the AHRS state for good
+            return
+        mag = None if sample.mag_ut is None else self._to_machine(sample.mag_ut)
+        if mag is not None and np.isfinite(mag).all():
+            self._ahrs.update(gyr, acc, mag)
         else:
             self._ahrs.update_no_magnetometer(gyr, acc)
         self.gravity.add(acc, gyr)
@@ -221,4 +235,5 @@ class AttitudeEstimator:
         q = self._ahrs.get_quaternion()
         roll, pitch, yaw = (float(v) for v in self._quaternion_to_euler(q))
         grav = self.gravity.evaluate()
-        return AttitudeEstimate(roll, pitch, yaw, tuple(float(v) for v in q), self.gravity.stationary, grav)
+        return AttitudeEstimate(roll, pitch, yaw, tuple(float(v) for v in q), self.gravity.stationary, grav,
+                                self.gravity.warming_up)

@@ -16,3 +16,9 @@ def make_parser(name: str) -> ImuParser:
     except KeyError:
         raise ValueError(f"unknown IMU protocol {name!r}; expected one of {', '.join(PROTOCOLS)}") from None
     return cls()
+
+
+SAMPLE_RATES_HZ: dict[str, float] = {"rt-usb": 100.0, "rt-bt": 20.0, "rt-ascii": 100.0, "witmotion": 100.0,
+                                     "vectornav": 40.0}
+"""The factory output rate of each device, keyed by `ImuSample.protocol` (one parser serves both RT
+binary units, at different rates); used when ``imu.rate_hz`` is 0."""

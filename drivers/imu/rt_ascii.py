@@ -23,7 +23,7 @@ import math
 import re
 
 from .parser import ImuParser
-from .sample import ImuSample
+from .sample import ImuSample, plausible
 
 MAX_LINE_BYTES = 256
 """A real line is about 90 bytes; anything much longer is not this protocol."""
@@ -87,7 +87,8 @@ class RtAsciiParser(ImuParser):
             return
         counter = int(m.group(1))
         v = [float(x) for x in m.groups()[1:]]
-        if not all(math.isfinite(x) for x in v):
+        gyro = (math.degrees(v[0]), math.degrees(v[1]), math.degrees(v[2]))
+        if not plausible(gyro, v[3:6], v[6:9], v[9]):
             self._reject(line)
             return
         if self._last_counter is not None:
@@ -96,7 +97,7 @@ class RtAsciiParser(ImuParser):
         self.stats.frames += 1
         out.append(ImuSample(
             protocol=self.name,
-            gyro_dps=(math.degrees(v[0]), math.degrees(v[1]), math.degrees(v[2])),
+            gyro_dps=gyro,
             accel_g=(v[3], v[4], v[5]),
             mag_ut=(v[6], v[7], v[8]),
             temperature_c=v[9],

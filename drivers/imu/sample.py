@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 
@@ -48,6 +49,26 @@ class ImuSample:
             r, p, y = self.device_euler_deg
             d["device_euler_deg"] = {"roll": r, "pitch": p, "yaw": y}
         return d
+
+
+MAX_RATE_DPS = 10_000.0
+MAX_ACCEL_G = 100.0
+MAX_FIELD_UT = 10_000.0
+
+
+def plausible(gyro_dps, accel_g, mag_ut=None, temperature_c=None) -> bool:
+    """Whether decoded values could come from a real IMU: finite and within generous physical bounds.
+
+    Text protocols without a checksum (RT ASCII) or with a weak one can decode a corrupted line into
+    numbers such as 1e308, which would poison every filter downstream for good; binary int16 fields
+    cannot, but the check is cheap wherever values are parsed from text.
+    """
+    def ok(values, bound) -> bool:
+        return all(math.isfinite(v) and abs(v) <= bound for v in values)
+
+    return (ok(gyro_dps, MAX_RATE_DPS) and ok(accel_g, MAX_ACCEL_G)
+            and (mag_ut is None or ok(mag_ut, MAX_FIELD_UT))
+            and (temperature_c is None or (math.isfinite(temperature_c) and -100.0 <= temperature_c <= 200.0)))
 
 
 @dataclass(slots=True)

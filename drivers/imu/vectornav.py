@@ -26,7 +26,7 @@ from functools import reduce
 from operator import xor
 
 from .parser import ImuParser
-from .sample import ImuSample
+from .sample import ImuSample, plausible
 
 SENTENCE = b"VNYMR"
 STANDARD_GRAVITY = 9.80665
@@ -98,15 +98,18 @@ class VectorNavParser(ImuParser):
             self._reject(s)
             return
         yaw, pitch, roll, mx, my, mz, ax, ay, az, gx, gy, gz = (float(f) for f in fields)
-        if not all(math.isfinite(v) for v in (yaw, pitch, roll, mx, my, mz, ax, ay, az, gx, gy, gz)):
+        gyro = (math.degrees(gx), math.degrees(gy), math.degrees(gz))
+        accel = (ax / STANDARD_GRAVITY, ay / STANDARD_GRAVITY, az / STANDARD_GRAVITY)
+        mag = (mx * UT_PER_GAUSS, my * UT_PER_GAUSS, mz * UT_PER_GAUSS)
+        if not (plausible(gyro, accel, mag) and all(math.isfinite(a) and abs(a) <= 360 for a in (yaw, pitch, roll))):
             self._reject(s)
             return
         self.stats.frames += 1
         out.append(ImuSample(
             protocol=self.name,
-            gyro_dps=(math.degrees(gx), math.degrees(gy), math.degrees(gz)),
-            accel_g=(ax / STANDARD_GRAVITY, ay / STANDARD_GRAVITY, az / STANDARD_GRAVITY),
-            mag_ut=(mx * UT_PER_GAUSS, my * UT_PER_GAUSS, mz * UT_PER_GAUSS),
+            gyro_dps=gyro,
+            accel_g=accel,
+            mag_ut=mag,
             device_euler_deg=(roll, pitch, yaw),
             raw=s,
         ))

@@ -177,12 +177,11 @@ class SimulatedImu:
                 if e.errno in (errno.EAGAIN, errno.EIO):
                     return False
                 raise
-            if n < len(data):  # a partial write would corrupt the next frame; drop the rest
-                data = data[:n]
             if self.keep_bytes:
-                self.written += data
+                self.written += data[:n]
             if garbage:
                 self.garbage_written += n
+            # A partial write leaves a cut frame on the line (the reader resyncs): not "written".
             return n == len(data)
 
     def _run(self) -> None:

@@ -1,0 +1,263 @@
+"""Photo retrieval: every capture of a flight, fetched, verified and kept, across restarts.
+
+One worker thread. It asks the camera again for capture messages that never arrived
+(MAV_CMD_REQUEST_MESSAGE with the image index), downloads each photo over MAVLink FTP (or copies it
+from a mounted SD card folder), and marks a photo done only after its size and CRC32 checked out.
+State lives in the store, so a restarted daemon picks up exactly where it stopped; the FTP client
+keeps partial files so an interrupted download resumes rather than restarts.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import shutil
+import threading
+import time
+import zlib
+from pathlib import Path
+from typing import Callable
+
+from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
+
+from .store import CaptureRow, Store
+
+log = logging.getLogger(__name__)
+
+EventCallback = Callable[[str, str, dict], None]
+
+_MFTP = re.compile(r"^mftp://(?:\[;comp=(\d+)\])?(/.*)$")
+
+
+class PhotoSourceError(Exception):
+    """A capture whose photo cannot be fetched from this source; says why."""
+
+
+def parse_file_url(url: str, default_component: int) -> tuple[int, str]:
+    """(component, remote path) of a capture's file_url (``mftp://[;comp=100]/DCIM/x.jpg`` or a path)."""
+    m = _MFTP.match(url)
+    if m:
+        return (int(m.group(1)) if m.group(1) else default_component), m.group(2)
+    if url.startswith("/"):
+        return default_component, url
+    raise PhotoSourceError(f"unsupported file_url {url!r}: expected mftp://[;comp=N]/path or /path")
+
+
+def local_photo_name(cap: CameraImageCaptured) -> str:
+    base = re.sub(r"[^A-Za-z0-9._-]", "_", os.path.basename(cap.file_url.rstrip("/")) or "photo.jpg")
+    return f"{cap.image_index:04d}_{base}"
+
+
+def file_crc32(path: Path) -> tuple[int, int]:
+    """(size, CRC32) of a file, streamed."""
+    crc, size = 0, 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            crc = zlib.crc32(chunk, crc)
+            size += len(chunk)
+    return size, crc
+
+
+class FtpPhotoSource:
+    """Downloads a capture's photo from the UAV over MAVLink FTP (one client per camera component)."""
+
+    def __init__(self, link, make_client: Callable[[Callable[[bytes], None]], object], default_component: int):
+        self.link = link
+        self.default_component = default_component
+        self._make_client = make_client
+        self._clients: dict[tuple[int, int], object] = {}
+        self._lock = threading.Lock()
+
+    def client_for(self, system_id: int, component: int):
+        with self._lock:
+            key = (system_id, component)
+            if key not in self._clients:
+                self._clients[key] = self._make_client(
+                    lambda payload, s=system_id, c=component: self.link.send_ftp(s, c, payload))
+            return self._clients[key]
+
+    def on_ftp_payload(self, system_id: int, component: int, payload: bytes) -> None:
+        with self._lock:
+            client = self._clients.get((system_id, component))
+        if client is not None:
+            client.on_payload(payload)
+
+    @property
+    def available(self) -> bool:
+        return bool(self.link.link_up)
+
+    def fetch(self, cap: CameraImageCaptured, dest: Path, cancel: threading.Event,
+              progress: Callable[[int, int], None] | None = None) -> None:
+        component, remote = parse_file_url(cap.file_url, self.default_component)
+        client = self.client_for(cap.system_id, component)
+        client.download(remote, dest, progress=progress, cancel=cancel)
+
+
+class DirectoryPhotoSource:
+    """Photos copied from a folder (a mounted SD card or share), matched to captures by file name,
+    else by modification time within `time_tolerance_s` of the capture time."""
+
+    def __init__(self, directory: Path, time_tolerance_s: float = 2.0):
+        self.directory = directory
+        self.time_tolerance_s = time_tolerance_s
+
+    @property
+    def available(self) -> bool:
+        return self.directory.is_dir()
+
+    def find(self, cap: CameraImageCaptured) -> Path:
+        wanted = os.path.basename(cap.file_url.rstrip("/")).lower()
+        candidates = [p for p in self.directory.rglob("*") if p.is_file()]
+        for p in candidates:
+            if wanted and p.name.lower() == wanted:
+                return p
+        t = cap.time_utc_us / 1e6
+        best = min(candidates, key=lambda p: abs(p.stat().st_mtime - t), default=None)
+        if best is not None and abs(best.stat().st_mtime - t) <= self.time_tolerance_s:
+            return best
+        raise PhotoSourceError(f"no file named {wanted!r} or taken within {self.time_tolerance_s:g} s of the "
+                               f"capture in {self.directory}")
+
+    def fetch(self, cap: CameraImageCaptured, dest: Path, cancel: threading.Event, progress=None) -> None:
+        src = self.find(cap)
+        if src.stat().st_size == 0:
+            raise PhotoSourceError(f"{src} is empty")
+        tmp = dest.with_name(dest.name + ".part")
+        shutil.copyfile(src, tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        if file_crc32(tmp) != file_crc32(src):
+            tmp.unlink(missing_ok=True)
+            raise PhotoSourceError(f"copy of {src} does not match the original (card removed?)")
+        os.replace(tmp, dest)
+
+
+class PhotoRetriever:
+    """The worker. `wake()` after anything that may create work (a capture, a landing, link up)."""
+
+    def __init__(self, store: Store, flights_dir: Path, source, *, on_event: EventCallback,
+                 on_images_complete: Callable[[str], None], request_missing: Callable[[int, int], None] | None = None,
+                 max_attempts: int = 6, missing_request_interval_s: float = 2.0, max_missing_requests: int = 8,
+                 retry_backoff_s: float = 2.0):
+        self.store = store
+        self.flights_dir = flights_dir
+        self.source = source
+        self._on_event = on_event
+        self._on_images_complete = on_images_complete
+        self._request_missing = request_missing
+        self.max_attempts = max_attempts
+        self.missing_request_interval_s = missing_request_interval_s
+        self.max_missing_requests = max_missing_requests
+        self.retry_backoff_s = retry_backoff_s
+        self._requests: dict[tuple[str, int], tuple[int, float]] = {}
+        self._retry_at: dict[tuple[str, int], float] = {}
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="photo-retriever", daemon=True)
+        self.last_loop_monotonic = 0.0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.last_loop_monotonic = time.monotonic()
+            self._wake.clear()
+            try:
+                busy = self._work_once()
+            except Exception:
+                log.exception("photo retrieval step failed; retrying")
+                busy = False
+            if not busy:
+                self._wake.wait(0.5)
+
+    def _work_once(self) -> bool:
+        """One pass over the open flights; True when something was done (so go again at once)."""
+        did = False
+        for flight in self.store.flights(("armed", "in_air", "landed")):
+            rows = self.store.captures(flight.id)
+            self._request_missing_captures(flight, rows)
+            for row in rows:
+                if self._stop.is_set():
+                    return did
+                if row.status == "pending" and row.capture is not None and self.source.available:
+                    if time.monotonic() >= self._retry_at.get((flight.id, row.image_index), 0.0):
+                        self._fetch(flight.id, row, len(rows))
+                        did = True
+            if flight.state == "landed":
+                self._maybe_complete(flight.id)
+        return did
+
+    def _request_missing_captures(self, flight, rows: list[CaptureRow]) -> None:
+        now = time.monotonic()
+        for row in rows:
+            if row.capture is not None or row.status != "pending":
+                continue
+            key = (flight.id, row.image_index)
+            count, last = self._requests.get(key, (0, 0.0))
+            if now - last < self.missing_request_interval_s:
+                continue
+            if count >= self.max_missing_requests:
+                self.store.photo_attempt_failed(flight.id, row.image_index,
+                                                f"capture message never received after {count} requests",
+                                                give_up=True)
+                self._on_event("error", "photo.failed", {"flight": flight.id, "image_index": row.image_index,
+                                                         "reason": "capture message never received"})
+                continue
+            if self._request_missing is not None and self.source.available:
+                self._request_missing(flight.system_id, row.image_index)
+                self._requests[key] = (count + 1, now)
+                self._on_event("info", "photo.capture_requested", {"flight": flight.id,
+                                                                   "image_index": row.image_index,
+                                                                   "request": count + 1})
+
+    def _fetch(self, flight_id: str, row: CaptureRow, total: int) -> None:
+        cap = row.capture
+        photos = self.flights_dir / flight_id / "photos"
+        photos.mkdir(parents=True, exist_ok=True)
+        dest = photos / local_photo_name(cap)
+        key = (flight_id, row.image_index)
+        t0 = time.monotonic()
+        try:
+            if not dest.exists():
+                self.source.fetch(cap, dest, self._stop)
+            size, crc = file_crc32(dest)
+        except Exception as e:  # every failure is retried, then reported; never marked done
+            give_up = row.attempts + 1 >= self.max_attempts
+            self.store.photo_attempt_failed(flight_id, row.image_index, f"{type(e).__name__}: {e}", give_up)
+            self._retry_at[key] = time.monotonic() + self.retry_backoff_s * (row.attempts + 1)
+            self._on_event("error" if give_up else "warning", "photo.failed" if give_up else "photo.retry",
+                           {"flight": flight_id, "image_index": row.image_index, "attempt": row.attempts + 1,
+                            "reason": f"{type(e).__name__}: {e}"})
+            return
+        self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
+        done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
+        dt = time.monotonic() - t0
+        self._on_event("info", "photo.downloaded", {"flight": flight_id, "image_index": row.image_index,
+                                                    "bytes": size, "seconds": round(dt, 3), "done": done,
+                                                    "total": total})
+
+    def _maybe_complete(self, flight_id: str) -> None:
+        rows = self.store.captures(flight_id)
+        if any(r.status == "pending" for r in rows):
+            return
+        failed = [r.image_index for r in rows if r.status == "failed"]
+        reason = f"{len(failed)} photo(s) could not be retrieved: {failed}" if failed else ""
+        self.store.set_flight_state(flight_id, "images_complete", reason)
+        self._on_event("warning" if failed else "info", "flight.images_complete",
+                       {"flight": flight_id, "photos": sum(1 for r in rows if r.status == "done"),
+                        "failed": len(failed)})
+        self._on_images_complete(flight_id)

@@ -1,0 +1,168 @@
+"""The daemon's durable state: flights, their captures and each photo's retrieval status (sqlite).
+
+Everything that must survive a restart or a power cut lives here: a restarted daemon resumes
+downloads and pending work from this file alone. One connection, serialised by a lock, because the
+writers (MAVLink reader, photo worker, supervisor) are few and write little; WAL with
+synchronous=FULL so a committed row is on disk when the call returns.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
+
+# Flight lifecycle (DESIGN.md §6). The pipeline issue adds its stages after "recorded".
+FLIGHT_STATES = ("armed", "in_air", "landed", "images_complete", "recorded", "queued", "processing", "done",
+                 "failed")
+PHOTO_STATES = ("pending", "done", "failed")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS flights (
+    id TEXT PRIMARY KEY,
+    system_id INTEGER NOT NULL,
+    start_ns INTEGER NOT NULL,
+    end_ns INTEGER,
+    state TEXT NOT NULL,
+    reason TEXT NOT NULL DEFAULT '',
+    image_count_at_start INTEGER,
+    image_count_at_end INTEGER,
+    camera_component INTEGER,
+    camera_json TEXT NOT NULL DEFAULT '',
+    link_losses INTEGER NOT NULL DEFAULT 0,
+    updated_ns INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS captures (
+    flight_id TEXT NOT NULL REFERENCES flights(id),
+    image_index INTEGER NOT NULL,
+    capture_json TEXT,
+    status TEXT NOT NULL DEFAULT 'pending',
+    local_path TEXT NOT NULL DEFAULT '',
+    size INTEGER,
+    crc32 INTEGER,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    error TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (flight_id, image_index)
+);
+"""
+
+
+@dataclass(frozen=True)
+class FlightRow:
+    id: str
+    system_id: int
+    start_ns: int
+    end_ns: int | None
+    state: str
+    reason: str
+    image_count_at_start: int | None
+    image_count_at_end: int | None
+    camera_component: int | None
+    camera_json: str
+    link_losses: int
+
+
+@dataclass(frozen=True)
+class CaptureRow:
+    flight_id: str
+    image_index: int
+    capture: CameraImageCaptured | None
+    """None while the capture message is still missing (the index is known from the counts)."""
+    status: str
+    local_path: str
+    size: int | None
+    crc32: int | None
+    attempts: int
+    error: str
+
+
+class Store:
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.executescript(_SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def _exec(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    # -- flights --------------------------------------------------------------------------------
+    def upsert_flight(self, *, id: str, system_id: int, start_ns: int, state: str, end_ns: int | None = None,
+                      image_count_at_start: int | None = None, image_count_at_end: int | None = None,
+                      link_losses: int = 0, camera_component: int | None = None) -> None:
+        assert state in FLIGHT_STATES, state
+        self._exec(
+            """INSERT INTO flights (id, system_id, start_ns, end_ns, state, image_count_at_start,
+                                    image_count_at_end, link_losses, camera_component, updated_ns)
+               VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+               ON CONFLICT(id) DO UPDATE SET end_ns = COALESCE(excluded.end_ns, end_ns),
+                   state = excluded.state,
+                   image_count_at_start = COALESCE(excluded.image_count_at_start, image_count_at_start),
+                   image_count_at_end = COALESCE(excluded.image_count_at_end, image_count_at_end),
+                   link_losses = MAX(excluded.link_losses, link_losses),
+                   camera_component = COALESCE(excluded.camera_component, camera_component),
+                   updated_ns = excluded.updated_ns""",
+            (id, system_id, start_ns, end_ns, state, image_count_at_start, image_count_at_end, link_losses,
+             camera_component, time.time_ns()))
+
+    def set_flight_state(self, flight_id: str, state: str, reason: str = "") -> None:
+        assert state in FLIGHT_STATES, state
+        self._exec("UPDATE flights SET state = ?, reason = ?, updated_ns = ? WHERE id = ?",
+                   (state, reason, time.time_ns(), flight_id))
+
+    def set_camera_info(self, flight_id: str, camera_json: str) -> None:
+        self._exec("UPDATE flights SET camera_json = ? WHERE id = ?", (camera_json, flight_id))
+
+    def flight(self, flight_id: str) -> FlightRow | None:
+        rows = self._exec("SELECT * FROM flights WHERE id = ?", (flight_id,))
+        return FlightRow(*rows[0][:11]) if rows else None
+
+    def flights(self, states: tuple[str, ...] | None = None) -> list[FlightRow]:
+        if states:
+            q = ",".join("?" * len(states))
+            rows = self._exec(f"SELECT * FROM flights WHERE state IN ({q}) ORDER BY start_ns", states)
+        else:
+            rows = self._exec("SELECT * FROM flights ORDER BY start_ns")
+        return [FlightRow(*r[:11]) for r in rows]
+
+    # -- captures -------------------------------------------------------------------------------
+    def add_capture(self, flight_id: str, cap: CameraImageCaptured) -> bool:
+        """Record a capture message; True when it was new (not a duplicate or a re-request echo)."""
+        with self._lock:
+            cur = self._db.execute(
+                """INSERT INTO captures (flight_id, image_index, capture_json) VALUES (?, ?, ?)
+                   ON CONFLICT(flight_id, image_index) DO UPDATE SET capture_json = excluded.capture_json
+                   WHERE capture_json IS NULL""",
+                (flight_id, cap.image_index, json.dumps(cap.to_json_dict())))
+            return cur.rowcount > 0
+
+    def expect_capture(self, flight_id: str, image_index: int) -> None:
+        """An index the camera's count says exists but whose message has not arrived (yet)."""
+        self._exec("INSERT OR IGNORE INTO captures (flight_id, image_index) VALUES (?, ?)", (flight_id, image_index))
+
+    def captures(self, flight_id: str) -> list[CaptureRow]:
+        rows = self._exec("SELECT * FROM captures WHERE flight_id = ? ORDER BY image_index", (flight_id,))
+        return [CaptureRow(r[0], r[1], CameraImageCaptured.from_json_dict(json.loads(r[2])) if r[2] else None,
+                           *r[3:]) for r in rows]
+
+    def photo_done(self, flight_id: str, image_index: int, local_path: str, size: int, crc32: int) -> None:
+        self._exec("""UPDATE captures SET status = 'done', local_path = ?, size = ?, crc32 = ?, error = ''
+                      WHERE flight_id = ? AND image_index = ?""", (local_path, size, crc32, flight_id, image_index))
+
+    def photo_attempt_failed(self, flight_id: str, image_index: int, error: str, give_up: bool) -> None:
+        self._exec("""UPDATE captures SET attempts = attempts + 1, error = ?, status = ?
+                      WHERE flight_id = ? AND image_index = ?""",
+                   (error, "failed" if give_up else "pending", flight_id, image_index))
