@@ -94,6 +94,13 @@ class FlightTracker:
     def link_lost(self) -> bool:
         return self._link_lost
 
+    def resume(self, flight: Flight) -> None:
+        """Continue a flight that was open when the daemon stopped. Until a heartbeat says otherwise
+        the UAV is taken to be still armed; a disarmed heartbeat then ends the flight as usual."""
+        self.flight = flight
+        self.system_id = flight.system_id
+        self._armed = True
+
     def _streams_landed_state(self, t_ns: int) -> bool:
         return self._landed_state is not None and t_ns - self._landed_state_ns <= self.landed_state_max_age_ns
 

@@ -402,3 +402,111 @@ def raw_bytes_message(data: bytes, source: str) -> bytes:
     return encode_json(
         {"data": base64.b64encode(data).decode("ascii"), "source": source, "bytes": len(data)}
     )
+
+
+# --------------------------------------------------------------------------------------------
+# The UAV side: position, photos, and every MAVLink message type as its own JSON channel.
+
+CAPTURE = "slopemap.CameraCapture"
+
+_MAVLINK_JSON_TYPES = {
+    "float": "number", "double": "number", "char": "string",
+    **{f"{s}int{n}_t": "integer" for s in ("", "u") for n in (8, 16, 32, 64)},
+}
+
+
+def mavlink_message_schema(msg_class: Any) -> dict[str, Any]:
+    """A JSON schema for one pymavlink message class, from its field names, types and array lengths,
+    so each decoded MAVLink type records (and plots in Foxglove) with its real field types."""
+    properties: dict[str, Any] = {}
+    lengths = getattr(msg_class, "array_lengths", None) or [0] * len(msg_class.fieldnames)
+    for name, ftype, length in zip(msg_class.fieldnames, msg_class.fieldtypes, lengths):
+        base = _MAVLINK_JSON_TYPES.get(ftype, "number")
+        if length and base != "string":
+            properties[name] = {"type": "array", "items": {"type": base}, "maxItems": length}
+        else:
+            properties[name] = {"type": base}
+    properties["_system_id"] = {"type": "integer"}
+    properties["_component_id"] = {"type": "integer"}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": f"mavlink.{msg_class.msgname}", "type": "object", "properties": properties}
+
+
+def mavlink_message_channel(msg_class: Any) -> ChannelSpec:
+    return json_channel(f"/mavlink/{msg_class.msgname}", f"mavlink.{msg_class.msgname}",
+                        mavlink_message_schema(msg_class))
+
+
+def mavlink_message_json(msg: Any) -> bytes:
+    """A decoded pymavlink message as JSON (char arrays as strings, NaN fields left out)."""
+    d: dict[str, Any] = {"_system_id": msg.get_srcSystem(), "_component_id": msg.get_srcComponent()}
+    for name in msg.fieldnames:
+        v = getattr(msg, name)
+        if isinstance(v, (bytes, bytearray)):
+            v = bytes(v).split(b"\0", 1)[0].decode("utf-8", "replace")
+        elif isinstance(v, float) and not math.isfinite(v):
+            continue
+        elif isinstance(v, list):
+            v = [x for x in v] if all(not isinstance(x, float) or math.isfinite(x) for x in v) else None
+            if v is None:
+                continue
+        d[name] = v
+    return encode_json(d)
+
+
+def location_fix_channel(topic: str = "/uav/position") -> ChannelSpec:
+    """foxglove.LocationFix: Foxglove's map panel draws the UAV's track from it."""
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+
+    return protobuf_channel(topic, LocationFix)
+
+
+def location_fix_message(time_ns: int, lat_deg: float, lon_deg: float, alt_m: float, frame_id: str = "uav",
+                         horizontal_std_m: float | None = None, vertical_std_m: float | None = None) -> bytes:
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+
+    fix = LocationFix(frame_id=frame_id, latitude=lat_deg, longitude=lon_deg, altitude=alt_m)
+    fix.timestamp.FromNanoseconds(int(time_ns))
+    if horizontal_std_m is not None and vertical_std_m is not None:
+        h, v = horizontal_std_m ** 2, vertical_std_m ** 2
+        fix.position_covariance.extend([h, 0, 0, 0, h, 0, 0, 0, v])
+        fix.position_covariance_type = LocationFix.DIAGONAL_KNOWN
+    return fix.SerializeToString()
+
+
+def compressed_image_channel(topic: str = "/camera/image") -> ChannelSpec:
+    """foxglove.CompressedImage: the survey photos, byte for byte as the camera wrote them."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    return protobuf_channel(topic, CompressedImage)
+
+
+def compressed_image_message(time_ns: int, data: bytes, fmt: str = "jpeg", frame_id: str = "camera") -> bytes:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    img = CompressedImage(frame_id=frame_id, data=data, format=fmt)
+    img.timestamp.FromNanoseconds(int(time_ns))
+    return img.SerializeToString()
+
+
+def capture_schema() -> dict[str, Any]:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": CAPTURE, "type": "object",
+        "description": "One photo of the flight: the camera's CAMERA_IMAGE_CAPTURED and the local file.",
+        "properties": {
+            "image_index": {"type": "integer"}, "file_url": {"type": "string"},
+            "file": {"type": "string", "description": "name of the photo in the flight's photos/ folder"},
+            "bytes": {"type": "integer"}, "crc32": {"type": "integer"},
+            "time_utc_us": {"type": "integer"}, "lat_deg": {"type": "number"}, "lon_deg": {"type": "number"},
+            "alt_amsl_m": {"type": "number"}, "rel_alt_m": {"type": "number"},
+            "q": {"type": "object", "properties": {k: {"type": "number"} for k in "wxyz"}},
+            "capture_result": {"type": "integer"}, "system_id": {"type": "integer"},
+            "component_id": {"type": "integer"}, "camera_id": {"type": "integer"},
+            "time_boot_ms": {"type": "integer"},
+        },
+        "required": ["image_index", "file"],
+    }
+
+
+def capture_channel(topic: str = "/camera/capture") -> ChannelSpec:
+    return json_channel(topic, CAPTURE, capture_schema())

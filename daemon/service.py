@@ -33,6 +33,7 @@ from slopemap.drivers.imu.serial_reader import SerialImuReader
 from . import schemas
 from .config import Config
 from .logs import log_event
+from .rawlog import RawBatcher
 from .recorder import McapRecorder, recover_active_files
 from .sdnotify import SystemdNotifier
 
@@ -76,6 +77,9 @@ class Service:
         self.recorder: McapRecorder | None = None
         self.reader: SerialImuReader | None = None
         self.sim = None
+        self.uav = None
+        self.store = None
+        self.imu_raw: RawBatcher | None = None
         self._estimator: AttitudeEstimator | None = None
         self._last_attitude_t = 0.0
         self.attitude: AttitudeEstimate | None = None
@@ -145,13 +149,26 @@ class Service:
         self.ch_events = r.add_channel(schemas.event_channel("/events"))
         self.ch_health = r.add_channel(schemas.health_channel("/daemon/health"))
         if cfg.imu.enabled:
-            self.ch_imu_raw = r.add_channel(schemas.raw_bytes_channel("/imu/raw"))
+            ch_imu_raw = r.add_channel(schemas.raw_bytes_channel("/imu/raw"))
+            self.imu_raw = RawBatcher(lambda t, data: r.write(ch_imu_raw, t, data), cfg.imu.port)
             self.ch_imu = r.add_channel(schemas.imu_sample_channel("/imu"))
             self.ch_attitude = r.add_channel(schemas.attitude_channel("/imu/attitude"))
             self.ch_tf = r.add_channel(schemas.frame_transform_channel("/tf"))
+        if cfg.mavlink.enabled:
+            from .store import Store
+            from .uav import UavService
+
+            self.store = Store(cfg.storage.data_dir / "slopemap.db")
+            try:
+                self.uav = UavService(cfg, r, self.store, event=self.event, recordings_dir=rec_dir)
+                self.uav.link.open()
+            except (OSError, ValueError) as e:
+                raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
         r.start()
         if cfg.sim.imu:
             self._start_sim_imu()
+        if self.uav is not None:
+            self.uav.start()
         if cfg.imu.enabled:
             self.reader = SerialImuReader(
                 cfg.imu.port, cfg.imu.baud, make_parser(cfg.imu.protocol), on_bytes=self._on_imu_bytes,
@@ -171,8 +188,12 @@ class Service:
     def _shutdown(self) -> None:
         if self.reader is not None:
             self.reader.stop()
+        if self.imu_raw is not None:
+            self.imu_raw.flush()
         if self.sim is not None:
             self.sim.stop()
+        if self.uav is not None:
+            self.uav.stop()
         if self.recorder is not None:
             if self.reader is not None:
                 self.event("info", "daemon.stopping", self._reader_fields())
@@ -180,6 +201,8 @@ class Service:
             snap = self.recorder.snapshot()
             log_event(log, "info", "recorder.stopped", messages=snap.messages, dropped=snap.dropped,
                       files=snap.files_finished, error=snap.error or "")
+        if self.store is not None:
+            self.store.close()
 
     # -- data path (reader thread) -------------------------------------------------------------
     def event(self, level: str, name: str, fields: dict) -> None:
@@ -189,7 +212,7 @@ class Service:
             self.recorder.write(self.ch_events, time.time_ns(), schemas.encode_json(msg))
 
     def _on_imu_bytes(self, data: bytes, t_ns: int) -> None:
-        self.recorder.write(self.ch_imu_raw, t_ns, schemas.raw_bytes_message(data, self.cfg.imu.port))
+        self.imu_raw.add(data, t_ns)
 
     def _on_imu_samples(self, samples, t_ns: int) -> None:
         rec = self.recorder
@@ -231,6 +254,13 @@ class Service:
                 "imu_dropped": ps.dropped, "imu_bad_frames": ps.bad_frames,
                 "imu_discarded_bytes": ps.discarded_bytes, "imu_disconnects": rd.stats.disconnects}
 
+    def _uav_fields(self) -> dict:
+        if self.uav is None:
+            return {}
+        st = self.uav.link.stats
+        return {"link_up": self.uav.link.link_up, "messages": st.messages, "bad_data": st.bad_data,
+                "bytes": st.bytes, "flight_state": self.uav.tracker.state}
+
     def healthy(self) -> tuple[bool, str]:
         """Whether every worker is alive and making progress; the watchdog is petted only then."""
         now = time.monotonic()
@@ -247,6 +277,11 @@ class Service:
                 return False, "IMU reader thread died"
             if now - self.reader.stats.last_loop_monotonic > 10:
                 return False, "IMU reader stalled for 10 s"
+        if self.uav is not None:
+            if not self.uav.alive:
+                return False, "MAVLink reader or photo retriever thread died"
+            if now - self.uav.link.stats.last_loop_monotonic > 10:
+                return False, "MAVLink reader stalled for 10 s"
         return True, "ok"
 
     def _supervise(self) -> None:
@@ -259,6 +294,10 @@ class Service:
             if deadline is not None and now >= deadline:
                 log_event(log, "info", "daemon.duration_reached", seconds=self.duration_s)
                 break
+            if self.imu_raw is not None:
+                self.imu_raw.flush_if_due(time.time_ns())
+            if self.uav is not None:
+                self.uav.tick()
             if now >= next_health:
                 next_health += HEALTH_PERIOD_S
                 if self.reader is not None:
@@ -284,6 +323,7 @@ class Service:
                                "queue_depth": snap.queue_depth, "file": str(snap.current_path or ""),
                                "error": snap.error or ""},
                   "imu": self._reader_fields(),
+                  "uav": self._uav_fields(),
                   "disk_free_mib": round(shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20, 1)}
         self.recorder.write(self.ch_health, time.time_ns(), schemas.encode_json(health))
 
@@ -305,6 +345,8 @@ class Service:
                     parts.append("settling (filling the stillness window)")
                 else:
                     parts.append("MOVING: no stationary gravity estimate")
+        if self.uav is not None:
+            parts.append(self.uav.status_line())
         parts.append(f"rec {snap.messages} msgs → {snap.current_path}")
         return " | ".join(parts)
 

@@ -45,7 +45,7 @@ class SerialImuReader:
 
     def __init__(self, port: str, baud: int, parser: ImuParser, *, on_bytes: BytesCallback,
                  on_samples: SamplesCallback, on_event: EventCallback, reconnect_interval_s: float = 0.5,
-                 read_timeout_s: float = 0.05, raw_batch_s: float = 0.05, read_coalesce_s: float = 0.02):
+                 read_timeout_s: float = 0.05, read_coalesce_s: float = 0.02):
         self.port = port
         self.baud = baud
         self.parser = parser
@@ -54,13 +54,10 @@ class SerialImuReader:
         self._on_event = on_event
         self.reconnect_interval_s = reconnect_interval_s
         self.read_timeout_s = read_timeout_s
-        self.raw_batch_s = raw_batch_s
         self.read_coalesce_s = read_coalesce_s
-        self._pending_since = 0.0
         self.stats = ReaderStats()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="imu-reader", daemon=True)
-        self._serial: serial.Serial | None = None
 
     def start(self) -> None:
         self._thread.start()
@@ -91,7 +88,6 @@ class SerialImuReader:
                 self._stop.wait(self.reconnect_interval_s)
                 continue
             waiting_reported = False
-            self._serial = ser
             self.stats.connected = True
             self.stats.connects += 1
             self._on_event("info", "imu.connected", {"port": self.port, "baud": self.baud,
@@ -102,7 +98,6 @@ class SerialImuReader:
                 ser.close()
             except Exception:  # closing a vanished device may fail too; nothing to save there
                 pass
-            self._serial = None
             self.parser.reset()
             if reason is not None:
                 self.stats.disconnects += 1
@@ -111,55 +106,31 @@ class SerialImuReader:
                 self._stop.wait(self.reconnect_interval_s)
 
     def _read_until_failure(self, ser: serial.Serial) -> str | None:
-        """Read until stop (returns None) or until the port fails (returns why).
-
-        Raw bytes are handed out in batches of up to `raw_batch_s` rather than per read: a USB
-        serial device delivers a frame in one or two reads, and a message per read would double
-        the recorded message count for nothing. Samples are parsed and handed out at once.
-        """
-        pending = bytearray()
-        pending_t = 0
-        try:
-            while not self._stop.is_set():
-                now = time.monotonic()
-                self.stats.last_loop_monotonic = now
-                if pending and (now - self._pending_since >= self.raw_batch_s or len(pending) >= 4096):
-                    self._hand_out_raw(pending, pending_t)
-                try:
-                    data = ser.read(1)
-                    if data and ser.in_waiting:
-                        data += ser.read(ser.in_waiting)
-                except (serial.SerialException, OSError) as e:
-                    return str(e) or type(e).__name__
-                if not data:
-                    continue
-                t = time.time_ns()
-                if not pending:
-                    pending_t, self._pending_since = t, time.monotonic()
-                pending += data
-                self.stats.bytes += len(data)
-                self.stats.last_data_monotonic = time.monotonic()
-                try:
-                    samples = self.parser.feed(data)
-                    if samples:
-                        self.stats.samples += len(samples)
-                        self._on_samples(samples, t)
-                except Exception:
-                    # A bug downstream must not stop the reading; the raw bytes are kept regardless.
-                    self.stats.errors += 1
-                    log.exception("IMU data handling failed; reading goes on")
-                # Bytes keep arriving in the kernel's buffer meanwhile; taking them in a few larger
-                # reads rather than one wake-up per frame is most of the reader's CPU saving.
-                self._stop.wait(self.read_coalesce_s)
-            return None
-        finally:
-            if pending:
-                self._hand_out_raw(pending, pending_t)
-
-    def _hand_out_raw(self, pending: bytearray, t_ns: int) -> None:
-        try:
-            self._on_bytes(bytes(pending), t_ns)
-        except Exception:
-            self.stats.errors += 1
-            log.exception("raw IMU bytes could not be handed out")
-        pending.clear()
+        """Read until stop (returns None) or until the port fails (returns why)."""
+        while not self._stop.is_set():
+            self.stats.last_loop_monotonic = time.monotonic()
+            try:
+                data = ser.read(1)
+                if data and ser.in_waiting:
+                    data += ser.read(ser.in_waiting)
+            except (serial.SerialException, OSError) as e:
+                return str(e) or type(e).__name__
+            if not data:
+                continue
+            t = time.time_ns()
+            self.stats.bytes += len(data)
+            self.stats.last_data_monotonic = time.monotonic()
+            try:
+                self._on_bytes(data, t)
+                samples = self.parser.feed(data)
+                if samples:
+                    self.stats.samples += len(samples)
+                    self._on_samples(samples, t)
+            except Exception:
+                # A bug downstream must not stop the reading: the raw bytes were handed out first.
+                self.stats.errors += 1
+                log.exception("IMU data handling failed; reading goes on")
+            # Bytes keep arriving in the kernel's buffer meanwhile; taking them in a few larger
+            # reads rather than one wake-up per frame is most of the reader's CPU saving.
+            self._stop.wait(self.read_coalesce_s)
+        return None

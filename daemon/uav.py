@@ -1,0 +1,250 @@
+"""The UAV half of the daemon: MAVLink in, recorded telemetry, flights, photos, flight records.
+
+Data flows one way: the MAVLink link hands every frame to the recorder (raw, batched) and every
+decoded message to its own channel; telemetry feeds the flight tracker; flight events go to the
+durable store and wake the photo retriever; a flight whose photos are complete gets its flight
+record, and `on_flight_recorded` tells whoever is next (the pipeline).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from slopemap.drivers.mavlink.connection import MavlinkLink
+from slopemap.drivers.mavlink.mav import mavlink
+from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, CameraInformation,
+                                                ExtendedSysState, GlobalPosition, GpsRaw, Heartbeat, decode)
+
+from . import schemas
+from .config import Config
+from .flight_record import write_flight_record
+from .flights import Flight, FlightEvent, FlightTracker
+from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever
+from .rawlog import RawBatcher
+from .recorder import McapRecorder
+from .store import Store
+
+log = logging.getLogger("slopemap.daemon.uav")
+
+EventCallback = Callable[[str, str, dict], None]
+
+NOT_DECODED_TO_JSON = {"FILE_TRANSFER_PROTOCOL"}
+"""Kept raw only: FTP frames are the photos themselves (recorded as images) and would cost far more
+to write as JSON arrays than everything else together."""
+
+
+class UavService:
+    def __init__(self, cfg: Config, recorder: McapRecorder, store: Store, *, event: EventCallback,
+                 recordings_dir: Path, on_flight_recorded: Callable[[str, Path], None] | None = None):
+        self.cfg = cfg
+        self.recorder = recorder
+        self.store = store
+        self.event = event
+        self.recordings_dir = recordings_dir
+        self.flights_dir = cfg.storage.data_dir / "flights"
+        self.on_flight_recorded = on_flight_recorded
+        self.tracker = FlightTracker()
+        self._tracker_lock = threading.Lock()
+        self._channels: dict[str, int] = {}
+        self.camera_info: CameraInformation | None = None
+        self.position: GlobalPosition | None = None
+        self.heartbeat: Heartbeat | None = None
+        self.landed_state: ExtendedSysState | None = None
+        self.gps: GpsRaw | None = None
+        self.ch_raw = recorder.add_channel(schemas.raw_bytes_channel("/mavlink/raw"))
+        self.ch_position = recorder.add_channel(schemas.location_fix_channel("/uav/position"))
+        self.raw = RawBatcher(lambda t, data: recorder.write(self.ch_raw, t, data), cfg.mavlink.url)
+        m = cfg.mavlink
+        self.link = MavlinkLink(m.url, system_id=m.system_id, component_id=m.component_id,
+                                on_message=self._on_message, on_raw=self.raw.add, on_event=self._on_link_event)
+        if cfg.images.source == "directory":
+            source = DirectoryPhotoSource(cfg.images.directory)
+        else:
+            from slopemap.drivers.mavlink.ftp_client import FtpClient
+
+            source = FtpPhotoSource(self.link, lambda send: FtpClient(send), m.camera_component)
+        self.photo_source = source
+        self.retriever = PhotoRetriever(store, self.flights_dir, source, on_event=event,
+                                        on_images_complete=self._on_images_complete,
+                                        request_missing=self._request_capture)
+        self._resume_open_flight()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.link.start()
+        self.retriever.start()
+        for f in self.store.flights(("images_complete",)):
+            # The daemon stopped between the last photo and the flight record: build it now.
+            self._on_images_complete(f.id)
+
+    def stop(self) -> None:
+        self.retriever.stop()
+        self.link.stop()
+        self.raw.flush()
+
+    def tick(self) -> None:
+        """From the supervisor: link-loss and landing debounce need a clock even without messages."""
+        self.raw.flush_if_due(time.time_ns())
+        with self._tracker_lock:
+            events = self.tracker.tick(time.time_ns())
+        self._handle_flight_events(events)
+
+    @property
+    def alive(self) -> bool:
+        return self.link.alive and self.retriever.alive
+
+    def _resume_open_flight(self) -> None:
+        """A restart in the middle of a flight: carry on with the same flight, not a new one."""
+        open_flights = self.store.flights(("armed", "in_air"))
+        if not open_flights:
+            return
+        row = open_flights[-1]
+        f = Flight(row.id, row.system_id, row.start_ns, state=row.state,
+                   image_count_at_start=row.image_count_at_start, link_losses=row.link_losses)
+        for c in self.store.captures(row.id):
+            if c.capture is not None:
+                f.captures[c.image_index] = c.capture
+        self.tracker.resume(f)
+        self.event("warning", "flight.resumed", {"flight": f.id, "photos": len(f.captures)})
+
+    # -- MAVLink in (reader thread) -------------------------------------------------------------
+    def _channel(self, msg) -> int:
+        kind = msg.get_type()
+        ch = self._channels.get(kind)
+        if ch is None:
+            ch = self._channels[kind] = self.recorder.add_channel(schemas.mavlink_message_channel(type(msg)))
+        return ch
+
+    def _on_link_event(self, level: str, name: str, fields: dict) -> None:
+        self.event(level, name, fields)
+        if name == "uav.link_up":
+            self.retriever.wake()
+            cam = self.cfg.mavlink.camera_component
+            if self.link.target_system is not None:
+                self.link.request_message(self.link.target_system, cam, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
+
+    def _on_message(self, msg, t_ns: int) -> None:
+        kind = msg.get_type()
+        if kind == "FILE_TRANSFER_PROTOCOL":
+            if msg.target_system == self.cfg.mavlink.system_id and isinstance(self.photo_source, FtpPhotoSource):
+                self.photo_source.on_ftp_payload(msg.get_srcSystem(), msg.get_srcComponent(), bytes(msg.payload))
+            return
+        if kind not in NOT_DECODED_TO_JSON:
+            try:
+                boot = getattr(msg, "time_boot_ms", None)
+                pub = self.link.clock.boot_ms_to_host_ns(boot) if boot is not None else None
+                self.recorder.write(self._channel(msg), t_ns, schemas.mavlink_message_json(msg), pub or t_ns)
+            except schemas.EncodingError as e:
+                log.debug("MAVLink %s not recordable as JSON: %s", kind, e)
+        typed = decode(msg)
+        if typed is None:
+            return
+        events: list[FlightEvent] = []
+        with self._tracker_lock:
+            if isinstance(typed, Heartbeat):
+                if typed.is_autopilot:
+                    self.heartbeat = typed
+                events = self.tracker.on_heartbeat(typed, t_ns)
+            elif isinstance(typed, ExtendedSysState):
+                self.landed_state = typed
+                events = self.tracker.on_extended_sys_state(typed, t_ns)
+            elif isinstance(typed, GlobalPosition):
+                self.position = typed
+                events = self.tracker.on_relative_altitude(typed.rel_alt_m, t_ns)
+                self.recorder.write(self.ch_position, t_ns, schemas.location_fix_message(
+                    t_ns, typed.lat_deg, typed.lon_deg, typed.alt_amsl_m))
+            elif isinstance(typed, GpsRaw):
+                self.gps = typed
+            elif isinstance(typed, CameraCaptureStatus):
+                self.tracker.on_capture_status(typed, t_ns)
+            elif isinstance(typed, CameraImageCaptured):
+                events = self.tracker.on_capture(typed, t_ns)
+            elif isinstance(typed, CameraInformation):
+                self.camera_info = typed
+        self._handle_flight_events(events)
+
+    def _request_capture(self, system_id: int, image_index: int) -> None:
+        self.link.request_message(system_id, self.cfg.mavlink.camera_component,
+                                  mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED, image_index)
+
+    # -- flights ----------------------------------------------------------------------------------
+    def _handle_flight_events(self, events: list[FlightEvent]) -> None:
+        for ev in events:
+            f = ev.flight
+            if ev.kind in ("started", "airborne", "landed") and f is not None:
+                state = {"started": "armed", "airborne": "in_air", "landed": "landed"}[ev.kind]
+                self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=state,
+                                         end_ns=f.end_ns, image_count_at_start=f.image_count_at_start,
+                                         image_count_at_end=f.image_count_at_end, link_losses=f.link_losses,
+                                         camera_component=self.cfg.mavlink.camera_component)
+                if self.camera_info is not None:
+                    self.store.set_camera_info(f.id, json.dumps(self.camera_info.to_json_dict()))
+                fields = {"flight": f.id, "system_id": f.system_id}
+                if ev.kind == "landed":
+                    fields.update(duration_s=round((f.end_ns - f.start_ns) / 1e9, 1), photos=len(f.captures),
+                                  expected=len(f.expected_indexes()), link_losses=f.link_losses)
+                self.event("info", f"flight.{ev.kind}", fields)
+                if ev.kind == "landed":
+                    for idx in f.missing_indexes():
+                        self.store.expect_capture(f.id, idx)
+                    self.retriever.wake()
+            elif ev.kind == "capture" and f is not None:
+                cap = f.captures[ev.detail["image_index"]]
+                if self.store.flight(f.id) is None:
+                    self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state="armed")
+                self.store.add_capture(f.id, cap)
+                for idx in f.missing_indexes():
+                    self.store.expect_capture(f.id, idx)
+                self.event("info", "photo.captured", {"flight": f.id, "image_index": cap.image_index,
+                                                      "file_url": cap.file_url, "photos": len(f.captures)})
+                self.retriever.wake()
+            elif ev.kind in ("link_lost", "link_regained"):
+                if f is not None:
+                    self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=(
+                        "in_air" if f.state == "in_air" else "armed"), link_losses=f.link_losses)
+                self.event("warning" if ev.kind == "link_lost" else "info", f"flight.{ev.kind}",
+                           {"flight": f.id if f else "", **{k: round(v, 2) if isinstance(v, float) else v
+                                                             for k, v in ev.detail.items()}})
+
+    def _on_images_complete(self, flight_id: str) -> None:
+        """Runs on the retriever thread: wait until the recorder has flushed past the flight window,
+        then assemble the flight record."""
+        row = self.store.flight(flight_id)
+        if row is None:
+            return
+        from .flight_record import POST_FLIGHT_S
+
+        ready_at_ns = (row.end_ns or row.start_ns) + int((POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5) * 1e9)
+        while time.time_ns() < ready_at_ns:
+            time.sleep(0.1)
+        try:
+            summary = write_flight_record(row, self.store.captures(flight_id), self.recordings_dir,
+                                          self.flights_dir / flight_id)
+        except Exception as e:
+            log.exception("flight record failed")
+            self.store.set_flight_state(flight_id, "failed", f"flight record could not be written: {e}")
+            self.event("error", "flight.failed", {"flight": flight_id, "reason": f"flight record: {e}"})
+            return
+        self.store.set_flight_state(flight_id, "recorded", row.reason)
+        self.event("info", "flight.recorded", {"flight": flight_id, "path": str(summary.path),
+                                               "photos": summary.photos, "messages": summary.messages})
+        if self.on_flight_recorded is not None:
+            self.on_flight_recorded(flight_id, summary.path)
+
+    def status_line(self) -> str:
+        hb, pos = self.heartbeat, self.position
+        if hb is None:
+            return "uav: no autopilot heard yet"
+        link = "up" if self.link.link_up else "LOST"
+        parts = [f"uav s{hb.system_id} link {link} {'ARMED' if hb.armed else 'disarmed'}"]
+        if pos is not None:
+            parts.append(f"alt {pos.rel_alt_m:5.1f} m")
+        f = self.tracker.flight
+        if f is not None:
+            parts.append(f"flight {f.id} {f.state} photos {len(f.captures)}")
+        return " ".join(parts)
