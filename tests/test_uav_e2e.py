@@ -127,3 +127,56 @@ def test_captures_whose_messages_were_missed_are_requested_again(tmp_path):
     daemon = fly(tmp_path, mission, time_scale=2.0, miss_capture_messages={2, 5, 11})
     check_flight(tmp_path, mission)
     assert "event=photo.capture_requested" in daemon.log()
+
+
+def test_daemon_killed_mid_download_resumes_after_restart(tmp_path):
+    """SIGKILL while photos download over a slow radio; the restarted daemon finishes the same flight."""
+    mission = survey_mission(8, seed=4, photo_size_range=(300_000, 400_000))
+    port = free_udp_port()
+    cfg = uav_config(tmp_path, port)
+    uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission, link_rate_bytes_s=400_000)
+    first = Daemon(cfg)
+    second = None
+    try:
+        assert first.wait_for("event=daemon.ready"), first.log()
+        uav.start()
+        assert first.wait_for("event=photo.downloaded", timeout=60), first.log()[-4000:]
+        time.sleep(0.4)  # the next photo is part way through
+        first.kill()
+        second = Daemon(cfg)
+        assert second.wait_for("event=flight.recorded", timeout=120), second.log()[-6000:]
+        assert second.terminate() == 0
+    finally:
+        uav.stop()
+        for d in (first, second):
+            if d is not None and d.proc.poll() is None:
+                d.kill()
+    check_flight(tmp_path, mission)
+    log = second.log()
+    assert "event=recorder.recovered" in log
+    # Killed in the air (photos download while flying): the same flight carries on, not a new one.
+    assert "event=flight.resumed" in log and "event=flight.started" not in log
+
+
+def test_directory_image_source_matches_photos_by_name(tmp_path):
+    """For UAVs whose photos come off an SD card: the capture list from MAVLink, the files from a folder."""
+    mission = survey_mission(6, seed=6)
+    card = tmp_path / "sdcard" / "DCIM"
+    card.mkdir(parents=True)
+    for c in mission.captures:
+        (card / c.name).write_bytes(c.data)
+    (card / "NOTES.TXT").write_text("not a photo")
+    port = free_udp_port()
+    cfg = uav_config(tmp_path, port, extra=f'[images]\nsource = "directory"\ndirectory = "{card.parent}"\n')
+    daemon = Daemon(cfg)
+    uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission, time_scale=2.0)
+    try:
+        assert daemon.wait_for("event=daemon.ready"), daemon.log()
+        uav.start()
+        assert daemon.wait_for("event=flight.recorded", timeout=90), daemon.log()[-4000:]
+        assert daemon.terminate() == 0
+    finally:
+        uav.stop()
+        if daemon.proc.poll() is None:
+            daemon.kill()
+    check_flight(tmp_path, mission)

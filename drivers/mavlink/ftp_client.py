@@ -285,7 +285,9 @@ class FtpClient:
         self._seq = 0
         self._session_hint = 0
         self._srtt: float | None = None
-        """Smoothed ReadFile round trip (s), learnt across downloads."""
+        """Smoothed round trip (s) of reads and commands, learnt across downloads."""
+        self._burst_supported = True
+        """False once the server NAKed BurstReadFile as unknown: then everything is ReadFile."""
 
     # -- transport ------------------------------------------------------------------------------
 
@@ -680,7 +682,7 @@ class FtpClient:
             return
         chunk = self.burst_size
         tail_start, tail_end = gaps[-1]
-        if tail_end == dl.size and tail_end - tail_start > 2 * chunk:
+        if self._burst_supported and tail_end == dl.size and tail_end - tail_start > 2 * chunk:
             interior = gaps[:-1]
         else:
             interior, tail_start = gaps, -1
@@ -754,6 +756,10 @@ class FtpClient:
                         f"({dl.ranges.total} received)")
             else:
                 dl.empty_eof_bursts = 0
+            return
+        if req == Opcode.BURST_READ_FILE and error == NakError.UNKNOWN_COMMAND:
+            log.warning("FTP server does not support BurstReadFile; reading packet by packet")
+            self._burst_supported = False
             return
         if error in (NakError.INVALID_SESSION, NakError.FILE_NOT_FOUND):
             # ArduPilot answers a read on a closed session with FileNotFound: reopen, and let the
