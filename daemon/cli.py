@@ -88,10 +88,16 @@ def _cmd_sim_imu(args) -> int:
     return 0
 
 
+def _cmd_sim_uav(args) -> int:
+    from slopemap.drivers.sim.uav import main as sim_uav_main
+
+    return sim_uav_main(args.rest)
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    return run_demo(Path(args.data_dir), seconds=args.seconds)
+    return run_demo(Path(args.data_dir), seconds=args.seconds, photos=args.photos)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,11 +144,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s (0: run on)")
     s.set_defaults(func=_cmd_sim_imu)
 
+    u = sub.add_parser("sim-uav", help="fly a simulated UAV (autopilot, camera, MAVLink FTP) at a daemon",
+                       description="A simulated UAV speaking MAVLink 2 on UDP: arms, flies a survey, takes "
+                                   "photos (CAMERA_IMAGE_CAPTURED), serves them over MAVLink FTP, lands. "
+                                   "Options after the command are the simulator's; `slopemap sim-uav --help` lists them.",
+                       add_help=False)
+    u.add_argument("rest", nargs=argparse.REMAINDER, help="simulator options, e.g. --connect udpout:127.0.0.1:14550 --photos 20")
+    u.set_defaults(func=_cmd_sim_uav)
+
     d = sub.add_parser("demo", help="the main job on the built-in simulated site, end to end",
                        description="Run the real daemon against the simulated site, print live progress, "
                                    "then summarise what was recorded.")
     d.add_argument("--data-dir", default="demo-data", help="where the demo's recordings go")
-    d.add_argument("--seconds", type=float, default=15.0, help="how long to record")
+    d.add_argument("--seconds", type=float, default=120.0, help="give up after this long")
+    d.add_argument("--photos", type=int, default=20, help="photos in the simulated survey")
     d.set_defaults(func=_cmd_demo)
     return p
 

@@ -67,10 +67,13 @@ class Service:
     """One daemon instance for one config. `run()` blocks until stopped and returns an exit code."""
 
     def __init__(self, cfg: Config, *, status_interval_s: float | None = None,
-                 duration_s: float | None = None, status_out: TextIO | None = None):
+                 duration_s: float | None = None, status_out: TextIO | None = None,
+                 stop_after_flights: int | None = None):
         self.cfg = cfg
         self.status_interval_s = status_interval_s
         self.duration_s = duration_s
+        self.stop_after_flights = stop_after_flights
+        self.flights_recorded: list[tuple[str, Path]] = []
         self.status_out = status_out or sys.stdout
         self._stop = threading.Event()
         self.notifier = SystemdNotifier()
@@ -160,7 +163,8 @@ class Service:
 
             self.store = Store(cfg.storage.data_dir / "slopemap.db")
             try:
-                self.uav = UavService(cfg, r, self.store, event=self.event, recordings_dir=rec_dir)
+                self.uav = UavService(cfg, r, self.store, event=self.event, recordings_dir=rec_dir,
+                                      on_flight_recorded=self._on_flight_recorded)
                 self.uav.link.open()
             except (OSError, ValueError) as e:
                 raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
@@ -175,6 +179,12 @@ class Service:
                 on_samples=self._on_imu_samples, on_event=self.event,
                 reconnect_interval_s=cfg.imu.reconnect_interval_s)
             self.reader.start()
+
+    def _on_flight_recorded(self, flight_id: str, path: Path) -> None:
+        self.flights_recorded.append((flight_id, path))
+        if self.stop_after_flights and len(self.flights_recorded) >= self.stop_after_flights:
+            log_event(log, "info", "daemon.flights_done", flights=len(self.flights_recorded))
+            self.request_stop()
 
     def _start_sim_imu(self) -> None:
         from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
