@@ -61,7 +61,8 @@ class UavService:
         self.raw = RawBatcher(lambda t, data: recorder.write(self.ch_raw, t, data), cfg.mavlink.url)
         m = cfg.mavlink
         self.link = MavlinkLink(m.url, system_id=m.system_id, component_id=m.component_id,
-                                on_message=self._on_message, on_raw=self.raw.add, on_event=self._on_link_event)
+                                on_message=self._on_message, on_raw=self.raw.add, on_event=self._on_link_event,
+                                on_ftp=self._on_ftp)
         if cfg.images.source == "directory":
             source = DirectoryPhotoSource(cfg.images.directory)
         else:
@@ -128,12 +129,12 @@ class UavService:
             if self.link.target_system is not None:
                 self.link.request_message(self.link.target_system, cam, mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION)
 
+    def _on_ftp(self, system_id: int, component_id: int, target_system: int, payload: bytes) -> None:
+        if target_system == self.cfg.mavlink.system_id and isinstance(self.photo_source, FtpPhotoSource):
+            self.photo_source.on_ftp_payload(system_id, component_id, payload)
+
     def _on_message(self, msg, t_ns: int) -> None:
         kind = msg.get_type()
-        if kind == "FILE_TRANSFER_PROTOCOL":
-            if msg.target_system == self.cfg.mavlink.system_id and isinstance(self.photo_source, FtpPhotoSource):
-                self.photo_source.on_ftp_payload(msg.get_srcSystem(), msg.get_srcComponent(), bytes(msg.payload))
-            return
         if kind not in NOT_DECODED_TO_JSON:
             try:
                 boot = getattr(msg, "time_boot_ms", None)

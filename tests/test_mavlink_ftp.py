@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import random
 import socket
 import struct
@@ -589,3 +588,39 @@ def test_long_listing_spans_several_packets(links):
     assert {e.name: e.size for e in entries if not e.is_dir} == {k.rsplit("/", 1)[1]: len(v) for k, v in files.items()
                                                                  if "/sub/" not in k}
     assert [e.name for e in link.client.list_directory("/")] == ["DCIM"]
+
+
+def test_download_reopens_when_the_server_forgets_the_session(links, tmp_path):
+    # ArduPilot closes a session idle for 20 s, e.g. across a long link drop; a reboot does too.
+    data = photo(300_000, 21)
+    server = FtpServer({"/DCIM/s.jpg": data})
+    link = links(server, rate_pps=3000)
+    forgot = []
+
+    def progress(done: int, total: int) -> None:
+        if not forgot and done > total * 0.3:
+            forgot.append(done)
+            list(server.handle(request(60000, Opcode.RESET_SESSIONS)))
+
+    result = link.client.download("/DCIM/s.jpg", tmp_path / "s.jpg", progress=progress)
+    assert forgot and result.reopens == 1
+    assert (tmp_path / "s.jpg").read_bytes() == data
+
+
+class NoBurstServer(FtpServer):
+    """A server without BurstReadFile (NAK UnknownCommand), as some minimal implementations are."""
+
+    def handle(self, payload: bytes):
+        req = FtpPayload.unpack(payload)
+        if req.opcode == Opcode.BURST_READ_FILE:
+            return [FtpPayload(req.seq + 1, req.session, Opcode.NAK, 1, req.opcode, 0, req.offset,
+                               bytes([NakError.UNKNOWN_COMMAND])).pack()]
+        return super().handle(payload)
+
+
+def test_server_without_burst_support_is_read_packet_by_packet(links, tmp_path):
+    data = photo(100_000, 22)
+    link = links(NoBurstServer({"/DCIM/n.jpg": data}))
+    result = link.client.download("/DCIM/n.jpg", tmp_path / "n.jpg")
+    assert (tmp_path / "n.jpg").read_bytes() == data
+    assert result.gap_reads >= len(data) // MAX_DATA

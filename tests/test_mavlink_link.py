@@ -135,3 +135,39 @@ def test_malformed_and_truncated_bytes_never_stop_the_link_and_are_counted():
         link.stop()
     assert link.stats.messages > 0
     assert len(sink.raw) >= link.stats.bytes * 0.99  # every byte handed out raw, bad ones included
+
+
+DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def test_serial_link_reads_a_real_autopilot_stream_with_damaged_bytes(tmp_path):
+    """The stream path (a serial radio): a real ArduSub log with damaged bytes, timestamps and all,
+    written to a pty. The tlog's 8-byte timestamps between frames are more garbage to skip."""
+    import pytest
+
+    src = DATA / "ardusub-corrupt-bytes.tlog"
+    if not src.exists():
+        pytest.skip("shared/data is not beside the clone")
+    master, slave = os.openpty()
+    import tty
+
+    tty.setraw(slave)
+    sink = Sink()
+    link = MavlinkLink(f"{os.ttyname(slave)},115200", on_message=sink.on_message, on_raw=sink.on_raw,
+                       on_event=sink.on_event)
+    link.start()
+    data = src.read_bytes()
+    try:
+        view = memoryview(data)
+        while view:
+            n = os.write(master, view[:4096])
+            view = view[n:]
+        assert wait(lambda: link.stats.bytes >= len(data) * 0.999, timeout=60), (link.stats.bytes, len(data))
+        assert link.alive
+    finally:
+        link.stop()
+        os.close(master)
+        os.close(slave)
+    assert link.stats.messages > 40_000 and link.stats.bad_data > 100
+    assert sink.types["HEARTBEAT"] > 100
+    assert len(sink.raw) == link.stats.bytes

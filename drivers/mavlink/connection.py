@@ -9,11 +9,14 @@ Vehicle and autopilot type are not filtered on: some autopilots say GENERIC.
 from __future__ import annotations
 
 import logging
+import select
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from .ftp_protocol import parse_ftp_frame
 from .mav import mavlink, mavutil
 from .telemetry import Heartbeat
 
@@ -22,6 +25,12 @@ log = logging.getLogger(__name__)
 MessageCallback = Callable[[object, int], None]
 RawCallback = Callable[[bytes, int], None]
 EventCallback = Callable[[str, str, dict], None]
+FtpCallback = Callable[[int, int, int, bytes], None]
+"""(source system, source component, target system, 251-byte FTP payload)"""
+
+
+def _bad_bytes(msg) -> bytes:
+    return bytes(msg.data) if isinstance(msg.data, (bytes, bytearray)) else bytes(bytearray(msg.data))
 
 DEFAULT_STREAM_RATES_HZ = {
     "GLOBAL_POSITION_INT": 5.0, "ATTITUDE": 5.0, "GPS_RAW_INT": 2.0, "EXTENDED_SYS_STATE": 1.0,
@@ -99,7 +108,7 @@ class MavlinkLink:
 
     def __init__(self, url: str, *, system_id: int = 254, component_id: int = 190,
                  on_message: MessageCallback, on_raw: RawCallback, on_event: EventCallback,
-                 stream_rates_hz: dict[str, float] | None = None, heartbeat_interval_s: float = 1.0,
+                 on_ftp: FtpCallback | None = None, stream_rates_hz: dict[str, float] | None = None, heartbeat_interval_s: float = 1.0,
                  timesync_interval_s: float = 5.0, link_timeout_s: float = 3.0):
         self.url = url
         self.device, self._opts = parse_url(url)
@@ -108,6 +117,7 @@ class MavlinkLink:
         self._on_message = on_message
         self._on_raw = on_raw
         self._on_event = on_event
+        self._on_ftp = on_ftp
         self.stream_rates_hz = DEFAULT_STREAM_RATES_HZ if stream_rates_hz is None else stream_rates_hz
         self.heartbeat_interval_s = heartbeat_interval_s
         self.timesync_interval_s = timesync_interval_s
@@ -131,6 +141,14 @@ class MavlinkLink:
         self._conn = mavutil.mavlink_connection(self.device, source_system=self.system_id,
                                                 source_component=self.component_id, **self._opts)
         self._conn.mav.robust_parsing = True
+        sock = getattr(self._conn, "port", None)
+        if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
+            # A photo download arrives as bursts of thousands of datagrams; a big receive buffer rides
+            # out moments when Python is busy elsewhere instead of dropping packets to re-request.
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+            except OSError:
+                pass
 
     def start(self) -> None:
         if self._conn is None:
@@ -192,11 +210,16 @@ class MavlinkLink:
     # -- reading ----------------------------------------------------------------------------------
     def _run(self) -> None:
         conn = self._conn
+        sock = getattr(conn, "port", None)
+        datagrams = isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM
         while not self._stop.is_set():
             now = time.monotonic()
             self.stats.last_loop_monotonic = now
             self._periodic(now)
             try:
+                if datagrams:
+                    self._read_datagrams(conn, sock)
+                    continue
                 msg = conn.recv_match(blocking=True, timeout=0.05)
             except Exception as e:  # a serial device unplugged, a socket error: report, wait, go on
                 self._on_event("warning", "mavlink.read_error", {"url": self.url, "reason": str(e)})
@@ -206,9 +229,45 @@ class MavlinkLink:
                 continue
             t = time.time_ns()
             try:
-                self._handle(msg, t)
+                raw = bytes(msg.get_msgbuf()) if msg.get_type() != "BAD_DATA" else _bad_bytes(msg)
+                self._on_raw(raw, t)
+                self._handle(msg, t, len(raw))
             except Exception:
                 log.exception("MAVLink message handling failed; reading goes on")
+
+    def _read_datagrams(self, conn, sock: socket.socket) -> None:
+        """UDP: each datagram is parsed on its own, with a fresh parser.
+
+        A datagram holds whole frames. Parsing datagrams as one stream (as pymavlink does) lets a
+        truncated frame at the end of one swallow the frames of the next; here its bytes are simply
+        counted as bad. Photo-download frames, thousands a second, take a fast path that skips
+        pymavlink's generic decoder (a tenth of the cost), keeping the client, not the reader, the pace.
+        """
+        if not select.select([sock], [], [], 0.05)[0]:
+            return
+        for _ in range(512):  # drain what is queued, but come back for the periodic work
+            data = conn.recv()
+            if not data:
+                return
+            data = bytes(data)
+            t = time.time_ns()
+            self._on_raw(data, t)
+            self.stats.bytes += len(data)
+            try:
+                ftp = parse_ftp_frame(data)
+                if ftp is not None:
+                    self._count("FILE_TRANSFER_PROTOCOL")
+                    if self._on_ftp is not None:
+                        self._on_ftp(ftp.sysid, ftp.compid, ftp.target_system, ftp.payload)
+                    continue
+                parser = mavlink.MAVLink(None)
+                parser.robust_parsing = True
+                for msg in parser.parse_buffer(data) or ():
+                    self._handle(msg, t, 0)
+                if parser.buf_len():
+                    self.stats.bad_data += 1  # a frame cut off at the end of the datagram
+            except Exception:
+                log.exception("MAVLink datagram handling failed; reading goes on")
 
     def _periodic(self, now: float) -> None:
         if now >= self._next_heartbeat:
@@ -222,21 +281,24 @@ class MavlinkLink:
             self._next_timesync = now + self.timesync_interval_s
             self.send(mavlink.MAVLink_timesync_message(0, time.time_ns()))
 
-    def _handle(self, msg, t_ns: int) -> None:
-        kind = msg.get_type()
+    def _count(self, kind: str) -> None:
         st = self.stats
-        if kind == "BAD_DATA":
-            st.bad_data += 1
-            raw = bytes(msg.data) if isinstance(msg.data, (bytes, bytearray)) else bytes(bytearray(msg.data))
-            st.bytes += len(raw)
-            self._on_raw(raw, t_ns)
-            return
-        raw = bytes(msg.get_msgbuf())
         st.messages += 1
-        st.bytes += len(raw)
         st.by_type[kind] = st.by_type.get(kind, 0) + 1
         st.last_message_monotonic = time.monotonic()
-        self._on_raw(raw, t_ns)
+
+    def _handle(self, msg, t_ns: int, raw_len: int) -> None:
+        """One decoded message (its raw bytes were already handed out, `raw_len` of them when counted here)."""
+        kind = msg.get_type()
+        self.stats.bytes += raw_len
+        if kind == "BAD_DATA":
+            self.stats.bad_data += 1
+            return
+        self._count(kind)
+        if kind == "FILE_TRANSFER_PROTOCOL":
+            if self._on_ftp is not None:
+                self._on_ftp(msg.get_srcSystem(), msg.get_srcComponent(), msg.target_system, bytes(msg.payload))
+            return
         if kind == "HEARTBEAT":
             self._on_heartbeat(msg)
         elif kind == "TIMESYNC" and msg.tc1 != 0 and msg.get_srcSystem() == self.target_system:

@@ -17,8 +17,10 @@ Why it is not pymavlink's ``mavftp`` (DESIGN.md §4, both checked against a real
 
 Reliability: data is accepted by offset (duplicates and reordering cost nothing); holes left by
 loss are filled with pipelined ReadFile requests, the file's tail with a new burst; each request is
-retried every ``timeout_s`` with a fresh seq (a re-sent seq can collide with a server's cached
-last reply and be answered with a stale packet forever), and a download gives up only after
+re-sent with a fresh seq (a re-sent seq can collide with a server's cached last reply and be
+answered with a stale packet forever) after ``timeout_s``, or after four measured round trips when
+that is shorter (holes are filled in rounds, and a fixed 0.3 s a round would dominate a lossy
+download on a fast link); a download gives up only after
 ``stall_timeout_s`` without progress, so a link that drops out for seconds only pauses it. Data goes
 to ``dest.part`` with a sidecar ``dest.part.json`` of the received ranges, saved about twice a
 second after an fsync of the data, so a download cut by a crash or restart resumes where it
@@ -34,7 +36,7 @@ import queue
 import struct
 import threading
 import time
-from bisect import bisect_left, bisect_right
+from bisect import bisect_right
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
