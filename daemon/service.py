@@ -299,7 +299,7 @@ class Service:
         last_samples, last_t = 0, time.monotonic()
         self.imu_rate_hz = 0.0
         deadline = time.monotonic() + self.duration_s if self.duration_s else None
-        while not self._stop.wait(0.05):
+        while not self._stop.wait(0.1):
             now = time.monotonic()
             if deadline is not None and now >= deadline:
                 log_event(log, "info", "daemon.duration_reached", seconds=self.duration_s)
