@@ -76,6 +76,17 @@ class ImuConfig:
     """Accelerometer-magnitude standard deviation (g) below which the machine counts as stationary."""
 
 
+    def mounting(self):
+        """The IMU→machine rotation matrix (3x3 numpy array) from whichever form the config gave."""
+        import numpy as np
+
+        from slopemap.drivers.imu.attitude import euler_to_matrix
+
+        if self.mounting_matrix is not None:
+            return np.asarray(self.mounting_matrix, dtype=float)
+        return euler_to_matrix(*self.mounting_rotation_deg)
+
+
 @dataclass(frozen=True)
 class MavlinkConfig:
     enabled: bool = False
@@ -309,8 +320,17 @@ def load_config(path: str | Path) -> Config:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(str(path), [f"not valid TOML: {e}"]) from e
-    cfg = parse_config(data, source=str(path), digest=hashlib.sha256(raw).hexdigest())
-    return _resolve_paths(cfg, path.parent)
+    cfg = _resolve_paths(parse_config(data, source=str(path), digest=hashlib.sha256(raw).hexdigest()), path.parent)
+    problems = []
+    layout = cfg.machine.marker_layout
+    if layout is not None and not layout.is_file():
+        problems.append(f"machine.marker_layout: no such file {str(layout)!r}")
+    if cfg.images.source == "directory" and cfg.images.directory is not None and cfg.images.directory.exists() \
+            and not cfg.images.directory.is_dir():
+        problems.append(f"images.directory: {str(cfg.images.directory)!r} is not a folder")
+    if problems:
+        raise ConfigError(str(path), problems)
+    return cfg
 
 
 def _resolve_paths(cfg: Config, base: Path) -> Config:

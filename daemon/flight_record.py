@@ -85,7 +85,11 @@ def recordings_overlapping(directory: Path, start_ns: int, end_ns: int) -> list[
 
 
 def write_flight_record(flight: FlightRow, captures: list[CaptureRow], recordings: Path, out_dir: Path,
-                        *, pre_s: float = PRE_FLIGHT_S, post_s: float = POST_FLIGHT_S) -> FlightRecordSummary:
+                        *, extra_metadata: dict[str, dict[str, str]] | None = None,
+                        pre_s: float = PRE_FLIGHT_S, post_s: float = POST_FLIGHT_S) -> FlightRecordSummary:
+    """`extra_metadata`: records the pipeline needs that live in the daemon's config, not in the
+    recording: "imu" (mounting matrix, protocol) and "machine" (the marker layout file's text, climb
+    limit), so the record alone reproduces the products anywhere."""
     end = flight.end_ns if flight.end_ns is not None else flight.start_ns
     t0, t1 = flight.start_ns - int(pre_s * 1e9), end + int(post_s * 1e9)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -140,6 +144,8 @@ def write_flight_record(flight: FlightRow, captures: list[CaptureRow], recording
             "reason": flight.reason})
         if flight.camera_json:
             w.add_metadata("camera", {"information": flight.camera_json})
+        for name, record in (extra_metadata or {}).items():
+            w.add_metadata(name, record)
         w.finish()
         f.flush()
         os.fsync(f.fileno())

@@ -23,10 +23,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import TextIO
 
-import numpy as np
-
 from slopemap.drivers.errors import SlopemapError
-from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator, euler_to_matrix
+from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator
 from slopemap.drivers.imu.protocols import SAMPLE_RATES_HZ, make_parser
 from slopemap.drivers.imu.serial_reader import SerialImuReader
 
@@ -88,8 +86,7 @@ class Service:
         self.attitude: AttitudeEstimate | None = None
         self.bad_samples = 0
         self._started = time.monotonic()
-        self._mounting = (euler_to_matrix(*cfg.imu.mounting_rotation_deg) if cfg.imu.mounting_matrix is None
-                          else np.asarray(cfg.imu.mounting_matrix, dtype=float))
+        self._mounting = cfg.imu.mounting()
 
     # -- lifecycle -----------------------------------------------------------------------------
     def request_stop(self, *_args) -> None:

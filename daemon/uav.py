@@ -225,7 +225,7 @@ class UavService:
             time.sleep(0.1)
         try:
             summary = write_flight_record(row, self.store.captures(flight_id), self.recordings_dir,
-                                          self.flights_dir / flight_id)
+                                          self.flights_dir / flight_id, extra_metadata=self._record_metadata())
         except Exception as e:
             log.exception("flight record failed")
             self.store.set_flight_state(flight_id, "failed", f"flight record could not be written: {e}")
@@ -236,6 +236,22 @@ class UavService:
                                                "photos": summary.photos, "messages": summary.messages})
         if self.on_flight_recorded is not None:
             self.on_flight_recorded(flight_id, summary.path)
+
+    def _record_metadata(self) -> dict[str, dict[str, str]]:
+        cfg = self.cfg
+        meta = {"imu": {"protocol": cfg.imu.protocol, "port": cfg.imu.port,
+                        "mounting_matrix": json.dumps(cfg.imu.mounting().round(12).tolist())},
+                "machine": {"climb_limit_deg": str(cfg.machine.climb_limit_deg)},
+                "site": {"name": cfg.site.name, "description": cfg.site.description}}
+        layout = cfg.machine.marker_layout
+        if layout is not None:
+            try:
+                meta["machine"]["marker_layout_toml"] = layout.read_text()
+                meta["machine"]["marker_layout_file"] = str(layout)
+            except OSError as e:
+                # The flight is still recorded; the pipeline then needs --markers and says so.
+                self.event("error", "flight.marker_layout_unreadable", {"path": str(layout), "reason": str(e)})
+        return meta
 
     def status_line(self) -> str:
         hb, pos = self.heartbeat, self.position

@@ -88,3 +88,13 @@ def test_check_config_command_exits_nonzero_and_prints_keys(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "check-config",
                          str(FIXTURES / "slopemap.toml")], capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0 and "OK" in ok.stdout
+
+
+def test_a_missing_marker_layout_file_is_named(tmp_path):
+    f = tmp_path / "a.toml"
+    f.write_text('[imu]\nport = "/dev/null"\n[machine]\nmarker_layout = "markers.toml"\n')
+    with pytest.raises(ConfigError) as e:
+        load_config(f)
+    assert "machine.marker_layout" in str(e.value) and "markers.toml" in str(e.value)
+    (tmp_path / "markers.toml").write_text('dictionary = "DICT_4X4_50"\n')
+    assert load_config(f).machine.marker_layout == tmp_path / "markers.toml"
