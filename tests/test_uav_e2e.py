@@ -43,13 +43,16 @@ url = "udpin:127.0.0.1:{port}"
     return cfg
 
 
-def fly(tmp_path: Path, mission, *, timeout: float = 120.0, **uav_kw):
+def fly(tmp_path: Path, mission, *, timeout: float = 120.0, config_extra: str = "", link_drop=None, **uav_kw):
+    """Run the daemon, fly `mission` at it, wait for the flight record, stop the daemon cleanly."""
     port = free_udp_port()
-    daemon = Daemon(uav_config(tmp_path, port))
+    daemon = Daemon(uav_config(tmp_path, port, extra=config_extra))
     uav = None
     try:
         assert daemon.wait_for("event=daemon.ready"), daemon.log()
         uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission, **uav_kw)
+        if link_drop is not None:
+            uav.link_drop(*link_drop)
         uav.start()
         assert daemon.wait_for("event=flight.recorded", timeout=timeout), daemon.log()[-6000:]
         assert daemon.terminate() == 0, daemon.log()[-3000:]
@@ -102,21 +105,9 @@ def test_a_whole_flight_gives_one_flight_with_every_photo(tmp_path):
 def test_lossy_link_and_a_5_s_drop_mid_download_still_get_every_photo(tmp_path):
     mission = survey_mission(20, seed=2)
     uav_faults = LinkFaults(loss=0.10, duplicate=0.02, reorder=0.02, seed=5)
-    port = free_udp_port()
-    daemon = Daemon(uav_config(tmp_path, port))
-    uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission, faults=uav_faults, time_scale=1.0)
     # Mid-flight, while photos are downloading as they are taken: 5 s of silence both ways.
-    uav.link_drop(mission.captures[8].t_s, 5.0)
-    try:
-        assert daemon.wait_for("event=daemon.ready"), daemon.log()
-        uav.start()
-        assert daemon.wait_for("event=flight.recorded", timeout=150), daemon.log()[-6000:]
-        assert daemon.terminate() == 0
-    finally:
-        uav.stop()
-        if daemon.proc.poll() is None:
-            daemon.kill()
-    info = check_flight(tmp_path, mission)
+    daemon = fly(tmp_path, mission, timeout=150, faults=uav_faults, link_drop=(mission.captures[8].t_s, 5.0))
+    check_flight(tmp_path, mission)
     log = daemon.log()
     assert "event=flight.link_lost" in log and "event=flight.link_regained" in log
     assert log.count("event=flight.started") == 1
@@ -166,17 +157,6 @@ def test_directory_image_source_matches_photos_by_name(tmp_path):
     for c in mission.captures:
         (card / c.name).write_bytes(c.data)
     (card / "NOTES.TXT").write_text("not a photo")
-    port = free_udp_port()
-    cfg = uav_config(tmp_path, port, extra=f'[images]\nsource = "directory"\ndirectory = "{card.parent}"\n')
-    daemon = Daemon(cfg)
-    uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission, time_scale=2.0)
-    try:
-        assert daemon.wait_for("event=daemon.ready"), daemon.log()
-        uav.start()
-        assert daemon.wait_for("event=flight.recorded", timeout=90), daemon.log()[-4000:]
-        assert daemon.terminate() == 0
-    finally:
-        uav.stop()
-        if daemon.proc.poll() is None:
-            daemon.kill()
+    fly(tmp_path, mission, timeout=90, time_scale=2.0,
+        config_extra=f'[images]\nsource = "directory"\ndirectory = "{card.parent}"\n')
     check_flight(tmp_path, mission)
