@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench install-dev clean
+.PHONY: demo test bench install install-dev clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) bench/recorder.py
+
+# On the site computer, as root: user, venv in /opt/slopemap, config, systemd unit, udev rules.
+install:
+	systemd/install.sh
 
 clean:
 	rm -rf $(VENV) demo-data .pytest_cache

@@ -39,6 +39,7 @@ log = logging.getLogger("slopemap.daemon")
 
 ATTITUDE_PERIOD_S = 0.1
 HEALTH_PERIOD_S = 1.0
+RETENTION_PERIOD_S = 60.0
 VERSIONED_PACKAGES = ("slopemap", "mcap", "pyserial", "pymavlink", "pycolmap", "numpy", "imufusion",
                       "opencv-python-headless", "eclipse-zenoh")
 
@@ -132,6 +133,11 @@ class Service:
             level = "warning" if res.quarantined else "info"
             log_event(log, level, "recorder.recovered", path=str(res.path), messages=res.messages,
                       quarantined=res.quarantined, reason=res.reason or "")
+        from .store import Store
+
+        # Always opened: retention must see every flight that still needs its recordings.
+        self.store = Store(cfg.storage.data_dir / "slopemap.db")
+        self._retention(rec_dir)
         versions = package_versions()
         meta = {
             "slopemap": {"site": cfg.site.name, "description": cfg.site.description,
@@ -155,10 +161,8 @@ class Service:
             self.ch_attitude = r.add_channel(schemas.attitude_channel("/imu/attitude"))
             self.ch_tf = r.add_channel(schemas.frame_transform_channel("/tf"))
         if cfg.mavlink.enabled:
-            from .store import Store
             from .uav import UavService
 
-            self.store = Store(cfg.storage.data_dir / "slopemap.db")
             try:
                 self.uav = UavService(cfg, r, self.store, event=self.event, recordings_dir=rec_dir,
                                       on_flight_recorded=self._on_flight_recorded)
@@ -176,6 +180,18 @@ class Service:
                 on_samples=self._on_imu_samples, on_event=self.event,
                 reconnect_interval_s=cfg.imu.reconnect_interval_s)
             self.reader.start()
+
+    def _retention(self, rec_dir: Path) -> None:
+        from .retention import apply_retention
+
+        try:
+            deleted = apply_retention(rec_dir, self.cfg.storage.data_dir / "flights", self.store,
+                                      max_use_percent=self.cfg.storage.max_disk_use_percent)
+        except OSError as e:
+            log_event(log, "error", "retention.failed", str(e))
+            return
+        for c in deleted:
+            self.event("warning", "retention.deleted", {"kind": c.kind, "path": str(c.path), "bytes": c.size})
 
     def _on_flight_recorded(self, flight_id: str, path: Path) -> None:
         self.flights_recorded.append((flight_id, path))
@@ -293,6 +309,7 @@ class Service:
 
     def _supervise(self) -> None:
         next_health = next_status = next_watchdog = time.monotonic()
+        next_retention = next_health + RETENTION_PERIOD_S
         last_samples, last_t = 0, time.monotonic()
         self.imu_rate_hz = 0.0
         deadline = time.monotonic() + self.duration_s if self.duration_s else None
@@ -305,6 +322,9 @@ class Service:
                 self.imu_raw.flush_if_due(time.time_ns())
             if self.uav is not None:
                 self.uav.tick()
+            if now >= next_retention:
+                next_retention = now + RETENTION_PERIOD_S
+                self._retention(recordings_dir(self.cfg))
             if now >= next_health:
                 next_health += HEALTH_PERIOD_S
                 if self.reader is not None:

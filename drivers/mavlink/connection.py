@@ -53,6 +53,29 @@ def parse_url(url: str) -> tuple[str, dict]:
                      "or /dev/DEVICE,BAUD")
 
 
+@dataclass(frozen=True)
+class DatagramContents:
+    ftp: object | None
+    """The FTP frame when the datagram is exactly one (the fast path), else None."""
+    messages: list
+    """pymavlink messages decoded from it (BAD_DATA entries for bytes that are not frames)."""
+    cut_bytes: int
+    """Bytes of a frame cut off at the end of the datagram."""
+
+
+def decode_datagram(data: bytes) -> DatagramContents:
+    """Everything in one UDP datagram, parsed on its own with a fresh parser (2.5 µs to make).
+
+    Never raises for bad input: corrupt bytes come back as BAD_DATA messages or `cut_bytes`."""
+    ftp = parse_ftp_frame(data)
+    if ftp is not None:
+        return DatagramContents(ftp, [], 0)
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    messages = list(parser.parse_buffer(data) or ())
+    return DatagramContents(None, messages, parser.buf_len())
+
+
 @dataclass
 class UavClock:
     """Maps the UAV's clocks onto host time (ns since the Unix epoch).
@@ -254,18 +277,16 @@ class MavlinkLink:
             self._on_raw(data, t)
             self.stats.bytes += len(data)
             try:
-                ftp = parse_ftp_frame(data)
-                if ftp is not None:
+                contents = decode_datagram(data)
+                if contents.ftp is not None:
+                    ftp = contents.ftp
                     self._count("FILE_TRANSFER_PROTOCOL")
                     if self._on_ftp is not None:
                         self._on_ftp(ftp.sysid, ftp.compid, ftp.target_system, ftp.payload)
-                    continue
-                parser = mavlink.MAVLink(None)
-                parser.robust_parsing = True
-                for msg in parser.parse_buffer(data) or ():
+                for msg in contents.messages:
                     self._handle(msg, t, 0)
-                if parser.buf_len():
-                    self.stats.bad_data += 1  # a frame cut off at the end of the datagram
+                if contents.cut_bytes:
+                    self.stats.bad_data += 1
             except Exception:
                 log.exception("MAVLink datagram handling failed; reading goes on")
 
