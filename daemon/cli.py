@@ -152,6 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("rest", nargs=argparse.REMAINDER, help="simulator options, e.g. --connect udpout:127.0.0.1:14550 --photos 20")
     u.set_defaults(func=_cmd_sim_uav)
 
+    from .monitor import fetch_command, fetch_parser, monitor_command, monitor_parser
+
+    mo = sub.add_parser("monitor", help="the operator's live view over zenoh (alive, health, attitude, UAV, flights)",
+                        description="Connect to a daemon over zenoh and show its live state; see daemon/publisher.py "
+                                    "for the key space and payloads.")
+    monitor_parser(mo)
+    mo.set_defaults(func=monitor_command)
+    fe = sub.add_parser("fetch", help="download a flight's product over zenoh (no file: list them)",
+                        description="Fetch a product file of a flight from a daemon over zenoh, in pieces, "
+                                    "checked for size and SHA-256.")
+    fetch_parser(fe)
+    fe.set_defaults(func=fetch_command)
+
     d = sub.add_parser("demo", help="the main job on the built-in simulated site, end to end",
                        description="Run the real daemon against the simulated site, print live progress, "
                                    "then summarise what was recorded.")

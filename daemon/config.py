@@ -112,10 +112,9 @@ class MachineConfig:
 @dataclass(frozen=True)
 class PipelineConfig:
     enabled: bool = True
-    image_max_size: int = 1600
-    matcher: str = "spatial"
-    mapper: str = "incremental"
-    dem_cell_m: float = 0.25
+    """Process each flight automatically once its flight record is written."""
+    preset: str = "fast"
+    """A named pipeline configuration (pipeline/confs.py): ``fast`` or ``accurate``."""
 
 
 @dataclass(frozen=True)
@@ -127,6 +126,17 @@ class ZenohConfig:
     key_prefix: str = ""
     """Defaults to ``slopemap/<site.name>``."""
     multicast_scouting: bool = False
+    tls_root_ca_certificate: Path | None = None
+    """CA that signed the other side's certificate (the router's, or the monitors' with tls_mtls)."""
+    tls_certificate: Path | None = None
+    """The daemon's own PEM certificate for ``tls/`` endpoints."""
+    tls_private_key: Path | None = None
+    tls_mtls: bool = False
+    """Require a client certificate signed by the CA from everyone who connects."""
+    command_token_file: Path | None = None
+    """File holding the shared secret for commands (reprocess); without it every command is refused."""
+    config_file: Path | None = None
+    """Optional zenoh JSON5 config applied first (zenoh's own access control); ours is written over it."""
 
 
 @dataclass(frozen=True)
@@ -279,6 +289,10 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"images.source: expected one of {', '.join(IMAGE_SOURCES)}, got {cfg.images.source!r}")
     if cfg.images.source == "directory" and cfg.images.directory is None:
         problems.append("images.directory: missing; required when images.source = \"directory\"")
+    from slopemap.pipeline.confs import CONFS
+
+    if cfg.pipeline.preset not in CONFS:
+        problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {cfg.pipeline.preset!r}")
     if cfg.zenoh.mode not in ZENOH_MODES:
         problems.append(f"zenoh.mode: expected one of {', '.join(ZENOH_MODES)}, got {cfg.zenoh.mode!r}")
     if not 1 <= cfg.mavlink.system_id <= 255:
@@ -328,6 +342,10 @@ def load_config(path: str | Path) -> Config:
     if cfg.images.source == "directory" and cfg.images.directory is not None and cfg.images.directory.exists() \
             and not cfg.images.directory.is_dir():
         problems.append(f"images.directory: {str(cfg.images.directory)!r} is not a folder")
+    if cfg.zenoh.enabled:
+        from .publisher import PublisherSettings
+
+        problems += PublisherSettings.config_problems(cfg)
     if problems:
         raise ConfigError(str(path), problems)
     return cfg
@@ -341,4 +359,7 @@ def _resolve_paths(cfg: Config, base: Path) -> Config:
     images = dataclasses.replace(cfg.images, directory=fix(cfg.images.directory) or cfg.images.directory)
     machine = dataclasses.replace(cfg.machine,
                                   marker_layout=fix(cfg.machine.marker_layout) or cfg.machine.marker_layout)
-    return dataclasses.replace(cfg, storage=storage, images=images, machine=machine)
+    z = cfg.zenoh
+    zenoh = dataclasses.replace(z, **{k: fix(getattr(z, k)) or getattr(z, k) for k in (
+        "tls_root_ca_certificate", "tls_certificate", "tls_private_key", "command_token_file", "config_file")})
+    return dataclasses.replace(cfg, storage=storage, images=images, machine=machine, zenoh=zenoh)

@@ -10,6 +10,7 @@ is written and every file is finished).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 import platform
@@ -73,6 +74,8 @@ class Service:
         self.duration_s = duration_s
         self.stop_after_flights = stop_after_flights
         self.flights_recorded: list[tuple[str, Path]] = []
+        self.flights_processed: list[tuple[str, dict]] = []
+        self.flights_finished = 0
         self.status_out = status_out or sys.stdout
         self._stop = threading.Event()
         self.notifier = SystemdNotifier()
@@ -80,6 +83,8 @@ class Service:
         self.reader: SerialImuReader | None = None
         self.sim = None
         self.uav = None
+        self.jobs = None
+        self.publisher = None
         self.store = None
         self.imu_raw: RawBatcher | None = None
         self._estimator: AttitudeEstimator | None = None
@@ -173,13 +178,43 @@ class Service:
         if cfg.sim.imu:
             self._start_sim_imu()
         if self.uav is not None:
+            if cfg.pipeline.enabled:
+                from .jobs import PipelineJobs
+
+                self.jobs = PipelineJobs(self.store, cfg.storage.data_dir / "flights", on_event=self.event,
+                                         on_done=self._on_flight_processed, conf=cfg.pipeline.preset)
+                self.jobs.start()
             self.uav.start()
+        if cfg.zenoh.enabled:
+            self._start_publisher()
         if cfg.imu.enabled:
             self.reader = SerialImuReader(
                 cfg.imu.port, cfg.imu.baud, make_parser(cfg.imu.protocol), on_bytes=self._on_imu_bytes,
                 on_samples=self._on_imu_samples, on_event=self.event,
                 reconnect_interval_s=cfg.imu.reconnect_interval_s)
             self.reader.start()
+
+    def _start_publisher(self) -> None:
+        from .jobs import summarise
+        from .publisher import Publisher, PublisherSettings
+
+        def load_result(flight_id: str) -> dict | None:
+            try:
+                return summarise(json.loads((self.cfg.storage.data_dir / "flights" / flight_id / "report.json")
+                                            .read_text()))
+            except (OSError, ValueError):
+                return None
+
+        try:
+            self.publisher = Publisher(PublisherSettings.from_config(self.cfg), data_dir=self.cfg.storage.data_dir,
+                                       list_flights=self.store.flights, load_result=load_result,
+                                       on_reprocess=self.jobs.requeue if self.jobs else None).start()
+        except Exception as e:  # remote monitoring is not worth losing the recording for
+            self.publisher = None
+            self.event("error", "zenoh.start_failed", {"reason": str(e) or type(e).__name__})
+            return
+        self.event("info", "zenoh.started", {"key_prefix": self.cfg.key_prefix, "mode": self.cfg.zenoh.mode,
+                                             "listen": ",".join(self.cfg.zenoh.listen)})
 
     def _retention(self, rec_dir: Path) -> None:
         from .retention import apply_retention
@@ -195,8 +230,33 @@ class Service:
 
     def _on_flight_recorded(self, flight_id: str, path: Path) -> None:
         self.flights_recorded.append((flight_id, path))
-        if self.stop_after_flights and len(self.flights_recorded) >= self.stop_after_flights:
-            log_event(log, "info", "daemon.flights_done", flights=len(self.flights_recorded))
+        if self.jobs is not None:
+            self.jobs.wake()
+        else:
+            self._flight_finished(flight_id)
+
+    def _publish_uav_state(self) -> None:
+        uav, pub = self.uav, self.publisher
+        if pub is None or uav.heartbeat is None:
+            return
+        from .publisher import uav_state_fields
+
+        hb = uav.heartbeat
+        pub.publish_uav_state(hb.system_id, uav_state_fields(
+            system_id=hb.system_id, link_up=uav.link.link_up, heartbeat=hb, position=uav.position,
+            landed_state=uav.landed_state, flight=uav.tracker.flight))
+
+    def _on_flight_processed(self, flight_id: str, summary: dict) -> None:
+        self.flights_processed.append((flight_id, summary))
+        if self.publisher is not None:
+            self.publisher.publish_result(flight_id, summary)
+        self._flight_finished(flight_id)
+
+    def _flight_finished(self, flight_id: str) -> None:
+        """A flight is through everything this daemon does with it (recorded, and processed if enabled)."""
+        self.flights_finished += 1
+        if self.stop_after_flights and self.flights_finished >= self.stop_after_flights:
+            log_event(log, "info", "daemon.flights_done", flights=self.flights_finished)
             self.request_stop()
 
     def _start_sim_imu(self) -> None:
@@ -215,6 +275,8 @@ class Service:
             self.imu_raw.flush()
         if self.sim is not None:
             self.sim.stop()
+        if self.jobs is not None:
+            self.jobs.stop()
         if self.uav is not None:
             self.uav.stop()
         if self.recorder is not None:
@@ -224,12 +286,16 @@ class Service:
             snap = self.recorder.snapshot()
             log_event(log, "info", "recorder.stopped", messages=snap.messages, dropped=snap.dropped,
                       files=snap.files_finished, error=snap.error or "")
+        if self.publisher is not None:
+            self.publisher.close()
         if self.store is not None:
             self.store.close()
 
     # -- data path (reader thread) -------------------------------------------------------------
     def event(self, level: str, name: str, fields: dict) -> None:
         log_event(log, level, name, **fields)
+        if self.publisher is not None:
+            self.publisher.publish_daemon_event(name, fields)
         if self.recorder is not None:
             msg = {"level": level, "event": name, "message": "", "fields": fields}
             self.recorder.write(self.ch_events, time.time_ns(), schemas.encode_json(msg))
@@ -263,7 +329,10 @@ class Service:
             att = est.estimate()
             if att is not None:
                 self.attitude = att
-                rec.write(self.ch_attitude, t_ns, schemas.encode_json(att.to_json_dict()))
+                att_json = att.to_json_dict()
+                rec.write(self.ch_attitude, t_ns, schemas.encode_json(att_json))
+                if self.publisher is not None:
+                    self.publisher.publish_attitude(att_json)
                 rec.write(self.ch_tf, t_ns, schemas.frame_transform_message(t_ns, "world", "machine",
                                                                              att.quaternion))
 
@@ -305,6 +374,8 @@ class Service:
                 return False, "MAVLink reader or photo retriever thread died"
             if now - self.uav.link.stats.last_loop_monotonic > 10:
                 return False, "MAVLink reader stalled for 10 s"
+        if self.jobs is not None and not self.jobs.alive:
+            return False, "pipeline job thread died"
         return True, "ok"
 
     def _supervise(self) -> None:
@@ -322,6 +393,7 @@ class Service:
                 self.imu_raw.flush_if_due(time.time_ns())
             if self.uav is not None:
                 self.uav.tick()
+                self._publish_uav_state()
             if now >= next_retention:
                 next_retention = now + RETENTION_PERIOD_S
                 self._retention(recordings_dir(self.cfg))
@@ -353,6 +425,8 @@ class Service:
                   "uav": self._uav_fields(),
                   "disk_free_mib": round(shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20, 1)}
         self.recorder.write(self.ch_health, time.time_ns(), schemas.encode_json(health))
+        if self.publisher is not None:
+            self.publisher.publish_health(health)
 
     def status_line(self) -> str:
         snap = self.recorder.snapshot()

@@ -38,6 +38,8 @@ enabled = false
 [mavlink]
 enabled = true
 url = "udpin:127.0.0.1:{port}"
+[pipeline]
+enabled = false      # these photos are random bytes; the pipeline has its own end-to-end tests
 {extra}
 """)
     return cfg

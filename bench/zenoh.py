@@ -1,0 +1,256 @@
+"""Zenoh publishing on loopback: rate (msgs/s) and one-way latency of a health-sized JSON message.
+
+    python bench/zenoh.py [--seconds 3] [--latency-count 2000] [--latency-rate 200] [--runs 3]
+
+The daemon's side is the real `Publisher` (peer, listening on 127.0.0.1, scouting off) in this
+process; the subscriber is a plain zenoh peer session in a child process (this script with
+``--role sub``), so both sides pay for their own GIL, as in the field. Each run measures:
+
+- latency: messages offered at ``--latency-rate`` per second; one-way latency is the subscriber's
+  ``time.time_ns()`` at its callback minus the ``t_ns`` the publisher stamped when the caller handed
+  the message over, so it includes the queue, the publisher thread, JSON encoding, zenoh and the
+  subscriber's callback dispatch (same host, same clock). The same for a bare ``session.put`` of the
+  same bytes, for what the queue and thread add.
+- rate: the caller offers as fast as the queue takes without dropping (it backs off while the queue
+  is over half full), for ``--seconds``; the rate is what the subscriber received per second. The
+  same for a bare ``session.put`` loop (``CongestionControl.DROP``): sent and received per second.
+- caller: the cost of one ``publish_health`` call (enqueue only), median and p99 in microseconds,
+  with the publisher thread draining at the same time.
+
+Each case runs ``--runs`` times; the table shows medians of the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+# This file is called zenoh.py and Python puts its folder first on sys.path: without this,
+# `import zenoh` would import this script instead of the zenoh package.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from slopemap.daemon.publisher import Publisher, PublisherSettings, encode_payload, zenoh_config
+
+PREFIX = "slopemap/bench"
+
+
+def health_fields(i: int) -> dict:
+    """What `Service._write_health` sends, with plausible values (about 450 bytes as JSON)."""
+    return {"uptime_s": 1234.567 + i, "imu_rate_hz": 100.02,
+            "recorder": {"messages": 123456 + i, "bytes": 98765432, "dropped": 0, "queue_depth": 3,
+                         "file": "/var/lib/slopemap/recordings/north_20261214T101500Z.mcap.active", "error": ""},
+            "imu": {"imu_connected": True, "imu_bytes": 4567890, "imu_samples": 123000 + i, "imu_dropped": 0,
+                    "imu_bad_frames": 0, "imu_discarded_bytes": 0, "imu_disconnects": 0},
+            "uav": {"link_up": True, "messages": 45678, "bad_data": 0, "bytes": 3456789, "flight_state": "in_air"},
+            "disk_free_mib": 48213.4}
+
+
+# -- subscriber process -------------------------------------------------------------------------------
+def run_subscriber(connect: str) -> int:
+    import zenoh
+
+    session = zenoh.open(zenoh_config(connect=[connect]))
+    phases: dict[str, dict] = {}
+    done = threading.Event()
+    ready = threading.Event()
+
+    def on_sample(sample) -> None:
+        now = time.time_ns()
+        msg = json.loads(sample.payload.to_bytes())
+        phase = msg.get("phase", "")
+        if phase == "warmup":
+            ready.set()
+            return
+        if phase == "done":
+            done.set()
+            return
+        p = phases.setdefault(phase, {"n": 0, "lat": [], "first": now, "last": now})
+        p["n"] += 1
+        p["last"] = now
+        if phase.startswith("latency"):
+            p["lat"].append(now - msg["t_ns"])
+
+    sub = session.declare_subscriber(f"{PREFIX}/**", on_sample)
+    ready.wait(30)
+    print("ready", flush=True)
+    done.wait(300)
+    sub.undeclare()
+    session.close()
+    out = {}
+    for name, p in phases.items():
+        lat = sorted(p["lat"])
+        out[name] = {"n": p["n"], "seconds": (p["last"] - p["first"]) / 1e9,
+                     "median_us": lat[len(lat) // 2] / 1e3 if lat else None,
+                     "p99_us": lat[min(len(lat) - 1, int(0.99 * len(lat)))] / 1e3 if lat else None,
+                     "max_us": lat[-1] / 1e3 if lat else None}
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+# -- publisher side -----------------------------------------------------------------------------------
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_drained(pub: Publisher, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while pub.stats().queue_depth and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.2)
+
+
+def one_run(args: argparse.Namespace) -> dict:
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=Path(tempfile.mkdtemp())).start()
+    sub = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--connect", endpoint],
+                           stdout=subprocess.PIPE, text=True)
+    result: dict = {}
+    try:
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(sub.stdout), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + 30
+        while "ready\n" not in lines:
+            if time.monotonic() > deadline or sub.poll() is not None:
+                raise RuntimeError("the subscriber process did not start")
+            pub.publish_health({"phase": "warmup"})
+            time.sleep(0.05)
+        wait_drained(pub)
+        session = pub.session
+        import zenoh
+
+        # latency through the Publisher (queue + thread)
+        period = 1.0 / args.latency_rate
+        t_next = time.perf_counter()
+        for i in range(args.latency_count):
+            pub.publish_health({**health_fields(i), "phase": "latency"})
+            t_next += period
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+        wait_drained(pub)
+        # latency of a bare put of the same bytes
+        raw_pub = session.declare_publisher(f"{PREFIX}/raw", congestion_control=zenoh.CongestionControl.DROP)
+        t_next = time.perf_counter()
+        for i in range(args.latency_count):
+            raw_pub.put(encode_payload({**health_fields(i), "phase": "latency_raw", "t_ns": time.time_ns()}))
+            t_next += period
+            time.sleep(max(0.0, t_next - time.perf_counter()))
+        time.sleep(0.3)
+        # rate through the Publisher, offered as fast as the queue drains
+        before = pub.stats()
+        half = pub.settings.queue_size // 2
+        caller_ns: list[int] = []
+        t0 = time.perf_counter()
+        i = 0
+        while time.perf_counter() - t0 < args.seconds:
+            if pub.stats().queue_depth > half:
+                time.sleep(0.0002)
+                continue
+            fields = {**health_fields(i), "phase": "rate"}
+            c0 = time.perf_counter_ns()
+            pub.publish_health(fields)
+            caller_ns.append(time.perf_counter_ns() - c0)
+            i += 1
+        wait_drained(pub)
+        after = pub.stats()
+        result["rate_offered"] = i / args.seconds
+        result["rate_dropped"] = after.dropped - before.dropped
+        caller_ns.sort()
+        result["caller_median_us"] = caller_ns[len(caller_ns) // 2] / 1e3
+        result["caller_p99_us"] = caller_ns[int(0.99 * len(caller_ns))] / 1e3
+        # rate of a bare put loop
+        data = encode_payload({**health_fields(0), "phase": "rate_raw", "t_ns": 0})
+        n = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < args.seconds:
+            raw_pub.put(data)
+            n += 1
+        result["raw_sent_per_s"] = n / (time.perf_counter() - t0)
+        time.sleep(0.5)
+        raw_pub.undeclare()
+        deadline = time.monotonic() + 10
+        while sub.poll() is None and time.monotonic() < deadline:
+            pub.publish_health({"phase": "done"})
+            time.sleep(0.1)
+        sub.wait(10)
+        reader.join(5)
+        result["sub"] = json.loads(lines[-1])
+    finally:
+        if sub.poll() is None:
+            sub.kill()
+            sub.wait(10)
+        pub.close()
+    return result
+
+
+def format_table(title: str, headings: Sequence[str], rows: list[Sequence[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headings)]
+
+    def line(cells: Sequence[str]) -> str:
+        return "  ".join(c.ljust(w) if i < 1 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([title, line(headings), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--role", choices=["bench", "sub"], default="bench", help=argparse.SUPPRESS)
+    ap.add_argument("--connect", help=argparse.SUPPRESS)
+    ap.add_argument("--seconds", type=float, default=3.0, help="duration of each rate case (default 3)")
+    ap.add_argument("--latency-count", type=int, default=2000, help="messages per latency case (default 2000)")
+    ap.add_argument("--latency-rate", type=float, default=200.0, help="messages/s in the latency cases (default 200)")
+    ap.add_argument("--runs", type=int, default=3, help="runs; the median is shown (default 3)")
+    args = ap.parse_args(argv)
+    if args.role == "sub":
+        return run_subscriber(args.connect)
+    import logging
+
+    logging.getLogger("slopemap.daemon.publisher").setLevel(logging.WARNING)
+    runs = [one_run(args) for _ in range(args.runs)]
+
+    def med(f) -> float:
+        vals = [f(r) for r in runs]
+        return statistics.median(v for v in vals if v is not None)
+
+    size = len(encode_payload({**health_fields(0), "schema": "slopemap.health/1", "t_ns": time.time_ns(), "seq": 1}))
+    lat_rows = []
+    for label, phase in (("Publisher (queue + thread)", "latency"), ("bare session put", "latency_raw")):
+        lat_rows.append([label, f"{med(lambda r: r['sub'][phase]['n']):.0f}/{args.latency_count}",
+                         f"{med(lambda r: r['sub'][phase]['median_us']):.0f}",
+                         f"{med(lambda r: r['sub'][phase]['p99_us']):.0f}",
+                         f"{med(lambda r: r['sub'][phase]['max_us']):.0f}"])
+    rate_rows = [
+        ["Publisher (queue + thread)", f"{med(lambda r: r['rate_offered']):,.0f}",
+         f"{med(lambda r: r['sub']['rate']['n'] / max(r['sub']['rate']['seconds'], 1e-9)):,.0f}",
+         f"{med(lambda r: r['rate_dropped']):.0f}"],
+        ["bare session put (DROP)", f"{med(lambda r: r['raw_sent_per_s']):,.0f}",
+         f"{med(lambda r: r['sub']['rate_raw']['n'] / max(r['sub']['rate_raw']['seconds'], 1e-9)):,.0f}", "-"],
+    ]
+    caller_rows = [["publish_health (enqueue)", f"{med(lambda r: r['caller_median_us']):.1f}",
+                    f"{med(lambda r: r['caller_p99_us']):.1f}"]]
+    out = [
+        format_table(f"One-way latency, {size}-byte health JSON at {args.latency_rate:g}/s, peer on 127.0.0.1 "
+                     f"(median of {args.runs} runs)", ["path", "received", "median µs", "p99 µs", "max µs"],
+                     lat_rows),
+        format_table(f"Rate, {size}-byte health JSON, {args.seconds:g} s", ["path", "offered/s", "received/s",
+                                                                            "queue drops"], rate_rows),
+        format_table("Caller cost", ["call", "median µs", "p99 µs"], caller_rows),
+    ]
+    sys.stdout.write("\n\n".join(out) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,171 @@
+"""Post-flight processing as durable jobs, each in a lower-priority child process.
+
+A flight whose record is written is processed by the pipeline (`slopemap.pipeline.process_record`)
+in a child process at nice 10 and idle I/O priority, so recording never starves, and a crash in
+pycolmap fails the job, not the daemon. The job state lives in the store: a daemon restarted mid-job
+runs it again, and the pipeline skips every stage whose outputs already exist. Progress comes back as
+JSON lines on the child's stdout and goes out as `flight.progress` events.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+from .store import Store
+
+log = logging.getLogger(__name__)
+
+EventCallback = Callable[[str, str, dict], None]
+PENDING_STATES = ("recorded", "queued", "processing")
+
+
+def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
+    cmd = [sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf]
+    if shutil.which("ionice"):
+        cmd = ["ionice", "-c", "3", *cmd]  # idle I/O class: the recorder's fsyncs go first
+    return cmd
+
+
+def _lower_priority() -> None:
+    os.nice(10)
+
+
+class PipelineJobs:
+    def __init__(self, store: Store, flights_dir: Path, *, on_event: EventCallback,
+                 on_done: Callable[[str, dict], None] | None = None, conf: str = "fast"):
+        self.store = store
+        self.flights_dir = flights_dir
+        self._on_event = on_event
+        self._on_done = on_done
+        self.conf = conf
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._child: subprocess.Popen | None = None
+        self._thread = threading.Thread(target=self._run, name="pipeline-jobs", daemon=True)
+        self.current: str | None = None
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 15.0) -> None:
+        """Stop the running job (it stays "processing" and runs again at the next start)."""
+        self._stop.set()
+        self._wake.set()
+        child = self._child
+        if child is not None and child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+        self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def requeue(self, flight_id: str) -> bool:
+        """Process a flight again (the reprocess command): only a finished or failed one."""
+        row = self.store.flight(flight_id)
+        if row is None or row.state not in ("done", "failed") or not (self.flights_dir / flight_id / "flight.mcap").exists():
+            return False
+        self.store.set_flight_state(flight_id, "queued", "reprocess requested")
+        self.wake()
+        return True
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            pending = [f for f in self.store.flights(PENDING_STATES)]
+            if not pending:
+                self._wake.wait(1.0)
+                self._wake.clear()
+                continue
+            self._process(pending[0].id)
+
+    def _process(self, flight_id: str) -> None:
+        record = self.flights_dir / flight_id / "flight.mcap"
+        out = self.flights_dir / flight_id
+        self.current = flight_id
+        self.store.set_flight_state(flight_id, "processing")
+        self._on_event("info", "flight.processing", {"flight": flight_id, "conf": self.conf})
+        t0 = time.monotonic()
+        try:
+            self._child = subprocess.Popen(child_command(record, out, self.conf), stdout=subprocess.PIPE,
+                                           stderr=subprocess.PIPE, text=True, preexec_fn=_lower_priority)
+        except OSError as e:
+            self._finish(flight_id, "failed", f"cannot start the pipeline: {e}", {})
+            return
+        stderr_tail: list[str] = []
+        err_thread = threading.Thread(target=self._drain, args=(self._child.stderr, stderr_tail), daemon=True)
+        err_thread.start()
+        last = 0.0
+        for line in self._child.stdout:
+            try:
+                p = json.loads(line)
+            except ValueError:
+                continue
+            now = time.monotonic()
+            if now - last >= 0.5 or p.get("frac", 0) >= 1.0:  # progress events at most twice a second
+                last = now
+                self._on_event("info", "flight.progress", {"flight": flight_id, "stage": p.get("stage", ""),
+                                                           "percent": round(100 * float(p.get("frac", 0)), 1),
+                                                           "message": p.get("msg", "")})
+        rc = self._child.wait()
+        err_thread.join(2)
+        self._child = None
+        self.current = None
+        if self._stop.is_set():
+            log.info("pipeline for %s stopped with the daemon; it runs again at the next start", flight_id)
+            return
+        report = self._read_report(out)
+        seconds = round(time.monotonic() - t0, 1)
+        if rc == 0 and report.get("status") == "ok":
+            self._finish(flight_id, "done", "", {**report, "processing_s": seconds})
+            return
+        if rc < 0:
+            reason = f"pipeline crashed (signal {-rc}); last output: {' | '.join(stderr_tail[-3:])}"
+        else:
+            failure = report.get("failure") or {}
+            reason = failure.get("reason") or failure.get("message") or f"pipeline exited with {rc}: " + \
+                " | ".join(stderr_tail[-3:])
+        self._finish(flight_id, "failed", reason, {**report, "processing_s": seconds})
+
+    @staticmethod
+    def _drain(stream, tail: list[str]) -> None:
+        for line in stream:
+            tail.append(line.rstrip())
+            del tail[:-20]
+
+    @staticmethod
+    def _read_report(out: Path) -> dict:
+        try:
+            return json.loads((out / "report.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def _finish(self, flight_id: str, state: str, reason: str, report: dict) -> None:
+        self.store.set_flight_state(flight_id, state, reason)
+        if state == "done":
+            self._on_event("info", "flight.done", {"flight": flight_id, **summarise(report)})
+        else:
+            self._on_event("error", "flight.failed", {"flight": flight_id, "reason": reason})
+        if self._on_done is not None:
+            self._on_done(flight_id, {"state": state, "reason": reason, **summarise(report)})
+
+
+def summarise(report: dict) -> dict:
+    """The few figures an operator wants first, from a pipeline report (missing ones left out)."""
+    out: dict = {}
+    for key in ("scale", "slope", "counts", "processing_s"):
+        if key in report:
+            out[key] = report[key]
+    return out

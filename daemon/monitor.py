@@ -1,0 +1,693 @@
+"""The operator's view over zenoh: ``slopemap monitor`` and ``slopemap fetch``.
+
+It runs on the operator's machine, not the site computer: a zenoh session (peer by default, so it
+waits and reconnects by itself while the daemon is away; ``--mode client`` for a router) connects to
+the daemon's endpoint, watches the ``alive`` token, subscribes to the key space (publisher.py's module
+docstring has the keys and payloads), asks for the flight list and the latest results when the daemon
+appears, and redraws a plain-text view about once a second: in place (ANSI) on a terminal, as
+appended blocks otherwise so a log or a test can read it.
+
+`fetch_file` downloads a product in pieces and checks its size and sha256 before it renames the
+``.part`` file into place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import hashlib
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from slopemap.drivers.errors import SlopemapError
+
+from .publisher import (DEFAULT_PIECE_BYTES, SCHEMA_COMMAND, KeySpace, PublisherError, product_name_problem,
+                        zenoh_config)
+
+DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
+EVENTS_KEPT_PER_FLIGHT = 500
+SETTLE_S = 1.0
+
+KIND_STATE = {"started": "armed", "airborne": "in_air", "ended": "landed", "images_complete": "images_complete",
+              "recorded": "recorded", "queued": "queued", "processing": "processing", "stage": "processing",
+              "done": "done", "failed": "failed", "reprocess_requested": "queued"}
+"""The flight state an event implies, so the view follows a flight between flight-list queries."""
+
+
+class FetchError(SlopemapError):
+    """A product could not be downloaded or did not verify; the message says which and why."""
+
+
+class CommandRefused(SlopemapError):
+    """The daemon refused a command (or did not answer); the message is the daemon's reason."""
+
+
+@dataclass(frozen=True)
+class ClientSettings:
+    """How the operator's session reaches the daemon."""
+
+    connect: tuple[str, ...] = DEFAULT_CONNECT
+    mode: str = "peer"
+    tls_root_ca_certificate: Path | None = None
+    tls_certificate: Path | None = None
+    tls_private_key: Path | None = None
+
+    @classmethod
+    def of(cls, connect: str | Iterable[str] | None, **kw) -> ClientSettings:
+        eps = (connect,) if isinstance(connect, str) else tuple(connect or DEFAULT_CONNECT)
+        return cls(connect=eps, **kw)
+
+    def open(self):
+        import zenoh
+
+        conf = zenoh_config(mode=self.mode, listen=(), connect=self.connect, multicast_scouting=False,
+                            tls_root_ca_certificate=self.tls_root_ca_certificate,
+                            tls_certificate=self.tls_certificate, tls_private_key=self.tls_private_key,
+                            # zenoh's connecting side sends its certificate only with mTLS switched on
+                            tls_mtls=bool(self.tls_certificate and self.tls_private_key))
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise PublisherError(f"cannot open a zenoh {self.mode} session to {', '.join(self.connect)}: {e}") from e
+
+
+def _decode(payload) -> dict | None:
+    try:
+        obj = json.loads(payload.to_bytes())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+# -- what the operator sees -------------------------------------------------------------------------
+@dataclass
+class FlightView:
+    id: str
+    state: str = "unknown"
+    reason: str = ""
+    start_ns: int | None = None
+    events: collections.deque = field(default_factory=lambda: collections.deque(maxlen=EVENTS_KEPT_PER_FLIGHT))
+    last_event: dict | None = None
+    last_event_at: float = 0.0
+    photos_captured: int | None = None
+    photos_downloaded: int | None = None
+    photos_total: int | None = None
+    stage: str = ""
+    percent: float | None = None
+
+    def apply(self, ev: dict, at: float) -> None:
+        kind = ev.get("kind", "")
+        self.last_event, self.last_event_at = ev, at
+        self.state = KIND_STATE.get(kind, self.state)
+        if kind == "photos":
+            if ev.get("captured") is not None:
+                self.photos_captured = ev["captured"]
+            if ev.get("downloaded") is not None:
+                self.photos_downloaded, self.photos_total = ev["downloaded"], ev.get("total")
+        elif kind == "ended":
+            self.photos_captured = ev.get("photos", self.photos_captured)
+            self.photos_total = ev.get("expected", self.photos_total)
+        elif kind == "stage":
+            self.stage, self.percent = str(ev.get("stage", "")), ev.get("percent")
+        elif kind == "failed":
+            self.reason = str(ev.get("reason", ""))
+        elif kind == "done":
+            self.percent = 100.0
+
+
+class MonitorState:
+    """Everything the monitor knows, fed from zenoh callbacks (any thread) and read by the view."""
+
+    def __init__(self, keys: KeySpace):
+        self.keys = keys
+        self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)
+        self.alive: bool | None = None
+        self.alive_changed_at = 0.0
+        self.alive_history: list[tuple[float, bool]] = []
+        self.health: dict | None = None
+        self.health_at = 0.0
+        self.attitude: dict | None = None
+        self.attitude_at = 0.0
+        self.uavs: dict[str, tuple[dict, float]] = {}
+        self.flights: collections.OrderedDict[str, FlightView] = collections.OrderedDict()
+        self.results: dict[str, dict] = {}
+        self.counts: collections.Counter = collections.Counter()
+        self.missed = 0
+        self.bad_payloads = 0
+        self._last_seq: dict[str, int] = {}
+
+    def _notify(self) -> None:
+        self.changed.notify_all()
+
+    def on_alive(self, alive: bool) -> None:
+        with self.lock:
+            if alive != self.alive:
+                self.alive, self.alive_changed_at = alive, time.monotonic()
+                self.alive_history.append((self.alive_changed_at, alive))
+            self._notify()
+
+    def flight(self, flight_id: str) -> FlightView:
+        fv = self.flights.get(flight_id)
+        if fv is None:
+            fv = self.flights[flight_id] = FlightView(flight_id)
+        return fv
+
+    def on_message(self, key: str, obj: dict | None) -> None:
+        rel = self.keys.relative(key)
+        now = time.monotonic()
+        with self.lock:
+            if obj is None or rel is None:
+                self.bad_payloads += 1
+                return
+            self._count_seq(key, obj)
+            if rel == ["health"]:
+                self.health, self.health_at = obj, now
+                self.counts["health"] += 1
+            elif rel == ["machine", "attitude"]:
+                self.attitude, self.attitude_at = obj, now
+                self.counts["attitude"] += 1
+            elif len(rel) == 3 and rel[0] == "uav" and rel[2] == "state":
+                self.uavs[rel[1]] = (obj, now)
+                self.counts["uav"] += 1
+            elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "events":
+                fv = self.flight(rel[1])
+                fv.events.append(obj)
+                fv.apply(obj, now)
+                self.counts["events"] += 1
+            elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "result":
+                self._set_result(rel[1], obj)
+            self._notify()
+
+    def _count_seq(self, key: str, obj: dict) -> None:
+        seq = obj.get("seq")
+        if not isinstance(seq, int):
+            return
+        last = self._last_seq.get(key)
+        if last is not None and seq > last + 1:
+            self.missed += seq - last - 1
+        if last is None or seq > last or seq == 1:  # a restarted daemon counts from 1 again
+            self._last_seq[key] = seq
+
+    def _set_result(self, flight_id: str, obj: dict) -> None:
+        self.results[flight_id] = obj  # the same result may come by query, history and live: idempotent
+        self.flight(flight_id)
+        self.counts["results"] += 1
+
+    def on_flight_list(self, rows: list[dict]) -> None:
+        now = time.monotonic()
+        with self.lock:
+            for r in rows:
+                if not isinstance(r, dict) or "id" not in r:
+                    continue
+                fv = self.flight(str(r["id"]))
+                ev = r.get("last_event")
+                if isinstance(ev, dict) and fv.last_event is None:
+                    fv.apply(ev, now)  # progress (photos, stage) for a monitor that joined late
+                if r.get("state") and r["state"] != "unknown":
+                    fv.state = r["state"]  # the daemon's store is the authority on the state
+                fv.reason = r.get("reason") or fv.reason
+                if isinstance(r.get("start_ns"), int):
+                    fv.start_ns = r["start_ns"]
+            self._notify()
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        """Wait until `predicate(self)` holds (checked under the lock after every change)."""
+        deadline = time.monotonic() + timeout
+        with self.lock:
+            while not predicate(self):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.changed.wait(min(left, 0.2))
+            return True
+
+    # -- the view -------------------------------------------------------------------------------
+    def render(self, now: float | None = None) -> str:
+        now = time.monotonic() if now is None else now
+        with self.lock:
+            return "\n".join(self._lines(now))
+
+    def _lines(self, now: float) -> list[str]:
+        stamp = time.strftime("%Y-%m-%d %H:%M:%SZ", time.gmtime())
+        if self.alive is None:
+            alive = "waiting for the daemon (no alive token seen yet)"
+        elif self.alive:
+            alive = f"ALIVE for {_duration(now - self.alive_changed_at)}"
+        else:
+            alive = f"GONE for {_duration(now - self.alive_changed_at)}"
+        lines = [f"== {self.keys.prefix}  {alive}  ({stamp}) =="]
+        lines.append("health   " + (self._health_text(now) if self.health else "-"))
+        lines.append("machine  " + (self._attitude_text(now) if self.attitude else "-"))
+        if not self.uavs:
+            lines.append("uav      -")
+        for sid, (u, at) in sorted(self.uavs.items()):
+            lines.append(f"uav s{sid:<4}" + self._uav_text(u, now - at))
+        lines.append("flights" + ("" if self.flights else "  -"))
+        # Oldest first where the daemon told us when they started; flights only seen live go last.
+        order = sorted(self.flights.values(), key=lambda f: (f.start_ns is None, f.start_ns or 0))
+        for fv in order[-10:]:
+            lines.append("  " + self._flight_text(fv, now))
+        if self.results:
+            lines.append("results")
+            for fid, res in list(self.results.items())[-5:]:
+                lines.append(f"  {fid}  {_summary_text(res)}")
+        if self.missed or self.bad_payloads:
+            lines.append(f"(missed {self.missed} messages, {self.bad_payloads} unreadable)")
+        return lines
+
+    def _health_text(self, now: float) -> str:
+        h = self.health
+        parts = []
+        if "uptime_s" in h:
+            parts.append(f"up {_duration(h['uptime_s'])}")
+        if "disk_free_mib" in h:
+            parts.append(f"disk {h['disk_free_mib']:.0f} MiB free")
+        rec = h.get("recorder") or {}
+        if rec:
+            parts.append(f"rec {rec.get('messages', 0)} msgs, {rec.get('dropped', 0)} dropped, "
+                         f"queue {rec.get('queue_depth', 0)}" + (f", ERROR {rec['error']}" if rec.get("error") else ""))
+        imu = h.get("imu") or {}
+        if imu:
+            state = "connected" if imu.get("imu_connected") else "NOT CONNECTED"
+            parts.append(f"imu {state} {h.get('imu_rate_hz', 0):.1f} Hz, {imu.get('imu_dropped', 0)} drops")
+        uav = h.get("uav") or {}
+        if uav:
+            parts.append(f"mavlink {'up' if uav.get('link_up') else 'DOWN'} ({uav.get('flight_state', '-')})")
+        jobs = h.get("jobs")
+        if isinstance(jobs, dict):
+            parts.append("jobs " + ", ".join(f"{k} {v}" for k, v in jobs.items()))
+        pub = h.get("publisher") or {}
+        if pub.get("dropped"):
+            parts.append(f"zenoh dropped {pub['dropped']}")
+        return " · ".join(parts) + f"   ({_ago(now - self.health_at)})"
+
+    def _attitude_text(self, now: float) -> str:
+        a = self.attitude
+        text = (f"roll {_num(a.get('roll_deg'), '+7.2f')}°  pitch {_num(a.get('pitch_deg'), '+7.2f')}°  "
+                f"yaw {_num(a.get('yaw_deg'), '+7.1f')}°  {'still' if a.get('stationary') else 'moving'}")
+        g = a.get("gravity")
+        if isinstance(g, dict):
+            text += f"  gravity roll {_num(g.get('roll_deg'), '+.3f')}° pitch {_num(g.get('pitch_deg'), '+.3f')}°"
+        return text + f"   ({_ago(now - self.attitude_at)})"
+
+    @staticmethod
+    def _uav_text(u: dict, age: float) -> str:
+        parts = []
+        if "link_up" in u:
+            parts.append("link up" if u["link_up"] else "LINK LOST")
+        if "armed" in u:
+            parts.append("ARMED" if u["armed"] else "disarmed")
+        if "landed_state" in u:
+            parts.append(str(u["landed_state"]))
+        if u.get("rel_alt_m") is not None:
+            parts.append(f"alt {u['rel_alt_m']:.1f} m")
+        if u.get("lat_deg") is not None and u.get("lon_deg") is not None:
+            parts.append(f"{u['lat_deg']:.6f},{u['lon_deg']:.6f}")
+        f = u.get("flight")
+        if isinstance(f, dict):
+            parts.append(f"flight {f.get('id')} {f.get('state')} photos {f.get('photos')}")
+        return " · ".join(parts) + f"   ({_ago(age)})"
+
+    @staticmethod
+    def _flight_text(fv: FlightView, now: float) -> str:
+        parts = [f"{fv.id}  {fv.state:<15}"]
+        if fv.photos_downloaded is not None:
+            parts.append(f"photos {fv.photos_downloaded}/{fv.photos_total if fv.photos_total is not None else '?'}")
+        elif fv.photos_captured is not None:
+            parts.append(f"photos {fv.photos_captured}" + (f"/{fv.photos_total}" if fv.photos_total else ""))
+        if fv.stage and fv.state == "processing":
+            parts.append(f"stage {fv.stage}" + (f" {fv.percent:.0f}%" if isinstance(fv.percent, (int, float)) else ""))
+        if fv.state == "failed" and fv.reason:
+            parts.append(f"reason: {fv.reason}")
+        if fv.last_event is not None:
+            parts.append(f"(last {fv.last_event.get('kind')}, {_ago(now - fv.last_event_at)})")
+        return "  ".join(parts)
+
+
+def _num(v, fmt: str) -> str:
+    return format(v, fmt) if isinstance(v, (int, float)) else "?"
+
+
+def _duration(s: float) -> str:
+    s = max(0, int(s))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+def _ago(s: float) -> str:
+    return f"{s:.1f} s ago"
+
+
+def _summary_text(res: dict) -> str:
+    summary = res.get("summary") if isinstance(res.get("summary"), dict) else {}
+    scalars = [f"{k} {v}" for k, v in summary.items() if isinstance(v, (str, int, float, bool))][:6]
+    files = res.get("files") or []
+    listing = (f"{len(files)} file(s): " + ", ".join(f["name"] for f in files[:6])) if files else "no files"
+    return " · ".join(scalars + [listing])
+
+
+# -- the session --------------------------------------------------------------------------------------
+class Monitor:
+    """A zenoh session following one daemon's key space into a `MonitorState`."""
+
+    def __init__(self, keys: KeySpace, client: ClientSettings | None = None):
+        self.keys = keys
+        self.client = client or ClientSettings()
+        self.state = MonitorState(keys)
+        self.session = None
+        self._entities: list = []
+        self._refresh = threading.Event()
+
+    def open(self) -> Monitor:
+        import zenoh.ext as zext
+
+        self.session = self.client.open()
+        k = self.keys
+        live = self.session.liveliness().declare_subscriber(
+            k.alive, lambda s: self._on_alive(s), history=True)
+        sub = self.session.declare_subscriber(f"{k.prefix}/**", lambda s: self.state.on_message(
+            str(s.key_expr), _decode(s.payload)))
+        results = zext.declare_advanced_subscriber(
+            self.session, f"{k.prefix}/flights/*/result",
+            lambda s: self.state.on_message(str(s.key_expr), _decode(s.payload)),
+            history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1))
+        self._entities = [live, sub, results]
+        self._refresh.set()
+        return self
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        up = sample.kind == zenoh.SampleKind.PUT
+        self.state.on_alive(up)
+        if up:
+            self._refresh.set()  # a (re)started daemon: ask for the flight list and results again
+
+    def refresh_if_needed(self, timeout: float = 3.0) -> bool:
+        """Ask for the flight list and the latest results (from the caller's thread, never zenoh's)."""
+        if not self._refresh.is_set():
+            return False
+        self._refresh.clear()
+        self.refresh(timeout)
+        return True
+
+    def refresh(self, timeout: float = 3.0) -> None:
+        for reply in self.session.get(self.keys.flights, timeout=timeout):
+            if reply.ok is not None:
+                obj = _decode(reply.ok.payload)
+                if obj and isinstance(obj.get("flights"), list):
+                    self.state.on_flight_list(obj["flights"])
+        for reply in self.session.get(f"{self.keys.prefix}/flights/*/result", timeout=timeout):
+            if reply.ok is not None:
+                self.state.on_message(str(reply.ok.key_expr), _decode(reply.ok.payload))
+
+    def close(self) -> None:
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self._entities = []
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> Monitor:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def run_monitor(connect: list[str] | str | None, key_prefix_or_site: str, *, once: bool = False,
+                out: TextIO | None = None, interval_s: float = 1.0, wait_s: float = 5.0,
+                duration_s: float | None = None, client: ClientSettings | None = None,
+                stop: threading.Event | None = None) -> int:
+    """The live view until interrupted (or `duration_s`); with `once`, wait up to `wait_s` for the
+    daemon and its health, print one view and return 0 when it is alive, 1 otherwise."""
+    out = out or sys.stdout
+    keys = KeySpace.for_site_or_prefix(key_prefix_or_site)
+    client = client or ClientSettings.of(connect)
+    tty = hasattr(out, "isatty") and out.isatty()
+    stop = stop or threading.Event()
+    with Monitor(keys, client) as mon:
+        if once:
+            t0 = time.monotonic()
+            if mon.state.wait_for(lambda s: s.alive is True and s.health is not None, wait_s):
+                # Attitude comes at 5 Hz and UAV state at 2 Hz: give them a moment to show up too.
+                mon.state.wait_for(lambda s: False, min(SETTLE_S, max(0.0, wait_s - (time.monotonic() - t0))))
+            mon.refresh_if_needed()
+            print(mon.state.render(), file=out, flush=True)
+            return 0 if mon.state.alive else 1
+        deadline = time.monotonic() + duration_s if duration_s else None
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            mon.refresh_if_needed()
+            view = mon.state.render()
+            if tty:
+                out.write("\x1b[H\x1b[2J" + view + "\n")
+            else:
+                out.write(view + "\n\n")
+            out.flush()
+            stop.wait(interval_s)
+    return 0
+
+
+# -- files and commands ------------------------------------------------------------------------------
+def _error_text(err) -> str:
+    obj = _decode(err.payload)
+    if obj and "error" in obj:
+        return str(obj["error"])
+    try:
+        return err.payload.to_string()
+    except Exception:
+        return "(unreadable error reply)"
+
+
+def _get_one(session, selector, *, timeout: float, payload=None):
+    """The first reply to a query: ('ok', sample) or ('err', text), or None when nobody answered."""
+    for reply in session.get(selector, timeout=timeout, payload=payload):
+        if reply.ok is not None:
+            return "ok", reply.ok
+        return "err", _error_text(reply.err)
+    return None
+
+
+def list_files(connect, key_prefix: str, flight_id: str, *, session=None, timeout: float = 10.0) -> list[dict]:
+    """The products of a flight that `fetch_file` can download: [{name, size, mtime_ns}]."""
+    keys = KeySpace.for_site_or_prefix(key_prefix)
+    own = session is None
+    session = session or ClientSettings.of(connect).open()
+    try:
+        got = _get_one(session, keys.flight_files(flight_id), timeout=timeout)
+    finally:
+        if own:
+            session.close()
+    if got is None:
+        raise FetchError(f"no answer for {keys.flight_files(flight_id)} within {timeout:g} s: is the daemon alive?")
+    if got[0] == "err":
+        raise FetchError(got[1])
+    return (_decode(got[1].payload) or {}).get("files", [])
+
+
+def fetch_file(connect, key_prefix: str, flight_id: str, name: str, dest: Path, *,
+               piece_bytes: int = DEFAULT_PIECE_BYTES, timeout: float = 10.0, session=None,
+               retries: int = 3) -> Path:
+    """Download the product `name` of `flight_id` into `dest` (a folder, or the file's path) in
+    pieces of `piece_bytes`; verify size and sha256, then rename ``.part`` into place. Returns the
+    path written; raises `FetchError` (also for names the daemon refuses)."""
+    import zenoh
+
+    why = product_name_problem(name)
+    if why is not None:
+        raise FetchError(f"refused: {why}")
+    keys = KeySpace.for_site_or_prefix(key_prefix)
+    dest = Path(dest)
+    target = dest / name if dest.is_dir() else dest
+    part = target.with_name(target.name + ".part")
+    key = keys.flight_file(flight_id, name)
+    own = session is None
+    session = session or ClientSettings.of(connect).open()
+    first: dict | None = None
+    h = hashlib.sha256()
+    offset = 0
+    try:
+        with open(part, "wb") as f:
+            while True:
+                selector = zenoh.Selector(key, {"offset": str(offset), "length": str(piece_bytes)})
+                got = None
+                for _ in range(retries):
+                    got = _get_one(session, selector, timeout=timeout)
+                    if got is not None:
+                        break
+                if got is None:
+                    raise FetchError(f"{key}: no answer for the piece at {offset} after {retries} tries: "
+                                     "is the daemon alive?")
+                if got[0] == "err":
+                    raise FetchError(f"{key}: {got[1]}")
+                sample = got[1]
+                meta = _decode(sample.attachment) if sample.attachment is not None else None
+                if not meta or "size" not in meta:
+                    raise FetchError(f"{key}: the reply carries no piece metadata")
+                if first is None:
+                    first = meta
+                elif any(meta.get(k) != first.get(k) for k in ("size", "mtime_ns", "sha256")):
+                    raise FetchError(f"{key}: the file changed on the daemon while downloading; try again")
+                data = sample.payload.to_bytes()
+                if meta.get("offset") != offset or meta.get("length") != len(data):
+                    raise FetchError(f"{key}: piece at {offset} came back as {meta.get('offset')}+{len(data)}")
+                f.write(data)
+                h.update(data)
+                offset += len(data)
+                if offset >= meta["size"]:
+                    break
+                if not data:
+                    raise FetchError(f"{key}: empty piece at {offset} of {meta['size']}")
+            f.flush()
+            os.fsync(f.fileno())
+        if offset != first["size"]:
+            raise FetchError(f"{key}: got {offset} bytes, expected {first['size']}")
+        if first.get("sha256") and h.hexdigest() != first["sha256"]:
+            raise FetchError(f"{key}: sha256 mismatch ({h.hexdigest()} != {first['sha256']})")
+        os.replace(part, target)
+        return target
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+    finally:
+        if own:
+            session.close()
+
+
+def request_reprocess(connect, key_prefix: str, flight_id: str, token: str, *, session=None,
+                      timeout: float = 10.0) -> dict:
+    """Ask the daemon to reprocess a flight; return its reply or raise `CommandRefused`."""
+    keys = KeySpace.for_site_or_prefix(key_prefix)
+    own = session is None
+    session = session or ClientSettings.of(connect).open()
+    try:
+        req = json.dumps({"schema": SCHEMA_COMMAND, "flight": flight_id, "token": token})
+        got = _get_one(session, keys.reprocess, timeout=timeout, payload=req)
+    finally:
+        if own:
+            session.close()
+    if got is None:
+        raise CommandRefused(f"no answer for {keys.reprocess} within {timeout:g} s: is the daemon alive?")
+    if got[0] == "err":
+        raise CommandRefused(got[1])
+    return _decode(got[1].payload) or {}
+
+
+# -- entry points ------------------------------------------------------------------------------------
+def _add_session_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"the daemon's (or a router's) zenoh endpoint; repeatable (default {DEFAULT_CONNECT[0]})")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--site", help="site name: the key prefix is slopemap/SITE (default: site)")
+    g.add_argument("--prefix", help="the daemon's zenoh.key_prefix, when it is not slopemap/SITE")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="peer (default: waits and reconnects by itself) or client (through a router)")
+    p.add_argument("--tls-ca", type=Path, help="CA certificate that signed the daemon's (for tls/ endpoints)")
+    p.add_argument("--tls-cert", type=Path, help="our certificate, when the daemon requires mutual TLS")
+    p.add_argument("--tls-key", type=Path, help="our private key, when the daemon requires mutual TLS")
+
+
+def _client(args) -> tuple[ClientSettings, str]:
+    client = ClientSettings(connect=tuple(args.connect or DEFAULT_CONNECT), mode=args.mode,
+                            tls_root_ca_certificate=args.tls_ca, tls_certificate=args.tls_cert,
+                            tls_private_key=args.tls_key)
+    return client, args.prefix or args.site or "site"
+
+
+def monitor_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="slopemap monitor")
+    p.description = ("The operator's live view of a daemon over zenoh: alive, health, machine attitude, UAV, "
+                     "flights and their progress, results. Redraws about once a second.")
+    _add_session_args(p)
+    p.add_argument("--once", action="store_true", help="print one view and exit (0 when the daemon is alive)")
+    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="with --once: wait up to S s for the daemon")
+    p.add_argument("--interval", type=float, default=1.0, metavar="S", help="redraw every S s")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop by itself after S s")
+    return p
+
+
+def fetch_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="slopemap fetch")
+    p.description = ("Download a product of a flight over zenoh (in pieces, checked by size and sha256). "
+                     "Without FILE, list the flight's products.")
+    p.add_argument("flight", metavar="FLIGHT", help="flight id, e.g. 20261214T101500Z-s1")
+    p.add_argument("file", metavar="FILE", nargs="?", help="product file name, e.g. report.json")
+    p.add_argument("--out", type=Path, default=Path("."), metavar="DIR", help="folder to write into (default .)")
+    _add_session_args(p)
+    return p
+
+
+def main_monitor(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
+    return monitor_command(monitor_parser().parse_args(argv), out=out)
+
+
+def main_fetch(argv: list[str] | None = None, *, out: TextIO | None = None) -> int:
+    return fetch_command(fetch_parser().parse_args(argv), out=out)
+
+
+def monitor_command(args: argparse.Namespace, *, out: TextIO | None = None) -> int:
+    """`slopemap monitor` from arguments parsed by a parser that `monitor_parser` filled."""
+    client, prefix = _client(args)
+    stop = threading.Event()
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if in_main else None
+    try:
+        return run_monitor(None, prefix, once=args.once, out=out, interval_s=args.interval, wait_s=args.wait,
+                           duration_s=args.duration, client=client, stop=stop)
+    except PublisherError as e:
+        print(e, file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def fetch_command(args: argparse.Namespace, *, out: TextIO | None = None) -> int:
+    """`slopemap fetch` from arguments parsed by a parser that `fetch_parser` filled."""
+    out = out or sys.stdout
+    client, prefix = _client(args)
+    try:
+        session = client.open()
+    except PublisherError as e:
+        print(e, file=sys.stderr)
+        return 2
+    try:
+        if not args.file:
+            for f in list_files(None, prefix, args.flight, session=session):
+                print(f"{f['name']:<32} {f['size']:>14,d} bytes", file=out)
+            return 0
+        args.out.mkdir(parents=True, exist_ok=True)
+        t0 = time.monotonic()
+        path = fetch_file(None, prefix, args.flight, args.file, args.out, session=session)
+        dt = time.monotonic() - t0
+        size = path.stat().st_size
+        print(f"{path}: {size:,d} bytes in {dt:.1f} s ({size / 2**20 / max(dt, 1e-6):.1f} MiB/s), size and sha256 "
+              "verified", file=out)
+        return 0
+    except FetchError as e:
+        print(f"fetch failed: {e}", file=sys.stderr)
+        return 1
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main_fetch(sys.argv[2:]) if sys.argv[1:2] == ["fetch"] else main_monitor(sys.argv[1:]))

@@ -1,0 +1,33 @@
+"""The pipeline's child process: `python -m slopemap.daemon.pipeline_child RECORD OUT_DIR CONF`.
+
+Runs `process_record` and writes one JSON progress line per update on stdout for the parent
+(daemon/jobs.py). Exit status 0 when the report says "ok", 1 when it failed (the reason is in the
+report), anything else (a signal) when it crashed.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 3:
+        print("usage: python -m slopemap.daemon.pipeline_child RECORD OUT_DIR CONF", file=sys.stderr)
+        return 2
+    record, out_dir, conf = argv
+    # SIGTERM from the daemon stopping: exit at once; finished stages stay on disk and are skipped later.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    from slopemap.pipeline.process import process_record
+
+    def progress(stage: str, frac: float, msg: str = "") -> None:
+        print(json.dumps({"stage": stage, "frac": frac, "msg": msg}), flush=True)
+
+    report = process_record(record, out_dir, conf, progress)
+    return 0 if report.ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

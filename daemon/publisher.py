@@ -1,0 +1,1007 @@
+"""Tells the world over Eclipse Zenoh: liveliness, health, live state, flight progress, results, files.
+
+One zenoh session per daemon (DESIGN.md §8). Publishing never blocks the caller: every ``publish_*``
+call only appends to a bounded queue (a few microseconds) and one publisher thread does the zenoh
+work; when the queue is full the *oldest* item is dropped and counted, and the zenoh publishers use
+``CongestionControl.DROP`` so a slow peer costs samples, never the recorder's time. Queries are
+answered by one query thread (zenoh's own threads only hand them over), so reading a big product file
+never stalls zenoh itself.
+
+Key space, under ``<prefix>`` = ``slopemap/<site>`` (``zenoh.key_prefix`` overrides it)::
+
+    key under <prefix>          kind        payload schema                 rate / when
+    alive                       liveliness  (a token, no payload)          while the daemon runs
+    health                      put         slopemap.health/1              as the daemon sends it (1 Hz)
+    machine/attitude            put         slopemap.attitude/1            at most 5 Hz (limited here)
+    uav/<sysid>/state           put         slopemap.uav_state/1           at most 2 Hz per system id
+    flights/<id>/events         put         slopemap.flight_event/1        each lifecycle/progress step
+    flights/<id>/result         put, cached slopemap.result/1              once per (re)processing
+    flights                     queryable   slopemap.flights/1             on request
+    flights/<id>/result         queryable   slopemap.result/1              on request (<id> may be *)
+    flights/<id>/files          queryable   slopemap.files/1               on request
+    flights/<id>/files/<name>   queryable   bytes + slopemap.file_piece/1  ?offset=O;length=L (see Files)
+    commands/reprocess          queryable   slopemap.command/1 -> slopemap.command_reply/1
+
+Payloads are compact UTF-8 JSON (encoding ``application/json``); non-finite numbers become ``null``.
+Every put payload carries the same envelope (query replies carry at least ``schema``):
+
+- ``schema``: ``"slopemap.<name>/<version>"``; the version goes up only when a field changes meaning
+  or disappears (new fields may appear at any time: readers ignore what they do not know).
+- ``t_ns``: the daemon's wall clock (ns since the epoch) when the caller handed the message over.
+- ``seq``: per key, +1 for every message the caller handed over; a gap means messages were dropped
+  (by the daemon's queue or by the network), so a monitor can count what it missed.
+
+Per schema, beyond the envelope:
+
+- ``slopemap.health/1``: whatever the daemon measures (``uptime_s``, ``disk_free_mib``, ``recorder``
+  {messages, bytes, dropped, queue_depth, file, error}, ``imu`` {...}, ``uav`` {...}, ``imu_rate_hz``,
+  later ``jobs``), plus ``publisher`` {published, dropped, rate_limited, queue_depth, errors, queries}
+  added here.
+- ``slopemap.attitude/1``: the attitude estimate (``roll_deg``, ``pitch_deg``, ``yaw_deg``,
+  ``quaternion`` {w,x,y,z}, ``stationary``, optional ``gravity`` {roll_deg, pitch_deg, ...}).
+- ``slopemap.uav_state/1``: ``system_id``, ``link_up``, ``armed``, ``landed_state``, ``lat_deg``,
+  ``lon_deg``, ``alt_amsl_m``, ``rel_alt_m``, ``heading_deg``, ``flight`` {id, state, photos}
+  (see :func:`uav_state_fields`; absent fields are unknown).
+- ``slopemap.flight_event/1``: ``flight`` (id), ``kind`` and the kind's fields. Kinds:
+  ``started``, ``airborne``, ``ended`` {duration_s, photos, expected, link_losses}, ``link_lost``,
+  ``link_regained``, ``resumed``, ``photos`` {captured} or {downloaded, total}, ``photo_failed``
+  {image_index, reason}, ``images_complete`` {photos, failed}, ``recorded`` {photos, messages},
+  ``queued``, ``processing`` {conf}, ``stage`` {stage, percent, message}, ``done`` {the summary},
+  ``failed`` {reason}, ``reprocess_requested``. :func:`flight_event_for` maps the daemon's own event
+  names onto these (``flight.landed`` → ``ended``, ``flight.progress`` → ``stage``, ``photo.*`` →
+  ``photos``/``photo_failed``, any other ``flight.X`` → ``X``).
+- ``slopemap.result/1``: ``flight``, ``summary`` (the pipeline's summary dict, as given) and
+  ``files`` [{name, size, mtime_ns}] (the products that can be fetched).
+- ``slopemap.flights/1`` (reply): ``flights`` [{id, state, reason, system_id, start_ns, end_ns,
+  link_losses, has_result, last_event}], oldest first; ``last_event`` is the flight's latest event
+  payload, so a monitor that joins late sees the progress at once.
+- ``slopemap.files/1`` (reply): ``flight``, ``files`` [{name, size, mtime_ns}].
+- ``slopemap.error/1`` (every error reply, via ``reply_err``): ``error`` (what is wrong, for a
+  person), ``key``.
+
+Results for late joiners: the latest result of each flight is kept (in memory, and through the
+``load_result`` callback after a restart) and answered by the ``flights/<id>/result`` queryable; it is
+also published through a zenoh-ext ``AdvancedPublisher`` with a one-sample cache and publisher
+detection, so an ``AdvancedSubscriber`` with ``HistoryConfig(detect_late_publishers=True)`` gets it
+on declaration (this needs ``timestamping`` on, which this module sets).
+
+Files (products of a flight in ``<data_dir>/flights/<id>/``): names only, no paths. A name is
+refused (error reply) when it contains ``/``, is ``.``/``..``, starts with ``.``, holds a wildcard, is
+a symlink, or is not an existing regular file directly in that flight's folder. Large files come in
+pieces: ``get <prefix>/flights/<id>/files/<name>?offset=O;length=L`` replies with bytes
+``[O, O+L)`` as the payload (``L`` defaults to 1 MiB and is capped at 4 MiB; a piece at or past the
+end is empty) and a ``slopemap.file_piece/1`` JSON attachment: ``flight``, ``name``, ``size``,
+``mtime_ns``, ``sha256`` (of the whole file), ``offset``, ``length`` (of this piece). A reader asks
+for pieces until ``offset + length == size`` and checks the size and the sha256 (``monitor.fetch_file``);
+a change of ``size``/``mtime_ns``/``sha256`` between pieces means the file changed under it.
+
+Commands: ``get <prefix>/commands/reprocess`` with a JSON payload ``{"schema": "slopemap.command/1",
+"flight": "<id>", "token": "<secret>"}``. Refused (error reply, never a timeout) unless the daemon has
+a command token configured (``zenoh.command_token_file``) *and* the request carries the same token;
+also refused for an unknown flight, when no reprocess handler is installed, or when the handler
+returns False (the flight cannot be reprocessed now, e.g. it is still processing). Accepted: a reply
+``{"schema": "slopemap.command_reply/1", "ok": true, "command": "reprocess", "flight": id}`` after
+``on_reprocess(flight_id)`` returned. Over plain TCP the token travels in clear: with commands on,
+listen on loopback only or use ``tls/`` endpoints. Queries with wildcards never reach a command.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import errno
+import hashlib
+import hmac
+import json
+import logging
+import math
+import os
+import queue
+import re
+import stat
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from slopemap.drivers.errors import SlopemapError
+
+from .logs import log_event
+
+log = logging.getLogger("slopemap.daemon.publisher")
+
+SCHEMA_HEALTH = "slopemap.health/1"
+SCHEMA_ATTITUDE = "slopemap.attitude/1"
+SCHEMA_UAV_STATE = "slopemap.uav_state/1"
+SCHEMA_FLIGHT_EVENT = "slopemap.flight_event/1"
+SCHEMA_RESULT = "slopemap.result/1"
+SCHEMA_FLIGHTS = "slopemap.flights/1"
+SCHEMA_FILES = "slopemap.files/1"
+SCHEMA_FILE_PIECE = "slopemap.file_piece/1"
+SCHEMA_COMMAND = "slopemap.command/1"
+SCHEMA_COMMAND_REPLY = "slopemap.command_reply/1"
+SCHEMA_ERROR = "slopemap.error/1"
+
+ATTITUDE_MIN_PERIOD_S = 0.2
+UAV_STATE_MIN_PERIOD_S = 0.5
+
+DEFAULT_PIECE_BYTES = 1 << 20
+MAX_PIECE_BYTES = 4 << 20
+DEFAULT_QUEUE_SIZE = 1024
+QUERY_QUEUE_SIZE = 64
+RESULT_PUBLISHERS_KEPT = 16
+"""Advanced publishers (each holds a cache and a liveliness token) kept for the most recent flights;
+older results are still answered by the queryable."""
+WILDCARD_RESULTS_MAX = 50
+CLOSE_DRAIN_S = 1.0
+
+FLIGHT_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
+
+FLIGHT_EVENT_KINDS = ("started", "airborne", "ended", "link_lost", "link_regained", "resumed", "photos",
+                      "photo_failed", "images_complete", "recorded", "queued", "processing", "stage", "done",
+                      "failed", "reprocess_requested")
+
+
+class PublisherError(SlopemapError):
+    """The zenoh session cannot be opened or configured; the message says which setting and why."""
+
+
+# -- key space ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class KeySpace:
+    """The keys of DESIGN.md §8 under one prefix; shared by the publisher and the monitor."""
+
+    prefix: str
+
+    @classmethod
+    def for_site_or_prefix(cls, site_or_prefix: str) -> KeySpace:
+        """``"north"`` means ``slopemap/north``; anything with a ``/`` is a prefix as it is."""
+        p = site_or_prefix.strip("/")
+        return cls(p if "/" in p else f"slopemap/{p}")
+
+    @property
+    def alive(self) -> str:
+        return f"{self.prefix}/alive"
+
+    @property
+    def health(self) -> str:
+        return f"{self.prefix}/health"
+
+    @property
+    def attitude(self) -> str:
+        return f"{self.prefix}/machine/attitude"
+
+    def uav_state(self, system_id: int | str) -> str:
+        return f"{self.prefix}/uav/{system_id}/state"
+
+    @property
+    def flights(self) -> str:
+        return f"{self.prefix}/flights"
+
+    def flight_events(self, flight_id: str) -> str:
+        return f"{self.prefix}/flights/{flight_id}/events"
+
+    def flight_result(self, flight_id: str) -> str:
+        return f"{self.prefix}/flights/{flight_id}/result"
+
+    def flight_files(self, flight_id: str) -> str:
+        return f"{self.prefix}/flights/{flight_id}/files"
+
+    def flight_file(self, flight_id: str, name: str) -> str:
+        return f"{self.prefix}/flights/{flight_id}/files/{name}"
+
+    @property
+    def reprocess(self) -> str:
+        return f"{self.prefix}/commands/reprocess"
+
+    def relative(self, key: str) -> list[str] | None:
+        """The chunks of `key` after the prefix, or None when `key` is not under it literally."""
+        head = self.prefix + "/"
+        return key[len(head):].split("/") if key.startswith(head) else None
+
+
+def is_wildcard(key: str) -> bool:
+    return "*" in key or "$" in key
+
+
+# -- settings -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PublisherSettings:
+    """Everything the publisher needs from the config, validated once (:meth:`problems`)."""
+
+    key_prefix: str
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    tls_root_ca_certificate: Path | None = None
+    """CA that signs the other side's certificate: the router's when we connect over ``tls/``; the
+    monitors' when ``tls_mtls`` is on."""
+    tls_certificate: Path | None = None
+    """Our own certificate (PEM): served on ``tls/`` listen endpoints, shown on ``tls/`` connects."""
+    tls_private_key: Path | None = None
+    tls_mtls: bool = False
+    """Mutual TLS: require a certificate signed by ``tls_root_ca_certificate`` from everyone who
+    connects, and show ours when we connect (zenoh sends a client certificate only with this on)."""
+    command_token: str = ""
+    """Shared secret a command must carry; empty: commands are refused."""
+    config_file: Path | None = None
+    """Optional zenoh JSON5 config applied first (e.g. ``access_control``, ``transport/auth``); the
+    settings above are written over it."""
+    queue_size: int = DEFAULT_QUEUE_SIZE
+
+    @classmethod
+    def from_config(cls, cfg, *, command_token: str | None = None, **overrides) -> PublisherSettings:
+        """From a daemon `Config`: reads ``cfg.zenoh`` fields that exist (the TLS/command fields may
+        not exist yet in an older config class) and ``cfg.key_prefix``; `overrides` win.
+
+        The command token is read from ``zenoh.command_token_file`` unless given; a configured file
+        that cannot be read is an error (commands would otherwise be silently off)."""
+        z = cfg.zenoh
+        kw: dict[str, Any] = {
+            "key_prefix": cfg.key_prefix,
+            "mode": z.mode,
+            "listen": tuple(z.listen),
+            "connect": tuple(z.connect),
+            "multicast_scouting": z.multicast_scouting,
+        }
+        for name in ("tls_root_ca_certificate", "tls_certificate", "tls_private_key", "tls_mtls", "config_file"):
+            if hasattr(z, name):
+                kw[name] = getattr(z, name)
+        if command_token is None:
+            token_file = getattr(z, "command_token_file", None)
+            command_token = read_command_token(token_file) if token_file else ""
+        kw["command_token"] = command_token
+        kw.update(overrides)
+        return cls(**kw)
+
+    @classmethod
+    def config_problems(cls, cfg) -> list[str]:
+        """The zenoh problems of a daemon `Config` (for ``check-config``); call it after relative paths
+        were resolved, since it checks that the TLS, token and config files exist."""
+        try:
+            return cls.from_config(cfg).problems()
+        except PublisherError as e:
+            return [str(e)]
+
+    def problems(self) -> list[str]:
+        """Each problem as ``zenoh.<key>: what is wrong`` (empty when the settings can work)."""
+        out = []
+        if self.mode not in ("peer", "client", "router"):
+            out.append(f"zenoh.mode: expected peer, client or router, got {self.mode!r}")
+        if not self.key_prefix or is_wildcard(self.key_prefix) or self.key_prefix.startswith("/") \
+                or self.key_prefix.endswith("/") or "//" in self.key_prefix:
+            out.append(f"zenoh.key_prefix: expected a plain key such as slopemap/site, got {self.key_prefix!r}")
+        if self.mode == "client" and not self.connect:
+            out.append("zenoh.connect: a client needs at least one endpoint to connect to (a router)")
+        for key, eps in (("listen", self.listen), ("connect", self.connect)):
+            for ep in eps:
+                if "/" not in ep:
+                    out.append(f"zenoh.{key}: {ep!r} is not an endpoint (PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447)")
+        tls_listen = any(ep.startswith("tls/") for ep in self.listen)
+        tls_connect = any(ep.startswith("tls/") for ep in self.connect)
+        if tls_listen and not (self.tls_certificate and self.tls_private_key):
+            out.append("zenoh.tls_certificate: a tls/ listen endpoint needs tls_certificate and tls_private_key")
+        if tls_connect and not self.tls_root_ca_certificate:
+            out.append("zenoh.tls_root_ca_certificate: a tls/ connect endpoint needs the CA that signed the "
+                       "router's certificate")
+        if self.tls_mtls and not self.tls_root_ca_certificate:
+            out.append("zenoh.tls_mtls: needs tls_root_ca_certificate (the CA of the clients' certificates)")
+        for name in ("tls_root_ca_certificate", "tls_certificate", "tls_private_key", "config_file"):
+            p = getattr(self, name)
+            if p is not None and not Path(p).is_file():
+                out.append(f"zenoh.{name}: {p} is not a readable file")
+        if self.queue_size < 1:
+            out.append(f"zenoh.queue_size: must be at least 1, got {self.queue_size}")
+        return out
+
+
+def read_command_token(path: Path | str) -> str:
+    try:
+        token = Path(path).read_text(encoding="utf-8").strip()
+    except OSError as e:
+        raise PublisherError(f"zenoh.command_token_file: cannot read {path}: {e.strerror or e}") from e
+    if len(token) < 16:
+        raise PublisherError(f"zenoh.command_token_file: {path} holds a token of {len(token)} characters; "
+                             "use at least 16 (e.g. `openssl rand -hex 32`)")
+    return token
+
+
+def zenoh_config(*, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
+                 multicast_scouting: bool = False, tls_root_ca_certificate: Path | None = None,
+                 tls_certificate: Path | None = None, tls_private_key: Path | None = None,
+                 tls_mtls: bool = False, config_file: Path | None = None, timestamping: bool = False):
+    """A ``zenoh.Config`` from plain settings (used by the publisher, the monitor and the bench)."""
+    import zenoh
+
+    try:
+        conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        if timestamping:
+            conf.insert_json5("timestamping/enabled", "true")
+        tls = {"root_ca_certificate": tls_root_ca_certificate, "listen_certificate": tls_certificate,
+               "listen_private_key": tls_private_key, "connect_certificate": tls_certificate,
+               "connect_private_key": tls_private_key}
+        for key, value in tls.items():
+            if value is not None:
+                conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(value)))
+        if tls_mtls:
+            conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    except zenoh.ZError as e:
+        raise PublisherError(f"zenoh configuration refused: {e}") from e
+    return conf
+
+
+# -- payload helpers ------------------------------------------------------------------------------
+def _json_default(o):
+    if isinstance(o, Path):
+        return str(o)
+    if dataclasses.is_dataclass(o) and not isinstance(o, type):
+        return dataclasses.asdict(o)
+    if isinstance(o, (set, frozenset)):
+        return sorted(o)
+    if hasattr(o, "tolist"):  # numpy arrays and scalars, without importing numpy
+        return o.tolist()
+    if isinstance(o, bytes):
+        return o.hex()
+    return str(o)
+
+
+def _finite(o):
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
+
+
+def encode_payload(obj) -> bytes:
+    """Compact JSON; NaN/inf become null (they are not JSON, and many readers drop the whole message)."""
+    try:
+        text = json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False, default=_json_default)
+    except ValueError:
+        text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))), separators=(",", ":"),
+                          ensure_ascii=False, allow_nan=False)
+    return text.encode("utf-8")
+
+
+def error_payload(error: str, key: str = "") -> bytes:
+    return encode_payload({"schema": SCHEMA_ERROR, "error": error, "key": key})
+
+
+def product_name_problem(name: str) -> str | None:
+    """Why `name` cannot be a product file name (names only, no paths), or None when it can."""
+    if not name:
+        return "empty file name"
+    if "/" in name or "\\" in name:
+        return f"{name!r}: file names only, no paths"
+    if name in (".", "..") or ".." in name.split("/"):
+        return f"{name!r}: not a file name"
+    if name.startswith("."):
+        return f"{name!r}: hidden and partial files are not products"
+    if is_wildcard(name) or "\x00" in name:
+        return f"{name!r}: wildcards and control characters are not allowed"
+    return None
+
+
+def product_files(flight_dir: Path) -> list[dict]:
+    """The fetchable products of a flight: regular files directly in its folder, not hidden, no links."""
+    out = []
+    try:
+        entries = sorted(os.scandir(flight_dir), key=lambda e: e.name)
+    except OSError:
+        return out
+    for e in entries:
+        if product_name_problem(e.name) is None and e.is_file(follow_symlinks=False):
+            try:
+                st = e.stat(follow_symlinks=False)
+            except OSError:
+                continue
+            out.append({"name": e.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    return out
+
+
+def flight_event_for(name: str, fields: dict) -> tuple[str, str, dict] | None:
+    """Map one of the daemon's own events (``flight.landed``, ``photo.downloaded``, ...) to
+    ``(flight_id, kind, fields)`` for ``flights/<id>/events``, or None when it is not flight progress."""
+    flight = fields.get("flight")
+    if not flight or not isinstance(flight, str):
+        return None
+    rest = {k: v for k, v in fields.items() if k != "flight"}
+    if name == "flight.landed":
+        return flight, "ended", rest
+    if name == "flight.progress":
+        return flight, "stage", rest
+    if name == "photo.captured":
+        return flight, "photos", {"captured": fields.get("photos"), "image_index": fields.get("image_index")}
+    if name == "photo.downloaded":
+        return flight, "photos", {"downloaded": fields.get("done"), "total": fields.get("total"),
+                                  "image_index": fields.get("image_index")}
+    if name == "photo.failed":
+        return flight, "photo_failed", rest
+    if name.startswith("photo."):
+        return None  # retries and re-requests: detail for the log, noise for a monitor
+    if "." in name:
+        kind = name.split(".", 1)[1]
+        return flight, kind, rest
+    return None
+
+
+def uav_state_fields(*, system_id: int, link_up: bool | None = None, heartbeat=None, position=None,
+                     landed_state=None, flight=None) -> dict:
+    """The ``slopemap.uav_state/1`` fields from the UAV service's latest typed messages (duck-typed:
+    ``Heartbeat.armed``, ``GlobalPosition.lat_deg``..., ``ExtendedSysState.landed_state_name``,
+    ``Flight.id/state/captures``); unknown parts are left out."""
+    d: dict[str, Any] = {"system_id": system_id}
+    if link_up is not None:
+        d["link_up"] = bool(link_up)
+    if heartbeat is not None:
+        d["armed"] = bool(heartbeat.armed)
+        d["system_status"] = heartbeat.system_status
+    if landed_state is not None:
+        d["landed_state"] = landed_state.landed_state_name
+    if position is not None:
+        d.update(lat_deg=position.lat_deg, lon_deg=position.lon_deg, alt_amsl_m=position.alt_amsl_m,
+                 rel_alt_m=position.rel_alt_m)
+        if position.heading_deg is not None:
+            d["heading_deg"] = position.heading_deg
+    if flight is not None:
+        d["flight"] = {"id": flight.id, "state": flight.state, "photos": len(flight.captures)}
+    return d
+
+
+def _flight_row_dict(row) -> dict:
+    if isinstance(row, dict):
+        return dict(row)
+    return {"id": row.id, "state": row.state, "reason": row.reason, "system_id": row.system_id,
+            "start_ns": row.start_ns, "end_ns": row.end_ns, "link_losses": row.link_losses}
+
+
+# -- the publisher --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PublisherStats:
+    offered: int
+    """Messages handed over by callers (after rate limiting)."""
+    published: int
+    dropped: int
+    """Dropped from the queue (oldest first) because it was full."""
+    rate_limited: int
+    """Refused by the attitude/UAV rate limits (not an error: the caller publishes more often)."""
+    errors: int
+    queue_depth: int
+    queries: int
+    queries_refused: int
+    """Queries answered with an error (bad names, refused commands, busy)."""
+
+
+@dataclass
+class _Item:
+    key: str
+    payload: dict
+    result_of: str | None = None
+    """A result: published through the flight's advanced publisher (with cache)."""
+    with_stats: bool = False
+
+
+class Publisher:
+    """One zenoh session publishing one daemon's key space; see the module docstring for keys.
+
+    Thread-safety: every ``publish_*`` may be called from any thread and returns at once (True when
+    the message was queued, False when rate-limited or closed). `list_flights` (e.g.
+    ``Store.flights``), `load_result` and `on_reprocess` are called on the query thread and must be
+    thread-safe and quick (`on_reprocess` should only enqueue the job, e.g. ``PipelineJobs.requeue``;
+    returning False refuses the command as "cannot be reprocessed now")."""
+
+    def __init__(self, settings: PublisherSettings, *, data_dir: Path,
+                 list_flights: Callable[[], Iterable[Any]] | None = None,
+                 load_result: Callable[[str], dict | None] | None = None,
+                 on_reprocess: Callable[[str], bool | None] | None = None):
+        problems = settings.problems()
+        if problems:
+            raise PublisherError("zenoh settings: " + "; ".join(problems))
+        self.settings = settings
+        self.keys = KeySpace(settings.key_prefix)
+        self.flights_dir = Path(data_dir) / "flights"
+        self.list_flights = list_flights
+        self.load_result = load_result
+        self.on_reprocess = on_reprocess
+        self._cond = threading.Condition(threading.Lock())
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._maxlen = settings.queue_size
+        self._consumer_waiting = False
+        self._closed = False
+        self._stopping = False
+        self._next_due: dict[str, float] = {}
+        self._seq: dict[str, int] = {}
+        self._offered = self._published = self._dropped = self._rate_limited = self._errors = 0
+        self._queries = self._queries_refused = 0
+        self._results: dict[str, dict] = {}
+        self._last_events: collections.OrderedDict[str, dict] = collections.OrderedDict()
+        self._sha_cache: collections.OrderedDict[tuple, str] = collections.OrderedDict()
+        self._session = None
+        self._token = None
+        self._queryables: list = []
+        self._publishers: collections.OrderedDict[str, Any] = collections.OrderedDict()
+        self._result_publishers: collections.OrderedDict[str, Any] = collections.OrderedDict()
+        self._query_queue: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_SIZE)
+        self._thread: threading.Thread | None = None
+        self._query_thread: threading.Thread | None = None
+        self._last_error_log = 0.0
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    def start(self) -> Publisher:
+        """Open the session and declare the token and the queryables; raise `PublisherError`."""
+        import zenoh
+
+        s = self.settings
+        conf = zenoh_config(mode=s.mode, listen=s.listen, connect=s.connect,
+                            multicast_scouting=s.multicast_scouting, tls_root_ca_certificate=s.tls_root_ca_certificate,
+                            tls_certificate=s.tls_certificate, tls_private_key=s.tls_private_key, tls_mtls=s.tls_mtls,
+                            config_file=s.config_file, timestamping=True)
+        try:
+            self._session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise PublisherError(f"cannot open the zenoh session (mode {s.mode}, listen {list(s.listen)}, "
+                                 f"connect {list(s.connect)}): {e}") from e
+        k = self.keys
+        try:
+            # One queryable per kind: a query matching several (``<prefix>/**``) reaches each once,
+            # and the callback is the only place that knows which one it reached.
+            self._queryables = [
+                self._session.declare_queryable(ke, lambda q, kind=kind: self._enqueue_query(q, kind))
+                for kind, ke in (("flights", k.flights), ("result", f"{k.prefix}/flights/*/result"),
+                                 ("files", f"{k.prefix}/flights/*/files/**"), ("reprocess", k.reprocess))]
+            self._token = self._session.liveliness().declare_token(k.alive)
+        except zenoh.ZError as e:
+            self._session.close()
+            raise PublisherError(f"cannot declare the key space under {k.prefix}: {e}") from e
+        self._thread = threading.Thread(target=self._run_publisher, name="zenoh-publisher", daemon=True)
+        self._query_thread = threading.Thread(target=self._run_queries, name="zenoh-queries", daemon=True)
+        self._thread.start()
+        self._query_thread.start()
+        log_event(log, "info", "zenoh.started", prefix=k.prefix, mode=s.mode, listen=",".join(s.listen),
+                  connect=",".join(s.connect), zid=str(self._session.zid()),
+                  commands="on" if s.command_token else "off")
+        return self
+
+    def close(self) -> None:
+        """Send what is queued (≤ 1 s), undeclare everything and close the session; the ``alive``
+        token vanishes for every peer. Idempotent."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._stopping = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(CLOSE_DRAIN_S + 2.0)
+        for q in self._queryables:
+            self._undeclare(q)
+        self._queryables = []
+        if self._query_thread is not None:
+            try:
+                self._query_queue.put(None, timeout=1.0)
+            except queue.Full:
+                pass
+            self._query_thread.join(5.0)
+        while True:  # whatever the query thread did not take
+            try:
+                q = self._query_queue.get_nowait()
+            except queue.Empty:
+                break
+            if q is not None:
+                self._reply_err(q[0], "the daemon is shutting down")
+        if self._token is not None:
+            self._undeclare(self._token)
+            self._token = None
+        for p in list(self._publishers.values()) + list(self._result_publishers.values()):
+            self._undeclare(p)
+        self._publishers.clear()
+        self._result_publishers.clear()
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception as e:  # closing must not fail the daemon's shutdown
+                log.warning("zenoh session close failed: %s", e)
+            st = self.stats()
+            log_event(log, "info", "zenoh.stopped", published=st.published, dropped=st.dropped, errors=st.errors)
+
+    @staticmethod
+    def _undeclare(entity) -> None:
+        try:
+            entity.undeclare()
+        except Exception as e:
+            log.debug("undeclare failed: %s", e)
+
+    @property
+    def session(self):
+        """The zenoh session (for tests and tools that share it); None before `start`."""
+        return self._session
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive() and not self._closed
+
+    def stats(self) -> PublisherStats:
+        with self._cond:
+            return PublisherStats(self._offered, self._published, self._dropped, self._rate_limited, self._errors,
+                                  len(self._queue), self._queries, self._queries_refused)
+
+    # -- callers' side: never blocks --------------------------------------------------------------
+    def _offer(self, key: str, schema: str, fields: dict, *, min_period_s: float = 0.0,
+               result_of: str | None = None, with_stats: bool = False) -> dict | None:
+        """Queue one message; return its payload (envelope included), or None when refused."""
+        now = time.monotonic()
+        t_ns = time.time_ns()
+        with self._cond:
+            if self._closed:
+                return None
+            if min_period_s:
+                due = self._next_due.get(key)
+                if due is not None and now < due:
+                    self._rate_limited += 1
+                    return None
+                # On a fixed grid, so a caller at twice the rate with jitter still gets the full rate;
+                # after a pause the grid restarts instead of letting a burst through.
+                self._next_due[key] = due + min_period_s if due is not None and now - due < min_period_s \
+                    else now + min_period_s
+            seq = self._seq.get(key, 0) + 1
+            self._seq[key] = seq
+            if len(self._queue) >= self._maxlen:
+                self._queue.popleft()
+                self._dropped += 1
+            # The envelope goes last so a caller's field of the same name cannot hide it.
+            payload = {**fields, "schema": schema, "t_ns": t_ns, "seq": seq}
+            self._queue.append(_Item(key, payload, result_of, with_stats))
+            self._offered += 1
+            if self._consumer_waiting:
+                self._cond.notify()
+        return payload
+
+    def publish_health(self, fields: dict) -> bool:
+        """The daemon's health (call at 1 Hz); the dict is encoded later: hand over a fresh one."""
+        return self._offer(self.keys.health, SCHEMA_HEALTH, fields, with_stats=True) is not None
+
+    def publish_attitude(self, fields: dict) -> bool:
+        """The machine's attitude (e.g. ``AttitudeEstimate.to_json_dict()``); at most 5 Hz goes out."""
+        return self._offer(self.keys.attitude, SCHEMA_ATTITUDE, fields, min_period_s=ATTITUDE_MIN_PERIOD_S) is not None
+
+    def publish_uav_state(self, system_id: int, fields: dict) -> bool:
+        """A UAV's state (see :func:`uav_state_fields`); at most 2 Hz per system id goes out."""
+        return self._offer(self.keys.uav_state(int(system_id)), SCHEMA_UAV_STATE,
+                           {"system_id": int(system_id), **fields}, min_period_s=UAV_STATE_MIN_PERIOD_S) is not None
+
+    def publish_flight_event(self, flight_id: str, kind: str, fields: dict | None = None) -> bool:
+        """One lifecycle or progress step of a flight (kinds: see the module docstring)."""
+        if not FLIGHT_ID_RE.fullmatch(flight_id or ""):
+            log.warning("flight event for an unusable flight id %r not published", flight_id)
+            return False
+        payload = self._offer(self.keys.flight_events(flight_id), SCHEMA_FLIGHT_EVENT,
+                              {**(fields or {}), "flight": flight_id, "kind": kind})
+        if payload is None:
+            return False
+        with self._cond:
+            self._last_events[flight_id] = payload
+            self._last_events.move_to_end(flight_id)
+            while len(self._last_events) > 256:
+                self._last_events.popitem(last=False)
+        return True
+
+    def publish_daemon_event(self, name: str, fields: dict) -> bool:
+        """Forward one of the daemon's own events when it is flight progress (:func:`flight_event_for`)."""
+        mapped = flight_event_for(name, fields)
+        return self.publish_flight_event(*mapped) if mapped else False
+
+    def publish_result(self, flight_id: str, summary: dict) -> bool:
+        """A flight's result summary; kept so late joiners get it (queryable and advanced publisher)."""
+        if not FLIGHT_ID_RE.fullmatch(flight_id or ""):
+            log.warning("result for an unusable flight id %r not published", flight_id)
+            return False
+        payload = {"flight": flight_id, "summary": summary}
+        return self._offer(self.keys.flight_result(flight_id), SCHEMA_RESULT, payload, result_of=flight_id) is not None
+
+    # -- publisher thread -------------------------------------------------------------------------
+    def _run_publisher(self) -> None:
+        deadline = None
+        while True:
+            with self._cond:
+                while not self._queue and not self._stopping:
+                    self._consumer_waiting = True
+                    self._cond.wait(0.5)
+                    self._consumer_waiting = False
+                if self._stopping:
+                    deadline = deadline or time.monotonic() + CLOSE_DRAIN_S
+                    if not self._queue or time.monotonic() > deadline:
+                        return
+                item = self._queue.popleft()
+            try:
+                self._send(item)
+            except Exception as e:  # a bad payload or a closing session costs one message, not the thread
+                with self._cond:
+                    self._errors += 1
+                now = time.monotonic()
+                if now - self._last_error_log > 10:
+                    self._last_error_log = now
+                    log_event(log, "warning", "zenoh.publish_failed", key=item.key, reason=f"{type(e).__name__}: {e}")
+
+    def _send(self, item: _Item) -> None:
+        payload = item.payload
+        if item.with_stats:
+            st = self.stats()
+            payload["publisher"] = {"published": st.published, "dropped": st.dropped, "rate_limited": st.rate_limited,
+                                    "queue_depth": st.queue_depth, "errors": st.errors, "queries": st.queries}
+        if item.result_of is not None:
+            payload["files"] = product_files(self.flights_dir / item.result_of)
+            with self._cond:
+                self._results[item.result_of] = payload
+            data = encode_payload(payload)
+            self._result_publisher(item.result_of, item.key).put(data)
+        else:
+            data = encode_payload(payload)
+            self._publisher(item.key).put(data)
+        with self._cond:
+            self._published += 1
+
+    def _publisher(self, key: str):
+        import zenoh
+
+        pub = self._publishers.get(key)
+        if pub is None:
+            high = "/flights/" in key
+            pub = self._session.declare_publisher(
+                key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA_HIGH if high else zenoh.Priority.DATA)
+            self._publishers[key] = pub
+            while len(self._publishers) > 64:
+                self._undeclare(self._publishers.popitem(last=False)[1])
+        else:
+            self._publishers.move_to_end(key)
+        return pub
+
+    def _result_publisher(self, flight_id: str, key: str):
+        import zenoh
+        import zenoh.ext as zext
+
+        pub = self._result_publishers.get(flight_id)
+        if pub is None:
+            pub = zext.declare_advanced_publisher(
+                self._session, key, encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH,
+                cache=zext.CacheConfig(1), publisher_detection=True)
+            self._result_publishers[flight_id] = pub
+            while len(self._result_publishers) > RESULT_PUBLISHERS_KEPT:
+                self._undeclare(self._result_publishers.popitem(last=False)[1])
+        else:
+            self._result_publishers.move_to_end(flight_id)
+        return pub
+
+    # -- queries (zenoh threads hand over, the query thread answers) -------------------------------
+    def _enqueue_query(self, query, kind: str) -> None:
+        if self._closed:
+            self._reply_err(query, "the daemon is shutting down")
+            return
+        try:
+            self._query_queue.put_nowait((query, kind))
+        except queue.Full:
+            self._reply_err(query, "busy: too many queries waiting, try again")
+
+    def _reply_err(self, query, error: str) -> None:
+        with self._cond:
+            self._queries_refused += 1
+        try:
+            query.reply_err(error_payload(error, str(query.key_expr)), encoding="application/json")
+        except Exception as e:
+            log.debug("error reply failed: %s", e)
+        finally:
+            self._drop(query)
+
+    @staticmethod
+    def _drop(query) -> None:
+        try:
+            query.drop()
+        except Exception:
+            pass
+
+    def _run_queries(self) -> None:
+        while True:
+            query = self._query_queue.get()
+            if query is None:
+                return
+            with self._cond:
+                self._queries += 1
+            query, kind = query
+            try:
+                self._answer(query, kind)
+            except Exception as e:
+                log.exception("query %s failed", query.key_expr)
+                self._reply_err(query, f"internal error: {type(e).__name__}: {e}")
+                continue
+            self._drop(query)
+
+    def _answer(self, query, kind: str) -> None:
+        key = str(query.key_expr)
+        wild = is_wildcard(key)
+        if kind == "flights":
+            self._answer_flights(query)
+            return
+        if wild:
+            if kind == "result":
+                self._answer_results_wild(query, key)
+            return  # files and commands answer concrete keys only: a browse must not fetch or command
+        rel = self.keys.relative(key) or []
+        if kind == "reprocess":
+            self._answer_reprocess(query)
+            return
+        flight_id = rel[1] if len(rel) > 1 else ""
+        if not FLIGHT_ID_RE.fullmatch(flight_id):
+            self._reply_err(query, f"{flight_id!r}: not a flight id")
+        elif kind == "result":
+            self._answer_result(query, flight_id, key)
+        elif kind == "files":
+            name = "/".join(rel[3:])
+            if not name:
+                self._reply(query, key, {"schema": SCHEMA_FILES, "flight": flight_id,
+                                         "files": product_files(self.flights_dir / flight_id)})
+            else:
+                self._answer_file(query, flight_id, name, key)
+
+    @staticmethod
+    def _intersects(a: str, b: str) -> bool:
+        import zenoh
+
+        return zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b))
+
+    def _reply(self, query, key: str, obj: dict) -> None:
+        query.reply(key, encode_payload(obj), encoding="application/json")
+
+    def _flight_rows(self) -> list[dict]:
+        rows = [_flight_row_dict(r) for r in self.list_flights()] if self.list_flights else []
+        known = {r["id"] for r in rows}
+        with self._cond:
+            extra = [fid for fid in self._last_events if fid not in known]
+            extra += [fid for fid in self._results if fid not in known and fid not in extra]
+        rows += [{"id": fid, "state": "unknown"} for fid in extra]
+        return rows
+
+    def _answer_flights(self, query) -> None:
+        rows = self._flight_rows()
+        with self._cond:
+            for r in rows:
+                r["has_result"] = r["id"] in self._results
+                ev = self._last_events.get(r["id"])
+                if ev is not None:
+                    r["last_event"] = ev
+        self._reply(query, self.keys.flights, {"schema": SCHEMA_FLIGHTS, "t_ns": time.time_ns(), "flights": rows})
+
+    def _result_for(self, flight_id: str) -> dict | None:
+        with self._cond:
+            res = self._results.get(flight_id)
+        if res is None and self.load_result is not None:
+            summary = self.load_result(flight_id)
+            if summary is not None:
+                res = {"flight": flight_id, "summary": summary, "schema": SCHEMA_RESULT,
+                       "files": product_files(self.flights_dir / flight_id)}
+                with self._cond:
+                    self._results.setdefault(flight_id, res)
+        return res
+
+    def _answer_result(self, query, flight_id: str, key: str) -> None:
+        res = self._result_for(flight_id)
+        if res is None:
+            self._reply_err(query, f"flight {flight_id}: no result (yet)")
+        else:
+            self._reply(query, key, res)
+
+    def _answer_results_wild(self, query, key: str) -> None:
+        ids = [r["id"] for r in self._flight_rows()][-WILDCARD_RESULTS_MAX:]
+        with self._cond:
+            ids += [fid for fid in self._results if fid not in ids]
+        for fid in ids:
+            rkey = self.keys.flight_result(fid)
+            if not self._intersects(key, rkey):
+                continue
+            res = self._result_for(fid)
+            if res is not None:
+                self._reply(query, rkey, res)
+
+    def _sha256(self, path: Path, st: os.stat_result) -> str:
+        ck = (str(path), st.st_size, st.st_mtime_ns, st.st_ino)
+        digest = self._sha_cache.get(ck)
+        if digest is None:
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                while chunk := f.read(1 << 20):
+                    h.update(chunk)
+            digest = h.hexdigest()
+            self._sha_cache[ck] = digest
+            while len(self._sha_cache) > 64:
+                self._sha_cache.popitem(last=False)
+        return digest
+
+    def _answer_file(self, query, flight_id: str, name: str, key: str) -> None:
+        why = product_name_problem(name)
+        if why is not None:
+            self._reply_err(query, f"refused: {why}")
+            return
+        path = self.flights_dir / flight_id / name
+        try:
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        except OSError as e:
+            self._reply_err(query, f"flight {flight_id}: no product named {name!r} "
+                                   f"({'a link' if e.errno == errno.ELOOP else e.strerror or e})")
+            return
+        with os.fdopen(fd, "rb") as f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                self._reply_err(query, f"flight {flight_id}: {name!r} is not a regular file")
+                return
+            params = query.parameters
+            try:
+                offset = int(params.get("offset") or 0)
+                length = int(params.get("length") or DEFAULT_PIECE_BYTES)
+            except ValueError:
+                self._reply_err(query, "offset and length must be integers (bytes)")
+                return
+            if offset < 0 or length < 0:
+                self._reply_err(query, "offset and length must not be negative")
+                return
+            length = min(length, MAX_PIECE_BYTES)
+            f.seek(offset)
+            data = f.read(length) if offset < st.st_size else b""
+        meta = {"schema": SCHEMA_FILE_PIECE, "flight": flight_id, "name": name, "size": st.st_size,
+                "mtime_ns": st.st_mtime_ns, "sha256": self._sha256(path, st), "offset": offset, "length": len(data)}
+        query.reply(key, data, encoding="application/octet-stream", attachment=encode_payload(meta))
+
+    def _answer_reprocess(self, query) -> None:
+        token = self.settings.command_token
+        if not token:
+            self._reply_err(query, "refused: commands are disabled on this daemon (no access control "
+                                   "configured: set zenoh.command_token_file)")
+            return
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            req = json.loads(raw.decode("utf-8")) if raw else {}
+            if not isinstance(req, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, UnicodeDecodeError) as e:
+            self._reply_err(query, f"refused: the request must be a JSON object ({SCHEMA_COMMAND}): {e}")
+            return
+        given = req.get("token")
+        if not isinstance(given, str) or not given:
+            self._reply_err(query, "refused: the request carries no credentials (token)")
+            return
+        if not hmac.compare_digest(given.encode("utf-8"), token.encode("utf-8")):
+            log_event(log, "warning", "zenoh.command_refused", command="reprocess", reason="wrong token")
+            self._reply_err(query, "refused: wrong credentials")
+            return
+        flight_id = req.get("flight")
+        if not isinstance(flight_id, str) or not FLIGHT_ID_RE.fullmatch(flight_id):
+            self._reply_err(query, f"refused: {flight_id!r} is not a flight id")
+            return
+        if self.list_flights is not None and flight_id not in {r["id"] for r in self._flight_rows()}:
+            self._reply_err(query, f"refused: no flight {flight_id}")
+            return
+        if self.on_reprocess is None:
+            self._reply_err(query, "refused: this daemon cannot reprocess flights")
+            return
+        try:
+            accepted = self.on_reprocess(flight_id)
+        except Exception as e:
+            self._reply_err(query, f"reprocess {flight_id} failed: {e}")
+            return
+        if accepted is False:
+            state = next((r.get("state") for r in self._flight_rows() if r["id"] == flight_id), "unknown")
+            self._reply_err(query, f"refused: flight {flight_id} cannot be reprocessed now (state {state}; only "
+                                   "a done or failed flight with its flight record can)")
+            return
+        log_event(log, "info", "zenoh.command_accepted", command="reprocess", flight=flight_id)
+        self.publish_flight_event(flight_id, "reprocess_requested", {})
+        self._reply(query, self.keys.reprocess, {"schema": SCHEMA_COMMAND_REPLY, "ok": True, "command": "reprocess",
+                                                 "flight": flight_id})

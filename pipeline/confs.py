@@ -1,0 +1,119 @@
+"""Named pipeline presets, as data (hloc style): `CONFS["fast"]`, `CONFS["accurate"]`.
+
+`get_conf(name, overrides)` returns a deep copy with overrides merged in, so a caller can change
+one value (``{"terrain": {"cell_m": 0.5}}``) without restating a preset.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from .errors import InputError
+
+_BASE: dict[str, Any] = {
+    "features": {
+        # Long side of the image features are extracted on. Survey photos are far larger than SfM
+        # needs; 1600 px keeps the marker-corner precision (markers are detected on full-size photos).
+        "max_image_size": 1600,
+        "max_num_features": 4096,
+        # SIFT on the 2× upsampled image (-1) finds several times more features on small photos but
+        # costs ~5× the time; "auto": -1 below 1000 px on the long side, else 0.
+        "first_octave": "auto",
+        "num_threads": -1,
+    },
+    "pairs": {
+        # GPS priors → pairs whose ground footprints overlap (hloc's pairs_from_poses, for nadir
+        # photos); without priors: sequential for large sets, exhaustive up to `exhaustive_max`.
+        "min_footprint_overlap": 0.15,
+        "max_neighbors": 20,
+        "sequential_overlap": 8,
+        "exhaustive_max": 40,
+        "ground_depth_fallback_m": 20.0,
+    },
+    "matching": {"max_ratio": 0.8, "max_num_matches": 8192, "min_num_inliers": 15},
+    "mapper": {
+        "min_num_matches": 15,
+        "ba_refine_focal_length": True,
+        "ba_refine_principal_point": False,
+        "ba_refine_extra_params": True,
+        "init_min_num_inliers": 100,
+        "ba_global_max_num_iterations": 50,
+        "ba_local_max_num_iterations": 25,
+        "num_threads": -1,
+        "random_seed": 0,
+        "min_registered_images": 3,
+        "min_registered_fraction": 0.5,
+    },
+    "camera": {
+        # Model used when intrinsics are estimated; OPENCV when a calibration gives k1,k2,p1,p2.
+        "model": "OPENCV",
+        # A camera file or CAMERA_INFORMATION gives f; keep it fixed in BA unless refine_known is set.
+        "refine_known": True,
+    },
+    "gravity_stretch": {
+        # The focal-length trap: for nadir photos f and the depth scale trade off, so a wrong f
+        # stretches the map vertically and tilts every slope. Camera heights from the GPS/baro
+        # priors (two flying heights) measure that stretch; it is removed when significant.
+        "enabled": True,
+        "min_height_span_m": 5.0,
+        "min_images": 6,
+        "apply_min_sigma": 3.0,
+        "max_abs_stretch": 0.15,
+        # Markers' height over the ground around the machine (needs the layout's ground_z_m, or
+        # markers.ground_z_m here): inner and outer margin of the ground ring around the footprint.
+        "ground_ring_m": [0.4, 3.0],
+    },
+    "markers": {
+        "detect_max_image_size": 0,     # 0: detect on full-size photos (sub-pixel corners)
+        "min_views": 2,
+        "preferred_views": 3,
+        "max_reproj_px": 2.0,
+        "inlier_threshold_m": 0.03,
+        "inlier_threshold_rel": 0.01,
+        "min_markers": 2,
+        "ground_z_m": None,             # the layout's ground_z_m wins when it has one
+    },
+    "terrain": {
+        "cell_m": 0.25,
+        "slope_window_m": 1.5,
+        "min_points_per_cell": 1,
+        "climb_limit_deg": 20.0,
+        "caution_fraction": 0.75,
+        "max_points_ply": 2_000_000,
+        "machine_margin_m": 0.6,
+    },
+    "products": {"picture_max_px": 1200},
+}
+
+CONFS: dict[str, dict[str, Any]] = {
+    "fast": copy.deepcopy(_BASE),
+    "accurate": copy.deepcopy(_BASE),
+}
+CONFS["accurate"]["features"].update(max_image_size=2400, max_num_features=8192)
+CONFS["accurate"]["pairs"].update(max_neighbors=30, min_footprint_overlap=0.1)
+CONFS["accurate"]["mapper"].update(ba_global_max_num_iterations=100, ba_local_max_num_iterations=40)
+CONFS["accurate"]["terrain"].update(cell_m=0.2)
+
+
+def _merge(base: dict, over: dict, path: str) -> None:
+    for k, v in over.items():
+        if k not in base:
+            raise InputError(f"pipeline conf: unknown key {path}{k!r}", code="bad_conf")
+        if isinstance(base[k], dict):
+            if not isinstance(v, dict):
+                raise InputError(f"pipeline conf: {path}{k} must be a table", code="bad_conf")
+            _merge(base[k], v, f"{path}{k}.")
+        else:
+            base[k] = v
+
+
+def get_conf(name: str = "fast", overrides: dict | None = None) -> dict[str, Any]:
+    if name not in CONFS:
+        raise InputError(f"pipeline conf: unknown preset {name!r} (expected one of {sorted(CONFS)})",
+                         code="bad_conf")
+    conf = copy.deepcopy(CONFS[name])
+    if overrides:
+        _merge(conf, overrides, "")
+    conf["name"] = name
+    return conf
