@@ -12,8 +12,8 @@ from slopemap.drivers.sim.imu_frames import ENCODER_NAMES
 from .config import ConfigError, load_config
 
 DESCRIPTION = """\
-slopemap: a field daemon that records a construction machine's IMU (and, later, a UAV's telemetry and
-photos) into MCAP files, and turns flights into metric, gravity-aligned terrain maps."""
+slopemap: a field daemon that records a construction machine's IMU and a UAV's telemetry and photos
+into MCAP files, and turns each flight into a metric, gravity-aligned terrain map."""
 
 
 def _cmd_run(args) -> int:
@@ -88,12 +88,6 @@ def _cmd_sim_imu(args) -> int:
     return 0
 
 
-def _cmd_sim_uav(args) -> int:
-    from slopemap.drivers.sim.uav import main as sim_uav_main
-
-    return sim_uav_main(args.rest)
-
-
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -144,14 +138,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s (0: run on)")
     s.set_defaults(func=_cmd_sim_imu)
 
-    u = sub.add_parser("sim-uav", help="fly a simulated UAV (autopilot, camera, MAVLink FTP) at a daemon",
-                       description="A simulated UAV speaking MAVLink 2 on UDP: arms, flies a survey, takes "
-                                   "photos (CAMERA_IMAGE_CAPTURED), serves them over MAVLink FTP, lands. "
-                                   "Options after the command are the simulator's; `slopemap sim-uav --help` lists them.",
-                       add_help=False)
-    u.add_argument("rest", nargs=argparse.REMAINDER, help="simulator options, e.g. --connect udpout:127.0.0.1:14550 --photos 20")
-    u.set_defaults(func=_cmd_sim_uav)
-
     from .monitor import fetch_command, fetch_parser, monitor_command, monitor_parser
 
     mo = sub.add_parser("monitor", help="the operator's live view over zenoh (alive, health, attitude, UAV, flights)",
@@ -165,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     fetch_parser(fe)
     fe.set_defaults(func=fetch_command)
 
+    # Commands whose options belong to another module: listed here for --help, dispatched in main().
+    for name, (_module, _func, text) in PASSTHROUGH.items():
+        sub.add_parser(name, help=text, add_help=False)
+
     d = sub.add_parser("demo", help="the main job on the built-in simulated site, end to end",
                        description="Run the real daemon against the simulated site, print live progress, "
                                    "then summarise what was recorded.")
@@ -175,7 +165,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+PASSTHROUGH = {
+    "sim": ("slopemap.drivers.sim.site.cli", "main",
+            "the simulated site: render a scenario's flight (cached), write its truth, fly it at a daemon"),
+    "sim-uav": ("slopemap.drivers.sim.uav", "main",
+                "fly a simulated UAV (autopilot, camera, MAVLink FTP) at a daemon"),
+    "process": ("slopemap.pipeline.process", "main_process",
+                "turn a flight record (or a folder of photos) into the corrected map and its report"),
+    "measure": ("slopemap.pipeline.process", "main_measure",
+                "distance between two points, or mean slope of a region, of a processed map"),
+    "evaluate": ("slopemap.pipeline.process", "main_evaluate",
+                 "compare a processed map with the simulated site's truth (gauges like the study's Table I)"),
+}
+"""Subcommands that parse their own options (`slopemap NAME --help` shows them)."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in PASSTHROUGH:
+        import importlib
+
+        module, func, _ = PASSTHROUGH[argv[0]]
+        return getattr(importlib.import_module(module), func)(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -1,0 +1,560 @@
+"""Scale, machine frame and gravity: the corrections that make an SfM model metric and level.
+
+Pure maths on numpy arrays (OpenSfM style), tested with exact answers; only
+`apply_to_reconstruction` touches a pycolmap object.
+
+Frames: {O} the SfM model (arbitrary similarity), {R} the machine (marker layout), {W} world with z up
+against gravity. A map point is ``x_W = M · (s R x_O + t)`` with ``M = T(t_W) Rz(γ) Ry(β) Rx(α)``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..drivers.imu.attitude import euler_to_matrix, matrix_to_euler
+from .errors import MarkerError
+
+__all__ = [
+    "MarkerFit",
+    "PairResidual",
+    "Sim3",
+    "VerticalStretch",
+    "apply_to_points",
+    "apply_to_reconstruction",
+    "attitude_matrix",
+    "compose_world_from_model",
+    "estimate_marker_sim3",
+    "estimate_vertical_stretch",
+    "one_pair_scale",
+    "stretch_along_axis",
+    "umeyama_sim3",
+    "world_from_machine",
+]
+
+
+@dataclass(frozen=True)
+class Sim3:
+    """``y = s R x + t``."""
+
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        return self.s * x @ self.R.T + self.t
+
+    def inverse(self) -> "Sim3":
+        ri = self.R.T
+        return Sim3(1.0 / self.s, ri, -(ri @ self.t) / self.s)
+
+    def compose(self, inner: "Sim3") -> "Sim3":
+        """``self ∘ inner``: first `inner`, then `self`."""
+        return Sim3(self.s * inner.s, self.R @ inner.R, self.s * self.R @ inner.t + self.t)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, :3] = self.s * self.R
+        m[:3, 3] = self.t
+        return m
+
+    def to_json_dict(self) -> dict:
+        return {"scale": self.s, "rotation": self.R.tolist(), "translation": self.t.tolist()}
+
+
+def umeyama_sim3(src, dst, weights=None) -> Sim3:
+    """Least-squares similarity ``dst ≈ s R src + t`` (Umeyama 1991), optionally weighted.
+
+    Needs at least three non-collinear points; raises ValueError otherwise.
+    """
+    src = np.asarray(src, dtype=float).reshape(-1, 3)
+    dst = np.asarray(dst, dtype=float).reshape(-1, 3)
+    if src.shape != dst.shape or len(src) < 3:
+        raise ValueError("umeyama_sim3: need two (N>=3, 3) arrays of the same shape")
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
+    if w.shape[0] != len(src) or (w < 0).any() or w.sum() <= 0:
+        raise ValueError("umeyama_sim3: weights must be non-negative, one per point, not all zero")
+    w = w / w.sum()
+    mu_s = w @ src
+    mu_d = w @ dst
+    xs = src - mu_s
+    xd = dst - mu_d
+    var_s = float(w @ (xs * xs).sum(axis=1))
+    cov = (xd * w[:, None]).T @ xs
+    u, d, vt = np.linalg.svd(cov)
+    if var_s <= 0 or d[1] <= 1e-12 * max(d[0], 1e-300):
+        raise ValueError("umeyama_sim3: points are degenerate (coincident or collinear)")
+    e = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2] = -1.0
+    r = u @ np.diag(e) @ vt
+    s = float((d * e).sum() / var_s)
+    t = mu_d - s * r @ mu_s
+    return Sim3(s, r, t)
+
+
+# -- markers ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PairResidual:
+    """Distance between two marker centres: layout vs corrected map, split horizontal/vertical."""
+
+    a: int
+    b: int
+    true_m: float
+    map_m: float
+    error_m: float
+    error_pct: float
+    horizontal_true_m: float
+    horizontal_error_m: float
+    vertical_true_m: float
+    vertical_error_m: float
+    one_pair_scale: float
+    """The study's s: layout distance / model distance for this pair alone."""
+
+    def to_json_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class MarkerFit:
+    sim3: Sim3
+    """{O} → {R}."""
+    inlier_ids: tuple[int, ...]
+    outlier_ids: tuple[int, ...]
+    corner_residuals: dict[tuple[int, int], np.ndarray]
+    """(marker id, corner index) → residual vector in {R} [m] (layout − mapped), outliers included."""
+    marker_residual_m: dict[int, float]
+    """Largest corner residual of each marker [m]."""
+    pairs: tuple[PairResidual, ...]
+    threshold_m: float
+    rms_m: float
+    rms_horizontal_m: float
+    rms_vertical_m: float
+    warnings: tuple[str, ...] = field(default=())
+    tag_size_bias: float = 0.0
+    """Detected tags' size relative to the layout, minus one (absorbed, not left in the scale)."""
+
+    @property
+    def study_scale(self) -> PairResidual | None:
+        """The longest marker pair: the study's one-pair scale and how far it is from the Sim3's."""
+        return max(self.pairs, key=lambda p: p.true_m) if self.pairs else None
+
+    def to_json_dict(self) -> dict:
+        sp = self.study_scale
+        return {
+            "scale": self.sim3.s,
+            "sim3_R_from_O": self.sim3.to_json_dict(),
+            "inlier_markers": list(self.inlier_ids),
+            "outlier_markers": list(self.outlier_ids),
+            "threshold_m": self.threshold_m,
+            "rms_m": self.rms_m,
+            "rms_horizontal_m": self.rms_horizontal_m,
+            "rms_vertical_m": self.rms_vertical_m,
+            "marker_residual_m": {str(k): v for k, v in self.marker_residual_m.items()},
+            "corners": [{"marker": m, "corner": c, "residual_m": r.tolist(),
+                         "horizontal_m": float(np.hypot(r[0], r[1])), "vertical_m": float(r[2])}
+                        for (m, c), r in sorted(self.corner_residuals.items())],
+            "pairs": [p.to_json_dict() for p in self.pairs],
+            "one_pair_scale": None if sp is None else {
+                "markers": [sp.a, sp.b], "scale": sp.one_pair_scale,
+                "vs_sim3_pct": 100.0 * (sp.one_pair_scale / self.sim3.s - 1.0)},
+            "tag_size_bias_pct": 100.0 * self.tag_size_bias,
+            "warnings": list(self.warnings),
+        }
+
+
+def _points(obs: dict[int, np.ndarray], layout: dict[int, np.ndarray], ids) -> tuple[np.ndarray, np.ndarray]:
+    src, dst = [], []
+    for i in ids:
+        o = obs[i]
+        ok = np.isfinite(o).all(axis=1)
+        src.append(o[ok])
+        dst.append(layout[i][ok])
+    return np.concatenate(src), np.concatenate(dst)
+
+
+def _marker_residuals(sim: Sim3, obs, layout, ids) -> dict[int, float]:
+    out = {}
+    for i in ids:
+        o = obs[i]
+        ok = np.isfinite(o).all(axis=1)
+        out[i] = float(np.linalg.norm(layout[i][ok] - sim.apply(o[ok]), axis=1).max())
+    return out
+
+
+def _scaled_tag(corners: np.ndarray, factor: float) -> np.ndarray:
+    c = corners.mean(axis=0)
+    return c + factor * (corners - c)
+
+
+def estimate_marker_sim3(observed: dict[int, np.ndarray], layout: dict[int, np.ndarray], *,
+                         threshold_m: float = 0.03, min_markers: int = 2, fit_tag_size: bool = True) -> MarkerFit:
+    """Robust Sim(3) {O}→{R} over every triangulated marker corner.
+
+    `observed`: marker id → (4, 3) corners in {O} (NaN rows for corners not triangulated);
+    `layout`: marker id → (4, 3) corners in {R}. Hypotheses from every pair of markers (a single tag
+    is too short a baseline to judge the others by); the one that agrees with most markers wins and
+    is refitted on them. A marker whose corners stay more than `threshold_m` from the layout after the
+    fit is an outlier (a wrong layout entry, a moved or damaged tag) and is reported, not used.
+    """
+    usable = sorted(i for i, o in observed.items()
+                    if i in layout and np.isfinite(np.asarray(o)).all(axis=1).sum() >= 2)
+    obs = {i: np.asarray(observed[i], dtype=float) for i in usable}
+    lay = {i: np.asarray(layout[i], dtype=float) for i in usable}
+    if len(usable) < min_markers:
+        raise MarkerError(
+            f"{len(usable)} marker(s) triangulated ({usable}); the scale needs at least {min_markers} "
+            f"of the layout's markers {sorted(layout)} seen in two or more photos",
+            code="too_few_markers", details={"triangulated": usable, "layout": sorted(layout)})
+
+    def fit(ids) -> Sim3 | None:
+        try:
+            return umeyama_sim3(*_points(obs, lay, ids))
+        except ValueError:
+            return None
+
+    best: tuple | None = None
+    hypotheses = []
+    for pair in itertools.combinations(usable, 2):
+        sim = fit(pair)
+        if sim is None:
+            continue
+        res = _marker_residuals(sim, obs, lay, usable)
+        inl = tuple(i for i in usable if res[i] <= threshold_m)
+        # Refit on the agreeing markers until the set stops changing.
+        for _ in range(5):
+            if len(inl) < 2:
+                break
+            sim2 = fit(inl)
+            if sim2 is None:
+                break
+            res2 = _marker_residuals(sim2, obs, lay, usable)
+            inl2 = tuple(i for i in usable if res2[i] <= threshold_m)
+            sim, res = sim2, res2
+            if inl2 == inl:
+                break
+            inl = inl2
+        score = (len(inl), -sum(min(res[i], threshold_m) for i in usable))
+        hypotheses.append((inl, score))
+        if best is None or score > best[0]:
+            best = (score, sim, inl, res)
+    if best is None:
+        raise MarkerError("marker corners are degenerate (collinear): no Sim(3) can be fitted",
+                          code="markers_degenerate")
+    _, sim, inliers, res = best
+    outliers = tuple(i for i in usable if i not in inliers)
+    tag_bias = 0.0
+    if fit_tag_size and len(inliers) >= 2:
+        # Detected corners sit slightly inside (or outside) the printed square — blur, thresholding and
+        # sub-pixel refinement on an L-corner all pull them — so every tag looks a little small or big.
+        # Left alone, the fit splits that between scale and residuals; a common size factor per tag
+        # absorbs it, so the scale comes from the distances between the tags.
+        for _ in range(20):
+            adj = {i: _scaled_tag(lay[i], 1.0 + tag_bias) for i in inliers}
+            src, dst = _points(obs, adj, inliers)
+            sim = umeyama_sim3(src, dst)
+            num = den = 0.0
+            for i in inliers:
+                ok = np.isfinite(obs[i]).all(axis=1)
+                v = lay[i][ok] - lay[i].mean(axis=0)
+                m = sim.apply(obs[i][ok]) - lay[i].mean(axis=0)
+                num += float(np.sum(v * m))
+                den += float(np.sum(v * v))
+            new = num / den - 1.0 if den > 0 else 0.0
+            if abs(new) > 0.1:  # not a detection bias: leave the layout as it is
+                tag_bias = 0.0
+                sim = umeyama_sim3(*_points(obs, lay, inliers))
+                break
+            if abs(new - tag_bias) < 1e-9:
+                tag_bias = new
+                break
+            tag_bias = new
+        res = _marker_residuals(sim, obs, {i: _scaled_tag(lay[i], 1.0 + tag_bias) for i in lay}, usable)
+    if len(inliers) < min_markers:
+        worst = ", ".join(f"{i}: {res[i]:.3f} m" for i in usable)
+        raise MarkerError(
+            f"the triangulated markers do not agree with the layout: no {min_markers} markers fit within "
+            f"{threshold_m:.3f} m (largest corner residual per marker: {worst}); check the layout file "
+            "or whether a tag moved", code="markers_inconsistent",
+            details={"marker_residual_m": {str(k): v for k, v in res.items()}})
+    # Two different sets of markers explaining the data equally well: we cannot tell which is wrong.
+    rivals = {h[0] for h in hypotheses if h[1][0] == len(inliers) and set(h[0]) != set(inliers)
+              and not set(h[0]) <= set(inliers)}
+    if rivals and len(inliers) <= len(usable) / 2:
+        raise MarkerError(
+            f"markers {sorted(inliers)} and {sorted(next(iter(rivals)))} each fit the layout but not together: "
+            "cannot tell which marker's layout entry is wrong", code="markers_ambiguous",
+            details={"marker_residual_m": {str(k): v for k, v in res.items()}})
+    warnings = []
+    for i in outliers:
+        warnings.append(f"marker {i}: corners {res[i]:.3f} m from where the layout puts them (threshold "
+                        f"{threshold_m:.3f} m): wrong layout entry, or the tag moved; left out of the fit")
+    corner_res: dict[tuple[int, int], np.ndarray] = {}
+    for i in usable:
+        mapped = sim.apply(obs[i])
+        target = _scaled_tag(lay[i], 1.0 + tag_bias)
+        for c in range(4):
+            if np.isfinite(obs[i][c]).all():
+                corner_res[(i, c)] = target[c] - mapped[c]
+    inl_res = np.array([r for (i, _), r in corner_res.items() if i in inliers])
+    rms = float(np.sqrt((inl_res ** 2).sum(axis=1).mean()))
+    rms_h = float(np.sqrt((inl_res[:, :2] ** 2).sum(axis=1).mean()))
+    rms_v = float(np.sqrt((inl_res[:, 2] ** 2).mean()))
+    pairs = []
+    centres_o = {i: np.nanmean(obs[i], axis=0) for i in inliers}
+    centres_r = {i: lay[i][np.isfinite(obs[i]).all(axis=1)].mean(axis=0) for i in inliers}
+    for a, b in itertools.combinations(inliers, 2):
+        d_true = centres_r[b] - centres_r[a]
+        d_o = centres_o[b] - centres_o[a]
+        d_map = sim.s * sim.R @ d_o
+        t, m = float(np.linalg.norm(d_true)), float(np.linalg.norm(d_map))
+        ht, hm = float(np.hypot(*d_true[:2])), float(np.hypot(*d_map[:2]))
+        pairs.append(PairResidual(a, b, t, m, m - t, 100.0 * (m - t) / t if t > 0 else float("nan"),
+                                  ht, hm - ht, float(d_true[2]), float(d_map[2] - d_true[2]),
+                                  one_pair_scale(d_o, d_true)))
+    return MarkerFit(sim, tuple(inliers), outliers, corner_res, {i: res[i] for i in usable}, tuple(pairs),
+                     threshold_m, rms, rms_h, rms_v, tuple(warnings), tag_bias)
+
+
+def one_pair_scale(d_model, d_true) -> float:
+    """The study's scale: a measured distance over the same distance in the model."""
+    dm = float(np.linalg.norm(np.asarray(d_model, dtype=float)))
+    if dm <= 0:
+        raise ValueError("one_pair_scale: zero model distance")
+    return float(np.linalg.norm(np.asarray(d_true, dtype=float))) / dm
+
+
+# -- attitude ---------------------------------------------------------------------------------------
+
+def attitude_matrix(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)``: machine vectors → world vectors (the study's eq. 7)."""
+    return euler_to_matrix(roll_deg, pitch_deg, yaw_deg)
+
+
+def world_from_machine(roll_deg: float, pitch_deg: float, yaw_deg: float, t_w=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """``M = T(t_W) Rz(γ) Ry(β) Rx(α)`` as a 4×4 matrix."""
+    m = np.eye(4)
+    m[:3, :3] = attitude_matrix(roll_deg, pitch_deg, yaw_deg)
+    m[:3, 3] = np.asarray(t_w, dtype=float)
+    return m
+
+
+def compose_world_from_model(sim_r_from_o: Sim3, m: np.ndarray) -> Sim3:
+    """``x_W = M (s R x_O + t)`` as one similarity."""
+    rm, tm = np.asarray(m)[:3, :3], np.asarray(m)[:3, 3]
+    return Sim3(sim_r_from_o.s, rm @ sim_r_from_o.R, rm @ sim_r_from_o.t + tm)
+
+
+def apply_to_points(x_o, s: float, R: np.ndarray, t: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``x_W = M · (s R x_O + t)`` for an (N, 3) array."""
+    return compose_world_from_model(Sim3(float(s), np.asarray(R, float), np.asarray(t, float)), M).apply(x_o)
+
+
+def apply_to_reconstruction(rec, s: float, R: np.ndarray, t: np.ndarray, M: np.ndarray) -> Sim3:
+    """Move a pycolmap.Reconstruction (points and cameras) from {O} into {W}; returns the similarity used."""
+    import pycolmap
+
+    sim = compose_world_from_model(Sim3(float(s), np.asarray(R, float), np.asarray(t, float)), M)
+    rec.transform(pycolmap.Sim3d(sim.s, pycolmap.Rotation3d(sim.R), sim.t.reshape(3, 1)))
+    return sim
+
+
+def machine_attitude_from_matrix(r: np.ndarray) -> tuple[float, float, float]:
+    return matrix_to_euler(r)
+
+
+# -- the focal-length trap --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class VerticalStretch:
+    """How much the model is stretched along gravity relative to the camera height priors.
+
+    ``k`` > 1: the model's heights are ``k`` times too large (a nominal focal length ``k`` times too
+    long, for nadir photos); a slope θ then reads ``atan(k tan θ)``.
+    """
+
+    k: float
+    k_std: float
+    up_o: np.ndarray
+    """Gravity's up direction in {O}, from the camera positions against their priors."""
+    gps_from_model: Sim3
+    n: int
+    height_span_m: float
+    rms_m: float
+
+    def significant(self, min_sigma: float) -> bool:
+        return abs(self.k - 1.0) > min_sigma * self.k_std
+
+    def to_json_dict(self) -> dict:
+        return {"k": self.k, "k_std": self.k_std, "images": self.n, "height_span_m": self.height_span_m,
+                "prior_residual_rms_m": self.rms_m, "up_in_model": self.up_o.tolist(),
+                "slope_error_at_7deg_deg": math.degrees(math.atan(self.k * math.tan(math.radians(7.0)))) - 7.0}
+
+
+def estimate_vertical_stretch(centres_o: np.ndarray, priors_local: np.ndarray, iterations: int = 20
+                              ) -> VerticalStretch:
+    """Fit ``p ≈ diag(1, 1, 1/k) (s R c + t)``: camera centres `c` in {O} against prior positions `p` in a
+    local z-up metric frame (x, y from GPS, z from the altitude), with robust (Huber) weights.
+
+    Separating a vertical factor from the isotropic similarity is what exposes the nadir ambiguity
+    between focal length and depth; it needs cameras at clearly different heights.
+    """
+    c = np.asarray(centres_o, dtype=float)
+    p = np.asarray(priors_local, dtype=float)
+    if len(c) < 4 or c.shape != p.shape:
+        raise ValueError("estimate_vertical_stretch: need >= 4 matching camera centres and priors")
+    k = 1.0
+    w = np.ones(len(c))
+    sim = umeyama_sim3(c, p, w)
+    for _ in range(iterations):
+        # In the similarity-aligned frame, heights are k times the prior heights.
+        q = sim.apply(c)
+        zq, zp = q[:, 2], p[:, 2]
+        mz_q, mz_p = np.average(zq, weights=w), np.average(zp, weights=w)
+        dz_p = zp - mz_p
+        denom = float(np.sum(w * dz_p * dz_p))
+        if denom <= 0:
+            raise ValueError("estimate_vertical_stretch: priors at one height")
+        k_new = float(np.sum(w * (zq - mz_q) * dz_p) / denom)
+        p_stretched = p.copy()
+        p_stretched[:, 2] = mz_p + k_new * dz_p
+        sim = umeyama_sim3(c, p_stretched, w)
+        r = np.linalg.norm(sim.apply(c) - p_stretched, axis=1)
+        sigma = 1.4826 * float(np.median(r)) + 1e-9
+        w = np.where(r <= 2.0 * sigma, 1.0, 2.0 * sigma / r)
+        if abs(k_new - k) < 1e-9:
+            k = k_new
+            break
+        k = k_new
+    q = sim.apply(c)
+    zq, zp = q[:, 2], p[:, 2]
+    mz_q, mz_p = np.average(zq, weights=w), np.average(zp, weights=w)
+    dz = zp - mz_p
+    resid = (zq - mz_q) - k * dz
+    n = len(c)
+    dof = max(1, n - 2)
+    s2 = float(np.sum(w * resid ** 2) / max(1e-12, np.sum(w)) * n / dof)
+    k_std = math.sqrt(s2 / max(1e-12, float(np.sum(w * dz * dz) / max(1e-12, np.mean(w)))))
+    up_o = sim.R.T @ np.array([0.0, 0.0, 1.0])
+    rms = float(np.sqrt(np.mean(np.linalg.norm(q - np.column_stack([p[:, :2], mz_p + k * dz]), axis=1) ** 2)))
+    return VerticalStretch(k, k_std, up_o, sim, n, float(np.ptp(zp)), rms)
+
+
+def stretch_along_axis(x: np.ndarray, axis: np.ndarray, factor: float, origin: np.ndarray) -> np.ndarray:
+    """Scale the component of each point along `axis` (unit) about `origin` by `factor`."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(axis, dtype=float)
+    u = u / np.linalg.norm(u)
+    d = (x - origin) @ u
+    return x + ((factor - 1.0) * d)[..., None] * u
+
+
+@dataclass(frozen=True)
+class GroundStretch:
+    """The map's vertical stretch measured against the markers' known height above the ground.
+
+    ``k`` = measured / true vertical distance from the markers down to the ground plane around the
+    machine; a nominal focal length ``k`` times too long gives ``k`` > 1 for nadir photos.
+    """
+
+    k: float
+    k_std: float
+    measured_m: float
+    true_m: float
+    points: int
+    plane_rms_m: float
+
+    def significant(self, min_sigma: float) -> bool:
+        return abs(self.k - 1.0) > min_sigma * self.k_std
+
+    def to_json_dict(self) -> dict:
+        return {"k": self.k, "k_std": self.k_std, "measured_m": self.measured_m, "true_m": self.true_m,
+                "points": self.points, "plane_rms_m": self.plane_rms_m,
+                "slope_error_at_7deg_deg": math.degrees(math.atan(self.k * math.tan(math.radians(7.0)))) - 7.0}
+
+
+def estimate_ground_stretch(points_w: np.ndarray, marker_centre_r: np.ndarray, M: np.ndarray, ground_z_r: float,
+                            footprint_half_r: tuple[float, float], ring_m: tuple[float, float] = (0.4, 3.0)
+                            ) -> GroundStretch:
+    """Vertical stretch of a map in {W} from the ground around the machine.
+
+    The ground plane is fitted (robustly) to map points in a ring around the machine's footprint
+    (``footprint_half_r``: half length and width in {R}, grown by ``ring_m`` inner and outer margins);
+    the vertical distance from the markers' centre down to that plane is compared with the one the layout
+    implies: the perpendicular height of the markers over the ground plane ``z_R = ground_z_r`` divided by
+    the cosine of the machine's tilt.
+    """
+    from .terrain import fit_plane
+
+    p = np.asarray(points_w, dtype=float).reshape(-1, 3)
+    rm, tm = np.asarray(M)[:3, :3], np.asarray(M)[:3, 3]
+    pr = (p - tm) @ rm
+    hx, hy = footprint_half_r
+    ax, ay = np.abs(pr[:, 0]), np.abs(pr[:, 1])
+    inner = (ax <= hx + ring_m[0]) & (ay <= hy + ring_m[0])
+    outer = (ax <= hx + ring_m[1]) & (ay <= hy + ring_m[1])
+    ring = outer & ~inner
+    if ring.sum() < 50:
+        raise ValueError(f"estimate_ground_stretch: only {int(ring.sum())} map points on the ground around the machine")
+    (a, b, c), rms, w = fit_plane(p[ring])
+    mc_w = rm @ np.asarray(marker_centre_r, float) + tm
+    measured = float(mc_w[2] - (a * mc_w[0] + b * mc_w[1] + c))
+    tilt_cos = float(rm[2, 2])  # cos of the angle between {R} z and gravity
+    true = float((marker_centre_r[2] - ground_z_r) / tilt_cos)
+    if true <= 0.1:
+        raise ValueError("estimate_ground_stretch: the markers are not above the ground plane")
+    k = measured / true
+    # Uncertainty of the plane height at the markers: residual spread over the number of points,
+    # inflated because neighbouring points share texture (not independent) and the ground is not flat.
+    n_eff = max(1.0, float(w.sum()) / 10.0)
+    k_std = float(math.hypot(rms / math.sqrt(n_eff), 0.005) / true)
+    return GroundStretch(float(k), k_std, measured, true, int(ring.sum()), rms)
+
+
+def stretch_reconstruction_vertical(rec, factor: float, z0: float) -> None:
+    """Scale every height of a pycolmap.Reconstruction in {W} about ``z = z0`` by `factor`, in place.
+
+    The exact counterpart of a nadir focal-length error: points and camera centres move along z, the
+    focal length scales by `factor` and the distortion coefficients follow, so that every pixel still
+    projects where it did (exact for cameras looking straight down; near for small tilts).
+    """
+    import pycolmap
+
+    for pid, pt in rec.points3D.items():
+        x = np.asarray(pt.xyz, float).copy()
+        x[2] = z0 + (x[2] - z0) * factor
+        pt.xyz = x
+    for cam_id, cam in rec.cameras.items():
+        params = np.asarray(cam.params, float).copy()
+        name = cam.model.name
+        for i in cam.focal_length_idxs():
+            params[i] *= factor
+        if name in ("OPENCV", "FULL_OPENCV", "RADIAL", "SIMPLE_RADIAL"):
+            # Normalised coordinates scale by 1/factor: k_n scales by factor^(2n), p by factor.
+            extra = list(cam.extra_params_idxs())
+            if name == "SIMPLE_RADIAL":
+                params[extra[0]] *= factor ** 2
+            elif name == "RADIAL":
+                params[extra[0]] *= factor ** 2
+                params[extra[1]] *= factor ** 4
+            else:
+                params[extra[0]] *= factor ** 2
+                params[extra[1]] *= factor ** 4
+                params[extra[2]] *= factor
+                params[extra[3]] *= factor
+        cam.params = params
+    for fid, frame in rec.frames.items():
+        if not (frame.has_pose() if callable(frame.has_pose) else frame.has_pose):
+            continue
+        rig_from_world = frame.rig_from_world
+        r = np.asarray(rig_from_world.rotation.matrix())
+        t = np.asarray(rig_from_world.translation).reshape(3)
+        centre = -r.T @ t
+        centre[2] = z0 + (centre[2] - z0) * factor
+        frame.rig_from_world = pycolmap.Rigid3d(rig_from_world.rotation, -r @ centre)

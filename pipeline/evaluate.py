@@ -1,0 +1,270 @@
+"""Accuracy of a processed map against the simulated site's truth (`drivers/sim/site/truth.py`).
+
+The truth is in the site's world frame (x north, y west, z up, origin at the site centre); the map in
+the pipeline's {W} (origin at the machine's reference point, z up, x north or the machine's heading).
+Truth goes into {W} by translating to the machine's origin and turning by the difference between the
+yaw the pipeline used and the true one (so the comparison is yaw-aligned; slope and distances do not
+depend on it).
+
+Gauges (the study's Table I) are measured the way an operator would: each true endpoint is projected
+into the photos with the *true* cameras (that is where it appears in the pixels) and triangulated with
+the map's *estimated* cameras, so every error of the map — scale, shape, tilt — shows in the distance.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import terrain as T
+from .multiview import triangulate_robust
+
+__all__ = ["evaluate", "format_table", "truth_to_w"]
+
+
+def _rz(deg: float) -> np.ndarray:
+    g = math.radians(deg)
+    return np.array([[math.cos(g), -math.sin(g), 0.0], [math.sin(g), math.cos(g), 0.0], [0.0, 0.0, 1.0]])
+
+
+def truth_to_w(truth: dict, yaw_used_deg: float):
+    """(function world → {W}, function {W} → world) for the pipeline's {W}."""
+    m = truth["machine"]
+    pos = np.asarray(m["position"], float)
+    r = _rz(yaw_used_deg - float(m["yaw_deg"]))
+
+    def to_w(p):
+        return (np.asarray(p, float) - pos) @ r.T
+
+    def to_world(p):
+        return np.asarray(p, float) @ r + pos
+
+    return to_w, to_world
+
+
+def _true_pixels(cam: dict, intr: dict, X_world: np.ndarray) -> np.ndarray | None:
+    import cv2
+
+    R = np.asarray(cam["R_cam_world"], float)
+    t = np.asarray(cam["t_cam_world"], float)
+    xc = R @ X_world + t
+    if xc[2] <= 0.1:
+        return None
+    o = intr["opencv"]
+    K = np.array([[o["fx"], 0, o["cx"]], [0, o["fy"], o["cy"]], [0, 0, 1.0]])
+    dist = np.array([o["k1"], o["k2"], o["p1"], o["p2"]])
+    px, _ = cv2.projectPoints(xc.reshape(1, 1, 3), np.zeros(3), np.zeros(3), K, dist)
+    px = px.reshape(2)
+    w, h = intr["width"], intr["height"]
+    if not (2 <= px[0] <= w - 3 and 2 <= px[1] <= h - 3):
+        return None
+    return px + 0.5  # COLMAP's pixel convention
+
+
+def map_point(rec, truth: dict, X_world: np.ndarray, to_w) -> tuple[np.ndarray | None, int]:
+    """The map's {W} estimate of a true world point: its true pixels triangulated with the model's cameras."""
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    intr = truth["intrinsics"]["true"]
+    box = truth["machine"]["body"]["box_machine_frame"]
+    Rm = np.asarray(truth["machine"]["R_world_machine"], float)
+    pos = np.asarray(truth["machine"]["position"], float)
+    Rs, ts, xy, fs = [], [], [], []
+    for cam in truth["cameras"]:
+        im = by_name.get(cam["name"])
+        if im is None:
+            continue
+        if _occluded_by_machine(np.asarray(cam["centre"], float), X_world, Rm, pos, box):
+            continue
+        px = _true_pixels(cam, intr, X_world)
+        if px is None:
+            continue
+        c = rec.camera(im.camera_id)
+        pose = im.cam_from_world()
+        Rs.append(np.asarray(pose.rotation.matrix()))
+        ts.append(np.asarray(pose.translation).reshape(3))
+        xy.append(np.asarray(c.cam_from_img(px.reshape(1, 2).astype(np.float64))).reshape(2))
+        fs.append(float(c.mean_focal_length()))
+    if len(Rs) < 2:
+        return None, len(Rs)
+    tp = triangulate_robust(np.array(Rs), np.array(ts), np.array(xy), np.array(fs), max_reproj_px=3.0)
+    return (tp.X if tp.ok else None), len(tp.inlier_views)
+
+
+def _occluded_by_machine(c, X, Rm, pos, box) -> bool:
+    """Whether the segment camera → point passes through the machine's box (slab test in {R})."""
+    o = (c - pos) @ Rm
+    d = (X - pos) @ Rm - o
+    lo, hi = np.asarray(box["min"], float), np.asarray(box["max"], float)
+    t0, t1 = 0.0, 1.0
+    for k in range(3):
+        if abs(d[k]) < 1e-12:
+            if o[k] < lo[k] or o[k] > hi[k]:
+                return False
+            continue
+        a, b = (lo[k] - o[k]) / d[k], (hi[k] - o[k]) / d[k]
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+        if t0 > t1:
+            return False
+    return t1 < 1.0 - 1e-6 or t0 > 0.0
+
+
+def _true_height_grid(truth_path: Path, truth: dict):
+    g = truth["terrain"]["grid"]
+    grid = np.load(truth_path.parent / g["file"])
+    x0, y0, cell = float(g["x0_m"]), float(g["y0_m"]), float(g["cell_m"])
+
+    def height(x, y):
+        fi = (np.asarray(x, float) - x0) / cell
+        fj = (np.asarray(y, float) - y0) / cell
+        i0 = np.floor(fi).astype(int)
+        j0 = np.floor(fj).astype(int)
+        ok = (i0 >= 0) & (j0 >= 0) & (i0 < grid.shape[0] - 1) & (j0 < grid.shape[1] - 1)
+        out = np.full(np.shape(fi), np.nan)
+        i0, j0, di, dj = i0[ok], j0[ok], fi[ok] - i0[ok], fj[ok] - j0[ok]
+        out[ok] = ((1 - di) * (1 - dj) * grid[i0, j0] + di * (1 - dj) * grid[i0 + 1, j0]
+                   + (1 - di) * dj * grid[i0, j0 + 1] + di * dj * grid[i0 + 1, j0 + 1])
+        return out
+
+    return height
+
+
+def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
+    import pycolmap
+
+    from .process import load_dem, write_report
+    from .products import read_ply
+
+    out = Path(out_dir)
+    truth_path = Path(truth_path)
+    truth = json.loads(truth_path.read_text())
+    if truth.get("schema") != "slopemap.sim.truth":
+        raise ValueError(f"{truth_path}: not a slopemap simulated-site truth file")
+    report = json.loads((out / "report.json").read_text())
+    if report.get("status") != "ok":
+        raise ValueError(f"{out}: the map was not built ({(report.get('failure') or {}).get('reason')})")
+    att = report["attitude"]
+    to_w, to_world = truth_to_w(truth, float(att["yaw_deg"]))
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    ev: dict = {"truth": str(truth_path), "scenario": truth["scenario"]["name"], "gauges": []}
+    for g in truth["gauges"]:
+        a_w, na = map_point(rec, truth, np.asarray(g["from"], float), to_w)
+        b_w, nb = map_point(rec, truth, np.asarray(g["to"], float), to_w)
+        entry = {"name": g["name"], "kind": g["kind"], "true_m": float(g["distance_m"]), "views": [na, nb]}
+        if a_w is None or b_w is None:
+            entry.update(estimated_m=None, error_m=None, error_pct=None, note="endpoint not seen in two photos")
+        else:
+            d = float(np.linalg.norm(b_w - a_w))
+            entry.update(estimated_m=d, error_m=d - g["distance_m"], error_pct=100.0 * (d / g["distance_m"] - 1.0),
+                         from_w=a_w.tolist(), to_w=b_w.tolist())
+        ev["gauges"].append(entry)
+    dem, _slope = load_dem(out)
+    sr = truth.get("slope_region")
+    m = truth["machine"]
+    imu = truth.get("imu", {})
+    if sr:
+        poly_w = to_w(np.column_stack([np.asarray(sr["polygon_m"], float),
+                                       np.zeros(len(sr["polygon_m"]))]))[:, :2]
+        try:
+            rs = T.region_slope(dem, poly_w)
+            # The IMU's own error: the attitude a perfect stationary-gravity estimate reads vs the true one.
+            imu_err = _tilt_between(imu.get("expected_gravity_roll_deg", m["roll_deg"]),
+                                    imu.get("expected_gravity_pitch_deg", m["pitch_deg"]), m["roll_deg"], m["pitch_deg"])
+            ev["region_slope"] = {"true_deg": sr["slope_deg"], "estimated_deg": rs.slope_deg,
+                                  "error_deg": rs.slope_deg - sr["slope_deg"], "true_aspect_deg": sr["aspect_deg"],
+                                  "estimated_aspect_deg": rs.aspect_deg, "cells": rs.points,
+                                  "imu_own_tilt_error_deg": imu_err}
+        except ValueError as e:
+            ev["region_slope"] = {"true_deg": sr["slope_deg"], "estimated_deg": None, "error_deg": None,
+                                  "note": str(e)}
+    ev["attitude"] = {"true": {"roll_deg": m["roll_deg"], "pitch_deg": m["pitch_deg"], "yaw_deg": m["yaw_deg"]},
+                      "used": {k: att[k] for k in ("roll_deg", "pitch_deg", "yaw_deg")},
+                      "tilt_error_deg": _tilt_between(att["roll_deg"], att["pitch_deg"], m["roll_deg"], m["pitch_deg"])}
+    # Point RMS: map points (off the machine) against the true terrain under them.
+    xyz, _ = read_ply(out / "cloud.ply")
+    pw = to_world(xyz)
+    height = _true_height_grid(truth_path, truth)
+    box = m["body"]["box_machine_frame"]
+    pr = (pw - np.asarray(m["position"], float)) @ np.asarray(m["R_world_machine"], float)
+    on_machine = np.all((pr >= np.asarray(box["min"]) - 0.2) & (pr <= np.asarray(box["max"]) + 0.2), axis=1)
+    dz = pw[:, 2] - height(pw[:, 0], pw[:, 1])
+    ok = np.isfinite(dz) & ~on_machine
+    if ok.any():
+        r = dz[ok]
+        ev["point_rms_m"] = float(np.sqrt(np.mean(r ** 2)))
+        ev["point_median_abs_m"] = float(np.median(np.abs(r)))
+        ev["point_bias_m"] = float(np.median(r))
+        ev["point_p95_abs_m"] = float(np.percentile(np.abs(r), 95))
+        ev["points_compared"] = int(ok.sum())
+    else:
+        ev["point_rms_m"] = None
+        ev["points_compared"] = 0
+    ev["cameras"] = _camera_alignment(rec, truth, to_w)
+    ev["scale"] = report.get("scale", {}).get("scale")
+    if write:
+        (out / "evaluation.json").write_text(json.dumps(ev, indent=1))
+        report["evaluation"] = ev
+        write_report(out, report)
+    return ev
+
+
+def _camera_alignment(rec, truth: dict, to_w) -> dict | None:
+    """How the map's camera centres sit against the true ones (in {W}): the map's own scale and tilt error."""
+    from .correct import umeyama_sim3
+
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    est, tru = [], []
+    for cam in truth["cameras"]:
+        im = by_name.get(cam["name"])
+        if im is not None:
+            est.append(im.projection_center())
+            tru.append(to_w(np.asarray(cam["centre"], float)))
+    if len(est) < 3:
+        return None
+    est, tru = np.array(est), np.array(tru)
+    sim = umeyama_sim3(est, tru)
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(sim.R[2, 2])))))
+    return {"images": len(est), "rmse_m": float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1)))),
+            "rmse_after_sim3_m": float(np.sqrt(np.mean(np.sum((sim.apply(est) - tru) ** 2, axis=1)))),
+            "scale_error_pct": 100.0 * (1.0 / sim.s - 1.0), "tilt_error_deg": tilt,
+            "height_ratio": float(np.polyfit(tru[:, 2], est[:, 2], 1)[0]) if np.ptp(tru[:, 2]) > 1.0 else None}
+
+
+def _tilt_between(r1, p1, r2, p2) -> float:
+    """Angle between the z axes of two attitudes given by roll/pitch (degrees)."""
+    from ..drivers.imu.attitude import euler_to_matrix
+
+    a = euler_to_matrix(float(r1), float(p1), 0.0)[:, 2]
+    b = euler_to_matrix(float(r2), float(p2), 0.0)[:, 2]
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b)))))
+
+
+def format_table(ev: dict) -> str:
+    lines = [f"evaluation against {ev.get('scenario')} truth", "",
+             f"{'gauge':<32} {'true [m]':>10} {'estimated [m]':>14} {'error [%]':>10}"]
+    for g in ev["gauges"]:
+        est = "—" if g["estimated_m"] is None else f"{g['estimated_m']:.4f}"
+        err = "—" if g["error_pct"] is None else f"{g['error_pct']:+.3f}"
+        lines.append(f"{g['name']:<32} {g['true_m']:>10.4f} {est:>14} {err:>10}")
+    rs = ev.get("region_slope")
+    if rs:
+        lines.append("")
+        if rs.get("estimated_deg") is None:
+            lines.append(f"region slope: true {rs['true_deg']:.3f}°, not estimated ({rs.get('note')})")
+        else:
+            lines.append(f"region slope: true {rs['true_deg']:.3f}°, estimated {rs['estimated_deg']:.3f}°, "
+                         f"error {rs['error_deg']:+.3f}° (IMU's own tilt error {rs['imu_own_tilt_error_deg']:.3f}°)")
+    c = ev.get("cameras")
+    if c:
+        hr = "" if c.get("height_ratio") is None else f", height ratio {c['height_ratio']:.4f}"
+        lines.append(f"camera centres vs truth: RMSE {c['rmse_m']:.3f} m; the map's own scale error "
+                     f"{c['scale_error_pct']:+.3f} %, tilt {c['tilt_error_deg']:.3f}°{hr}")
+    a = ev.get("attitude")
+    if a:
+        lines.append(f"machine tilt error (IMU estimate vs truth): {a['tilt_error_deg']:.3f}°")
+    if ev.get("point_rms_m") is not None:
+        lines.append(f"point RMS vs true terrain: {ev['point_rms_m']:.4f} m over {ev['points_compared']} points "
+                     f"(median |dz| {ev['point_median_abs_m']:.4f} m, bias {ev['point_bias_m']:+.4f} m)")
+    return "\n".join(lines)

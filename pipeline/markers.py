@@ -1,0 +1,176 @@
+"""ArUco markers in the registered photos, triangulated into the SfM model frame {O}.
+
+Detection runs on the full-size photos (the SfM features may come from resized ones) with OpenCV's
+sub-pixel corner refinement. Corners are undistorted with the model's refined camera and
+triangulated from every view that saw them (DLT, then Gauss-Newton on the reprojection error, then
+the worst views dropped until all agree; see `multiview`). OpenCV puts a pixel's centre at integer
+coordinates and COLMAP at +0.5, hence the half-pixel shift below.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .markers_layout import MarkerLayout
+from .multiview import TriangulatedPoint, triangulate_dlt, triangulate_robust  # noqa: F401 (re-exported)
+
+__all__ = ["MarkerDetections", "MarkerTriangulation", "detect_markers", "triangulate_markers",
+           "triangulate_dlt", "triangulate_robust"]
+
+
+@dataclass
+class MarkerDetections:
+    """image name → {marker id → (4, 2) pixel corners, COLMAP convention}."""
+
+    per_image: dict[str, dict[int, np.ndarray]]
+    unknown_ids: dict[int, int] = field(default_factory=dict)
+    """Ids detected that the layout does not have → how many photos."""
+    images_searched: int = 0
+    seconds: float = 0.0
+
+    def views(self, marker_id: int) -> int:
+        return sum(marker_id in d for d in self.per_image.values())
+
+    def to_json_dict(self) -> dict:
+        return {"images_searched": self.images_searched, "seconds": self.seconds,
+                "unknown_ids": {str(k): v for k, v in self.unknown_ids.items()},
+                "per_image": {n: {str(m): c.tolist() for m, c in d.items()} for n, d in self.per_image.items()}}
+
+    @classmethod
+    def from_json_dict(cls, d: dict) -> "MarkerDetections":
+        return cls({n: {int(m): np.asarray(c, float) for m, c in v.items()} for n, v in d["per_image"].items()},
+                   {int(k): v for k, v in d.get("unknown_ids", {}).items()}, d.get("images_searched", 0),
+                   d.get("seconds", 0.0))
+
+
+def _detector(dictionary: str):
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    params.cornerRefinementWinSize = 5
+    params.cornerRefinementMaxIterations = 50
+    params.cornerRefinementMinAccuracy = 0.01
+    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
+
+
+def detect_markers(images_dir: Path, names: list[str], layout: MarkerLayout) -> MarkerDetections:
+    import cv2
+
+    det = _detector(layout.dictionary)
+    wanted = set(layout.ids)
+    out: dict[str, dict[int, np.ndarray]] = {}
+    unknown: dict[int, int] = {}
+    t0 = time.perf_counter()
+    for name in names:
+        img = cv2.imread(str(Path(images_dir) / name), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            continue
+        corners, ids, _ = det.detectMarkers(img)
+        found: dict[int, np.ndarray] = {}
+        if ids is not None:
+            for c, i in zip(corners, ids.reshape(-1)):
+                i = int(i)
+                if i not in wanted:
+                    unknown[i] = unknown.get(i, 0) + 1
+                    continue
+                if i in found:  # the same id twice in one photo: ambiguous, keep neither
+                    found[i] = None  # type: ignore[assignment]
+                    continue
+                found[i] = np.asarray(c, float).reshape(4, 2) + 0.5
+        out[name] = {k: v for k, v in found.items() if v is not None}
+    return MarkerDetections(out, unknown, len(names), time.perf_counter() - t0)
+
+
+@dataclass
+class CornerResult:
+    marker: int
+    corner: int
+    xyz: list
+    views: int
+    inlier_views: int
+    rms_px: float
+    max_px: float
+    max_angle_deg: float
+    images: list
+
+    def to_json_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class MarkerTriangulation:
+    corners_o: dict[int, np.ndarray]
+    """marker id → (4, 3) corners in {O} (NaN where not triangulated)."""
+    corners: list[CornerResult]
+    warnings: list[str]
+
+    def to_json_dict(self) -> dict:
+        return {"corners_o": {str(k): v.tolist() for k, v in self.corners_o.items()},
+                "corners": [c.to_json_dict() for c in self.corners], "warnings": self.warnings}
+
+    @classmethod
+    def from_json_dict(cls, d: dict) -> "MarkerTriangulation":
+        return cls({int(k): np.asarray(v, float) for k, v in d["corners_o"].items()},
+                   [CornerResult(**c) for c in d["corners"]], list(d["warnings"]))
+
+
+def triangulate_markers(rec, detections: MarkerDetections, layout: MarkerLayout, *, max_reproj_px: float = 2.0,
+                        min_views: int = 2, preferred_views: int = 3) -> MarkerTriangulation:
+    """Triangulate each corner of each layout marker from every registered photo that saw it."""
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    obs: dict[tuple[int, int], list] = {}
+    for name, dets in detections.per_image.items():
+        image = by_name.get(name)
+        if image is None:
+            continue
+        cam = rec.camera(image.camera_id)
+        pose = image.cam_from_world()
+        R = np.asarray(pose.rotation.matrix())
+        t = np.asarray(pose.translation).reshape(3)
+        f = float(cam.mean_focal_length())
+        for mid, px in dets.items():
+            norm = np.asarray(cam.cam_from_img(np.ascontiguousarray(px, dtype=np.float64)))
+            for c in range(4):
+                obs.setdefault((mid, c), []).append((R, t, norm[c], f, name))
+    corners_o = {m.id: np.full((4, 3), np.nan) for m in layout.markers}
+    results: list[CornerResult] = []
+    warnings: list[str] = []
+    for m in layout.markers:
+        for c in range(4):
+            o = obs.get((m.id, c), [])
+            if len(o) < min_views:
+                continue
+            Rs = np.array([v[0] for v in o])
+            ts = np.array([v[1] for v in o])
+            xy = np.array([v[2] for v in o])
+            fs = np.array([v[3] for v in o])
+            tp = triangulate_robust(Rs, ts, xy, fs, max_reproj_px=max_reproj_px, min_views=min_views)
+            if not tp.ok:
+                continue
+            corners_o[m.id][c] = tp.X
+            inl = list(tp.inlier_views)
+            results.append(CornerResult(m.id, c, tp.X.tolist(), len(o), len(inl), tp.rms_px,
+                                        float(np.max(tp.reproj_px[inl])), tp.max_angle_deg,
+                                        [o[i][4] for i in inl]))
+        n_ok = int(np.isfinite(corners_o[m.id]).all(axis=1).sum())
+        views = detections.views(m.id)
+        if views == 0:
+            warnings.append(f"marker {m.id}: not seen in any registered photo")
+        elif n_ok == 0:
+            warnings.append(f"marker {m.id}: seen in {views} photo(s) but not triangulated (need {min_views} "
+                            "agreeing views)")
+        elif views < preferred_views:
+            warnings.append(f"marker {m.id}: only {views} view(s); {preferred_views} or more make a corner robust")
+    return MarkerTriangulation(corners_o, results, warnings)
+
+
+def save_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj))
+    tmp.replace(path)

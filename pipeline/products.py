@@ -1,0 +1,284 @@
+"""Products in {W}: point cloud (binary PLY), rasters (GeoTIFF or local TIFF + JSON), pictures, report.
+
+Rasters are north-up (`terrain` stores them so): row 0 is the largest x, column 0 the largest y. A
+GeoTIFF (EPSG:4326, written with `tifffile` and its GeoKeys) is written when the map is georeferenced
+— {W} x points north and the photos carry GPS, which places {W}'s origin on the Earth — otherwise a
+plain float32 TIFF with a JSON sidecar giving the grid in {W}. Heights are metres above {W}'s origin
+(the machine's reference point), not above the geoid.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import terrain as T
+
+__all__ = ["colourise", "render_map_picture", "write_ply", "write_raster", "write_report_html", "read_ply"]
+
+
+# -- point clouds -----------------------------------------------------------------------------------
+
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+    xyz = np.asarray(xyz, dtype=np.float64)
+    n = len(xyz)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
+              "property double x", "property double y", "property double z"]
+    if rgb is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header.append("end_header")
+    arr = np.empty(n, dtype=fields)
+    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if rgb is not None:
+        rgb = np.asarray(rgb).astype(np.uint8)
+        arr["red"], arr["green"], arr["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(arr.tobytes())
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Reads what `write_ply` writes (binary little-endian vertices)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    lines = data[:end].decode("ascii").splitlines()
+    n = next(int(l.split()[2]) for l in lines if l.startswith("element vertex"))
+    types = {"double": "<f8", "float": "<f4", "uchar": "u1"}
+    fields = [(l.split()[2], types[l.split()[1]]) for l in lines if l.startswith("property")]
+    arr = np.frombuffer(data[end:], dtype=fields, count=n)
+    xyz = np.column_stack([arr["x"], arr["y"], arr["z"]]).astype(float)
+    rgb = np.column_stack([arr["red"], arr["green"], arr["blue"]]) if "red" in arr.dtype.names else None
+    return xyz, rgb
+
+
+# -- rasters ----------------------------------------------------------------------------------------
+
+def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, description: str) -> dict:
+    """Write a float32 raster; returns what was written (for the report)."""
+    data = np.asarray(grid, dtype=np.float32)
+    info = {"file": path.name, "description": description, "cell_m": dem.cell_m, "rows": int(data.shape[0]),
+            "cols": int(data.shape[1]), "frame": "W", "x_max": dem.x_max, "y_max": dem.y_max,
+            "layout": "north-up: row i at x = x_max - (i + 0.5) cell, column j at y = y_max - (j + 0.5) cell",
+            "nodata": "NaN"}
+    try:
+        import tifffile
+    except ImportError:
+        tifffile = None
+    if tifffile is not None and geo is not None:
+        lat0, lon0 = geo["lat_deg"], geo["lon_deg"]
+        # Grid corner (x_max, y_max) in {W} → geodetic; {W} x north, y west (so −y is east).
+        cx, cy = dem.x_max + geo["dx_m"], dem.y_max + geo["dy_m"]
+        lat = lat0 + math.degrees(cx / geo["earth_radius_m"])
+        lon = lon0 - math.degrees(cy / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
+        dlat = math.degrees(dem.cell_m / geo["earth_radius_m"])
+        dlon = math.degrees(dem.cell_m / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
+        geokeys = [1, 1, 0, 4,
+                   1024, 0, 1, 2,      # GTModelTypeGeoKey = geographic
+                   1025, 0, 1, 1,      # GTRasterTypeGeoKey = PixelIsArea
+                   2048, 0, 1, 4326,   # GeographicTypeGeoKey = WGS 84
+                   2054, 0, 1, 9102]   # GeogAngularUnitsGeoKey = degree
+        extratags = [(33550, 12, 3, (dlon, dlat, 0.0), False),
+                     (33922, 12, 6, (0.0, 0.0, 0.0, lon, lat, 0.0), False),
+                     (34735, 3, len(geokeys), tuple(geokeys), False),
+                     (42113, 2, 4, "nan", False)]
+        tifffile.imwrite(path, data, extratags=extratags, description=description, compression=None)
+        info.update(geotiff=True, crs="EPSG:4326", corner_lat_deg=lat, corner_lon_deg=lon)
+    elif tifffile is not None:
+        tifffile.imwrite(path, data, description=description)
+        info["geotiff"] = False
+    else:
+        import cv2
+
+        cv2.imwrite(str(path), data)
+        info["geotiff"] = False
+    side = path.with_suffix(".json")
+    side.write_text(json.dumps(info, indent=1))
+    return info
+
+
+# -- pictures ---------------------------------------------------------------------------------------
+
+_SLOPE_STOPS = [(0.0, (46, 125, 50)), (0.5, (139, 195, 74)), (0.75, (255, 235, 59)), (1.0, (244, 67, 54)),
+                (1.5, (120, 20, 20))]
+TRAV_COLOURS = {T.UNKNOWN: (200, 200, 200), T.TRAVERSABLE: (76, 175, 80), T.CAUTION: (255, 167, 38),
+                T.TOO_STEEP: (229, 57, 53)}
+
+
+def colourise(values: np.ndarray, vmax: float, stops=_SLOPE_STOPS, nan_rgb=(220, 220, 220)) -> np.ndarray:
+    v = np.asarray(values, dtype=float) / max(vmax, 1e-9)
+    xs = np.array([s[0] for s in stops])
+    cs = np.array([s[1] for s in stops], dtype=float)
+    out = np.empty(v.shape + (3,), dtype=np.uint8)
+    for k in range(3):
+        out[..., k] = np.clip(np.interp(np.nan_to_num(v, nan=0.0), xs, cs[:, k]), 0, 255)
+    out[~np.isfinite(v)] = nan_rgb
+    return out
+
+
+def upscale(img: np.ndarray, max_px: int) -> np.ndarray:
+    import cv2
+
+    h, w = img.shape[:2]
+    f = max(1, int(max_px // max(h, w)))
+    if f > 1:
+        img = cv2.resize(img, (w * f, h * f), interpolation=cv2.INTER_NEAREST)
+    return img
+
+
+def render_map_picture(xyz: np.ndarray, rgb: np.ndarray, max_px: int = 1200, bounds=None) -> tuple[np.ndarray, dict]:
+    """Orthographic top view of the coloured cloud, north up: the highest point wins each pixel."""
+    import cv2
+
+    if bounds is None:
+        x_min, x_max = float(xyz[:, 0].min()), float(xyz[:, 0].max())
+        y_min, y_max = float(xyz[:, 1].min()), float(xyz[:, 1].max())
+    else:
+        x_min, x_max, y_min, y_max = bounds
+    span = max(x_max - x_min, y_max - y_min, 1e-6)
+    px = span / max_px
+    rows = max(1, int(math.ceil((x_max - x_min) / px)))
+    cols = max(1, int(math.ceil((y_max - y_min) / px)))
+    r = np.clip(((x_max - xyz[:, 0]) / px).astype(int), 0, rows - 1)
+    c = np.clip(((y_max - xyz[:, 1]) / px).astype(int), 0, cols - 1)
+    order = np.argsort(xyz[:, 2])
+    img = np.zeros((rows, cols, 3), dtype=np.uint8)
+    have = np.zeros((rows, cols), dtype=np.uint8)
+    img[r[order], c[order]] = rgb[order]
+    have[r[order], c[order]] = 255
+    # Sparse clouds leave holes between points: fill them from the neighbours, a few pixels at most.
+    for _ in range(4):
+        if have.all():
+            break
+        grown = cv2.dilate(img, np.ones((3, 3), np.uint8))
+        grown_have = cv2.dilate(have, np.ones((3, 3), np.uint8))
+        hole = (have == 0) & (grown_have > 0)
+        img[hole] = grown[hole]
+        have[hole] = 255
+    img[have == 0] = (235, 235, 235)
+    return img, {"metres_per_pixel": px, "x_max": x_max, "y_max": y_max}
+
+
+def draw_machine(img: np.ndarray, corners_w_xy: np.ndarray, x_max: float, y_max: float, px: float) -> np.ndarray:
+    import cv2
+
+    out = img.copy()
+    for quad in corners_w_xy:
+        pts = np.column_stack([(y_max - quad[:, 1]) / px, (x_max - quad[:, 0]) / px]).astype(np.int32)
+        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (30, 30, 220), max(1, img.shape[0] // 300))
+    return out
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    path.write_bytes(png_bytes(rgb))
+
+
+# -- the human-readable report ----------------------------------------------------------------------
+
+def _table(rows: list[list], head: list[str]) -> str:
+    def cell(v):
+        if isinstance(v, float):
+            return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.1f}"
+        return html.escape(str(v))
+    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+    for r in rows:
+        out.append("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> None:
+    """A self-contained page: the pictures embedded as data URIs, the key tables, every warning."""
+    r = report
+    parts = [f"<h1>slopemap — flight {html.escape(str(r.get('flight_id', '')))}</h1>"]
+    status = r.get("status")
+    colour = "#2e7d32" if status == "ok" else "#c62828"
+    parts.append(f"<p class=status style='color:{colour}'>Status: <b>{html.escape(str(status))}</b></p>")
+    if r.get("failure"):
+        f = r["failure"]
+        parts.append(f"<p class=fail><b>{html.escape(f.get('code', ''))}</b>: {html.escape(f.get('reason', ''))}</p>")
+    if r.get("warnings"):
+        parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in r["warnings"]) + "</ul>")
+    summary = []
+    sfm = r.get("sfm") or {}
+    if sfm:
+        summary += [["photos registered", f"{sfm.get('registered')} / {sfm.get('images')}"],
+                    ["3D points", sfm.get("points")], ["mean reprojection error [px]", sfm.get("mean_reproj_px")],
+                    ["pairs", f"{sfm.get('pairs')} ({sfm.get('pairing')})"]]
+    sc = r.get("scale") or {}
+    if sc:
+        summary += [["scale s (Sim3 over all corners)", f"{sc.get('scale'):.7g}"],
+                    ["marker corner RMS [m] (horizontal / vertical)",
+                     f"{sc.get('rms_m', 0):.4f} ({sc.get('rms_horizontal_m', 0):.4f} / {sc.get('rms_vertical_m', 0):.4f})"],
+                    ["markers used / left out", f"{sc.get('inlier_markers')} / {sc.get('outlier_markers')}"]]
+        ops = sc.get("one_pair_scale")
+        if ops:
+            summary.append(["the study's one-pair scale", f"{ops['scale']:.6g} (markers {ops['markers']}, "
+                            f"{ops['vs_sim3_pct']:+.3f} % vs Sim3)"])
+    att = r.get("attitude") or {}
+    if att:
+        def sd(v):
+            return "" if v is None else f" ± {v:.3f}"
+        summary += [["machine roll [°]", f"{att.get('roll_deg', 0):.3f}{sd(att.get('roll_std_deg'))}"],
+                    ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
+                    ["yaw [°] / {W} x axis", f"{att.get('yaw_deg', 0):.2f} / {att.get('yaw_reference')}"],
+                    ["attitude source", att.get("source")]]
+    st = (r.get("terrain") or {}).get("slope_statistics") or {}
+    if st.get("cells"):
+        summary += [["slope mean / p95 / max [°]", f"{st['mean_deg']:.2f} / {st['p95_deg']:.2f} / {st['max_deg']:.2f}"],
+                    ["area over the climb limit", f"{100 * st['fraction_over_limit']:.1f} % (limit {st['climb_limit_deg']}°)"]]
+    if summary:
+        parts.append("<h2>Summary</h2>" + _table(summary, ["", ""]))
+    for key, title in (("map", "Map (top view of the coloured point cloud, north up)"),
+                       ("slope", "Slope"), ("traversability", "Traversability against the climb limit")):
+        if key in pictures:
+            b64 = base64.b64encode(pictures[key]).decode("ascii")
+            parts.append(f"<h2>{html.escape(title)}</h2><img alt='{key}' src='data:image/png;base64,{b64}'>")
+    if key := r.get("traversability_legend"):
+        parts.append(f"<p>{html.escape(key)}</p>")
+    ev = r.get("evaluation")
+    if ev:
+        rows = [[g["name"], g["true_m"], g["estimated_m"], g["error_pct"]] for g in ev.get("gauges", [])]
+        parts.append("<h2>Accuracy against the simulated truth</h2>"
+                     + _table(rows, ["gauge", "true [m]", "estimated [m]", "error [%]"]))
+        rs = ev.get("region_slope")
+        if rs:
+            parts.append(_table([[rs["true_deg"], rs["estimated_deg"], rs["error_deg"]]],
+                                ["region slope true [°]", "estimated [°]", "error [°]"]))
+        if ev.get("point_rms_m") is not None:
+            parts.append(f"<p>Point RMS against the true terrain: {ev['point_rms_m']:.4f} m "
+                         f"({ev.get('points_compared')} points)</p>")
+    if sc.get("pairs"):
+        rows = [[f"{p['a']}–{p['b']}", p["true_m"], p["map_m"], p["error_pct"], p["horizontal_error_m"],
+                 p["vertical_error_m"], p["one_pair_scale"]] for p in sc["pairs"]]
+        parts.append("<h2>Marker distances</h2>" + _table(
+            rows, ["pair", "layout [m]", "map [m]", "error [%]", "horizontal error [m]", "vertical error [m]",
+                   "one-pair scale"]))
+    if r.get("markers", {}).get("corners"):
+        rows = [[c["marker"], c["corner"], c["views"], c["inlier_views"], c["rms_px"], c["max_angle_deg"]]
+                for c in r["markers"]["corners"]]
+        parts.append("<h2>Marker corners</h2>" + _table(
+            rows, ["marker", "corner", "views", "used", "reprojection RMS [px]", "ray angle [°]"]))
+    if r.get("timings_s"):
+        parts.append("<h2>Timings</h2>" + _table([[k, v] for k, v in r["timings_s"].items()], ["stage", "seconds"]))
+    page = ("<!doctype html><html><head><meta charset='utf-8'><title>slopemap report</title><style>"
+            "body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}"
+            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}"
+            "img{max-width:100%;border:1px solid #ccc}.fail{background:#fdecea;padding:.5em}</style></head><body>"
+            + "\n".join(parts) + "</body></html>")
+    path.write_text(page, encoding="utf-8")

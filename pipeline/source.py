@@ -1,0 +1,720 @@
+"""Pipeline input: a flight record (`flight.mcap`) or a folder of photos with the attitude given by hand.
+
+Either way the result is a `FlightInput`: the photos on disk with their capture priors (GPS, camera
+attitude), a guess of the camera intrinsics, the machine attitude with its uncertainty and a `moved`
+flag, and the marker layout. Everything later stages need, nothing they have to look up again.
+
+Machine attitude from a flight record: roll and pitch are the mean gravity direction over the
+stationary stretch of the machine's IMU that covers the photos (recomputed from the raw `/imu` samples
+with the mounting rotation; the daemon's recorded `/imu/attitude` gravity is the fallback and a
+cross-check), yaw is the AHRS heading (magnetometer) when the samples carry a magnetic field — then
+{W} x is north — else 0 and {W} x is the machine's heading. No stationary stretch during the photos is
+a refusal; a machine that moved between stationary stretches is a warning (`moved`), and the stretch
+covering most photos is used.
+
+Camera file (TOML or JSON) for `--camera`::
+
+    model = "OPENCV"            # a COLMAP camera model
+    width = 1600
+    height = 1200
+    params = [fx, fy, cx, cy, k1, k2, p1, p2]   # the model's COLMAP parameter order
+    # or, instead of params: focal_length_mm = 8.8, sensor_width_mm = 13.2 (principal point centred)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import tomllib
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import AttitudeError, InputError
+from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layout
+
+log = logging.getLogger(__name__)
+
+__all__ = ["AttitudeInput", "CameraPrior", "FlightInput", "ImageRecord", "attitude_from_imu",
+           "check_jpeg", "from_image_folder", "load_camera_file", "read_flight_record"]
+
+EARTH_RADIUS_M = 6_371_000.0
+"""The same sphere the simulated UAV and site use; for a few hundred metres any radius near it is exact enough."""
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    name: str
+    """File name inside `FlightInput.images_dir` (what COLMAP calls the image)."""
+    index: int
+    time_ns: int | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    alt_amsl_m: float | None = None
+    rel_alt_m: float | None = None
+    q_wxyz: tuple[float, float, float, float] | None = None
+    """Camera attitude in local NED as CAMERA_IMAGE_CAPTURED reports it."""
+
+    @property
+    def has_gps(self) -> bool:
+        return self.lat_deg is not None and self.lon_deg is not None and self.alt_amsl_m is not None \
+            and all(math.isfinite(v) for v in (self.lat_deg, self.lon_deg, self.alt_amsl_m)) \
+            and not (self.lat_deg == 0.0 and self.lon_deg == 0.0)
+
+
+@dataclass(frozen=True)
+class CameraPrior:
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+    source: str
+    """"camera_file", "camera_information", "default"."""
+    known: bool
+    """True when the parameters come from a calibration or the camera itself (not a guess)."""
+
+    @property
+    def focal_px(self) -> float:
+        return float(self.params[0])
+
+    def to_json_dict(self) -> dict:
+        return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params),
+                "source": self.source, "known": self.known}
+
+
+@dataclass(frozen=True)
+class AttitudeInput:
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    roll_std_deg: float | None
+    """Uncertainty of the mean roll (not the per-sample spread), degrees; None when given by hand."""
+    pitch_std_deg: float | None
+    yaw_std_deg: float | None
+    yaw_reference: str
+    """"north" (x north, magnetometer/AHRS) or "machine" ({W} x is the machine's heading)."""
+    source: str
+    """"imu" (recomputed from /imu), "recorded" (/imu/attitude), "manual"."""
+    stationary_s: float = 0.0
+    samples: int = 0
+    moved: bool = False
+    warnings: tuple[str, ...] = ()
+    segments: tuple[dict, ...] = ()
+    """Every stationary stretch found: start/end, roll/pitch, photos it covers."""
+
+    def to_json_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["warnings"] = list(self.warnings)
+        d["segments"] = list(self.segments)
+        return d
+
+
+@dataclass
+class FlightInput:
+    flight_id: str
+    images_dir: Path
+    images: list[ImageRecord]
+    camera: CameraPrior
+    attitude: AttitudeInput
+    layout: MarkerLayout
+    climb_limit_deg: float | None = None
+    source: str = "images"
+    warnings: list[str] = field(default_factory=list)
+    skipped_images: list[dict] = field(default_factory=list)
+    """Photos left out, each {"name", "reason"} (corrupt JPEG, CRC mismatch, unreadable)."""
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def has_gps(self) -> bool:
+        return sum(im.has_gps for im in self.images) >= max(3, len(self.images) // 2)
+
+    def local_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(names mask, (N, 3) positions) in a local x north, y west, z up frame [m] around the mean fix."""
+        ok = np.array([im.has_gps for im in self.images])
+        if not ok.any():
+            return ok, np.zeros((0, 3))
+        lat = np.array([im.lat_deg for im in self.images if im.has_gps])
+        lon = np.array([im.lon_deg for im in self.images if im.has_gps])
+        alt = np.array([im.alt_amsl_m for im in self.images if im.has_gps])
+        lat0, lon0, alt0 = lat.mean(), lon.mean(), alt.mean()
+        x = np.radians(lat - lat0) * EARTH_RADIUS_M
+        y = -np.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
+        return ok, np.column_stack([x, y, alt - alt0])
+
+    def geo_origin(self) -> tuple[float, float, float] | None:
+        fixes = [(im.lat_deg, im.lon_deg, im.alt_amsl_m) for im in self.images if im.has_gps]
+        if not fixes:
+            return None
+        a = np.array(fixes)
+        return tuple(float(v) for v in a.mean(axis=0))
+
+    def summary(self) -> dict:
+        return {"flight_id": self.flight_id, "source": self.source, "images": len(self.images),
+                "images_with_gps": sum(im.has_gps for im in self.images), "camera": self.camera.to_json_dict(),
+                "attitude": self.attitude.to_json_dict(), "markers": self.layout.ids,
+                "climb_limit_deg": self.climb_limit_deg, "skipped_images": list(self.skipped_images),
+                "warnings": list(self.warnings)}
+
+
+# -- images -----------------------------------------------------------------------------------------
+
+def check_jpeg(data: bytes) -> str | None:
+    """Why these bytes are not a whole, decodable JPEG (None when they are).
+
+    A truncated JPEG still decodes (OpenCV fills the missing rows with grey and only warns), which
+    would feed SfM a half-grey photo; requiring the end-of-image marker catches that.
+    """
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return "not a JPEG (no start-of-image marker)"
+    if b"\xff\xd9" not in data[-64:].rstrip(b"\0"):
+        return "truncated JPEG (no end-of-image marker)"
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+    if img is None or img.size == 0:
+        return "JPEG does not decode"
+    return None
+
+
+def _check_image_file(path: Path) -> str | None:
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        return f"unreadable: {e.strerror or e}"
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        return check_jpeg(data)
+    import cv2
+
+    if cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
+        return "image does not decode"
+    return None
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError(f"{path}: cannot read the image")
+    return img.shape[1], img.shape[0]
+
+
+# -- cameras ----------------------------------------------------------------------------------------
+
+def _model_params(model: str, f: float, cx: float, cy: float) -> tuple[float, ...]:
+    import pycolmap
+
+    cam = pycolmap.Camera.create_from_model_name(0, model, f, int(round(2 * cx)), int(round(2 * cy)))
+    params = list(cam.params)
+    # create() puts the principal point at (w/2, h/2); keep the exact centre asked for.
+    for i, v in zip(cam.principal_point_idxs(), (cx, cy)):
+        params[i] = v
+    return tuple(float(v) for v in params)
+
+
+def load_camera_file(path: str | Path, width: int | None = None, height: int | None = None) -> CameraPrior:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise InputError(f"camera file {str(p)!r}: cannot read: {e.strerror or e}", code="bad_camera_file") from e
+    try:
+        doc = json.loads(text) if p.suffix.lower() == ".json" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        raise InputError(f"camera file {str(p)!r}: cannot parse: {e}", code="bad_camera_file") from e
+    if "camera" in doc and isinstance(doc["camera"], dict):
+        doc = doc["camera"]
+    return camera_from_dict(doc, str(p), width, height)
+
+
+def camera_from_dict(doc: dict, source: str, width: int | None = None, height: int | None = None) -> CameraPrior:
+    import pycolmap
+
+    def fail(key: str, msg: str):
+        raise InputError(f"camera file {source}: {key}: {msg}", code="bad_camera_file")
+
+    model = doc.get("model", "OPENCV")
+    if not isinstance(model, str):
+        fail("model", "expected a COLMAP camera model name such as \"OPENCV\"")
+    w = doc.get("width", width)
+    h = doc.get("height", height)
+    if not isinstance(w, int) or not isinstance(h, int) or w <= 0 or h <= 0:
+        fail("width/height", "expected positive integers (pixels)")
+    if isinstance(doc.get("opencv"), dict):
+        # OpenCV convention (pixel centres at integers): COLMAP's principal point is 0.5 px larger.
+        o = doc["opencv"]
+        try:
+            params = (float(o["fx"]), float(o["fy"]), float(o["cx"]) + 0.5, float(o["cy"]) + 0.5,
+                      float(o.get("k1", 0.0)), float(o.get("k2", 0.0)), float(o.get("p1", 0.0)), float(o.get("p2", 0.0)))
+        except (KeyError, TypeError, ValueError):
+            fail("opencv", "expected fx, fy, cx, cy and optionally k1, k2, p1, p2 (numbers)")
+        model = "OPENCV"
+    elif "params" in doc:
+        params = doc["params"]
+        if not isinstance(params, list) or not all(isinstance(v, (int, float)) for v in params):
+            fail("params", "expected an array of numbers in the model's COLMAP order")
+        try:
+            cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
+        except Exception:
+            fail("model", f"{model!r} is not a COLMAP camera model")
+        if len(params) != len(cam.params):
+            fail("params", f"{model} takes {len(cam.params)} parameters ({cam.params_info}), got {len(params)}")
+        params = tuple(float(v) for v in params)
+    elif "focal_length_mm" in doc and "sensor_width_mm" in doc:
+        f = float(doc["focal_length_mm"]) / float(doc["sensor_width_mm"]) * w
+        params = _model_params(model, f, w / 2.0, h / 2.0)
+    elif "focal_px" in doc:
+        params = _model_params(model, float(doc["focal_px"]), float(doc.get("cx", w / 2.0)),
+                               float(doc.get("cy", h / 2.0)))
+    else:
+        fail("params", "expected params, focal_px, or focal_length_mm with sensor_width_mm")
+    # Image size differs from the calibration's: scale the pixel parameters.
+    if width and height and (width, height) != (w, h):
+        cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
+        cam.params = list(params)
+        cam.rescale(width, height)
+        params, w, h = tuple(float(v) for v in cam.params), width, height
+    return CameraPrior(model, w, h, params, "camera_file", True)
+
+
+def camera_from_information(info: dict, width: int, height: int, model: str) -> CameraPrior | None:
+    """Focal length from CAMERA_INFORMATION (mm and sensor mm) at the photos' real pixel size."""
+    try:
+        f_mm = float(info["focal_length_mm"])
+        sw, sh = (float(v) for v in info["sensor_size_mm"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not (f_mm > 0 and sw > 0):
+        return None
+    f = f_mm / sw * width
+    return CameraPrior(model, width, height, _model_params(model, f, width / 2.0, height / 2.0),
+                       "camera_information", True)
+
+
+def default_camera(width: int, height: int, model: str) -> CameraPrior:
+    """COLMAP's own guess (1.2 × the long side) when nothing is known."""
+    f = 1.2 * max(width, height)
+    return CameraPrior(model, width, height, _model_params(model, f, width / 2.0, height / 2.0), "default", False)
+
+
+# -- IMU attitude -----------------------------------------------------------------------------------
+
+def _rolling_std(x: np.ndarray, n: int) -> np.ndarray:
+    """Std over the `n` samples ending at each index (NaN for the first n−1)."""
+    x = np.asarray(x, dtype=float)
+    c1 = np.cumsum(np.insert(x, 0, 0.0, axis=0), axis=0)
+    c2 = np.cumsum(np.insert(x * x, 0, 0.0, axis=0), axis=0)
+    s1 = c1[n:] - c1[:-n]
+    s2 = c2[n:] - c2[:-n]
+    var = np.maximum(s2 / n - (s1 / n) ** 2, 0.0)
+    out = np.full(x.shape, np.nan)
+    out[n - 1:] = np.sqrt(var)
+    return out
+
+
+def _circular_mean_deg(a) -> float:
+    r = np.radians(np.asarray(a, dtype=float))
+    return math.degrees(math.atan2(np.sin(r).mean(), np.cos(r).mean()))
+
+
+def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarray, mag_ut: np.ndarray | None,
+                      photo_times_ns: list[int], *, mounting: np.ndarray | None = None, window_s: float = 2.0,
+                      gyro_std_dps: float = 0.5, accel_std_g: float = 0.01, moved_threshold_deg: float = 0.3,
+                      max_moving_fraction: float = 0.2) -> AttitudeInput:
+    """Machine attitude over the photos from raw IMU samples (sensor axes; `mounting` turns them into {R}).
+
+    Stillness is judged as `StationaryGravity` does (gyro std per axis and accelerometer-norm std over a
+    sliding `window_s`), vectorised over the whole record.
+    """
+    from ..drivers.imu.attitude import AttitudeEstimator, roll_pitch_from_gravity
+    from ..drivers.imu.sample import ImuSample
+
+    t = np.asarray(t_ns, dtype=np.int64)
+    acc = np.asarray(accel_g, dtype=float)
+    gyr = np.asarray(gyro_dps, dtype=float)
+    if len(t) < 10:
+        raise AttitudeError("the flight record holds no IMU samples (/imu): the machine attitude is unknown; "
+                            "give it with --attitude ROLL,PITCH,YAW", code="no_imu")
+    mnt = np.eye(3) if mounting is None else np.asarray(mounting, dtype=float)
+    acc = acc @ mnt.T
+    gyr = gyr @ mnt.T
+    mag = None if mag_ut is None else np.asarray(mag_ut, dtype=float) @ mnt.T
+    dt = np.diff(t) / 1e9
+    rate = 1.0 / float(np.median(dt[dt > 0])) if (dt > 0).any() else 100.0
+    n = max(5, int(round(window_s * rate)))
+    if len(t) < n:
+        raise AttitudeError(f"only {len(t)} IMU samples: not one {window_s:g} s stillness window", code="no_stationary")
+    gyr_spread = np.column_stack([_rolling_std(gyr[:, i], n) for i in range(3)]).max(axis=1)
+    acc_spread = _rolling_std(np.linalg.norm(acc, axis=1), n)
+    with np.errstate(invalid="ignore"):
+        still_end = (gyr_spread < gyro_std_dps) & (acc_spread < accel_std_g)  # NaN (first n-1) → False
+    # A sample is still when some still window contains it (the window ending at it or later).
+    still = np.zeros(len(t), dtype=bool)
+    idx = np.flatnonzero(still_end)
+    if idx.size:
+        diff = np.zeros(len(t) + 1, dtype=int)
+        np.add.at(diff, idx - n + 1, 1)
+        np.add.at(diff, idx + 1, -1)
+        still = np.cumsum(diff)[:-1] > 0
+    # Gaps in the samples (link loss) also break a stretch: we cannot vouch for what happened then.
+    gap = np.concatenate([[True], dt > max(0.5, 10.0 / rate)])
+    segs = []
+    start = None
+    for i in range(len(t)):
+        if still[i] and (start is None or not gap[i]):
+            if start is None:
+                start = i
+        else:
+            if start is not None:
+                segs.append((start, i))
+            start = i if still[i] else None
+    if start is not None:
+        segs.append((start, len(t)))
+    photos = np.asarray(sorted(photo_times_ns), dtype=np.int64)
+    p0, p1 = (int(photos[0]), int(photos[-1])) if photos.size else (int(t[0]), int(t[-1]))
+    segments = []
+    for a, b in segs:
+        if (t[b - 1] - t[a]) / 1e9 < window_s * 0.99:
+            continue
+        f = acc[a:b].mean(axis=0)
+        roll, pitch = roll_pitch_from_gravity(f)
+        rr = np.degrees(np.arctan2(acc[a:b, 1], acc[a:b, 2]))
+        rr = (rr - roll + 180.0) % 360.0 - 180.0
+        pp = np.degrees(np.arctan2(-acc[a:b, 0], np.hypot(acc[a:b, 1], acc[a:b, 2])))
+        covered = int(((photos >= t[a]) & (photos <= t[b - 1])).sum()) if photos.size else 0
+        segments.append({"start_ns": int(t[a]), "end_ns": int(t[b - 1]), "samples": int(b - a),
+                         "duration_s": float((t[b - 1] - t[a]) / 1e9), "roll_deg": roll, "pitch_deg": pitch,
+                         "roll_std_deg": float(rr.std(ddof=1)), "pitch_std_deg": float(pp.std(ddof=1)),
+                         "photos": covered, "_a": a, "_b": b})
+    if not segments:
+        raise AttitudeError("the machine never stood still in the IMU record (no stationary stretch of "
+                            f"{window_s:g} s): the slope correction needs the machine at rest during the flight",
+                            code="no_stationary")
+    in_window = [s for s in segments if s["end_ns"] >= p0 and s["start_ns"] <= p1]
+    warnings = []
+    if not in_window:
+        raise AttitudeError("the machine was moving (never stationary) while the photos were taken: its "
+                            "attitude during the flight is unknown", code="machine_moving")
+    best = max(in_window, key=lambda s: (s["photos"], s["duration_s"]))
+    window_s_total = max(1e-9, (p1 - p0) / 1e9)
+    in_photo = (t >= p0) & (t <= p1)
+    moving_fraction = float((~still[in_photo]).mean()) if in_photo.any() else 0.0
+    moved = False
+    if photos.size and moving_fraction > max_moving_fraction:
+        raise AttitudeError(f"the machine was moving during {100 * moving_fraction:.0f} % of the photo window "
+                            f"({window_s_total:.0f} s): the markers and the terrain were photographed with the "
+                            "machine in different places", code="machine_moving",
+                            details={"moving_fraction": moving_fraction})
+    for s in in_window:
+        if s is best:
+            continue
+        d = math.hypot(s["roll_deg"] - best["roll_deg"], s["pitch_deg"] - best["pitch_deg"])
+        if d > moved_threshold_deg:
+            moved = True
+            warnings.append(f"the machine moved during the flight: its attitude changed by {d:.2f}° between "
+                            "stationary stretches; using the stretch covering the most photos "
+                            f"({best['photos']} of {photos.size})")
+            break
+    if moving_fraction > 0.0 and not moved and len(in_window) > 1:
+        warnings.append(f"the machine was not still for {100 * moving_fraction:.1f} % of the photo window")
+    # Extend the averaging to stretches with the same attitude (before the flight, after a pause).
+    same = [s for s in segments if math.hypot(s["roll_deg"] - best["roll_deg"],
+                                              s["pitch_deg"] - best["pitch_deg"]) <= moved_threshold_deg / 3
+            and (s is best or not moved)]
+    sel = np.concatenate([np.arange(s["_a"], s["_b"]) for s in same])
+    f = acc[sel].mean(axis=0)
+    roll, pitch = roll_pitch_from_gravity(f)
+    rr = (np.degrees(np.arctan2(acc[sel, 1], acc[sel, 2])) - roll + 180.0) % 360.0 - 180.0
+    pp = np.degrees(np.arctan2(-acc[sel, 0], np.hypot(acc[sel, 1], acc[sel, 2])))
+    # Samples at 100 Hz are not independent (vibration, filtering): count one per 0.1 s.
+    n_eff = max(1.0, len(sel) / max(1.0, 0.1 * rate))
+    roll_sem = float(rr.std(ddof=1)) / math.sqrt(n_eff)
+    pitch_sem = float(pp.std(ddof=1)) / math.sqrt(n_eff)
+    yaw, yaw_std, yaw_ref = 0.0, None, "machine"
+    if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
+        est = AttitudeEstimator(rate, None, window_s, gyro_std_dps, accel_std_g)
+        a, b = best["_a"], best["_b"]
+        # Converge on the stationary stretch (repeat it if it is short) and read the heading.
+        reps = max(1, int(math.ceil(20.0 * rate / (b - a))))
+        for _ in range(reps):
+            for i in range(a, b):
+                est.update(ImuSample("pipeline", tuple(gyr[i]), tuple(acc[i]), tuple(mag[i])))
+        e = est.estimate()
+        yaw = e.yaw_deg if e is not None else 0.0
+        yaw_ref = "north"
+        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
+        warnings.append("yaw from the magnetometer (AHRS): {W} x is magnetic north; steel and motors "
+                        "nearby bias it by degrees (slope and scale do not depend on it)")
+    for s in segments:
+        s.pop("_a", None)
+        s.pop("_b", None)
+    return AttitudeInput(roll, pitch, yaw, roll_sem, pitch_sem, yaw_std, yaw_ref, "imu",
+                         float(len(sel) / rate), int(len(sel)), moved, tuple(warnings), tuple(segments))
+
+
+# -- flight records ---------------------------------------------------------------------------------
+
+def _xyz(d: dict | None) -> tuple[float, float, float] | None:
+    if not isinstance(d, dict):
+        return None
+    try:
+        return float(d["x"]), float(d["y"]), float(d["z"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: str | Path | None = None,
+                       attitude_rpy_deg: tuple[float, float, float] | None = None,
+                       camera_file: str | Path | None = None, mounting: np.ndarray | None = None,
+                       camera_model: str = "OPENCV", climb_limit_deg: float | None = None) -> FlightInput:
+    """Read `flight.mcap`; photos are written to ``workdir/images/``. Arguments override the record."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    workdir = Path(workdir)
+    images_dir = workdir / "images"
+    images_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise InputError(f"flight record {str(path)!r}: cannot open: {e.strerror or e}", code="no_flight_record") from e
+    meta: dict[str, dict] = {}
+    pending_images: list[tuple[int, bytes]] = []
+    captures: list[tuple[int, dict, bytes | None]] = []
+    imu_t, imu_acc, imu_gyr, imu_mag = [], [], [], []
+    recorded_att: list[tuple[int, dict]] = []
+    try:
+        with f:
+            reader = make_reader(f)
+            for m in reader.iter_metadata():
+                meta[m.name] = dict(m.metadata)
+            for schema, ch, msg in reader.iter_messages(
+                    topics=["/camera/image", "/camera/capture", "/imu", "/imu/attitude"], log_time_order=False):
+                if ch.topic == "/camera/image":
+                    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+                    img = CompressedImage()
+                    img.ParseFromString(msg.data)
+                    pending_images.append((msg.log_time, bytes(img.data)))
+                elif ch.topic == "/camera/capture":
+                    info = json.loads(msg.data)
+                    # The record writes each photo then its capture message: pair with the latest photo.
+                    data = pending_images.pop()[1] if pending_images else None
+                    captures.append((msg.log_time, info, data))
+                elif ch.topic == "/imu":
+                    d = json.loads(msg.data)
+                    a, g = _xyz(d.get("accel_g")), _xyz(d.get("gyro_dps"))
+                    if a is None or g is None:
+                        continue
+                    imu_t.append(msg.log_time)
+                    imu_acc.append(a)
+                    imu_gyr.append(g)
+                    imu_mag.append(_xyz(d.get("mag_ut")) or (math.nan,) * 3)
+                elif ch.topic == "/imu/attitude":
+                    recorded_att.append((msg.log_time, json.loads(msg.data)))
+    except (McapError, ValueError, OSError, EOFError) as e:
+        raise InputError(f"flight record {str(path)!r}: not a readable MCAP file: {e}", code="bad_flight_record") from e
+    flight = meta.get("flight", {})
+    warnings: list[str] = []
+    skipped: list[dict] = []
+    records: list[ImageRecord] = []
+    for k, (t, info, data) in enumerate(sorted(captures, key=lambda c: (c[1].get("image_index", 0), c[0]))):
+        name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
+        if data is None:
+            skipped.append({"name": name, "reason": "capture without photo data"})
+            continue
+        if "crc32" in info and zlib.crc32(data) != int(info["crc32"]):
+            skipped.append({"name": name, "reason": "CRC32 mismatch: photo damaged in the record"})
+            continue
+        why = check_jpeg(data)
+        if why:
+            skipped.append({"name": name, "reason": why})
+            continue
+        dest = images_dir / name
+        if not dest.exists() or dest.stat().st_size != len(data):
+            tmp = dest.with_suffix(dest.suffix + ".tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, dest)
+        q = info.get("q")
+        qt = None
+        if isinstance(q, dict) and all(c in q for c in "wxyz"):
+            qt = tuple(float(q[c]) for c in "wxyz")
+        records.append(ImageRecord(name, int(info.get("image_index", k)), int(info["time_utc_us"]) * 1000
+                                   if info.get("time_utc_us") else t, info.get("lat_deg"), info.get("lon_deg"),
+                                   info.get("alt_amsl_m"), info.get("rel_alt_m"), qt))
+    for s in skipped:
+        warnings.append(f"photo {s['name']} skipped: {s['reason']}")
+    if not records:
+        raise InputError(f"flight record {str(path)!r}: no usable photos (/camera/image)", code="no_images",
+                         details={"skipped": skipped})
+    # Layout: argument, else the record's "machine" metadata.
+    machine = meta.get("machine", {})
+    if markers_file is not None:
+        layout = load_marker_layout(markers_file)
+    elif machine.get("marker_layout_toml"):
+        layout = parse_marker_layout(machine["marker_layout_toml"], f"{path.name}: metadata machine.marker_layout_toml")
+    else:
+        raise InputError("no marker layout: the flight record has no \"machine\" metadata with marker_layout_toml; "
+                         "give one with --markers FILE", code="no_marker_layout")
+    if climb_limit_deg is None and machine.get("climb_limit_deg"):
+        try:
+            climb_limit_deg = float(machine["climb_limit_deg"])
+        except ValueError:
+            warnings.append(f"metadata machine.climb_limit_deg {machine['climb_limit_deg']!r} is not a number")
+    w, h = _image_size(images_dir / records[0].name)
+    # Camera: file, else CAMERA_INFORMATION, else a guess.
+    cam_info = None
+    if "camera" in meta and meta["camera"].get("information"):
+        try:
+            cam_info = json.loads(meta["camera"]["information"])
+        except json.JSONDecodeError:
+            warnings.append("metadata camera.information is not JSON; ignored")
+    calib = None
+    if "camera" in meta and meta["camera"].get("calibration"):
+        try:
+            calib = camera_from_dict(json.loads(meta["camera"]["calibration"]), "metadata camera.calibration", w, h)
+        except (json.JSONDecodeError, InputError) as e:
+            warnings.append(f"metadata camera.calibration ignored: {e}")
+    if camera_file is not None:
+        camera = load_camera_file(camera_file, w, h)
+    elif calib is not None:
+        camera = calib
+    elif cam_info and (c := camera_from_information(cam_info, w, h, camera_model)) is not None:
+        camera = c
+        warnings.append("camera from CAMERA_INFORMATION: focal length only, lens distortion estimated by bundle "
+                        "adjustment; a calibration (metadata camera.calibration or --camera) keeps slopes exact")
+    else:
+        camera = default_camera(w, h, camera_model)
+        warnings.append("no camera information in the record: focal length guessed (1.2 × image size) and refined")
+    # Attitude.
+    imu_meta = meta.get("imu", {})
+    mnt = mounting
+    if mnt is None and imu_meta.get("mounting_matrix"):
+        try:
+            mnt = np.asarray(json.loads(imu_meta["mounting_matrix"]), dtype=float).reshape(3, 3)
+        except (ValueError, TypeError):
+            warnings.append("metadata imu.mounting_matrix is not a 3×3 JSON matrix; ignored")
+    photo_times = [r.time_ns for r in records if r.time_ns is not None]
+    if attitude_rpy_deg is not None:
+        attitude = manual_attitude(attitude_rpy_deg)
+    elif imu_t and (mnt is not None or not recorded_att):
+        if mnt is None:
+            warnings.append("no IMU mounting in the record (metadata imu.mounting_matrix): IMU axes taken as the "
+                            "machine's")
+        mags = np.asarray(imu_mag, dtype=float)
+        attitude = attitude_from_imu(np.asarray(imu_t), np.asarray(imu_acc), np.asarray(imu_gyr),
+                                     mags if np.isfinite(mags).all() else None, photo_times, mounting=mnt)
+        attitude = _cross_check(attitude, recorded_att, photo_times, warnings)
+    elif recorded_att:
+        attitude = attitude_from_recorded(recorded_att, photo_times)
+    else:
+        raise AttitudeError("the flight record holds no IMU data (/imu or /imu/attitude): give the machine "
+                            "attitude with --attitude ROLL,PITCH,YAW", code="no_imu")
+    warnings.extend(attitude.warnings)
+    return FlightInput(flight.get("id", path.parent.name), images_dir, records, camera, attitude, layout,
+                       climb_limit_deg, "flight_record", warnings, skipped,
+                       {"flight": flight, "camera_information": cam_info, "imu": imu_meta,
+                        "record": str(path)})
+
+
+def manual_attitude(rpy) -> AttitudeInput:
+    r, p, y = (float(v) for v in rpy)
+    return AttitudeInput(r, p, y, None, None, None, "given", "manual")
+
+
+def _cross_check(att: AttitudeInput, recorded: list[tuple[int, dict]], photo_times, warnings) -> AttitudeInput:
+    """Compare with the daemon's own stationary gravity: a disagreement means a mounting mismatch."""
+    grav = [d["gravity"] for t, d in recorded if isinstance(d.get("gravity"), dict)
+            and (not photo_times or min(photo_times) <= t <= max(photo_times) + 10**10)]
+    if not grav:
+        return att
+    g = grav[-1]
+    d = math.hypot(float(g["roll_deg"]) - att.roll_deg, float(g["pitch_deg"]) - att.pitch_deg)
+    if d > 0.5:
+        warnings.append(f"the daemon's recorded attitude differs from the IMU samples' by {d:.2f}°: check the IMU "
+                        "mounting (metadata imu.mounting_matrix)")
+    return att
+
+
+def attitude_from_recorded(recorded: list[tuple[int, dict]], photo_times) -> AttitudeInput:
+    """The daemon's /imu/attitude: its stationary gravity for roll/pitch, its AHRS yaw."""
+    p0 = min(photo_times) if photo_times else recorded[0][0]
+    p1 = max(photo_times) if photo_times else recorded[-1][0]
+    window = [(t, d) for t, d in recorded if p0 <= t <= p1] or recorded
+    still = [d for _, d in window if d.get("stationary") and isinstance(d.get("gravity"), dict)]
+    if not still:
+        raise AttitudeError("the recorded attitude (/imu/attitude) never reports the machine stationary during "
+                            "the photos", code="no_stationary")
+    moving = 1.0 - len([1 for _, d in window if d.get("stationary")]) / len(window)
+    g = still[-1]["gravity"]
+    warnings = []
+    rolls = [float(d["gravity"]["roll_deg"]) for d in still]
+    pitches = [float(d["gravity"]["pitch_deg"]) for d in still]
+    moved = (max(rolls) - min(rolls) > 0.3) or (max(pitches) - min(pitches) > 0.3)
+    if moved:
+        warnings.append("the machine's stationary attitude changed during the flight (recorded /imu/attitude)")
+    if moving > 0.2:
+        raise AttitudeError(f"the machine was moving during {100 * moving:.0f} % of the photo window",
+                            code="machine_moving")
+    n = int(g.get("samples", 1))
+    sem = lambda s: float(s) / math.sqrt(max(1.0, n / 10.0)) if s is not None else None  # noqa: E731
+    yaws = [float(d["yaw_deg"]) for d in still]
+    return AttitudeInput(float(g["roll_deg"]), float(g["pitch_deg"]), _circular_mean_deg(yaws),
+                         sem(g.get("roll_std_deg")), sem(g.get("pitch_std_deg")), 2.0, "north", "recorded",
+                         float(g.get("window_s", 0.0)), n, moved, tuple(warnings))
+
+
+# -- image folders ----------------------------------------------------------------------------------
+
+def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude_rpy_deg, camera_file=None, *,
+                      camera_model: str = "OPENCV", climb_limit_deg: float | None = None,
+                      attitude_std_deg: float | None = None) -> FlightInput:
+    """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles."""
+    d = Path(images_dir)
+    if not d.is_dir():
+        raise InputError(f"images folder {str(d)!r} does not exist", code="no_images")
+    files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    layout = load_marker_layout(markers_file)
+    skipped, records = [], []
+    for i, p in enumerate(files):
+        why = _check_image_file(p)
+        if why:
+            skipped.append({"name": p.name, "reason": why})
+            continue
+        records.append(_exif_record(p, i))
+    if not records:
+        raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})",
+                         code="no_images", details={"skipped": skipped})
+    w, h = _image_size(d / records[0].name)
+    if camera_file is not None:
+        camera = load_camera_file(camera_file, w, h)
+    else:
+        camera = default_camera(w, h, camera_model)
+    att = manual_attitude(attitude_rpy_deg)
+    if attitude_std_deg is not None:
+        att = AttitudeInput(att.roll_deg, att.pitch_deg, att.yaw_deg, attitude_std_deg, attitude_std_deg, None,
+                            "given", "manual")
+    warnings = [f"photo {s['name']} skipped: {s['reason']}" for s in skipped]
+    if camera_file is None:
+        warnings.append("no camera file: focal length guessed and refined by bundle adjustment (nadir photos "
+                        "constrain it weakly: give --camera for the slope accuracy)")
+    return FlightInput(d.name, d, records, camera, att, layout, climb_limit_deg, "images", warnings, skipped)
+
+
+def _exif_record(path: Path, index: int) -> ImageRecord:
+    """GPS from EXIF when the photo has it (DJI and most drones); else no prior."""
+    try:
+        from .exif import read_gps
+        gps = read_gps(path)
+    except Exception:  # noqa: BLE001 - EXIF is a bonus, never a reason to fail
+        gps = None
+    if gps is None:
+        return ImageRecord(path.name, index)
+    lat, lon, alt = gps
+    return ImageRecord(path.name, index, None, lat, lon, alt)

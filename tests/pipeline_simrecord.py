@@ -1,0 +1,111 @@
+"""Test helper: a flight record (`flight.mcap`) of a simulated site, as the daemon would write it.
+
+Photos with their CAMERA_IMAGE_CAPTURED-style capture messages (reported GPS and attitude from the
+site's truth), the machine's IMU standing still over the flight window (the simulated IMU's own noisy
+samples), the camera information and the metadata the pipeline reads ("flight", "camera", "imu",
+"machine"). Faults for the bad-input tests: a corrupt extra photo, the machine driving during the
+photos, no layout in the record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zlib
+from pathlib import Path
+
+import numpy as np
+from mcap.records import Schema
+from mcap.writer import CompressionType, Writer
+
+from slopemap.daemon import schemas
+from slopemap.drivers.imu.attitude import euler_to_matrix
+
+T0_NS = 1_800_000_000_000_000_000
+
+
+def matrix_to_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
+    r = np.asarray(r, float)
+    w = math.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
+    x = math.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
+    y = math.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
+    z = math.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
+    x = math.copysign(x, r[2, 1] - r[1, 2])
+    y = math.copysign(y, r[0, 2] - r[2, 0])
+    z = math.copysign(z, r[1, 0] - r[0, 1])
+    return w, x, y, z
+
+
+def write_sim_flight_record(site, site_dir: Path, path: Path, *, photos: list[str] | None = None,
+                            corrupt_extra: bool = False, moving_during_photos: bool = False,
+                            layout: bool = True, imu: bool = True, pre_s: float = 20.0) -> Path:
+    truth = json.loads((site_dir / "truth.json").read_text())
+    cams = [c for c in truth["cameras"] if photos is None or c["name"] in photos]
+    cam_json = json.loads((site_dir / "camera.json").read_text())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="slopemap", library="slopemap tests")
+
+        def reg(spec):
+            sid = w.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
+            return w.register_channel(spec.topic, spec.message_encoding, sid)
+
+        ch_img = reg(schemas.compressed_image_channel("/camera/image"))
+        ch_cap = reg(schemas.capture_channel("/camera/capture"))
+        ch_imu = reg(schemas.imu_sample_channel("/imu"))
+        t_photos = [T0_NS + int(c["t_s"] * 1e9) for c in cams]
+        t_end = max(t_photos) + int(5e9)
+        t_start = min(t_photos) - int(pre_s * 1e9)
+        if imu:
+            from slopemap.drivers.sim.imu import SimulatedImu
+
+            sim = SimulatedImu(site_dir / "unused.pty", site.imu_settings())
+            rng = np.random.default_rng(5)
+            period = int(1e9 / 100)
+            p0, p1 = min(t_photos), max(t_photos)
+            for t in range(t_start, t_end, period):
+                s = sim.truth()
+                acc, gyr = np.array(s.accel_g), np.array(s.gyro_dps)
+                if moving_during_photos and p0 - 1e9 <= t <= p1 + 1e9:
+                    # Driving: vibration and turning, never still for two seconds.
+                    acc = acc + rng.normal(0.0, 0.05, 3)
+                    gyr = gyr + rng.normal(0.0, 3.0, 3)
+                msg = {"protocol": "rt-usb", "gyro_dps": dict(zip("xyz", gyr.tolist())),
+                       "accel_g": dict(zip("xyz", acc.tolist())), "mag_ut": dict(zip("xyz", s.mag_ut))}
+                w.add_message(ch_imu, t, schemas.encode_json(msg), t)
+        for k, (c, t) in enumerate(zip(cams, t_photos)):
+            data = (site_dir / "photos" / c["name"]).read_bytes()
+            rep = c["reported"]
+            q = matrix_to_quaternion(euler_to_matrix(rep["ned_deg"]["roll"], rep["ned_deg"]["pitch"],
+                                                     rep["ned_deg"]["yaw"]))
+            info = {"image_index": c["index"], "file": c["name"], "bytes": len(data), "crc32": zlib.crc32(data),
+                    "time_utc_us": t // 1000, "lat_deg": rep["lat_deg"], "lon_deg": rep["lon_deg"],
+                    "alt_amsl_m": rep["alt_amsl_m"], "rel_alt_m": rep["rel_alt_m"],
+                    "q": dict(zip("wxyz", q)), "capture_result": 1, "system_id": 1}
+            w.add_message(ch_img, t, schemas.compressed_image_message(t, data), t)
+            w.add_message(ch_cap, t, schemas.encode_json(info), t)
+        if corrupt_extra:
+            data = (site_dir / "photos" / cams[0]["name"]).read_bytes()
+            bad = data[: len(data) // 2]  # a download cut short: the CRC of what we have still matches
+            t = t_photos[-1] + int(1e9)
+            info = {"image_index": 999, "file": "IMG_9999.JPG", "bytes": len(bad), "crc32": zlib.crc32(bad),
+                    "time_utc_us": t // 1000, "lat_deg": cams[0]["reported"]["lat_deg"],
+                    "lon_deg": cams[0]["reported"]["lon_deg"], "alt_amsl_m": cams[0]["reported"]["alt_amsl_m"],
+                    "rel_alt_m": cams[0]["reported"]["rel_alt_m"], "q": {"w": 1, "x": 0, "y": 0, "z": 0}}
+            w.add_message(ch_img, t, schemas.compressed_image_message(t, bad), t)
+            w.add_message(ch_cap, t, schemas.encode_json(info), t)
+        o = cam_json["opencv"]
+        sensor_w = float(truth["scenario"]["parameters"]["camera"]["sensor_width_mm"])
+        width, height = cam_json["width"], cam_json["height"]
+        info = {"vendor": "slopemap", "model": "SimCam", "focal_length_mm": o["fx"] * sensor_w / width,
+                "sensor_size_mm": [sensor_w, sensor_w * height / width], "resolution_px": [width, height]}
+        w.add_metadata("flight", {"id": f"sim-{truth['scenario']['name']}", "start_ns": str(min(t_photos)),
+                                  "end_ns": str(max(t_photos)), "photos": str(len(cams))})
+        w.add_metadata("camera", {"information": json.dumps(info)})
+        w.add_metadata("imu", {"mounting_matrix": json.dumps(np.eye(3).tolist()), "protocol": "rt-usb"})
+        if layout:
+            w.add_metadata("machine", {"marker_layout_toml": (site_dir / "markers.toml").read_text(),
+                                       "climb_limit_deg": "20.0"})
+        w.finish()
+    return path

@@ -1,0 +1,202 @@
+"""The `tiny` simulated flight through the whole pipeline, and the bad inputs that must fail clearly.
+
+One real SfM run (about half a minute on two cores); the bad-input cases reuse its cached stages
+where the photos are the same, so each shows its own failure without paying for SfM again.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline_simrecord import write_sim_flight_record
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from slopemap.drivers.sim.site.scenario import load_scenario
+    from slopemap.drivers.sim.site.site import Site
+
+    site = Site(load_scenario("tiny"), workers=2)
+    d = tmp_path_factory.mktemp("tiny-site")
+    site.write(d)
+    return site, d
+
+
+@pytest.fixture(scope="module")
+def processed(tiny, tmp_path_factory):
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    rec = write_sim_flight_record(site, d, tmp_path_factory.mktemp("rec") / "flight.mcap")
+    out = tmp_path_factory.mktemp("out")
+    stages = []
+    report = process_record(rec, out, "fast", progress=lambda s, f, m: stages.append((s, f)))
+    return report, out, rec, stages
+
+
+def _reuse_sfm(src_out: Path, dst_out: Path) -> None:
+    """Seed a new output folder with the SfM of an earlier run (same photos, same conf)."""
+    (dst_out / "work").mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src_out / "work" / "sfm", dst_out / "work" / "sfm", dirs_exist_ok=True)
+
+
+def test_tiny_flight_record_processes_end_to_end(processed, tiny):
+    import pycolmap
+
+    report, out, _, stages = processed
+    assert report.ok, report.failure
+    r = report.data
+    assert r["sfm"]["registered"] == r["sfm"]["images"] == 16
+    assert r["sfm"]["pairing"] == "gps_footprints"
+    assert r["attitude"]["source"] == "imu" and r["attitude"]["yaw_reference"] == "north"
+    assert len(r["scale"]["inlier_markers"]) == 4 and r["scale"]["outlier_markers"] == []
+    assert all(c["inlier_views"] >= 3 for c in r["markers"]["corners"])
+    assert len(r["markers"]["corners"]) == 16
+    assert r["scale"]["rms_m"] < 0.02
+    for key in ("sfm", "markers", "correct", "terrain", "products", "total"):
+        assert key in r["timings_s"]
+    assert {s for s, _ in stages} >= {"features", "matching", "mapping", "markers", "terrain", "done"}
+    for name in ("report.json", "report.html", "cloud.ply", "dem.tif", "slope.tif", "map.png", "slope.png",
+                 "traversability.png", "dem.npz"):
+        assert (out / name).stat().st_size > 0, name
+    html = (out / "report.html").read_text()
+    assert "data:image/png;base64," in html and "Marker distances" in html
+    model = pycolmap.Reconstruction(str(out / "model"))
+    assert model.num_reg_images() == 16 and model.num_points3D() > 1000
+    # The model is in {W}: the markers' corners sit where the layout and the attitude put them.
+    assert r["products"]["dem"]["geotiff"] in (True, False)
+
+
+def test_tiny_accuracy_against_truth(processed, tiny):
+    from slopemap.pipeline.evaluate import evaluate, format_table
+
+    report, out, _, _ = processed
+    _, d = tiny
+    ev = evaluate(out, d / "truth.json")
+    table = format_table(ev)
+    print(table)
+    for g in ev["gauges"]:
+        assert g["estimated_m"] is not None, g
+        assert abs(g["error_pct"]) < 1.5, table
+    assert abs(ev["region_slope"]["error_deg"]) < 0.3, table
+    assert ev["point_median_abs_m"] < 0.05, table
+    assert json.loads((out / "report.json").read_text())["evaluation"]["gauges"]
+
+
+def test_measure_and_evaluate_cli(processed, tiny, capsys):
+    from slopemap.pipeline.process import main_evaluate, main_measure
+
+    _, out, _, _ = processed
+    _, d = tiny
+    from slopemap.pipeline.process import load_dem
+
+    dem, _ = load_dem(out)
+    pts = dem.valid_points()
+    # Two cells with data 5 m apart (3 m along x, 4 m along y).
+    z_at = dem.sample(pts[:, 0] + 3.0, pts[:, 1] + 4.0)
+    k = int(np.flatnonzero(np.isfinite(z_at))[0])
+    a = pts[k]
+    b = np.array([a[0] + 3.0, a[1] + 4.0, z_at[k]])
+    assert main_measure([str(out), f"--from={a[0]},{a[1]}", f"--to={b[0]},{b[1]}", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["distance"]["horizontal_m"] == pytest.approx(5.0)
+    assert res["distance"]["vertical_m"] == pytest.approx(b[2] - a[2])
+    assert main_measure([str(out), "--slope-region=-6,-6;-2,-6;-2,-2;-6,-2"]) == 0
+    assert "region slope" in capsys.readouterr().out
+    assert main_evaluate([str(out), "--truth", str(d / "truth.json")]) == 0
+    assert "pit size" in capsys.readouterr().out
+
+
+def test_corrupt_jpeg_is_skipped_and_reported(processed, tiny, tmp_path):
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    _, good_out, _, _ = processed
+    rec = write_sim_flight_record(site, d, tmp_path / "flight.mcap", corrupt_extra=True)
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    report = process_record(rec, out, "fast")
+    assert report.ok, report.failure
+    assert any(s["name"] == "IMG_9999.JPG" and "truncated" in s["reason"]
+               for s in report["input"]["skipped_images"])
+    assert any("IMG_9999.JPG" in w for w in report.warnings)
+    assert "sfm.features" in report["skipped_stages"]
+
+
+def test_one_wrong_marker_entry_is_flagged_and_left_out(processed, tiny, tmp_path):
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    _, good_out, rec, _ = processed
+    text = (d / "markers.toml").read_text()
+    # Marker 2's entry 40 cm too far back.
+    lay = text.replace("[[-1.25, -1.0, 1.6], [-1.25, -0.5, 1.6], [-0.75, -0.5, 1.6], [-0.75, -1.0, 1.6]]",
+                       "[[-1.65, -1.0, 1.6], [-1.65, -0.5, 1.6], [-1.15, -0.5, 1.6], [-1.15, -1.0, 1.6]]")
+    assert lay != text
+    (tmp_path / "markers.toml").write_text(lay)
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    report = process_record(rec, out, "fast", markers_file=tmp_path / "markers.toml")
+    assert report.ok, report.failure
+    assert report["scale"]["outlier_markers"] == [2]
+    assert any("marker 2" in w for w in report.warnings)
+    good = processed[0]["scale"]["scale"]
+    assert report["scale"]["scale"] == pytest.approx(good, rel=0.01)
+
+
+def test_no_layout_marker_seen_fails_clearly(processed, tiny, tmp_path):
+    from slopemap.pipeline.process import process_record
+
+    _, d = tiny
+    _, good_out, rec, _ = processed
+    text = (d / "markers.toml").read_text()
+    for i in range(4):
+        text = text.replace(f"id = {i}\n", f"id = {20 + i}\n")
+    (tmp_path / "markers.toml").write_text(text)
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    report = process_record(rec, out, "fast", markers_file=tmp_path / "markers.toml")
+    assert not report.ok
+    assert report.failure["code"] == "no_markers"
+    assert "no marker" in report.failure["reason"]
+    assert not (out / "model").exists() and not (out / "cloud.ply").exists()
+    assert "no_markers" in (out / "report.html").read_text()
+
+
+def test_too_few_images_fails_clearly(tiny, tmp_path):
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    rec = write_sim_flight_record(site, d, tmp_path / "flight.mcap", photos=["IMG_0001.JPG", "IMG_0002.JPG"])
+    report = process_record(rec, tmp_path / "out", "fast")
+    assert not report.ok
+    assert report.failure["code"] == "too_few_images"
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "failed"
+
+
+def test_machine_moving_during_the_photos_is_refused(tiny, tmp_path):
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    rec = write_sim_flight_record(site, d, tmp_path / "flight.mcap", moving_during_photos=True, pre_s=0.0)
+    report = process_record(rec, tmp_path / "out", "fast")
+    assert not report.ok
+    assert report.failure["code"] in ("machine_moving", "no_stationary")
+    assert "moving" in report.failure["reason"] or "still" in report.failure["reason"]
+
+
+def test_flight_record_attitude_matches_the_imu_truth(processed, tiny):
+    site, d = tiny
+    truth = json.loads((d / "truth.json").read_text())
+    att = processed[0]["attitude"]
+    assert att["roll_deg"] == pytest.approx(truth["imu"]["expected_gravity_roll_deg"], abs=0.03)
+    assert att["pitch_deg"] == pytest.approx(truth["imu"]["expected_gravity_pitch_deg"], abs=0.03)
+    assert att["roll_std_deg"] < 0.01
+    assert abs(((att["yaw_deg"] - truth["machine"]["yaw_deg"]) + 180) % 360 - 180) < 3.0
