@@ -91,7 +91,7 @@ def _cmd_sim_imu(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    return run_demo(Path(args.data_dir), seconds=args.seconds, photos=args.photos)
+    return run_demo(Path(args.data_dir), seconds=args.seconds, scenario=args.scenario)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -159,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run the real daemon against the simulated site, print live progress, "
                                    "then summarise what was recorded.")
     d.add_argument("--data-dir", default="demo-data", help="where the demo's recordings go")
-    d.add_argument("--seconds", type=float, default=120.0, help="give up after this long")
-    d.add_argument("--photos", type=int, default=20, help="photos in the simulated survey")
+    d.add_argument("--seconds", type=float, default=900.0, help="give up after this long")
+    d.add_argument("--scenario", default="demo", help="the simulated site's scenario (demo, tiny, paper or a file)")
     d.set_defaults(func=_cmd_demo)
     return p
 

@@ -1,15 +1,22 @@
-"""The README's main job: the real daemon against the built-in simulated site.
+"""The README's main job: the real daemon against the built-in simulated site, end to end.
 
-The site so far: the construction machine's IMU on a pty (standing on a 7° slope) and a UAV in its
-own process that flies a survey over MAVLink on UDP, takes photos and serves them over MAVLink FTP.
-The demo writes its own config next to its data so a newcomer can read it, runs the daemon with a
-live status line until the flight is recorded, then summarises the recording and the flight record.
-Later issues add the rendered site, the map and its report.
+1. `slopemap sim --scenario demo --render-only` builds the site: a 7° slope with pits, mounds and a
+   road, the construction machine with four ArUco markers, a two-height survey rendered to JPEG
+   (cached after the first run), `truth.json` and the marker layout.
+2. The daemon starts from a config written next to the data (a newcomer can read it): the IMU on the
+   pty the simulator will create, MAVLink on UDP, the marker layout, the pipeline on.
+3. `slopemap sim --scenario demo` (its own process) streams the machine's IMU and flies the UAV: it
+   arms, takes the photos, serves them over MAVLink FTP, lands.
+4. The daemon records it, downloads the photos, writes the flight record, processes it in a child
+   process (SfM, markers, scale and slope correction, products) and stops once the flight is done.
+5. The demo prints the flight record, the report and the accuracy table against the site's truth.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -17,7 +24,7 @@ from .config import load_config
 from .logs import setup_logging
 
 DEMO_CONFIG = """\
-# Written by `slopemap demo`: the daemon recording the simulated construction machine's IMU.
+# Written by `slopemap demo`: the daemon on the built-in simulated site.
 [site]
 name = "demo"
 description = "built-in simulated site"
@@ -26,22 +33,22 @@ description = "built-in simulated site"
 data_dir = "."
 split_seconds = 600
 flush_interval_s = 1.0
+min_free_mib = 200
 
 [imu]
-port = "{link}"
+port = "{link}"            # the simulator's pty; the daemon waits for it to appear
 protocol = "auto"          # the RT binary stream is recognised by its header
 
 [mavlink]
 enabled = true
 url = "udpin:127.0.0.1:{port}"   # the simulated UAV sends from its own process
 
-[sim]
-imu = true                 # the daemon starts the simulated IMU itself, on a real pty
-imu_link = "{link}"
-imu_protocol = "rt-usb"
-roll_deg = 3.0
-pitch_deg = -7.0           # the study's slope
-yaw_deg = 30.0
+[machine]
+marker_layout = "{layout}"
+
+[pipeline]
+enabled = true
+preset = "fast"
 """
 
 
@@ -53,48 +60,58 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def run_demo(data_dir: Path, seconds: float = 120.0, photos: int = 20) -> int:
-    import subprocess
-
+def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", time_scale: float = 2.0) -> int:
     from .inspect_mcap import format_report, inspect_file
-    from .service import Service, recordings_dir
+    from .service import Service
 
     setup_logging("info")
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True)
+    site = data_dir / "site"
+    sim_cmd = [sys.executable, "-m", "slopemap.daemon.cli", "sim", "--scenario", scenario, "--out", str(site)]
+    print(f"demo: building the simulated site ({scenario} scenario; the first run renders its photos)", flush=True)
+    if subprocess.run([*sim_cmd, "--render-only"]).returncode != 0:
+        print("demo: the simulated site could not be built", file=sys.stderr)
+        return 1
     link = data_dir / "imu.pty"
-    cfg_path = data_dir / "slopemap.toml"
     port = _free_udp_port()
-    cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port))
+    cfg_path = data_dir / "slopemap.toml"
+    cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port, layout=site / "markers.toml"))
     cfg = load_config(cfg_path)
-    print(f"demo: config {cfg_path}\ndemo: simulated IMU (roll 3°, pitch −7°, yaw 30°) on {link}\n"
-          f"demo: simulated UAV flying a {photos}-photo survey at udp 127.0.0.1:{port}\n"
-          f"demo: recording into {recordings_dir(cfg)} until the flight is recorded "
-          f"(at most {seconds:g} s; Ctrl-C stops early)", flush=True)
-    before = set(recordings_dir(cfg).glob("*.mcap")) if recordings_dir(cfg).exists() else set()
-    service = Service(cfg, status_interval_s=1.0, duration_s=seconds, stop_after_flights=1)
+    print(f"demo: daemon config {cfg_path}\ndemo: the UAV flies at udp 127.0.0.1:{port}; the daemon records, "
+          f"downloads, maps, and stops when the flight is processed (at most {seconds:g} s; Ctrl-C stops early)",
+          flush=True)
+    service = Service(cfg, status_interval_s=2.0, duration_s=seconds, stop_after_flights=1)
     service.install_signal_handlers()
-    uav = subprocess.Popen([sys.executable, "-m", "slopemap.drivers.sim.uav", "--connect",
-                            f"udpout:127.0.0.1:{port}", "--photos", str(photos), "--seed", "1"],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sim = subprocess.Popen([*sim_cmd, "--connect", f"udpout:127.0.0.1:{port}", "--imu-link", str(link),
+                            "--time-scale", str(time_scale)], stdout=subprocess.DEVNULL)
     try:
         rc = service.run()
     finally:
-        uav.terminate()
-        uav.wait(10)
-    new = sorted(set(recordings_dir(cfg).glob("*.mcap")) - before)
-    if rc != 0 or not new:
-        print("demo: the daemon did not finish a recording; see the log above", file=sys.stderr)
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+    if rc != 0 or not service.flights_recorded:
+        print("\ndemo: no flight was recorded; see the log above", file=sys.stderr)
         return rc or 1
-    for path in new:
-        print(f"\ndemo: continuous recording {path} ({os.path.getsize(path) / 1024:.0f} KiB)")
-        print(format_report(inspect_file(path)))
-    if not service.flights_recorded:
-        print("\ndemo: no flight was recorded in time; see the log above", file=sys.stderr)
+    fid, record = service.flights_recorded[-1]
+    print(f"\ndemo: flight {fid}: flight record {record} ({os.path.getsize(record) / 2**20:.1f} MiB)")
+    print(format_report(inspect_file(record)))
+    out = record.parent
+    report_path = out / "report.json"
+    if not report_path.exists():
+        print("\ndemo: the flight was not processed; see the log above", file=sys.stderr)
         return 1
-    for fid, path in service.flights_recorded:
-        print(f"\ndemo: flight {fid}: flight record {path} ({os.path.getsize(path) / 2**20:.1f} MiB), "
-              f"photos in {path.parent / 'photos'}")
-        print(format_report(inspect_file(path)))
-    print("\ndemo: open the files in Foxglove, or run `slopemap inspect` on them.")
+    report = json.loads(report_path.read_text())
+    from slopemap.pipeline.process import main_evaluate, summary_text
+
+    print("\n" + summary_text(report))
+    if report.get("status") != "ok":
+        return 1
+    print(f"\ndemo: products in {out}: report.html, report.json, model/ (COLMAP, in the world frame), "
+          f"cloud PLY, DEM and slope rasters")
+    print("\ndemo: accuracy against the simulated site's truth:")
+    main_evaluate([str(out), "--truth", str(site / "truth.json")])
     return 0
