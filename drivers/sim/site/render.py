@@ -111,6 +111,27 @@ def pixel_rays(intr: CameraIntrinsics) -> RayGrid:
     return grid
 
 
+def rows_times(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``v @ m`` for (N, 3) rows and a 3 x 3 matrix, element-wise in float32.
+
+    Big-array matmuls with a tiny inner dimension go to BLAS, which on a busy two-core machine
+    spends more time spinning threads than multiplying; nine fused multiply-adds do not.
+    """
+    m = np.asarray(m, np.float32)
+    v = np.asarray(v, np.float32)
+    out = np.empty((v.shape[0], 3), np.float32)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    for j in range(3):
+        out[:, j] = x * m[0, j] + y * m[1, j] + z * m[2, j]
+    return out
+
+
+def rows_dot(v: np.ndarray, w) -> np.ndarray:
+    """``v @ w`` for (N, 3) rows and a 3-vector, in float32."""
+    w = np.asarray(w, np.float32)
+    return v[:, 0] * w[0] + v[:, 1] * w[1] + v[:, 2] * w[2]
+
+
 class Renderer:
     """Renders photos of one scene for one camera model; build once per process."""
 
@@ -132,8 +153,13 @@ class Renderer:
 
     # -- geometry ---------------------------------------------------------------------------------
     def _world_rays(self, shot: Shot, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        d = np.stack([x, y, np.ones_like(x)], axis=1) @ np.asarray(shot.rotation).T
-        return d.astype(np.float32)
+        r = np.asarray(shot.rotation, np.float32)
+        x = np.asarray(x, np.float32)
+        y = np.asarray(y, np.float32)
+        d = np.empty((x.shape[0], 3), np.float32)
+        for i in range(3):
+            d[:, i] = x * r[i, 0] + y * r[i, 1] + r[i, 2]
+        return d
 
     def _box_candidates(self, shot: Shot, xn: np.ndarray, yn: np.ndarray, margin_px: float) -> np.ndarray:
         """Pixels whose ray may meet the machine: inside the box corners' bounding rectangle (normalised)."""
@@ -199,9 +225,9 @@ class Renderer:
         if near.size == 0:
             return None
         out = np.zeros(px.shape[0], np.float32)
-        q = np.stack([px[near], py[near], pz[near]], axis=1).astype(np.float64)
-        q = (q - self.t_m) @ self.R_m
-        s_m = self.sun @ self.R_m
+        q = np.stack([px[near], py[near], pz[near]], axis=1).astype(np.float32)
+        q = rows_times(q - self.t_m, self.R_m)
+        s_m = (self.sun @ self.R_m).astype(np.float32)
         overlap = box_overlap(q, np.broadcast_to(s_m, q.shape), self.box_lo - 1e-4, self.box_hi)
         u = np.clip(overlap / 0.05, 0, 1)
         out[near] = u * u * (3 - 2 * u)
@@ -222,10 +248,10 @@ class Renderer:
             f = self.faces[name]
             p = o_m[idx] + t[idx, None] * d_m[idx]
             rel = p - np.asarray(f.origin)
-            uu = rel @ np.asarray(f.u_dir, float)
-            vv = rel @ np.asarray(f.v_dir, float)
+            uu = rows_dot(rel, f.u_dir)
+            vv = rows_dot(rel, f.v_dir)
             n_m = f.normal
-            cos_i = np.abs(d_m[idx] @ n_m) / dn[idx]
+            cos_i = np.abs(rows_dot(d_m[idx], n_m)) / dn[idx]
             foot = t[idx] * dn[idx] * pix_angle / np.sqrt(np.maximum(cos_i, 0.1))
             albedo = self.face_tex[name].sample(uu.astype(np.float32), vv.astype(np.float32), foot)
             lam = max(float((self.R_m @ n_m) @ self.sun), 0.0)
@@ -254,7 +280,7 @@ class Renderer:
         if cand.size:
             o_m = ((o - self.t_m) @ self.R_m).astype(np.float32)
             R_m = self.R_m.astype(np.float32)
-            d_m = d[cand] @ R_m
+            d_m = rows_times(d[cand], R_m)
             t_b, face, hit_b = intersect_box(o_m, d_m, self.box_lo, self.box_hi)
             first = hit_b & (t_b < t_g[cand])
             idx = np.nonzero(first)[0]
@@ -281,7 +307,7 @@ class Renderer:
         for du, dv in offs:
             x, y = grid.at(sel, du, dv)
             d = self._world_rays(shot, x, y)
-            d_m = d @ R_m
+            d_m = rows_times(d, R_m)
             t_b, face, hit_b = intersect_box(o_m, d_m, self.box_lo, self.box_hi)
             # The parent pixel's ground depth decides occlusion: it differs by a fraction of a pixel.
             first = hit_b & (t_b < t_g[sel])

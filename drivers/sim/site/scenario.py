@@ -826,7 +826,7 @@ def scenario_names() -> list[str]:
 def find_scenario(name_or_path: str | os.PathLike) -> Path:
     """The file for a scenario name (``paper``) or path (``./my.toml``)."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists() or os.sep in str(name_or_path):
+    if p.suffix == ".toml" or p.is_file() or os.sep in str(name_or_path):
         if not p.is_file():
             raise ScenarioError(str(p), ["file not found"])
         return p

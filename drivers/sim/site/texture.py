@@ -77,8 +77,11 @@ class MipTexture:
         lam = np.clip(lam, 0.0, len(self.levels) - 1.0)
         lo = np.minimum(np.floor(lam).astype(np.int32), len(self.levels) - 1)
         frac = (lam - lo).astype(np.float32)
-        for k in np.unique(lo):
-            idx = np.nonzero(lo == k)[0]
+        k_lo, k_hi = int(lo.min()), int(lo.max())
+        for k in range(k_lo, k_hi + 1):
+            idx = np.nonzero(lo == k)[0] if k_lo != k_hi else np.arange(n)
+            if idx.size == 0:
+                continue
             a = self._bilinear(k, u[idx], v[idx])
             if k + 1 < len(self.levels):
                 b = self._bilinear(k + 1, u[idx], v[idx])
