@@ -18,6 +18,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from .config import load_config
@@ -49,15 +50,25 @@ marker_layout = "{layout}"
 [pipeline]
 enabled = true
 preset = "fast"
+
+[zenoh]
+enabled = true             # remote monitoring: `slopemap monitor --connect tcp/127.0.0.1:{zport} --site demo`
+listen = ["tcp/127.0.0.1:{zport}"]
 """
 
 
-def _free_udp_port() -> int:
+def _free_port(kind) -> int:
     import socket
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _last_view(text: str) -> str:
+    """The monitor redraws a whole view at a time, separated by blank lines: the last complete one."""
+    views = [v for v in text.strip().split("\n\n") if v.strip()]
+    return views[-1] if views else "(the monitor printed nothing)"
 
 
 def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", time_scale: float = 2.0) -> int:
@@ -73,10 +84,12 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
     if subprocess.run([*sim_cmd, "--render-only"]).returncode != 0:
         print("demo: the simulated site could not be built", file=sys.stderr)
         return 1
+    import socket
+
     link = data_dir / "imu.pty"
-    port = _free_udp_port()
+    port, zport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     cfg_path = data_dir / "slopemap.toml"
-    cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port, layout=site / "markers.toml"))
+    cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port, layout=site / "markers.toml", zport=zport))
     cfg = load_config(cfg_path)
     print(f"demo: daemon config {cfg_path}\ndemo: the UAV flies at udp 127.0.0.1:{port}; the daemon records, "
           f"downloads, maps, and stops when the flight is processed (at most {seconds:g} s; Ctrl-C stops early)",
@@ -85,14 +98,24 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
     service.install_signal_handlers()
     sim = subprocess.Popen([*sim_cmd, "--connect", f"udpout:127.0.0.1:{port}", "--imu-link", str(link),
                             "--time-scale", str(time_scale)], stdout=subprocess.DEVNULL)
+    # An operator's monitor in its own process, as it would run on a laptop far from the site.
+    monitor_log = data_dir / "monitor.txt"
+    print(f"demo: a remote monitor follows over zenoh (tcp/127.0.0.1:{zport}); its view goes to {monitor_log}",
+          flush=True)
+    with open(monitor_log, "w") as mlog:
+        monitor = subprocess.Popen([sys.executable, "-m", "slopemap.daemon.cli", "monitor", "--connect",
+                                    f"tcp/127.0.0.1:{zport}", "--site", "demo", "--interval", "2"],
+                                   stdout=mlog, stderr=subprocess.STDOUT)
     try:
         rc = service.run()
+        time.sleep(2.5)  # the monitor redraws every 2 s: let it show the result it just received
     finally:
-        sim.terminate()
-        try:
-            sim.wait(10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
+        for child in (sim, monitor):
+            child.terminate()
+            try:
+                child.wait(10)
+            except subprocess.TimeoutExpired:
+                child.kill()
     if rc != 0 or not service.flights_recorded:
         print("\ndemo: no flight was recorded; see the log above", file=sys.stderr)
         return rc or 1
@@ -114,4 +137,6 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
           f"cloud PLY, DEM and slope rasters")
     print("\ndemo: accuracy against the simulated site's truth:")
     main_evaluate([str(out), "--truth", str(site / "truth.json")])
+    print(f"\ndemo: the remote monitor's last view (from {monitor_log}):\n")
+    print(_last_view(monitor_log.read_text()))
     return 0
