@@ -66,7 +66,15 @@ def _true_pixels(cam: dict, intr: dict, X_world: np.ndarray) -> np.ndarray | Non
 
 def map_point(rec, truth: dict, X_world: np.ndarray, to_w) -> tuple[np.ndarray | None, int]:
     """The map's {W} estimate of a true world point: its true pixels triangulated with the model's cameras."""
-    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    # The daemon stores photos as "<image_index>_<camera file name>" (daemon/photos.py); truth knows
+    # the camera's own names. Match on either.
+    by_name = {}
+    for i in rec.reg_image_ids():
+        name = rec.image(i).name
+        by_name[name] = rec.image(i)
+        head, _, tail = name.partition("_")
+        if head.isdigit() and tail:
+            by_name.setdefault(tail, rec.image(i))
     intr = truth["intrinsics"]["true"]
     box = truth["machine"]["body"]["box_machine_frame"]
     Rm = np.asarray(truth["machine"]["R_world_machine"], float)
@@ -188,7 +196,8 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
     height = _true_height_grid(truth_path, truth)
     box = m["body"]["box_machine_frame"]
     pr = (pw - np.asarray(m["position"], float)) @ np.asarray(m["R_world_machine"], float)
-    on_machine = np.all((pr >= np.asarray(box["min"]) - 0.2) & (pr <= np.asarray(box["max"]) + 0.2), axis=1)
+    lo, hi = np.asarray(box["min"], float), np.asarray(box["max"], float)
+    on_machine = np.all((pr[:, :2] >= lo[:2] - 0.3) & (pr[:, :2] <= hi[:2] + 0.3), axis=1) & (pr[:, 2] > 0.1)
     dz = pw[:, 2] - height(pw[:, 0], pw[:, 1])
     ok = np.isfinite(dz) & ~on_machine
     if ok.any():
@@ -198,6 +207,7 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
         ev["point_bias_m"] = float(np.median(r))
         ev["point_p95_abs_m"] = float(np.percentile(np.abs(r), 95))
         ev["points_compared"] = int(ok.sum())
+        ev["point_gross_errors"] = int((np.abs(r) > 1.0).sum())
     else:
         ev["point_rms_m"] = None
         ev["points_compared"] = 0
@@ -214,7 +224,15 @@ def _camera_alignment(rec, truth: dict, to_w) -> dict | None:
     """How the map's camera centres sit against the true ones (in {W}): the map's own scale and tilt error."""
     from .correct import umeyama_sim3
 
-    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    # The daemon stores photos as "<image_index>_<camera file name>" (daemon/photos.py); truth knows
+    # the camera's own names. Match on either.
+    by_name = {}
+    for i in rec.reg_image_ids():
+        name = rec.image(i).name
+        by_name[name] = rec.image(i)
+        head, _, tail = name.partition("_")
+        if head.isdigit() and tail:
+            by_name.setdefault(tail, rec.image(i))
     est, tru = [], []
     for cam in truth["cameras"]:
         im = by_name.get(cam["name"])
