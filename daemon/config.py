@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import tomllib
 import types
@@ -101,6 +102,9 @@ class MavlinkConfig:
 class ImagesConfig:
     source: str = "mavlink-ftp"
     directory: Path | None = None
+    camera_calibration: Path | None = None
+    """A camera file (JSON: width, height and OpenCV fx, fy, cx, cy, k1, k2, p1, p2) embedded in every
+    flight record. Known intrinsics keep slopes exact: nadir photos constrain the focal length weakly."""
 
 
 @dataclass(frozen=True)
@@ -339,6 +343,14 @@ def load_config(path: str | Path) -> Config:
     layout = cfg.machine.marker_layout
     if layout is not None and not layout.is_file():
         problems.append(f"machine.marker_layout: no such file {str(layout)!r}")
+    calib = cfg.images.camera_calibration
+    if calib is not None:
+        try:
+            json.loads(calib.read_text())
+        except OSError:
+            problems.append(f"images.camera_calibration: no such file {str(calib)!r}")
+        except ValueError as e:
+            problems.append(f"images.camera_calibration: {str(calib)!r} is not valid JSON: {e}")
     if cfg.images.source == "directory" and cfg.images.directory is not None and cfg.images.directory.exists() \
             and not cfg.images.directory.is_dir():
         problems.append(f"images.directory: {str(cfg.images.directory)!r} is not a folder")
@@ -356,7 +368,9 @@ def _resolve_paths(cfg: Config, base: Path) -> Config:
         return None if p is None or p.is_absolute() else (base / p)
 
     storage = dataclasses.replace(cfg.storage, data_dir=fix(cfg.storage.data_dir) or cfg.storage.data_dir)
-    images = dataclasses.replace(cfg.images, directory=fix(cfg.images.directory) or cfg.images.directory)
+    images = dataclasses.replace(cfg.images, directory=fix(cfg.images.directory) or cfg.images.directory,
+                                 camera_calibration=fix(cfg.images.camera_calibration)
+                                 or cfg.images.camera_calibration)
     machine = dataclasses.replace(cfg.machine,
                                   marker_layout=fix(cfg.machine.marker_layout) or cfg.machine.marker_layout)
     z = cfg.zenoh

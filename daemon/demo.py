@@ -44,6 +44,9 @@ protocol = "auto"          # the RT binary stream is recognised by its header
 enabled = true
 url = "udpin:127.0.0.1:{port}"   # the simulated UAV sends from its own process
 
+[images]
+camera_calibration = "{camera}"   # the survey camera's intrinsics, as a calibration would give them
+
 [machine]
 marker_layout = "{layout}"
 
@@ -89,7 +92,8 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
     link = data_dir / "imu.pty"
     port, zport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     cfg_path = data_dir / "slopemap.toml"
-    cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port, layout=site / "markers.toml", zport=zport))
+    cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port, layout=site / "markers.toml", zport=zport,
+                                           camera=site / "camera.json"))
     cfg = load_config(cfg_path)
     print(f"demo: daemon config {cfg_path}\ndemo: the UAV flies at udp 127.0.0.1:{port}; the daemon records, "
           f"downloads, maps, and stops when the flight is processed (at most {seconds:g} s; Ctrl-C stops early)",

@@ -142,9 +142,13 @@ def write_flight_record(flight: FlightRow, captures: list[CaptureRow], recording
             "end_ns": str(end), "window_start_ns": str(t0), "window_end_ns": str(t1),
             "photos": str(len(done)), "photos_missing": json.dumps(failed), "link_losses": str(flight.link_losses),
             "reason": flight.reason})
+        extra = dict(extra_metadata or {})
+        camera = dict(extra.pop("camera", {}))
         if flight.camera_json:
-            w.add_metadata("camera", {"information": flight.camera_json})
-        for name, record in (extra_metadata or {}).items():
+            camera["information"] = flight.camera_json
+        if camera:
+            w.add_metadata("camera", camera)
+        for name, record in extra.items():
             w.add_metadata(name, record)
         w.finish()
         f.flush()

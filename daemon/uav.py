@@ -243,6 +243,12 @@ class UavService:
                         "mounting_matrix": json.dumps(cfg.imu.mounting().round(12).tolist())},
                 "machine": {"climb_limit_deg": str(cfg.machine.climb_limit_deg)},
                 "site": {"name": cfg.site.name, "description": cfg.site.description}}
+        if cfg.images.camera_calibration is not None:
+            try:
+                meta["camera"] = {"calibration": cfg.images.camera_calibration.read_text()}
+            except OSError as e:
+                self.event("error", "flight.camera_calibration_unreadable",
+                           {"path": str(cfg.images.camera_calibration), "reason": str(e)})
         layout = cfg.machine.marker_layout
         if layout is not None:
             try:

@@ -1,0 +1,72 @@
+"""The whole chain in the real daemon: the simulated `tiny` site flies, the daemon records, downloads,
+writes the flight record and processes it as a durable job in a lower-priority child process."""
+
+import json
+import sqlite3
+import time
+
+import pytest
+
+from slopemap.drivers.sim.imu import SimulatedImu
+from slopemap.drivers.sim.site.site import Site
+from slopemap.drivers.sim.uav import SimulatedUav
+
+from test_daemon_e2e import Daemon
+from test_uav_e2e import free_udp_port
+
+pytestmark = pytest.mark.slow
+
+
+def test_tiny_site_flight_is_processed_by_the_daemon(tmp_path):
+    site = Site.load("tiny")
+    files = site.write(tmp_path / "site")
+    port = free_udp_port()
+    link = tmp_path / "imu.pty"
+    cfg = tmp_path / "slopemap.toml"
+    cfg.write_text(f"""
+[site]
+name = "tinysite"
+[storage]
+data_dir = "{tmp_path / 'data'}"
+min_free_mib = 1
+[imu]
+port = "{link}"
+[mavlink]
+enabled = true
+url = "udpin:127.0.0.1:{port}"
+[images]
+camera_calibration = "{files.camera}"
+[machine]
+marker_layout = "{files.markers}"
+[pipeline]
+enabled = true
+""")
+    imu = SimulatedImu(link, site.imu_settings()).start()
+    daemon = Daemon(cfg)
+    uav = SimulatedUav(f"udpout:127.0.0.1:{port}", site.uav_mission(), time_scale=2.0)
+    try:
+        assert daemon.wait_for("event=daemon.ready"), daemon.log()
+        time.sleep(3.0)  # the machine stands still before the UAV arms: the slope data
+        uav.start()
+        assert daemon.wait_for("event=flight.recorded", timeout=120), daemon.log()[-4000:]
+        assert daemon.wait_for("event=flight.done", timeout=300), daemon.log()[-6000:]
+        assert daemon.terminate() == 0
+    finally:
+        uav.stop()
+        imu.stop()
+        if daemon.proc.poll() is None:
+            daemon.kill()
+    log = daemon.log()
+    assert "event=flight.processing" in log and "event=flight.progress" in log
+    db = sqlite3.connect(tmp_path / "data" / "slopemap.db")
+    [(fid, state)] = db.execute("SELECT id, state FROM flights").fetchall()
+    assert state == "done"
+    out = tmp_path / "data" / "flights" / fid
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "ok", report.get("failure")
+    assert (out / "model").is_dir() and (out / "report.html").exists()
+    from slopemap.pipeline.evaluate import evaluate
+
+    ev = evaluate(out, files.truth, write=False)
+    errors = [abs(g["error_pct"]) for g in ev["gauges"] if g["error_pct"] is not None]
+    assert errors and max(errors) < 2.0, ev["gauges"]
