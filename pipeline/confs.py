@@ -63,6 +63,10 @@ _BASE: dict[str, Any] = {
         # Markers' height over the ground around the machine (needs the layout's ground_z_m, or
         # markers.ground_z_m here): inner and outer margin of the ground ring around the footprint.
         "ground_ring_m": [0.4, 3.0],
+        "prior_vertical_sigma_m": 2.0,
+        # Markers at different heights (side faces) measure the stretch directly.
+        "min_marker_height_span_m": 0.3,
+        "min_marker_stretch": 0.005,
     },
     "markers": {
         "detect_max_image_size": 0,     # 0: detect on full-size photos (sub-pixel corners)
@@ -82,6 +86,7 @@ _BASE: dict[str, Any] = {
         "caution_fraction": 0.75,
         "max_points_ply": 2_000_000,
         "machine_margin_m": 0.6,
+        "stray_point_m": 1.0,
     },
     "products": {"picture_max_px": 1200},
 }

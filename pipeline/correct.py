@@ -558,3 +558,40 @@ def stretch_reconstruction_vertical(rec, factor: float, z0: float) -> None:
         centre = -r.T @ t
         centre[2] = z0 + (centre[2] - z0) * factor
         frame.rig_from_world = pycolmap.Rigid3d(rig_from_world.rotation, -r @ centre)
+
+
+def estimate_marker_vertical_stretch(mapped_w: np.ndarray, layout_w: np.ndarray) -> tuple[float, float]:
+    """Vertical stretch ``k`` of marker corners in {W} against the layout (also in {W}): the ``k`` for
+    which heights divided by ``k`` (about their mean) fit the layout best by a similarity, and its standard
+    error from the curvature of the misfit. Needs corners at different heights (side-face markers)."""
+    q0 = np.asarray(mapped_w, dtype=float)
+    lay = np.asarray(layout_w, dtype=float)
+    zc = q0[:, 2].mean()
+
+    def sse(k: float) -> float:
+        q = q0.copy()
+        q[:, 2] = zc + (q[:, 2] - zc) / k
+        sim = umeyama_sim3(q, lay)
+        return float(np.sum((sim.apply(q) - lay) ** 2))
+
+    lo, hi = 0.85, 1.15
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    fa, fb = sse(a), sse(b)
+    for _ in range(60):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - g * (hi - lo)
+            fa = sse(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + g * (hi - lo)
+            fb = sse(b)
+    k = 0.5 * (lo + hi)
+    h = 1e-3
+    f0, fp, fm = sse(k), sse(k + h), sse(k - h)
+    curv = (fp + fm - 2.0 * f0) / (h * h)  # d²SSE/dk² = 2a
+    dof = max(1, 3 * len(q0) - 8)
+    sigma2 = f0 / dof
+    k_std = math.sqrt(2.0 * sigma2 / curv) if curv > 0 else float("inf")
+    return float(k), float(k_std)

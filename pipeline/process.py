@@ -241,7 +241,7 @@ def process(flight: FlightInput, out_dir, conf: dict | str | None = None, progre
         sim_w = correct.apply_to_reconstruction(rec, fit.sim3.s, fit.sim3.R, fit.sim3.t, M)
         rep["correction"]["sim3_W_from_O"] = sim_w.to_json_dict()
         _ground_stretch(flight, rec, fit, M, conf, rep)
-        _marker_vertical_check(flight, tri, fit, M, rep)
+        _marker_vertical_check(flight, tri, fit, M, conf, rep, rec)
         model_out = out / "model"
         if model_out.exists():
             shutil.rmtree(model_out)
@@ -260,11 +260,20 @@ def process(flight: FlightInput, out_dir, conf: dict | str | None = None, progre
         R_wm = M[:3, :3]
         on_machine = _machine_mask((xyz - M[:3, 3]) @ R_wm, flight.layout, tc.get("machine_margin_m", 0.6))
         ground = xyz[~on_machine]
+        # Stray points far off the ground (a badly triangulated track) leave the cloud and the DEM: judged
+        # against the median of a coarse grid, where one stray point cannot make its own cell.
+        coarse = terrain.build_dem(ground, max(1.0, 4 * tc["cell_m"]), 5)
+        off = np.abs(xyz[:, 2] - coarse.sample(xyz[:, 0], xyz[:, 1]))
+        stray = np.isfinite(off) & (off > tc["stray_point_m"]) & ~on_machine
+        if stray.any():
+            xyz, rgb, on_machine = xyz[~stray], rgb[~stray], on_machine[~stray]
+            ground = xyz[~on_machine]
         dem = terrain.build_dem(ground, tc["cell_m"], tc["min_points_per_cell"])
         sm = terrain.slope_map(dem, tc["slope_window_m"])
         trav = terrain.traversability(sm.slope_deg, climb, tc["caution_fraction"])
         stats = terrain.slope_statistics(sm.slope_deg, climb)
         rep["terrain"] = {"points": int(len(xyz)), "points_on_machine": int(on_machine.sum()),
+                          "stray_points_removed": int(stray.sum()),
                           "cell_m": dem.cell_m, "rows": dem.shape[0], "cols": dem.shape[1],
                           "dem_cells": int(np.isfinite(dem.heights).sum()), "slope_window_m": sm.window_m,
                           "slope_statistics": stats, "climb_limit_deg": climb,
@@ -348,6 +357,9 @@ def _focal_check(flight: FlightInput, rec, conf: dict, warnings: list[str]) -> d
     gc = conf["gravity_stretch"]
     if not gc["enabled"] or not flight.has_gps:
         return None
+    # Consumer GNSS altitude errors wander slowly (tens of seconds): photos of one height level share
+    # one error, so the stretch is known only to about sigma·√2 / (height span), whatever the count.
+    sigma_v = gc["prior_vertical_sigma_m"]
     ok, pos = flight.local_positions()
     by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
     c, p = [], []
@@ -369,41 +381,57 @@ def _focal_check(flight: FlightInput, rec, conf: dict, warnings: list[str]) -> d
     except ValueError as e:
         return {"note": str(e)}
     d = vs.to_json_dict()
-    if vs.significant(gc["apply_min_sigma"]) and abs(vs.k - 1) > 0.01:
+    k_std = max(vs.k_std, math.sqrt(2.0) * sigma_v / max(vs.height_span_m, 1e-6))
+    d["k_std_correlated"] = k_std
+    if abs(vs.k - 1) > gc["apply_min_sigma"] * k_std and abs(vs.k - 1) > 0.01:
         warnings.append(f"the model's heights differ from the GPS camera heights by {100 * (vs.k - 1):+.1f} % "
-                        f"(± {100 * vs.k_std:.1f} %, GPS altitude errors are correlated): if real, a focal-length "
+                        f"(± {100 * k_std:.1f} %): if real, a focal-length "
                         "error tilts slopes; give calibrated intrinsics or fly oblique photos")
     return d
 
 
-def _marker_vertical_check(flight: FlightInput, tri, fit, M: np.ndarray, rep: dict) -> None:
-    """Vertical against horizontal marker distances: with markers at different heights (side faces), a
-    map stretched along gravity (the focal-length trap) shows as heights growing with the layout's."""
+def _marker_vertical_check(flight: FlightInput, tri, fit, M: np.ndarray, conf: dict, rep: dict, rec) -> None:
+    """Vertical against horizontal marker distances. With markers at different heights (side faces), a map
+    stretched along gravity — the focal-length trap of nadir photos — shows as heights that do not fit the
+    layout; when the stretch is clear it is removed from the whole model (points, cameras, focal length)."""
+    import pycolmap
+
     lay, obs = [], []
     for i in fit.inlier_ids:
         o = tri.corners_o[i]
         ok = np.isfinite(o).all(axis=1)
         lay.append(flight.layout.by_id()[i].corners[ok])
         obs.append(o[ok])
-    lay_w = np.concatenate(lay) @ M[:3, :3].T
-    map_w = correct.apply_to_points(np.concatenate(obs), fit.sim3.s, fit.sim3.R, fit.sim3.t, M) - M[:3, 3]
-    h = lay_w[:, 2] - lay_w[:, 2].mean()
+    lay_w = correct.apply_to_points(np.concatenate(lay), 1.0, np.eye(3), np.zeros(3), M)
+    map_w = correct.apply_to_points(np.concatenate(obs), fit.sim3.s, fit.sim3.R, fit.sim3.t, M)
     check = rep.get("focal_check") or {}
     rep["focal_check"] = check
-    if np.ptp(lay_w[:, 2]) < 0.3:
-        check["markers"] = {"note": f"marker corners span {np.ptp(lay_w[:, 2]):.2f} m in height: vertical stretch "
-                                    "not observable from the markers"}
+    span = float(np.ptp(lay_w[:, 2]))
+    gc = conf["gravity_stretch"]
+    if span < gc["min_marker_height_span_m"]:
+        check["markers"] = {"note": f"marker corners span {span:.2f} m in height: the vertical scale cannot be "
+                                    "checked on the markers (side-face markers make it checkable)"}
         return
-    dz = (map_w[:, 2] - lay_w[:, 2]) - (map_w[:, 2] - lay_w[:, 2]).mean()
-    slope = float(np.sum(dz * h) / np.sum(h * h))
-    resid = dz - slope * h
-    std = float(np.sqrt(np.sum(resid ** 2) / max(1, len(h) - 2) / np.sum(h * h)))
-    check["markers"] = {"vertical_stretch_pct": 100.0 * slope, "std_pct": 100.0 * std,
-                        "height_span_m": float(np.ptp(lay_w[:, 2])), "corners": int(len(h))}
-    if abs(slope) > max(0.005, 3.0 * std):
-        rep["warnings"].append(f"marker heights in the map are stretched {100 * slope:+.2f} % (± {100 * std:.2f} %) "
-                               "against their horizontal distances: a focal-length error tilts slopes; check the "
-                               "camera calibration")
+    k, k_std = correct.estimate_marker_vertical_stretch(map_w, lay_w)
+    d = {"k": k, "k_std": k_std, "height_span_m": span, "corners": int(len(lay_w)), "applied": False}
+    check["markers"] = d
+    if abs(k - 1.0) <= max(gc["min_marker_stretch"], gc["apply_min_sigma"] * k_std):
+        return
+    if not gc["enabled"] or abs(k - 1.0) > gc["max_abs_stretch"]:
+        rep["warnings"].append(f"marker heights in the map are stretched {100 * (k - 1):+.2f} % (± {100 * k_std:.2f} %) "
+                               "against their horizontal distances (not corrected): check the camera calibration")
+        return
+    z0 = float(map_w[:, 2].mean())
+    correct.stretch_reconstruction_vertical(rec, 1.0 / k, z0)
+    fixed = map_w.copy()
+    fixed[:, 2] = z0 + (fixed[:, 2] - z0) / k
+    tweak = correct.umeyama_sim3(fixed, lay_w)
+    rec.transform(pycolmap.Sim3d(tweak.s, pycolmap.Rotation3d(tweak.R), tweak.t.reshape(3, 1)))
+    d.update(applied=True, refit=tweak.to_json_dict(),
+             rms_after_m=float(np.sqrt(np.mean(np.sum((tweak.apply(fixed) - lay_w) ** 2, axis=1)))))
+    rep["warnings"].append(f"the map was {100 * (k - 1):+.2f} % (± {100 * k_std:.2f} %) too tall against the markers' "
+                           "heights (a focal-length error, the nadir-photo trap): heights corrected; a camera "
+                           "calibration avoids it")
 
 
 def _ground_stretch(flight: FlightInput, rec, fit, M: np.ndarray, conf: dict, rep: dict) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -400,3 +401,52 @@ def test_attitude_from_imu_warns_when_the_machine_moved_and_refuses_when_moving(
     with pytest.raises(AttitudeError) as e:
         attitude_from_imu(t, a, g, m, [int(5e9)])
     assert e.value.code in ("no_stationary", "machine_moving")
+
+
+def test_vertical_stretch_of_a_reconstruction_keeps_every_projection():
+    pycolmap = pytest.importorskip("pycolmap")
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_name(1, "OPENCV", 100.0, 200, 200)
+    cam.params = [100.0, 100.0, 100.0, 100.0, -0.05, 0.01, 0.001, -0.001]
+    rec.add_camera_with_trivial_rig(cam)
+    down = np.diag([1.0, -1.0, -1.0])
+    rec.add_image_with_trivial_frame(pycolmap.Image(name="a", camera_id=1, image_id=1),
+                                     pycolmap.Rigid3d(pycolmap.Rotation3d(down), -down @ np.array([0.3, 0.2, 20.0])))
+    pid = rec.add_point3D([1.0, 2.0, 3.0], pycolmap.Track())
+    before = rec.image(1).project_point(rec.point3D(pid).xyz)
+    correct.stretch_reconstruction_vertical(rec, 1 / 1.02, 1.0)
+    assert rec.point3D(pid).xyz[2] == pytest.approx(1.0 + 2.0 / 1.02)
+    assert rec.image(1).projection_center()[2] == pytest.approx(1.0 + 19.0 / 1.02)
+    np.testing.assert_allclose(rec.image(1).project_point(rec.point3D(pid).xyz), before, atol=1e-9)
+
+
+def test_footprint_pairs_link_photos_whose_ground_overlaps():
+    from slopemap.pipeline.reconstruct import footprint_pairs
+    from slopemap.pipeline.source import AttitudeInput, CameraPrior, FlightInput, ImageRecord
+
+    R = 6_371_000.0
+    def rec(i, x, y, h):
+        return ImageRecord(f"{i}.jpg", i, None, 35.0 + math.degrees(x / R),
+                           139.0 - math.degrees(y / (R * math.cos(math.radians(35.0)))), 40.0 + h, h,
+                           (0.7071067811865476, 0.0, -0.7071067811865476, 0.0))  # pitch −90°: looking down
+    imgs = [rec(0, 0, 0, 20), rec(1, 8, 0, 20), rec(2, 60, 0, 20), rec(3, 1, 1, 5)]
+    cam = CameraPrior("PINHOLE", 1600, 1200, (1000.0, 1000.0, 800.0, 600.0), "test", True)
+    fi = FlightInput("t", Path("."), imgs, cam, AttitudeInput(0, 0, 0, None, None, None, "given", "manual"),
+                     parse_marker_layout(GOOD_LAYOUT))
+    pairs = footprint_pairs(fi, 1000.0, 1600, 1200, min_overlap=0.15)
+    assert ("0.jpg", "1.jpg") in pairs and ("0.jpg", "3.jpg") in pairs
+    assert not any("2.jpg" in p for p in pairs)
+
+
+def test_marker_vertical_stretch_seen_on_side_markers():
+    rng = np.random.default_rng(13)
+    top = np.concatenate(list(layout_corners(MACHINE).values()))
+    side = np.array([[1.7, -0.25, 1.13], [1.7, 0.25, 1.13], [1.7, 0.25, 0.63], [1.7, -0.25, 0.63],
+                     [-1.7, 0.25, 1.13], [-1.7, -0.25, 1.13], [-1.7, -0.25, 0.63], [-1.7, 0.25, 0.63]])
+    lay = np.concatenate([top, side])
+    mapped = lay.copy()
+    mapped[:, 2] = 1.5 + (mapped[:, 2] - 1.5) * 1.02
+    mapped = correct.Sim3(1.001, euler_to_matrix(0.1, 0.0, 3.0), np.array([0.01, 0.0, 0.0])).apply(mapped)
+    mapped += rng.normal(scale=0.001, size=mapped.shape)
+    k, k_std = correct.estimate_marker_vertical_stretch(mapped, lay)
+    assert k == pytest.approx(1.02, abs=3 * k_std) and k_std < 0.005
