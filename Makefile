@@ -22,6 +22,8 @@ test: $(VENV)/.installed
 
 bench: $(VENV)/.installed
 	$(PY) bench/recorder.py
+	$(PY) bench/ftp.py
+	$(PY) bench/zenoh.py
 
 # On the site computer, as root: user, venv in /opt/slopemap, config, systemd unit, udev rules.
 install:
