@@ -64,10 +64,11 @@ def _true_pixels(cam: dict, intr: dict, X_world: np.ndarray) -> np.ndarray | Non
     return px + 0.5  # COLMAP's pixel convention
 
 
-def map_point(rec, truth: dict, X_world: np.ndarray, to_w) -> tuple[np.ndarray | None, int]:
-    """The map's {W} estimate of a true world point: its true pixels triangulated with the model's cameras."""
-    # The daemon stores photos as "<image_index>_<camera file name>" (daemon/photos.py); truth knows
-    # the camera's own names. Match on either.
+def images_by_name(rec) -> dict:
+    """Registered images by name, also under the camera's own file name.
+
+    The daemon stores photos as "<image_index>_<camera file name>" (daemon/photos.py); truth knows the
+    camera's own names. Match on either."""
     by_name = {}
     for i in rec.reg_image_ids():
         name = rec.image(i).name
@@ -75,6 +76,12 @@ def map_point(rec, truth: dict, X_world: np.ndarray, to_w) -> tuple[np.ndarray |
         head, _, tail = name.partition("_")
         if head.isdigit() and tail:
             by_name.setdefault(tail, rec.image(i))
+    return by_name
+
+
+def map_point(rec, truth: dict, X_world: np.ndarray, to_w) -> tuple[np.ndarray | None, int]:
+    """The map's {W} estimate of a true world point: its true pixels triangulated with the model's cameras."""
+    by_name = images_by_name(rec)
     intr = truth["intrinsics"]["true"]
     box = truth["machine"]["body"]["box_machine_frame"]
     Rm = np.asarray(truth["machine"]["R_world_machine"], float)
@@ -224,15 +231,7 @@ def _camera_alignment(rec, truth: dict, to_w) -> dict | None:
     """How the map's camera centres sit against the true ones (in {W}): the map's own scale and tilt error."""
     from .correct import umeyama_sim3
 
-    # The daemon stores photos as "<image_index>_<camera file name>" (daemon/photos.py); truth knows
-    # the camera's own names. Match on either.
-    by_name = {}
-    for i in rec.reg_image_ids():
-        name = rec.image(i).name
-        by_name[name] = rec.image(i)
-        head, _, tail = name.partition("_")
-        if head.isdigit() and tail:
-            by_name.setdefault(tail, rec.image(i))
+    by_name = images_by_name(rec)
     est, tru = [], []
     for cam in truth["cameras"]:
         im = by_name.get(cam["name"])
