@@ -1,15 +1,27 @@
-"""Our pipeline against pycolmap's defaults on the same simulated flight, side by side.
+"""Our pipeline against pycolmap's defaults on the same photos, side by side, in one run.
 
     python bench/pipeline.py [--scenario paper|demo|tiny|FILE] [--calibrated] [--skip-baseline]
+    python bench/pipeline.py --images DIR [--camera FILE] [--skip-baseline]
 
-Ours: the flight record of the simulated site (written as the daemon writes it), processed by
-`process_record` with the `fast` preset: per-stage times, registered photos and the accuracy table
-against the site's truth. Baseline: pycolmap with default options on the same photos — default SIFT
-extraction, exhaustive matching, incremental mapping — timed per stage, with its registered photos
-and points (it has no scale or slope: those need our marker and IMU stages). Prints the ratio.
+Simulated site (default, `paper`): the flight record written as the daemon writes it, processed by
+`process_record` with the `fast` preset twice:
+  * cold: nothing cached, every stage timed (what offline processing of a record costs);
+  * after disarm: the photos' features already in the flight's feature cache, as the daemon leaves
+    them when it describes each photo during the flight (daemon/feature_warmer.py): what runs after
+    the landing. The daemon adds its own few seconds before this (the 5 s post-flight window, the
+    flight record); `slopemap demo --scenario paper` measures landing to published map end to end.
+Both print per-stage times, registered photos and the accuracy table against the site's truth.
 
-Issue 8's targets: the corrected map within 120 s of disarm on two cores for `paper`, and ≥ 10×
-faster than the baseline. The real-photo case (`--images DIR` with GPS EXIF) is not written yet.
+Baseline: pycolmap with default options on the same photos — default SIFT extraction, exhaustive
+matching, incremental mapping — timed per stage, with its registered photos, points and reprojection
+error. It has no scale or slope (those need our marker and IMU stages), so its accuracy is the model's
+own: camera centres against the truth after the best similarity transform.
+
+Real photos (`--images DIR`): any folder of drone photos with GPS in EXIF; SfM only (no markers or
+IMU): our SfM stages (GPS footprint pairs) against the same baseline.
+
+Issue 8's targets: for `paper`, the corrected map within 120 s of disarm on two cores, and ≥ 10× faster
+than the baseline.
 """
 
 from __future__ import annotations
@@ -22,25 +34,44 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the flight-record writer the pipeline's own tests use
 
 
-def run_ours(site, files, work: Path, calibrated: bool) -> dict:
-    from pipeline_simrecord import write_sim_flight_record
-
+def run_ours(record: Path, out: Path, camera: Path | None, truth: Path | None, seed_features: Path | None = None
+             ) -> dict:
     from slopemap.pipeline.evaluate import evaluate
     from slopemap.pipeline.process import process_record
 
-    record = write_sim_flight_record(site, files.out_dir, work / "flight.mcap")
-    out = work / "ours"
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    if seed_features is not None:
+        shutil.copytree(seed_features, out / "features")
     t0 = time.perf_counter()
-    report = process_record(record, out, "fast", camera_file=files.camera if calibrated else None)
-    wall = time.perf_counter() - t0
-    result = {"wall_s": wall, "report": report.data}
-    if report.ok:
-        result["evaluation"] = evaluate(out, files.truth, write=False)
+    report = process_record(record, out, "fast", camera_file=camera)
+    result = {"wall_s": time.perf_counter() - t0, "report": report.data}
+    if report.ok and truth is not None:
+        result["evaluation"] = evaluate(out, truth, write=False)
     return result
+
+
+def run_ours_sfm_only(images: Path, camera: Path | None, work: Path) -> dict:
+    """Our SfM stages on a folder of photos (no markers, no IMU: nothing to correct)."""
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.reconstruct import reconstruct
+    from slopemap.pipeline.source import AttitudeInput, FlightInput, photos_in_folder
+
+    conf = get_conf("fast")
+    records, cam, skipped = photos_in_folder(images, camera, conf["camera"]["model"])
+    flight = FlightInput(images.name, images, records, cam, AttitudeInput(0, 0, 0, 0, 0, None, "given", "manual"),
+                         None, skipped_images=skipped)
+    t0 = time.perf_counter()
+    sfm = reconstruct(flight, work, conf, feature_cache=work / "features")
+    return {"wall_s": time.perf_counter() - t0, "sfm": sfm.to_json_dict(),
+            "gps_photos": sum(r.has_gps for r in records), "skipped": skipped}
 
 
 def run_baseline(photos: Path, work: Path) -> dict:
@@ -48,7 +79,10 @@ def run_baseline(photos: Path, work: Path) -> dict:
 
     db = work / "baseline.db"
     out = work / "baseline"
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    db.unlink(missing_ok=True)
     times = {}
     t = time.perf_counter()
     pycolmap.extract_features(db, photos)
@@ -61,53 +95,156 @@ def run_baseline(photos: Path, work: Path) -> dict:
     times["mapping"] = time.perf_counter() - t
     times["total"] = sum(times.values())
     best = max(maps.values(), key=lambda r: r.num_reg_images()) if maps else None
-    return {"timings_s": times, "registered": best.num_reg_images() if best else 0,
-            "points": best.num_points3D() if best else 0}
+    res = {"timings_s": times, "registered": best.num_reg_images() if best else 0,
+           "points": best.num_points3D() if best else 0,
+           "mean_reproj_px": float(best.compute_mean_reprojection_error()) if best else None}
+    if best is not None:
+        best.write(out)
+    return res
+
+
+def camera_centre_rmse(model_dir: Path, truth_path: Path) -> dict | None:
+    """Baseline accuracy: its camera centres against the true ones after the best similarity."""
+    import pycolmap
+
+    from slopemap.pipeline.correct import umeyama_sim3
+
+    truth = json.loads(truth_path.read_text())
+    true_c = {c["name"]: np.array(c["centre"], float) for c in truth["cameras"]}
+    rec = pycolmap.Reconstruction(str(model_dir))
+    pairs = [(rec.image(i).projection_center(), true_c[rec.image(i).name]) for i in rec.reg_image_ids()
+             if rec.image(i).name in true_c]
+    if len(pairs) < 3:
+        return None
+    a = np.array([p[0] for p in pairs])
+    b = np.array([p[1] for p in pairs])
+    resid = b - umeyama_sim3(a, b).apply(a)
+    return {"images": len(pairs), "rmse_after_sim3_m": float(np.sqrt((resid ** 2).sum(axis=1).mean()))}
+
+
+def _print_ours(title: str, res: dict) -> None:
+    rep = res["report"]
+    print(f"\n{title}: status {rep.get('status')}, wall {res['wall_s']:.1f} s")
+    for stage, secs in rep.get("timings_s", {}).items():
+        print(f"  {stage:<14} {secs:8.1f} s")
+    sfm = rep.get("sfm") or {}
+    if sfm:
+        f = sfm.get("features") or {}
+        print(f"  registered {sfm['registered']}/{sfm['images']}, points {sfm['points']}, pairs {sfm['pairs']} "
+              f"({sfm['pairing']}), reprojection {sfm['mean_reproj_px']:.3f} px; features: "
+              f"{f.get('from_cache', 0)} from the cache, {f.get('extracted', 0)} extracted, "
+              f"{f.get('keypoints_mean', 0):.0f} per photo")
+    if "evaluation" in res:
+        from slopemap.pipeline.evaluate import format_table
+
+        print(format_table(res["evaluation"]))
+    if rep.get("failure"):
+        print(f"  failure: {rep['failure']}")
+
+
+def _print_baseline(base: dict, n: int) -> None:
+    print("\npycolmap defaults (default SIFT, exhaustive matching, incremental mapping):")
+    for stage, secs in base["timings_s"].items():
+        print(f"  {stage:<14} {secs:8.1f} s")
+    reproj = base.get("mean_reproj_px")
+    print(f"  registered {base['registered']}/{n}, points {base['points']}"
+          + (f", reprojection {reproj:.3f} px" if reproj is not None else ""))
+    if base.get("cameras"):
+        c = base["cameras"]
+        print(f"  camera centres vs truth after a similarity: RMSE {c['rmse_after_sim3_m']:.4f} m "
+              f"over {c['images']} photos (no scale or slope: it has no markers or IMU)")
+
+
+def bench_site(args, work: Path) -> dict:
+    from pipeline_simrecord import write_sim_flight_record
+
+    from slopemap.drivers.sim.site.site import Site
+
+    site = Site.load(args.scenario)
+    files = site.write(work / "site")
+    n = len(list(files.photos_dir.glob("*")))
+    print(f"scenario {args.scenario}: {n} photos in {files.photos_dir}", flush=True)
+    record = write_sim_flight_record(site, files.out_dir, work / "flight.mcap")
+    camera = files.camera if args.calibrated else None
+    label = "fast preset" + (", calibrated" if args.calibrated else "")
+    cold = run_ours(record, work / "ours-cold", camera, files.truth)
+    _print_ours(f"ours, cold ({label}; nothing cached)", cold)
+    warm = None
+    if (work / "ours-cold" / "features").is_dir():
+        warm = run_ours(record, work / "ours", camera, files.truth, seed_features=work / "ours-cold" / "features")
+        _print_ours(f"ours, after disarm ({label}; features described during the flight)", warm)
+    out = {"scenario": args.scenario, "photos": n, "cold": _strip(cold), "after_disarm": _strip(warm)}
+    if not args.skip_baseline:
+        base = run_baseline(files.photos_dir, work)
+        base["cameras"] = camera_centre_rmse(work / "baseline", files.truth) if base["registered"] else None
+        _print_baseline(base, n)
+        out["baseline"] = base
+        _print_ratios(base["timings_s"]["total"], cold["report"]["timings_s"].get("sfm"),
+                      warm["report"]["timings_s"].get("total") if warm else None)
+    return out
+
+
+def bench_images(args, work: Path) -> dict:
+    images = args.images.resolve()
+    ours = run_ours_sfm_only(images, args.camera, work / "ours")
+    s = ours["sfm"]
+    n = s["images"]
+    print(f"\nours (fast preset, SfM only): {n} photos ({ours['gps_photos']} with GPS EXIF), wall {ours['wall_s']:.1f} s")
+    for stage, secs in s["timings_s"].items():
+        print(f"  {stage:<14} {secs:8.1f} s")
+    print(f"  registered {s['registered']}/{n}, points {s['points']}, pairs {s['pairs']} ({s['pairing']}), "
+          f"reprojection {s['mean_reproj_px']:.3f} px")
+    out = {"images": str(images), "ours": ours}
+    if not args.skip_baseline:
+        base = run_baseline(images, work)
+        _print_baseline(base, n)
+        out["baseline"] = base
+        _print_ratios(base["timings_s"]["total"], sum(s["timings_s"].values()), None)
+    return out
+
+
+def _print_ratios(base_total: float, ours_sfm: float | None, ours_after_disarm: float | None) -> None:
+    if ours_sfm:
+        print(f"\nSfM speed-up, ours (cold) vs defaults: {base_total / ours_sfm:.1f}x "
+              f"({base_total:.1f} s vs {ours_sfm:.1f} s)")
+    if ours_after_disarm:
+        print(f"defaults' SfM alone vs our whole pipeline after disarm: {base_total / ours_after_disarm:.1f}x "
+              f"({base_total:.1f} s vs {ours_after_disarm:.1f} s)")
+
+
+def _strip(res: dict | None) -> dict | None:
+    if res is None:
+        return None
+    rep = res["report"]
+    return {"wall_s": res["wall_s"], "timings_s": rep.get("timings_s"), "status": rep.get("status"),
+            "sfm": {k: (rep.get("sfm") or {}).get(k) for k in ("registered", "images", "points", "pairs",
+                                                                "mean_reproj_px", "features")},
+            "evaluation": res.get("evaluation")}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--calibrated", action="store_true", help="give the pipeline the camera file")
+    ap.add_argument("--images", type=Path, default=None, help="a folder of real drone photos with GPS EXIF")
+    ap.add_argument("--camera", type=Path, default=None, help="camera file for --images (else guessed)")
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="work folder to keep (default: a temp folder)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args(argv)
 
-    from slopemap.drivers.sim.site.site import Site
+    import pycolmap
 
+    pycolmap.logging.minloglevel = 1
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     work.mkdir(parents=True, exist_ok=True)
-    site = Site.load(args.scenario)
-    files = site.write(work / "site")
-    n = len(list(files.photos_dir.glob("*")))
-    print(f"scenario {args.scenario}: {n} photos in {files.photos_dir}", flush=True)
-
-    ours = run_ours(site, files, work, args.calibrated)
-    rep = ours["report"]
-    print(f"\nours (fast preset{', calibrated' if args.calibrated else ''}): status {rep.get('status')}, "
-          f"wall {ours['wall_s']:.1f} s")
-    for stage, secs in rep.get("timings_s", {}).items():
-        print(f"  {stage:<14} {secs:8.1f} s")
-    if rep.get("sfm"):
-        print(f"  registered {rep['sfm']['registered']}/{rep['sfm']['images']}, points {rep['sfm']['points']}")
-    if "evaluation" in ours:
-        from slopemap.pipeline.evaluate import format_table
-
-        print(format_table(ours["evaluation"]))
-    if not args.skip_baseline:
-        base = run_baseline(files.photos_dir, work)
-        print("\npycolmap defaults (default SIFT, exhaustive matching, incremental mapping):")
-        for stage, secs in base["timings_s"].items():
-            print(f"  {stage:<14} {secs:8.1f} s")
-        print(f"  registered {base['registered']}/{n}, points {base['points']}")
-        ours_sfm = rep.get("timings_s", {}).get("sfm")
-        if ours_sfm:
-            print(f"\nSfM speed-up, ours vs defaults: {base['timings_s']['total'] / ours_sfm:.1f}x "
-                  f"({base['timings_s']['total']:.1f} s vs {ours_sfm:.1f} s)")
-    (work / "bench.json").write_text(json.dumps({"ours": {k: v for k, v in ours.items() if k != "report"},
-                                                 "timings_s": rep.get("timings_s")}, default=str, indent=1))
-    if args.keep is None:
-        shutil.rmtree(work, ignore_errors=True)
+    try:
+        figures = bench_images(args, work) if args.images else bench_site(args, work)
+        if args.json:
+            args.json.write_text(json.dumps(figures, default=str, indent=1))
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

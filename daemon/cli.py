@@ -91,7 +91,7 @@ def _cmd_sim_imu(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    return run_demo(Path(args.data_dir), seconds=args.seconds, scenario=args.scenario)
+    return run_demo(Path(args.data_dir), seconds=args.seconds, scenario=args.scenario, time_scale=args.time_scale)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -161,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--data-dir", default="demo-data", help="where the demo's recordings go")
     d.add_argument("--seconds", type=float, default=900.0, help="give up after this long")
     d.add_argument("--scenario", default="demo", help="the simulated site's scenario (demo, tiny, paper or a file)")
+    d.add_argument("--time-scale", type=float, default=2.0,
+                   help="how much faster than real time the UAV flies (1: as in the field)")
     d.set_defaults(func=_cmd_demo)
     return p
 

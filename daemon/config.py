@@ -119,6 +119,9 @@ class PipelineConfig:
     """Process each flight automatically once its flight record is written."""
     preset: str = "fast"
     """A named pipeline configuration (pipeline/confs.py): ``fast`` or ``accurate``."""
+    prepare_features: bool = True
+    """Describe each photo (SIFT) as it arrives during the flight, in a low-priority child process, so
+    that after the landing the pipeline only matches and maps (daemon/feature_warmer.py)."""
 
 
 @dataclass(frozen=True)

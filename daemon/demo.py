@@ -137,6 +137,12 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
     print("\n" + summary_text(report))
     if report.get("status") != "ok":
         return 1
+    done = dict(service.flights_processed[-1][1]) if service.flights_processed else {}
+    if "after_disarm_s" in done:
+        feats = (report.get("sfm") or {}).get("features") or {}
+        print(f"\ndemo: the corrected map was published {done['after_disarm_s']:.0f} s after the UAV disarmed "
+              f"(pipeline {done.get('processing_s', float('nan')):.0f} s; {feats.get('from_cache', 0)} of "
+              f"{feats.get('photos', 0)} photos described during the flight)")
     print(f"\ndemo: products in {out}: report.html, report.json, model/ (COLMAP, in the world frame), "
           f"cloud PLY, DEM and slope rasters")
     print("\ndemo: accuracy against the simulated site's truth:")

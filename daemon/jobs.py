@@ -29,25 +29,30 @@ EventCallback = Callable[[str, str, dict], None]
 PENDING_STATES = ("recorded", "queued", "processing")
 
 
-def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
-    cmd = [sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf]
-    if shutil.which("ionice"):
-        cmd = ["ionice", "-c", "3", *cmd]  # idle I/O class: the recorder's fsyncs go first
-    return cmd
+def low_priority(cmd: list[str]) -> list[str]:
+    """`cmd` in the idle I/O class (the recorder's fsyncs go first); start it with `lower_priority`."""
+    return ["ionice", "-c", "3", *cmd] if shutil.which("ionice") else cmd
 
 
-def _lower_priority() -> None:
+def lower_priority() -> None:
+    """preexec_fn of the pipeline's children: nice 10, so recording never waits for the CPU."""
     os.nice(10)
+
+
+def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
+    return low_priority([sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf])
 
 
 class PipelineJobs:
     def __init__(self, store: Store, flights_dir: Path, *, on_event: EventCallback,
-                 on_done: Callable[[str, dict], None] | None = None, conf: str = "fast"):
+                 on_done: Callable[[str, dict], None] | None = None, conf: str = "fast",
+                 before_process: Callable[[str], object] | None = None):
         self.store = store
         self.flights_dir = flights_dir
         self._on_event = on_event
         self._on_done = on_done
         self.conf = conf
+        self._before_process = before_process
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._child: subprocess.Popen | None = None
@@ -95,12 +100,19 @@ class PipelineJobs:
         record = self.flights_dir / flight_id / "flight.mcap"
         out = self.flights_dir / flight_id
         self.current = flight_id
+        before = self.store.flight(flight_id)
+        reprocess = before is not None and before.reason == "reprocess requested"
+        if self._before_process is not None:
+            try:
+                self._before_process(flight_id)  # the feature warmer hands over to the pipeline
+            except Exception:  # noqa: BLE001
+                log.exception("before-process hook failed for %s", flight_id)
         self.store.set_flight_state(flight_id, "processing")
         self._on_event("info", "flight.processing", {"flight": flight_id, "conf": self.conf})
         t0 = time.monotonic()
         try:
             self._child = subprocess.Popen(child_command(record, out, self.conf), stdout=subprocess.PIPE,
-                                           stderr=subprocess.PIPE, text=True, preexec_fn=_lower_priority)
+                                           stderr=subprocess.PIPE, text=True, preexec_fn=lower_priority)
         except OSError as e:
             self._finish(flight_id, "failed", f"cannot start the pipeline: {e}", {})
             return
@@ -129,7 +141,11 @@ class PipelineJobs:
         report = self._read_report(out)
         seconds = round(time.monotonic() - t0, 1)
         if rc == 0 and report.get("status") == "ok":
-            self._finish(flight_id, "done", "", {**report, "processing_s": seconds})
+            extra = {"processing_s": seconds}
+            if before is not None and before.end_ns and not reprocess:
+                # The figure a crew waits on: landing (disarm) to the corrected map.
+                extra["after_disarm_s"] = round((time.time_ns() - before.end_ns) / 1e9, 1)
+            self._finish(flight_id, "done", "", {**report, **extra})
             return
         if rc < 0:
             reason = f"pipeline crashed (signal {-rc}); last output: {' | '.join(stderr_tail[-3:])}"
@@ -186,8 +202,9 @@ def summarise(report: dict) -> dict:
     total = (report.get("timings_s") or {}).get("total")
     if isinstance(total, (int, float)):
         out["pipeline_s"] = total
-    if "processing_s" in report:
-        out["processing_s"] = report["processing_s"]
+    for key in ("processing_s", "after_disarm_s"):
+        if key in report:
+            out[key] = report[key]
     if report.get("failure"):
         out["failure"] = report["failure"]
     return out

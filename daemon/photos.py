@@ -138,6 +138,7 @@ class PhotoRetriever:
 
     def __init__(self, store: Store, flights_dir: Path, source, *, on_event: EventCallback,
                  on_images_complete: Callable[[str], None], request_missing: Callable[[int, int], None] | None = None,
+                 on_photo: Callable[[str, Path], None] | None = None,
                  max_attempts: int = 6, missing_request_interval_s: float = 2.0, max_missing_requests: int = 8,
                  retry_backoff_s: float = 2.0):
         self.store = store
@@ -146,6 +147,7 @@ class PhotoRetriever:
         self._on_event = on_event
         self._on_images_complete = on_images_complete
         self._request_missing = request_missing
+        self._on_photo = on_photo
         self.max_attempts = max_attempts
         self.missing_request_interval_s = missing_request_interval_s
         self.max_missing_requests = max_missing_requests
@@ -244,6 +246,11 @@ class PhotoRetriever:
                             "reason": f"{type(e).__name__}: {e}"})
             return
         self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
+        if self._on_photo is not None:
+            try:
+                self._on_photo(flight_id, dest)
+            except Exception:  # noqa: BLE001 - describing early is an optimisation, never a failure
+                log.exception("photo hook failed for %s", dest)
         done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
         dt = time.monotonic() - t0
         self._on_event("info", "photo.downloaded", {"flight": flight_id, "image_index": row.image_index,

@@ -84,6 +84,7 @@ class Service:
         self.sim = None
         self.uav = None
         self.jobs = None
+        self.warmer = None
         self.publisher = None
         self.store = None
         self.imu_raw: RawBatcher | None = None
@@ -168,9 +169,14 @@ class Service:
         if cfg.mavlink.enabled:
             from .uav import UavService
 
+            if cfg.pipeline.enabled and cfg.pipeline.prepare_features:
+                from .feature_warmer import FeatureWarmer
+
+                self.warmer = FeatureWarmer(cfg.storage.data_dir / "flights", cfg.pipeline.preset, on_event=self.event)
             try:
                 self.uav = UavService(cfg, r, self.store, event=self.event, recordings_dir=rec_dir,
-                                      on_flight_recorded=self._on_flight_recorded)
+                                      on_flight_recorded=self._on_flight_recorded,
+                                      on_photo=self.warmer.add if self.warmer else None)
                 self.uav.link.open()
             except (OSError, ValueError) as e:
                 raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
@@ -182,7 +188,8 @@ class Service:
                 from .jobs import PipelineJobs
 
                 self.jobs = PipelineJobs(self.store, cfg.storage.data_dir / "flights", on_event=self.event,
-                                         on_done=self._on_flight_processed, conf=cfg.pipeline.preset)
+                                         on_done=self._on_flight_processed, conf=cfg.pipeline.preset,
+                                         before_process=self.warmer.stop_flight if self.warmer else None)
                 self.jobs.start()
             self.uav.start()
         if cfg.zenoh.enabled:
@@ -279,6 +286,8 @@ class Service:
             self.jobs.stop()
         if self.uav is not None:
             self.uav.stop()
+        if self.warmer is not None:
+            self.warmer.stop()
         if self.recorder is not None:
             if self.reader is not None:
                 self.event("info", "daemon.stopping", self._reader_fields())

@@ -40,7 +40,8 @@ to write as JSON arrays than everything else together."""
 
 class UavService:
     def __init__(self, cfg: Config, recorder: McapRecorder, store: Store, *, event: EventCallback,
-                 recordings_dir: Path, on_flight_recorded: Callable[[str, Path], None] | None = None):
+                 recordings_dir: Path, on_flight_recorded: Callable[[str, Path], None] | None = None,
+                 on_photo: Callable[[str, Path], None] | None = None):
         self.cfg = cfg
         self.recorder = recorder
         self.store = store
@@ -72,7 +73,7 @@ class UavService:
         self.photo_source = source
         self.retriever = PhotoRetriever(store, self.flights_dir, source, on_event=event,
                                         on_images_complete=self._on_images_complete,
-                                        request_missing=self._request_capture)
+                                        request_missing=self._request_capture, on_photo=on_photo)
         self._resume_open_flight()
 
     # -- lifecycle ------------------------------------------------------------------------------

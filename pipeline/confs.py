@@ -16,11 +16,14 @@ _BASE: dict[str, Any] = {
         # Long side of the image features are extracted on. Survey photos are far larger than SfM
         # needs; 1600 px keeps the marker-corner precision (markers are detected on full-size photos).
         "max_image_size": 1600,
-        "max_num_features": 4096,
+        # SIFT keeps up to this many keypoints (each may carry two orientations, so about twice as
+        # many descriptors). On the paper flight 2048 matches in 24 s and maps in 33 s where 4096
+        # took 53 s and 70 s, with the same scale and slope errors (bench/README.md).
+        "max_num_features": 2048,
         # SIFT on the 2× upsampled image (-1) finds several times more features on small photos but
         # costs ~5× the time; "auto": -1 below 1000 px on the long side, else 0.
         "first_octave": "auto",
-        "num_threads": -1,
+        "num_threads": -1,              # extraction processes; -1: one per core
     },
     "pairs": {
         # GPS priors → pairs whose ground footprints overlap (hloc's pairs_from_poses, for nadir
@@ -39,7 +42,12 @@ _BASE: dict[str, Any] = {
         "ba_refine_extra_params": True,
         "init_min_num_inliers": 100,
         "ba_global_max_num_iterations": 50,
-        "ba_local_max_num_iterations": 25,
+        "ba_local_max_num_iterations": 10,
+        # Global BA each time the model grows by this factor (COLMAP: 1.1). Local BA keeps the growing
+        # model in shape between them and a final global BA always runs: on the paper flight 2.0 maps
+        # in 66 s instead of 142 s with the same points and reprojection error (bench/README.md).
+        "ba_global_frames_ratio": 2.0,
+        "ba_global_points_ratio": 2.0,
         "num_threads": -1,
         "random_seed": 0,
         "min_registered_images": 3,
@@ -97,7 +105,8 @@ CONFS: dict[str, dict[str, Any]] = {
 }
 CONFS["accurate"]["features"].update(max_image_size=2400, max_num_features=8192)
 CONFS["accurate"]["pairs"].update(max_neighbors=30, min_footprint_overlap=0.1)
-CONFS["accurate"]["mapper"].update(ba_global_max_num_iterations=100, ba_local_max_num_iterations=40)
+CONFS["accurate"]["mapper"].update(ba_global_max_num_iterations=100, ba_local_max_num_iterations=40,
+                                   ba_global_frames_ratio=1.1, ba_global_points_ratio=1.1)
 CONFS["accurate"]["terrain"].update(cell_m=0.2)
 
 

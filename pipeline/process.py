@@ -179,7 +179,8 @@ def process(flight: FlightInput, out_dir, conf: dict | str | None = None, progre
                            "mapper": conf["mapper"], "camera": conf["camera"], "cam": flight.camera.to_json_dict(),
                            "images": [im.name for im in flight.images]})
         _stage_key(work / "sfm", sfm_key)
-        sfm = reconstruct(flight, work, conf, progress=say)
+        # The daemon fills out/features while the UAV is still flying (pipeline/features.py).
+        sfm = reconstruct(flight, work, conf, progress=say, feature_cache=out / "features")
         rep["sfm"] = sfm.to_json_dict()
         rep["timings_s"].update({f"sfm.{k}": v for k, v in sfm.timings_s.items()})
         rep["skipped_stages"] += [f"sfm.{s}" for s in sfm.skipped_stages]

@@ -8,8 +8,10 @@ from the camera file or CAMERA_INFORMATION when known.
 Pairs: with GPS priors, photos whose ground footprints overlap (each footprint is the photo's ground
 rectangle, approximated by a circle around where its optical axis meets the ground — that handles
 both flying heights and oblique photos); without priors, sequential neighbours, or every pair for a
-small set. Features are extracted on images resized to `features.max_image_size`; COLMAP stores the
-keypoints in full-size pixel coordinates, so the model's camera is the full-size one.
+small set. Features come from the flight's feature cache (`pipeline/features.py`: the daemon describes
+each photo during the flight), the rest are extracted here by one worker process per core; they are
+described on photos resized to `features.max_image_size` and stored in full-size pixel coordinates, so
+the model's camera is the full-size one.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ class SfmResult:
     timings_s: dict = field(default_factory=dict)
     skipped_stages: list = field(default_factory=list)
     unregistered: list = field(default_factory=list)
+    features: dict = field(default_factory=dict)
+    """Where the features came from: photos, from_cache, extracted, keypoints_mean."""
 
     def to_json_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -139,36 +143,43 @@ def _camera_params_str(params) -> str:
     return ",".join(repr(float(v)) for v in params)
 
 
-def extract(flight: FlightInput, sfm_dir: Path, conf: dict) -> tuple[Path, bool]:
+def extract(flight: FlightInput, sfm_dir: Path, conf: dict, cache_dir: Path | None = None,
+            progress: Progress | None = None) -> tuple[Path, bool, dict]:
+    """The database with every photo's features: from the feature cache (the daemon fills it while the
+    UAV flies) where it has them, extracted here in parallel where not."""
     import pycolmap
+
+    from .features import FeatureCache, extract_all, write_database
 
     db = sfm_dir / "database.db"
     done = sfm_dir / "features.done"
     if done.exists() and db.exists():
-        return db, True
+        try:
+            info = json.loads(done.read_text())
+        except ValueError:
+            info = {}
+        return db, True, info if isinstance(info, dict) else {}
     if db.exists():
         db.unlink()
+    names = [im.name for im in flight.images]
+    cache = FeatureCache(cache_dir if cache_dir is not None else sfm_dir / "features")
+    workers = int(conf["features"]["num_threads"])
+
+    def tick(i: int, n: int) -> None:
+        if progress and (i == n or i % 5 == 0):
+            progress("features", i / n, f"{i}/{n} photos")
+
+    feats, hits = extract_all([flight.images_dir / n for n in names], conf["features"], cache,
+                              workers=workers, progress=tick)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = flight.camera.model
     reader.camera_params = _camera_params_str(flight.camera.params)
-    fo = pycolmap.FeatureExtractionOptions()
-    fo.max_image_size = int(conf["features"]["max_image_size"])
-    fo.num_threads = int(conf["features"]["num_threads"])
-    fo.use_gpu = False
-    fo.sift.max_num_features = int(conf["features"]["max_num_features"])
-    octave = conf["features"]["first_octave"]
-    if octave == "auto":
-        long_side = max(flight.camera.width, flight.camera.height)
-        if fo.max_image_size > 0:
-            long_side = min(long_side, fo.max_image_size)
-        octave = -1 if long_side < 1000 else 0
-    fo.sift.first_octave = int(octave)
-    names = [im.name for im in flight.images]
-    pycolmap.extract_features(db, flight.images_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=fo, device=pycolmap.Device.cpu)
+    write_database(db, flight.images_dir, names, feats, reader)
     _write_pose_priors(db, flight)
-    done.write_text("ok\n")
-    return db, False
+    info = {"photos": len(names), "from_cache": hits, "extracted": len(names) - hits,
+            "keypoints_mean": round(sum(len(f) for f in feats.values()) / max(1, len(feats)), 1)}
+    done.write_text(json.dumps(info) + "\n")
+    return db, False, info
 
 
 def _write_pose_priors(db_path: Path, flight: FlightInput) -> None:
@@ -181,6 +192,9 @@ def _write_pose_priors(db_path: Path, flight: FlightInput) -> None:
     by_name = {im.name: p for im, g, p in zip(flight.images, ok, _expand(ok, pos)) if g}
     db = pycolmap.Database.open(db_path)
     try:
+        # COLMAP's importer writes priors of its own from EXIF GPS (WGS84); ours are the same fixes (or
+        # the capture messages') in the local metric frame, one per photo.
+        db.clear_pose_priors()
         for image in db.read_all_images():
             p = by_name.get(image.name)
             if p is None:
@@ -270,6 +284,8 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, progres
     opts.ba_refine_extra_params = bool(mc["ba_refine_extra_params"])
     opts.ba_global_max_num_iterations = int(mc["ba_global_max_num_iterations"])
     opts.ba_local_max_num_iterations = int(mc["ba_local_max_num_iterations"])
+    opts.ba_global_frames_ratio = float(mc["ba_global_frames_ratio"])
+    opts.ba_global_points_ratio = float(mc["ba_global_points_ratio"])
     opts.mapper.init_min_num_inliers = int(mc["init_min_num_inliers"])
     opts.mapper.abs_pose_refine_focal_length = refine
     n_images = len(flight.images)
@@ -290,8 +306,11 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, progres
     return best
 
 
-def reconstruct(flight: FlightInput, workdir: Path, conf: dict, progress: Progress | None = None) -> SfmResult:
-    """Run (or resume) SfM; raises `ReconstructionError` when too few photos register."""
+def reconstruct(flight: FlightInput, workdir: Path, conf: dict, progress: Progress | None = None,
+                feature_cache: Path | None = None) -> SfmResult:
+    """Run (or resume) SfM; raises `ReconstructionError` when too few photos register.
+
+    `feature_cache`: a `features.FeatureCache` folder to take (and leave) each photo's features in."""
     import pycolmap
 
     sfm_dir = Path(workdir) / "sfm"
@@ -321,7 +340,7 @@ def reconstruct(flight: FlightInput, workdir: Path, conf: dict, progress: Progre
             progress(name, 1.0, f"{timings[name]:.1f} s")
         return out
 
-    db, sk = stage("features", lambda: extract(flight, sfm_dir, conf))
+    db, sk, feature_info = stage("features", lambda: extract(flight, sfm_dir, conf, feature_cache, progress))
     if sk:
         skipped.append("features")
     pairs_path, method, npairs, sk = stage("pairs", lambda: make_pairs(flight, sfm_dir, conf))
@@ -351,6 +370,6 @@ def reconstruct(flight: FlightInput, workdir: Path, conf: dict, progress: Progre
                        {"model": cam.model.name, "width": cam.width, "height": cam.height,
                         "params": [float(v) for v in cam.params], "prior": flight.camera.to_json_dict(),
                         "focal_change_pct": 100.0 * (cam.mean_focal_length() / flight.camera.focal_px - 1.0)},
-                       timings, skipped, unregistered)
+                       timings, skipped, unregistered, feature_info)
     summary.write_text(json.dumps(result.to_json_dict(), indent=1))
     return result

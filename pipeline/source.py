@@ -677,25 +677,8 @@ def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude
                       attitude_std_deg: float | None = None) -> FlightInput:
     """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles."""
     d = Path(images_dir)
-    if not d.is_dir():
-        raise InputError(f"images folder {str(d)!r} does not exist", code="no_images")
-    files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     layout = load_marker_layout(markers_file)
-    skipped, records = [], []
-    for i, p in enumerate(files):
-        why = _check_image_file(p)
-        if why:
-            skipped.append({"name": p.name, "reason": why})
-            continue
-        records.append(_exif_record(p, i))
-    if not records:
-        raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})",
-                         code="no_images", details={"skipped": skipped})
-    w, h = _image_size(d / records[0].name)
-    if camera_file is not None:
-        camera = load_camera_file(camera_file, w, h)
-    else:
-        camera = default_camera(w, h, camera_model)
+    records, camera, skipped = photos_in_folder(d, camera_file, camera_model)
     att = manual_attitude(attitude_rpy_deg)
     if attitude_std_deg is not None:
         att = AttitudeInput(att.roll_deg, att.pitch_deg, att.yaw_deg, attitude_std_deg, attitude_std_deg, None,
@@ -707,14 +690,37 @@ def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude
     return FlightInput(d.name, d, records, camera, att, layout, climb_limit_deg, "images", warnings, skipped)
 
 
+def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
+                     ) -> tuple[list[ImageRecord], CameraPrior, list[dict]]:
+    """The usable photos of a folder with their EXIF GPS, the camera, and the photos left out (why)."""
+    if not d.is_dir():
+        raise InputError(f"images folder {str(d)!r} does not exist", code="no_images")
+    files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    skipped, records = [], []
+    for i, p in enumerate(files):
+        why = _check_image_file(p)
+        if why:
+            skipped.append({"name": p.name, "reason": why})
+            continue
+        records.append(_exif_record(p, i))
+    if not records:
+        raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})",
+                         code="no_images", details={"skipped": skipped})
+    w, h = _image_size(d / records[0].name)
+    camera = load_camera_file(camera_file, w, h) if camera_file is not None else default_camera(w, h, camera_model)
+    return records, camera, skipped
+
+
 def _exif_record(path: Path, index: int) -> ImageRecord:
     """GPS from EXIF when the photo has it (DJI and most drones); else no prior."""
     try:
-        from .exif import read_gps
+        from ..drivers.exif import read_gps
         gps = read_gps(path)
     except Exception:  # noqa: BLE001 - EXIF is a bonus, never a reason to fail
         gps = None
     if gps is None:
         return ImageRecord(path.name, index)
-    lat, lon, alt = gps
-    return ImageRecord(path.name, index, None, lat, lon, alt)
+    lat, lon, alt, rel_alt = gps
+    if alt is None:
+        alt = rel_alt if rel_alt is not None else 0.0
+    return ImageRecord(path.name, index, None, lat, lon, alt, rel_alt)

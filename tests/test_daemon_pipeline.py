@@ -65,6 +65,16 @@ enabled = true
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "ok", report.get("failure")
     assert (out / "model").is_dir() and (out / "report.html").exists()
+    # Photos were described while the UAV flew; the pipeline took their features from the cache.
+    assert "event=features.prepared" in log
+    import re
+
+    done_line = next(line for line in log.splitlines() if "event=flight.done" in line)
+    after = float(re.search(r"after_disarm_s=([0-9.]+)", done_line).group(1))
+    assert 0 < after < 300, done_line
+    feats = report["sfm"]["features"]
+    assert feats["from_cache"] + feats["extracted"] == report["sfm"]["images"]
+    assert feats["from_cache"] >= report["sfm"]["images"] // 2, feats
     from slopemap.pipeline.evaluate import evaluate
 
     ev = evaluate(out, files.truth, write=False)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -165,7 +164,13 @@ class Site:
         return self.photos_dir / name
 
     def photo_bytes(self, shot: Shot | str) -> bytes:
-        return self.photo_path(shot).read_bytes()
+        """The photo as the drone's camera would store it: the rendered JPEG with its GPS in EXIF
+        (and the height over home as DJI-style XMP), the same position CAMERA_IMAGE_CAPTURED reports."""
+        from slopemap.drivers.exif import with_gps_exif
+
+        s = shot if isinstance(shot, Shot) else next(x for x in self.shots if x.name == shot)
+        lat, lon, alt = s.gps_geodetic
+        return with_gps_exif(self.photo_path(s).read_bytes(), lat, lon, alt, s.gps_rel_alt_m)
 
     def renderer(self) -> Renderer:
         """An in-process renderer (textures made or loaded from the cache), for tests and previews."""
@@ -231,7 +236,7 @@ class Site:
         if photos:
             pdir.mkdir(exist_ok=True)
             for s in self.shots:
-                shutil.copyfile(self.photo_path(s), pdir / s.name)
+                (pdir / s.name).write_bytes(self.photo_bytes(s))
         markers = out / "markers.toml"
         markers.write_text(marker_layout_toml(
             self.marker_corners_machine(),

@@ -1,0 +1,147 @@
+"""Photos described while the UAV is still flying, so the map is ready sooner after it lands.
+
+Photos come down over MAVLink FTP one by one during the flight; describing one (SIFT) takes about a
+second of one core. Left to the pipeline, the 81 photos of a survey cost most of a minute after the
+landing. Here each downloaded photo's path goes to a child process (`python -m
+slopemap.pipeline.features`, nice 10, idle I/O class) that writes its features into the flight's
+feature cache, ``flights/<id>/features/``; the pipeline later loads them from there. The cache is
+keyed by the photo's bytes and the preset's settings, so nothing here can make the map wrong: a photo
+the worker missed, or described with other settings, is simply described again by the pipeline.
+
+One child per flight, started at its first photo (with the photos already on disk, for a daemon
+restarted mid-flight). When the flight's processing starts the child is
+stopped (the pipeline, with every core, describes whatever is left); a child that dies is reported once
+and not restarted for that flight.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from typing import Callable
+
+from .jobs import low_priority, lower_priority
+
+log = logging.getLogger(__name__)
+
+EventCallback = Callable[[str, str, dict], None]
+
+
+def worker_command(cache_dir: Path, preset: str) -> list[str]:
+    return low_priority([sys.executable, "-m", "slopemap.pipeline.features", str(cache_dir), preset])
+
+
+class _Worker:
+    def __init__(self, flight_id: str, proc: subprocess.Popen):
+        self.flight_id = flight_id
+        self.proc = proc
+        self.sent = 0
+        self.described = 0
+        self.failed = 0
+        self.seconds = 0.0
+        self.reader = threading.Thread(target=self._read, name=f"features-{flight_id}", daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if "error" in msg:
+                self.failed += 1
+                log.warning("features of %s: %s", msg.get("photo"), msg["error"])
+            else:
+                self.described += 1
+                self.seconds += float(msg.get("seconds", 0.0))
+
+
+class FeatureWarmer:
+    def __init__(self, flights_dir: Path, preset: str, *, on_event: EventCallback):
+        self.flights_dir = flights_dir
+        self.preset = preset
+        self._on_event = on_event
+        self._lock = threading.Lock()
+        self._workers: dict[str, _Worker] = {}
+        self._dead: set[str] = set()
+
+    def add(self, flight_id: str, photo: Path) -> None:
+        """A photo of `flight_id` is complete on disk: have it described (never blocks for long)."""
+        with self._lock:
+            w = self._workers.get(flight_id)
+            todo = [photo]
+            if w is None and flight_id not in self._dead:
+                w = self._start(flight_id)
+                # Photos already down before this worker (a daemon restarted mid-flight) go first.
+                todo = [p for p in sorted(photo.parent.iterdir()) if p.is_file() and p != photo
+                        and not p.name.endswith((".part", ".part.json"))] + todo
+            if w is None:
+                return
+            if w.proc.poll() is not None:
+                self._report_dead(w)
+                return
+            try:
+                w.proc.stdin.write("".join(f"{p}\n" for p in todo))
+                w.proc.stdin.flush()
+                w.sent += len(todo)
+            except (BrokenPipeError, OSError):
+                self._report_dead(w)
+
+    def _start(self, flight_id: str) -> _Worker | None:
+        cache = self.flights_dir / flight_id / "features"
+        try:
+            proc = subprocess.Popen(worker_command(cache, self.preset), stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                    preexec_fn=lower_priority)
+        except OSError as e:
+            self._dead.add(flight_id)
+            self._on_event("warning", "features.unavailable", {"flight": flight_id, "reason": str(e)})
+            return None
+        w = _Worker(flight_id, proc)
+        self._workers[flight_id] = w
+        log.info("describing the photos of flight %s as they arrive (pid %d)", flight_id, proc.pid)
+        return w
+
+    def _report_dead(self, w: _Worker) -> None:
+        self._workers.pop(w.flight_id, None)
+        self._dead.add(w.flight_id)
+        self._on_event("warning", "features.worker_died",
+                       {"flight": w.flight_id, "returncode": w.proc.returncode, "described": w.described,
+                        "note": "the pipeline describes the remaining photos itself"})
+
+    def stop_flight(self, flight_id: str, timeout: float = 5.0) -> dict | None:
+        """Stop the flight's worker (its processing is about to start); what it did, or None."""
+        with self._lock:
+            w = self._workers.pop(flight_id, None)
+            self._dead.add(flight_id)
+        if w is None:
+            return None
+        if w.proc.poll() is None:
+            w.proc.send_signal(signal.SIGTERM)
+        try:
+            w.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            w.proc.kill()
+            w.proc.wait()
+        w.reader.join(2.0)
+        try:
+            w.proc.stdin.close()
+        except OSError:
+            pass
+        summary = {"flight": flight_id, "photos_sent": w.sent, "described": w.described, "failed": w.failed,
+                   "cpu_seconds": round(w.seconds, 1)}
+        self._on_event("info", "features.prepared", summary)
+        return summary
+
+    def stop(self) -> None:
+        for fid in list(self._workers):
+            self.stop_flight(fid, timeout=2.0)
+
+    def status(self) -> dict:
+        with self._lock:
+            return {fid: {"sent": w.sent, "described": w.described} for fid, w in self._workers.items()}
