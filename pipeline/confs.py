@@ -14,8 +14,9 @@ from .errors import InputError
 _BASE: dict[str, Any] = {
     "features": {
         # Long side of the image features are extracted on. Survey photos are far larger than SfM
-        # needs; 1600 px keeps the marker-corner precision (markers are detected on full-size photos).
-        "max_image_size": 1600,
+        # needs, and the markers are detected on the full-size photos anyway. On the paper flight
+        # (1600 × 1200) 1280 describes 27 % faster than 1600 with the same gauge and slope errors.
+        "max_image_size": 1280,
         # SIFT keeps up to this many keypoints (each may carry two orientations, so about twice as
         # many descriptors). On the paper flight 2048 matches in 24 s and maps in 33 s where 4096
         # took 53 s and 70 s, with the same scale and slope errors (bench/README.md).
@@ -29,7 +30,9 @@ _BASE: dict[str, Any] = {
         # GPS priors → pairs whose ground footprints overlap (hloc's pairs_from_poses, for nadir
         # photos); without priors: sequential for large sets, exhaustive up to `exhaustive_max`.
         "min_footprint_overlap": 0.15,
-        "max_neighbors": 20,
+        # Partners per photo, best footprint overlap first. On the paper flight 12 gives 622 pairs
+        # instead of 933 (20), a quarter less matching, every photo registered, the same accuracy.
+        "max_neighbors": 12,
         "sequential_overlap": 8,
         "exhaustive_max": 40,
         "ground_depth_fallback_m": 20.0,
@@ -48,6 +51,10 @@ _BASE: dict[str, Any] = {
         # in 66 s instead of 142 s with the same points and reprojection error (bench/README.md).
         "ba_global_frames_ratio": 2.0,
         "ba_global_points_ratio": 2.0,
+        # Re-runs of BA after filtering outliers (COLMAP: 2 local, 5 global). 1 and 2 map the paper
+        # flight 15 % faster with the same points and reprojection error.
+        "ba_local_max_refinements": 1,
+        "ba_global_max_refinements": 2,
         "num_threads": -1,
         "random_seed": 0,
         "min_registered_images": 3,
@@ -106,7 +113,8 @@ CONFS: dict[str, dict[str, Any]] = {
 CONFS["accurate"]["features"].update(max_image_size=2400, max_num_features=8192)
 CONFS["accurate"]["pairs"].update(max_neighbors=30, min_footprint_overlap=0.1)
 CONFS["accurate"]["mapper"].update(ba_global_max_num_iterations=100, ba_local_max_num_iterations=40,
-                                   ba_global_frames_ratio=1.1, ba_global_points_ratio=1.1)
+                                   ba_global_frames_ratio=1.1, ba_global_points_ratio=1.1,
+                                   ba_local_max_refinements=2, ba_global_max_refinements=5)
 CONFS["accurate"]["terrain"].update(cell_m=0.2)
 
 

@@ -42,6 +42,7 @@ class Features:
     width: int
     height: int
     seconds: float = 0.0
+    """Time it took to describe (0 when loaded from the cache)."""
 
     def __len__(self) -> int:
         return len(self.keypoints)
@@ -89,6 +90,7 @@ _thread_local = threading.local()
 def describe(gray: np.ndarray, fconf: dict) -> Features:
     """SIFT on a full-size 8-bit grey photo, resized to the preset's `max_image_size` first."""
     import cv2
+    import pycolmap
 
     t0 = time.perf_counter()
     h, w = gray.shape[:2]
@@ -98,8 +100,6 @@ def describe(gray: np.ndarray, fconf: dict) -> Features:
     if max_size > 0 and max(w, h) > max_size:
         f = max_size / max(w, h)
         img = cv2.resize(gray, (max(1, round(w * f)), max(1, round(h * f))), interpolation=cv2.INTER_AREA)
-    import pycolmap
-
     kps, desc = _extractor(settings).extract_from_uint8_array(np.ascontiguousarray(img, dtype=np.uint8))
     kps = np.array(pycolmap.keypoints_to_matrix(kps), dtype=np.float32).reshape(-1, 4)
     if img is not gray:
@@ -159,9 +159,10 @@ class FeatureCache:
     def put(self, digest: str, key: str, feats: Features) -> None:
         p = self._path(digest, key)
         p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(f".{p.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
-        np.savez(tmp, keypoints=feats.keypoints, descriptors=feats.descriptors,
-                 size=np.array([feats.width, feats.height]))
+        tmp = p.with_name(f".{p.stem}.{os.getpid()}.{threading.get_ident()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, keypoints=feats.keypoints, descriptors=feats.descriptors,
+                     size=np.array([feats.width, feats.height]))
         os.replace(tmp, p)
 
     def features_for(self, path: str | Path, fconf: dict) -> tuple[Features, bool]:

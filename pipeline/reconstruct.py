@@ -286,6 +286,8 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, progres
     opts.ba_local_max_num_iterations = int(mc["ba_local_max_num_iterations"])
     opts.ba_global_frames_ratio = float(mc["ba_global_frames_ratio"])
     opts.ba_global_points_ratio = float(mc["ba_global_points_ratio"])
+    opts.ba_local_max_refinements = int(mc["ba_local_max_refinements"])
+    opts.ba_global_max_refinements = int(mc["ba_global_max_refinements"])
     opts.mapper.init_min_num_inliers = int(mc["init_min_num_inliers"])
     opts.mapper.abs_pose_refine_focal_length = refine
     n_images = len(flight.images)
