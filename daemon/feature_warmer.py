@@ -68,14 +68,14 @@ class FeatureWarmer:
         self._on_event = on_event
         self._lock = threading.Lock()
         self._workers: dict[str, _Worker] = {}
-        self._dead: set[str] = set()
+        self._closed: set[str] = set()  # flights handed over to the pipeline, or whose worker died
 
     def add(self, flight_id: str, photo: Path) -> None:
         """A photo of `flight_id` is complete on disk: have it described (never blocks for long)."""
         with self._lock:
             w = self._workers.get(flight_id)
             todo = [photo]
-            if w is None and flight_id not in self._dead:
+            if w is None and flight_id not in self._closed:
                 w = self._start(flight_id)
                 # Photos already down before this worker (a daemon restarted mid-flight) go first.
                 todo = [p for p in sorted(photo.parent.iterdir()) if p.is_file() and p != photo
@@ -99,7 +99,7 @@ class FeatureWarmer:
                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                     preexec_fn=lower_priority)
         except OSError as e:
-            self._dead.add(flight_id)
+            self._closed.add(flight_id)
             self._on_event("warning", "features.unavailable", {"flight": flight_id, "reason": str(e)})
             return None
         w = _Worker(flight_id, proc)
@@ -109,7 +109,7 @@ class FeatureWarmer:
 
     def _report_dead(self, w: _Worker) -> None:
         self._workers.pop(w.flight_id, None)
-        self._dead.add(w.flight_id)
+        self._closed.add(w.flight_id)
         self._on_event("warning", "features.worker_died",
                        {"flight": w.flight_id, "returncode": w.proc.returncode, "described": w.described,
                         "note": "the pipeline describes the remaining photos itself"})
@@ -118,7 +118,7 @@ class FeatureWarmer:
         """Stop the flight's worker (its processing is about to start); what it did, or None."""
         with self._lock:
             w = self._workers.pop(flight_id, None)
-            self._dead.add(flight_id)
+            self._closed.add(flight_id)
         if w is None:
             return None
         if w.proc.poll() is None:

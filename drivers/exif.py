@@ -17,7 +17,7 @@ import struct
 from fractions import Fraction
 from pathlib import Path
 
-__all__ = ["GpsTag", "gps_exif_segment", "parse_jpeg_gps", "read_gps", "with_gps_exif"]
+__all__ = ["GpsTag", "gps_exif_segment", "jpeg_size", "parse_jpeg_gps", "read_gps", "with_gps_exif"]
 
 _TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 9: 4, 10: 8}
 _GPS_IFD_POINTER = 0x8825
@@ -131,6 +131,15 @@ def _gps_from_tiff(tiff: bytes) -> tuple[float, float, float | None]:
         if 5 in gps and gps[5][2][:1] == b"\x01":
             alt = -alt
     return lat, lon, alt
+
+
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header (SOFn), without decoding it; None if not found."""
+    for marker, payload in _segments(data):
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and len(payload) >= 5:
+            h, w = struct.unpack(">HH", payload[1:5])
+            return (w, h) if w and h else None
+    return None
 
 
 def read_gps(path: str | Path) -> GpsTag | None:

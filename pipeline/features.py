@@ -180,9 +180,13 @@ class FeatureCache:
 
 
 def _image_size(path) -> tuple[int, int]:
-    from .source import _image_size as size
+    """From the JPEG header where there is one (no decode: this runs for every photo, cached or not)."""
+    from ..drivers.exif import jpeg_size
+    from .source import _image_size as decoded_size
 
-    return size(Path(path))
+    with open(path, "rb") as f:
+        size = jpeg_size(f.read(256 * 1024))
+    return size if size is not None else decoded_size(Path(path))
 
 
 def extract_all(paths: list[Path], fconf: dict, cache: FeatureCache, *, workers: int = 0,

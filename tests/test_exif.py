@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slopemap.drivers.exif import parse_jpeg_gps, read_gps, with_gps_exif
+from slopemap.drivers.exif import jpeg_size, parse_jpeg_gps, read_gps, with_gps_exif
 
 
 def _jpeg() -> bytes:
@@ -48,3 +48,10 @@ def test_image_folder_photos_get_their_gps_prior(tmp_path):
     p.write_bytes(with_gps_exif(_jpeg(), 47.1, 8.5, 512.0, 35.0))
     r = _exif_record(p, 0)
     assert r.has_gps and r.rel_alt_m == pytest.approx(35.0) and r.alt_amsl_m == pytest.approx(512.0)
+
+
+def test_jpeg_size_from_the_header():
+    data = with_gps_exif(_jpeg(), 10.0, 20.0, 5.0)
+    assert jpeg_size(data) == (80, 60)
+    ok, png = cv2.imencode(".png", np.zeros((5, 7), np.uint8))
+    assert jpeg_size(png.tobytes()) is None and jpeg_size(b"") is None
