@@ -27,6 +27,7 @@ log = logging.getLogger(__name__)
 
 EventCallback = Callable[[str, str, dict], None]
 PENDING_STATES = ("recorded", "queued", "processing")
+REPROCESS_REASON = "reprocess requested"
 
 
 def low_priority(cmd: list[str]) -> list[str]:
@@ -83,7 +84,7 @@ class PipelineJobs:
         row = self.store.flight(flight_id)
         if row is None or row.state not in ("done", "failed") or not (self.flights_dir / flight_id / "flight.mcap").exists():
             return False
-        self.store.set_flight_state(flight_id, "queued", "reprocess requested")
+        self.store.set_flight_state(flight_id, "queued", REPROCESS_REASON)
         self.wake()
         return True
 
@@ -101,7 +102,7 @@ class PipelineJobs:
         out = self.flights_dir / flight_id
         self.current = flight_id
         before = self.store.flight(flight_id)
-        reprocess = before is not None and before.reason == "reprocess requested"
+        reprocess = before is not None and before.reason == REPROCESS_REASON
         if self._before_process is not None:
             try:
                 self._before_process(flight_id)  # the feature warmer hands over to the pipeline

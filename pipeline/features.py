@@ -165,12 +165,15 @@ class FeatureCache:
                      size=np.array([feats.width, feats.height]))
         os.replace(tmp, p)
 
+    @staticmethod
+    def entry_for(path: str | Path, fconf: dict) -> tuple[str, str]:
+        """(photo digest, settings key) naming the photo's entry; the size comes from the header."""
+        w, h = _image_size(path)
+        return file_digest(path), settings_key(fconf, w, h)
+
     def features_for(self, path: str | Path, fconf: dict) -> tuple[Features, bool]:
         """(features, came from the cache) for the photo at `path`, extracting and storing on a miss."""
-        digest = file_digest(path)
-        # The settings key needs the photo's size; the header is enough (no full decode).
-        w, h = _image_size(path)
-        key = settings_key(fconf, w, h)
+        digest, key = self.entry_for(path, fconf)
         hit = self.get(digest, key)
         if hit is not None:
             return hit, True
@@ -201,8 +204,7 @@ def extract_all(paths: list[Path], fconf: dict, cache: FeatureCache, *, workers:
     todo: list[Path] = []
     keys: dict[str, tuple[str, str]] = {}
     for p in paths:
-        w, h = _image_size(p)
-        keys[p.name] = (file_digest(p), settings_key(fconf, w, h))
+        keys[p.name] = cache.entry_for(p, fconf)
         hit = cache.get(*keys[p.name])
         if hit is not None:
             found[p.name] = hit
