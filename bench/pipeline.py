@@ -20,8 +20,8 @@ own: camera centres against the truth after the best similarity transform.
 Real photos (`--images DIR`): any folder of drone photos with GPS in EXIF; SfM only (no markers or
 IMU): our SfM stages (GPS footprint pairs) against the same baseline.
 
-Issue 8's targets: for `paper`, the corrected map within 120 s of disarm on two cores, and ≥ 10× faster
-than the baseline.
+Targets: for `paper`, the corrected map within 120 s of disarm on two cores, and ≥ 10× faster than
+the baseline.
 """
 
 from __future__ import annotations
@@ -60,16 +60,17 @@ def run_ours(record: Path, out: Path, camera: Path | None, truth: Path | None, s
 
 def run_ours_sfm_only(images: Path, camera: Path | None, work: Path) -> dict:
     """Our SfM stages on a folder of photos (no markers, no IMU: nothing to correct)."""
+    from slopemap.pipeline import reconstruct
     from slopemap.pipeline.confs import get_conf
-    from slopemap.pipeline.reconstruct import reconstruct
     from slopemap.pipeline.source import AttitudeInput, FlightInput, photos_in_folder
+    from slopemap.pipeline.stages import StageRunner
 
     conf = get_conf("fast")
     records, cam, skipped = photos_in_folder(images, camera, conf["camera"]["model"])
     flight = FlightInput(images.name, images, records, cam, AttitudeInput(0, 0, 0, 0, 0, None, "given", "manual"),
                          None, skipped_images=skipped)
     t0 = time.perf_counter()
-    sfm = reconstruct(flight, work, conf, feature_cache=work / "features")
+    sfm = reconstruct.run(conf, flight, work, StageRunner(), feature_cache=work / "features")
     return {"wall_s": time.perf_counter() - t0, "sfm": sfm.to_json_dict(),
             "gps_photos": sum(r.has_gps for r in records), "skipped": skipped}
 

@@ -172,11 +172,11 @@ PASSTHROUGH = {
             "the simulated site: render a scenario's flight (cached), write its truth, fly it at a daemon"),
     "sim-uav": ("slopemap.drivers.sim.uav", "main",
                 "fly a simulated UAV (autopilot, camera, MAVLink FTP) at a daemon"),
-    "process": ("slopemap.pipeline.process", "main_process",
+    "process": ("slopemap.pipeline.cli", "main_process",
                 "turn a flight record (or a folder of photos) into the corrected map and its report"),
-    "measure": ("slopemap.pipeline.process", "main_measure",
+    "measure": ("slopemap.pipeline.cli", "main_measure",
                 "distance between two points, or mean slope of a region, of a processed map"),
-    "evaluate": ("slopemap.pipeline.process", "main_evaluate",
+    "evaluate": ("slopemap.pipeline.cli", "main_evaluate",
                  "compare a processed map with the simulated site's truth (gauges like the study's Table I)"),
 }
 """Subcommands that parse their own options (`slopemap NAME --help` shows them)."""

@@ -132,7 +132,7 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
         print("\ndemo: the flight was not processed; see the log above", file=sys.stderr)
         return 1
     report = json.loads(report_path.read_text())
-    from slopemap.pipeline.process import main_evaluate, summary_text
+    from slopemap.pipeline.cli import main_evaluate, summary_text
 
     print("\n" + summary_text(report))
     if report.get("status") != "ok":

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from ..pipeline.report import operator_summary
 from .store import Store
 
 log = logging.getLogger(__name__)
@@ -181,31 +182,4 @@ class PipelineJobs:
 
 def summarise(report: dict) -> dict:
     """The few figures an operator wants first, from a pipeline report (missing ones left out)."""
-    out: dict = {}
-    if "status" in report:
-        out["status"] = report["status"]
-    sc = report.get("scale") or {}
-    for key in ("scale", "rms_m", "rms_horizontal_m", "rms_vertical_m"):
-        if isinstance(sc.get(key), (int, float)):
-            out[f"scale_{key}" if key != "scale" else "scale"] = sc[key]
-    st = (report.get("terrain") or {}).get("slope_statistics") or {}
-    for key in ("mean_deg", "median_deg", "p95_deg", "fraction_over_limit"):
-        if isinstance(st.get(key), (int, float)):
-            out[f"slope_{key}"] = st[key]
-    att = report.get("attitude") or {}
-    for key in ("roll_deg", "pitch_deg", "yaw_deg"):
-        if isinstance(att.get(key), (int, float)):
-            out[f"machine_{key}"] = att[key]
-    sfm = report.get("sfm") or {}
-    for key in ("registered", "images", "points"):
-        if isinstance(sfm.get(key), int):
-            out[f"photos_{key}" if key != "points" else "points"] = sfm[key]
-    total = (report.get("timings_s") or {}).get("total")
-    if isinstance(total, (int, float)):
-        out["pipeline_s"] = total
-    for key in ("processing_s", "after_disarm_s"):
-        if key in report:
-            out[key] = report[key]
-    if report.get("failure"):
-        out["failure"] = report["failure"]
-    return out
+    return operator_summary(report)

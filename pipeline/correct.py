@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..drivers.imu.attitude import euler_to_matrix, matrix_to_euler
+from ..drivers.imu.attitude import euler_to_matrix
 from .errors import MarkerError
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "Sim3",
     "VerticalStretch",
     "apply_to_points",
+    "apply_sim3_to_reconstruction",
     "apply_to_reconstruction",
     "attitude_matrix",
     "compose_world_from_model",
@@ -51,10 +52,6 @@ class Sim3:
     def inverse(self) -> "Sim3":
         ri = self.R.T
         return Sim3(1.0 / self.s, ri, -(ri @ self.t) / self.s)
-
-    def compose(self, inner: "Sim3") -> "Sim3":
-        """``self ∘ inner``: first `inner`, then `self`."""
-        return Sim3(self.s * inner.s, self.R @ inner.R, self.s * self.R @ inner.t + self.t)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -212,26 +209,47 @@ def estimate_marker_sim3(observed: dict[int, np.ndarray], layout: dict[int, np.n
             f"{len(usable)} marker(s) triangulated ({usable}); the scale needs at least {min_markers} "
             f"of the layout's markers {sorted(layout)} seen in two or more photos",
             code="too_few_markers", details={"triangulated": usable, "layout": sorted(layout)})
+    sim, inliers, res, hypotheses = _best_hypothesis(obs, lay, usable, threshold_m)
+    outliers = tuple(i for i in usable if i not in inliers)
+    tag_bias = 0.0
+    if fit_tag_size and len(inliers) >= 2:
+        sim, tag_bias = _fit_tag_size(obs, lay, inliers)
+        res = _marker_residuals(sim, obs, {i: _scaled_tag(lay[i], 1.0 + tag_bias) for i in lay}, usable)
+    _require_consistent(inliers, usable, res, hypotheses, threshold_m, min_markers)
+    warnings = tuple(f"marker {i}: corners {res[i]:.3f} m from where the layout puts them (threshold "
+                     f"{threshold_m:.3f} m): wrong layout entry, or the tag moved; left out of the fit"
+                     for i in outliers)
+    corner_res = _corner_residuals(sim, obs, lay, usable, tag_bias)
+    inl_res = np.array([r for (i, _), r in corner_res.items() if i in inliers])
+    rms = float(np.sqrt((inl_res ** 2).sum(axis=1).mean()))
+    rms_h = float(np.sqrt((inl_res[:, :2] ** 2).sum(axis=1).mean()))
+    rms_v = float(np.sqrt((inl_res[:, 2] ** 2).mean()))
+    return MarkerFit(sim, tuple(inliers), outliers, corner_res, {i: res[i] for i in usable},
+                     _pair_residuals(sim, obs, lay, inliers), threshold_m, rms, rms_h, rms_v, warnings, tag_bias)
 
-    def fit(ids) -> Sim3 | None:
-        try:
-            return umeyama_sim3(*_points(obs, lay, ids))
-        except ValueError:
-            return None
 
+def _fit(obs, lay, ids) -> Sim3 | None:
+    try:
+        return umeyama_sim3(*_points(obs, lay, ids))
+    except ValueError:
+        return None
+
+
+def _best_hypothesis(obs, lay, usable: list[int], threshold_m: float):
+    """(Sim3, inlier ids, residual per marker, every hypothesis) from every pair of markers, each refitted
+    on the markers that agree with it until that set stops changing."""
     best: tuple | None = None
     hypotheses = []
     for pair in itertools.combinations(usable, 2):
-        sim = fit(pair)
+        sim = _fit(obs, lay, pair)
         if sim is None:
             continue
         res = _marker_residuals(sim, obs, lay, usable)
         inl = tuple(i for i in usable if res[i] <= threshold_m)
-        # Refit on the agreeing markers until the set stops changing.
         for _ in range(5):
             if len(inl) < 2:
                 break
-            sim2 = fit(inl)
+            sim2 = _fit(obs, lay, inl)
             if sim2 is None:
                 break
             res2 = _marker_residuals(sim2, obs, lay, usable)
@@ -248,34 +266,38 @@ def estimate_marker_sim3(observed: dict[int, np.ndarray], layout: dict[int, np.n
         raise MarkerError("marker corners are degenerate (collinear): no Sim(3) can be fitted",
                           code="markers_degenerate")
     _, sim, inliers, res = best
-    outliers = tuple(i for i in usable if i not in inliers)
+    return sim, inliers, res, hypotheses
+
+
+def _fit_tag_size(obs, lay, inliers) -> tuple[Sim3, float]:
+    """(Sim3, tag size bias) with one common size factor for every tag.
+
+    Detected corners sit slightly inside (or outside) the printed square — blur, thresholding and
+    sub-pixel refinement on an L-corner all pull them — so every tag looks a little small or big. Left
+    alone, the fit splits that between scale and residuals; a common size factor per tag absorbs it, so
+    the scale comes from the distances between the tags."""
     tag_bias = 0.0
-    if fit_tag_size and len(inliers) >= 2:
-        # Detected corners sit slightly inside (or outside) the printed square — blur, thresholding and
-        # sub-pixel refinement on an L-corner all pull them — so every tag looks a little small or big.
-        # Left alone, the fit splits that between scale and residuals; a common size factor per tag
-        # absorbs it, so the scale comes from the distances between the tags.
-        for _ in range(20):
-            adj = {i: _scaled_tag(lay[i], 1.0 + tag_bias) for i in inliers}
-            src, dst = _points(obs, adj, inliers)
-            sim = umeyama_sim3(src, dst)
-            num = den = 0.0
-            for i in inliers:
-                ok = np.isfinite(obs[i]).all(axis=1)
-                v = lay[i][ok] - lay[i].mean(axis=0)
-                m = sim.apply(obs[i][ok]) - lay[i].mean(axis=0)
-                num += float(np.sum(v * m))
-                den += float(np.sum(v * v))
-            new = num / den - 1.0 if den > 0 else 0.0
-            if abs(new) > 0.1:  # not a detection bias: leave the layout as it is
-                tag_bias = 0.0
-                sim = umeyama_sim3(*_points(obs, lay, inliers))
-                break
-            if abs(new - tag_bias) < 1e-9:
-                tag_bias = new
-                break
-            tag_bias = new
-        res = _marker_residuals(sim, obs, {i: _scaled_tag(lay[i], 1.0 + tag_bias) for i in lay}, usable)
+    sim = None
+    for _ in range(20):
+        adj = {i: _scaled_tag(lay[i], 1.0 + tag_bias) for i in inliers}
+        sim = umeyama_sim3(*_points(obs, adj, inliers))
+        num = den = 0.0
+        for i in inliers:
+            ok = np.isfinite(obs[i]).all(axis=1)
+            v = lay[i][ok] - lay[i].mean(axis=0)
+            m = sim.apply(obs[i][ok]) - lay[i].mean(axis=0)
+            num += float(np.sum(v * m))
+            den += float(np.sum(v * v))
+        new = num / den - 1.0 if den > 0 else 0.0
+        if abs(new) > 0.1:  # not a detection bias: leave the layout as it is
+            return umeyama_sim3(*_points(obs, lay, inliers)), 0.0
+        if abs(new - tag_bias) < 1e-9:
+            return sim, new
+        tag_bias = new
+    return sim, tag_bias
+
+
+def _require_consistent(inliers, usable, res, hypotheses, threshold_m: float, min_markers: int) -> None:
     if len(inliers) < min_markers:
         worst = ", ".join(f"{i}: {res[i]:.3f} m" for i in usable)
         raise MarkerError(
@@ -291,10 +313,9 @@ def estimate_marker_sim3(observed: dict[int, np.ndarray], layout: dict[int, np.n
             f"markers {sorted(inliers)} and {sorted(next(iter(rivals)))} each fit the layout but not together: "
             "cannot tell which marker's layout entry is wrong", code="markers_ambiguous",
             details={"marker_residual_m": {str(k): v for k, v in res.items()}})
-    warnings = []
-    for i in outliers:
-        warnings.append(f"marker {i}: corners {res[i]:.3f} m from where the layout puts them (threshold "
-                        f"{threshold_m:.3f} m): wrong layout entry, or the tag moved; left out of the fit")
+
+
+def _corner_residuals(sim: Sim3, obs, lay, usable, tag_bias: float) -> dict[tuple[int, int], np.ndarray]:
     corner_res: dict[tuple[int, int], np.ndarray] = {}
     for i in usable:
         mapped = sim.apply(obs[i])
@@ -302,10 +323,10 @@ def estimate_marker_sim3(observed: dict[int, np.ndarray], layout: dict[int, np.n
         for c in range(4):
             if np.isfinite(obs[i][c]).all():
                 corner_res[(i, c)] = target[c] - mapped[c]
-    inl_res = np.array([r for (i, _), r in corner_res.items() if i in inliers])
-    rms = float(np.sqrt((inl_res ** 2).sum(axis=1).mean()))
-    rms_h = float(np.sqrt((inl_res[:, :2] ** 2).sum(axis=1).mean()))
-    rms_v = float(np.sqrt((inl_res[:, 2] ** 2).mean()))
+    return corner_res
+
+
+def _pair_residuals(sim: Sim3, obs, lay, inliers) -> tuple[PairResidual, ...]:
     pairs = []
     centres_o = {i: np.nanmean(obs[i], axis=0) for i in inliers}
     centres_r = {i: lay[i][np.isfinite(obs[i]).all(axis=1)].mean(axis=0) for i in inliers}
@@ -318,8 +339,7 @@ def estimate_marker_sim3(observed: dict[int, np.ndarray], layout: dict[int, np.n
         pairs.append(PairResidual(a, b, t, m, m - t, 100.0 * (m - t) / t if t > 0 else float("nan"),
                                   ht, hm - ht, float(d_true[2]), float(d_map[2] - d_true[2]),
                                   one_pair_scale(d_o, d_true)))
-    return MarkerFit(sim, tuple(inliers), outliers, corner_res, {i: res[i] for i in usable}, tuple(pairs),
-                     threshold_m, rms, rms_h, rms_v, tuple(warnings), tag_bias)
+    return tuple(pairs)
 
 
 def one_pair_scale(d_model, d_true) -> float:
@@ -358,15 +378,16 @@ def apply_to_points(x_o, s: float, R: np.ndarray, t: np.ndarray, M: np.ndarray) 
 
 def apply_to_reconstruction(rec, s: float, R: np.ndarray, t: np.ndarray, M: np.ndarray) -> Sim3:
     """Move a pycolmap.Reconstruction (points and cameras) from {O} into {W}; returns the similarity used."""
-    import pycolmap
-
     sim = compose_world_from_model(Sim3(float(s), np.asarray(R, float), np.asarray(t, float)), M)
-    rec.transform(pycolmap.Sim3d(sim.s, pycolmap.Rotation3d(sim.R), sim.t.reshape(3, 1)))
+    apply_sim3_to_reconstruction(rec, sim)
     return sim
 
 
-def machine_attitude_from_matrix(r: np.ndarray) -> tuple[float, float, float]:
-    return matrix_to_euler(r)
+def apply_sim3_to_reconstruction(rec, sim: Sim3) -> None:
+    """Move a pycolmap.Reconstruction (points and cameras) by `sim`, in place."""
+    import pycolmap
+
+    rec.transform(pycolmap.Sim3d(sim.s, pycolmap.Rotation3d(sim.R), sim.t.reshape(3, 1)))
 
 
 # -- the focal-length trap --------------------------------------------------------------------------

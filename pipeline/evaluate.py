@@ -18,9 +18,14 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
+from ..drivers.imu.attitude import euler_to_matrix
 from . import terrain as T
+from .correct import umeyama_sim3
 from .multiview import triangulate_robust
+from .products import load_dem, read_ply
+from .report import read_report, write_report
 
 __all__ = ["evaluate", "format_table", "truth_to_w"]
 
@@ -147,57 +152,71 @@ def _true_height_grid(truth_path: Path, truth: dict):
 
 
 def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
-    import pycolmap
-
-    from .process import load_dem, write_report
-    from .products import read_ply
-
+    """The map in `out_dir` against the simulated site's truth; with `write`, also into
+    ``evaluation.json`` and the report's ``evaluation``."""
     out = Path(out_dir)
     truth_path = Path(truth_path)
     truth = json.loads(truth_path.read_text())
     if truth.get("schema") != "slopemap.sim.truth":
         raise ValueError(f"{truth_path}: not a slopemap simulated-site truth file")
-    report = json.loads((out / "report.json").read_text())
-    if report.get("status") != "ok":
-        raise ValueError(f"{out}: the map was not built ({(report.get('failure') or {}).get('reason')})")
-    att = report["attitude"]
+    report = read_report(out)
+    if report.status != "ok":
+        raise ValueError(f"{out}: the map was not built ({(report.failure or {}).get('reason')})")
+    att = report.attitude
     to_w, to_world = truth_to_w(truth, float(att["yaw_deg"]))
     rec = pycolmap.Reconstruction(str(out / "model"))
-    ev: dict = {"truth": str(truth_path), "scenario": truth["scenario"]["name"], "gauges": []}
-    for g in truth["gauges"]:
-        a_w, na = map_point(rec, truth, np.asarray(g["from"], float), to_w)
-        b_w, nb = map_point(rec, truth, np.asarray(g["to"], float), to_w)
-        entry = {"name": g["name"], "kind": g["kind"], "true_m": float(g["distance_m"]), "views": [na, nb]}
-        if a_w is None or b_w is None:
-            entry.update(estimated_m=None, error_m=None, error_pct=None, note="endpoint not seen in two photos")
-        else:
-            d = float(np.linalg.norm(b_w - a_w))
-            entry.update(estimated_m=d, error_m=d - g["distance_m"], error_pct=100.0 * (d / g["distance_m"] - 1.0),
-                         from_w=a_w.tolist(), to_w=b_w.tolist())
-        ev["gauges"].append(entry)
+    ev: dict = {"truth": str(truth_path), "scenario": truth["scenario"]["name"],
+                "gauges": [_gauge(rec, truth, g, to_w) for g in truth["gauges"]]}
     dem, _slope = load_dem(out)
-    sr = truth.get("slope_region")
     m = truth["machine"]
-    imu = truth.get("imu", {})
-    if sr:
-        poly_w = to_w(np.column_stack([np.asarray(sr["polygon_m"], float),
-                                       np.zeros(len(sr["polygon_m"]))]))[:, :2]
-        try:
-            rs = T.region_slope(dem, poly_w)
-            # The IMU's own error: the attitude a perfect stationary-gravity estimate reads vs the true one.
-            imu_err = _tilt_between(imu.get("expected_gravity_roll_deg", m["roll_deg"]),
-                                    imu.get("expected_gravity_pitch_deg", m["pitch_deg"]), m["roll_deg"], m["pitch_deg"])
-            ev["region_slope"] = {"true_deg": sr["slope_deg"], "estimated_deg": rs.slope_deg,
-                                  "error_deg": rs.slope_deg - sr["slope_deg"], "true_aspect_deg": sr["aspect_deg"],
-                                  "estimated_aspect_deg": rs.aspect_deg, "cells": rs.points,
-                                  "imu_own_tilt_error_deg": imu_err}
-        except ValueError as e:
-            ev["region_slope"] = {"true_deg": sr["slope_deg"], "estimated_deg": None, "error_deg": None,
-                                  "note": str(e)}
+    if truth.get("slope_region"):
+        ev["region_slope"] = _region_slope(dem, truth, to_w)
     ev["attitude"] = {"true": {"roll_deg": m["roll_deg"], "pitch_deg": m["pitch_deg"], "yaw_deg": m["yaw_deg"]},
                       "used": {k: att[k] for k in ("roll_deg", "pitch_deg", "yaw_deg")},
                       "tilt_error_deg": _tilt_between(att["roll_deg"], att["pitch_deg"], m["roll_deg"], m["pitch_deg"])}
-    # Point RMS: map points (off the machine) against the true terrain under them.
+    ev.update(_point_errors(out, truth_path, truth, to_world))
+    ev["cameras"] = _camera_alignment(rec, truth, to_w)
+    ev["scale"] = (report.scale or {}).get("scale")
+    if write:
+        (out / "evaluation.json").write_text(json.dumps(ev, indent=1))
+        report.evaluation = ev
+        write_report(out, report)
+    return ev
+
+
+def _gauge(rec, truth: dict, g: dict, to_w) -> dict:
+    a_w, na = map_point(rec, truth, np.asarray(g["from"], float), to_w)
+    b_w, nb = map_point(rec, truth, np.asarray(g["to"], float), to_w)
+    entry = {"name": g["name"], "kind": g["kind"], "true_m": float(g["distance_m"]), "views": [na, nb]}
+    if a_w is None or b_w is None:
+        entry.update(estimated_m=None, error_m=None, error_pct=None, note="endpoint not seen in two photos")
+    else:
+        d = float(np.linalg.norm(b_w - a_w))
+        entry.update(estimated_m=d, error_m=d - g["distance_m"], error_pct=100.0 * (d / g["distance_m"] - 1.0),
+                     from_w=a_w.tolist(), to_w=b_w.tolist())
+    return entry
+
+
+def _region_slope(dem, truth: dict, to_w) -> dict:
+    sr = truth["slope_region"]
+    m = truth["machine"]
+    imu = truth.get("imu", {})
+    poly_w = to_w(np.column_stack([np.asarray(sr["polygon_m"], float), np.zeros(len(sr["polygon_m"]))]))[:, :2]
+    try:
+        rs = T.region_slope(dem, poly_w)
+    except ValueError as e:
+        return {"true_deg": sr["slope_deg"], "estimated_deg": None, "error_deg": None, "note": str(e)}
+    # The IMU's own error: the attitude a perfect stationary-gravity estimate reads vs the true one.
+    imu_err = _tilt_between(imu.get("expected_gravity_roll_deg", m["roll_deg"]),
+                            imu.get("expected_gravity_pitch_deg", m["pitch_deg"]), m["roll_deg"], m["pitch_deg"])
+    return {"true_deg": sr["slope_deg"], "estimated_deg": rs.slope_deg, "error_deg": rs.slope_deg - sr["slope_deg"],
+            "true_aspect_deg": sr["aspect_deg"], "estimated_aspect_deg": rs.aspect_deg, "cells": rs.points,
+            "imu_own_tilt_error_deg": imu_err}
+
+
+def _point_errors(out: Path, truth_path: Path, truth: dict, to_world) -> dict:
+    """Point RMS: map points (off the machine) against the true terrain under them."""
+    m = truth["machine"]
     xyz, _ = read_ply(out / "cloud.ply")
     pw = to_world(xyz)
     height = _true_height_grid(truth_path, truth)
@@ -207,30 +226,16 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
     on_machine = np.all((pr[:, :2] >= lo[:2] - 0.3) & (pr[:, :2] <= hi[:2] + 0.3), axis=1) & (pr[:, 2] > 0.1)
     dz = pw[:, 2] - height(pw[:, 0], pw[:, 1])
     ok = np.isfinite(dz) & ~on_machine
-    if ok.any():
-        r = dz[ok]
-        ev["point_rms_m"] = float(np.sqrt(np.mean(r ** 2)))
-        ev["point_median_abs_m"] = float(np.median(np.abs(r)))
-        ev["point_bias_m"] = float(np.median(r))
-        ev["point_p95_abs_m"] = float(np.percentile(np.abs(r), 95))
-        ev["points_compared"] = int(ok.sum())
-        ev["point_gross_errors"] = int((np.abs(r) > 1.0).sum())
-    else:
-        ev["point_rms_m"] = None
-        ev["points_compared"] = 0
-    ev["cameras"] = _camera_alignment(rec, truth, to_w)
-    ev["scale"] = report.get("scale", {}).get("scale")
-    if write:
-        (out / "evaluation.json").write_text(json.dumps(ev, indent=1))
-        report["evaluation"] = ev
-        write_report(out, report)
-    return ev
+    if not ok.any():
+        return {"point_rms_m": None, "points_compared": 0}
+    r = dz[ok]
+    return {"point_rms_m": float(np.sqrt(np.mean(r ** 2))), "point_median_abs_m": float(np.median(np.abs(r))),
+            "point_bias_m": float(np.median(r)), "point_p95_abs_m": float(np.percentile(np.abs(r), 95)),
+            "points_compared": int(ok.sum()), "point_gross_errors": int((np.abs(r) > 1.0).sum())}
 
 
 def _camera_alignment(rec, truth: dict, to_w) -> dict | None:
     """How the map's camera centres sit against the true ones (in {W}): the map's own scale and tilt error."""
-    from .correct import umeyama_sim3
-
     by_name = images_by_name(rec)
     est, tru = [], []
     for cam in truth["cameras"]:
@@ -251,8 +256,6 @@ def _camera_alignment(rec, truth: dict, to_w) -> dict | None:
 
 def _tilt_between(r1, p1, r2, p2) -> float:
     """Angle between the z axes of two attitudes given by roll/pitch (degrees)."""
-    from ..drivers.imu.attitude import euler_to_matrix
-
     a = euler_to_matrix(float(r1), float(p1), 0.0)[:, 2]
     b = euler_to_matrix(float(r2), float(p2), 0.0)[:, 2]
     return math.degrees(math.acos(max(-1.0, min(1.0, float(a @ b)))))

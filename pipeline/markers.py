@@ -9,18 +9,19 @@ coordinates and COLMAP at +0.5, hence the half-pixel shift below.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .errors import MarkerError
 from .markers_layout import MarkerLayout
 from .multiview import TriangulatedPoint, triangulate_dlt, triangulate_robust  # noqa: F401 (re-exported)
+from .stages import Cached, StageRunner
 
-__all__ = ["MarkerDetections", "MarkerTriangulation", "detect_markers", "triangulate_markers",
-           "triangulate_dlt", "triangulate_robust"]
+__all__ = ["MarkerDetections", "MarkerTriangulation", "MarkersResult", "detect_markers", "run",
+           "triangulate_markers", "triangulate_dlt", "triangulate_robust"]
 
 
 @dataclass
@@ -170,7 +171,62 @@ def triangulate_markers(rec, detections: MarkerDetections, layout: MarkerLayout,
     return MarkerTriangulation(corners_o, results, warnings)
 
 
-def save_json(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj))
-    tmp.replace(path)
+@dataclass(frozen=True)
+class MarkersResult:
+    """The markers stage: where the layout's markers were seen and their corners in {O}."""
+
+    detections: MarkerDetections
+    triangulation: MarkerTriangulation
+    layout: MarkerLayout
+    photos: int
+    """Registered photos searched."""
+
+    @property
+    def views(self) -> dict[int, int]:
+        return {m.id: self.detections.views(m.id) for m in self.layout.markers}
+
+    @property
+    def warnings(self) -> list[str]:
+        out = list(self.triangulation.warnings)
+        if self.detections.unknown_ids:
+            out.append(f"marker id(s) {sorted(self.detections.unknown_ids)} seen but not in the layout")
+        return out
+
+    def to_json_dict(self) -> dict:
+        det = self.detections
+        return {"views": {str(k): v for k, v in self.views.items()}, "photos_searched": det.images_searched,
+                "unknown_ids": {str(k): v for k, v in det.unknown_ids.items()},
+                "corners": [c.to_json_dict() for c in self.triangulation.corners],
+                "warnings": self.triangulation.warnings}
+
+    def require_seen(self) -> None:
+        """Raise `MarkerError` when no marker of the layout was seen: no scale, no machine frame."""
+        if any(self.views.values()):
+            return
+        lay = self.layout
+        raise MarkerError(f"no marker of the layout ({lay.dictionary}, ids {lay.ids}) was detected in any of the "
+                          f"{self.photos} registered photos: no scale, no machine frame", code="no_markers",
+                          details={"unknown_ids": sorted(self.detections.unknown_ids)})
+
+
+def run(conf: dict, rec, layout: MarkerLayout, images_dir: Path, workdir: Path, stages: StageRunner,
+        model_stamp: str) -> MarkersResult:
+    """Detect the layout's markers in the registered photos of `rec` (in {O}) and triangulate their corners.
+
+    Both steps are cached under ``workdir/markers``, keyed by the model they ran on (`model_stamp`), the
+    layout and the markers conf."""
+    mk = conf["markers"]
+    mdir = Path(workdir) / "markers"
+    names = [rec.image(i).name for i in rec.reg_image_ids()]
+    key = {"model": model_stamp, "layout": layout.to_json_dict(), "markers": mk}
+    with stages.timed("markers", "detecting"):
+        det = stages.run("markers.detect", lambda: detect_markers(images_dir, names, layout), key=key,
+                         cache=Cached(mdir / "detections.json", MarkerDetections.to_json_dict,
+                                      MarkerDetections.from_json_dict))
+        tri = stages.run("markers.triangulate",
+                         lambda: triangulate_markers(rec, det, layout, max_reproj_px=mk["max_reproj_px"],
+                                                     min_views=mk["min_views"], preferred_views=mk["preferred_views"]),
+                         key={"detections": stages.stamp("markers.detect"), **key},
+                         cache=Cached(mdir / "triangulation.json", MarkerTriangulation.to_json_dict,
+                                      MarkerTriangulation.from_json_dict))
+    return MarkersResult(det, tri, layout, len(names))

@@ -13,13 +13,17 @@ import base64
 import html
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import terrain as T
+from .source import EARTH_RADIUS_M, FlightInput
+from .stages import StageRunner
 
-__all__ = ["colourise", "render_map_picture", "write_ply", "write_raster", "write_report_html", "read_ply"]
+__all__ = ["ProductsResult", "colourise", "georeference", "load_dem", "read_ply", "render_map_picture", "run",
+           "write_ply", "write_raster", "write_report_html"]
 
 
 # -- point clouds -----------------------------------------------------------------------------------
@@ -184,10 +188,6 @@ def png_bytes(rgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    path.write_bytes(png_bytes(rgb))
-
-
 # -- the human-readable report ----------------------------------------------------------------------
 
 def _table(rows: list[list], head: list[str]) -> str:
@@ -205,6 +205,28 @@ def _table(rows: list[list], head: list[str]) -> str:
 def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> None:
     """A self-contained page: the pictures embedded as data URIs, the key tables, every warning."""
     r = report
+    parts = _html_status(r)
+    summary = _summary_rows(r)
+    if summary:
+        parts.append("<h2>Summary</h2>" + _table(summary, ["", ""]))
+    for key, title in (("map", "Map (top view of the coloured point cloud, north up)"),
+                       ("slope", "Slope"), ("traversability", "Traversability against the climb limit")):
+        if key in pictures:
+            b64 = base64.b64encode(pictures[key]).decode("ascii")
+            parts.append(f"<h2>{html.escape(title)}</h2><img alt='{key}' src='data:image/png;base64,{b64}'>")
+    if key := r.get("traversability_legend"):
+        parts.append(f"<p>{html.escape(key)}</p>")
+    parts += _html_evaluation(r.get("evaluation"))
+    parts += _html_details(r)
+    page = ("<!doctype html><html><head><meta charset='utf-8'><title>slopemap report</title><style>"
+            "body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}"
+            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}"
+            "img{max-width:100%;border:1px solid #ccc}.fail{background:#fdecea;padding:.5em}</style></head><body>"
+            + "\n".join(parts) + "</body></html>")
+    path.write_text(page, encoding="utf-8")
+
+
+def _html_status(r: dict) -> list[str]:
     parts = [f"<h1>slopemap — flight {html.escape(str(r.get('flight_id', '')))}</h1>"]
     status = r.get("status")
     colour = "#2e7d32" if status == "ok" else "#c62828"
@@ -214,6 +236,10 @@ def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> N
         parts.append(f"<p class=fail><b>{html.escape(f.get('code', ''))}</b>: {html.escape(f.get('reason', ''))}</p>")
     if r.get("warnings"):
         parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in r["warnings"]) + "</ul>")
+    return parts
+
+
+def _summary_rows(r: dict) -> list[list]:
     summary = []
     sfm = r.get("sfm") or {}
     if sfm:
@@ -242,27 +268,28 @@ def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> N
     if st.get("cells"):
         summary += [["slope mean / p95 / max [°]", f"{st['mean_deg']:.2f} / {st['p95_deg']:.2f} / {st['max_deg']:.2f}"],
                     ["area over the climb limit", f"{100 * st['fraction_over_limit']:.1f} % (limit {st['climb_limit_deg']}°)"]]
-    if summary:
-        parts.append("<h2>Summary</h2>" + _table(summary, ["", ""]))
-    for key, title in (("map", "Map (top view of the coloured point cloud, north up)"),
-                       ("slope", "Slope"), ("traversability", "Traversability against the climb limit")):
-        if key in pictures:
-            b64 = base64.b64encode(pictures[key]).decode("ascii")
-            parts.append(f"<h2>{html.escape(title)}</h2><img alt='{key}' src='data:image/png;base64,{b64}'>")
-    if key := r.get("traversability_legend"):
-        parts.append(f"<p>{html.escape(key)}</p>")
-    ev = r.get("evaluation")
-    if ev:
-        rows = [[g["name"], g["true_m"], g["estimated_m"], g["error_pct"]] for g in ev.get("gauges", [])]
-        parts.append("<h2>Accuracy against the simulated truth</h2>"
-                     + _table(rows, ["gauge", "true [m]", "estimated [m]", "error [%]"]))
-        rs = ev.get("region_slope")
-        if rs:
-            parts.append(_table([[rs["true_deg"], rs["estimated_deg"], rs["error_deg"]]],
-                                ["region slope true [°]", "estimated [°]", "error [°]"]))
-        if ev.get("point_rms_m") is not None:
-            parts.append(f"<p>Point RMS against the true terrain: {ev['point_rms_m']:.4f} m "
-                         f"({ev.get('points_compared')} points)</p>")
+    return summary
+
+
+def _html_evaluation(ev: dict | None) -> list[str]:
+    if not ev:
+        return []
+    rows = [[g["name"], g["true_m"], g["estimated_m"], g["error_pct"]] for g in ev.get("gauges", [])]
+    parts = ["<h2>Accuracy against the simulated truth</h2>"
+             + _table(rows, ["gauge", "true [m]", "estimated [m]", "error [%]"])]
+    rs = ev.get("region_slope")
+    if rs:
+        parts.append(_table([[rs["true_deg"], rs["estimated_deg"], rs["error_deg"]]],
+                            ["region slope true [°]", "estimated [°]", "error [°]"]))
+    if ev.get("point_rms_m") is not None:
+        parts.append(f"<p>Point RMS against the true terrain: {ev['point_rms_m']:.4f} m "
+                     f"({ev.get('points_compared')} points)</p>")
+    return parts
+
+
+def _html_details(r: dict) -> list[str]:
+    parts = []
+    sc = r.get("scale") or {}
     if sc.get("pairs"):
         rows = [[f"{p['a']}–{p['b']}", p["true_m"], p["map_m"], p["error_pct"], p["horizontal_error_m"],
                  p["vertical_error_m"], p["one_pair_scale"]] for p in sc["pairs"]]
@@ -276,9 +303,84 @@ def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> N
             rows, ["marker", "corner", "views", "used", "reprojection RMS [px]", "ray angle [°]"]))
     if r.get("timings_s"):
         parts.append("<h2>Timings</h2>" + _table([[k, v] for k, v in r["timings_s"].items()], ["stage", "seconds"]))
-    page = ("<!doctype html><html><head><meta charset='utf-8'><title>slopemap report</title><style>"
-            "body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}"
-            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}"
-            "img{max-width:100%;border:1px solid #ccc}.fail{background:#fdecea;padding:.5em}</style></head><body>"
-            + "\n".join(parts) + "</body></html>")
-    path.write_text(page, encoding="utf-8")
+    return parts
+
+
+# -- the products stage -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ProductsResult:
+    georeference: dict | None
+    files: dict
+    """``report.json`` → ``products``: the rasters written, the cloud and the model."""
+    pictures: dict[str, bytes] = field(default_factory=dict)
+    """map, slope, traversability as PNG bytes (also written as DIR/<name>.png)."""
+
+
+def georeference(flight: FlightInput, rec, yaw_reference: str) -> dict | None:
+    """Where {W}'s origin is on the Earth, from the photos' GPS against their positions in {W}."""
+    if yaw_reference != "north" or not flight.has_gps:
+        return None
+    ok, pos = flight.local_positions()
+    names = [im.name for im, g in zip(flight.images, ok) if g]
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    pairs = [(by_name[n].projection_center(), p) for n, p in zip(names, pos) if n in by_name]
+    if len(pairs) < 3:
+        return None
+    cw = np.array([a for a, _ in pairs])
+    pg = np.array([b for _, b in pairs])
+    d = pg[:, :2] - cw[:, :2]
+    off = np.median(d, axis=0)
+    lat0, lon0, _alt0 = flight.geo_origin()
+    # 2D rotation between {W} and GPS, as a check of the compass heading.
+    a = cw[:, :2] - cw[:, :2].mean(axis=0)
+    b = pg[:, :2] - pg[:, :2].mean(axis=0)
+    ang = math.degrees(math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b))))
+    return {"lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
+            "earth_radius_m": EARTH_RADIUS_M, "heading_vs_gps_deg": ang,
+            "gps_residual_rms_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))}
+
+
+def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
+    """DIR/dem.npz: the DEM and its slope, what `slopemap measure` reads back (`load_dem`)."""
+    np.savez_compressed(path, heights=dem.heights, counts=dem.counts, x_max=dem.x_max,
+                        y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg)
+
+
+def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
+    d = np.load(Path(out_dir) / "dem.npz")
+    dem = T.Dem(d["heights"], d["counts"], float(d["x_max"]), float(d["y_max"]), float(d["cell_m"]))
+    return dem, d["slope_deg"]
+
+
+def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.ndarray]:
+    """The map (machine drawn on it), slope and traversability pictures, north up."""
+    mp, minfo = render_map_picture(terrain.xyz, terrain.rgb, max_px, terrain.bounds)
+    if len(marker_quads_w):
+        mp = draw_machine(mp, marker_quads_w[:, :, :2], minfo["x_max"], minfo["y_max"], minfo["metres_per_pixel"])
+    slope_img = upscale(colourise(terrain.slope.slope_deg, terrain.climb_limit_deg), max_px)
+    trav_img = np.zeros(terrain.traversability.shape + (3,), np.uint8)
+    for k, c in TRAV_COLOURS.items():
+        trav_img[terrain.traversability == k] = c
+    return {"map": mp, "slope": slope_img, "traversability": upscale(trav_img, max_px)}
+
+
+def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarray, out_dir: Path,
+        stages: StageRunner) -> ProductsResult:
+    """Write the cloud, the rasters (GeoTIFF when georeferenced), dem.npz and the pictures into `out_dir`."""
+    out = Path(out_dir)
+    with stages.timed("products"):
+        write_ply(out / "cloud.ply", terrain.xyz, terrain.rgb)
+        geo = georeference(flight, rec, flight.attitude.yaw_reference)
+        dem, sm = terrain.dem, terrain.slope
+        files = {"dem": write_raster(out / "dem.tif", dem.heights, dem, geo=geo,
+                                     description="DEM: height above the machine origin [m], frame W"),
+                 "slope": write_raster(out / "slope.tif", sm.slope_deg, dem, geo=geo,
+                                       description=f"slope [deg], plane fits over {sm.window_m:.2f} m"),
+                 "cloud": "cloud.ply", "model": "model/"}
+        write_dem(out / "dem.npz", dem, sm)
+        pngs = {}
+        for name, img in pictures(terrain, marker_quads_w, conf["products"]["picture_max_px"]).items():
+            pngs[name] = png_bytes(img)
+            (out / f"{name}.png").write_bytes(pngs[name])
+    return ProductsResult(geo, files, pngs)

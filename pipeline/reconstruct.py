@@ -1,8 +1,9 @@
 """SfM for nadir survey photos with pycolmap (4.2): features → pairs → matches → incremental mapping.
 
-Each step writes its output under ``workdir/sfm/`` and is skipped when that output exists (hloc style):
-``database.db`` with a ``features.done`` marker, ``pairs.txt``, ``matches.done``, and the model in
-``model/`` with ``summary.json``. The camera is shared by all photos (one drone camera), initialised
+Each step is a stage of the `stages.StageRunner` with its outputs under ``workdir/sfm/`` (hloc style):
+``database.db`` (features, then matches), ``pairs.txt`` and the model in ``model/``, each with the
+stage's record (``features.json``, ``pairs.json``, ``matching.json``, ``mapping.json``) that lets the
+next run skip it. The camera is shared by all photos (one drone camera), initialised
 from the camera file or CAMERA_INFORMATION when known.
 
 Pairs: with GPS priors, photos whose ground footprints overlap (each footprint is the photo's ground
@@ -16,26 +17,37 @@ the model's camera is the full-size one.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
+import pycolmap
 
+from ..drivers.imu.attitude import quaternion_to_matrix
 from .errors import ReconstructionError
+from .features import FeatureCache, extract_all, write_database
 from .source import FlightInput
+from .stages import Cached, Progress, StageRunner
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SfmResult", "footprint_pairs", "reconstruct", "sequential_pairs"]
+__all__ = ["ModelSummary", "SfmResult", "footprint_pairs", "run", "sequential_pairs"]
 
-Progress = Callable[[str, float, str], None]
-"""progress(stage, fraction 0..1, message)."""
+
+@dataclass(frozen=True)
+class ModelSummary:
+    """What the mapping stage made: the registered photos, points and refined camera of ``sfm/model``."""
+
+    registered: int
+    images: int
+    points: int
+    mean_reproj_px: float
+    mean_track_length: float
+    camera: dict
+    unregistered: tuple[str, ...]
 
 
 @dataclass
@@ -62,9 +74,19 @@ class SfmResult:
         d["database"] = str(self.database)
         return d
 
-    def load(self):
-        import pycolmap
+    @property
+    def warnings(self) -> list[str]:
+        out = []
+        if self.unregistered:
+            out.append(f"{len(self.unregistered)} photo(s) not registered: " + ", ".join(self.unregistered[:10])
+                       + ("…" if len(self.unregistered) > 10 else ""))
+        fc = self.camera.get("focal_change_pct", 0.0)
+        if abs(fc) > 1.0:
+            out.append(f"bundle adjustment moved the focal length {fc:+.2f} % from the camera's nominal value")
+        return out
 
+    def load(self):
+        """The model in {O}, as a pycolmap.Reconstruction."""
         return pycolmap.Reconstruction(str(self.model_dir))
 
 
@@ -72,8 +94,6 @@ class SfmResult:
 
 def _optical_axes(images, fallback_down: bool = True) -> np.ndarray:
     """World (x north, y west, z up) direction of each photo's optical axis, from the capture quaternion."""
-    from ..drivers.imu.attitude import quaternion_to_matrix
-
     r_world_ned = np.diag([1.0, -1.0, -1.0])
     out = []
     for im in images:
@@ -143,31 +163,17 @@ def _camera_params_str(params) -> str:
     return ",".join(repr(float(v)) for v in params)
 
 
-def extract(flight: FlightInput, sfm_dir: Path, conf: dict, cache_dir: Path | None = None,
-            progress: Progress | None = None) -> tuple[Path, bool, dict]:
+def extract(flight: FlightInput, db: Path, conf: dict, cache: FeatureCache, say: Progress) -> dict:
     """The database with every photo's features: from the feature cache (the daemon fills it while the
-    UAV flies) where it has them, extracted here in parallel where not."""
-    import pycolmap
-
-    from .features import FeatureCache, extract_all, write_database
-
-    db = sfm_dir / "database.db"
-    done = sfm_dir / "features.done"
-    if done.exists() and db.exists():
-        try:
-            info = json.loads(done.read_text())
-        except ValueError:
-            info = {}
-        return db, True, info if isinstance(info, dict) else {}
+    UAV flies) where it has them, extracted here in parallel where not; returns where they came from."""
     if db.exists():
         db.unlink()
     names = [im.name for im in flight.images]
-    cache = FeatureCache(cache_dir if cache_dir is not None else sfm_dir / "features")
     workers = int(conf["features"]["num_threads"])
 
     def tick(i: int, n: int) -> None:
-        if progress and (i == n or i % 5 == 0):
-            progress("features", i / n, f"{i}/{n} photos")
+        if i == n or i % 5 == 0:
+            say("features", i / n, f"{i}/{n} photos")
 
     feats, hits = extract_all([flight.images_dir / n for n in names], conf["features"], cache,
                               workers=workers, progress=tick)
@@ -176,16 +182,12 @@ def extract(flight: FlightInput, sfm_dir: Path, conf: dict, cache_dir: Path | No
     reader.camera_params = _camera_params_str(flight.camera.params)
     write_database(db, flight.images_dir, names, feats, reader)
     _write_pose_priors(db, flight)
-    info = {"photos": len(names), "from_cache": hits, "extracted": len(names) - hits,
+    return {"photos": len(names), "from_cache": hits, "extracted": len(names) - hits,
             "keypoints_mean": round(sum(len(f) for f in feats.values()) / max(1, len(feats)), 1)}
-    done.write_text(json.dumps(info) + "\n")
-    return db, False, info
 
 
 def _write_pose_priors(db_path: Path, flight: FlightInput) -> None:
     """GPS positions as COLMAP pose priors (local metric frame), for COLMAP's own spatial tools."""
-    import pycolmap
-
     ok, pos = flight.local_positions()
     if not ok.any():
         return
@@ -208,18 +210,15 @@ def _write_pose_priors(db_path: Path, flight: FlightInput) -> None:
         db.close()
 
 
+
 def _expand(ok: np.ndarray, pos: np.ndarray):
     it = iter(pos)
     return [next(it) if g else None for g in ok]
 
 
-def make_pairs(flight: FlightInput, sfm_dir: Path, conf: dict) -> tuple[Path, str, int, bool]:
-    path = sfm_dir / "pairs.txt"
-    meta = sfm_dir / "pairs.json"
-    if path.exists() and meta.exists():
-        m = json.loads(meta.read_text())
-        return path, m["method"], m["pairs"], True
-    pc = conf["pairs"]
+
+def choose_pairs(flight: FlightInput, pc: dict) -> tuple[list[tuple[str, str]], str]:
+    """(pairs, method): GPS footprints where the photos have fixes, else exhaustive or sequential."""
     names = [im.name for im in flight.images]
     method = "none"
     pairs: list[tuple[str, str]] = []
@@ -237,17 +236,16 @@ def make_pairs(flight: FlightInput, sfm_dir: Path, conf: dict) -> tuple[Path, st
             pairs, method = exhaustive_pairs(names), "exhaustive"
         else:
             pairs, method = sequential_pairs(names, pc["sequential_overlap"]), "sequential"
+    return pairs, method
+
+
+def make_pairs(flight: FlightInput, path: Path, conf: dict) -> dict:
+    pairs, method = choose_pairs(flight, conf["pairs"])
     path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    meta.write_text(json.dumps({"method": method, "pairs": len(pairs)}))
-    return path, method, len(pairs), False
+    return {"method": method, "pairs": len(pairs)}
 
 
-def match(db: Path, pairs_path: Path, sfm_dir: Path, conf: dict) -> bool:
-    import pycolmap
-
-    done = sfm_dir / "matches.done"
-    if done.exists():
-        return True
+def match(db: Path, pairs_path: Path, conf: dict) -> dict:
     mo = pycolmap.FeatureMatchingOptions()
     mo.use_gpu = False
     mo.max_num_matches = int(conf["matching"]["max_num_matches"])
@@ -256,15 +254,19 @@ def match(db: Path, pairs_path: Path, sfm_dir: Path, conf: dict) -> bool:
     vo.min_num_inliers = int(conf["matching"]["min_num_inliers"])
     po = pycolmap.ImportedPairingOptions()
     po.match_list_path = str(pairs_path)
+    database = pycolmap.Database.open(db)
+    try:
+        # Matching again on the same features (a changed matching conf) starts from no matches.
+        database.clear_matches()
+        database.clear_two_view_geometries()
+    finally:
+        database.close()
     pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=vo,
                                device=pycolmap.Device.cpu)
-    done.write_text("ok\n")
-    return False
+    return {"pairs_matched": True}
 
 
-def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, progress: Progress | None = None):
-    import pycolmap
-
+def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress):
     mc = conf["mapper"]
     out = sfm_dir / "mapper"
     if out.exists():
@@ -295,8 +297,7 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, progres
 
     def next_image():
         count[0] += 1
-        if progress:
-            progress("mapping", min(1.0, count[0] / max(1, n_images)), f"{count[0]} images registered")
+        say("mapping", min(1.0, count[0] / max(1, n_images)), f"{count[0]} images registered")
 
     recs = pycolmap.incremental_mapping(db, flight.images_dir, out, options=opts, next_image_callback=next_image)
     if not recs:
@@ -308,51 +309,13 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, progres
     return best
 
 
-def reconstruct(flight: FlightInput, workdir: Path, conf: dict, progress: Progress | None = None,
-                feature_cache: Path | None = None) -> SfmResult:
-    """Run (or resume) SfM; raises `ReconstructionError` when too few photos register.
 
-    `feature_cache`: a `features.FeatureCache` folder to take (and leave) each photo's features in."""
-    import pycolmap
 
-    sfm_dir = Path(workdir) / "sfm"
-    sfm_dir.mkdir(parents=True, exist_ok=True)
-    model_dir = sfm_dir / "model"
-    summary = sfm_dir / "summary.json"
-    if summary.exists() and (model_dir / "cameras.bin").exists():
-        d = json.loads(summary.read_text())
-        d["model_dir"], d["database"] = Path(d["model_dir"]), Path(d["database"])
-        r = SfmResult(**d)
-        r.skipped_stages = ["features", "pairs", "matching", "mapping"]
-        return r
+def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress) -> ModelSummary:
+    """Map the photos, check that enough registered, and write the best model to ``sfm/model``."""
+    rec = map_images(db, flight, sfm_dir, conf, say)
     n = len(flight.images)
-    min_reg = max(int(conf["mapper"]["min_registered_images"]), 2)
-    if n < min_reg:
-        raise ReconstructionError(f"{n} usable photo(s): SfM needs at least {min_reg}", code="too_few_images",
-                                  details={"images": n})
-    timings, skipped = {}, []
-
-    def stage(name, fn):
-        if progress:
-            progress(name, 0.0, "")
-        t0 = time.perf_counter()
-        out = fn()
-        timings[name] = round(time.perf_counter() - t0, 3)
-        if progress:
-            progress(name, 1.0, f"{timings[name]:.1f} s")
-        return out
-
-    db, sk, feature_info = stage("features", lambda: extract(flight, sfm_dir, conf, feature_cache, progress))
-    if sk:
-        skipped.append("features")
-    pairs_path, method, npairs, sk = stage("pairs", lambda: make_pairs(flight, sfm_dir, conf))
-    if sk:
-        skipped.append("pairs")
-    if npairs == 0:
-        raise ReconstructionError("no image pairs to match (photos' footprints do not overlap)", code="too_few_images")
-    if stage("matching", lambda: match(db, pairs_path, sfm_dir, conf)):
-        skipped.append("matching")
-    rec = stage("mapping", lambda: map_images(db, flight, sfm_dir, conf, progress))
+    min_reg = _min_registered(conf)
     reg = rec.num_reg_images()
     frac = float(conf["mapper"]["min_registered_fraction"])
     registered_names = {rec.image(i).name for i in rec.reg_image_ids()}
@@ -362,16 +325,73 @@ def reconstruct(flight: FlightInput, workdir: Path, conf: dict, progress: Progre
             f"only {reg} of {n} photos registered in the SfM model (need {max(min_reg, math.ceil(frac * n))}): "
             "too little overlap or texture", code="too_few_registered",
             details={"registered": reg, "images": n, "unregistered": unregistered[:50]})
+    model_dir = sfm_dir / "model"
     if model_dir.exists():
         shutil.rmtree(model_dir)
     model_dir.mkdir(parents=True)
     rec.write(model_dir)
     cam = next(iter(rec.cameras.values()))
-    result = SfmResult(model_dir, db, reg, n, rec.num_points3D(), float(rec.compute_mean_reprojection_error()),
-                       float(rec.compute_mean_track_length()), npairs, method,
-                       {"model": cam.model.name, "width": cam.width, "height": cam.height,
-                        "params": [float(v) for v in cam.params], "prior": flight.camera.to_json_dict(),
-                        "focal_change_pct": 100.0 * (cam.mean_focal_length() / flight.camera.focal_px - 1.0)},
-                       timings, skipped, unregistered, feature_info)
-    summary.write_text(json.dumps(result.to_json_dict(), indent=1))
-    return result
+    camera = {"model": cam.model.name, "width": cam.width, "height": cam.height,
+              "params": [float(v) for v in cam.params], "prior": flight.camera.to_json_dict(),
+              "focal_change_pct": 100.0 * (cam.mean_focal_length() / flight.camera.focal_px - 1.0)}
+    return ModelSummary(reg, n, rec.num_points3D(), float(rec.compute_mean_reprojection_error()),
+                        float(rec.compute_mean_track_length()), camera, tuple(unregistered))
+
+
+def _min_registered(conf: dict) -> int:
+    return max(int(conf["mapper"]["min_registered_images"]), 2)
+
+
+def _model_cache(sfm_dir: Path) -> Cached[ModelSummary]:
+    def decode(d: dict) -> ModelSummary | None:
+        if not (sfm_dir / "model" / "cameras.bin").exists():
+            return None
+        return ModelSummary(**{**d, "unregistered": tuple(d["unregistered"])})
+
+    return Cached(sfm_dir / "mapping.json", lambda m: dict(m.__dict__, unregistered=list(m.unregistered)), decode)
+
+
+def _file_cache(record: Path, needs: Path) -> Cached[dict]:
+    """A stage whose result is a small dict, valid while the file it made (`needs`) is there."""
+    return Cached(record, dict, lambda d: d if needs.exists() else None)
+
+
+def run(conf: dict, flight: FlightInput, workdir: Path, stages: StageRunner,
+        feature_cache: Path | None = None) -> SfmResult:
+    """SfM as four cached stages (features → pairs → matching → mapping) under ``workdir/sfm``.
+
+    Raises `ReconstructionError` when too few photos register. `feature_cache`: the
+    `features.FeatureCache` folder to take (and leave) each photo's features in."""
+    sfm_dir = Path(workdir) / "sfm"
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    n = len(flight.images)
+    if n < _min_registered(conf):
+        raise ReconstructionError(f"{n} usable photo(s): SfM needs at least {_min_registered(conf)}",
+                                  code="too_few_images", details={"images": n})
+    db, pairs_path = sfm_dir / "database.db", sfm_dir / "pairs.txt"
+    cache = FeatureCache(feature_cache if feature_cache is not None else sfm_dir / "features")
+    images = [im.name for im in flight.images]
+    with stages.timed("sfm"):
+        feats = stages.run("sfm.features", lambda: extract(flight, db, conf, cache, stages.say),
+                           key={"features": conf["features"], "camera": conf["camera"],
+                                "cam": flight.camera.to_json_dict(), "images": images},
+                           cache=_file_cache(sfm_dir / "features.json", db))
+        pairs = stages.run("sfm.pairs", lambda: make_pairs(flight, pairs_path, conf),
+                           key={"pairs": conf["pairs"], "images": images},
+                           cache=_file_cache(sfm_dir / "pairs.json", pairs_path))
+        if pairs["pairs"] == 0:
+            raise ReconstructionError("no image pairs to match (photos' footprints do not overlap)",
+                                      code="too_few_images")
+        stages.run("sfm.matching", lambda: match(db, pairs_path, conf),
+                   key={"features": stages.stamp("sfm.features"), "pairs": stages.stamp("sfm.pairs"),
+                        "matching": conf["matching"]},
+                   cache=_file_cache(sfm_dir / "matching.json", db))
+        model = stages.run("sfm.mapping", lambda: build_model(db, flight, sfm_dir, conf, stages.say),
+                           key={"matching": stages.stamp("sfm.matching"), "mapper": conf["mapper"],
+                                "camera": conf["camera"], "cam": flight.camera.to_json_dict()},
+                           cache=_model_cache(sfm_dir))
+    steps = ("features", "pairs", "matching", "mapping")
+    return SfmResult(sfm_dir / "model", db, model.registered, model.images, model.points, model.mean_reproj_px,
+                     model.mean_track_length, pairs["pairs"], pairs["method"], model.camera,
+                     {s: stages.timings_s[f"sfm.{s}"] for s in steps},
+                     [s for s in steps if f"sfm.{s}" in stages.skipped_stages], list(model.unregistered), feats)

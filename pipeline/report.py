@@ -1,0 +1,233 @@
+"""``report.json``: the typed report of one pipeline run, assembled from the stage results.
+
+`PipelineReport` is the one place that knows the report's fields: the pipeline fills it stage by stage
+(`add_sfm`, `add_markers`, …), `write_report` serialises it (with ``report.html`` beside it), and
+`read_report` / `PipelineReport.from_json_dict` read it back for the daemon, the demo and `evaluate`.
+A section a run did not reach is left out of the file; keys this version does not know are kept.
+
+``schema_version`` counts changes that break a reader of the fields; adding a field does not.
+This module imports no stage module (nor pycolmap): the daemon reads reports without loading SfM.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .products import write_report_html
+
+if TYPE_CHECKING:
+    from .correction import CorrectionResult
+    from .markers import MarkersResult
+    from .products import ProductsResult
+    from .reconstruct import SfmResult
+    from .source import FlightInput
+    from .stages import StageRunner
+    from .terrain_stage import TerrainResult
+
+__all__ = ["SCHEMA_VERSION", "PipelineReport", "Report", "operator_summary", "read_report", "versions",
+           "write_report"]
+
+SCHEMA_VERSION = 1
+
+_PICTURES = ("map", "slope", "traversability")
+
+
+@dataclass
+class PipelineReport:
+    """Every field of ``report.json``, in the file's order; None: the run did not reach that section."""
+
+    schema_version: int = SCHEMA_VERSION
+    status: str = "running"
+    """"running" while the stages run, then "ok" or "failed" (with `failure`)."""
+    flight_id: str | None = None
+    conf: str | None = None
+    versions: dict | None = None
+    input: dict | None = None
+    warnings: list[str] = field(default_factory=list)
+    timings_s: dict | None = None
+    skipped_stages: list[str] | None = None
+    attitude: dict | None = None
+    frames: dict | None = None
+    sfm: dict | None = None
+    markers: dict | None = None
+    scale: dict | None = None
+    correction: dict | None = None
+    focal_check: dict | None = None
+    terrain: dict | None = None
+    traversability_legend: str | None = None
+    georeference: dict | None = None
+    """Written (null when not georeferenced) whenever `products` is."""
+    products: dict | None = None
+    failure: dict | None = None
+    """{"code", "reason", "details"?} when the run failed."""
+    evaluation: dict | None = None
+    """Added by `slopemap evaluate` (simulated sites only)."""
+    extra: dict = field(default_factory=dict)
+    """Keys of the file this version does not know, written back unchanged."""
+    path: Path | None = field(default=None, compare=False)
+
+    # -- the pipeline's view ------------------------------------------------------------------------
+
+    @classmethod
+    def started(cls, flight: FlightInput, conf: dict) -> "PipelineReport":
+        att = flight.attitude
+        x = "north" if att.yaw_reference == "north" else "the machine's heading (yaw given/unknown)"
+        rep = cls(flight_id=flight.flight_id, conf=conf.get("name", "custom"), versions=versions(),
+                  input=flight.summary(), warnings=list(flight.warnings), timings_s={}, skipped_stages=[],
+                  attitude=att.to_json_dict(),
+                  frames={"W": "z up against gravity; x " + x + "; origin at the machine frame's origin",
+                          "R": "machine: x forward, y left, z up"})
+        if att.moved:
+            rep.warnings.append("the machine moved during the flight: the map is corrected with the attitude "
+                                "of the stretch covering most photos; check the marker residuals")
+        return rep
+
+    @classmethod
+    def failed_input(cls, failure: dict, **known: Any) -> "PipelineReport":
+        """A run that failed before its first stage (bad arguments, an unreadable flight record)."""
+        return cls(status="failed", failure=failure, versions=versions(), **known)
+
+    def add_sfm(self, sfm: SfmResult) -> None:
+        self.sfm = sfm.to_json_dict()
+        self.warnings += sfm.warnings
+
+    def add_markers(self, markers: MarkersResult) -> None:
+        self.markers = markers.to_json_dict()
+        self.warnings += markers.warnings
+
+    def add_correction(self, cor: CorrectionResult) -> None:
+        self.scale = cor.fit.to_json_dict()
+        self.correction = cor.correction_json()
+        self.focal_check = cor.focal_check.to_json_dict()
+        self.warnings += cor.warnings
+
+    def add_terrain(self, terrain: TerrainResult) -> None:
+        self.terrain = terrain.to_json_dict()
+        self.traversability_legend = terrain.legend
+
+    def add_products(self, products: ProductsResult) -> None:
+        self.georeference = products.georeference
+        self.products = products.files
+
+    def finish(self, stages: StageRunner, total_s: float) -> None:
+        """The stages' timings and skips, the total, and each warning once."""
+        self.timings_s = {**stages.timings_s, "total": round(total_s, 3)}
+        self.skipped_stages = list(stages.skipped_stages)
+        self.warnings = list(dict.fromkeys(self.warnings))
+
+    # -- the readers' view --------------------------------------------------------------------------
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def data(self) -> dict:
+        """The report as ``report.json`` holds it."""
+        return self.to_json_dict()
+
+    def __getitem__(self, key: str):
+        return self.to_json_dict()[key]
+
+    def to_json_dict(self) -> dict:
+        out: dict = {}
+        for f in fields(self):
+            if f.name in ("extra", "path"):
+                continue
+            v = getattr(self, f.name)
+            if v is not None or (f.name == "georeference" and self.products is not None):
+                out[f.name] = v
+        return {**out, **self.extra}
+
+    @classmethod
+    def from_json_dict(cls, d: dict, path: Path | None = None) -> "PipelineReport":
+        """Any report, old or partial ({} included): missing fields stay None."""
+        known = {f.name for f in fields(cls)} - {"extra", "path"}
+        kw = {k: v for k, v in d.items() if k in known}
+        kw.setdefault("schema_version", d.get("schema_version", 0))
+        kw.setdefault("status", None)
+        return cls(**kw, extra={k: v for k, v in d.items() if k not in known}, path=path)
+
+
+Report = PipelineReport
+"""What `process` returns (the name it has always had)."""
+
+
+def versions() -> dict:
+    import cv2
+    import pycolmap
+
+    from importlib import metadata
+
+    try:
+        ours = metadata.version("slopemap")
+    except metadata.PackageNotFoundError:
+        ours = "unknown"
+    return {"slopemap": ours, "pycolmap": pycolmap.__version__, "colmap": getattr(pycolmap, "COLMAP_version", ""),
+            "opencv": cv2.__version__, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def write_report(out: Path, report: PipelineReport, pictures: dict[str, bytes] | None = None) -> None:
+    """DIR/report.json (atomically) and DIR/report.html; `pictures` default to the PNGs in `out`."""
+    out = Path(out)
+    if pictures is None:
+        pictures = {k: (out / f"{k}.png").read_bytes() for k in _PICTURES if (out / f"{k}.png").exists()}
+    d = report.to_json_dict()
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(d, indent=1, default=_json_default, allow_nan=True))
+    tmp.replace(out / "report.json")
+    report.path = out / "report.json"
+    write_report_html(out / "report.html", d, pictures)
+
+
+def read_report(path: Path) -> PipelineReport:
+    """DIR/report.json (or the file itself) as a `PipelineReport`; OSError/ValueError when unreadable."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "report.json"
+    return PipelineReport.from_json_dict(json.loads(path.read_text()), path)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return str(o)
+
+
+def _numbers(section: dict | None, keys, rename=lambda k: k, kind=(int, float)) -> dict:
+    section = section or {}
+    return {rename(k): section[k] for k in keys if isinstance(section.get(k), kind)}
+
+
+def operator_summary(report: dict) -> dict:
+    """The few figures an operator wants first (missing ones left out), from a report as JSON.
+
+    Also takes the daemon's own figures added to it (``processing_s``, ``after_disarm_s``)."""
+    r = PipelineReport.from_json_dict(report)
+    out: dict = {}
+    if "status" in report:
+        out["status"] = r.status
+    out.update(_numbers(r.scale, ("scale", "rms_m", "rms_horizontal_m", "rms_vertical_m"),
+                        lambda k: f"scale_{k}" if k != "scale" else "scale"))
+    out.update(_numbers((r.terrain or {}).get("slope_statistics"),
+                        ("mean_deg", "median_deg", "p95_deg", "fraction_over_limit"), lambda k: f"slope_{k}"))
+    out.update(_numbers(r.attitude, ("roll_deg", "pitch_deg", "yaw_deg"), lambda k: f"machine_{k}"))
+    out.update(_numbers(r.sfm, ("registered", "images", "points"),
+                        lambda k: f"photos_{k}" if k != "points" else "points", kind=int))
+    total = (r.timings_s or {}).get("total")
+    if isinstance(total, (int, float)):
+        out["pipeline_s"] = total
+    for key in ("processing_s", "after_disarm_s"):
+        if key in r.extra:
+            out[key] = r.extra[key]
+    if r.failure:
+        out["failure"] = r.failure
+    return out
