@@ -100,41 +100,7 @@ def parse_marker_layout(text: str, source: str = "marker layout") -> MarkerLayou
     specs: list[MarkerSpec] = []
     seen: set[int] = set()
     for i, m in enumerate(markers):
-        key = f"markers[{i}]"
-        if not isinstance(m, dict):
-            raise LayoutError(f"{source}: {key}: expected a table with id and corners")
-        extra = set(m) - {"id", "corners", "name", "size_m"}
-        if extra:
-            raise LayoutError(f"{source}: {key}: unknown key(s) {sorted(extra)} (expected id, corners)")
-        mid = m.get("id")
-        if not isinstance(mid, int) or isinstance(mid, bool) or mid < 0:
-            raise LayoutError(f"{source}: {key}.id: expected a non-negative integer, got {mid!r}")
-        if mid in seen:
-            raise LayoutError(f"{source}: {key}.id: marker id {mid} appears twice")
-        seen.add(mid)
-        corners = m.get("corners")
-        if (not isinstance(corners, list) or len(corners) != 4
-                or any(not isinstance(c, list) or len(c) != 3 for c in corners)):
-            raise LayoutError(f"{source}: {key}.corners: expected four [x, y, z] points in metres "
-                              "(TL, TR, BR, BL)")
-        try:
-            arr = np.array([[float(v) for v in c] for c in corners], dtype=float)
-        except (TypeError, ValueError):
-            raise LayoutError(f"{source}: {key}.corners: coordinates must be numbers") from None
-        if not np.isfinite(arr).all():
-            raise LayoutError(f"{source}: {key}.corners: coordinates must be finite")
-        sides = [np.linalg.norm(arr[(j + 1) % 4] - arr[j]) for j in range(4)]
-        if min(sides) < 1e-3:
-            raise LayoutError(f"{source}: {key}.corners: two corners coincide (side < 1 mm)")
-        if max(sides) / min(sides) > 1.2:
-            raise LayoutError(f"{source}: {key}.corners: the four sides differ by more than 20 % "
-                              f"({', '.join(f'{s:.3f}' for s in sides)} m): not a square tag in TL, TR, BR, BL order")
-        # A square's diagonals are equal and the corners coplanar; a swapped order breaks both.
-        d1, d2 = np.linalg.norm(arr[2] - arr[0]), np.linalg.norm(arr[3] - arr[1])
-        if abs(d1 - d2) > 0.2 * max(d1, d2):
-            raise LayoutError(f"{source}: {key}.corners: diagonals {d1:.3f} and {d2:.3f} m differ: "
-                              "corners are not in TL, TR, BR, BL order")
-        specs.append(MarkerSpec(mid, arr))
+        specs.append(_parse_marker(m, f"{source}: markers[{i}]", seen))
     pts = np.concatenate([s.corners for s in specs])
     if len(specs) >= 1 and np.linalg.matrix_rank(pts - pts.mean(axis=0), tol=1e-6) < 2:
         raise LayoutError(f"{source}: markers: all corners are collinear")
@@ -146,6 +112,46 @@ def parse_marker_layout(text: str, source: str = "marker layout") -> MarkerLayou
                                or not math.isfinite(ground)):
         raise LayoutError(f"{source}: ground_z_m: expected a number (metres in the machine frame)")
     return MarkerLayout(dictionary, tuple(specs), text, None if ground is None else float(ground))
+
+
+def _parse_marker(m, key: str, seen: set[int]) -> MarkerSpec:
+    """One ``[[markers]]`` table (`key` names it in errors); adds its id to `seen`."""
+    if not isinstance(m, dict):
+        raise LayoutError(f"{key}: expected a table with id and corners")
+    extra = set(m) - {"id", "corners", "name", "size_m"}
+    if extra:
+        raise LayoutError(f"{key}: unknown key(s) {sorted(extra)} (expected id, corners)")
+    mid = m.get("id")
+    if not isinstance(mid, int) or isinstance(mid, bool) or mid < 0:
+        raise LayoutError(f"{key}.id: expected a non-negative integer, got {mid!r}")
+    if mid in seen:
+        raise LayoutError(f"{key}.id: marker id {mid} appears twice")
+    seen.add(mid)
+    return MarkerSpec(mid, _parse_corners(m.get("corners"), key))
+
+
+def _parse_corners(corners, key: str) -> np.ndarray:
+    if (not isinstance(corners, list) or len(corners) != 4
+            or any(not isinstance(c, list) or len(c) != 3 for c in corners)):
+        raise LayoutError(f"{key}.corners: expected four [x, y, z] points in metres (TL, TR, BR, BL)")
+    try:
+        arr = np.array([[float(v) for v in c] for c in corners], dtype=float)
+    except (TypeError, ValueError):
+        raise LayoutError(f"{key}.corners: coordinates must be numbers") from None
+    if not np.isfinite(arr).all():
+        raise LayoutError(f"{key}.corners: coordinates must be finite")
+    sides = [np.linalg.norm(arr[(j + 1) % 4] - arr[j]) for j in range(4)]
+    if min(sides) < 1e-3:
+        raise LayoutError(f"{key}.corners: two corners coincide (side < 1 mm)")
+    if max(sides) / min(sides) > 1.2:
+        raise LayoutError(f"{key}.corners: the four sides differ by more than 20 % "
+                          f"({', '.join(f'{s:.3f}' for s in sides)} m): not a square tag in TL, TR, BR, BL order")
+    # A square's diagonals are equal and the corners coplanar; a swapped order breaks both.
+    d1, d2 = np.linalg.norm(arr[2] - arr[0]), np.linalg.norm(arr[3] - arr[1])
+    if abs(d1 - d2) > 0.2 * max(d1, d2):
+        raise LayoutError(f"{key}.corners: diagonals {d1:.3f} and {d2:.3f} m differ: "
+                          "corners are not in TL, TR, BR, BL order")
+    return arr
 
 
 def load_marker_layout(path: str | Path) -> MarkerLayout:

@@ -92,6 +92,46 @@ class TriangulatedPoint:
         return bool(np.isfinite(self.X).all())
 
 
+def _best_seed(solve, n: int, max_reproj_px: float):
+    """The views that agree with the best pair of views (the seed when a bad view drags the DLT)."""
+    best = None
+    pairs = itertools.combinations(range(n), 2)
+    if n > 12:  # enough views: sample pairs deterministically rather than all n²/2
+        rng = np.random.default_rng(0)
+        pairs = {tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(80)}
+    for pair in pairs:
+        Xp, ep = solve(pair)
+        if Xp is None:
+            continue
+        inl = np.flatnonzero(ep <= max_reproj_px)
+        score = (len(inl), -float(np.sum(np.minimum(ep, max_reproj_px))))
+        if best is None or score > best[0]:
+            best = (score, inl)
+    return None if best is None else best[1]
+
+
+def _drop_worst(solve, idx: list[int], X, err, max_reproj_px: float, min_views: int):
+    """(X, errors, views): the worst view dropped until all pass, then the views that agree taken back
+    (a seed pair may have left good ones out); None when too few views are left."""
+    n = len(err)
+    while len(idx) >= min_views:
+        worst = max(idx, key=lambda i: err[i])
+        if err[worst] <= max_reproj_px:
+            break
+        idx.remove(worst)
+        if len(idx) < min_views:
+            return None
+        X, err = solve(idx)
+        if X is None:
+            return None
+    more = [i for i in range(n) if err[i] <= max_reproj_px]
+    if set(more) != set(idx) and len(more) >= len(idx):
+        X2, err2 = solve(more)
+        if X2 is not None and (err2[more] <= max_reproj_px).all():
+            X, err, idx = X2, err2, more
+    return X, err, idx
+
+
 def _ray_angle_deg(R, t, X, idx) -> float:
     centres = -np.einsum("nji,nj->ni", R[list(idx)], t[list(idx)])
     rays = X - centres
@@ -129,43 +169,17 @@ def triangulate_robust(rotations, translations, xy, focal_px, *, max_reproj_px: 
     idx = list(range(n))
     X, err = solve(idx)
     if X is None or not (err[idx] <= max_reproj_px).all():
-        # Seed from the pair that most views agree with.
-        best = None
-        pairs = itertools.combinations(range(n), 2)
-        if n > 12:  # enough views: sample pairs deterministically rather than all n²/2
-            rng = np.random.default_rng(0)
-            pairs = {tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(80)}
-        for pair in pairs:
-            Xp, ep = solve(pair)
-            if Xp is None:
-                continue
-            inl = np.flatnonzero(ep <= max_reproj_px)
-            score = (len(inl), -float(np.sum(np.minimum(ep, max_reproj_px))))
-            if best is None or score > best[0]:
-                best = (score, inl)
-        if best is None or len(best[1]) < min_views:
+        seed = _best_seed(solve, n, max_reproj_px)
+        if seed is None or len(seed) < min_views:
             return nan
-        idx = list(best[1])
+        idx = list(seed)
         X, err = solve(idx)
         if X is None:
             return nan
-    # Iteratively drop the worst inlier until all pass.
-    while len(idx) >= min_views:
-        worst = max(idx, key=lambda i: err[i])
-        if err[worst] <= max_reproj_px:
-            break
-        idx.remove(worst)
-        if len(idx) < min_views:
-            return nan
-        X, err = solve(idx)
-        if X is None:
-            return nan
-    # Views that now agree come back in (a seed pair may have left good ones out).
-    more = [i for i in range(n) if err[i] <= max_reproj_px]
-    if set(more) != set(idx) and len(more) >= len(idx):
-        X2, err2 = solve(more)
-        if X2 is not None and (err2[more] <= max_reproj_px).all():
-            X, err, idx = X2, err2, more
+    found = _drop_worst(solve, idx, X, err, max_reproj_px, min_views)
+    if found is None:
+        return nan
+    X, err, idx = found
     angle = _ray_angle_deg(R, t, X, idx)
     if angle < min_angle_deg:
         return TriangulatedPoint(np.full(3, np.nan), n, tuple(idx), err, float("inf"), angle)

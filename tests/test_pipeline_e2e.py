@@ -91,11 +91,11 @@ def test_tiny_accuracy_against_truth(processed, tiny):
 
 
 def test_measure_and_evaluate_cli(processed, tiny, capsys):
-    from slopemap.pipeline.process import main_evaluate, main_measure
+    from slopemap.pipeline.cli import main_evaluate, main_measure
 
     _, out, _, _ = processed
     _, d = tiny
-    from slopemap.pipeline.process import load_dem
+    from slopemap.pipeline.products import load_dem
 
     dem, _ = load_dem(out)
     pts = dem.valid_points()

@@ -450,3 +450,75 @@ def test_marker_vertical_stretch_seen_on_side_markers():
     mapped += rng.normal(scale=0.001, size=mapped.shape)
     k, k_std = correct.estimate_marker_vertical_stretch(mapped, lay)
     assert k == pytest.approx(1.02, abs=3 * k_std) and k_std < 0.005
+
+
+def test_marker_stretch_decision_corrects_a_clear_stretch_and_says_so():
+    from slopemap.pipeline import focal
+    from slopemap.pipeline.confs import get_conf
+
+    gc = get_conf("fast")["gravity_stretch"]
+    top = np.concatenate(list(layout_corners(MACHINE).values()))
+    side = np.array([[1.7, -0.25, 1.13], [1.7, 0.25, 1.13], [1.7, 0.25, 0.63], [1.7, -0.25, 0.63]])
+    lay = np.concatenate([top, side])
+    mapped = lay.copy()
+    mapped[:, 2] = 1.5 + (mapped[:, 2] - 1.5) * 1.05
+    d = focal.marker_decision(mapped, lay, gc)
+    assert d.applied and d.factor == pytest.approx(1 / 1.05, rel=1e-3) and d.report["applied"] is True
+    assert d.report["rms_after_m"] < 1e-6 and "too tall" in d.warning
+    assert not focal.marker_decision(lay.copy(), lay, gc).applied
+    level = top.copy()
+    level[:, 2] = 1.6
+    flat = focal.marker_decision(level, level, gc)
+    assert not flat.applied and "cannot be checked" in flat.report["note"]
+    check = focal.FocalCheck({"note": "x"}, None, None, d)
+    assert check.to_json_dict() == {"note": "x", "markers": d.report} and check.warnings == [d.warning]
+
+
+def test_stage_runner_skips_a_stage_whose_key_is_unchanged_and_redoes_what_depends_on_a_rerun(tmp_path):
+    from slopemap.pipeline.stages import Cached, StageRunner
+
+    calls = []
+
+    def stage(name, value):
+        def compute():
+            calls.append(name)
+            return {"v": value}
+        return compute
+
+    def cache(name):
+        return Cached(tmp_path / f"{name}.json", dict, lambda d: d)
+
+    def run(a_key, progress=None):
+        s = StageRunner(progress)
+        a = s.run("g.a", stage("a", a_key), key={"a": a_key}, cache=cache("a"))
+        b = s.run("g.b", stage("b", a["v"] * 2), key={"a": s.stamp("g.a")}, cache=cache("b"))
+        return s, b
+
+    seen = []
+    s, b = run(1, lambda st, f, m: seen.append((st, f)))
+    assert b == {"v": 2} and calls == ["a", "b"] and s.skipped_stages == []
+    assert set(s.timings_s) == {"g.a", "g.b"} and seen == [("a", 0.0), ("a", 1.0), ("b", 0.0), ("b", 1.0)]
+    s, b = run(1)
+    assert calls == ["a", "b"] and s.skipped_stages == ["g.a", "g.b"] and b == {"v": 2}
+    s, b = run(3)
+    assert calls == ["a", "b", "a", "b"] and b == {"v": 6}
+    (tmp_path / "a.json").unlink()  # a lost record: `a` runs again, and so does `b` built on it
+    s, b = run(3)
+    assert calls[-2:] == ["a", "b"] and s.skipped_stages == []
+
+
+def test_stage_runner_survives_a_broken_progress_sink_and_records_nothing_for_a_failed_stage():
+    from slopemap.pipeline.stages import StageRunner
+
+    def boom(*_):
+        raise RuntimeError("sink down")
+
+    s = StageRunner(boom)
+    assert s.run("ok", lambda: 1) == 1
+
+    def fail():
+        raise ValueError("no")
+
+    with pytest.raises(ValueError):
+        s.run("bad", fail)
+    assert list(s.timings_s) == ["ok"]
