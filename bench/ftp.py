@@ -28,9 +28,9 @@ from pathlib import Path
 
 from slopemap.drivers.mavlink.ftp_client import DownloadResult, FtpClient
 from slopemap.drivers.mavlink.ftp_protocol import MAX_DATA, parse_ftp_frame
-from slopemap.drivers.mavlink.ftp_server import FtpServer
 from slopemap.drivers.mavlink.mav import mavlink, mavutil
 from slopemap.drivers.sim.faults import LinkFaults
+from slopemap.drivers.sim.ftp_server import FtpServer
 
 UAV_SYS, UAV_COMP = 1, 100
 GCS_SYS, GCS_COMP = 254, 190

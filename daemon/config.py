@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 from slopemap.drivers.imu.protocols import PROTOCOLS
 from slopemap.drivers.sim.imu_frames import ENCODER_NAMES
 
@@ -81,7 +81,7 @@ class ImuConfig:
         """The IMU→machine rotation matrix (3x3 numpy array) from whichever form the config gave."""
         import numpy as np
 
-        from slopemap.drivers.imu.attitude import euler_to_matrix
+        from slopemap.core.rotations import euler_to_matrix
 
         if self.mounting_matrix is not None:
             return np.asarray(self.mounting_matrix, dtype=float)

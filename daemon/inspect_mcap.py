@@ -22,7 +22,7 @@ from mcap.exceptions import InvalidMagic
 from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from ..drivers.errors import SlopemapError
+from ..core.errors import SlopemapError
 
 __all__ = [
     "GAP_FACTOR",

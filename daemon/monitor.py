@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 
 from .publisher import (DEFAULT_PIECE_BYTES, SCHEMA_COMMAND, KeySpace, PublisherError, product_name_problem,
                         zenoh_config)

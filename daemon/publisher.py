@@ -106,7 +106,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 
 from .logs import log_event
 

@@ -33,7 +33,7 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from ..drivers.errors import SlopemapError
+from ..core.errors import SlopemapError
 from .schemas import ChannelSpec
 
 __all__ = [

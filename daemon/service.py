@@ -24,7 +24,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import TextIO
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator
 from slopemap.drivers.imu.protocols import SAMPLE_RATES_HZ, make_parser
 from slopemap.drivers.imu.serial_reader import SerialImuReader

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..drivers.imu.attitude import euler_to_matrix, matrix_to_euler
+from ..core.rotations import euler_to_matrix, matrix_to_euler
 from .errors import MarkerError
 
 __all__ = [

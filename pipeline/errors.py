@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from ..drivers.errors import SlopemapError
+from ..core.errors import SlopemapError
 
 
 class PipelineError(SlopemapError):

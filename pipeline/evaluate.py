@@ -251,7 +251,7 @@ def _camera_alignment(rec, truth: dict, to_w) -> dict | None:
 
 def _tilt_between(r1, p1, r2, p2) -> float:
     """Angle between the z axes of two attitudes given by roll/pitch (degrees)."""
-    from ..drivers.imu.attitude import euler_to_matrix
+    from ..core.rotations import euler_to_matrix
 
     a = euler_to_matrix(float(r1), float(p1), 0.0)[:, 2]
     b = euler_to_matrix(float(r2), float(p2), 0.0)[:, 2]

@@ -184,7 +184,7 @@ class FeatureCache:
 
 def _image_size(path) -> tuple[int, int]:
     """From the JPEG header where there is one (no decode: this runs for every photo, cached or not)."""
-    from ..drivers.exif import jpeg_size
+    from ..core.exif import jpeg_size
     from .source import _image_size as decoded_size
 
     with open(path, "rb") as f:

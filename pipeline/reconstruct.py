@@ -72,7 +72,7 @@ class SfmResult:
 
 def _optical_axes(images, fallback_down: bool = True) -> np.ndarray:
     """World (x north, y west, z up) direction of each photo's optical axis, from the capture quaternion."""
-    from ..drivers.imu.attitude import quaternion_to_matrix
+    from ..core.rotations import quaternion_to_matrix
 
     r_world_ned = np.diag([1.0, -1.0, -1.0])
     out = []

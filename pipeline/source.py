@@ -331,7 +331,8 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
     Stillness is judged as `StationaryGravity` does (gyro std per axis and accelerometer-norm std over a
     sliding `window_s`), vectorised over the whole record.
     """
-    from ..drivers.imu.attitude import AttitudeEstimator, roll_pitch_from_gravity
+    from ..core.rotations import roll_pitch_from_gravity
+    from ..drivers.imu.attitude import AttitudeEstimator
     from ..drivers.imu.sample import ImuSample
 
     t = np.asarray(t_ns, dtype=np.int64)
@@ -714,7 +715,7 @@ def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
 def _exif_record(path: Path, index: int) -> ImageRecord:
     """GPS from EXIF when the photo has it (DJI and most drones); else no prior."""
     try:
-        from ..drivers.exif import read_gps
+        from ..core.exif import read_gps
         gps = read_gps(path)
     except Exception:  # noqa: BLE001 - EXIF is a bonus, never a reason to fail
         gps = None

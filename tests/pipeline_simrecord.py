@@ -19,7 +19,7 @@ from mcap.records import Schema
 from mcap.writer import CompressionType, Writer
 
 from slopemap.daemon import schemas
-from slopemap.drivers.imu.attitude import euler_to_matrix
+from slopemap.core.rotations import euler_to_matrix
 
 T0_NS = 1_800_000_000_000_000_000
 

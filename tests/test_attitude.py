@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from slopemap.drivers.imu.attitude import (AttitudeEstimator, StationaryGravity, euler_to_matrix,
-                                           matrix_to_euler, quaternion_to_matrix, roll_pitch_from_gravity)
+from slopemap.core.rotations import euler_to_matrix, matrix_to_euler, quaternion_to_matrix, roll_pitch_from_gravity
+from slopemap.drivers.imu.attitude import AttitudeEstimator, StationaryGravity
 from slopemap.drivers.imu.sample import ImuSample
 
 

@@ -1,4 +1,4 @@
-"""EXIF GPS reading (drivers/exif.py) on JPEGs written with the simulated camera's GPS segment."""
+"""EXIF GPS reading (core/exif.py) on JPEGs written with the simulated camera's GPS segment."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slopemap.drivers.exif import jpeg_size, parse_jpeg_gps, read_gps, with_gps_exif
+from slopemap.core.exif import jpeg_size, parse_jpeg_gps, read_gps, with_gps_exif
 
 
 def _jpeg() -> bytes:

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from slopemap.drivers.errors import ProtocolError
+from slopemap.core.errors import ProtocolError
 from slopemap.drivers.mavlink.ftp_client import (
     FtpCancelledError,
     FtpClient,
@@ -40,9 +40,9 @@ from slopemap.drivers.mavlink.ftp_protocol import (
     parse_ftp_frame,
     request,
 )
-from slopemap.drivers.mavlink.ftp_server import FtpServer
 from slopemap.drivers.mavlink.mav import mavlink, mavutil
 from slopemap.drivers.sim.faults import LinkFaults
+from slopemap.drivers.sim.ftp_server import FtpServer
 
 UAV_SYS, UAV_COMP = 1, 100
 RCVBUF = 4 * 1024 * 1024

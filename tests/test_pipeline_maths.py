@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from slopemap.drivers.imu.attitude import euler_to_matrix
+from slopemap.core.rotations import euler_to_matrix
 from slopemap.pipeline import correct, terrain
 from slopemap.pipeline.errors import LayoutError, MarkerError
 from slopemap.pipeline.markers_layout import parse_marker_layout

@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import pytest
 
-from slopemap.drivers.imu.attitude import AttitudeEstimator, euler_to_matrix, roll_pitch_from_gravity
+from slopemap.core.rotations import euler_to_matrix, roll_pitch_from_gravity
+from slopemap.drivers.imu.attitude import AttitudeEstimator
 from slopemap.drivers.imu.sample import ImuSample
 from slopemap.drivers.sim.imu import SimulatedImu
 from slopemap.drivers.sim.site import ScenarioError, Site, load_scenario, loads_scenario
@@ -449,7 +450,7 @@ def test_simulated_uav_reports_each_photo_as_the_site_planned(tiny):
     import socket
     import time
 
-    from slopemap.drivers.imu.attitude import quaternion_to_matrix
+    from slopemap.core.rotations import quaternion_to_matrix
     from slopemap.drivers.mavlink.mav import mavutil
     from slopemap.drivers.sim.site.frames import R_BODY_CV, R_WORLD_NED, rotation_angle_deg
     from slopemap.drivers.sim.uav import SimulatedUav

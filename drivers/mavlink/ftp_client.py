@@ -43,7 +43,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import DeviceError, ProtocolError
+from ...core.errors import DeviceError, ProtocolError
 from .ftp_protocol import (
     HEADER,
     HEADER_LEN,

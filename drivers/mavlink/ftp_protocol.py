@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
-from ..errors import ProtocolError
+from ...core.errors import ProtocolError
 from .mav import mavlink
 
 PAYLOAD_LEN = 251

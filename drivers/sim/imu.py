@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slopemap.drivers.imu.attitude import euler_to_matrix
+from slopemap.core.rotations import euler_to_matrix
 
 from .imu_frames import ImuTruth, make_encoder
 

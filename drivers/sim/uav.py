@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator, Literal, Mapping, Sequence
 
-from ..mavlink.ftp_server import FtpServer
+from .ftp_server import FtpServer
 from ..mavlink.mav import mavlink
 from .faults import LinkFaults
 

@@ -2,7 +2,7 @@
 
 World {W}: x north, y west, z up (metres), origin at the site centre at nominal ground level.
 Machine {R}: x forward, y left, z up, origin at the centre of its footprint on the ground;
-``R_world_machine = Rz(yaw) Ry(pitch) Rx(roll)`` (`slopemap.drivers.imu.attitude.euler_to_matrix`).
+``R_world_machine = Rz(yaw) Ry(pitch) Rx(roll)`` (`slopemap.core.rotations.euler_to_matrix`).
 Camera: OpenCV (x right, y down, z forward). MAVLink reports camera attitude in local NED as
 roll/pitch/yaw of a body whose x axis is the optical axis (pitch −90° looks straight down, yaw is the
 compass heading), see `slopemap.drivers.sim.uav.PlannedCapture`.
@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from slopemap.drivers.imu.attitude import euler_to_matrix, matrix_to_euler
+from slopemap.core.rotations import euler_to_matrix, matrix_to_euler
 
 from ..uav import EARTH_RADIUS_M
 from .scenario import GeoOrigin

@@ -25,7 +25,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from slopemap.drivers.imu.attitude import euler_to_matrix
+from slopemap.core.rotations import euler_to_matrix
 
 from .frames import attitude_on_surface
 from .scenario import ARUCO_DICTIONARY, MachineSpec

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]

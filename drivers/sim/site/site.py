@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from slopemap.drivers.imu.attitude import euler_to_matrix, roll_pitch_from_gravity
+from slopemap.core.rotations import euler_to_matrix, roll_pitch_from_gravity
 
 from ..imu import SimImuSettings
 from ..uav import PlannedCapture, SimCamera, UavMission, Waypoint
@@ -166,7 +166,7 @@ class Site:
     def photo_bytes(self, shot: Shot | str) -> bytes:
         """The photo as the drone's camera would store it: the rendered JPEG with its GPS in EXIF
         (and the height over home as DJI-style XMP), the same position CAMERA_IMAGE_CAPTURED reports."""
-        from slopemap.drivers.exif import with_gps_exif
+        from slopemap.core.exif import with_gps_exif
 
         s = shot if isinstance(shot, Shot) else next(x for x in self.shots if x.name == shot)
         lat, lon, alt = s.gps_geodetic

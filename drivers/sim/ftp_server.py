@@ -28,8 +28,8 @@ import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
-from ..errors import ProtocolError
-from .ftp_protocol import (
+from ...core.errors import ProtocolError
+from ..mavlink.ftp_protocol import (
     HEADER,
     MAX_DATA,
     FtpEntry,
