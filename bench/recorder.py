@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from slopemap.daemon.recorder import Compression, McapRecorder
-from slopemap.daemon.schemas import encode_json, imu_sample_channel, raw_bytes_channel
+from slopemap.core.schemas import encode_json, imu_sample_channel, raw_bytes_channel
 
 MiB = 1024 * 1024
 

@@ -21,7 +21,7 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from . import schemas
+from ..core import schemas
 from .store import CaptureRow, FlightRow
 
 log = logging.getLogger(__name__)

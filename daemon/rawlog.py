@@ -12,7 +12,7 @@ from __future__ import annotations
 import threading
 from typing import Callable
 
-from . import schemas
+from ..core import schemas
 
 
 class RawBatcher:

@@ -34,7 +34,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from ..core.errors import SlopemapError
-from .schemas import ChannelSpec
+from ..core.schemas import ChannelSpec
 
 __all__ = [
     "ACTIVE_SUFFIX",

@@ -29,7 +29,7 @@ from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator
 from slopemap.drivers.imu.protocols import SAMPLE_RATES_HZ, make_parser
 from slopemap.drivers.imu.serial_reader import SerialImuReader
 
-from . import schemas
+from ..core import schemas
 from .config import Config
 from .logs import log_event
 from .rawlog import RawBatcher

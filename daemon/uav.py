@@ -20,7 +20,7 @@ from slopemap.drivers.mavlink.mav import mavlink
 from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, CameraInformation,
                                                 ExtendedSysState, GlobalPosition, GpsRaw, Heartbeat, decode)
 
-from . import schemas
+from ..core import schemas
 from .config import Config
 from .flight_record import write_flight_record
 from .flights import Flight, FlightEvent, FlightTracker

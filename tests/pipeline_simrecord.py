@@ -18,7 +18,7 @@ import numpy as np
 from mcap.records import Schema
 from mcap.writer import CompressionType, Writer
 
-from slopemap.daemon import schemas
+from slopemap.core import schemas
 from slopemap.core.rotations import euler_to_matrix
 
 T0_NS = 1_800_000_000_000_000_000

@@ -9,7 +9,7 @@ import pytest
 
 from slopemap.daemon.inspect_mcap import InspectError, format_report, inspect_file
 from slopemap.daemon.recorder import McapRecorder
-from slopemap.daemon.schemas import encode_json, event_channel, frame_transform_channel, imu_sample_channel
+from slopemap.core.schemas import encode_json, event_channel, frame_transform_channel, imu_sample_channel
 
 T0 = 1_800_000_000_000_000_000
 MS = 1_000_000

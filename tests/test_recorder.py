@@ -28,7 +28,7 @@ from slopemap.daemon.recorder import (
     RecoveryError,
     recover_active_files,
 )
-from slopemap.daemon.schemas import (
+from slopemap.core.schemas import (
     ChannelSpec,
     EncodingError,
     SchemaError,
@@ -223,7 +223,7 @@ CRASH_CHILD = textwrap.dedent(
     import sys, time
     from pathlib import Path
     from slopemap.daemon.recorder import McapRecorder
-    from slopemap.daemon.schemas import encode_json, imu_sample_channel
+    from slopemap.core.schemas import encode_json, imu_sample_channel
 
     recorder = McapRecorder(Path(sys.argv[1]), prefix="crash", metadata={"slopemap": {"site": "crash"}})
     imu = recorder.add_channel(imu_sample_channel())

@@ -23,7 +23,7 @@ from typing import Any
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 
-from ..core.errors import SlopemapError
+from .errors import SlopemapError
 
 __all__ = [
     "ATTITUDE",
