@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..drivers.imu.attitude import euler_to_matrix
+from ..core.rotations import euler_to_matrix
 from .errors import MarkerError
 
 __all__ = [

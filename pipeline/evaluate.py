@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..drivers.imu.attitude import euler_to_matrix
+from ..core.rotations import euler_to_matrix
 from . import terrain as T
 from .correct import umeyama_sim3
 from .multiview import triangulate_robust

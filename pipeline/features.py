@@ -26,7 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.exif import jpeg_size
+from .confs import get_conf
 from .errors import InputError
+from .source import _image_size as decoded_size
 
 log = logging.getLogger(__name__)
 
@@ -184,9 +187,6 @@ class FeatureCache:
 
 def _image_size(path) -> tuple[int, int]:
     """From the JPEG header where there is one (no decode: this runs for every photo, cached or not)."""
-    from ..drivers.exif import jpeg_size
-    from .source import _image_size as decoded_size
-
     with open(path, "rb") as f:
         size = jpeg_size(f.read(256 * 1024))
     return size if size is not None else decoded_size(Path(path))
@@ -297,8 +297,6 @@ def main(argv: list[str] | None = None) -> int:
     a photo that cannot be read is reported and skipped: the pipeline reports it properly later.
     """
     import signal
-
-    from .confs import get_conf
 
     argv = sys.argv[1:] if argv is None else argv
     if not 1 <= len(argv) <= 2:

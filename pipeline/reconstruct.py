@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ..drivers.imu.attitude import quaternion_to_matrix
+from ..core.rotations import quaternion_to_matrix
 from .errors import ReconstructionError
 from .features import FeatureCache, extract_all, write_database
 from .source import FlightInput
