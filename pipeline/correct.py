@@ -1,7 +1,8 @@
 """Scale, machine frame and gravity: the corrections that make an SfM model metric and level.
 
 Pure maths on numpy arrays (OpenSfM style), tested with exact answers; only
-`apply_to_reconstruction` touches a pycolmap object.
+`apply_to_reconstruction`, `apply_sim3_to_reconstruction` and `stretch_reconstruction_vertical` touch a
+pycolmap object (and import pycolmap, so the maths loads without it).
 
 Frames: {O} the SfM model (arbitrary similarity), {R} the machine (marker layout), {W} world with z up
 against gravity. A map point is ``x_W = M · (s R x_O + t)`` with ``M = T(t_W) Rz(γ) Ry(β) Rx(α)``.
@@ -17,6 +18,7 @@ import numpy as np
 
 from ..core.rotations import euler_to_matrix
 from .errors import MarkerError
+from .terrain import fit_plane
 
 __all__ = [
     "MarkerFit",
@@ -511,8 +513,6 @@ def estimate_ground_stretch(points_w: np.ndarray, marker_centre_r: np.ndarray, M
     implies: the perpendicular height of the markers over the ground plane ``z_R = ground_z_r`` divided by
     the cosine of the machine's tilt.
     """
-    from .terrain import fit_plane
-
     p = np.asarray(points_w, dtype=float).reshape(-1, 3)
     rm, tm = np.asarray(M)[:3, :3], np.asarray(M)[:3, 3]
     pr = (p - tm) @ rm

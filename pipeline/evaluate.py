@@ -17,6 +17,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pycolmap
 
@@ -51,8 +52,6 @@ def truth_to_w(truth: dict, yaw_used_deg: float):
 
 
 def _true_pixels(cam: dict, intr: dict, X_world: np.ndarray) -> np.ndarray | None:
-    import cv2
-
     R = np.asarray(cam["R_cam_world"], float)
     t = np.asarray(cam["t_cam_world"], float)
     xc = R @ X_world + t

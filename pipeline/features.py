@@ -18,6 +18,8 @@ import hashlib
 import json
 import logging
 import os
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -232,8 +234,6 @@ def extract_all(paths: list[Path], fconf: dict, cache: FeatureCache, *, workers:
 
 def _run_workers(todo: list[Path], fconf: dict, cache: FeatureCache, n: int, tick) -> dict[str, str]:
     """Round-robin `todo` over `n` worker processes; {photo: error} for the ones that failed."""
-    import subprocess
-
     cmd = [sys.executable, "-m", "slopemap.pipeline.features", str(cache.root), json.dumps(fconf)]
     procs = [subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(n)]
     for i, proc in enumerate(procs):
@@ -296,8 +296,6 @@ def main(argv: list[str] | None = None) -> int:
     Ends at the end of stdin (the daemon closes it when the flight's record is written) or on SIGTERM;
     a photo that cannot be read is reported and skipped: the pipeline reports it properly later.
     """
-    import signal
-
     argv = sys.argv[1:] if argv is None else argv
     if not 1 <= len(argv) <= 2:
         print("usage: python -m slopemap.pipeline.features CACHE_DIR [PRESET] < photo paths", file=sys.stderr)

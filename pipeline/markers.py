@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .errors import MarkerError
@@ -50,8 +51,6 @@ class MarkerDetections:
 
 
 def _detector(dictionary: str):
-    import cv2
-
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     params.cornerRefinementWinSize = 5
@@ -61,8 +60,6 @@ def _detector(dictionary: str):
 
 
 def detect_markers(images_dir: Path, names: list[str], layout: MarkerLayout) -> MarkerDetections:
-    import cv2
-
     det = _detector(layout.dictionary)
     wanted = set(layout.ids)
     out: dict[str, dict[int, np.ndarray]] = {}

@@ -5,6 +5,9 @@ GeoTIFF (EPSG:4326, written with `tifffile` and its GeoKeys) is written when the
 — {W} x points north and the photos carry GPS, which places {W}'s origin on the Earth — otherwise a
 plain float32 TIFF with a JSON sidecar giving the grid in {W}. Heights are metres above {W}'s origin
 (the machine's reference point), not above the geoid.
+
+OpenCV is imported by the functions that draw: the daemon reads reports through `report`, which writes
+the HTML page with this module, and has no use for it.
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import platform
+from importlib import metadata
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -160,10 +161,9 @@ Report = PipelineReport
 
 
 def versions() -> dict:
+    """The versions that made the map (OpenCV and pycolmap imported here: the daemon reads reports without them)."""
     import cv2
     import pycolmap
-
-    from importlib import metadata
 
     try:
         ours = metadata.version("slopemap")
