@@ -522,3 +522,15 @@ def test_stage_runner_survives_a_broken_progress_sink_and_records_nothing_for_a_
     with pytest.raises(ValueError):
         s.run("bad", fail)
     assert list(s.timings_s) == ["ok"]
+
+
+def test_dem_npz_can_be_written_after_importing_the_sfm_stage_first(tmp_path):
+    """pycolmap bundles its own libz: loaded before Python's zlib, np.savez_compressed crashes."""
+    import subprocess
+    import sys
+
+    code = ("import slopemap.pipeline.process, numpy as np, sys; "
+            "np.savez_compressed(sys.argv[1], a=np.random.rand(300, 300)); print('ok')")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "x.npz")], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
