@@ -23,13 +23,11 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Callable
 
 from .jobs import low_priority, lower_priority
+from .lifecycle import Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, PhotoDownloaded
 
 log = logging.getLogger(__name__)
-
-EventCallback = Callable[[str, str, dict], None]
 
 
 def worker_command(cache_dir: Path, preset: str) -> list[str]:
@@ -62,13 +60,19 @@ class _Worker:
 
 
 class FeatureWarmer:
-    def __init__(self, flights_dir: Path, preset: str, *, on_event: EventCallback):
+    """A bus listener: every `PhotoDownloaded` photo is handed to its flight's worker."""
+
+    def __init__(self, flights_dir: Path, preset: str, *, bus: EventBus):
         self.flights_dir = flights_dir
         self.preset = preset
-        self._on_event = on_event
+        self.bus = bus
         self._lock = threading.Lock()
         self._workers: dict[str, _Worker] = {}
         self._closed: set[str] = set()  # flights handed over to the pipeline, or whose worker died
+
+    def on_event(self, event: Event) -> None:
+        if isinstance(event, PhotoDownloaded) and event.path is not None:
+            self.add(event.flight, event.path)
 
     def add(self, flight_id: str, photo: Path) -> None:
         """A photo of `flight_id` is complete on disk: have it described (never blocks for long)."""
@@ -100,7 +104,7 @@ class FeatureWarmer:
                                     preexec_fn=lower_priority)
         except OSError as e:
             self._closed.add(flight_id)
-            self._on_event("warning", "features.unavailable", {"flight": flight_id, "reason": str(e)})
+            self.bus.publish(FeaturesUnavailable(flight=flight_id, reason=str(e)))
             return None
         w = _Worker(flight_id, proc)
         self._workers[flight_id] = w
@@ -110,9 +114,7 @@ class FeatureWarmer:
     def _report_dead(self, w: _Worker) -> None:
         self._workers.pop(w.flight_id, None)
         self._closed.add(w.flight_id)
-        self._on_event("warning", "features.worker_died",
-                       {"flight": w.flight_id, "returncode": w.proc.returncode, "described": w.described,
-                        "note": "the pipeline describes the remaining photos itself"})
+        self.bus.publish(FeaturesWorkerDied(flight=w.flight_id, returncode=w.proc.returncode, described=w.described))
 
     def stop_flight(self, flight_id: str, timeout: float = 5.0) -> dict | None:
         """Stop the flight's worker (its processing is about to start); what it did, or None."""
@@ -133,10 +135,10 @@ class FeatureWarmer:
             w.proc.stdin.close()
         except OSError:
             pass
-        summary = {"flight": flight_id, "photos_sent": w.sent, "described": w.described, "failed": w.failed,
-                   "cpu_seconds": round(w.seconds, 1)}
-        self._on_event("info", "features.prepared", summary)
-        return summary
+        event = FeaturesPrepared(flight=flight_id, photos_sent=w.sent, described=w.described, failed=w.failed,
+                                 cpu_seconds=round(w.seconds, 1))
+        self.bus.publish(event)
+        return event.fields()
 
     def stop(self) -> None:
         for fid in list(self._workers):

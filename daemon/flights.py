@@ -11,13 +11,18 @@ it is tested with exact sequences and replayed from tlogs.
 
 from __future__ import annotations
 
+import enum
 import time
 from dataclasses import dataclass, field
 
 from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, ExtendedSysState,
                                                 Heartbeat)
 
-IDLE, ARMED, IN_AIR, LANDED = "idle", "armed", "in_air", "landed"
+from .lifecycle import FlightState
+
+IDLE = "idle"
+"""The tracker's state between flights (no flight row exists for it)."""
+ARMED, IN_AIR, LANDED = FlightState.ARMED, FlightState.IN_AIR, FlightState.LANDED
 
 
 def flight_id(start_ns: int, system_id: int) -> str:
@@ -32,7 +37,7 @@ class Flight:
     start_ns: int
     end_ns: int | None = None
     airborne_ns: int | None = None
-    state: str = ARMED
+    state: FlightState = ARMED
     image_count_at_start: int | None = None
     image_count_at_end: int | None = None
     captures: dict[int, CameraImageCaptured] = field(default_factory=dict)
@@ -58,10 +63,20 @@ class Flight:
         return [i for i in self.expected_indexes() if i not in self.captures]
 
 
+class TrackerKind(enum.StrEnum):
+    """What the tracker saw; the UAV service turns each into a lifecycle event."""
+
+    STARTED = "started"
+    AIRBORNE = "airborne"
+    LANDED = "landed"
+    CAPTURE = "capture"
+    LINK_LOST = "link_lost"
+    LINK_REGAINED = "link_regained"
+
+
 @dataclass(frozen=True)
-class FlightEvent:
-    kind: str
-    """started, airborne, landed, ended, capture, link_lost, link_regained"""
+class TrackerEvent:
+    kind: TrackerKind
     flight: Flight | None
     t_ns: int
     detail: dict = field(default_factory=dict)
@@ -104,46 +119,46 @@ class FlightTracker:
     def _streams_landed_state(self, t_ns: int) -> bool:
         return self._landed_state is not None and t_ns - self._landed_state_ns <= self.landed_state_max_age_ns
 
-    def on_heartbeat(self, hb: Heartbeat, t_ns: int) -> list[FlightEvent]:
+    def on_heartbeat(self, hb: Heartbeat, t_ns: int) -> list[TrackerEvent]:
         if not hb.is_autopilot:
             return []
         if self.system_id is None:
             self.system_id = hb.system_id
         if hb.system_id != self.system_id:
             return []
-        events: list[FlightEvent] = []
+        events: list[TrackerEvent] = []
         self._last_heartbeat_ns = t_ns
         if self._link_lost:
             self._link_lost = False
-            events.append(FlightEvent("link_regained", self.flight, t_ns, {"armed": hb.armed}))
+            events.append(TrackerEvent(TrackerKind.LINK_REGAINED, self.flight, t_ns, {"armed": hb.armed}))
         self._armed = hb.armed
         if hb.armed:
             self._disarmed_since = None
             if self.flight is None:
                 self.flight = Flight(flight_id(t_ns, hb.system_id), hb.system_id, t_ns,
                                      image_count_at_start=self._image_count)
-                events.append(FlightEvent("started", self.flight, t_ns))
+                events.append(TrackerEvent(TrackerKind.STARTED, self.flight, t_ns))
         elif self.flight is not None and self._disarmed_since is None:
             self._disarmed_since = t_ns
         events += self.tick(t_ns)
         return events
 
-    def on_extended_sys_state(self, ess: ExtendedSysState, t_ns: int) -> list[FlightEvent]:
+    def on_extended_sys_state(self, ess: ExtendedSysState, t_ns: int) -> list[TrackerEvent]:
         if self.system_id is not None and ess.system_id != self.system_id:
             return []
         self._landed_state, self._landed_state_ns = ess, t_ns
         f = self.flight
         if f is not None and f.state == ARMED and ess.landed_state_name in ("in_air", "takeoff"):
             f.state, f.airborne_ns = IN_AIR, t_ns
-            return [FlightEvent("airborne", f, t_ns)]
+            return [TrackerEvent(TrackerKind.AIRBORNE, f, t_ns)]
         return self.tick(t_ns)
 
-    def on_relative_altitude(self, rel_alt_m: float, t_ns: int, threshold_m: float = 1.0) -> list[FlightEvent]:
+    def on_relative_altitude(self, rel_alt_m: float, t_ns: int, threshold_m: float = 1.0) -> list[TrackerEvent]:
         """Airborne detection for autopilots that do not stream EXTENDED_SYS_STATE."""
         f = self.flight
         if f is not None and f.state == ARMED and rel_alt_m > threshold_m and not self._streams_landed_state(t_ns):
             f.state, f.airborne_ns = IN_AIR, t_ns
-            return [FlightEvent("airborne", f, t_ns)]
+            return [TrackerEvent(TrackerKind.AIRBORNE, f, t_ns)]
         return []
 
     def on_capture_status(self, st: CameraCaptureStatus, t_ns: int) -> None:
@@ -154,7 +169,7 @@ class FlightTracker:
             # First status after arming: photos taken before it are not this flight's.
             self.flight.image_count_at_start = st.image_count - len(self.flight.captures)
 
-    def on_capture(self, cap: CameraImageCaptured, t_ns: int) -> list[FlightEvent]:
+    def on_capture(self, cap: CameraImageCaptured, t_ns: int) -> list[TrackerEvent]:
         """A CAMERA_IMAGE_CAPTURED (new or re-requested). Captures outside a flight go to the last one
         if it is still collecting (re-requests answered after landing), else they are ignored."""
         if self.system_id is not None and cap.system_id != self.system_id:
@@ -170,16 +185,16 @@ class FlightTracker:
         if cap.image_index in target.captures:
             return []
         target.captures[cap.image_index] = cap
-        return [FlightEvent("capture", target, t_ns, {"image_index": cap.image_index})]
+        return [TrackerEvent(TrackerKind.CAPTURE, target, t_ns, {"image_index": cap.image_index})]
 
-    def tick(self, t_ns: int) -> list[FlightEvent]:
-        events: list[FlightEvent] = []
+    def tick(self, t_ns: int) -> list[TrackerEvent]:
+        events: list[TrackerEvent] = []
         if (not self._link_lost and self._last_heartbeat_ns is not None
                 and t_ns - self._last_heartbeat_ns > self.link_timeout_ns):
             self._link_lost = True
             if self.flight is not None:
                 self.flight.link_losses += 1
-            events.append(FlightEvent("link_lost", self.flight, t_ns,
+            events.append(TrackerEvent(TrackerKind.LINK_LOST, self.flight, t_ns,
                                       {"silent_s": (t_ns - self._last_heartbeat_ns) / 1e9}))
         f = self.flight
         if f is None or self._armed or self._disarmed_since is None or self._link_lost:
@@ -194,5 +209,5 @@ class FlightTracker:
         self.finished.append(f)
         self.flight = None
         self._disarmed_since = None
-        events.append(FlightEvent("landed", f, t_ns))
+        events.append(TrackerEvent(TrackerKind.LANDED, f, t_ns))
         return events

@@ -4,7 +4,8 @@ A flight whose record is written is processed by the pipeline (`slopemap.pipelin
 in a child process at nice 10 and idle I/O priority, so recording never starves, and a crash in
 pycolmap fails the job, not the daemon. The job state lives in the store: a daemon restarted mid-job
 runs it again, and the pipeline skips every stage whose outputs already exist. Progress comes back as
-JSON lines on the child's stdout and goes out as `flight.progress` events.
+JSON lines on the child's stdout and goes out as `FlightProgress` events on the bus. The jobs listen
+to the same bus: a `FlightRecorded` event wakes them.
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDone, FlightFailed,
+                        FlightProcessing, FlightProgress, FlightRecorded, FlightState, IllegalTransition)
 from .store import Store
 
 log = logging.getLogger(__name__)
 
-EventCallback = Callable[[str, str, dict], None]
-PENDING_STATES = ("recorded", "queued", "processing")
 REPROCESS_REASON = "reprocess requested"
 
 
@@ -45,13 +46,16 @@ def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
 
 
 class PipelineJobs:
-    def __init__(self, store: Store, flights_dir: Path, *, on_event: EventCallback,
-                 on_done: Callable[[str, dict], None] | None = None, conf: str = "fast",
+    """The job worker; a bus listener (a recorded flight wakes it).
+
+    `before_process(flight_id)` is a hand-over, not an event: it runs, and must return, before the
+    flight's pipeline starts (the feature warmer stops describing that flight's photos)."""
+
+    def __init__(self, store: Store, flights_dir: Path, *, bus: EventBus, conf: str = "fast",
                  before_process: Callable[[str], object] | None = None):
         self.store = store
         self.flights_dir = flights_dir
-        self._on_event = on_event
-        self._on_done = on_done
+        self.bus = bus
         self.conf = conf
         self._before_process = before_process
         self._wake = threading.Event()
@@ -79,12 +83,20 @@ class PipelineJobs:
     def wake(self) -> None:
         self._wake.set()
 
+    def on_event(self, event: Event) -> None:
+        if isinstance(event, FlightRecorded):
+            self.wake()
+
     def requeue(self, flight_id: str) -> bool:
         """Process a flight again (the reprocess command): only a finished or failed one."""
         row = self.store.flight(flight_id)
-        if row is None or row.state not in ("done", "failed") or not (self.flights_dir / flight_id / "flight.mcap").exists():
+        if row is None or row.state not in REPROCESSABLE_STATES \
+                or not (self.flights_dir / flight_id / "flight.mcap").exists():
             return False
-        self.store.set_flight_state(flight_id, "queued", REPROCESS_REASON)
+        try:
+            self.store.set_flight_state(flight_id, FlightState.QUEUED, REPROCESS_REASON)
+        except IllegalTransition:  # it moved on since we looked
+            return False
         self.wake()
         return True
 
@@ -98,43 +110,25 @@ class PipelineJobs:
             self._process(pending[0].id)
 
     def _process(self, flight_id: str) -> None:
-        record = self.flights_dir / flight_id / "flight.mcap"
         out = self.flights_dir / flight_id
         self.current = flight_id
         before = self.store.flight(flight_id)
         reprocess = before is not None and before.reason == REPROCESS_REASON
         if self._before_process is not None:
             try:
-                self._before_process(flight_id)  # the feature warmer hands over to the pipeline
+                self._before_process(flight_id)
             except Exception:  # noqa: BLE001
                 log.exception("before-process hook failed for %s", flight_id)
-        self.store.set_flight_state(flight_id, "processing")
-        self._on_event("info", "flight.processing", {"flight": flight_id, "conf": self.conf})
+        self.store.set_flight_state(flight_id, FlightState.PROCESSING)
+        self.bus.publish(FlightProcessing(flight=flight_id, conf=self.conf))
         t0 = time.monotonic()
         try:
-            self._child = subprocess.Popen(child_command(record, out, self.conf), stdout=subprocess.PIPE,
+            self._child = subprocess.Popen(child_command(out / "flight.mcap", out, self.conf), stdout=subprocess.PIPE,
                                            stderr=subprocess.PIPE, text=True, preexec_fn=lower_priority)
         except OSError as e:
-            self._finish(flight_id, "failed", f"cannot start the pipeline: {e}", {})
+            self._finish(flight_id, FlightState.FAILED, f"cannot start the pipeline: {e}", {})
             return
-        stderr_tail: list[str] = []
-        err_thread = threading.Thread(target=self._drain, args=(self._child.stderr, stderr_tail), daemon=True)
-        err_thread.start()
-        last = 0.0
-        for line in self._child.stdout:
-            try:
-                p = json.loads(line)
-            except ValueError:
-                continue
-            now = time.monotonic()
-            if now - last >= 0.5 or p.get("frac", 0) >= 1.0:  # progress events at most twice a second
-                last = now
-                self._on_event("info", "flight.progress", {"flight": flight_id, "stage": p.get("stage", ""),
-                                                           "percent": round(100 * float(p.get("frac", 0)), 1),
-                                                           "message": p.get("msg", "")})
-        rc = self._child.wait()
-        err_thread.join(2)
-        self._child = None
+        rc, stderr_tail = self._follow_child(flight_id)
         self.current = None
         if self._stop.is_set():
             log.info("pipeline for %s stopped with the daemon; it runs again at the next start", flight_id)
@@ -146,7 +140,7 @@ class PipelineJobs:
             if before is not None and before.end_ns and not reprocess:
                 # The figure a crew waits on: landing (disarm) to the corrected map.
                 extra["after_disarm_s"] = round((time.time_ns() - before.end_ns) / 1e9, 1)
-            self._finish(flight_id, "done", "", {**report, **extra})
+            self._finish(flight_id, FlightState.DONE, "", {**report, **extra})
             return
         if rc < 0:
             reason = f"pipeline crashed (signal {-rc}); last output: {' | '.join(stderr_tail[-3:])}"
@@ -154,7 +148,30 @@ class PipelineJobs:
             failure = report.get("failure") or {}
             reason = failure.get("reason") or failure.get("message") or f"pipeline exited with {rc}: " + \
                 " | ".join(stderr_tail[-3:])
-        self._finish(flight_id, "failed", reason, {**report, "processing_s": seconds})
+        self._finish(flight_id, FlightState.FAILED, reason, {**report, "processing_s": seconds})
+
+    def _follow_child(self, flight_id: str) -> tuple[int, list[str]]:
+        """Progress lines to events (at most twice a second) until the child exits: (rc, stderr tail)."""
+        child = self._child
+        stderr_tail: list[str] = []
+        err_thread = threading.Thread(target=self._drain, args=(child.stderr, stderr_tail), daemon=True)
+        err_thread.start()
+        last = 0.0
+        for line in child.stdout:
+            try:
+                p = json.loads(line)
+            except ValueError:
+                continue
+            now = time.monotonic()
+            if now - last >= 0.5 or p.get("frac", 0) >= 1.0:
+                last = now
+                self.bus.publish(FlightProgress(flight=flight_id, stage=p.get("stage", ""),
+                                                percent=round(100 * float(p.get("frac", 0)), 1),
+                                                message=p.get("msg", "")))
+        rc = child.wait()
+        err_thread.join(2)
+        self._child = None
+        return rc, stderr_tail
 
     @staticmethod
     def _drain(stream, tail: list[str]) -> None:
@@ -169,14 +186,12 @@ class PipelineJobs:
         except (OSError, ValueError):
             return {}
 
-    def _finish(self, flight_id: str, state: str, reason: str, report: dict) -> None:
+    def _finish(self, flight_id: str, state: FlightState, reason: str, report: dict) -> None:
         self.store.set_flight_state(flight_id, state, reason)
-        if state == "done":
-            self._on_event("info", "flight.done", {"flight": flight_id, **summarise(report)})
+        if state == FlightState.DONE:
+            self.bus.publish(FlightDone(flight=flight_id, summary=summarise(report)))
         else:
-            self._on_event("error", "flight.failed", {"flight": flight_id, "reason": reason})
-        if self._on_done is not None:
-            self._on_done(flight_id, {"state": state, "reason": reason, **summarise(report)})
+            self.bus.publish(FlightFailed(flight=flight_id, reason=reason, summary=summarise(report)))
 
 
 def summarise(report: dict) -> dict:

@@ -50,3 +50,13 @@ def setup_logging(level: str = "info") -> None:
 def log_event(logger: logging.Logger, level: str, event: str, message: str = "", **fields) -> None:
     logger.log(getattr(logging, level.upper(), logging.INFO), message or event,
                extra={"event": event, "fields": fields})
+
+
+class EventLog:
+    """The event bus's log listener: each event as one ``event=<name> key=value ...`` line."""
+
+    def __init__(self, logger: logging.Logger):
+        self.logger = logger
+
+    def on_event(self, event) -> None:
+        log_event(self.logger, event.level, event.name, **event.fields())

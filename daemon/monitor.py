@@ -29,17 +29,13 @@ from typing import TextIO
 
 from slopemap.drivers.errors import SlopemapError
 
-from .publisher import (DEFAULT_PIECE_BYTES, SCHEMA_COMMAND, KeySpace, PublisherError, product_name_problem,
-                        zenoh_config)
+from .publisher import (DEFAULT_PIECE_BYTES, KIND_STATE, SCHEMA_COMMAND, KeySpace, PublisherError,
+                        product_name_problem, zenoh_config)
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 EVENTS_KEPT_PER_FLIGHT = 500
 SETTLE_S = 1.0
 
-KIND_STATE = {"started": "armed", "airborne": "in_air", "ended": "landed", "images_complete": "images_complete",
-              "recorded": "recorded", "queued": "queued", "processing": "processing", "stage": "processing",
-              "done": "done", "failed": "failed", "reprocess_requested": "queued"}
-"""The flight state an event implies, so the view follows a flight between flight-list queries."""
 
 
 class FetchError(SlopemapError):
@@ -106,7 +102,7 @@ class FlightView:
     def apply(self, ev: dict, at: float) -> None:
         kind = ev.get("kind", "")
         self.last_event, self.last_event_at = ev, at
-        self.state = KIND_STATE.get(kind, self.state)
+        self.state = KIND_STATE.get(kind, self.state)  # follows the flight between flight-list queries
         if kind == "photos":
             if ev.get("captured") is not None:
                 self.photos_captured = ev["captured"]

@@ -21,11 +21,11 @@ from typing import Callable
 
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
+from .lifecycle import (COLLECTING_STATES, EventBus, FlightState, ImagesComplete, PhotoCaptureRequested,
+                        PhotoDownloaded, PhotoFailed, PhotoRetry)
 from .store import CaptureRow, Store
 
 log = logging.getLogger(__name__)
-
-EventCallback = Callable[[str, str, dict], None]
 
 _MFTP = re.compile(r"^mftp://(?:\[;comp=(\d+)\])?(/.*)$")
 
@@ -136,18 +136,16 @@ class DirectoryPhotoSource:
 class PhotoRetriever:
     """The worker. `wake()` after anything that may create work (a capture, a landing, link up)."""
 
-    def __init__(self, store: Store, flights_dir: Path, source, *, on_event: EventCallback,
+    def __init__(self, store: Store, flights_dir: Path, source, *, bus: EventBus,
                  on_images_complete: Callable[[str], None], request_missing: Callable[[int, int], None] | None = None,
-                 on_photo: Callable[[str, Path], None] | None = None,
                  max_attempts: int = 6, missing_request_interval_s: float = 2.0, max_missing_requests: int = 8,
                  retry_backoff_s: float = 2.0):
         self.store = store
         self.flights_dir = flights_dir
         self.source = source
-        self._on_event = on_event
+        self.bus = bus
         self._on_images_complete = on_images_complete
         self._request_missing = request_missing
-        self._on_photo = on_photo
         self.max_attempts = max_attempts
         self.missing_request_interval_s = missing_request_interval_s
         self.max_missing_requests = max_missing_requests
@@ -189,7 +187,7 @@ class PhotoRetriever:
     def _work_once(self) -> bool:
         """One pass over the open flights; True when something was done (so go again at once)."""
         did = False
-        for flight in self.store.flights(("armed", "in_air", "landed")):
+        for flight in self.store.flights(COLLECTING_STATES):
             rows = self.store.captures(flight.id)
             self._request_missing_captures(flight, rows)
             for row in rows:
@@ -199,7 +197,7 @@ class PhotoRetriever:
                     if time.monotonic() >= self._retry_at.get((flight.id, row.image_index), 0.0):
                         self._fetch(flight.id, row, len(rows))
                         did = True
-            if flight.state == "landed":
+            if flight.state == FlightState.LANDED:
                 self._maybe_complete(flight.id)
         return did
 
@@ -216,15 +214,14 @@ class PhotoRetriever:
                 self.store.photo_attempt_failed(flight.id, row.image_index,
                                                 f"capture message never received after {count} requests",
                                                 give_up=True)
-                self._on_event("error", "photo.failed", {"flight": flight.id, "image_index": row.image_index,
-                                                         "reason": "capture message never received"})
+                self.bus.publish(PhotoFailed(flight=flight.id, image_index=row.image_index,
+                                             reason="capture message never received"))
                 continue
             if self._request_missing is not None and self.source.available:
                 self._request_missing(flight.system_id, row.image_index)
                 self._requests[key] = (count + 1, now)
-                self._on_event("info", "photo.capture_requested", {"flight": flight.id,
-                                                                   "image_index": row.image_index,
-                                                                   "request": count + 1})
+                self.bus.publish(PhotoCaptureRequested(flight=flight.id, image_index=row.image_index,
+                                                       request=count + 1))
 
     def _fetch(self, flight_id: str, row: CaptureRow, total: int) -> None:
         cap = row.capture
@@ -241,21 +238,15 @@ class PhotoRetriever:
             give_up = row.attempts + 1 >= self.max_attempts
             self.store.photo_attempt_failed(flight_id, row.image_index, f"{type(e).__name__}: {e}", give_up)
             self._retry_at[key] = time.monotonic() + self.retry_backoff_s * (row.attempts + 1)
-            self._on_event("error" if give_up else "warning", "photo.failed" if give_up else "photo.retry",
-                           {"flight": flight_id, "image_index": row.image_index, "attempt": row.attempts + 1,
-                            "reason": f"{type(e).__name__}: {e}"})
+            kind = PhotoFailed if give_up else PhotoRetry
+            self.bus.publish(kind(flight=flight_id, image_index=row.image_index, attempt=row.attempts + 1,
+                                  reason=f"{type(e).__name__}: {e}"))
             return
         self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
-        if self._on_photo is not None:
-            try:
-                self._on_photo(flight_id, dest)
-            except Exception:  # noqa: BLE001 - describing early is an optimisation, never a failure
-                log.exception("photo hook failed for %s", dest)
         done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
         dt = time.monotonic() - t0
-        self._on_event("info", "photo.downloaded", {"flight": flight_id, "image_index": row.image_index,
-                                                    "bytes": size, "seconds": round(dt, 3), "done": done,
-                                                    "total": total})
+        self.bus.publish(PhotoDownloaded(flight=flight_id, image_index=row.image_index, size=size,
+                                         seconds=round(dt, 3), done=done, total=total, path=dest))
 
     def _maybe_complete(self, flight_id: str) -> None:
         rows = self.store.captures(flight_id)
@@ -263,8 +254,7 @@ class PhotoRetriever:
             return
         failed = [r.image_index for r in rows if r.status == "failed"]
         reason = f"{len(failed)} photo(s) could not be retrieved: {failed}" if failed else ""
-        self.store.set_flight_state(flight_id, "images_complete", reason)
-        self._on_event("warning" if failed else "info", "flight.images_complete",
-                       {"flight": flight_id, "photos": sum(1 for r in rows if r.status == "done"),
-                        "failed": len(failed)})
+        self.store.set_flight_state(flight_id, FlightState.IMAGES_COMPLETE, reason)
+        self.bus.publish(ImagesComplete(flight=flight_id, photos=sum(1 for r in rows if r.status == "done"),
+                                        failed=len(failed)))
         self._on_images_complete(flight_id)

@@ -1,6 +1,6 @@
 """Tells the world over Eclipse Zenoh: liveliness, health, live state, flight progress, results, files.
 
-One zenoh session per daemon (DESIGN.md §8). Publishing never blocks the caller: every ``publish_*``
+One zenoh session per daemon. Publishing never blocks the caller: every ``publish_*``
 call only appends to a bounded queue (a few microseconds) and one publisher thread does the zenoh
 work; when the queue is full the *oldest* item is dropped and counted, and the zenoh publishers use
 ``CongestionControl.DROP`` so a slow peer costs samples, never the recorder's time. Queries are
@@ -42,14 +42,36 @@ Per schema, beyond the envelope:
 - ``slopemap.uav_state/1``: ``system_id``, ``link_up``, ``armed``, ``landed_state``, ``lat_deg``,
   ``lon_deg``, ``alt_amsl_m``, ``rel_alt_m``, ``heading_deg``, ``flight`` {id, state, photos}
   (see :func:`uav_state_fields`; absent fields are unknown).
-- ``slopemap.flight_event/1``: ``flight`` (id), ``kind`` and the kind's fields. Kinds:
-  ``started``, ``airborne``, ``ended`` {duration_s, photos, expected, link_losses}, ``link_lost``,
-  ``link_regained``, ``resumed``, ``photos`` {captured} or {downloaded, total}, ``photo_failed``
-  {image_index, reason}, ``images_complete`` {photos, failed}, ``recorded`` {photos, messages},
-  ``queued``, ``processing`` {conf}, ``stage`` {stage, percent, message}, ``done`` {the summary},
-  ``failed`` {reason}, ``reprocess_requested``. :func:`flight_event_for` maps the daemon's own event
-  names onto these (``flight.landed`` → ``ended``, ``flight.progress`` → ``stage``, ``photo.*`` →
-  ``photos``/``photo_failed``, any other ``flight.X`` → ``X``).
+- ``slopemap.flight_event/1``: ``flight`` (id), ``kind`` and the kind's fields. The publisher is a
+  listener of the daemon's event bus; `FLIGHT_EVENT_WIRE` maps each typed lifecycle event onto its
+  kind (:func:`flight_event_for`), and ``monitor`` reads the same table back::
+
+    lifecycle event          kind                 fields (besides flight, kind)            monitor: state
+    FlightStarted            started              system_id                                armed
+    FlightAirborne           airborne             system_id                                in_air
+    FlightLanded             ended                system_id, duration_s, photos,           landed
+                                                  expected, link_losses
+    FlightLinkLost           link_lost            silent_s (only with an open flight)      -
+    FlightLinkRegained       link_regained        armed (only with an open flight)         -
+    FlightResumed            resumed              photos                                   -
+    PhotoCaptured            photos               captured, image_index                    -
+    PhotoDownloaded          photos               downloaded, total, image_index           -
+    PhotoFailed              photo_failed         image_index, [attempt], reason           -
+    ImagesComplete           images_complete      photos, failed                           images_complete
+    FlightRecorded           recorded             path, photos, messages                   recorded
+    FlightProcessing         processing           conf                                     processing
+    FlightProgress           stage                stage, percent, message                  processing
+    FlightDone               done                 the summary                              done
+    FlightFailed             failed               reason                                   failed
+    FeaturesUnavailable      unavailable          reason                                   -
+    FeaturesWorkerDied       worker_died          returncode, described, note              -
+    FeaturesPrepared         prepared             photos_sent, described, failed,          -
+                                                  cpu_seconds
+    (reprocess command)      reprocess_requested  -                                        queued
+    (reserved)               queued               -                                        queued
+
+  Other events (photo retries and re-requests, device and daemon events) are not published.
+  A `FlightDone`, or a `FlightFailed` of a pipeline job, also publishes the flight's result.
 - ``slopemap.result/1``: ``flight``, ``summary`` (the pipeline's summary dict, as given) and
   ``files`` [{name, size, mtime_ns}] (the products that can be fetched).
 - ``slopemap.flights/1`` (reply): ``flights`` [{id, state, reason, system_id, start_ns, end_ns,
@@ -108,6 +130,10 @@ from typing import Any
 
 from slopemap.drivers.errors import SlopemapError
 
+from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne, FlightDone,
+                        FlightEvent, FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightProcessing,
+                        FlightProgress, FlightRecorded, FlightResumed, FlightStarted, FlightState, ImagesComplete,
+                        PhotoCaptured, PhotoDownloaded, PhotoFailed, job_result)
 from .logs import log_event
 
 log = logging.getLogger("slopemap.daemon.publisher")
@@ -139,9 +165,56 @@ CLOSE_DRAIN_S = 1.0
 
 FLIGHT_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
 
-FLIGHT_EVENT_KINDS = ("started", "airborne", "ended", "link_lost", "link_regained", "resumed", "photos",
-                      "photo_failed", "images_complete", "recorded", "queued", "processing", "stage", "done",
-                      "failed", "reprocess_requested")
+
+
+def _rest(ev: FlightEvent) -> dict:
+    """The event's fields without its flight id (which the payload carries on its own)."""
+    return {k: v for k, v in ev.fields().items() if k != "flight"}
+
+
+@dataclass(frozen=True)
+class WireKind:
+    """One row of the flight-event table: the ``kind`` on the wire, its fields, the state it implies."""
+
+    kind: str
+    state: FlightState | None = None
+    """The flight state a monitor infers from this kind (None: the state does not change)."""
+    payload: Callable[[FlightEvent], dict] = _rest
+
+
+FLIGHT_EVENT_WIRE: dict[type[FlightEvent], WireKind] = {
+    FlightStarted: WireKind("started", FlightState.ARMED),
+    FlightAirborne: WireKind("airborne", FlightState.IN_AIR),
+    FlightLanded: WireKind("ended", FlightState.LANDED),
+    FlightLinkLost: WireKind("link_lost"),
+    FlightLinkRegained: WireKind("link_regained"),
+    FlightResumed: WireKind("resumed"),
+    PhotoCaptured: WireKind("photos", payload=lambda e: {"captured": e.photos, "image_index": e.image_index}),
+    PhotoDownloaded: WireKind("photos", payload=lambda e: {"downloaded": e.done, "total": e.total,
+                                                           "image_index": e.image_index}),
+    PhotoFailed: WireKind("photo_failed"),
+    ImagesComplete: WireKind("images_complete", FlightState.IMAGES_COMPLETE),
+    FlightRecorded: WireKind("recorded", FlightState.RECORDED),
+    FlightProcessing: WireKind("processing", FlightState.PROCESSING),
+    FlightProgress: WireKind("stage", FlightState.PROCESSING),
+    FlightDone: WireKind("done", FlightState.DONE),
+    FlightFailed: WireKind("failed", FlightState.FAILED),
+    FeaturesUnavailable: WireKind("unavailable"),
+    FeaturesWorkerDied: WireKind("worker_died"),
+    FeaturesPrepared: WireKind("prepared"),
+}
+"""Every lifecycle event that goes out on ``flights/<id>/events``, and how (the module docstring's table)."""
+
+REPROCESS_REQUESTED = WireKind("reprocess_requested", FlightState.QUEUED)
+"""Sent by the publisher itself when it accepted a reprocess command (not a bus event)."""
+QUEUED = WireKind("queued", FlightState.QUEUED)
+"""Reserved: a monitor reads it as the queued state."""
+
+FLIGHT_EVENT_KINDS = tuple(dict.fromkeys(
+    [w.kind for w in FLIGHT_EVENT_WIRE.values()] + [REPROCESS_REQUESTED.kind, QUEUED.kind]))
+KIND_STATE: dict[str, FlightState] = {w.kind: w.state for w in (*FLIGHT_EVENT_WIRE.values(), REPROCESS_REQUESTED, QUEUED)
+                                      if w.state is not None}
+"""The flight state each wire kind implies (for the monitor)."""
 
 
 class PublisherError(SlopemapError):
@@ -151,7 +224,8 @@ class PublisherError(SlopemapError):
 # -- key space ------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class KeySpace:
-    """The keys of DESIGN.md §8 under one prefix; shared by the publisher and the monitor."""
+    """The key space (the table in the module docstring) under one prefix; shared by the publisher and
+    the monitor."""
 
     prefix: str
 
@@ -408,30 +482,13 @@ def product_files(flight_dir: Path) -> list[dict]:
     return out
 
 
-def flight_event_for(name: str, fields: dict) -> tuple[str, str, dict] | None:
-    """Map one of the daemon's own events (``flight.landed``, ``photo.downloaded``, ...) to
-    ``(flight_id, kind, fields)`` for ``flights/<id>/events``, or None when it is not flight progress."""
-    flight = fields.get("flight")
-    if not flight or not isinstance(flight, str):
+def flight_event_for(event: Event) -> tuple[str, str, dict] | None:
+    """``(flight_id, kind, fields)`` for ``flights/<id>/events`` from a lifecycle event (by
+    `FLIGHT_EVENT_WIRE`), or None when the event is not published (not flight progress, or no flight)."""
+    wire = FLIGHT_EVENT_WIRE.get(type(event))
+    if wire is None or not event.flight:
         return None
-    rest = {k: v for k, v in fields.items() if k != "flight"}
-    if name == "flight.landed":
-        return flight, "ended", rest
-    if name == "flight.progress":
-        return flight, "stage", rest
-    if name == "photo.captured":
-        return flight, "photos", {"captured": fields.get("photos"), "image_index": fields.get("image_index")}
-    if name == "photo.downloaded":
-        return flight, "photos", {"downloaded": fields.get("done"), "total": fields.get("total"),
-                                  "image_index": fields.get("image_index")}
-    if name == "photo.failed":
-        return flight, "photo_failed", rest
-    if name.startswith("photo."):
-        return None  # retries and re-requests: detail for the log, noise for a monitor
-    if "." in name:
-        kind = name.split(".", 1)[1]
-        return flight, kind, rest
-    return None
+    return event.flight, wire.kind, wire.payload(event)
 
 
 def uav_state_fields(*, system_id: int, link_up: bool | None = None, heartbeat=None, position=None,
@@ -694,10 +751,15 @@ class Publisher:
                 self._last_events.popitem(last=False)
         return True
 
-    def publish_daemon_event(self, name: str, fields: dict) -> bool:
-        """Forward one of the daemon's own events when it is flight progress (:func:`flight_event_for`)."""
-        mapped = flight_event_for(name, fields)
-        return self.publish_flight_event(*mapped) if mapped else False
+    def on_event(self, event: Event) -> None:
+        """The event-bus listener: flight progress onto ``flights/<id>/events`` (:func:`flight_event_for`),
+        and a finished job's result onto ``flights/<id>/result``."""
+        mapped = flight_event_for(event)
+        if mapped is not None:
+            self.publish_flight_event(*mapped)
+        result = job_result(event)
+        if result is not None:
+            self.publish_result(event.flight, result)
 
     def publish_result(self, flight_id: str, summary: dict) -> bool:
         """A flight's result summary; kept so late joiners get it (queryable and advanced publisher)."""
@@ -1002,6 +1064,6 @@ class Publisher:
                                    "a done or failed flight with its flight record can)")
             return
         log_event(log, "info", "zenoh.command_accepted", command="reprocess", flight=flight_id)
-        self.publish_flight_event(flight_id, "reprocess_requested", {})
+        self.publish_flight_event(flight_id, REPROCESS_REQUESTED.kind, {})
         self._reply(query, self.keys.reprocess, {"schema": SCHEMA_COMMAND_REPLY, "ok": True, "command": "reprocess",
                                                  "flight": flight_id})

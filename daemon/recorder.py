@@ -34,7 +34,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from ..drivers.errors import SlopemapError
-from .schemas import ChannelSpec
+from .schemas import ChannelSpec, encode_json
 
 __all__ = [
     "ACTIVE_SUFFIX",
@@ -46,6 +46,7 @@ __all__ = [
     "RecorderStats",
     "RecoveryError",
     "RecoveryResult",
+    "EventRecorder",
     "recover_active_files",
 ]
 
@@ -857,3 +858,16 @@ def _remove_quietly(path: Path) -> None:
         path.unlink(missing_ok=True)
     except OSError as exc:
         logger.warning("could not remove %s: %s", path, exc)
+
+
+class EventRecorder:
+    """The event bus's recording listener: each event as one message on the ``/events`` channel
+    (``{"level", "event", "message": "", "fields"}``, the schema of `schemas.event_channel`)."""
+
+    def __init__(self, recorder: McapRecorder, channel: int):
+        self.recorder = recorder
+        self.channel = channel
+
+    def on_event(self, event) -> None:
+        msg = {"level": event.level, "event": event.name, "message": "", "fields": event.fields()}
+        self.recorder.write(self.channel, time.time_ns(), encode_json(msg))

@@ -5,6 +5,10 @@ between them is the recorder's bounded queue, whose `write` never blocks. The ma
 supervises: health records, the status line, systemd's watchdog, and the shutdown path (SIGTERM or
 SIGINT set an event; the main loop then stops readers first and the recorder last, so every byte read
 is written and every file is finished).
+
+Events go through one `lifecycle.EventBus`. Its listeners, in order: the log (`logs.EventLog`), the
+service's own bookkeeping (flights recorded and processed, ``stop_after_flights``), the ``/events``
+channel (`recorder.EventRecorder`), the pipeline jobs, the feature warmer and the zenoh publisher.
 """
 
 from __future__ import annotations
@@ -31,10 +35,18 @@ from slopemap.drivers.imu.serial_reader import SerialImuReader
 
 from . import schemas
 from .config import Config
-from .logs import log_event
+from .feature_warmer import FeatureWarmer
+from .jobs import PipelineJobs, summarise
+from .lifecycle import (DaemonStopping, DeviceEvent, Event, EventBus, FlightRecorded, ImuProtocol, RetentionDeleted,
+                        SimImuStarted, ZenohStarted, ZenohStartFailed, job_result)
+from .logs import EventLog, log_event
+from .publisher import Publisher, PublisherSettings, uav_state_fields
 from .rawlog import RawBatcher
-from .recorder import McapRecorder, recover_active_files
+from .recorder import EventRecorder, McapRecorder, recover_active_files
+from .retention import apply_retention
 from .sdnotify import SystemdNotifier
+from .store import Store
+from .uav import UavService
 
 log = logging.getLogger("slopemap.daemon")
 
@@ -82,11 +94,12 @@ class Service:
         self.recorder: McapRecorder | None = None
         self.reader: SerialImuReader | None = None
         self.sim = None
-        self.uav = None
-        self.jobs = None
-        self.warmer = None
-        self.publisher = None
-        self.store = None
+        self.uav: UavService | None = None
+        self.jobs: PipelineJobs | None = None
+        self.warmer: FeatureWarmer | None = None
+        self.publisher: Publisher | None = None
+        self.store: Store | None = None
+        self.bus = EventBus([EventLog(log), self._on_bus_event])
         self.imu_raw: RawBatcher | None = None
         self._estimator: AttitudeEstimator | None = None
         self._last_attitude_t = 0.0
@@ -124,6 +137,28 @@ class Service:
 
     def _start(self) -> None:
         cfg = self.cfg
+        rec_dir = self._prepare_recordings()
+        # Always opened: retention must see every flight that still needs its recordings.
+        self.store = Store(cfg.storage.data_dir / "slopemap.db")
+        self._retention(rec_dir)
+        self.recorder = self._open_recorder(rec_dir)
+        if cfg.mavlink.enabled:
+            self._open_uav(rec_dir)
+        self.recorder.start()
+        if cfg.sim.imu:
+            self._start_sim_imu()
+        if self.uav is not None:
+            if cfg.pipeline.enabled:
+                self._start_jobs()
+            self.uav.start()
+        if cfg.zenoh.enabled:
+            self._start_publisher()
+        if cfg.imu.enabled:
+            self._start_imu_reader()
+
+    def _prepare_recordings(self) -> Path:
+        """The recordings folder, with room to record in and every leftover ``.active`` file recovered."""
+        cfg = self.cfg
         rec_dir = recordings_dir(cfg)
         try:
             rec_dir.mkdir(parents=True, exist_ok=True)
@@ -139,13 +174,12 @@ class Service:
             level = "warning" if res.quarantined else "info"
             log_event(log, level, "recorder.recovered", path=str(res.path), messages=res.messages,
                       quarantined=res.quarantined, reason=res.reason or "")
-        from .store import Store
+        return rec_dir
 
-        # Always opened: retention must see every flight that still needs its recordings.
-        self.store = Store(cfg.storage.data_dir / "slopemap.db")
-        self._retention(rec_dir)
+    def _recording_metadata(self) -> dict[str, dict[str, str]]:
+        cfg = self.cfg
         versions = package_versions()
-        meta = {
+        return {
             "slopemap": {"site": cfg.site.name, "description": cfg.site.description,
                          "config_source": cfg.source, "config_digest": cfg.digest,
                          "host": socket.gethostname(), "version": versions.get("slopemap", "")},
@@ -153,79 +187,73 @@ class Service:
             "imu": {"port": cfg.imu.port, "protocol": cfg.imu.protocol, "baud": str(cfg.imu.baud),
                     "mounting_matrix": repr(self._mounting.round(9).tolist())},
         }
-        self.recorder = McapRecorder(
-            rec_dir, prefix=cfg.site.name, split_seconds=cfg.storage.split_seconds,
-            split_bytes=int(cfg.storage.split_mib * 2**20), compression=cfg.storage.compression,
-            flush_interval_s=cfg.storage.flush_interval_s, metadata=meta, profile="slopemap")
-        r = self.recorder
+
+    def _open_recorder(self, rec_dir: Path) -> McapRecorder:
+        """The recorder with the daemon's own channels; from now on events are recorded too."""
+        st = self.cfg.storage
+        r = McapRecorder(rec_dir, prefix=self.cfg.site.name, split_seconds=st.split_seconds,
+                         split_bytes=int(st.split_mib * 2**20), compression=st.compression,
+                         flush_interval_s=st.flush_interval_s, metadata=self._recording_metadata(),
+                         profile="slopemap")
         self.ch_events = r.add_channel(schemas.event_channel("/events"))
         self.ch_health = r.add_channel(schemas.health_channel("/daemon/health"))
-        if cfg.imu.enabled:
+        if self.cfg.imu.enabled:
             ch_imu_raw = r.add_channel(schemas.raw_bytes_channel("/imu/raw"))
-            self.imu_raw = RawBatcher(lambda t, data: r.write(ch_imu_raw, t, data), cfg.imu.port)
+            self.imu_raw = RawBatcher(lambda t, data: r.write(ch_imu_raw, t, data), self.cfg.imu.port)
             self.ch_imu = r.add_channel(schemas.imu_sample_channel("/imu"))
             self.ch_attitude = r.add_channel(schemas.attitude_channel("/imu/attitude"))
             self.ch_tf = r.add_channel(schemas.frame_transform_channel("/tf"))
-        if cfg.mavlink.enabled:
-            from .uav import UavService
+        self.bus.add_listener(EventRecorder(r, self.ch_events))
+        return r
 
-            if cfg.pipeline.enabled and cfg.pipeline.prepare_features:
-                from .feature_warmer import FeatureWarmer
+    def _open_uav(self, rec_dir: Path) -> None:
+        cfg = self.cfg
+        if cfg.pipeline.enabled and cfg.pipeline.prepare_features:
+            self.warmer = FeatureWarmer(cfg.storage.data_dir / "flights", cfg.pipeline.preset, bus=self.bus)
+        try:
+            self.uav = UavService(cfg, self.recorder, self.store, bus=self.bus, recordings_dir=rec_dir)
+            self.uav.link.open()
+        except (OSError, ValueError) as e:
+            raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
+        if self.warmer is not None:
+            self.bus.add_listener(self.warmer)
 
-                self.warmer = FeatureWarmer(cfg.storage.data_dir / "flights", cfg.pipeline.preset, on_event=self.event)
-            try:
-                self.uav = UavService(cfg, r, self.store, event=self.event, recordings_dir=rec_dir,
-                                      on_flight_recorded=self._on_flight_recorded,
-                                      on_photo=self.warmer.add if self.warmer else None)
-                self.uav.link.open()
-            except (OSError, ValueError) as e:
-                raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
-        r.start()
-        if cfg.sim.imu:
-            self._start_sim_imu()
-        if self.uav is not None:
-            if cfg.pipeline.enabled:
-                from .jobs import PipelineJobs
+    def _start_jobs(self) -> None:
+        self.jobs = PipelineJobs(self.store, self.cfg.storage.data_dir / "flights", bus=self.bus,
+                                 conf=self.cfg.pipeline.preset,
+                                 before_process=self.warmer.stop_flight if self.warmer else None)
+        self.bus.add_listener(self.jobs)
+        self.jobs.start()
 
-                self.jobs = PipelineJobs(self.store, cfg.storage.data_dir / "flights", on_event=self.event,
-                                         on_done=self._on_flight_processed, conf=cfg.pipeline.preset,
-                                         before_process=self.warmer.stop_flight if self.warmer else None)
-                self.jobs.start()
-            self.uav.start()
-        if cfg.zenoh.enabled:
-            self._start_publisher()
-        if cfg.imu.enabled:
-            self.reader = SerialImuReader(
-                cfg.imu.port, cfg.imu.baud, make_parser(cfg.imu.protocol), on_bytes=self._on_imu_bytes,
-                on_samples=self._on_imu_samples, on_event=self.event,
-                reconnect_interval_s=cfg.imu.reconnect_interval_s)
-            self.reader.start()
+    def _start_imu_reader(self) -> None:
+        imu = self.cfg.imu
+        self.reader = SerialImuReader(
+            imu.port, imu.baud, make_parser(imu.protocol), on_bytes=self._on_imu_bytes,
+            on_samples=self._on_imu_samples, on_event=self._device_event,
+            reconnect_interval_s=imu.reconnect_interval_s)
+        self.reader.start()
+
+    def _load_result(self, flight_id: str) -> dict | None:
+        try:
+            return summarise(json.loads((self.cfg.storage.data_dir / "flights" / flight_id / "report.json")
+                                        .read_text()))
+        except (OSError, ValueError):
+            return None
 
     def _start_publisher(self) -> None:
-        from .jobs import summarise
-        from .publisher import Publisher, PublisherSettings
-
-        def load_result(flight_id: str) -> dict | None:
-            try:
-                return summarise(json.loads((self.cfg.storage.data_dir / "flights" / flight_id / "report.json")
-                                            .read_text()))
-            except (OSError, ValueError):
-                return None
-
         try:
             self.publisher = Publisher(PublisherSettings.from_config(self.cfg), data_dir=self.cfg.storage.data_dir,
-                                       list_flights=self.store.flights, load_result=load_result,
+                                       list_flights=self.store.flights, load_result=self._load_result,
                                        on_reprocess=self.jobs.requeue if self.jobs else None).start()
         except Exception as e:  # remote monitoring is not worth losing the recording for
             self.publisher = None
-            self.event("error", "zenoh.start_failed", {"reason": str(e) or type(e).__name__})
+            self.bus.publish(ZenohStartFailed(reason=str(e) or type(e).__name__))
             return
-        self.event("info", "zenoh.started", {"key_prefix": self.cfg.key_prefix, "mode": self.cfg.zenoh.mode,
-                                             "listen": ",".join(self.cfg.zenoh.listen)})
+        self.bus.add_listener(self.publisher)
+        self.bus.publish(ZenohStarted(key_prefix=self.cfg.key_prefix, mode=self.cfg.zenoh.mode,
+                                      listen=",".join(self.cfg.zenoh.listen)))
 
     def _retention(self, rec_dir: Path) -> None:
-        from .retention import apply_retention
-
         try:
             deleted = apply_retention(rec_dir, self.cfg.storage.data_dir / "flights", self.store,
                                       max_use_percent=self.cfg.storage.max_disk_use_percent)
@@ -233,31 +261,32 @@ class Service:
             log_event(log, "error", "retention.failed", str(e))
             return
         for c in deleted:
-            self.event("warning", "retention.deleted", {"kind": c.kind, "path": str(c.path), "bytes": c.size})
+            self.bus.publish(RetentionDeleted(kind=c.kind, path=str(c.path), size=c.size))
 
-    def _on_flight_recorded(self, flight_id: str, path: Path) -> None:
-        self.flights_recorded.append((flight_id, path))
-        if self.jobs is not None:
-            self.jobs.wake()
-        else:
-            self._flight_finished(flight_id)
+    def _on_bus_event(self, event: Event) -> None:
+        """The service's own bookkeeping: what was recorded and processed, and when to stop."""
+        if isinstance(event, FlightRecorded):
+            self.flights_recorded.append((event.flight, event.path))
+            if self.jobs is None:
+                self._flight_finished(event.flight)
+            return
+        result = job_result(event)
+        if result is not None:
+            self.flights_processed.append((event.flight, result))
+            self._flight_finished(event.flight)
+
+    def _device_event(self, level: str, name: str, fields: dict) -> None:
+        """The drivers' callback: their reports onto the bus."""
+        self.bus.publish(DeviceEvent.of(level, name, fields))
 
     def _publish_uav_state(self) -> None:
         uav, pub = self.uav, self.publisher
         if pub is None or uav.heartbeat is None:
             return
-        from .publisher import uav_state_fields
-
         hb = uav.heartbeat
         pub.publish_uav_state(hb.system_id, uav_state_fields(
             system_id=hb.system_id, link_up=uav.link.link_up, heartbeat=hb, position=uav.position,
             landed_state=uav.landed_state, flight=uav.tracker.flight))
-
-    def _on_flight_processed(self, flight_id: str, summary: dict) -> None:
-        self.flights_processed.append((flight_id, summary))
-        if self.publisher is not None:
-            self.publisher.publish_result(flight_id, summary)
-        self._flight_finished(flight_id)
 
     def _flight_finished(self, flight_id: str) -> None:
         """A flight is through everything this daemon does with it (recorded, and processed if enabled)."""
@@ -272,8 +301,8 @@ class Service:
         s = self.cfg.sim
         self.sim = SimulatedImu(s.imu_link, SimImuSettings(
             protocol=s.imu_protocol, roll_deg=s.roll_deg, pitch_deg=s.pitch_deg, yaw_deg=s.yaw_deg)).start()
-        self.event("info", "sim.imu_started", {"link": s.imu_link, "protocol": s.imu_protocol,
-                                                "roll_deg": s.roll_deg, "pitch_deg": s.pitch_deg})
+        self.bus.publish(SimImuStarted(link=s.imu_link, protocol=s.imu_protocol, roll_deg=s.roll_deg,
+                                       pitch_deg=s.pitch_deg))
 
     def _shutdown(self) -> None:
         if self.reader is not None:
@@ -290,7 +319,7 @@ class Service:
             self.warmer.stop()
         if self.recorder is not None:
             if self.reader is not None:
-                self.event("info", "daemon.stopping", self._reader_fields())
+                self.bus.publish(DaemonStopping(reader=self._reader_fields()))
             self.recorder.stop()
             snap = self.recorder.snapshot()
             log_event(log, "info", "recorder.stopped", messages=snap.messages, dropped=snap.dropped,
@@ -301,14 +330,6 @@ class Service:
             self.store.close()
 
     # -- data path (reader thread) -------------------------------------------------------------
-    def event(self, level: str, name: str, fields: dict) -> None:
-        log_event(log, level, name, **fields)
-        if self.publisher is not None:
-            self.publisher.publish_daemon_event(name, fields)
-        if self.recorder is not None:
-            msg = {"level": level, "event": name, "message": "", "fields": fields}
-            self.recorder.write(self.ch_events, time.time_ns(), schemas.encode_json(msg))
-
     def _on_imu_bytes(self, data: bytes, t_ns: int) -> None:
         self.imu_raw.add(data, t_ns)
 
@@ -320,7 +341,7 @@ class Service:
             est = self._estimator = AttitudeEstimator(
                 rate, self._mounting, self.cfg.imu.stationary_window_s, self.cfg.imu.stationary_gyro_dps,
                 self.cfg.imu.stationary_accel_g)
-            self.event("info", "imu.protocol", {"protocol": samples[0].protocol, "rate_hz": rate})
+            self.bus.publish(ImuProtocol(protocol=samples[0].protocol, rate_hz=rate))
         # A read can hold several frames; the device has no clock of its own, so the earlier ones
         # are stamped back from the read time at the nominal rate rather than all at one instant.
         period_ns = int(1e9 / est.rate_hz)

@@ -1,7 +1,9 @@
 """The daemon's durable state: flights, their captures and each photo's retrieval status (sqlite).
 
 Everything that must survive a restart or a power cut lives here: a restarted daemon resumes
-downloads and pending work from this file alone. One connection, serialised by a lock, because the
+downloads and pending work from this file alone. A flight's state changes only through this class,
+and each change is checked against the lifecycle's transitions (`lifecycle.check_transition`) under
+the same lock as the write, so two threads cannot race a flight into a state it cannot reach. One connection, serialised by a lock, because the
 writers (MAVLink reader, photo worker, supervisor) are few and write little; WAL with
 synchronous=FULL so a committed row is on disk when the call returns.
 """
@@ -17,9 +19,8 @@ from pathlib import Path
 
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
-# Flight lifecycle (DESIGN.md §6). The pipeline issue adds its stages after "recorded".
-FLIGHT_STATES = ("armed", "in_air", "landed", "images_complete", "recorded", "queued", "processing", "done",
-                 "failed")
+from .lifecycle import FlightState, check_transition
+
 PHOTO_STATES = ("pending", "done", "failed")
 
 _SCHEMA = """
@@ -58,13 +59,19 @@ class FlightRow:
     system_id: int
     start_ns: int
     end_ns: int | None
-    state: str
+    state: FlightState
     reason: str
     image_count_at_start: int | None
     image_count_at_end: int | None
     camera_component: int | None
     camera_json: str
     link_losses: int
+
+    @classmethod
+    def of(cls, row: tuple) -> FlightRow:
+        fields = list(row[:11])
+        fields[4] = FlightState(fields[4])
+        return cls(*fields)
 
 
 @dataclass(frozen=True)
@@ -100,43 +107,58 @@ class Store:
             return self._db.execute(sql, args).fetchall()
 
     # -- flights --------------------------------------------------------------------------------
-    def upsert_flight(self, *, id: str, system_id: int, start_ns: int, state: str, end_ns: int | None = None,
-                      image_count_at_start: int | None = None, image_count_at_end: int | None = None,
-                      link_losses: int = 0, camera_component: int | None = None) -> None:
-        assert state in FLIGHT_STATES, state
-        self._exec(
-            """INSERT INTO flights (id, system_id, start_ns, end_ns, state, image_count_at_start,
-                                    image_count_at_end, link_losses, camera_component, updated_ns)
-               VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
-               ON CONFLICT(id) DO UPDATE SET end_ns = COALESCE(excluded.end_ns, end_ns),
-                   state = excluded.state,
-                   image_count_at_start = COALESCE(excluded.image_count_at_start, image_count_at_start),
-                   image_count_at_end = COALESCE(excluded.image_count_at_end, image_count_at_end),
-                   link_losses = MAX(excluded.link_losses, link_losses),
-                   camera_component = COALESCE(excluded.camera_component, camera_component),
-                   updated_ns = excluded.updated_ns""",
-            (id, system_id, start_ns, end_ns, state, image_count_at_start, image_count_at_end, link_losses,
-             camera_component, time.time_ns()))
+    def upsert_flight(self, *, id: str, system_id: int, start_ns: int, state: FlightState,
+                      end_ns: int | None = None, image_count_at_start: int | None = None,
+                      image_count_at_end: int | None = None, link_losses: int = 0,
+                      camera_component: int | None = None) -> None:
+        """Create the flight's row (in any state) or update it (a checked transition to `state`)."""
+        with self._lock:
+            self._check(id, state)
+            self._db.execute(
+                """INSERT INTO flights (id, system_id, start_ns, end_ns, state, image_count_at_start,
+                                        image_count_at_end, link_losses, camera_component, updated_ns)
+                   VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+                   ON CONFLICT(id) DO UPDATE SET end_ns = COALESCE(excluded.end_ns, end_ns),
+                       state = excluded.state,
+                       image_count_at_start = COALESCE(excluded.image_count_at_start, image_count_at_start),
+                       image_count_at_end = COALESCE(excluded.image_count_at_end, image_count_at_end),
+                       link_losses = MAX(excluded.link_losses, link_losses),
+                       camera_component = COALESCE(excluded.camera_component, camera_component),
+                       updated_ns = excluded.updated_ns""",
+                (id, system_id, start_ns, end_ns, FlightState(state).value, image_count_at_start,
+                 image_count_at_end, link_losses, camera_component, time.time_ns()))
 
-    def set_flight_state(self, flight_id: str, state: str, reason: str = "") -> None:
-        assert state in FLIGHT_STATES, state
-        self._exec("UPDATE flights SET state = ?, reason = ?, updated_ns = ? WHERE id = ?",
-                   (state, reason, time.time_ns(), flight_id))
+    def set_flight_state(self, flight_id: str, state: FlightState, reason: str = "") -> None:
+        """Move a flight to `state`; raises `lifecycle.IllegalTransition` (nothing written) when it
+        cannot get there from where it is."""
+        with self._lock:
+            self._check(flight_id, state)
+            self._db.execute("UPDATE flights SET state = ?, reason = ?, updated_ns = ? WHERE id = ?",
+                             (FlightState(state).value, reason, time.time_ns(), flight_id))
+
+    def _check(self, flight_id: str, state: FlightState) -> None:
+        """Under the lock: the transition from the stored state (a new row may start anywhere)."""
+        row = self._db.execute("SELECT state FROM flights WHERE id = ?", (flight_id,)).fetchone()
+        if row is None:
+            FlightState(state)
+        else:
+            check_transition(flight_id, row[0], state)
 
     def set_camera_info(self, flight_id: str, camera_json: str) -> None:
         self._exec("UPDATE flights SET camera_json = ? WHERE id = ?", (camera_json, flight_id))
 
     def flight(self, flight_id: str) -> FlightRow | None:
         rows = self._exec("SELECT * FROM flights WHERE id = ?", (flight_id,))
-        return FlightRow(*rows[0][:11]) if rows else None
+        return FlightRow.of(rows[0]) if rows else None
 
-    def flights(self, states: tuple[str, ...] | None = None) -> list[FlightRow]:
+    def flights(self, states: tuple[FlightState, ...] | None = None) -> list[FlightRow]:
         if states:
             q = ",".join("?" * len(states))
-            rows = self._exec(f"SELECT * FROM flights WHERE state IN ({q}) ORDER BY start_ns", states)
+            rows = self._exec(f"SELECT * FROM flights WHERE state IN ({q}) ORDER BY start_ns",
+                              tuple(FlightState(s).value for s in states))
         else:
             rows = self._exec("SELECT * FROM flights ORDER BY start_ns")
-        return [FlightRow(*r[:11]) for r in rows]
+        return [FlightRow.of(r) for r in rows]
 
     # -- captures -------------------------------------------------------------------------------
     def add_capture(self, flight_id: str, cap: CameraImageCaptured) -> bool:

@@ -2,8 +2,8 @@
 
 Data flows one way: the MAVLink link hands every frame to the recorder (raw, batched) and every
 decoded message to its own channel; telemetry feeds the flight tracker; flight events go to the
-durable store and wake the photo retriever; a flight whose photos are complete gets its flight
-record, and `on_flight_recorded` tells whoever is next (the pipeline).
+durable store, go out on the event bus and wake the photo retriever; a flight whose photos are
+complete gets its flight record, and a `FlightRecorded` event tells whoever is next (the pipeline).
 """
 
 from __future__ import annotations
@@ -13,17 +13,21 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Callable
 
 from slopemap.drivers.mavlink.connection import MavlinkLink
+from slopemap.drivers.mavlink.ftp_client import FtpClient
 from slopemap.drivers.mavlink.mav import mavlink
 from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, CameraInformation,
                                                 ExtendedSysState, GlobalPosition, GpsRaw, Heartbeat, decode)
 
 from . import schemas
 from .config import Config
-from .flight_record import write_flight_record
-from .flights import Flight, FlightEvent, FlightTracker
+from .flight_record import POST_FLIGHT_S, write_flight_record
+from .flights import Flight, FlightTracker, TrackerEvent, TrackerKind
+from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, FlightAirborne, FlightFailed,
+                        FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightResumed,
+                        FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable, OPEN_STATES,
+                        PhotoCaptured)
 from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever
 from .rawlog import RawBatcher
 from .recorder import McapRecorder
@@ -31,24 +35,19 @@ from .store import Store
 
 log = logging.getLogger("slopemap.daemon.uav")
 
-EventCallback = Callable[[str, str, dict], None]
-
 NOT_DECODED_TO_JSON = {"FILE_TRANSFER_PROTOCOL"}
 """Kept raw only: FTP frames are the photos themselves (recorded as images) and would cost far more
 to write as JSON arrays than everything else together."""
 
 
 class UavService:
-    def __init__(self, cfg: Config, recorder: McapRecorder, store: Store, *, event: EventCallback,
-                 recordings_dir: Path, on_flight_recorded: Callable[[str, Path], None] | None = None,
-                 on_photo: Callable[[str, Path], None] | None = None):
+    def __init__(self, cfg: Config, recorder: McapRecorder, store: Store, *, bus: EventBus, recordings_dir: Path):
         self.cfg = cfg
         self.recorder = recorder
         self.store = store
-        self.event = event
+        self.bus = bus
         self.recordings_dir = recordings_dir
         self.flights_dir = cfg.storage.data_dir / "flights"
-        self.on_flight_recorded = on_flight_recorded
         self.tracker = FlightTracker()
         self._tracker_lock = threading.Lock()
         self._channels: dict[str, int] = {}
@@ -67,20 +66,18 @@ class UavService:
         if cfg.images.source == "directory":
             source = DirectoryPhotoSource(cfg.images.directory)
         else:
-            from slopemap.drivers.mavlink.ftp_client import FtpClient
-
             source = FtpPhotoSource(self.link, lambda send: FtpClient(send), m.camera_component)
         self.photo_source = source
-        self.retriever = PhotoRetriever(store, self.flights_dir, source, on_event=event,
+        self.retriever = PhotoRetriever(store, self.flights_dir, source, bus=bus,
                                         on_images_complete=self._on_images_complete,
-                                        request_missing=self._request_capture, on_photo=on_photo)
+                                        request_missing=self._request_capture)
         self._resume_open_flight()
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
         self.link.start()
         self.retriever.start()
-        for f in self.store.flights(("images_complete",)):
+        for f in self.store.flights((FlightState.IMAGES_COMPLETE,)):
             # The daemon stopped between the last photo and the flight record: build it now.
             self._on_images_complete(f.id)
 
@@ -102,7 +99,7 @@ class UavService:
 
     def _resume_open_flight(self) -> None:
         """A restart in the middle of a flight: carry on with the same flight, not a new one."""
-        open_flights = self.store.flights(("armed", "in_air"))
+        open_flights = self.store.flights(OPEN_STATES)
         if not open_flights:
             return
         row = open_flights[-1]
@@ -112,7 +109,7 @@ class UavService:
             if c.capture is not None:
                 f.captures[c.image_index] = c.capture
         self.tracker.resume(f)
-        self.event("warning", "flight.resumed", {"flight": f.id, "photos": len(f.captures)})
+        self.bus.publish(FlightResumed(flight=f.id, photos=len(f.captures)))
 
     # -- MAVLink in (reader thread) -------------------------------------------------------------
     def _channel(self, msg) -> int:
@@ -123,7 +120,7 @@ class UavService:
         return ch
 
     def _on_link_event(self, level: str, name: str, fields: dict) -> None:
-        self.event(level, name, fields)
+        self.bus.publish(DeviceEvent.of(level, name, fields))
         if name == "uav.link_up":
             self.retriever.wake()
             cam = self.cfg.mavlink.camera_component
@@ -146,7 +143,7 @@ class UavService:
         typed = decode(msg)
         if typed is None:
             return
-        events: list[FlightEvent] = []
+        events: list[TrackerEvent] = []
         with self._tracker_lock:
             if isinstance(typed, Heartbeat):
                 if typed.is_autopilot:
@@ -175,43 +172,71 @@ class UavService:
                                   mavlink.MAVLINK_MSG_ID_CAMERA_IMAGE_CAPTURED, image_index)
 
     # -- flights ----------------------------------------------------------------------------------
-    def _handle_flight_events(self, events: list[FlightEvent]) -> None:
+    def _handle_flight_events(self, events: list[TrackerEvent]) -> None:
         for ev in events:
-            f = ev.flight
-            if ev.kind in ("started", "airborne", "landed") and f is not None:
-                state = {"started": "armed", "airborne": "in_air", "landed": "landed"}[ev.kind]
-                self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=state,
-                                         end_ns=f.end_ns, image_count_at_start=f.image_count_at_start,
-                                         image_count_at_end=f.image_count_at_end, link_losses=f.link_losses,
-                                         camera_component=self.cfg.mavlink.camera_component)
-                if self.camera_info is not None:
-                    self.store.set_camera_info(f.id, json.dumps(self.camera_info.to_json_dict()))
-                fields = {"flight": f.id, "system_id": f.system_id}
-                if ev.kind == "landed":
-                    fields.update(duration_s=round((f.end_ns - f.start_ns) / 1e9, 1), photos=len(f.captures),
-                                  expected=len(f.expected_indexes()), link_losses=f.link_losses)
-                self.event("info", f"flight.{ev.kind}", fields)
-                if ev.kind == "landed":
-                    for idx in f.missing_indexes():
-                        self.store.expect_capture(f.id, idx)
-                    self.retriever.wake()
-            elif ev.kind == "capture" and f is not None:
-                cap = f.captures[ev.detail["image_index"]]
-                if self.store.flight(f.id) is None:
-                    self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state="armed")
-                self.store.add_capture(f.id, cap)
-                for idx in f.missing_indexes():
-                    self.store.expect_capture(f.id, idx)
-                self.event("info", "photo.captured", {"flight": f.id, "image_index": cap.image_index,
-                                                      "file_url": cap.file_url, "photos": len(f.captures)})
-                self.retriever.wake()
-            elif ev.kind in ("link_lost", "link_regained"):
-                if f is not None:
-                    self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=(
-                        "in_air" if f.state == "in_air" else "armed"), link_losses=f.link_losses)
-                self.event("warning" if ev.kind == "link_lost" else "info", f"flight.{ev.kind}",
-                           {"flight": f.id if f else "", **{k: round(v, 2) if isinstance(v, float) else v
-                                                             for k, v in ev.detail.items()}})
+            try:
+                self._handle_flight_event(ev)
+            except IllegalTransition:
+                log.warning("tracker event %s not applied (see the refused transition above)", ev.kind)
+
+    def _handle_flight_event(self, ev: TrackerEvent) -> None:
+        f = ev.flight
+        if ev.kind in (TrackerKind.LINK_LOST, TrackerKind.LINK_REGAINED):
+            self._on_link_change(ev)
+        elif f is None:
+            return
+        elif ev.kind == TrackerKind.CAPTURE:
+            self._on_capture(f, f.captures[ev.detail["image_index"]])
+        else:
+            self._on_flight_state(ev.kind, f)
+
+    def _save_flight(self, f: Flight, state: FlightState) -> None:
+        self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=state,
+                                 end_ns=f.end_ns, image_count_at_start=f.image_count_at_start,
+                                 image_count_at_end=f.image_count_at_end, link_losses=f.link_losses,
+                                 camera_component=self.cfg.mavlink.camera_component)
+        if self.camera_info is not None:
+            self.store.set_camera_info(f.id, json.dumps(self.camera_info.to_json_dict()))
+
+    def _on_flight_state(self, kind: TrackerKind, f: Flight) -> None:
+        """Started, airborne or landed: the row follows the tracker, then the event goes out."""
+        if kind == TrackerKind.STARTED:
+            self._save_flight(f, FlightState.ARMED)
+            self.bus.publish(FlightStarted(flight=f.id, system_id=f.system_id))
+        elif kind == TrackerKind.AIRBORNE:
+            self._save_flight(f, FlightState.IN_AIR)
+            self.bus.publish(FlightAirborne(flight=f.id, system_id=f.system_id))
+        elif kind == TrackerKind.LANDED:
+            self._save_flight(f, FlightState.LANDED)
+            self.bus.publish(FlightLanded(flight=f.id, system_id=f.system_id,
+                                          duration_s=round((f.end_ns - f.start_ns) / 1e9, 1),
+                                          photos=len(f.captures), expected=len(f.expected_indexes()),
+                                          link_losses=f.link_losses))
+            for idx in f.missing_indexes():
+                self.store.expect_capture(f.id, idx)
+            self.retriever.wake()
+
+    def _on_capture(self, f: Flight, cap: CameraImageCaptured) -> None:
+        if self.store.flight(f.id) is None:
+            self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=FlightState.ARMED)
+        self.store.add_capture(f.id, cap)
+        for idx in f.missing_indexes():
+            self.store.expect_capture(f.id, idx)
+        self.bus.publish(PhotoCaptured(flight=f.id, image_index=cap.image_index, file_url=cap.file_url,
+                                       photos=len(f.captures)))
+        self.retriever.wake()
+
+    def _on_link_change(self, ev: TrackerEvent) -> None:
+        f = ev.flight
+        if f is not None:
+            state = FlightState.IN_AIR if f.state == FlightState.IN_AIR else FlightState.ARMED
+            self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=state,
+                                     link_losses=f.link_losses)
+        fid = f.id if f else ""
+        if ev.kind == TrackerKind.LINK_LOST:
+            self.bus.publish(FlightLinkLost(flight=fid, silent_s=round(ev.detail["silent_s"], 2)))
+        else:
+            self.bus.publish(FlightLinkRegained(flight=fid, armed=ev.detail["armed"]))
 
     def _on_images_complete(self, flight_id: str) -> None:
         """Runs on the retriever thread: wait until the recorder has flushed past the flight window,
@@ -219,8 +244,6 @@ class UavService:
         row = self.store.flight(flight_id)
         if row is None:
             return
-        from .flight_record import POST_FLIGHT_S
-
         ready_at_ns = (row.end_ns or row.start_ns) + int((POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5) * 1e9)
         while time.time_ns() < ready_at_ns:
             time.sleep(0.1)
@@ -229,14 +252,12 @@ class UavService:
                                           self.flights_dir / flight_id, extra_metadata=self._record_metadata())
         except Exception as e:
             log.exception("flight record failed")
-            self.store.set_flight_state(flight_id, "failed", f"flight record could not be written: {e}")
-            self.event("error", "flight.failed", {"flight": flight_id, "reason": f"flight record: {e}"})
+            self.store.set_flight_state(flight_id, FlightState.FAILED, f"flight record could not be written: {e}")
+            self.bus.publish(FlightFailed(flight=flight_id, reason=f"flight record: {e}"))
             return
-        self.store.set_flight_state(flight_id, "recorded", row.reason)
-        self.event("info", "flight.recorded", {"flight": flight_id, "path": str(summary.path),
-                                               "photos": summary.photos, "messages": summary.messages})
-        if self.on_flight_recorded is not None:
-            self.on_flight_recorded(flight_id, summary.path)
+        self.store.set_flight_state(flight_id, FlightState.RECORDED, row.reason)
+        self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
+                                        messages=summary.messages))
 
     def _record_metadata(self) -> dict[str, dict[str, str]]:
         cfg = self.cfg
@@ -248,8 +269,7 @@ class UavService:
             try:
                 meta["camera"] = {"calibration": cfg.images.camera_calibration.read_text()}
             except OSError as e:
-                self.event("error", "flight.camera_calibration_unreadable",
-                           {"path": str(cfg.images.camera_calibration), "reason": str(e)})
+                self.bus.publish(CameraCalibrationUnreadable(path=str(cfg.images.camera_calibration), reason=str(e)))
         layout = cfg.machine.marker_layout
         if layout is not None:
             try:
@@ -257,7 +277,7 @@ class UavService:
                 meta["machine"]["marker_layout_file"] = str(layout)
             except OSError as e:
                 # The flight is still recorded; the pipeline then needs --markers and says so.
-                self.event("error", "flight.marker_layout_unreadable", {"path": str(layout), "reason": str(e)})
+                self.bus.publish(MarkerLayoutUnreadable(path=str(layout), reason=str(e)))
         return meta
 
     def status_line(self) -> str:

@@ -120,7 +120,7 @@ def test_feature_warmer_describes_photos_as_they_arrive(tmp_path):
     from slopemap.daemon.feature_warmer import FeatureWarmer
 
     events = []
-    warmer = FeatureWarmer(tmp_path / "flights", "fast", on_event=lambda lvl, name, f: events.append((name, f)))
+    warmer = FeatureWarmer(tmp_path / "flights", "fast", bus=EventBus([lambda e: events.append((e.name, e.fields()))]))
     photos = tmp_path / "flights" / "F1" / "photos"
     photos.mkdir(parents=True)
     for i in range(3):
@@ -142,7 +142,7 @@ def test_feature_warmer_reports_a_dead_worker_once(tmp_path):
     from slopemap.daemon.feature_warmer import FeatureWarmer
 
     events = []
-    warmer = FeatureWarmer(tmp_path / "flights", "fast", on_event=lambda lvl, name, f: events.append(name))
+    warmer = FeatureWarmer(tmp_path / "flights", "fast", bus=EventBus([lambda e: events.append(e.name)]))
     p = tmp_path / "a.png"
     cv2.imwrite(str(p), _texture())
     warmer.add("F2", p)
@@ -158,7 +158,7 @@ def test_feature_warmer_picks_up_photos_downloaded_before_it_started(tmp_path):
     """A daemon restarted mid-flight: the photos already on disk are described too (partial ones not)."""
     from slopemap.daemon.feature_warmer import FeatureWarmer
 
-    warmer = FeatureWarmer(tmp_path / "flights", "fast", on_event=lambda *a: None)
+    warmer = FeatureWarmer(tmp_path / "flights", "fast", bus=EventBus())
     photos = tmp_path / "flights" / "F3" / "photos"
     photos.mkdir(parents=True)
     for i in range(3):

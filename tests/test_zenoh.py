@@ -25,6 +25,8 @@ from slopemap.daemon import publisher as publisher_mod
 from slopemap.daemon.config import parse_config
 from slopemap.daemon.monitor import (ClientSettings, CommandRefused, FetchError, Monitor, MonitorState, fetch_file,
                                      list_files, main_fetch, main_monitor, request_reprocess, run_monitor)
+from slopemap.daemon.lifecycle import (DeviceEvent, FlightFailed, FlightLanded, FlightLinkLost, FlightProgress,
+                                       PhotoDownloaded, PhotoRetry)
 from slopemap.daemon.publisher import (KeySpace, Publisher, PublisherSettings, encode_payload, flight_event_for,
                                        product_name_problem)
 
@@ -159,14 +161,17 @@ def test_product_names_plain_are_accepted():
 
 
 def test_daemon_events_map_onto_flight_events():
-    assert flight_event_for("flight.landed", {"flight": "F", "photos": 3})[1:] == ("ended", {"photos": 3})
-    assert flight_event_for("photo.downloaded", {"flight": "F", "done": 2, "total": 5, "image_index": 1}) == \
-        ("F", "photos", {"downloaded": 2, "total": 5, "image_index": 1})
-    assert flight_event_for("flight.failed", {"flight": "F", "reason": "x"}) == ("F", "failed", {"reason": "x"})
-    assert flight_event_for("flight.progress", {"flight": "F", "stage": "map", "percent": 40.0}) == \
-        ("F", "stage", {"stage": "map", "percent": 40.0})
-    assert flight_event_for("photo.retry", {"flight": "F"}) is None
-    assert flight_event_for("uav.link_up", {"system_id": 1}) is None
+    landed = FlightLanded(flight="F", system_id=1, duration_s=9.5, photos=3, expected=3, link_losses=0)
+    assert flight_event_for(landed)[1:] == ("ended", {"system_id": 1, "duration_s": 9.5, "photos": 3,
+                                                      "expected": 3, "link_losses": 0})
+    downloaded = PhotoDownloaded(flight="F", image_index=1, size=10, seconds=0.1, done=2, total=5)
+    assert flight_event_for(downloaded) == ("F", "photos", {"downloaded": 2, "total": 5, "image_index": 1})
+    assert flight_event_for(FlightFailed(flight="F", reason="x")) == ("F", "failed", {"reason": "x"})
+    assert flight_event_for(FlightProgress(flight="F", stage="map", percent=40.0, message="")) == \
+        ("F", "stage", {"stage": "map", "percent": 40.0, "message": ""})
+    assert flight_event_for(PhotoRetry(flight="F", image_index=1, attempt=1, reason="r")) is None
+    assert flight_event_for(DeviceEvent.of("info", "uav.link_up", {"system_id": 1})) is None
+    assert flight_event_for(FlightLinkLost(flight="", silent_s=3.1)) is None  # no open flight: not flight progress
 
 
 def test_payloads_are_json_without_nan():
