@@ -31,7 +31,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 # This file is called zenoh.py and Python puts its folder first on sys.path: without this,
@@ -111,75 +111,95 @@ def wait_drained(pub: Publisher, timeout: float = 10.0) -> None:
     time.sleep(0.2)
 
 
+def _start_subscriber(pub: Publisher, endpoint: str) -> tuple[subprocess.Popen, list[str], threading.Thread]:
+    """The subscriber process, once it said "ready" (health keeps flowing meanwhile)."""
+    sub = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--connect", endpoint],
+                           stdout=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(sub.stdout), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 30
+    while "ready\n" not in lines:
+        if time.monotonic() > deadline or sub.poll() is not None:
+            sub.kill()
+            raise RuntimeError("the subscriber process did not start")
+        pub.publish_health({"phase": "warmup"})
+        time.sleep(0.05)
+    wait_drained(pub)
+    return sub, lines, reader
+
+
+def _paced(count: int, rate: float, send: Callable[[int], None]) -> None:
+    """`send(i)` for i < count at `rate` per second."""
+    period = 1.0 / rate
+    t_next = time.perf_counter()
+    for i in range(count):
+        send(i)
+        t_next += period
+        time.sleep(max(0.0, t_next - time.perf_counter()))
+
+
+def _publisher_rate(pub: Publisher, seconds: float) -> dict:
+    """Offer health as fast as the queue drains for `seconds`: offered rate, drops, caller time."""
+    before = pub.stats()
+    half = pub.settings.queue_size // 2
+    caller_ns: list[int] = []
+    t0 = time.perf_counter()
+    i = 0
+    while time.perf_counter() - t0 < seconds:
+        if pub.stats().queue_depth > half:
+            time.sleep(0.0002)
+            continue
+        fields = {**health_fields(i), "phase": "rate"}
+        c0 = time.perf_counter_ns()
+        pub.publish_health(fields)
+        caller_ns.append(time.perf_counter_ns() - c0)
+        i += 1
+    wait_drained(pub)
+    after = pub.stats()
+    caller_ns.sort()
+    return {"rate_offered": i / seconds, "rate_dropped": after.dropped - before.dropped,
+            "caller_median_us": caller_ns[len(caller_ns) // 2] / 1e3,
+            "caller_p99_us": caller_ns[int(0.99 * len(caller_ns))] / 1e3}
+
+
+def _raw_rate(raw_pub, seconds: float) -> float:
+    """Puts per second of a bare put loop of one health-sized payload."""
+    data = encode_payload({**health_fields(0), "phase": "rate_raw", "t_ns": 0})
+    n = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        raw_pub.put(data)
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def _measure(pub: Publisher, args: argparse.Namespace) -> dict:
+    """Latency and rate, each through the Publisher and as bare puts of the same bytes."""
+    import zenoh
+
+    _paced(args.latency_count, args.latency_rate,
+           lambda i: pub.publish_health({**health_fields(i), "phase": "latency"}))
+    wait_drained(pub)
+    raw_pub = pub.session.declare_publisher(f"{PREFIX}/raw", congestion_control=zenoh.CongestionControl.DROP)
+    _paced(args.latency_count, args.latency_rate, lambda i: raw_pub.put(
+        encode_payload({**health_fields(i), "phase": "latency_raw", "t_ns": time.time_ns()})))
+    time.sleep(0.3)
+    result = _publisher_rate(pub, args.seconds)
+    result["raw_sent_per_s"] = _raw_rate(raw_pub, args.seconds)
+    time.sleep(0.5)
+    raw_pub.undeclare()
+    return result
+
+
 def one_run(args: argparse.Namespace) -> dict:
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=Path(tempfile.mkdtemp())).start()
-    sub = subprocess.Popen([sys.executable, __file__, "--role", "sub", "--connect", endpoint],
-                           stdout=subprocess.PIPE, text=True)
-    result: dict = {}
+    sub = None
     try:
-        lines: list[str] = []
-        reader = threading.Thread(target=lambda: lines.extend(sub.stdout), daemon=True)
-        reader.start()
-        deadline = time.monotonic() + 30
-        while "ready\n" not in lines:
-            if time.monotonic() > deadline or sub.poll() is not None:
-                raise RuntimeError("the subscriber process did not start")
-            pub.publish_health({"phase": "warmup"})
-            time.sleep(0.05)
-        wait_drained(pub)
-        session = pub.session
-        import zenoh
-
-        # latency through the Publisher (queue + thread)
-        period = 1.0 / args.latency_rate
-        t_next = time.perf_counter()
-        for i in range(args.latency_count):
-            pub.publish_health({**health_fields(i), "phase": "latency"})
-            t_next += period
-            time.sleep(max(0.0, t_next - time.perf_counter()))
-        wait_drained(pub)
-        # latency of a bare put of the same bytes
-        raw_pub = session.declare_publisher(f"{PREFIX}/raw", congestion_control=zenoh.CongestionControl.DROP)
-        t_next = time.perf_counter()
-        for i in range(args.latency_count):
-            raw_pub.put(encode_payload({**health_fields(i), "phase": "latency_raw", "t_ns": time.time_ns()}))
-            t_next += period
-            time.sleep(max(0.0, t_next - time.perf_counter()))
-        time.sleep(0.3)
-        # rate through the Publisher, offered as fast as the queue drains
-        before = pub.stats()
-        half = pub.settings.queue_size // 2
-        caller_ns: list[int] = []
-        t0 = time.perf_counter()
-        i = 0
-        while time.perf_counter() - t0 < args.seconds:
-            if pub.stats().queue_depth > half:
-                time.sleep(0.0002)
-                continue
-            fields = {**health_fields(i), "phase": "rate"}
-            c0 = time.perf_counter_ns()
-            pub.publish_health(fields)
-            caller_ns.append(time.perf_counter_ns() - c0)
-            i += 1
-        wait_drained(pub)
-        after = pub.stats()
-        result["rate_offered"] = i / args.seconds
-        result["rate_dropped"] = after.dropped - before.dropped
-        caller_ns.sort()
-        result["caller_median_us"] = caller_ns[len(caller_ns) // 2] / 1e3
-        result["caller_p99_us"] = caller_ns[int(0.99 * len(caller_ns))] / 1e3
-        # rate of a bare put loop
-        data = encode_payload({**health_fields(0), "phase": "rate_raw", "t_ns": 0})
-        n = 0
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < args.seconds:
-            raw_pub.put(data)
-            n += 1
-        result["raw_sent_per_s"] = n / (time.perf_counter() - t0)
-        time.sleep(0.5)
-        raw_pub.undeclare()
+        sub, lines, reader = _start_subscriber(pub, endpoint)
+        result = _measure(pub, args)
         deadline = time.monotonic() + 10
         while sub.poll() is None and time.monotonic() < deadline:
             pub.publish_health({"phase": "done"})
@@ -188,7 +208,7 @@ def one_run(args: argparse.Namespace) -> dict:
         reader.join(5)
         result["sub"] = json.loads(lines[-1])
     finally:
-        if sub.poll() is None:
+        if sub is not None and sub.poll() is None:
             sub.kill()
             sub.wait(10)
         pub.close()

@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from .config import load_config
+from .config import Config, load_config
+from .inspect_mcap import format_report, inspect_file
 from .logs import setup_logging
+from .service import Service
 
 DEMO_CONFIG = """\
 # Written by `slopemap demo`: the daemon on the built-in simulated site.
@@ -61,8 +64,6 @@ listen = ["tcp/127.0.0.1:{zport}"]
 
 
 def _free_port(kind) -> int:
-    import socket
-
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -74,32 +75,25 @@ def _last_view(text: str) -> str:
     return views[-1] if views else "(the monitor printed nothing)"
 
 
-def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", time_scale: float = 2.0) -> int:
-    from .inspect_mcap import format_report, inspect_file
-    from .service import Service
+def _sim_command(site: Path, scenario: str) -> list[str]:
+    return [sys.executable, "-m", "slopemap.daemon.cli", "sim", "--scenario", scenario, "--out", str(site)]
 
-    setup_logging("info")
-    data_dir = data_dir.resolve()
-    data_dir.mkdir(parents=True, exist_ok=True)
-    site = data_dir / "site"
-    sim_cmd = [sys.executable, "-m", "slopemap.daemon.cli", "sim", "--scenario", scenario, "--out", str(site)]
-    print(f"demo: building the simulated site ({scenario} scenario; the first run renders its photos)", flush=True)
-    if subprocess.run([*sim_cmd, "--render-only"]).returncode != 0:
-        print("demo: the simulated site could not be built", file=sys.stderr)
-        return 1
-    import socket
 
+def _write_config(data_dir: Path, site: Path) -> tuple[Config, int, int]:
+    """The daemon's config next to the data (a newcomer can read it): (config, UAV port, zenoh port)."""
     link = data_dir / "imu.pty"
     port, zport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     cfg_path = data_dir / "slopemap.toml"
     cfg_path.write_text(DEMO_CONFIG.format(link=link, port=port, layout=site / "markers.toml", zport=zport,
                                            camera=site / "camera.json"))
-    cfg = load_config(cfg_path)
-    print(f"demo: daemon config {cfg_path}\ndemo: the UAV flies at udp 127.0.0.1:{port}; the daemon records, "
-          f"downloads, maps, and stops when the flight is processed (at most {seconds:g} s; Ctrl-C stops early)",
-          flush=True)
-    service = Service(cfg, status_interval_s=2.0, duration_s=seconds, stop_after_flights=1)
-    service.install_signal_handlers()
+    print(f"demo: daemon config {cfg_path}", flush=True)
+    return load_config(cfg_path), port, zport
+
+
+def _run_daemon(service: Service, sim_cmd: list[str], data_dir: Path, port: int, zport: int,
+                time_scale: float) -> int:
+    """The daemon until its flight is processed, with the simulator and a remote monitor beside it."""
+    link = data_dir / "imu.pty"
     sim = subprocess.Popen([*sim_cmd, "--connect", f"udpout:127.0.0.1:{port}", "--imu-link", str(link),
                             "--time-scale", str(time_scale)], stdout=subprocess.DEVNULL)
     # An operator's monitor in its own process, as it would run on a laptop far from the site.
@@ -120,18 +114,42 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
                 child.wait(10)
             except subprocess.TimeoutExpired:
                 child.kill()
+    return rc
+
+
+def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", time_scale: float = 2.0) -> int:
+    setup_logging("info")
+    data_dir = data_dir.resolve()
+    data_dir.mkdir(parents=True, exist_ok=True)
+    site = data_dir / "site"
+    sim_cmd = _sim_command(site, scenario)
+    print(f"demo: building the simulated site ({scenario} scenario; the first run renders its photos)", flush=True)
+    if subprocess.run([*sim_cmd, "--render-only"]).returncode != 0:
+        print("demo: the simulated site could not be built", file=sys.stderr)
+        return 1
+    cfg, port, zport = _write_config(data_dir, site)
+    print(f"demo: the UAV flies at udp 127.0.0.1:{port}; the daemon records, "
+          f"downloads, maps, and stops when the flight is processed (at most {seconds:g} s; Ctrl-C stops early)",
+          flush=True)
+    service = Service(cfg, status_interval_s=2.0, duration_s=seconds, stop_after_flights=1)
+    service.install_signal_handlers()
+    rc = _run_daemon(service, sim_cmd, data_dir, port, zport, time_scale)
     if rc != 0 or not service.flights_recorded:
         print("\ndemo: no flight was recorded; see the log above", file=sys.stderr)
         return rc or 1
     fid, record = service.flights_recorded[-1]
     print(f"\ndemo: flight {fid}: flight record {record} ({os.path.getsize(record) / 2**20:.1f} MiB)")
     print(format_report(inspect_file(record)))
-    out = record.parent
-    report_path = out / "report.json"
+    report_path = record.parent / "report.json"
     if not report_path.exists():
         print("\ndemo: the flight was not processed; see the log above", file=sys.stderr)
         return 1
-    report = json.loads(report_path.read_text())
+    return _print_results(service, json.loads(report_path.read_text()), record.parent, site,
+                          data_dir / "monitor.txt")
+
+
+def _print_results(service: Service, report: dict, out: Path, site: Path, monitor_log: Path) -> int:
+    """The report, the landing-to-map figure, the accuracy table and the monitor's last view."""
     from slopemap.pipeline.process import main_evaluate, summary_text
 
     print("\n" + summary_text(report))

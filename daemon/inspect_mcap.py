@@ -90,74 +90,93 @@ class InspectReport:
         return f"unfinished, read {self.messages} messages up to the truncation ({self.truncation})"
 
 
+@dataclass
+class _Scan:
+    """What one pass over a file's records found (read as far as the file is readable)."""
+
+    header: Header | None = None
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    log_times: dict[int, list[int]] = field(default_factory=dict)
+    metadata_names: list[str] = field(default_factory=list)
+    finished: bool = False
+    truncation: str | None = None
+
+    def add(self, record: object) -> None:
+        if isinstance(record, Message):
+            self.log_times.setdefault(record.channel_id, []).append(record.log_time)
+        elif isinstance(record, Channel):
+            self.channels.setdefault(record.id, record)
+        elif isinstance(record, Schema):
+            self.schemas.setdefault(record.id, record)
+        elif isinstance(record, Metadata):
+            if record.name not in self.metadata_names:
+                self.metadata_names.append(record.name)
+        elif isinstance(record, Header):
+            self.header = record
+        elif isinstance(record, Footer):
+            self.finished = True
+
+    def channel_reports(self) -> list[ChannelReport]:
+        reports = []
+        for channel_id in sorted(set(self.channels) | set(self.log_times)):
+            channel = self.channels.get(channel_id)
+            schema = self.schemas.get(channel.schema_id) if channel is not None else None
+            reports.append(
+                _channel_report(
+                    channel_id,
+                    channel.topic if channel is not None else f"<unknown channel {channel_id}>",
+                    schema.name if schema is not None else "",
+                    channel.message_encoding if channel is not None else "",
+                    sorted(self.log_times.get(channel_id, [])),
+                )
+            )
+        return reports
+
+
+def _scan(path: Path) -> _Scan:
+    scan = _Scan()
+    with open(path, "rb") as stream:
+        records = StreamReader(stream, validate_crcs=True).records
+        try:
+            for record in records:
+                scan.add(record)
+        except InvalidMagic as exc:
+            if scan.header is None:
+                raise InspectError(f"{path}: not an MCAP file ({exc})") from exc
+            scan.finished = False
+            scan.truncation = f"bad closing magic: {exc}"
+        except Exception as exc:  # noqa: BLE001 - the truncated tail fails in many ways
+            if scan.header is None:
+                raise InspectError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
+            scan.finished = False
+            scan.truncation = f"{type(exc).__name__}: {exc}".rstrip(": ")
+    if not scan.finished and scan.truncation is None:
+        scan.truncation = "no footer"
+    return scan
+
+
 def inspect_file(path: Path) -> InspectReport:
     """Summarise one MCAP file, finished, unfinished (``.active``) or truncated."""
     path = Path(path)
     if not path.is_file():
         raise InspectError(f"{path}: no such file")
-    header: Header | None = None
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    log_times: dict[int, list[int]] = {}
-    metadata_names: list[str] = []
-    finished = False
-    truncation: str | None = None
-    with open(path, "rb") as stream:
-        records = StreamReader(stream, validate_crcs=True).records
-        try:
-            for record in records:
-                if isinstance(record, Message):
-                    log_times.setdefault(record.channel_id, []).append(record.log_time)
-                elif isinstance(record, Channel):
-                    channels.setdefault(record.id, record)
-                elif isinstance(record, Schema):
-                    schemas.setdefault(record.id, record)
-                elif isinstance(record, Metadata):
-                    if record.name not in metadata_names:
-                        metadata_names.append(record.name)
-                elif isinstance(record, Header):
-                    header = record
-                elif isinstance(record, Footer):
-                    finished = True
-        except InvalidMagic as exc:
-            if header is None:
-                raise InspectError(f"{path}: not an MCAP file ({exc})") from exc
-            finished = False
-            truncation = f"bad closing magic: {exc}"
-        except Exception as exc:  # noqa: BLE001 - the truncated tail fails in many ways
-            if header is None:
-                raise InspectError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
-            finished = False
-            truncation = f"{type(exc).__name__}: {exc}".rstrip(": ")
-    if not finished and truncation is None:
-        truncation = "no footer"
-
-    reports = []
-    for channel_id in sorted(set(channels) | set(log_times)):
-        channel = channels.get(channel_id)
-        schema = schemas.get(channel.schema_id) if channel is not None else None
-        reports.append(
-            _channel_report(
-                channel_id,
-                channel.topic if channel is not None else f"<unknown channel {channel_id}>",
-                schema.name if schema is not None else "",
-                channel.message_encoding if channel is not None else "",
-                sorted(log_times.get(channel_id, [])),
-            )
-        )
+    scan = _scan(path)
+    reports = scan.channel_reports()
     firsts = [r.first_log_time_ns for r in reports if r.first_log_time_ns is not None]
     lasts = [r.last_log_time_ns for r in reports if r.last_log_time_ns is not None]
+    header = scan.header
     return InspectReport(
         path=path,
-        finished=finished,
-        truncation=None if finished else truncation,
+        finished=scan.finished,
+        truncation=None if scan.finished else scan.truncation,
         profile=header.profile if header is not None else "",
         library=header.library if header is not None else "",
         messages=sum(r.messages for r in reports),
         start_ns=min(firsts) if firsts else None,
         end_ns=max(lasts) if lasts else None,
         channels=reports,
-        metadata_names=metadata_names,
+        metadata_names=scan.metadata_names,
     )
 
 

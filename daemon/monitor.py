@@ -497,14 +497,63 @@ def list_files(connect, key_prefix: str, flight_id: str, *, session=None, timeou
     return (_decode(got[1].payload) or {}).get("files", [])
 
 
+def _get_piece(session, key: str, offset: int, piece_bytes: int, *, timeout: float, retries: int):
+    """One piece of a product: (its metadata, its bytes); raises `FetchError`."""
+    import zenoh
+
+    selector = zenoh.Selector(key, {"offset": str(offset), "length": str(piece_bytes)})
+    got = None
+    for _ in range(retries):
+        got = _get_one(session, selector, timeout=timeout)
+        if got is not None:
+            break
+    if got is None:
+        raise FetchError(f"{key}: no answer for the piece at {offset} after {retries} tries: is the daemon alive?")
+    if got[0] == "err":
+        raise FetchError(f"{key}: {got[1]}")
+    sample = got[1]
+    meta = _decode(sample.attachment) if sample.attachment is not None else None
+    if not meta or "size" not in meta:
+        raise FetchError(f"{key}: the reply carries no piece metadata")
+    data = sample.payload.to_bytes()
+    if meta.get("offset") != offset or meta.get("length") != len(data):
+        raise FetchError(f"{key}: piece at {offset} came back as {meta.get('offset')}+{len(data)}")
+    return meta, data
+
+
+def _download(session, key: str, part: Path, *, piece_bytes: int, timeout: float, retries: int) -> None:
+    """Every piece of `key` into `part`, checked against the first piece's size and sha256."""
+    first: dict | None = None
+    h = hashlib.sha256()
+    offset = 0
+    with open(part, "wb") as f:
+        while True:
+            meta, data = _get_piece(session, key, offset, piece_bytes, timeout=timeout, retries=retries)
+            if first is None:
+                first = meta
+            elif any(meta.get(k) != first.get(k) for k in ("size", "mtime_ns", "sha256")):
+                raise FetchError(f"{key}: the file changed on the daemon while downloading; try again")
+            f.write(data)
+            h.update(data)
+            offset += len(data)
+            if offset >= meta["size"]:
+                break
+            if not data:
+                raise FetchError(f"{key}: empty piece at {offset} of {meta['size']}")
+        f.flush()
+        os.fsync(f.fileno())
+    if offset != first["size"]:
+        raise FetchError(f"{key}: got {offset} bytes, expected {first['size']}")
+    if first.get("sha256") and h.hexdigest() != first["sha256"]:
+        raise FetchError(f"{key}: sha256 mismatch ({h.hexdigest()} != {first['sha256']})")
+
+
 def fetch_file(connect, key_prefix: str, flight_id: str, name: str, dest: Path, *,
                piece_bytes: int = DEFAULT_PIECE_BYTES, timeout: float = 10.0, session=None,
                retries: int = 3) -> Path:
     """Download the product `name` of `flight_id` into `dest` (a folder, or the file's path) in
     pieces of `piece_bytes`; verify size and sha256, then rename ``.part`` into place. Returns the
     path written; raises `FetchError` (also for names the daemon refuses)."""
-    import zenoh
-
     why = product_name_problem(name)
     if why is not None:
         raise FetchError(f"refused: {why}")
@@ -512,50 +561,11 @@ def fetch_file(connect, key_prefix: str, flight_id: str, name: str, dest: Path, 
     dest = Path(dest)
     target = dest / name if dest.is_dir() else dest
     part = target.with_name(target.name + ".part")
-    key = keys.flight_file(flight_id, name)
     own = session is None
     session = session or ClientSettings.of(connect).open()
-    first: dict | None = None
-    h = hashlib.sha256()
-    offset = 0
     try:
-        with open(part, "wb") as f:
-            while True:
-                selector = zenoh.Selector(key, {"offset": str(offset), "length": str(piece_bytes)})
-                got = None
-                for _ in range(retries):
-                    got = _get_one(session, selector, timeout=timeout)
-                    if got is not None:
-                        break
-                if got is None:
-                    raise FetchError(f"{key}: no answer for the piece at {offset} after {retries} tries: "
-                                     "is the daemon alive?")
-                if got[0] == "err":
-                    raise FetchError(f"{key}: {got[1]}")
-                sample = got[1]
-                meta = _decode(sample.attachment) if sample.attachment is not None else None
-                if not meta or "size" not in meta:
-                    raise FetchError(f"{key}: the reply carries no piece metadata")
-                if first is None:
-                    first = meta
-                elif any(meta.get(k) != first.get(k) for k in ("size", "mtime_ns", "sha256")):
-                    raise FetchError(f"{key}: the file changed on the daemon while downloading; try again")
-                data = sample.payload.to_bytes()
-                if meta.get("offset") != offset or meta.get("length") != len(data):
-                    raise FetchError(f"{key}: piece at {offset} came back as {meta.get('offset')}+{len(data)}")
-                f.write(data)
-                h.update(data)
-                offset += len(data)
-                if offset >= meta["size"]:
-                    break
-                if not data:
-                    raise FetchError(f"{key}: empty piece at {offset} of {meta['size']}")
-            f.flush()
-            os.fsync(f.fileno())
-        if offset != first["size"]:
-            raise FetchError(f"{key}: got {offset} bytes, expected {first['size']}")
-        if first.get("sha256") and h.hexdigest() != first["sha256"]:
-            raise FetchError(f"{key}: sha256 mismatch ({h.hexdigest()} != {first['sha256']})")
+        _download(session, keys.flight_file(flight_id, name), part, piece_bytes=piece_bytes, timeout=timeout,
+                  retries=retries)
         os.replace(part, target)
         return target
     except BaseException:

@@ -1,4 +1,4 @@
-"""Continuous MCAP recording and crash recovery (DESIGN.md §5).
+"""Continuous MCAP recording and crash recovery.
 
 Concurrency model: producers (serial readers, the MAVLink link, the daemon) call
 :meth:`McapRecorder.write`, which only puts the message on a bounded queue and never waits; one
@@ -196,6 +196,38 @@ _Item = tuple[int, int, bytes, int]
 _WAKE = object()
 
 
+def _check_settings(*, prefix: str, split_seconds: float, split_bytes: int, compression: str, chunk_size: int,
+                    flush_interval_s: float, queue_size: int, retry_interval_s: float) -> None:
+    """Raise `RecorderError` for the first setting a recorder cannot work with."""
+    if not prefix or "/" in prefix or prefix.startswith("."):
+        raise RecorderError(f"prefix must be a plain file name part, got {prefix!r}")
+    if not split_seconds > 0:
+        raise RecorderError(f"split_seconds must be > 0, got {split_seconds!r}")
+    if not split_bytes > 0:
+        raise RecorderError(f"split_bytes must be > 0, got {split_bytes!r}")
+    if compression not in _COMPRESSION:
+        raise RecorderError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
+    if not 0 < chunk_size <= MAX_CHUNK_SIZE:
+        raise RecorderError(f"chunk_size must be in (0, {MAX_CHUNK_SIZE}], got {chunk_size!r}")
+    if not flush_interval_s > 0:
+        raise RecorderError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+    if queue_size < 1:
+        raise RecorderError(f"queue_size must be >= 1, got {queue_size!r}")
+    if not retry_interval_s > 0:
+        raise RecorderError(f"retry_interval_s must be > 0, got {retry_interval_s!r}")
+
+
+def _checked_metadata(metadata: Mapping[str, Mapping[str, str]] | None) -> dict[str, dict[str, str]]:
+    checked: dict[str, dict[str, str]] = {}
+    for name, record in (metadata or {}).items():
+        if not isinstance(name, str) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in record.items()
+        ):
+            raise RecorderError(f"metadata {name!r}: names, keys and values must all be str")
+        checked[name] = dict(record)
+    return checked
+
+
 class McapRecorder:
     """Continuous MCAP recorder with one writer thread, split by duration and size.
 
@@ -227,29 +259,10 @@ class McapRecorder:
         on_file_finished: Callable[[Path], None] | None = None,
         retry_interval_s: float = 5.0,
     ) -> None:
-        if not prefix or "/" in prefix or prefix.startswith("."):
-            raise RecorderError(f"prefix must be a plain file name part, got {prefix!r}")
-        if not split_seconds > 0:
-            raise RecorderError(f"split_seconds must be > 0, got {split_seconds!r}")
-        if not split_bytes > 0:
-            raise RecorderError(f"split_bytes must be > 0, got {split_bytes!r}")
-        if compression not in _COMPRESSION:
-            raise RecorderError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
-        if not 0 < chunk_size <= MAX_CHUNK_SIZE:
-            raise RecorderError(f"chunk_size must be in (0, {MAX_CHUNK_SIZE}], got {chunk_size!r}")
-        if not flush_interval_s > 0:
-            raise RecorderError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
-        if queue_size < 1:
-            raise RecorderError(f"queue_size must be >= 1, got {queue_size!r}")
-        if not retry_interval_s > 0:
-            raise RecorderError(f"retry_interval_s must be > 0, got {retry_interval_s!r}")
-        checked_metadata: dict[str, dict[str, str]] = {}
-        for name, record in (metadata or {}).items():
-            if not isinstance(name, str) or not all(
-                isinstance(k, str) and isinstance(v, str) for k, v in record.items()
-            ):
-                raise RecorderError(f"metadata {name!r}: names, keys and values must all be str")
-            checked_metadata[name] = dict(record)
+        _check_settings(prefix=prefix, split_seconds=split_seconds, split_bytes=split_bytes,
+                        compression=compression, chunk_size=chunk_size, flush_interval_s=flush_interval_s,
+                        queue_size=queue_size, retry_interval_s=retry_interval_s)
+        checked_metadata = _checked_metadata(metadata)
 
         self.directory = Path(directory)
         self.prefix = prefix
@@ -759,6 +772,65 @@ def _recover_one(active: Path) -> RecoveryResult | None:
     return RecoveryResult(active, final, messages, last_log_time, False, reason)
 
 
+class _Copier:
+    """Copies records of a damaged file into a new writer, renumbering schemas and channels."""
+
+    def __init__(self, writer: Writer) -> None:
+        self.writer = writer
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+        self.messages = 0
+        self.orphans = 0
+        self.last_log_time: int | None = None
+
+    def copy(self, record: object) -> None:
+        w = self.writer
+        if isinstance(record, Schema):
+            if record.id not in self.schema_ids:
+                self.schema_ids[record.id] = w.register_schema(record.name, record.encoding, record.data)
+        elif isinstance(record, Channel):
+            if record.id not in self.channel_ids:
+                self.channel_ids[record.id] = w.register_channel(
+                    topic=record.topic,
+                    message_encoding=record.message_encoding,
+                    schema_id=self.schema_ids.get(record.schema_id, 0),
+                    metadata=record.metadata,
+                )
+        elif isinstance(record, Message):
+            self._copy_message(record)
+        elif isinstance(record, Metadata):
+            w.add_metadata(record.name, record.metadata)
+        elif isinstance(record, Attachment):
+            w.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+
+    def _copy_message(self, record: Message) -> None:
+        channel = self.channel_ids.get(record.channel_id)
+        if channel is None:
+            self.orphans += 1
+            return
+        self.writer.add_message(
+            channel_id=channel,
+            log_time=record.log_time,
+            data=record.data,
+            publish_time=record.publish_time,
+            sequence=record.sequence,
+        )
+        self.messages += 1
+        if self.last_log_time is None or record.log_time > self.last_log_time:
+            self.last_log_time = record.log_time
+
+    def copy_all(self, records) -> str:
+        """Copy until the records end or break; returns why the copy ended."""
+        try:
+            for record in records:
+                self.copy(record)
+        except OSError:
+            raise  # our own output failed (e.g. ENOSPC): not the source's fault
+        except Exception as exc:  # noqa: BLE001 - the truncated tail fails in many ways
+            return f"truncated: {type(exc).__name__}: {exc}".rstrip(": ")
+        return "finished file (footer present)"
+
+
 def _rewrite(source: IO[bytes], tmp: Path, active: Path) -> tuple[int, int | None, str]:
     """Stream the readable records of ``source`` into a new indexed file at ``tmp``."""
     reader = StreamReader(source, validate_crcs=True)
@@ -772,68 +844,26 @@ def _rewrite(source: IO[bytes], tmp: Path, active: Path) -> tuple[int, int | Non
     with open(tmp, "wb") as out:
         writer = Writer(out, compression=CompressionType.ZSTD)
         writer.start(profile=header.profile, library=f"{header.library}; recovered by slopemap")
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        messages = 0
-        orphans = 0
-        last_log_time: int | None = None
-        reason = "finished file (footer present)"
+        copier = _Copier(writer)
         pending: list[object] = [] if isinstance(first, Header) else [first]
-        try:
-            for record in itertools.chain(pending, records):
-                if isinstance(record, Schema):
-                    if record.id not in schema_ids:
-                        schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                elif isinstance(record, Channel):
-                    if record.id not in channel_ids:
-                        channel_ids[record.id] = writer.register_channel(
-                            topic=record.topic,
-                            message_encoding=record.message_encoding,
-                            schema_id=schema_ids.get(record.schema_id, 0),
-                            metadata=record.metadata,
-                        )
-                elif isinstance(record, Message):
-                    channel = channel_ids.get(record.channel_id)
-                    if channel is None:
-                        orphans += 1
-                        continue
-                    writer.add_message(
-                        channel_id=channel,
-                        log_time=record.log_time,
-                        data=record.data,
-                        publish_time=record.publish_time,
-                        sequence=record.sequence,
-                    )
-                    messages += 1
-                    if last_log_time is None or record.log_time > last_log_time:
-                        last_log_time = record.log_time
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, record.metadata)
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(
-                        record.create_time, record.log_time, record.name, record.media_type, record.data
-                    )
-        except OSError:
-            raise  # our own output failed (e.g. ENOSPC): not the source's fault
-        except Exception as exc:  # noqa: BLE001 - the truncated tail fails in many ways
-            reason = f"truncated: {type(exc).__name__}: {exc}".rstrip(": ")
-        if messages == 0:
+        reason = copier.copy_all(itertools.chain(pending, records))
+        if copier.messages == 0:
             raise _NothingRecoverable(f"no complete message ({reason})")
-        if orphans:
-            reason += f"; {orphans} messages without a channel skipped"
+        if copier.orphans:
+            reason += f"; {copier.orphans} messages without a channel skipped"
         writer.add_metadata(
             "slopemap.recovery",
             {
                 "source": active.name,
                 "reason": reason,
-                "messages": str(messages),
+                "messages": str(copier.messages),
                 "recovered_at": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
             },
         )
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    return messages, last_log_time, reason
+    return copier.messages, copier.last_log_time, reason
 
 
 def _quarantine(active: Path, reason: str) -> RecoveryResult:

@@ -37,7 +37,7 @@ FLIGHT_F1 = (
 )
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("--listen", action="append", required=True)
     ap.add_argument("--prefix", required=True)
@@ -48,15 +48,20 @@ def main(argv=None) -> int:
     ap.add_argument("--tls-key", type=Path)
     ap.add_argument("--mtls-ca", type=Path, help="require client certificates signed by this CA")
     ap.add_argument("--max-seconds", type=float, default=90.0)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def initial_flights() -> dict[str, dict]:
+    return {"F0": {"id": "F0", "state": "done", "reason": "", "system_id": 1, "start_ns": 1, "end_ns": 2,
+                   "link_losses": 0},
+            "F1": {"id": "F1", "state": "armed", "reason": "", "system_id": 1, "start_ns": 3, "end_ns": None,
+                   "link_losses": 0},
+            "F2": {"id": "F2", "state": "processing", "reason": "", "system_id": 1, "start_ns": 5, "end_ns": 6,
+                   "link_losses": 0}}
+
+
+def start_publisher(args: argparse.Namespace, flights: dict[str, dict]) -> Publisher:
     ctl = args.control
-    ctl.mkdir(parents=True, exist_ok=True)
-    flights = {"F0": {"id": "F0", "state": "done", "reason": "", "system_id": 1, "start_ns": 1, "end_ns": 2,
-                      "link_losses": 0},
-               "F1": {"id": "F1", "state": "armed", "reason": "", "system_id": 1, "start_ns": 3, "end_ns": None,
-                      "link_losses": 0},
-               "F2": {"id": "F2", "state": "processing", "reason": "", "system_id": 1, "start_ns": 5, "end_ns": 6,
-                      "link_losses": 0}}
 
     def on_reprocess(flight_id: str) -> bool:
         """Like `PipelineJobs.requeue`: only a finished or failed flight."""
@@ -68,8 +73,35 @@ def main(argv=None) -> int:
     settings = PublisherSettings(args.prefix, listen=tuple(args.listen), command_token=args.token,
                                  tls_certificate=args.tls_cert, tls_private_key=args.tls_key,
                                  tls_root_ca_certificate=args.mtls_ca, tls_mtls=args.mtls_ca is not None)
-    pub = Publisher(settings, data_dir=args.data_dir, list_flights=lambda: list(flights.values()),
-                    on_reprocess=on_reprocess).start()
+    return Publisher(settings, data_dir=args.data_dir, list_flights=lambda: list(flights.values()),
+                     on_reprocess=on_reprocess).start()
+
+
+def publish_live(pub: Publisher) -> None:
+    """Attitude and UAV state, offered at the loop's 20 Hz (the publisher's rate limits apply)."""
+    pub.publish_attitude({"roll_deg": 3.0, "pitch_deg": -7.0, "yaw_deg": 30.0, "stationary": True,
+                          "quaternion": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}})
+    pub.publish_uav_state(1, {"link_up": True, "armed": True, "rel_alt_m": 20.0, "lat_deg": 35.0, "lon_deg": 139.0})
+
+
+def fly(pub: Publisher, flights: dict[str, dict], ctl: Path) -> None:
+    """Flight F1's whole lifecycle, then its result."""
+    for kind, fields in FLIGHT_F1:
+        pub.publish_flight_event("F1", kind, fields)
+        flights["F1"]["state"] = {"started": "armed", "airborne": "in_air", "ended": "landed",
+                                  "stage": "processing"}.get(kind, flights["F1"]["state"])
+        time.sleep(0.005)
+    flights["F1"]["state"] = "done"
+    pub.publish_result("F1", {"rmse_m": 0.024, "slope_deg": 6.9, "photos": 5})
+    (ctl / "flown").write_text("ok")
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    ctl = args.control
+    ctl.mkdir(parents=True, exist_ok=True)
+    flights = initial_flights()
+    pub = start_publisher(args, flights)
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     pub.publish_result("F0", {"rmse_m": 0.031, "slope_deg": 7.2, "photos": 81})
@@ -84,19 +116,9 @@ def main(argv=None) -> int:
                 next_health = now + 0.25
                 pub.publish_health({"uptime_s": round(now - t0, 3), "disk_free_mib": 4321.0,
                                     "recorder": {"messages": int(now * 100), "dropped": 0, "queue_depth": 0}})
-            pub.publish_attitude({"roll_deg": 3.0, "pitch_deg": -7.0, "yaw_deg": 30.0, "stationary": True,
-                                  "quaternion": {"w": 1.0, "x": 0.0, "y": 0.0, "z": 0.0}})
-            pub.publish_uav_state(1, {"link_up": True, "armed": True, "rel_alt_m": 20.0,
-                                      "lat_deg": 35.0, "lon_deg": 139.0})
+            publish_live(pub)
             if (ctl / "fly").exists() and not (ctl / "flown").exists():
-                for kind, fields in FLIGHT_F1:
-                    pub.publish_flight_event("F1", kind, fields)
-                    flights["F1"]["state"] = {"started": "armed", "airborne": "in_air", "ended": "landed",
-                                              "stage": "processing"}.get(kind, flights["F1"]["state"])
-                    time.sleep(0.005)
-                flights["F1"]["state"] = "done"
-                pub.publish_result("F1", {"rmse_m": 0.024, "slope_deg": 6.9, "photos": 5})
-                (ctl / "flown").write_text("ok")
+                fly(pub, flights, ctl)
             if (ctl / "burst").exists() and not (ctl / "burst.json").exists():
                 burst(pub, ctl / "burst.json")
             time.sleep(0.05)
