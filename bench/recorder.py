@@ -17,7 +17,9 @@ import argparse
 import logging
 import os
 import random
+import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -25,6 +27,8 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from mcap.reader import make_reader
 
 from slopemap.daemon.recorder import Compression, McapRecorder
 from slopemap.daemon.schemas import encode_json, imu_sample_channel, raw_bytes_channel
@@ -174,8 +178,6 @@ def _cpu_seconds(pid: int) -> float:
 def daemon_cpu_run(directory: Path, protocol: str, seconds: float) -> tuple[float, int]:
     """Run the real daemon (`slopemap run`) against a simulated IMU in another process; return the
     daemon's CPU share of one core over `seconds` of steady recording and the IMU samples recorded."""
-    import subprocess
-
     run_dir = Path(tempfile.mkdtemp(prefix="bench-daemon-", dir=directory))
     link = run_dir / "imu"
     cfg = run_dir / "slopemap.toml"
@@ -196,7 +198,6 @@ def daemon_cpu_run(directory: Path, protocol: str, seconds: float) -> tuple[floa
         daemon.wait(30)
         sim.terminate()
         sim.wait(30)
-    from mcap.reader import make_reader
 
     samples = 0
     for path in (run_dir / "recordings").glob("*.mcap"):
@@ -204,7 +205,6 @@ def daemon_cpu_run(directory: Path, protocol: str, seconds: float) -> tuple[floa
             summary = make_reader(f).get_summary()
             samples += sum(n for cid, n in summary.statistics.channel_message_counts.items()
                            if summary.channels[cid].topic == "/imu")
-    import shutil
 
     shutil.rmtree(run_dir, ignore_errors=True)
     return (c1 - c0) / (t1 - t0), samples

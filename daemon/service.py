@@ -13,10 +13,8 @@ channel (`recorder.EventRecorder`), the pipeline jobs, the feature warmer and th
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
-import os
 import platform
 import shutil
 import signal

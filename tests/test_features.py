@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
+from slopemap.daemon.lifecycle import EventBus
 from slopemap.pipeline.confs import get_conf
 from slopemap.pipeline.features import (FeatureCache, Features, describe, extract_file, file_digest,
                                         settings_key)
