@@ -31,7 +31,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from slopemap.daemon.recorder import Compression, McapRecorder
-from slopemap.daemon.schemas import encode_json, imu_sample_channel, raw_bytes_channel
+from slopemap.core.schemas import encode_json, imu_sample_channel, raw_bytes_channel
 
 MiB = 1024 * 1024
 

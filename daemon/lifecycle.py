@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 
 log = logging.getLogger("slopemap.daemon.lifecycle")
 

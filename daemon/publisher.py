@@ -128,7 +128,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from slopemap.drivers.errors import SlopemapError
+from slopemap.core.errors import SlopemapError
 
 from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne, FlightDone,
                         FlightEvent, FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightProcessing,

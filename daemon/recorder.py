@@ -33,8 +33,8 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from ..drivers.errors import SlopemapError
-from .schemas import ChannelSpec, encode_json
+from ..core.errors import SlopemapError
+from ..core.schemas import ChannelSpec, encode_json
 
 __all__ = [
     "ACTIVE_SUFFIX",
