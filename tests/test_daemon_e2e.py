@@ -1,15 +1,10 @@
 """The real daemon (`slopemap run` in its own process) recording the simulated IMU on a real pty."""
 
 import base64
-import json
-import os
-import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
@@ -17,68 +12,11 @@ from mcap.reader import make_reader
 from slopemap.drivers.imu.rt_binary import RtBinaryParser
 from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 
+from harness.config import write_config
+from harness.daemon import Daemon
+from harness.mcap import read_topic
+
 pytestmark = pytest.mark.slow
-
-
-def write_config(tmp_path: Path, link: Path, imu_extra: str = "", **storage) -> Path:
-    st = {"flush_interval_s": 1.0, "min_free_mib": 1, **storage}
-    lines = ["[site]", 'name = "test"', "[storage]", f'data_dir = "{tmp_path / "data"}"']
-    lines += [f"{k} = {v}" for k, v in st.items()]
-    lines += ["[imu]", f'port = "{link}"', 'protocol = "auto"', "reconnect_interval_s = 0.1", imu_extra]
-    cfg = tmp_path / "slopemap.toml"
-    cfg.write_text("\n".join(lines) + "\n")
-    return cfg
-
-
-class Daemon:
-    """`slopemap run` as a child process, with its log lines collected as they come."""
-
-    def __init__(self, config: Path, env: dict | None = None):
-        self.lines: list[str] = []
-        self.proc = subprocess.Popen([sys.executable, "-m", "slopemap.daemon.cli", "run", "--config", str(config)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env={**os.environ, **(env or {})})
-        self._t = threading.Thread(target=self._pump, daemon=True)
-        self._t.start()
-
-    def _pump(self):
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    def wait_for(self, text: str, timeout: float = 20.0) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(text in l for l in self.lines):
-                return True
-            if self.proc.poll() is not None:
-                time.sleep(0.2)
-                return any(text in l for l in self.lines)
-            time.sleep(0.05)
-        return False
-
-    def terminate(self, timeout: float = 20.0) -> int:
-        self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(timeout)
-        self._t.join(2)
-        return rc
-
-    def kill(self):
-        self.proc.kill()
-        self.proc.wait(10)
-        self._t.join(2)
-
-    def log(self) -> str:
-        return "\n".join(self.lines)
-
-
-def read_topic(paths, topic):
-    out = []
-    for p in paths:
-        with open(p, "rb") as f:
-            for _schema, channel, message in make_reader(f).iter_messages(topics=[topic]):
-                out.append((message.log_time, json.loads(message.data)))
-    out.sort(key=lambda m: m[0])
-    return out
 
 
 def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):

@@ -11,8 +11,8 @@ from slopemap.drivers.sim.imu import SimulatedImu
 from slopemap.drivers.sim.site.site import Site
 from slopemap.drivers.sim.uav import SimulatedUav
 
-from test_daemon_e2e import Daemon
-from test_uav_e2e import free_udp_port
+from harness.daemon import Daemon
+from harness.net import free_udp_port
 
 pytestmark = pytest.mark.slow
 

@@ -2,8 +2,6 @@
 process (this one) follows it: alive, health, attitude, UAV state, the flight's events in order, and
 the flight record fetched byte-identical."""
 
-import socket
-import time
 
 import pytest
 
@@ -12,16 +10,10 @@ from slopemap.daemon.publisher import KeySpace
 from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
-from test_daemon_e2e import Daemon
-from test_uav_e2e import free_udp_port
+from harness.daemon import Daemon
+from harness.net import free_tcp_port, free_udp_port
 
 pytestmark = pytest.mark.slow
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_monitor_follows_a_whole_flight_from_another_process(tmp_path):

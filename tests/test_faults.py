@@ -21,8 +21,10 @@ from slopemap.drivers.mavlink.mav import mavlink
 from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 from slopemap.drivers.sim.uav import survey_mission
 
-from test_daemon_e2e import Daemon, read_topic, write_config
-from test_uav_e2e import check_flight, fly
+from harness.config import write_config
+from harness.daemon import Daemon
+from harness.flight import check_flight, fly
+from harness.mcap import read_topic
 
 S = 1_000_000_000
 

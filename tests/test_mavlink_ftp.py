@@ -44,18 +44,14 @@ from slopemap.drivers.mavlink.ftp_server import FtpServer
 from slopemap.drivers.mavlink.mav import mavlink, mavutil
 from slopemap.drivers.sim.faults import LinkFaults
 
+from harness.net import free_udp_port
+
 UAV_SYS, UAV_COMP = 1, 100
 RCVBUF = 4 * 1024 * 1024
 GCS_SYS, GCS_COMP = 254, 190
 
 
 # -- harness: the two ends of a UDP link ------------------------------------------------------------
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class UavEnd:

@@ -9,7 +9,7 @@ from slopemap.drivers.mavlink.connection import MavlinkLink, parse_url
 from slopemap.drivers.mavlink.mav import mavlink
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
-from test_uav_e2e import free_udp_port
+from harness.net import free_udp_port
 
 
 class Sink:

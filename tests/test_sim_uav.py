@@ -22,6 +22,8 @@ from slopemap.drivers.sim.uav import (
     survey_mission,
 )
 
+from harness.net import free_udp_port
+
 HOME = (47.3977, 8.5456, 488.0)
 FAST = {"HEARTBEAT": 20.0, "EXTENDED_SYS_STATE": 20.0}
 
@@ -41,12 +43,6 @@ def hop_mission() -> UavMission:
 def parked_mission(captures: list[PlannedCapture] = (), disarm_t_s: float = 1000.0) -> UavMission:
     """On the ground, armed from t=0, for tests that need a steady vehicle rather than a flight."""
     return UavMission([wp(0, 0)], captures, arm_t_s=0.0, disarm_t_s=disarm_t_s)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextmanager

@@ -1,101 +1,19 @@
 """The real daemon (`slopemap run`, its own process) against the simulated UAV on real UDP sockets:
 a whole flight gives exactly one flight with every photo, byte-identical, in a complete flight record."""
 
-import json
-import socket
-import sqlite3
 import time
-from pathlib import Path
 
 import pytest
-from mcap.reader import make_reader
 
 from slopemap.drivers.sim.faults import LinkFaults
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
-from test_daemon_e2e import Daemon
+from harness.config import uav_config
+from harness.daemon import Daemon
+from harness.flight import check_flight, fly
+from harness.net import free_udp_port
 
 pytestmark = pytest.mark.slow
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def uav_config(tmp_path: Path, port: int, extra: str = "") -> Path:
-    cfg = tmp_path / "slopemap.toml"
-    cfg.write_text(f"""
-[site]
-name = "uavtest"
-[storage]
-data_dir = "{tmp_path / 'data'}"
-min_free_mib = 1
-flush_interval_s = 0.5
-[imu]
-enabled = false
-[mavlink]
-enabled = true
-url = "udpin:127.0.0.1:{port}"
-[pipeline]
-enabled = false      # these photos are random bytes; the pipeline has its own end-to-end tests
-{extra}
-""")
-    return cfg
-
-
-def fly(tmp_path: Path, mission, *, timeout: float = 120.0, config_extra: str = "", link_drop=None, **uav_kw):
-    """Run the daemon, fly `mission` at it, wait for the flight record, stop the daemon cleanly."""
-    port = free_udp_port()
-    daemon = Daemon(uav_config(tmp_path, port, extra=config_extra))
-    uav = None
-    try:
-        assert daemon.wait_for("event=daemon.ready"), daemon.log()
-        uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission, **uav_kw)
-        if link_drop is not None:
-            uav.link_drop(*link_drop)
-        uav.start()
-        assert daemon.wait_for("event=flight.recorded", timeout=timeout), daemon.log()[-6000:]
-        assert daemon.terminate() == 0, daemon.log()[-3000:]
-    finally:
-        if uav is not None:
-            uav.stop()
-        if daemon.proc.poll() is None:
-            daemon.kill()
-    return daemon
-
-
-def check_flight(tmp_path: Path, mission) -> dict:
-    data = tmp_path / "data"
-    db = sqlite3.connect(data / "slopemap.db")
-    flights = db.execute("SELECT id, state, end_ns FROM flights").fetchall()
-    assert len(flights) == 1, flights
-    fid, state, end_ns = flights[0]
-    assert state == "recorded" and end_ns
-    rows = db.execute("SELECT image_index, status, local_path FROM captures WHERE flight_id = ? "
-                      "ORDER BY image_index", (fid,)).fetchall()
-    assert [r[1] for r in rows] == ["done"] * len(mission.captures), rows
-    originals = {c.name: c.data for c in mission.captures}
-    for idx, _, path in rows:
-        name = Path(path).name.split("_", 1)[1]
-        assert Path(path).read_bytes() == originals[name], f"photo {idx} differs from the original"
-    record = data / "flights" / fid / "flight.mcap"
-    with open(record, "rb") as f:
-        reader = make_reader(f)
-        images = [m.data for _, _, m in reader.iter_messages(topics=["/camera/image"])]
-        captures = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/camera/capture"])]
-        topics = {c.topic for c in reader.get_summary().channels.values()}
-        meta = {m.name: m.metadata for m in reader.iter_metadata()}
-    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-
-    decoded = sorted(CompressedImage.FromString(b).data for b in images)
-    assert decoded == sorted(originals.values())
-    assert sorted(c["image_index"] for c in captures) == list(range(len(mission.captures)))
-    assert {"/uav/position", "/mavlink/HEARTBEAT", "/mavlink/CAMERA_IMAGE_CAPTURED"} <= topics
-    assert meta["flight"]["id"] == fid and meta["flight"]["photos"] == str(len(mission.captures))
-    assert json.loads(meta["flight"]["photos_missing"]) == []
-    return {"id": fid, "topics": topics, "meta": meta}
 
 
 def test_a_whole_flight_gives_one_flight_with_every_photo(tmp_path):

@@ -12,7 +12,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -28,17 +27,12 @@ from slopemap.daemon.monitor import (ClientSettings, CommandRefused, FetchError,
 from slopemap.daemon.publisher import (KeySpace, Publisher, PublisherSettings, encode_payload, flight_event_for,
                                        product_name_problem)
 
+from harness.net import free_tcp_port
 from zenoh_daemon_stub import FLIGHT_F1
 
 STUB = Path(__file__).with_name("zenoh_daemon_stub.py")
 TOKEN = "test-token-0123456789abcdef"
 PREFIX = "slopemap/ztest"
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Stub:

@@ -1,0 +1,36 @@
+"""Daemon configs for tests: small, fast-flushing, and pointed at the test's own temporary folder."""
+
+from pathlib import Path
+
+
+def write_config(tmp_path: Path, link: Path, imu_extra: str = "", **storage) -> Path:
+    """A config recording the IMU on `link`; `storage` overrides the `[storage]` settings."""
+    st = {"flush_interval_s": 1.0, "min_free_mib": 1, **storage}
+    lines = ["[site]", 'name = "test"', "[storage]", f'data_dir = "{tmp_path / "data"}"']
+    lines += [f"{k} = {v}" for k, v in st.items()]
+    lines += ["[imu]", f'port = "{link}"', 'protocol = "auto"', "reconnect_interval_s = 0.1", imu_extra]
+    cfg = tmp_path / "slopemap.toml"
+    cfg.write_text("\n".join(lines) + "\n")
+    return cfg
+
+
+def uav_config(tmp_path: Path, port: int, extra: str = "") -> Path:
+    """A config listening for a UAV's MAVLink on UDP `port`, with the IMU and the pipeline off."""
+    cfg = tmp_path / "slopemap.toml"
+    cfg.write_text(f"""
+[site]
+name = "uavtest"
+[storage]
+data_dir = "{tmp_path / 'data'}"
+min_free_mib = 1
+flush_interval_s = 0.5
+[imu]
+enabled = false
+[mavlink]
+enabled = true
+url = "udpin:127.0.0.1:{port}"
+[pipeline]
+enabled = false      # these photos are random bytes; the pipeline has its own end-to-end tests
+{extra}
+""")
+    return cfg
