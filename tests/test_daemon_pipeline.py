@@ -17,7 +17,9 @@ from harness.net import free_udp_port
 pytestmark = pytest.mark.slow
 
 
-def test_tiny_site_flight_is_processed_by_the_daemon(tmp_path):
+def fly_tiny_site_at_the_daemon(tmp_path):
+    """Fly the `tiny` site at a daemon with the pipeline on, until the flight is processed; the site's
+    files and the daemon's log."""
     site = Site.load("tiny")
     files = site.write(tmp_path / "site")
     port = free_udp_port()
@@ -56,7 +58,11 @@ enabled = true
         imu.stop()
         if daemon.proc.poll() is None:
             daemon.kill()
-    log = daemon.log()
+    return files, daemon.log()
+
+
+def test_tiny_site_flight_is_processed_by_the_daemon(tmp_path):
+    files, log = fly_tiny_site_at_the_daemon(tmp_path)
     assert "event=flight.processing" in log and "event=flight.progress" in log
     db = sqlite3.connect(tmp_path / "data" / "slopemap.db")
     [(fid, state)] = db.execute("SELECT id, state FROM flights").fetchall()
