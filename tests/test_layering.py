@@ -66,7 +66,8 @@ def is_sim_code(path: Path, root: Path = ROOT) -> bool:
 def is_sim_or_demo_command(imp: Import) -> bool:
     """A daemon function that runs the simulator for the sim or demo commands says so in its name
     (`_cmd_sim_imu`, `_cmd_demo`, `_start_sim_imu`), or lives in the demo command's module."""
-    return imp.importer == "slopemap.daemon.demo" or bool(re.search(r"sim|demo", imp.function or ""))
+    words = re.split(r"[._]", imp.function or "")
+    return imp.importer == "slopemap.daemon.demo" or "sim" in words or "demo" in words
 
 
 def sim_import_problems(imports: list[Import], root: Path = ROOT) -> list[str]:
@@ -203,6 +204,8 @@ def toy(tmp_path) -> Path:
                 from slopemap.drivers.sim.uav import fly
             def _cmd_run():
                 from ..drivers.sim import uav
+            def simplify():
+                import slopemap.drivers.sim
             """,
         "daemon/service.py": "from .cli import main\n",
         "drivers/__init__.py": "",
@@ -236,6 +239,7 @@ def test_the_rules_find_every_offender_in_a_toy_project(toy):
     assert sim_import_problems(imports, toy) == [
         "daemon/cli.py:4 <module> imports slopemap.drivers.sim.uav at module level",
         "daemon/cli.py:10 _cmd_run imports slopemap.drivers.sim.uav outside the sim and demo commands",
+        "daemon/cli.py:12 simplify imports slopemap.drivers.sim outside the sim and demo commands",
     ]
     [cycle] = cycle_report(imports, toy)
     assert cycle.startswith("slopemap.daemon.cli <-> slopemap.daemon.service")
