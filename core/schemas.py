@@ -1,8 +1,8 @@
 """Channel definitions for the MCAP recording, so every channel opens in Foxglove.
 
-Every channel the recorder writes carries a schema (DESIGN.md §5): well-known foxglove protobuf
-schemas for geometry and images, JSON schema for our own messages (IMU samples, attitude, raw
-bytes, events). A :class:`ChannelSpec` is all the recorder needs to register a channel in each
+Every channel the recorder writes carries a schema, so Foxglove decodes it without our code:
+well-known foxglove protobuf schemas for geometry and images, JSON schema for our own messages
+(IMU samples, attitude, raw bytes, events). A :class:`ChannelSpec` is all the recorder needs to register a channel in each
 file it writes; the helpers below build them so callers never hand-write schema bytes.
 
 JSON messages follow one convention: an optional field that is unknown is *omitted*, never
@@ -27,9 +27,13 @@ from .errors import SlopemapError
 
 __all__ = [
     "ATTITUDE",
+    "ATTITUDE_TOPIC",
     "EVENT",
+    "EVENTS_TOPIC",
     "HEALTH",
+    "HEALTH_TOPIC",
     "IMU_SAMPLE",
+    "IMU_TOPIC",
     "RAW_BYTES",
     "ChannelSpec",
     "EncodingError",
@@ -57,6 +61,12 @@ RAW_BYTES = "slopemap.RawBytes"
 ATTITUDE = "slopemap.Attitude"
 EVENT = "slopemap.Event"
 HEALTH = "slopemap.Health"
+
+IMU_TOPIC = "/imu"
+ATTITUDE_TOPIC = "/imu/attitude"
+"""The machine attitude the service records (and the flight record copies)."""
+EVENTS_TOPIC = "/events"
+HEALTH_TOPIC = "/daemon/health"
 
 
 class SchemaError(SlopemapError):
@@ -317,7 +327,7 @@ def health_schema() -> dict[str, Any]:
     }
 
 
-def imu_sample_channel(topic: str = "/imu") -> ChannelSpec:
+def imu_sample_channel(topic: str = IMU_TOPIC) -> ChannelSpec:
     return json_channel(topic, IMU_SAMPLE, imu_sample_schema())
 
 
@@ -325,15 +335,15 @@ def raw_bytes_channel(topic: str) -> ChannelSpec:
     return json_channel(topic, RAW_BYTES, raw_bytes_schema())
 
 
-def attitude_channel(topic: str = "/machine/attitude") -> ChannelSpec:
+def attitude_channel(topic: str = ATTITUDE_TOPIC) -> ChannelSpec:
     return json_channel(topic, ATTITUDE, attitude_schema())
 
 
-def event_channel(topic: str = "/events") -> ChannelSpec:
+def event_channel(topic: str = EVENTS_TOPIC) -> ChannelSpec:
     return json_channel(topic, EVENT, event_schema())
 
 
-def health_channel(topic: str = "/daemon/health") -> ChannelSpec:
+def health_channel(topic: str = HEALTH_TOPIC) -> ChannelSpec:
     return json_channel(topic, HEALTH, health_schema())
 
 

@@ -1,16 +1,15 @@
-"""The flight record: one self-contained MCAP per flight (`flights/<id>/flight.mcap`).
+"""Writing the flight record (format: `slopemap.core.flight_record`) from what the daemon stored.
 
-It holds everything the pipeline needs to reproduce the products on any machine: the flight's window
-of the continuous recording (IMU, attitude, telemetry, events) plus a margin before arming (the
-machine standing still while the UAV gets ready is the best slope data), every photo as a
-foxglove.CompressedImage at its capture time with its capture pose, the camera information, and
+A flight record holds everything the pipeline needs to reproduce the products on any machine: the
+flight's window of the continuous recording (IMU, attitude, telemetry, events) plus a margin before
+arming (the machine standing still while the UAV gets ready is the best slope data), every photo as
+a foxglove.CompressedImage at its capture time with its capture pose, the camera information, and
 metadata naming the flight. It is assembled from files already on disk, so building it again after a
 crash gives the same file; it is written as `.tmp` and renamed only once complete.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from collections.abc import Iterator
@@ -19,9 +18,9 @@ from pathlib import Path
 
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
-from ..core import schemas
+from ..core import flight_record as fr
+from ..core.flight_record import FlightRecordWriter
 from .store import CaptureRow, FlightRow
 
 log = logging.getLogger(__name__)
@@ -97,66 +96,63 @@ def write_flight_record(flight: FlightRow, captures: list[CaptureRow], recording
     tmp = out_dir / "flight.mcap.tmp"
     done = [c for c in captures if c.status == "done" and c.capture is not None]
     with open(tmp, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        w.start(profile="slopemap", library="slopemap flight record")
-        schema_ids: dict[tuple[str, str, bytes], int] = {}
-        channel_ids: dict[tuple[str, str], int] = {}
-
-        def channel(topic: str, enc: str, schema: Schema | None) -> int:
-            key = (topic, enc)
-            if key not in channel_ids:
-                sid = 0
-                if schema is not None:
-                    skey = (schema.name, schema.encoding, schema.data)
-                    if skey not in schema_ids:
-                        schema_ids[skey] = w.register_schema(schema.name, schema.encoding, schema.data)
-                    sid = schema_ids[skey]
-                channel_ids[key] = w.register_channel(topic, enc, sid)
-            return channel_ids[key]
-
-        def spec_channel(spec: schemas.ChannelSpec) -> int:
-            return channel(spec.topic, spec.message_encoding,
-                           Schema(id=0, name=spec.schema_name, encoding=spec.schema_encoding, data=spec.schema_data))
-
-        count = 0
-        for schema, ch, msg in iter_recorded(recordings_overlapping(recordings, t0, t1), t0, t1):
-            if ch.topic in SKIPPED_TOPICS or not ch.topic.startswith(COPIED_TOPIC_PREFIXES):
-                continue
-            w.add_message(channel(ch.topic, ch.message_encoding, schema), msg.log_time, msg.data, msg.publish_time)
-            count += 1
-        img_ch = spec_channel(schemas.compressed_image_channel("/camera/image"))
-        cap_ch = spec_channel(schemas.capture_channel("/camera/capture"))
-        for row in done:
-            cap = row.capture
-            t = cap.time_utc_us * 1000 if cap.time_utc_us else flight.start_ns
-            data = Path(row.local_path).read_bytes()
-            if len(data) != row.size:
-                raise OSError(f"{row.local_path}: {len(data)} bytes on disk, {row.size} verified at download")
-            w.add_message(img_ch, t, schemas.compressed_image_message(t, data), t)
-            info = {**cap.to_json_dict(), "file": Path(row.local_path).name, "bytes": row.size, "crc32": row.crc32}
-            w.add_message(cap_ch, t, schemas.encode_json(info), t)
-            count += 2
+        w = FlightRecordWriter(f)
+        count = _copy_window(w, recordings, t0, t1)
+        count += _add_photos(w, flight, done)
         failed = [c.image_index for c in captures if c.status != "done"]
-        w.add_metadata("flight", {
-            "id": flight.id, "system_id": str(flight.system_id), "start_ns": str(flight.start_ns),
-            "end_ns": str(end), "window_start_ns": str(t0), "window_end_ns": str(t1),
-            "photos": str(len(done)), "photos_missing": json.dumps(failed), "link_losses": str(flight.link_losses),
-            "reason": flight.reason})
-        extra = dict(extra_metadata or {})
-        camera = dict(extra.pop("camera", {}))
-        if flight.camera_json:
-            camera["information"] = flight.camera_json
-        if camera:
-            w.add_metadata("camera", camera)
-        for name, record in extra.items():
-            w.add_metadata(name, record)
+        w.add_metadata(fr.META_FLIGHT, fr.FlightMetadata(
+            id=flight.id, system_id=flight.system_id, start_ns=flight.start_ns, end_ns=end, window_start_ns=t0,
+            window_end_ns=t1, photos=len(done), photos_missing=failed, link_losses=flight.link_losses,
+            reason=flight.reason))
+        _add_config_metadata(w, flight, extra_metadata)
         w.finish()
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, final)
-    dir_fd = os.open(out_dir, os.O_RDONLY)
+    _fsync_dir(out_dir)
+    return FlightRecordSummary(final, count, len(done), t0, t1)
+
+
+def _copy_window(w: FlightRecordWriter, recordings: Path, t0: int, t1: int) -> int:
+    count = 0
+    for schema, ch, msg in iter_recorded(recordings_overlapping(recordings, t0, t1), t0, t1):
+        if ch.topic in SKIPPED_TOPICS or not ch.topic.startswith(COPIED_TOPIC_PREFIXES):
+            continue
+        w.copy(schema, ch, msg)
+        count += 1
+    return count
+
+
+def _add_photos(w: FlightRecordWriter, flight: FlightRow, done: list[CaptureRow]) -> int:
+    w.open_photo_channels()
+    for row in done:
+        cap = row.capture
+        t = cap.time_utc_us * 1000 if cap.time_utc_us else flight.start_ns
+        data = Path(row.local_path).read_bytes()
+        if len(data) != row.size:
+            raise OSError(f"{row.local_path}: {len(data)} bytes on disk, {row.size} verified at download")
+        info = {**cap.to_json_dict(), "file": Path(row.local_path).name, "bytes": row.size, "crc32": row.crc32}
+        w.add_photo(t, data, info)
+    return 2 * len(done)
+
+
+def _add_config_metadata(w: FlightRecordWriter, flight: FlightRow,
+                         extra_metadata: dict[str, dict[str, str]] | None) -> None:
+    """The "camera" record (the UAV's CAMERA_INFORMATION joins the configured calibration) and the rest."""
+    extra = dict(extra_metadata or {})
+    camera = dict(extra.pop(fr.META_CAMERA, {}))
+    if flight.camera_json:
+        camera["information"] = flight.camera_json
+    if camera:
+        w.add_metadata(fr.META_CAMERA, camera)
+    for name, record in extra.items():
+        w.add_metadata(name, record)
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make the rename durable: a crash after it must not bring the `.tmp` name back."""
+    dir_fd = os.open(directory, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
-    return FlightRecordSummary(final, count, len(done), t0, t1)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import flight_record as fr
 from .errors import AttitudeError, InputError
 from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layout
 
@@ -460,168 +461,163 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
 
 # -- flight records ---------------------------------------------------------------------------------
 
-def _xyz(d: dict | None) -> tuple[float, float, float] | None:
-    if not isinstance(d, dict):
-        return None
-    try:
-        return float(d["x"]), float(d["y"]), float(d["z"])
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
 def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: str | Path | None = None,
                        attitude_rpy_deg: tuple[float, float, float] | None = None,
                        camera_file: str | Path | None = None, mounting: np.ndarray | None = None,
                        camera_model: str = "OPENCV", climb_limit_deg: float | None = None) -> FlightInput:
     """Read `flight.mcap`; photos are written to ``workdir/images/``. Arguments override the record."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
     path = Path(path)
-    workdir = Path(workdir)
-    images_dir = workdir / "images"
+    images_dir = Path(workdir) / "images"
     images_dir.mkdir(parents=True, exist_ok=True)
     try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise InputError(f"flight record {str(path)!r}: cannot open: {e.strerror or e}", code="no_flight_record") from e
-    meta: dict[str, dict] = {}
-    pending_images: list[tuple[int, bytes]] = []
-    captures: list[tuple[int, dict, bytes | None]] = []
-    imu_t, imu_acc, imu_gyr, imu_mag = [], [], [], []
-    recorded_att: list[tuple[int, dict]] = []
-    try:
-        with f:
-            reader = make_reader(f)
-            for m in reader.iter_metadata():
-                meta[m.name] = dict(m.metadata)
-            for schema, ch, msg in reader.iter_messages(
-                    topics=["/camera/image", "/camera/capture", "/imu", "/imu/attitude"], log_time_order=False):
-                if ch.topic == "/camera/image":
-                    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-
-                    img = CompressedImage()
-                    img.ParseFromString(msg.data)
-                    pending_images.append((msg.log_time, bytes(img.data)))
-                elif ch.topic == "/camera/capture":
-                    info = json.loads(msg.data)
-                    # The record writes each photo then its capture message: pair with the latest photo.
-                    data = pending_images.pop()[1] if pending_images else None
-                    captures.append((msg.log_time, info, data))
-                elif ch.topic == "/imu":
-                    d = json.loads(msg.data)
-                    a, g = _xyz(d.get("accel_g")), _xyz(d.get("gyro_dps"))
-                    if a is None or g is None:
-                        continue
-                    imu_t.append(msg.log_time)
-                    imu_acc.append(a)
-                    imu_gyr.append(g)
-                    imu_mag.append(_xyz(d.get("mag_ut")) or (math.nan,) * 3)
-                elif ch.topic == "/imu/attitude":
-                    recorded_att.append((msg.log_time, json.loads(msg.data)))
-    except (McapError, ValueError, OSError, EOFError) as e:
-        raise InputError(f"flight record {str(path)!r}: not a readable MCAP file: {e}", code="bad_flight_record") from e
-    flight = meta.get("flight", {})
+        rec = fr.read_flight_record(path)
+    except fr.FlightRecordError as e:
+        raise InputError(str(e), code=e.code) from e
     warnings: list[str] = []
-    skipped: list[dict] = []
-    records: list[ImageRecord] = []
-    for k, (t, info, data) in enumerate(sorted(captures, key=lambda c: (c[1].get("image_index", 0), c[0]))):
-        name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
-        if data is None:
-            skipped.append({"name": name, "reason": "capture without photo data"})
-            continue
-        if "crc32" in info and zlib.crc32(data) != int(info["crc32"]):
-            skipped.append({"name": name, "reason": "CRC32 mismatch: photo damaged in the record"})
-            continue
-        why = check_jpeg(data)
-        if why:
-            skipped.append({"name": name, "reason": why})
-            continue
-        dest = images_dir / name
-        if not dest.exists() or dest.stat().st_size != len(data):
-            tmp = dest.with_suffix(dest.suffix + ".tmp")
-            tmp.write_bytes(data)
-            os.replace(tmp, dest)
-        q = info.get("q")
-        qt = None
-        if isinstance(q, dict) and all(c in q for c in "wxyz"):
-            qt = tuple(float(q[c]) for c in "wxyz")
-        records.append(ImageRecord(name, int(info.get("image_index", k)), int(info["time_utc_us"]) * 1000
-                                   if info.get("time_utc_us") else t, info.get("lat_deg"), info.get("lon_deg"),
-                                   info.get("alt_amsl_m"), info.get("rel_alt_m"), qt))
-    for s in skipped:
-        warnings.append(f"photo {s['name']} skipped: {s['reason']}")
+    records, skipped = _photos_from_record(rec.photos, images_dir)
+    warnings.extend(f"photo {s['name']} skipped: {s['reason']}" for s in skipped)
     if not records:
         raise InputError(f"flight record {str(path)!r}: no usable photos (/camera/image)", code="no_images",
                          details={"skipped": skipped})
-    # Layout: argument, else the record's "machine" metadata.
-    machine = meta.get("machine", {})
-    if markers_file is not None:
-        layout = load_marker_layout(markers_file)
-    elif machine.get("marker_layout_toml"):
-        layout = parse_marker_layout(machine["marker_layout_toml"], f"{path.name}: metadata machine.marker_layout_toml")
-    else:
-        raise InputError("no marker layout: the flight record has no \"machine\" metadata with marker_layout_toml; "
-                         "give one with --markers FILE", code="no_marker_layout")
-    if climb_limit_deg is None and machine.get("climb_limit_deg"):
-        try:
-            climb_limit_deg = float(machine["climb_limit_deg"])
-        except ValueError:
-            warnings.append(f"metadata machine.climb_limit_deg {machine['climb_limit_deg']!r} is not a number")
+    layout = _layout_from_record(rec.machine, path, markers_file)
+    if climb_limit_deg is None:
+        climb_limit_deg = _climb_limit_from_record(rec.machine, warnings)
     w, h = _image_size(images_dir / records[0].name)
-    # Camera: file, else CAMERA_INFORMATION, else a guess.
+    camera, cam_info = _camera_from_record(rec.camera, w, h, camera_file, camera_model, warnings)
+    photo_times = [r.time_ns for r in records if r.time_ns is not None]
+    if mounting is None:
+        mounting = _mounting_from_record(rec.imu_metadata, warnings)
+    if attitude_rpy_deg is not None:
+        attitude = manual_attitude(attitude_rpy_deg)
+    else:
+        attitude = _attitude_from_record(rec, photo_times, mounting, warnings)
+    warnings.extend(attitude.warnings)
+    flight = rec.metadata.get(fr.META_FLIGHT, {})
+    return FlightInput(flight.get("id", path.parent.name), images_dir, records, camera, attitude, layout,
+                       climb_limit_deg, "flight_record", warnings, skipped,
+                       {"flight": flight, "camera_information": cam_info, "imu": rec.metadata.get(fr.META_IMU, {}),
+                        "record": str(path)})
+
+
+def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path) -> tuple[list[ImageRecord], list[dict]]:
+    """The record's usable photos, written to `images_dir`, and those left out (why)."""
+    records: list[ImageRecord] = []
+    skipped: list[dict] = []
+    for k, photo in enumerate(fr.photo_order(photos)):
+        info = photo.capture
+        name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
+        why = _photo_problem(photo)
+        if why:
+            skipped.append({"name": name, "reason": why})
+            continue
+        _write_once(images_dir / name, photo.data)
+        records.append(_capture_record(name, k, photo))
+    return records, skipped
+
+
+def _photo_problem(photo: fr.RecordedPhoto) -> str | None:
+    if photo.data is None:
+        return "capture without photo data"
+    if "crc32" in photo.capture and zlib.crc32(photo.data) != int(photo.capture["crc32"]):
+        return "CRC32 mismatch: photo damaged in the record"
+    return check_jpeg(photo.data)
+
+
+def _write_once(dest: Path, data: bytes) -> None:
+    """Write a photo unless it is already there (a rerun), atomically."""
+    if not dest.exists() or dest.stat().st_size != len(data):
+        tmp = dest.with_suffix(dest.suffix + ".tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, dest)
+
+
+def _capture_record(name: str, k: int, photo: fr.RecordedPhoto) -> ImageRecord:
+    info = photo.capture
+    q = info.get("q")
+    qt = None
+    if isinstance(q, dict) and all(c in q for c in "wxyz"):
+        qt = tuple(float(q[c]) for c in "wxyz")
+    t = int(info["time_utc_us"]) * 1000 if info.get("time_utc_us") else photo.time_ns
+    return ImageRecord(name, int(info.get("image_index", k)), t, info.get("lat_deg"), info.get("lon_deg"),
+                       info.get("alt_amsl_m"), info.get("rel_alt_m"), qt)
+
+
+def _layout_from_record(machine: fr.MachineMetadata, path: Path, markers_file) -> MarkerLayout:
+    """The layout file given, else the one the daemon copied into the record."""
+    if markers_file is not None:
+        return load_marker_layout(markers_file)
+    if machine.marker_layout_toml:
+        return parse_marker_layout(machine.marker_layout_toml, f"{path.name}: metadata machine.marker_layout_toml")
+    raise InputError("no marker layout: the flight record has no \"machine\" metadata with marker_layout_toml; "
+                     "give one with --markers FILE", code="no_marker_layout")
+
+
+def _climb_limit_from_record(machine: fr.MachineMetadata, warnings: list[str]) -> float | None:
+    if not machine.climb_limit_deg:
+        return None
+    try:
+        return float(machine.climb_limit_deg)
+    except ValueError:
+        warnings.append(f"metadata machine.climb_limit_deg {machine.climb_limit_deg!r} is not a number")
+        return None
+
+
+def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, camera_model: str,
+                        warnings: list[str]) -> tuple[CameraPrior, dict | None]:
+    """Camera: the file given, else the record's calibration, else CAMERA_INFORMATION, else a guess."""
     cam_info = None
-    if "camera" in meta and meta["camera"].get("information"):
+    if meta.information:
         try:
-            cam_info = json.loads(meta["camera"]["information"])
+            cam_info = json.loads(meta.information)
         except json.JSONDecodeError:
             warnings.append("metadata camera.information is not JSON; ignored")
     calib = None
-    if "camera" in meta and meta["camera"].get("calibration"):
+    if meta.calibration:
         try:
-            calib = camera_from_dict(json.loads(meta["camera"]["calibration"]), "metadata camera.calibration", w, h)
+            calib = camera_from_dict(json.loads(meta.calibration), "metadata camera.calibration", w, h)
         except (json.JSONDecodeError, InputError) as e:
             warnings.append(f"metadata camera.calibration ignored: {e}")
     if camera_file is not None:
-        camera = load_camera_file(camera_file, w, h)
-    elif calib is not None:
-        camera = calib
-    elif cam_info and (c := camera_from_information(cam_info, w, h, camera_model)) is not None:
-        camera = c
+        return load_camera_file(camera_file, w, h), cam_info
+    if calib is not None:
+        return calib, cam_info
+    if cam_info and (c := camera_from_information(cam_info, w, h, camera_model)) is not None:
         warnings.append("camera from CAMERA_INFORMATION: focal length only, lens distortion estimated by bundle "
                         "adjustment; a calibration (metadata camera.calibration or --camera) keeps slopes exact")
-    else:
-        camera = default_camera(w, h, camera_model)
-        warnings.append("no camera information in the record: focal length guessed (1.2 × image size) and refined")
-    # Attitude.
-    imu_meta = meta.get("imu", {})
+        return c, cam_info
+    warnings.append("no camera information in the record: focal length guessed (1.2 × image size) and refined")
+    return default_camera(w, h, camera_model), cam_info
+
+
+def _mounting_from_record(meta: fr.ImuMetadata, warnings: list[str]) -> np.ndarray | None:
+    if not meta.mounting_matrix:
+        return None
+    try:
+        return np.asarray(json.loads(meta.mounting_matrix), dtype=float).reshape(3, 3)
+    except (ValueError, TypeError):
+        warnings.append("metadata imu.mounting_matrix is not a 3×3 JSON matrix; ignored")
+        return None
+
+
+def _attitude_from_record(rec: fr.FlightRecord, photo_times: list[int], mounting: np.ndarray | None,
+                          warnings: list[str]) -> AttitudeInput:
+    """From the raw IMU samples when the mounting is known (or nothing else is), else the daemon's estimate.
+
+    `mounting` is sensor → machine; None means unknown (not the identity).
+    """
     mnt = mounting
-    if mnt is None and imu_meta.get("mounting_matrix"):
-        try:
-            mnt = np.asarray(json.loads(imu_meta["mounting_matrix"]), dtype=float).reshape(3, 3)
-        except (ValueError, TypeError):
-            warnings.append("metadata imu.mounting_matrix is not a 3×3 JSON matrix; ignored")
-    photo_times = [r.time_ns for r in records if r.time_ns is not None]
-    if attitude_rpy_deg is not None:
-        attitude = manual_attitude(attitude_rpy_deg)
-    elif imu_t and (mnt is not None or not recorded_att):
+    imu = rec.imu
+    if imu is not None and len(imu) and (mnt is not None or not rec.attitude):
         if mnt is None:
             warnings.append("no IMU mounting in the record (metadata imu.mounting_matrix): IMU axes taken as the "
                             "machine's")
-        mags = np.asarray(imu_mag, dtype=float)
-        attitude = attitude_from_imu(np.asarray(imu_t), np.asarray(imu_acc), np.asarray(imu_gyr),
-                                     mags if np.isfinite(mags).all() else None, photo_times, mounting=mnt)
-        attitude = _cross_check(attitude, recorded_att, photo_times, warnings)
-    elif recorded_att:
-        attitude = attitude_from_recorded(recorded_att, photo_times)
-    else:
-        raise AttitudeError("the flight record holds no IMU data (/imu or /imu/attitude): give the machine "
-                            "attitude with --attitude ROLL,PITCH,YAW", code="no_imu")
-    warnings.extend(attitude.warnings)
-    return FlightInput(flight.get("id", path.parent.name), images_dir, records, camera, attitude, layout,
-                       climb_limit_deg, "flight_record", warnings, skipped,
-                       {"flight": flight, "camera_information": cam_info, "imu": imu_meta,
-                        "record": str(path)})
+        attitude = attitude_from_imu(imu.t_ns, imu.accel_g, imu.gyro_dps, imu.mag_ut if imu.has_mag else None,
+                                     photo_times, mounting=mnt)
+        return _cross_check(attitude, rec.attitude, photo_times, warnings)
+    if rec.attitude:
+        return attitude_from_recorded(rec.attitude, photo_times)
+    raise AttitudeError("the flight record holds no IMU data (/imu or /imu/attitude): give the machine "
+                        "attitude with --attitude ROLL,PITCH,YAW", code="no_imu")
 
 
 def manual_attitude(rpy) -> AttitudeInput:

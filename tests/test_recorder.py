@@ -188,7 +188,7 @@ def test_split_by_size_gives_independently_readable_files(tmp_path: Path) -> Non
 
     files = finished_files(tmp_path)
     assert len(files) >= 4, files
-    messages = assert_files_self_contained(files, {"/imu", "/machine/attitude", "/tf"})
+    messages = assert_files_self_contained(files, {"/imu", "/imu/attitude", "/tf"})
     assert [m.log_time for _, m in messages] == [1_000 + i for i in range(n)]
     sizes = [p.stat().st_size for p in files]
     assert max(sizes) < 40_000 + 8_000 + 4_000, sizes
