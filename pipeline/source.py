@@ -35,6 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from ..core import flight_record as fr
+from ..core.rotations import roll_pitch_from_gravity
+from ..core.stillness import StillnessCriteria, gravity_angles, still_samples, still_windows
+from ..drivers.imu.attitude import AttitudeEstimator
+from ..drivers.imu.sample import ImuSample
 from .errors import AttitudeError, InputError
 from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layout
 
@@ -305,19 +309,6 @@ def default_camera(width: int, height: int, model: str) -> CameraPrior:
 
 # -- IMU attitude -----------------------------------------------------------------------------------
 
-def _rolling_std(x: np.ndarray, n: int) -> np.ndarray:
-    """Std over the `n` samples ending at each index (NaN for the first n−1)."""
-    x = np.asarray(x, dtype=float)
-    c1 = np.cumsum(np.insert(x, 0, 0.0, axis=0), axis=0)
-    c2 = np.cumsum(np.insert(x * x, 0, 0.0, axis=0), axis=0)
-    s1 = c1[n:] - c1[:-n]
-    s2 = c2[n:] - c2[:-n]
-    var = np.maximum(s2 / n - (s1 / n) ** 2, 0.0)
-    out = np.full(x.shape, np.nan)
-    out[n - 1:] = np.sqrt(var)
-    return out
-
-
 def _circular_mean_deg(a) -> float:
     r = np.radians(np.asarray(a, dtype=float))
     return math.degrees(math.atan2(np.sin(r).mean(), np.cos(r).mean()))
@@ -329,42 +320,79 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
                       max_moving_fraction: float = 0.2) -> AttitudeInput:
     """Machine attitude over the photos from raw IMU samples (sensor axes; `mounting` turns them into {R}).
 
-    Stillness is judged as `StationaryGravity` does (gyro std per axis and accelerometer-norm std over a
-    sliding `window_s`), vectorised over the whole record.
+    Stillness is the daemon's test (`slopemap.core.stillness`), applied to every window of the record.
     """
-    from ..core.rotations import roll_pitch_from_gravity
-    from ..drivers.imu.attitude import AttitudeEstimator
-    from ..drivers.imu.sample import ImuSample
+    t, acc, gyr, mag = _imu_in_machine_frame(t_ns, accel_g, gyro_dps, mag_ut, mounting)
+    rate = _sample_rate(t)
+    criteria = StillnessCriteria(window_s, gyro_std_dps, accel_std_g)
+    n = criteria.window_samples(rate)
+    if len(t) < n:
+        raise AttitudeError(f"only {len(t)} IMU samples: not one {window_s:g} s stillness window", code="no_stationary")
+    still = still_samples(still_windows(acc, gyr, n, criteria), n)
+    photos = np.asarray(sorted(photo_times_ns), dtype=np.int64)
+    p0, p1 = (int(photos[0]), int(photos[-1])) if photos.size else (int(t[0]), int(t[-1]))
+    segments = [_segment_stats(t, acc, a, b, photos) for a, b in _still_stretches(t, still, rate)
+                if not (t[b - 1] - t[a]) / 1e9 < window_s * 0.99]
+    if not segments:
+        raise AttitudeError("the machine never stood still in the IMU record (no stationary stretch of "
+                            f"{window_s:g} s): the slope correction needs the machine at rest during the flight",
+                            code="no_stationary")
+    in_window = [s for s in segments if s["end_ns"] >= p0 and s["start_ns"] <= p1]
+    if not in_window:
+        raise AttitudeError("the machine was moving (never stationary) while the photos were taken: its "
+                            "attitude during the flight is unknown", code="machine_moving")
+    best = max(in_window, key=lambda s: (s["photos"], s["duration_s"]))
+    in_photo = (t >= p0) & (t <= p1)
+    moving_fraction = float((~still[in_photo]).mean()) if in_photo.any() else 0.0
+    if photos.size and moving_fraction > max_moving_fraction:
+        raise AttitudeError(f"the machine was moving during {100 * moving_fraction:.0f} % of the photo window "
+                            f"({max(1e-9, (p1 - p0) / 1e9):.0f} s): the markers and the terrain were photographed "
+                            "with the machine in different places", code="machine_moving",
+                            details={"moving_fraction": moving_fraction})
+    moved, warnings = _moved_warnings(in_window, best, moving_fraction, moved_threshold_deg, photos.size)
+    # Extend the averaging to stretches with the same attitude (before the flight, after a pause).
+    same = [s for s in segments if math.hypot(s["roll_deg"] - best["roll_deg"],
+                                              s["pitch_deg"] - best["pitch_deg"]) <= moved_threshold_deg / 3
+            and (s is best or not moved)]
+    sel = np.concatenate([np.arange(s["_a"], s["_b"]) for s in same])
+    roll, pitch, roll_sem, pitch_sem = _mean_gravity(acc[sel], rate)
+    yaw, yaw_std, yaw_ref = 0.0, None, "machine"
+    if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
+        yaw = _magnetic_yaw(acc, gyr, mag, best["_a"], best["_b"], rate, criteria)
+        yaw_ref = "north"
+        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
+        warnings.append("yaw from the magnetometer (AHRS): {W} x is magnetic north; steel and motors "
+                        "nearby bias it by degrees (slope and scale do not depend on it)")
+    for s in segments:
+        s.pop("_a", None)
+        s.pop("_b", None)
+    return AttitudeInput(roll, pitch, yaw, roll_sem, pitch_sem, yaw_std, yaw_ref, "imu",
+                         float(len(sel) / rate), int(len(sel)), moved, tuple(warnings), tuple(segments))
 
+
+def _imu_in_machine_frame(t_ns, accel_g, gyro_dps, mag_ut, mounting):
     t = np.asarray(t_ns, dtype=np.int64)
-    acc = np.asarray(accel_g, dtype=float)
-    gyr = np.asarray(gyro_dps, dtype=float)
     if len(t) < 10:
         raise AttitudeError("the flight record holds no IMU samples (/imu): the machine attitude is unknown; "
                             "give it with --attitude ROLL,PITCH,YAW", code="no_imu")
     mnt = np.eye(3) if mounting is None else np.asarray(mounting, dtype=float)
-    acc = acc @ mnt.T
-    gyr = gyr @ mnt.T
+    acc = np.asarray(accel_g, dtype=float) @ mnt.T
+    gyr = np.asarray(gyro_dps, dtype=float) @ mnt.T
     mag = None if mag_ut is None else np.asarray(mag_ut, dtype=float) @ mnt.T
+    return t, acc, gyr, mag
+
+
+def _sample_rate(t: np.ndarray) -> float:
     dt = np.diff(t) / 1e9
-    rate = 1.0 / float(np.median(dt[dt > 0])) if (dt > 0).any() else 100.0
-    n = max(5, int(round(window_s * rate)))
-    if len(t) < n:
-        raise AttitudeError(f"only {len(t)} IMU samples: not one {window_s:g} s stillness window", code="no_stationary")
-    gyr_spread = np.column_stack([_rolling_std(gyr[:, i], n) for i in range(3)]).max(axis=1)
-    acc_spread = _rolling_std(np.linalg.norm(acc, axis=1), n)
-    with np.errstate(invalid="ignore"):
-        still_end = (gyr_spread < gyro_std_dps) & (acc_spread < accel_std_g)  # NaN (first n-1) → False
-    # A sample is still when some still window contains it (the window ending at it or later).
-    still = np.zeros(len(t), dtype=bool)
-    idx = np.flatnonzero(still_end)
-    if idx.size:
-        diff = np.zeros(len(t) + 1, dtype=int)
-        np.add.at(diff, idx - n + 1, 1)
-        np.add.at(diff, idx + 1, -1)
-        still = np.cumsum(diff)[:-1] > 0
-    # Gaps in the samples (link loss) also break a stretch: we cannot vouch for what happened then.
-    gap = np.concatenate([[True], dt > max(0.5, 10.0 / rate)])
+    return 1.0 / float(np.median(dt[dt > 0])) if (dt > 0).any() else 100.0
+
+
+def _still_stretches(t: np.ndarray, still: np.ndarray, rate: float) -> list[tuple[int, int]]:
+    """[a, b) index ranges of consecutive still samples.
+
+    Gaps in the samples (link loss) also break a stretch: we cannot vouch for what happened then.
+    """
+    gap = np.concatenate([[True], np.diff(t) / 1e9 > max(0.5, 10.0 / rate)])
     segs = []
     start = None
     for i in range(len(t)):
@@ -377,41 +405,25 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
             start = i if still[i] else None
     if start is not None:
         segs.append((start, len(t)))
-    photos = np.asarray(sorted(photo_times_ns), dtype=np.int64)
-    p0, p1 = (int(photos[0]), int(photos[-1])) if photos.size else (int(t[0]), int(t[-1]))
-    segments = []
-    for a, b in segs:
-        if (t[b - 1] - t[a]) / 1e9 < window_s * 0.99:
-            continue
-        f = acc[a:b].mean(axis=0)
-        roll, pitch = roll_pitch_from_gravity(f)
-        rr = np.degrees(np.arctan2(acc[a:b, 1], acc[a:b, 2]))
-        rr = (rr - roll + 180.0) % 360.0 - 180.0
-        pp = np.degrees(np.arctan2(-acc[a:b, 0], np.hypot(acc[a:b, 1], acc[a:b, 2])))
-        covered = int(((photos >= t[a]) & (photos <= t[b - 1])).sum()) if photos.size else 0
-        segments.append({"start_ns": int(t[a]), "end_ns": int(t[b - 1]), "samples": int(b - a),
-                         "duration_s": float((t[b - 1] - t[a]) / 1e9), "roll_deg": roll, "pitch_deg": pitch,
-                         "roll_std_deg": float(rr.std(ddof=1)), "pitch_std_deg": float(pp.std(ddof=1)),
-                         "photos": covered, "_a": a, "_b": b})
-    if not segments:
-        raise AttitudeError("the machine never stood still in the IMU record (no stationary stretch of "
-                            f"{window_s:g} s): the slope correction needs the machine at rest during the flight",
-                            code="no_stationary")
-    in_window = [s for s in segments if s["end_ns"] >= p0 and s["start_ns"] <= p1]
-    warnings = []
-    if not in_window:
-        raise AttitudeError("the machine was moving (never stationary) while the photos were taken: its "
-                            "attitude during the flight is unknown", code="machine_moving")
-    best = max(in_window, key=lambda s: (s["photos"], s["duration_s"]))
-    window_s_total = max(1e-9, (p1 - p0) / 1e9)
-    in_photo = (t >= p0) & (t <= p1)
-    moving_fraction = float((~still[in_photo]).mean()) if in_photo.any() else 0.0
+    return segs
+
+
+def _segment_stats(t: np.ndarray, acc: np.ndarray, a: int, b: int, photos: np.ndarray) -> dict:
+    """One stationary stretch as the report lists it (plus its index range as "_a", "_b")."""
+    roll, pitch = roll_pitch_from_gravity(acc[a:b].mean(axis=0))
+    ang = gravity_angles(acc[a:b], roll)
+    covered = int(((photos >= t[a]) & (photos <= t[b - 1])).sum()) if photos.size else 0
+    return {"start_ns": int(t[a]), "end_ns": int(t[b - 1]), "samples": int(b - a),
+            "duration_s": float((t[b - 1] - t[a]) / 1e9), "roll_deg": roll, "pitch_deg": pitch,
+            "roll_std_deg": float(ang[:, 0].std(ddof=1)), "pitch_std_deg": float(ang[:, 1].std(ddof=1)),
+            "photos": covered, "_a": a, "_b": b}
+
+
+def _moved_warnings(in_window: list[dict], best: dict, moving_fraction: float, moved_threshold_deg: float,
+                    n_photos: int) -> tuple[bool, list[str]]:
+    """Whether the machine's attitude changed between the stretches during the photos, and what to say."""
     moved = False
-    if photos.size and moving_fraction > max_moving_fraction:
-        raise AttitudeError(f"the machine was moving during {100 * moving_fraction:.0f} % of the photo window "
-                            f"({window_s_total:.0f} s): the markers and the terrain were photographed with the "
-                            "machine in different places", code="machine_moving",
-                            details={"moving_fraction": moving_fraction})
+    warnings = []
     for s in in_window:
         if s is best:
             continue
@@ -420,43 +432,32 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
             moved = True
             warnings.append(f"the machine moved during the flight: its attitude changed by {d:.2f}° between "
                             "stationary stretches; using the stretch covering the most photos "
-                            f"({best['photos']} of {photos.size})")
+                            f"({best['photos']} of {n_photos})")
             break
     if moving_fraction > 0.0 and not moved and len(in_window) > 1:
         warnings.append(f"the machine was not still for {100 * moving_fraction:.1f} % of the photo window")
-    # Extend the averaging to stretches with the same attitude (before the flight, after a pause).
-    same = [s for s in segments if math.hypot(s["roll_deg"] - best["roll_deg"],
-                                              s["pitch_deg"] - best["pitch_deg"]) <= moved_threshold_deg / 3
-            and (s is best or not moved)]
-    sel = np.concatenate([np.arange(s["_a"], s["_b"]) for s in same])
-    f = acc[sel].mean(axis=0)
-    roll, pitch = roll_pitch_from_gravity(f)
-    rr = (np.degrees(np.arctan2(acc[sel, 1], acc[sel, 2])) - roll + 180.0) % 360.0 - 180.0
-    pp = np.degrees(np.arctan2(-acc[sel, 0], np.hypot(acc[sel, 1], acc[sel, 2])))
+    return moved, warnings
+
+
+def _mean_gravity(f: np.ndarray, rate: float) -> tuple[float, float, float, float]:
+    """Roll and pitch of the mean specific force, with the uncertainty of each mean."""
+    roll, pitch = roll_pitch_from_gravity(f.mean(axis=0))
+    ang = gravity_angles(f, roll)
     # Samples at 100 Hz are not independent (vibration, filtering): count one per 0.1 s.
-    n_eff = max(1.0, len(sel) / max(1.0, 0.1 * rate))
-    roll_sem = float(rr.std(ddof=1)) / math.sqrt(n_eff)
-    pitch_sem = float(pp.std(ddof=1)) / math.sqrt(n_eff)
-    yaw, yaw_std, yaw_ref = 0.0, None, "machine"
-    if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
-        est = AttitudeEstimator(rate, None, window_s, gyro_std_dps, accel_std_g)
-        a, b = best["_a"], best["_b"]
-        # Converge on the stationary stretch (repeat it if it is short) and read the heading.
-        reps = max(1, int(math.ceil(20.0 * rate / (b - a))))
-        for _ in range(reps):
-            for i in range(a, b):
-                est.update(ImuSample("pipeline", tuple(gyr[i]), tuple(acc[i]), tuple(mag[i])))
-        e = est.estimate()
-        yaw = e.yaw_deg if e is not None else 0.0
-        yaw_ref = "north"
-        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
-        warnings.append("yaw from the magnetometer (AHRS): {W} x is magnetic north; steel and motors "
-                        "nearby bias it by degrees (slope and scale do not depend on it)")
-    for s in segments:
-        s.pop("_a", None)
-        s.pop("_b", None)
-    return AttitudeInput(roll, pitch, yaw, roll_sem, pitch_sem, yaw_std, yaw_ref, "imu",
-                         float(len(sel) / rate), int(len(sel)), moved, tuple(warnings), tuple(segments))
+    n_eff = max(1.0, len(f) / max(1.0, 0.1 * rate))
+    return (roll, pitch, float(ang[:, 0].std(ddof=1)) / math.sqrt(n_eff),
+            float(ang[:, 1].std(ddof=1)) / math.sqrt(n_eff))
+
+
+def _magnetic_yaw(acc, gyr, mag, a: int, b: int, rate: float, criteria: StillnessCriteria) -> float:
+    """The AHRS heading after converging on the stationary stretch [a, b) (repeated if it is short)."""
+    est = AttitudeEstimator(rate, None, criteria.window_s, criteria.gyro_std_dps, criteria.accel_std_g)
+    reps = max(1, int(math.ceil(20.0 * rate / (b - a))))
+    for _ in range(reps):
+        for i in range(a, b):
+            est.update(ImuSample("pipeline", tuple(gyr[i]), tuple(acc[i]), tuple(mag[i])))
+    e = est.estimate()
+    return e.yaw_deg if e is not None else 0.0
 
 
 # -- flight records ---------------------------------------------------------------------------------

@@ -4,8 +4,8 @@ Two estimates, for two uses. The AHRS (x-io Fusion via ``imufusion``) follows th
 and gives a heading; it is what operators watch live. The slope correction instead needs roll and
 pitch as exactly as the sensor allows, and the best estimate of those is the mean gravity direction
 while the machine stands still: averaging N samples beats any filter's steady state, and its spread
-tells how much to trust it. Stillness is judged from the gyro and accelerometer-magnitude spread over
-a sliding window.
+tells how much to trust it. Stillness is judged by `slopemap.core.stillness`, the same test the
+pipeline applies to a whole flight record.
 
 Frames and angle conventions are those of `slopemap.core.rotations`.
 """
@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...core.rotations import roll_pitch_from_gravity
+from ...core.stillness import StillnessCriteria, gravity_angles, window_is_still
 from .sample import ImuSample
 
 
@@ -70,7 +71,8 @@ class AttitudeEstimate:
 
 
 class StationaryGravity:
-    """Detects stillness over a sliding window and averages gravity while the machine stays still.
+    """Judges stillness (`slopemap.core.stillness`) over a sliding window and averages gravity while
+    the machine stays still.
 
     Samples enter the running mean only when the window ending at them is judged still, and the mean
     resets as soon as a window is not: the first samples of a movement (less than one evaluation
@@ -79,11 +81,10 @@ class StationaryGravity:
 
     def __init__(self, rate_hz: float, window_s: float = 2.0, gyro_std_dps: float = 0.5,
                  accel_std_g: float = 0.01, max_segment_s: float = 600.0):
-        self.window_n = max(5, int(round(window_s * rate_hz)))
+        self.criteria = StillnessCriteria(window_s, gyro_std_dps, accel_std_g)
+        self.window_n = self.criteria.window_samples(rate_hz)
         self.window_s = window_s
         self.rate_hz = rate_hz
-        self.gyro_std_dps = gyro_std_dps
-        self.accel_std_g = accel_std_g
         self.max_n = int(max_segment_s * rate_hz)
         self._acc: deque[tuple[float, float, float]] = deque(maxlen=self.window_n)
         self._gyr: deque[tuple[float, float, float]] = deque(maxlen=self.window_n)
@@ -114,11 +115,7 @@ class StationaryGravity:
         if len(self._acc) < self.window_n:
             self.stationary = False
             return None
-        acc = np.asarray(self._acc)
-        gyr = np.asarray(self._gyr)
-        still = (float(gyr.std(axis=0).max()) < self.gyro_std_dps
-                 and float(np.linalg.norm(acc, axis=1).std()) < self.accel_std_g)
-        if not still:
+        if not window_is_still(np.asarray(self._acc), np.asarray(self._gyr), self.criteria):
             self.stationary = False
             self._reset_segment()
             return None
@@ -128,14 +125,9 @@ class StationaryGravity:
             self.stationary = True
         if self._n < self.max_n and pending:
             f = np.asarray(pending)
-            roll = np.degrees(np.arctan2(f[:, 1], f[:, 2]))
-            pitch = np.degrees(np.arctan2(-f[:, 0], np.hypot(f[:, 1], f[:, 2])))
             if self._n == 0:
                 self._roll_ref = roll_pitch_from_gravity(f.mean(axis=0))[0]
-            # Spread about a reference roll, wrapped: a sensor mounted upside down sits at ±180°,
-            # where raw angles jump between +179.9 and −179.9 and a plain variance is meaningless.
-            droll = (roll - self._roll_ref + 180.0) % 360.0 - 180.0
-            rp = np.stack([droll, pitch], axis=1)
+            rp = gravity_angles(f, self._roll_ref)
             self._n += len(f)
             self._sum_f += f.sum(axis=0)
             self._sum_rp += rp.sum(axis=0)
