@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from slopemap.drivers.sim.imu_frames import ENCODER_NAMES
+from slopemap.drivers.imu.protocols import DEVICES as IMU_DEVICES
 
 from .config import ConfigError, load_config
 
@@ -98,7 +98,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slopemap", description=DESCRIPTION,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in (_add_run, _add_check_config, _add_inspect, _add_sim_imu, _add_monitor, _add_passthrough,
+                _add_demo):
+        add(sub)
+    return p
 
+
+def _add_run(sub) -> None:
     r = sub.add_parser("run", help="run the daemon: record the IMU (and UAV) into MCAP until stopped",
                        description="Run the daemon from a config file. Records until SIGTERM/SIGINT, then "
                                    "finishes every file. Tells systemd it is ready and pets its watchdog "
@@ -110,23 +116,29 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     r.set_defaults(func=_cmd_run)
 
+
+def _add_check_config(sub) -> None:
     c = sub.add_parser("check-config", help="validate a config file and list every problem with its key",
                        description="Validate a config without starting anything; exits 2 and prints each "
                                    "problem (unknown keys, wrong types, missing port, bad rotation).")
     c.add_argument("config")
     c.set_defaults(func=_cmd_check_config)
 
+
+def _add_inspect(sub) -> None:
     i = sub.add_parser("inspect", help="summarise MCAP files: channels, counts, time span, rates, gaps",
                        description="Summarise recordings by reading every record; unfinished (.mcap.active) "
                                    "and truncated files are read as far as they go.")
     i.add_argument("files", nargs="+")
     i.set_defaults(func=_cmd_inspect)
 
+
+def _add_sim_imu(sub) -> None:
     s = sub.add_parser("sim-imu", help="run a simulated IMU on a pty (real frames at the real rate)",
                        description="Create a pty linked at LINK and write IMU frames of the chosen protocol "
                                    "for a machine standing at the given attitude, with noise and optional faults.")
     s.add_argument("--link", required=True, help="path of the symlink to the pty (point imu.port here)")
-    s.add_argument("--protocol", default="rt-usb", choices=ENCODER_NAMES)
+    s.add_argument("--protocol", default="rt-usb", choices=IMU_DEVICES)
     s.add_argument("--roll", type=float, default=0.0, help="machine roll, degrees")
     s.add_argument("--pitch", type=float, default=0.0, help="machine pitch, degrees")
     s.add_argument("--yaw", type=float, default=0.0, help="machine yaw, degrees")
@@ -138,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S s (0: run on)")
     s.set_defaults(func=_cmd_sim_imu)
 
+
+def _add_monitor(sub) -> None:
     from .monitor import fetch_command, fetch_parser, monitor_command, monitor_parser
 
     mo = sub.add_parser("monitor", help="the operator's live view over zenoh (alive, health, attitude, UAV, flights)",
@@ -151,10 +165,14 @@ def build_parser() -> argparse.ArgumentParser:
     fetch_parser(fe)
     fe.set_defaults(func=fetch_command)
 
-    # Commands whose options belong to another module: listed here for --help, dispatched in main().
+
+def _add_passthrough(sub) -> None:
+    """Commands whose options belong to another module: listed here for --help, dispatched in main()."""
     for name, (_module, _func, text) in PASSTHROUGH.items():
         sub.add_parser(name, help=text, add_help=False)
 
+
+def _add_demo(sub) -> None:
     d = sub.add_parser("demo", help="the main job on the built-in simulated site, end to end",
                        description="Run the real daemon against the simulated site, print live progress, "
                                    "then summarise what was recorded.")
@@ -164,7 +182,6 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--time-scale", type=float, default=2.0,
                    help="how much faster than real time the UAV flies (1: as in the field)")
     d.set_defaults(func=_cmd_demo)
-    return p
 
 
 PASSTHROUGH = {

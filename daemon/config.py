@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from slopemap.core.errors import SlopemapError
+from slopemap.drivers.imu.protocols import DEVICES as IMU_DEVICES
 from slopemap.drivers.imu.protocols import PROTOCOLS
-from slopemap.drivers.sim.imu_frames import ENCODER_NAMES
 
 IMU_PROTOCOLS = tuple(PROTOCOLS)
 COMPRESSIONS = ("zstd", "lz4", "none")
@@ -304,8 +304,8 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"zenoh.mode: expected one of {', '.join(ZENOH_MODES)}, got {cfg.zenoh.mode!r}")
     if not 1 <= cfg.mavlink.system_id <= 255:
         problems.append(f"mavlink.system_id: must be within 1..255, got {cfg.mavlink.system_id}")
-    if cfg.sim.imu_protocol not in ENCODER_NAMES:
-        problems.append(f"sim.imu_protocol: expected one of {', '.join(ENCODER_NAMES)}, got {cfg.sim.imu_protocol!r}")
+    if cfg.sim.imu_protocol not in IMU_DEVICES:
+        problems.append(f"sim.imu_protocol: expected one of {', '.join(IMU_DEVICES)}, got {cfg.sim.imu_protocol!r}")
     if cfg.sim.imu and not cfg.sim.imu_link:
         problems.append("sim.imu_link: missing; the path the simulated IMU's pty is linked at")
     if cfg.sim.imu and cfg.sim.imu_link and imu.port and cfg.sim.imu_link != imu.port:

@@ -630,3 +630,9 @@ def test_rt_ascii_line_with_absurd_numbers_is_rejected():
     out = p.feed(b"1,1e308,0,0,0,0,1,30,-15,-45,25.0\r\n2,0.1,0,0,0,0,1,30,-15,-45,25.0\r\n")
     assert len(out) == 1 and out[0].counter == 2
     assert p.stats.bad_frames == 1
+
+
+def test_the_simulator_emulates_every_known_device():
+    from slopemap.drivers.imu.protocols import DEVICES
+
+    assert ENCODER_NAMES == DEVICES

@@ -22,3 +22,6 @@ SAMPLE_RATES_HZ: dict[str, float] = {"rt-usb": 100.0, "rt-bt": 20.0, "rt-ascii":
                                      "vectornav": 40.0}
 """The factory output rate of each device, keyed by `ImuSample.protocol` (one parser serves both RT
 binary units, at different rates); used when ``imu.rate_hz`` is 0."""
+
+DEVICES: tuple[str, ...] = tuple(SAMPLE_RATES_HZ)
+"""The IMU devices slopemap knows, by the name of their output (what the simulator can emulate too)."""
