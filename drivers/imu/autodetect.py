@@ -76,11 +76,6 @@ class AutoDetectParser(ImuParser):
         """Name of the locked protocol (``rt-binary``, ``rt-ascii``, ``witmotion``, ``vectornav``)."""
         return self._delegate.name if self._delegate is not None else None
 
-    @property
-    def delegate(self) -> ImuParser | None:
-        """The parser everything goes to once locked."""
-        return self._delegate
-
     def feed(self, data: bytes) -> list[ImuSample]:
         if self._delegate is not None:
             return self._delegate.feed(data)

@@ -110,9 +110,6 @@ class UavClock:
     def boot_ms_to_host_ns(self, time_boot_ms: int) -> int | None:
         return None if self.boot_epoch_host_ns is None else self.boot_epoch_host_ns + time_boot_ms * 1_000_000
 
-    def uav_utc_us_to_host_ns(self, time_utc_us: int) -> int:
-        return time_utc_us * 1000 - (self.utc_offset_ns or 0)
-
 
 @dataclass
 class LinkStats:

@@ -221,6 +221,15 @@ def _seq_at_or_after(seq: int, ref: int) -> bool:
 
 
 @dataclass(slots=True)
+class _LoopTimers:
+    """When the read loop next does its per-tick work, saves the resume file and reports progress."""
+
+    next_housekeeping: float = 0.0
+    next_persist: float = 0.0
+    next_progress: float = 0.0
+
+
+@dataclass(slots=True)
 class _Download:
     """State of one download's read loop."""
 
@@ -368,11 +377,6 @@ class FtpClient:
         raise FtpTimeoutError(f"no reply to FTP {opcode.name} after {sent} attempts")
 
     # -- simple commands ------------------------------------------------------------------------
-
-    def reset_sessions(self) -> None:
-        """Close every session the server holds for us (e.g. one left by a crashed client)."""
-        with self._operation():
-            self._reset_sessions()
 
     def _reset_sessions(self, *, patient: bool = False) -> None:
         reply = self._transact(Opcode.RESET_SESSIONS, patient=patient)
@@ -566,91 +570,97 @@ class FtpClient:
     def _receive(self, dl: _Download, progress: Callable[[int, int], None] | None,
                  cancel: threading.Event | None) -> None:
         """The read loop: take packets until the ranges cover the file."""
-        size = dl.size
-        ranges = dl.ranges
-        get = self._rx.get
-        get_nowait = self._rx.get_nowait
-        unpack = HEADER.unpack_from
-        pwrite = os.pwrite
         monotonic = time.monotonic
-        fd = dl.fd
-        ACK, NAK = Opcode.ACK, Opcode.NAK
-        BURST, READ = Opcode.BURST_READ_FILE, Opcode.READ_FILE
+        get = self._rx.get
+        timers = _LoopTimers(next_persist=monotonic() + self.persist_interval_s)
         tick = self._tick()
-        next_housekeeping = 0.0
-        next_persist = monotonic() + self.persist_interval_s
-        next_progress = 0.0
-        reads = dl.reads
-        while ranges.total < size:
+        while dl.ranges.total < dl.size:
             now = monotonic()
-            if now >= next_housekeeping:
+            if now >= timers.next_housekeeping:
                 tick = self._tick()
-                next_housekeeping = now + tick
-                if cancel is not None and cancel.is_set():
-                    raise FtpCancelledError(f"{dl.remote_path}: cancelled at {ranges.total} of {size} bytes")
-                if now - dl.last_progress > self.stall_timeout_s:
-                    raise FtpTimeoutError(
-                        f"{dl.remote_path}: no data for {self.stall_timeout_s:.0f} s at {ranges.total} of {size} bytes")
-                if dl.need_reopen:
-                    self._reopen(dl, cancel)
-                    now = monotonic()
-                self._housekeeping(dl, now)
-                if now >= next_persist:
-                    next_persist = now + self.persist_interval_s
-                    self._persist(dl)
-                if progress is not None and now >= next_progress:
-                    next_progress = now + 0.1
-                    progress(ranges.total, size)
+                timers.next_housekeeping = now + tick
+                self._every_tick(dl, timers, now, progress, cancel)
             try:
                 p = get(timeout=tick)
             except queue.Empty:
                 continue
-            batch = 0
-            while True:
-                # Hot path: one struct call, a few comparisons, one pwrite.
-                if len(p) >= HEADER_LEN:
-                    seq, session, op, n, req, complete, offset = unpack(p)
-                    if session == dl.session and ((seq - dl.seq_floor) & 0xFFFF) < 0x8000:
-                        if (seq - dl.seq_floor) & 0xFFFF > 0x4000:
-                            dl.seq_floor = (seq - 0x2000) & 0xFFFF
-                        if ((seq + 16 - self._seq) & 0xFFFF) < 0x8000:
-                            # Keep our next seq ahead of the server's: see _transact.
-                            self._seq = (seq + 16) & 0xFFFF
-                        if op == ACK and (req == BURST or req == READ):
-                            end = offset + n
-                            if end > size:
-                                dl.beyond_eof += 1
-                                end = size
-                            dl.packets += 1
-                            if end > offset and not ranges.covers(offset, end):
-                                pwrite(fd, p[HEADER_LEN:HEADER_LEN + end - offset], offset)
-                                dl.received_bytes += ranges.add(offset, end)
-                                dl.last_progress = monotonic()
-                            else:
-                                dl.duplicates += 1
-                            if req == READ:
-                                entry = reads.pop(offset, None)
-                                if entry is not None and not entry[3]:
-                                    # Karn: only replies to reads sent once are round-trip samples.
-                                    self._rtt_sample(dl.last_progress - entry[2])
-                            elif _seq_at_or_after(seq, dl.burst_seq):
-                                dl.burst_last_rx = monotonic()
-                                dl.burst_got_data = True
-                                if complete or end >= size:
-                                    dl.burst_active = False
-                        elif op == NAK and (req == BURST or req == READ):
-                            self._on_read_nak(dl, seq, req, p)
-                batch += 1
-                if batch >= 64:
-                    break
-                try:
-                    p = get_nowait()
-                except queue.Empty:
-                    break
-            if not dl.burst_active and len(reads) < self.read_window:
+            self._take_batch(dl, p)
+            if not dl.burst_active and len(dl.reads) < self.read_window:
                 # Keep the read window full and start the next burst at once, not at the next tick:
                 # waiting here is what would make the client, not the link, set the pace.
                 self._refill(dl, monotonic())
+
+    def _every_tick(self, dl: _Download, timers: _LoopTimers, now: float,
+                    progress: Callable[[int, int], None] | None, cancel: threading.Event | None) -> None:
+        """Cancellation, stall, reopening, re-sends, the resume file and the progress callback."""
+        ranges, size = dl.ranges, dl.size
+        if cancel is not None and cancel.is_set():
+            raise FtpCancelledError(f"{dl.remote_path}: cancelled at {ranges.total} of {size} bytes")
+        if now - dl.last_progress > self.stall_timeout_s:
+            raise FtpTimeoutError(
+                f"{dl.remote_path}: no data for {self.stall_timeout_s:.0f} s at {ranges.total} of {size} bytes")
+        if dl.need_reopen:
+            self._reopen(dl, cancel)
+            now = time.monotonic()
+        self._housekeeping(dl, now)
+        if now >= timers.next_persist:
+            timers.next_persist = now + self.persist_interval_s
+            self._persist(dl)
+        if progress is not None and now >= timers.next_progress:
+            timers.next_progress = now + 0.1
+            progress(ranges.total, size)
+
+    def _take_batch(self, dl: _Download, p: bytes) -> None:
+        """`p` and up to 63 more queued packets (the hot path: one struct call, a few comparisons, one
+        pwrite per packet, with everything it touches in locals)."""
+        size, ranges, reads, fd = dl.size, dl.ranges, dl.reads, dl.fd
+        get_nowait = self._rx.get_nowait
+        unpack = HEADER.unpack_from
+        pwrite = os.pwrite
+        monotonic = time.monotonic
+        ACK, NAK = Opcode.ACK, Opcode.NAK
+        BURST, READ = Opcode.BURST_READ_FILE, Opcode.READ_FILE
+        batch = 0
+        while True:
+            if len(p) >= HEADER_LEN:
+                seq, session, op, n, req, complete, offset = unpack(p)
+                if session == dl.session and ((seq - dl.seq_floor) & 0xFFFF) < 0x8000:
+                    if (seq - dl.seq_floor) & 0xFFFF > 0x4000:
+                        dl.seq_floor = (seq - 0x2000) & 0xFFFF
+                    if ((seq + 16 - self._seq) & 0xFFFF) < 0x8000:
+                        # Keep our next seq ahead of the server's: see _transact.
+                        self._seq = (seq + 16) & 0xFFFF
+                    if op == ACK and (req == BURST or req == READ):
+                        end = offset + n
+                        if end > size:
+                            dl.beyond_eof += 1
+                            end = size
+                        dl.packets += 1
+                        if end > offset and not ranges.covers(offset, end):
+                            pwrite(fd, p[HEADER_LEN:HEADER_LEN + end - offset], offset)
+                            dl.received_bytes += ranges.add(offset, end)
+                            dl.last_progress = monotonic()
+                        else:
+                            dl.duplicates += 1
+                        if req == READ:
+                            entry = reads.pop(offset, None)
+                            if entry is not None and not entry[3]:
+                                # Karn: only replies to reads sent once are round-trip samples.
+                                self._rtt_sample(dl.last_progress - entry[2])
+                        elif _seq_at_or_after(seq, dl.burst_seq):
+                            dl.burst_last_rx = monotonic()
+                            dl.burst_got_data = True
+                            if complete or end >= size:
+                                dl.burst_active = False
+                    elif op == NAK and (req == BURST or req == READ):
+                        self._on_read_nak(dl, seq, req, p)
+            batch += 1
+            if batch >= 64:
+                break
+            try:
+                p = get_nowait()
+            except queue.Empty:
+                break
 
     def _housekeeping(self, dl: _Download, now: float) -> None:
         """Re-send timed-out reads, notice a silent burst, and plan the next requests."""

@@ -205,10 +205,3 @@ def write_truth(site: "Site", out_dir: Path) -> tuple[Path, Path]:
     tpath = out_dir / "truth.json"
     tpath.write_text(json.dumps(truth, indent=1, allow_nan=False))
     return tpath, gpath
-
-
-def load_truth(path: str | Path) -> dict:
-    data = json.loads(Path(path).read_text())
-    if data.get("schema") != TRUTH_SCHEMA:
-        raise ValueError(f"{path}: not a slopemap truth file")
-    return data
