@@ -53,7 +53,7 @@ class StorageConfig:
     """Flush and fsync the open file this often: the most a power cut can lose."""
     max_disk_use_percent: float = 90.0
     min_free_mib: float = 500.0
-    """Below this much free space recording refuses to start (issue 7 enforces retention)."""
+    """Below this much free space recording refuses to start (retention keeps the disk above it while recording)."""
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ Transport-agnostic: ``send`` transmits one 251-byte FTP payload to the target (t
 FILE_TRANSFER_PROTOCOL with the target ids) and the MAVLink reader thread hands every FTP payload
 from the target to `FtpClient.on_payload`. The blocking methods run on one worker thread.
 
-Why it is not pymavlink's ``mavftp`` (DESIGN.md §4, both checked against a real server):
+Why it is not pymavlink's ``mavftp`` (both behaviours checked against a real server):
 
 - Some servers send the EOF NAK with offset 0, so ``cmd_get`` hangs on a file whose size is a
   multiple of the burst size. Here the size comes from OpenFileRO and the file is done when the

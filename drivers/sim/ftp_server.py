@@ -7,7 +7,7 @@ gets the cached reply again instead of being executed twice. Write commands are 
 (UnknownCommand): the camera's card is read-only to us.
 
 Two behaviours of real third-party servers are reproduced on request so that the client is tested
-against them (DESIGN.md §4):
+against them:
 
 - ``quirk_eof_offset_zero``: the EOF NAK carries offset 0 rather than the offset that hit EOF (this
   is what makes pymavlink's ``cmd_get`` hang on files whose size is a multiple of the burst size);
