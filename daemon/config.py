@@ -10,15 +10,22 @@ import dataclasses
 import hashlib
 import json
 import math
+import re
 import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from slopemap.core.errors import SlopemapError
+from slopemap.core.rotations import euler_to_matrix
 from slopemap.drivers.imu.protocols import DEVICES as IMU_DEVICES
 from slopemap.drivers.imu.protocols import PROTOCOLS
+from slopemap.pipeline.confs import CONFS
+
+from .publisher import PublisherSettings
 
 IMU_PROTOCOLS = tuple(PROTOCOLS)
 COMPRESSIONS = ("zstd", "lz4", "none")
@@ -53,7 +60,7 @@ class StorageConfig:
     """Flush and fsync the open file this often: the most a power cut can lose."""
     max_disk_use_percent: float = 90.0
     min_free_mib: float = 500.0
-    """Below this much free space recording refuses to start (retention keeps the disk above it while recording)."""
+    """Below this much free space recording refuses to start (retention keeps the disk above it)."""
 
 
 @dataclass(frozen=True)
@@ -79,10 +86,6 @@ class ImuConfig:
 
     def mounting(self):
         """The IMU→machine rotation matrix (3x3 numpy array) from whichever form the config gave."""
-        import numpy as np
-
-        from slopemap.core.rotations import euler_to_matrix
-
         if self.mounting_matrix is not None:
             return np.asarray(self.mounting_matrix, dtype=float)
         return euler_to_matrix(*self.mounting_rotation_deg)
@@ -247,8 +250,6 @@ def _section(cls, data, name: str, problems: list[str]):
 
 def rotation_problem(m) -> str | None:
     """Why the 3x3 `m` is not a proper rotation, or None when it is one."""
-    import numpy as np
-
     a = np.asarray(m, dtype=float)
     if a.shape != (3, 3):
         return f"expected 3 rows of 3 numbers, got shape {a.shape}"
@@ -262,8 +263,6 @@ def rotation_problem(m) -> str | None:
 
 
 def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
-    import re
-
     if not re.fullmatch(r"[A-Za-z0-9_-]+", cfg.site.name):
         problems.append(f"site.name: expected letters, digits, '-' or '_', got {cfg.site.name!r}")
     st = cfg.storage
@@ -296,8 +295,6 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"images.source: expected one of {', '.join(IMAGE_SOURCES)}, got {cfg.images.source!r}")
     if cfg.images.source == "directory" and cfg.images.directory is None:
         problems.append("images.directory: missing; required when images.source = \"directory\"")
-    from slopemap.pipeline.confs import CONFS
-
     if cfg.pipeline.preset not in CONFS:
         problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {cfg.pipeline.preset!r}")
     if cfg.zenoh.mode not in ZENOH_MODES:
@@ -358,8 +355,6 @@ def load_config(path: str | Path) -> Config:
             and not cfg.images.directory.is_dir():
         problems.append(f"images.directory: {str(cfg.images.directory)!r} is not a folder")
     if cfg.zenoh.enabled:
-        from .publisher import PublisherSettings
-
         problems += PublisherSettings.config_problems(cfg)
     if problems:
         raise ConfigError(str(path), problems)
