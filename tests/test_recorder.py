@@ -28,7 +28,7 @@ from slopemap.daemon.recorder import (
     RecoveryError,
     recover_active_files,
 )
-from slopemap.daemon.schemas import (
+from slopemap.core.schemas import (
     ChannelSpec,
     EncodingError,
     SchemaError,
@@ -188,7 +188,7 @@ def test_split_by_size_gives_independently_readable_files(tmp_path: Path) -> Non
 
     files = finished_files(tmp_path)
     assert len(files) >= 4, files
-    messages = assert_files_self_contained(files, {"/imu", "/machine/attitude", "/tf"})
+    messages = assert_files_self_contained(files, {"/imu", "/imu/attitude", "/tf"})
     assert [m.log_time for _, m in messages] == [1_000 + i for i in range(n)]
     sizes = [p.stat().st_size for p in files]
     assert max(sizes) < 40_000 + 8_000 + 4_000, sizes
@@ -223,7 +223,7 @@ CRASH_CHILD = textwrap.dedent(
     import sys, time
     from pathlib import Path
     from slopemap.daemon.recorder import McapRecorder
-    from slopemap.daemon.schemas import encode_json, imu_sample_channel
+    from slopemap.core.schemas import encode_json, imu_sample_channel
 
     recorder = McapRecorder(Path(sys.argv[1]), prefix="crash", metadata={"slopemap": {"site": "crash"}})
     imu = recorder.add_channel(imu_sample_channel())
