@@ -59,8 +59,9 @@ def run_import_linter(config: Path, cwd: Path, env: dict | None = None) -> subpr
 
 
 def is_sim_code(path: Path, root: Path = ROOT) -> bool:
+    """The simulator itself, and the tests and benchmarks, which drive simulated devices by design."""
     rel = path.relative_to(root).parts
-    return rel[:2] == ("drivers", "sim") or rel[:1] == ("tests",)
+    return rel[:2] == ("drivers", "sim") or rel[:1] in (("tests",), ("bench",))
 
 
 def is_sim_or_demo_command(imp: Import) -> bool:

@@ -1,4 +1,4 @@
-"""Remote monitoring over zenoh (DESIGN.md §8), with real sessions in separate processes on 127.0.0.1.
+"""Remote monitoring over zenoh (docs/architecture.md, section 5.4), with real sessions in separate processes on 127.0.0.1.
 
 The daemon's side is tests/zenoh_daemon_stub.py (the real `Publisher` in its own process); the
 operator's side is a `Monitor` session in this process. Scouting is off; every stub listens on its
