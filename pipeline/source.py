@@ -34,6 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import flight_record as fr
+from ..core.rotations import roll_pitch_from_gravity
+from ..core.stillness import StillnessCriteria, gravity_angles, still_samples, still_windows
+from ..drivers.imu.attitude import AttitudeEstimator
+from ..drivers.imu.sample import ImuSample
 from .errors import AttitudeError, InputError
 from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layout
 
@@ -304,19 +309,6 @@ def default_camera(width: int, height: int, model: str) -> CameraPrior:
 
 # -- IMU attitude -----------------------------------------------------------------------------------
 
-def _rolling_std(x: np.ndarray, n: int) -> np.ndarray:
-    """Std over the `n` samples ending at each index (NaN for the first n−1)."""
-    x = np.asarray(x, dtype=float)
-    c1 = np.cumsum(np.insert(x, 0, 0.0, axis=0), axis=0)
-    c2 = np.cumsum(np.insert(x * x, 0, 0.0, axis=0), axis=0)
-    s1 = c1[n:] - c1[:-n]
-    s2 = c2[n:] - c2[:-n]
-    var = np.maximum(s2 / n - (s1 / n) ** 2, 0.0)
-    out = np.full(x.shape, np.nan)
-    out[n - 1:] = np.sqrt(var)
-    return out
-
-
 def _circular_mean_deg(a) -> float:
     r = np.radians(np.asarray(a, dtype=float))
     return math.degrees(math.atan2(np.sin(r).mean(), np.cos(r).mean()))
@@ -328,42 +320,79 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
                       max_moving_fraction: float = 0.2) -> AttitudeInput:
     """Machine attitude over the photos from raw IMU samples (sensor axes; `mounting` turns them into {R}).
 
-    Stillness is judged as `StationaryGravity` does (gyro std per axis and accelerometer-norm std over a
-    sliding `window_s`), vectorised over the whole record.
+    Stillness is the daemon's test (`slopemap.core.stillness`), applied to every window of the record.
     """
-    from ..core.rotations import roll_pitch_from_gravity
-    from ..drivers.imu.attitude import AttitudeEstimator
-    from ..drivers.imu.sample import ImuSample
+    t, acc, gyr, mag = _imu_in_machine_frame(t_ns, accel_g, gyro_dps, mag_ut, mounting)
+    rate = _sample_rate(t)
+    criteria = StillnessCriteria(window_s, gyro_std_dps, accel_std_g)
+    n = criteria.window_samples(rate)
+    if len(t) < n:
+        raise AttitudeError(f"only {len(t)} IMU samples: not one {window_s:g} s stillness window", code="no_stationary")
+    still = still_samples(still_windows(acc, gyr, n, criteria), n)
+    photos = np.asarray(sorted(photo_times_ns), dtype=np.int64)
+    p0, p1 = (int(photos[0]), int(photos[-1])) if photos.size else (int(t[0]), int(t[-1]))
+    segments = [_segment_stats(t, acc, a, b, photos) for a, b in _still_stretches(t, still, rate)
+                if not (t[b - 1] - t[a]) / 1e9 < window_s * 0.99]
+    if not segments:
+        raise AttitudeError("the machine never stood still in the IMU record (no stationary stretch of "
+                            f"{window_s:g} s): the slope correction needs the machine at rest during the flight",
+                            code="no_stationary")
+    in_window = [s for s in segments if s["end_ns"] >= p0 and s["start_ns"] <= p1]
+    if not in_window:
+        raise AttitudeError("the machine was moving (never stationary) while the photos were taken: its "
+                            "attitude during the flight is unknown", code="machine_moving")
+    best = max(in_window, key=lambda s: (s["photos"], s["duration_s"]))
+    in_photo = (t >= p0) & (t <= p1)
+    moving_fraction = float((~still[in_photo]).mean()) if in_photo.any() else 0.0
+    if photos.size and moving_fraction > max_moving_fraction:
+        raise AttitudeError(f"the machine was moving during {100 * moving_fraction:.0f} % of the photo window "
+                            f"({max(1e-9, (p1 - p0) / 1e9):.0f} s): the markers and the terrain were photographed "
+                            "with the machine in different places", code="machine_moving",
+                            details={"moving_fraction": moving_fraction})
+    moved, warnings = _moved_warnings(in_window, best, moving_fraction, moved_threshold_deg, photos.size)
+    # Extend the averaging to stretches with the same attitude (before the flight, after a pause).
+    same = [s for s in segments if math.hypot(s["roll_deg"] - best["roll_deg"],
+                                              s["pitch_deg"] - best["pitch_deg"]) <= moved_threshold_deg / 3
+            and (s is best or not moved)]
+    sel = np.concatenate([np.arange(s["_a"], s["_b"]) for s in same])
+    roll, pitch, roll_sem, pitch_sem = _mean_gravity(acc[sel], rate)
+    yaw, yaw_std, yaw_ref = 0.0, None, "machine"
+    if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
+        yaw = _magnetic_yaw(acc, gyr, mag, best["_a"], best["_b"], rate, criteria)
+        yaw_ref = "north"
+        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
+        warnings.append("yaw from the magnetometer (AHRS): {W} x is magnetic north; steel and motors "
+                        "nearby bias it by degrees (slope and scale do not depend on it)")
+    for s in segments:
+        s.pop("_a", None)
+        s.pop("_b", None)
+    return AttitudeInput(roll, pitch, yaw, roll_sem, pitch_sem, yaw_std, yaw_ref, "imu",
+                         float(len(sel) / rate), int(len(sel)), moved, tuple(warnings), tuple(segments))
 
+
+def _imu_in_machine_frame(t_ns, accel_g, gyro_dps, mag_ut, mounting):
     t = np.asarray(t_ns, dtype=np.int64)
-    acc = np.asarray(accel_g, dtype=float)
-    gyr = np.asarray(gyro_dps, dtype=float)
     if len(t) < 10:
         raise AttitudeError("the flight record holds no IMU samples (/imu): the machine attitude is unknown; "
                             "give it with --attitude ROLL,PITCH,YAW", code="no_imu")
     mnt = np.eye(3) if mounting is None else np.asarray(mounting, dtype=float)
-    acc = acc @ mnt.T
-    gyr = gyr @ mnt.T
+    acc = np.asarray(accel_g, dtype=float) @ mnt.T
+    gyr = np.asarray(gyro_dps, dtype=float) @ mnt.T
     mag = None if mag_ut is None else np.asarray(mag_ut, dtype=float) @ mnt.T
+    return t, acc, gyr, mag
+
+
+def _sample_rate(t: np.ndarray) -> float:
     dt = np.diff(t) / 1e9
-    rate = 1.0 / float(np.median(dt[dt > 0])) if (dt > 0).any() else 100.0
-    n = max(5, int(round(window_s * rate)))
-    if len(t) < n:
-        raise AttitudeError(f"only {len(t)} IMU samples: not one {window_s:g} s stillness window", code="no_stationary")
-    gyr_spread = np.column_stack([_rolling_std(gyr[:, i], n) for i in range(3)]).max(axis=1)
-    acc_spread = _rolling_std(np.linalg.norm(acc, axis=1), n)
-    with np.errstate(invalid="ignore"):
-        still_end = (gyr_spread < gyro_std_dps) & (acc_spread < accel_std_g)  # NaN (first n-1) → False
-    # A sample is still when some still window contains it (the window ending at it or later).
-    still = np.zeros(len(t), dtype=bool)
-    idx = np.flatnonzero(still_end)
-    if idx.size:
-        diff = np.zeros(len(t) + 1, dtype=int)
-        np.add.at(diff, idx - n + 1, 1)
-        np.add.at(diff, idx + 1, -1)
-        still = np.cumsum(diff)[:-1] > 0
-    # Gaps in the samples (link loss) also break a stretch: we cannot vouch for what happened then.
-    gap = np.concatenate([[True], dt > max(0.5, 10.0 / rate)])
+    return 1.0 / float(np.median(dt[dt > 0])) if (dt > 0).any() else 100.0
+
+
+def _still_stretches(t: np.ndarray, still: np.ndarray, rate: float) -> list[tuple[int, int]]:
+    """[a, b) index ranges of consecutive still samples.
+
+    Gaps in the samples (link loss) also break a stretch: we cannot vouch for what happened then.
+    """
+    gap = np.concatenate([[True], np.diff(t) / 1e9 > max(0.5, 10.0 / rate)])
     segs = []
     start = None
     for i in range(len(t)):
@@ -376,41 +405,25 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
             start = i if still[i] else None
     if start is not None:
         segs.append((start, len(t)))
-    photos = np.asarray(sorted(photo_times_ns), dtype=np.int64)
-    p0, p1 = (int(photos[0]), int(photos[-1])) if photos.size else (int(t[0]), int(t[-1]))
-    segments = []
-    for a, b in segs:
-        if (t[b - 1] - t[a]) / 1e9 < window_s * 0.99:
-            continue
-        f = acc[a:b].mean(axis=0)
-        roll, pitch = roll_pitch_from_gravity(f)
-        rr = np.degrees(np.arctan2(acc[a:b, 1], acc[a:b, 2]))
-        rr = (rr - roll + 180.0) % 360.0 - 180.0
-        pp = np.degrees(np.arctan2(-acc[a:b, 0], np.hypot(acc[a:b, 1], acc[a:b, 2])))
-        covered = int(((photos >= t[a]) & (photos <= t[b - 1])).sum()) if photos.size else 0
-        segments.append({"start_ns": int(t[a]), "end_ns": int(t[b - 1]), "samples": int(b - a),
-                         "duration_s": float((t[b - 1] - t[a]) / 1e9), "roll_deg": roll, "pitch_deg": pitch,
-                         "roll_std_deg": float(rr.std(ddof=1)), "pitch_std_deg": float(pp.std(ddof=1)),
-                         "photos": covered, "_a": a, "_b": b})
-    if not segments:
-        raise AttitudeError("the machine never stood still in the IMU record (no stationary stretch of "
-                            f"{window_s:g} s): the slope correction needs the machine at rest during the flight",
-                            code="no_stationary")
-    in_window = [s for s in segments if s["end_ns"] >= p0 and s["start_ns"] <= p1]
-    warnings = []
-    if not in_window:
-        raise AttitudeError("the machine was moving (never stationary) while the photos were taken: its "
-                            "attitude during the flight is unknown", code="machine_moving")
-    best = max(in_window, key=lambda s: (s["photos"], s["duration_s"]))
-    window_s_total = max(1e-9, (p1 - p0) / 1e9)
-    in_photo = (t >= p0) & (t <= p1)
-    moving_fraction = float((~still[in_photo]).mean()) if in_photo.any() else 0.0
+    return segs
+
+
+def _segment_stats(t: np.ndarray, acc: np.ndarray, a: int, b: int, photos: np.ndarray) -> dict:
+    """One stationary stretch as the report lists it (plus its index range as "_a", "_b")."""
+    roll, pitch = roll_pitch_from_gravity(acc[a:b].mean(axis=0))
+    ang = gravity_angles(acc[a:b], roll)
+    covered = int(((photos >= t[a]) & (photos <= t[b - 1])).sum()) if photos.size else 0
+    return {"start_ns": int(t[a]), "end_ns": int(t[b - 1]), "samples": int(b - a),
+            "duration_s": float((t[b - 1] - t[a]) / 1e9), "roll_deg": roll, "pitch_deg": pitch,
+            "roll_std_deg": float(ang[:, 0].std(ddof=1)), "pitch_std_deg": float(ang[:, 1].std(ddof=1)),
+            "photos": covered, "_a": a, "_b": b}
+
+
+def _moved_warnings(in_window: list[dict], best: dict, moving_fraction: float, moved_threshold_deg: float,
+                    n_photos: int) -> tuple[bool, list[str]]:
+    """Whether the machine's attitude changed between the stretches during the photos, and what to say."""
     moved = False
-    if photos.size and moving_fraction > max_moving_fraction:
-        raise AttitudeError(f"the machine was moving during {100 * moving_fraction:.0f} % of the photo window "
-                            f"({window_s_total:.0f} s): the markers and the terrain were photographed with the "
-                            "machine in different places", code="machine_moving",
-                            details={"moving_fraction": moving_fraction})
+    warnings = []
     for s in in_window:
         if s is best:
             continue
@@ -419,209 +432,193 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
             moved = True
             warnings.append(f"the machine moved during the flight: its attitude changed by {d:.2f}° between "
                             "stationary stretches; using the stretch covering the most photos "
-                            f"({best['photos']} of {photos.size})")
+                            f"({best['photos']} of {n_photos})")
             break
     if moving_fraction > 0.0 and not moved and len(in_window) > 1:
         warnings.append(f"the machine was not still for {100 * moving_fraction:.1f} % of the photo window")
-    # Extend the averaging to stretches with the same attitude (before the flight, after a pause).
-    same = [s for s in segments if math.hypot(s["roll_deg"] - best["roll_deg"],
-                                              s["pitch_deg"] - best["pitch_deg"]) <= moved_threshold_deg / 3
-            and (s is best or not moved)]
-    sel = np.concatenate([np.arange(s["_a"], s["_b"]) for s in same])
-    f = acc[sel].mean(axis=0)
-    roll, pitch = roll_pitch_from_gravity(f)
-    rr = (np.degrees(np.arctan2(acc[sel, 1], acc[sel, 2])) - roll + 180.0) % 360.0 - 180.0
-    pp = np.degrees(np.arctan2(-acc[sel, 0], np.hypot(acc[sel, 1], acc[sel, 2])))
+    return moved, warnings
+
+
+def _mean_gravity(f: np.ndarray, rate: float) -> tuple[float, float, float, float]:
+    """Roll and pitch of the mean specific force, with the uncertainty of each mean."""
+    roll, pitch = roll_pitch_from_gravity(f.mean(axis=0))
+    ang = gravity_angles(f, roll)
     # Samples at 100 Hz are not independent (vibration, filtering): count one per 0.1 s.
-    n_eff = max(1.0, len(sel) / max(1.0, 0.1 * rate))
-    roll_sem = float(rr.std(ddof=1)) / math.sqrt(n_eff)
-    pitch_sem = float(pp.std(ddof=1)) / math.sqrt(n_eff)
-    yaw, yaw_std, yaw_ref = 0.0, None, "machine"
-    if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
-        est = AttitudeEstimator(rate, None, window_s, gyro_std_dps, accel_std_g)
-        a, b = best["_a"], best["_b"]
-        # Converge on the stationary stretch (repeat it if it is short) and read the heading.
-        reps = max(1, int(math.ceil(20.0 * rate / (b - a))))
-        for _ in range(reps):
-            for i in range(a, b):
-                est.update(ImuSample("pipeline", tuple(gyr[i]), tuple(acc[i]), tuple(mag[i])))
-        e = est.estimate()
-        yaw = e.yaw_deg if e is not None else 0.0
-        yaw_ref = "north"
-        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
-        warnings.append("yaw from the magnetometer (AHRS): {W} x is magnetic north; steel and motors "
-                        "nearby bias it by degrees (slope and scale do not depend on it)")
-    for s in segments:
-        s.pop("_a", None)
-        s.pop("_b", None)
-    return AttitudeInput(roll, pitch, yaw, roll_sem, pitch_sem, yaw_std, yaw_ref, "imu",
-                         float(len(sel) / rate), int(len(sel)), moved, tuple(warnings), tuple(segments))
+    n_eff = max(1.0, len(f) / max(1.0, 0.1 * rate))
+    return (roll, pitch, float(ang[:, 0].std(ddof=1)) / math.sqrt(n_eff),
+            float(ang[:, 1].std(ddof=1)) / math.sqrt(n_eff))
+
+
+def _magnetic_yaw(acc, gyr, mag, a: int, b: int, rate: float, criteria: StillnessCriteria) -> float:
+    """The AHRS heading after converging on the stationary stretch [a, b) (repeated if it is short)."""
+    est = AttitudeEstimator(rate, None, criteria.window_s, criteria.gyro_std_dps, criteria.accel_std_g)
+    reps = max(1, int(math.ceil(20.0 * rate / (b - a))))
+    for _ in range(reps):
+        for i in range(a, b):
+            est.update(ImuSample("pipeline", tuple(gyr[i]), tuple(acc[i]), tuple(mag[i])))
+    e = est.estimate()
+    return e.yaw_deg if e is not None else 0.0
 
 
 # -- flight records ---------------------------------------------------------------------------------
-
-def _xyz(d: dict | None) -> tuple[float, float, float] | None:
-    if not isinstance(d, dict):
-        return None
-    try:
-        return float(d["x"]), float(d["y"]), float(d["z"])
-    except (KeyError, TypeError, ValueError):
-        return None
-
 
 def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: str | Path | None = None,
                        attitude_rpy_deg: tuple[float, float, float] | None = None,
                        camera_file: str | Path | None = None, mounting: np.ndarray | None = None,
                        camera_model: str = "OPENCV", climb_limit_deg: float | None = None) -> FlightInput:
     """Read `flight.mcap`; photos are written to ``workdir/images/``. Arguments override the record."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
     path = Path(path)
-    workdir = Path(workdir)
-    images_dir = workdir / "images"
+    images_dir = Path(workdir) / "images"
     images_dir.mkdir(parents=True, exist_ok=True)
     try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise InputError(f"flight record {str(path)!r}: cannot open: {e.strerror or e}", code="no_flight_record") from e
-    meta: dict[str, dict] = {}
-    pending_images: list[tuple[int, bytes]] = []
-    captures: list[tuple[int, dict, bytes | None]] = []
-    imu_t, imu_acc, imu_gyr, imu_mag = [], [], [], []
-    recorded_att: list[tuple[int, dict]] = []
-    try:
-        with f:
-            reader = make_reader(f)
-            for m in reader.iter_metadata():
-                meta[m.name] = dict(m.metadata)
-            for schema, ch, msg in reader.iter_messages(
-                    topics=["/camera/image", "/camera/capture", "/imu", "/imu/attitude"], log_time_order=False):
-                if ch.topic == "/camera/image":
-                    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-
-                    img = CompressedImage()
-                    img.ParseFromString(msg.data)
-                    pending_images.append((msg.log_time, bytes(img.data)))
-                elif ch.topic == "/camera/capture":
-                    info = json.loads(msg.data)
-                    # The record writes each photo then its capture message: pair with the latest photo.
-                    data = pending_images.pop()[1] if pending_images else None
-                    captures.append((msg.log_time, info, data))
-                elif ch.topic == "/imu":
-                    d = json.loads(msg.data)
-                    a, g = _xyz(d.get("accel_g")), _xyz(d.get("gyro_dps"))
-                    if a is None or g is None:
-                        continue
-                    imu_t.append(msg.log_time)
-                    imu_acc.append(a)
-                    imu_gyr.append(g)
-                    imu_mag.append(_xyz(d.get("mag_ut")) or (math.nan,) * 3)
-                elif ch.topic == "/imu/attitude":
-                    recorded_att.append((msg.log_time, json.loads(msg.data)))
-    except (McapError, ValueError, OSError, EOFError) as e:
-        raise InputError(f"flight record {str(path)!r}: not a readable MCAP file: {e}", code="bad_flight_record") from e
-    flight = meta.get("flight", {})
+        rec = fr.read_flight_record(path)
+    except fr.FlightRecordError as e:
+        raise InputError(str(e), code=e.code) from e
     warnings: list[str] = []
-    skipped: list[dict] = []
-    records: list[ImageRecord] = []
-    for k, (t, info, data) in enumerate(sorted(captures, key=lambda c: (c[1].get("image_index", 0), c[0]))):
-        name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
-        if data is None:
-            skipped.append({"name": name, "reason": "capture without photo data"})
-            continue
-        if "crc32" in info and zlib.crc32(data) != int(info["crc32"]):
-            skipped.append({"name": name, "reason": "CRC32 mismatch: photo damaged in the record"})
-            continue
-        why = check_jpeg(data)
-        if why:
-            skipped.append({"name": name, "reason": why})
-            continue
-        dest = images_dir / name
-        if not dest.exists() or dest.stat().st_size != len(data):
-            tmp = dest.with_suffix(dest.suffix + ".tmp")
-            tmp.write_bytes(data)
-            os.replace(tmp, dest)
-        q = info.get("q")
-        qt = None
-        if isinstance(q, dict) and all(c in q for c in "wxyz"):
-            qt = tuple(float(q[c]) for c in "wxyz")
-        records.append(ImageRecord(name, int(info.get("image_index", k)), int(info["time_utc_us"]) * 1000
-                                   if info.get("time_utc_us") else t, info.get("lat_deg"), info.get("lon_deg"),
-                                   info.get("alt_amsl_m"), info.get("rel_alt_m"), qt))
-    for s in skipped:
-        warnings.append(f"photo {s['name']} skipped: {s['reason']}")
+    records, skipped = _photos_from_record(rec.photos, images_dir)
+    warnings.extend(f"photo {s['name']} skipped: {s['reason']}" for s in skipped)
     if not records:
         raise InputError(f"flight record {str(path)!r}: no usable photos (/camera/image)", code="no_images",
                          details={"skipped": skipped})
-    # Layout: argument, else the record's "machine" metadata.
-    machine = meta.get("machine", {})
-    if markers_file is not None:
-        layout = load_marker_layout(markers_file)
-    elif machine.get("marker_layout_toml"):
-        layout = parse_marker_layout(machine["marker_layout_toml"], f"{path.name}: metadata machine.marker_layout_toml")
-    else:
-        raise InputError("no marker layout: the flight record has no \"machine\" metadata with marker_layout_toml; "
-                         "give one with --markers FILE", code="no_marker_layout")
-    if climb_limit_deg is None and machine.get("climb_limit_deg"):
-        try:
-            climb_limit_deg = float(machine["climb_limit_deg"])
-        except ValueError:
-            warnings.append(f"metadata machine.climb_limit_deg {machine['climb_limit_deg']!r} is not a number")
+    layout = _layout_from_record(rec.machine, path, markers_file)
+    if climb_limit_deg is None:
+        climb_limit_deg = _climb_limit_from_record(rec.machine, warnings)
     w, h = _image_size(images_dir / records[0].name)
-    # Camera: file, else CAMERA_INFORMATION, else a guess.
+    camera, cam_info = _camera_from_record(rec.camera, w, h, camera_file, camera_model, warnings)
+    photo_times = [r.time_ns for r in records if r.time_ns is not None]
+    if mounting is None:
+        mounting = _mounting_from_record(rec.imu_metadata, warnings)
+    if attitude_rpy_deg is not None:
+        attitude = manual_attitude(attitude_rpy_deg)
+    else:
+        attitude = _attitude_from_record(rec, photo_times, mounting, warnings)
+    warnings.extend(attitude.warnings)
+    flight = rec.metadata.get(fr.META_FLIGHT, {})
+    return FlightInput(flight.get("id", path.parent.name), images_dir, records, camera, attitude, layout,
+                       climb_limit_deg, "flight_record", warnings, skipped,
+                       {"flight": flight, "camera_information": cam_info, "imu": rec.metadata.get(fr.META_IMU, {}),
+                        "record": str(path)})
+
+
+def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path) -> tuple[list[ImageRecord], list[dict]]:
+    """The record's usable photos, written to `images_dir`, and those left out (why)."""
+    records: list[ImageRecord] = []
+    skipped: list[dict] = []
+    for k, photo in enumerate(fr.photo_order(photos)):
+        info = photo.capture
+        name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
+        why = _photo_problem(photo)
+        if why:
+            skipped.append({"name": name, "reason": why})
+            continue
+        _write_once(images_dir / name, photo.data)
+        records.append(_capture_record(name, k, photo))
+    return records, skipped
+
+
+def _photo_problem(photo: fr.RecordedPhoto) -> str | None:
+    if photo.data is None:
+        return "capture without photo data"
+    if "crc32" in photo.capture and zlib.crc32(photo.data) != int(photo.capture["crc32"]):
+        return "CRC32 mismatch: photo damaged in the record"
+    return check_jpeg(photo.data)
+
+
+def _write_once(dest: Path, data: bytes) -> None:
+    """Write a photo unless it is already there (a rerun), atomically."""
+    if not dest.exists() or dest.stat().st_size != len(data):
+        tmp = dest.with_suffix(dest.suffix + ".tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, dest)
+
+
+def _capture_record(name: str, k: int, photo: fr.RecordedPhoto) -> ImageRecord:
+    info = photo.capture
+    q = info.get("q")
+    qt = None
+    if isinstance(q, dict) and all(c in q for c in "wxyz"):
+        qt = tuple(float(q[c]) for c in "wxyz")
+    t = int(info["time_utc_us"]) * 1000 if info.get("time_utc_us") else photo.time_ns
+    return ImageRecord(name, int(info.get("image_index", k)), t, info.get("lat_deg"), info.get("lon_deg"),
+                       info.get("alt_amsl_m"), info.get("rel_alt_m"), qt)
+
+
+def _layout_from_record(machine: fr.MachineMetadata, path: Path, markers_file) -> MarkerLayout:
+    """The layout file given, else the one the daemon copied into the record."""
+    if markers_file is not None:
+        return load_marker_layout(markers_file)
+    if machine.marker_layout_toml:
+        return parse_marker_layout(machine.marker_layout_toml, f"{path.name}: metadata machine.marker_layout_toml")
+    raise InputError("no marker layout: the flight record has no \"machine\" metadata with marker_layout_toml; "
+                     "give one with --markers FILE", code="no_marker_layout")
+
+
+def _climb_limit_from_record(machine: fr.MachineMetadata, warnings: list[str]) -> float | None:
+    if not machine.climb_limit_deg:
+        return None
+    try:
+        return float(machine.climb_limit_deg)
+    except ValueError:
+        warnings.append(f"metadata machine.climb_limit_deg {machine.climb_limit_deg!r} is not a number")
+        return None
+
+
+def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, camera_model: str,
+                        warnings: list[str]) -> tuple[CameraPrior, dict | None]:
+    """Camera: the file given, else the record's calibration, else CAMERA_INFORMATION, else a guess."""
     cam_info = None
-    if "camera" in meta and meta["camera"].get("information"):
+    if meta.information:
         try:
-            cam_info = json.loads(meta["camera"]["information"])
+            cam_info = json.loads(meta.information)
         except json.JSONDecodeError:
             warnings.append("metadata camera.information is not JSON; ignored")
     calib = None
-    if "camera" in meta and meta["camera"].get("calibration"):
+    if meta.calibration:
         try:
-            calib = camera_from_dict(json.loads(meta["camera"]["calibration"]), "metadata camera.calibration", w, h)
+            calib = camera_from_dict(json.loads(meta.calibration), "metadata camera.calibration", w, h)
         except (json.JSONDecodeError, InputError) as e:
             warnings.append(f"metadata camera.calibration ignored: {e}")
     if camera_file is not None:
-        camera = load_camera_file(camera_file, w, h)
-    elif calib is not None:
-        camera = calib
-    elif cam_info and (c := camera_from_information(cam_info, w, h, camera_model)) is not None:
-        camera = c
+        return load_camera_file(camera_file, w, h), cam_info
+    if calib is not None:
+        return calib, cam_info
+    if cam_info and (c := camera_from_information(cam_info, w, h, camera_model)) is not None:
         warnings.append("camera from CAMERA_INFORMATION: focal length only, lens distortion estimated by bundle "
                         "adjustment; a calibration (metadata camera.calibration or --camera) keeps slopes exact")
-    else:
-        camera = default_camera(w, h, camera_model)
-        warnings.append("no camera information in the record: focal length guessed (1.2 × image size) and refined")
-    # Attitude.
-    imu_meta = meta.get("imu", {})
+        return c, cam_info
+    warnings.append("no camera information in the record: focal length guessed (1.2 × image size) and refined")
+    return default_camera(w, h, camera_model), cam_info
+
+
+def _mounting_from_record(meta: fr.ImuMetadata, warnings: list[str]) -> np.ndarray | None:
+    if not meta.mounting_matrix:
+        return None
+    try:
+        return np.asarray(json.loads(meta.mounting_matrix), dtype=float).reshape(3, 3)
+    except (ValueError, TypeError):
+        warnings.append("metadata imu.mounting_matrix is not a 3×3 JSON matrix; ignored")
+        return None
+
+
+def _attitude_from_record(rec: fr.FlightRecord, photo_times: list[int], mounting: np.ndarray | None,
+                          warnings: list[str]) -> AttitudeInput:
+    """From the raw IMU samples when the mounting is known (or nothing else is), else the daemon's estimate.
+
+    `mounting` is sensor → machine; None means unknown (not the identity).
+    """
     mnt = mounting
-    if mnt is None and imu_meta.get("mounting_matrix"):
-        try:
-            mnt = np.asarray(json.loads(imu_meta["mounting_matrix"]), dtype=float).reshape(3, 3)
-        except (ValueError, TypeError):
-            warnings.append("metadata imu.mounting_matrix is not a 3×3 JSON matrix; ignored")
-    photo_times = [r.time_ns for r in records if r.time_ns is not None]
-    if attitude_rpy_deg is not None:
-        attitude = manual_attitude(attitude_rpy_deg)
-    elif imu_t and (mnt is not None or not recorded_att):
+    imu = rec.imu
+    if imu is not None and len(imu) and (mnt is not None or not rec.attitude):
         if mnt is None:
             warnings.append("no IMU mounting in the record (metadata imu.mounting_matrix): IMU axes taken as the "
                             "machine's")
-        mags = np.asarray(imu_mag, dtype=float)
-        attitude = attitude_from_imu(np.asarray(imu_t), np.asarray(imu_acc), np.asarray(imu_gyr),
-                                     mags if np.isfinite(mags).all() else None, photo_times, mounting=mnt)
-        attitude = _cross_check(attitude, recorded_att, photo_times, warnings)
-    elif recorded_att:
-        attitude = attitude_from_recorded(recorded_att, photo_times)
-    else:
-        raise AttitudeError("the flight record holds no IMU data (/imu or /imu/attitude): give the machine "
-                            "attitude with --attitude ROLL,PITCH,YAW", code="no_imu")
-    warnings.extend(attitude.warnings)
-    return FlightInput(flight.get("id", path.parent.name), images_dir, records, camera, attitude, layout,
-                       climb_limit_deg, "flight_record", warnings, skipped,
-                       {"flight": flight, "camera_information": cam_info, "imu": imu_meta,
-                        "record": str(path)})
+        attitude = attitude_from_imu(imu.t_ns, imu.accel_g, imu.gyro_dps, imu.mag_ut if imu.has_mag else None,
+                                     photo_times, mounting=mnt)
+        return _cross_check(attitude, rec.attitude, photo_times, warnings)
+    if rec.attitude:
+        return attitude_from_recorded(rec.attitude, photo_times)
+    raise AttitudeError("the flight record holds no IMU data (/imu or /imu/attitude): give the machine "
+                        "attitude with --attitude ROLL,PITCH,YAW", code="no_imu")
 
 
 def manual_attitude(rpy) -> AttitudeInput:
