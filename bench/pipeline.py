@@ -157,7 +157,7 @@ def _print_baseline(base: dict, n: int) -> None:
 
 
 def bench_site(args, work: Path) -> dict:
-    from pipeline_simrecord import write_sim_flight_record
+    from harness.simrecord import write_sim_flight_record
 
     from slopemap.drivers.sim.site.site import Site
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline_simrecord import write_sim_flight_record
+from harness.simrecord import write_sim_flight_record
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 

@@ -1,6 +1,6 @@
 """Remote monitoring over zenoh (docs/architecture.md, section 5.4), with real sessions in separate processes on 127.0.0.1.
 
-The daemon's side is tests/zenoh_daemon_stub.py (the real `Publisher` in its own process); the
+The daemon's side is tests/harness/zenoh_stub.py (the real `Publisher` in its own process); the
 operator's side is a `Monitor` session in this process. Scouting is off; every stub listens on its
 own free TCP port. Every wait is bounded and every stub is killed and reaped, pass or fail.
 """
@@ -30,9 +30,9 @@ from slopemap.daemon.publisher import (KeySpace, Publisher, PublisherSettings, e
                                        product_name_problem)
 
 from harness.net import free_tcp_port
-from zenoh_daemon_stub import FLIGHT_F1
+from harness.zenoh_stub import FLIGHT_F1
 
-STUB = Path(__file__).with_name("zenoh_daemon_stub.py")
+STUB = Path(__file__).parent / "harness" / "zenoh_stub.py"
 TOKEN = "test-token-0123456789abcdef"
 PREFIX = "slopemap/ztest"
 

@@ -1,6 +1,6 @@
 """A stand-in daemon for tests/test_zenoh.py: the real `Publisher` in its own process, fed by a script.
 
-    python tests/zenoh_daemon_stub.py --listen tcp/127.0.0.1:PORT --prefix slopemap/t --data-dir D --control C
+    python tests/harness/zenoh_stub.py --listen tcp/127.0.0.1:PORT --prefix slopemap/t --data-dir D --control C
 
 It publishes health (4 Hz), attitude and UAV state (offered at 20 Hz: the publisher's rate limits
 apply) until stopped, and the result of flight F0 once at start. The test steers it with files in the
