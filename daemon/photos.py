@@ -19,6 +19,7 @@ import zlib
 from pathlib import Path
 from typing import Callable
 
+from slopemap.core.errors import SlopemapError
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
 from .lifecycle import (COLLECTING_STATES, EventBus, FlightState, ImagesComplete, PhotoCaptureRequested,
@@ -30,7 +31,7 @@ log = logging.getLogger(__name__)
 _MFTP = re.compile(r"^mftp://(?:\[;comp=(\d+)\])?(/.*)$")
 
 
-class PhotoSourceError(Exception):
+class PhotoSourceError(SlopemapError):
     """A capture whose photo cannot be fetched from this source; says why."""
 
 

@@ -8,7 +8,7 @@ is written and every file is finished).
 
 Events go through one `lifecycle.EventBus`. Its listeners, in order: the log (`logs.EventLog`), the
 service's own bookkeeping (flights recorded and processed, ``stop_after_flights``), the ``/events``
-channel (`recorder.EventRecorder`), the pipeline jobs, the feature warmer and the zenoh publisher.
+channel (`recorder.EventRecorder`), the feature warmer, the pipeline jobs and the zenoh publisher.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, Flig
 from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever
 from .rawlog import RawBatcher
 from .recorder import McapRecorder
-from .store import Store
+from .store import FlightRow, Store
 
 log = logging.getLogger("slopemap.daemon.uav")
 
@@ -50,6 +50,10 @@ class UavService:
         self.flights_dir = cfg.storage.data_dir / "flights"
         self.tracker = FlightTracker()
         self._tracker_lock = threading.Lock()
+        self._recording_lock = threading.Lock()
+        self._recording: set[str] = set()
+        """Flights whose record is being written: the start-up pass and the retriever may both reach
+        one flight, and only the first writes it."""
         self._channels: dict[str, int] = {}
         self.camera_info: CameraInformation | None = None
         self.position: GlobalPosition | None = None
@@ -239,11 +243,22 @@ class UavService:
             self.bus.publish(FlightLinkRegained(flight=fid, armed=ev.detail["armed"]))
 
     def _on_images_complete(self, flight_id: str) -> None:
-        """Runs on the retriever thread: wait until the recorder has flushed past the flight window,
-        then assemble the flight record."""
-        row = self.store.flight(flight_id)
-        if row is None:
-            return
+        """Runs on the retriever thread (or the start-up pass): the flight record, once per flight."""
+        with self._recording_lock:
+            if flight_id in self._recording:
+                return
+            self._recording.add(flight_id)
+        try:
+            row = self.store.flight(flight_id)
+            if row is not None and row.state == FlightState.IMAGES_COMPLETE:
+                self._write_record(row)
+        finally:
+            with self._recording_lock:
+                self._recording.discard(flight_id)
+
+    def _write_record(self, row: FlightRow) -> None:
+        """Wait until the recorder has flushed past the flight window, then assemble the flight record."""
+        flight_id = row.id
         ready_at_ns = (row.end_ns or row.start_ns) + int((POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5) * 1e9)
         while time.time_ns() < ready_at_ns:
             time.sleep(0.1)

@@ -28,6 +28,8 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from slopemap.core.errors import SlopemapError
+
 from .camera import CameraIntrinsics
 from .flight import Shot
 from .frames import compass_to_world_xy
@@ -448,7 +450,7 @@ class RenderJob:
     shots: tuple[Shot, ...]
 
 
-class RenderError(RuntimeError):
+class RenderError(SlopemapError):
     """A render worker failed; the message carries its error output."""
 
 

@@ -1,0 +1,61 @@
+"""The flight record is written once per flight, whoever reaches it first.
+
+A restarted daemon rebuilds the records of flights it finds in ``images_complete`` while its photo
+retriever is already running and may finish (and record) a flight itself. The lifecycle refuses a
+second ``recorded`` → ``recorded`` move, so the late writer must see that the flight has moved on
+instead of writing the record again and failing the start-up.
+"""
+
+import time
+
+from harness.config import uav_config
+from harness.net import free_udp_port
+
+from slopemap.daemon.config import load_config
+from slopemap.daemon.lifecycle import EventBus, FlightRecorded, FlightState
+from slopemap.daemon.recorder import McapRecorder
+from slopemap.daemon.store import Store
+from slopemap.daemon.uav import UavService
+
+
+def _service(tmp_path):
+    cfg = load_config(uav_config(tmp_path, free_udp_port()))
+    data = cfg.storage.data_dir
+    (data / "recordings").mkdir(parents=True)
+    store = Store(data / "slopemap.db")
+    recorder = McapRecorder(data / "recordings", prefix="t")
+    events = []
+    bus = EventBus([events.append])
+    uav = UavService(cfg, recorder, store, bus=bus, recordings_dir=data / "recordings")
+    return uav, store, recorder, events
+
+
+def test_a_flight_already_recorded_is_not_recorded_again(tmp_path):
+    uav, store, recorder, events = _service(tmp_path)
+    try:
+        start = time.time_ns() - int(600e9)
+        store.upsert_flight(id="F1", system_id=1, start_ns=start, end_ns=start + int(60e9),
+                            state=FlightState.RECORDED)
+        uav._on_images_complete("F1")        # the start-up pass, late: the retriever recorded it
+        assert store.flight("F1").state == FlightState.RECORDED
+        assert not (uav.flights_dir / "F1" / "flight.mcap").exists()
+        assert not [e for e in events if isinstance(e, FlightRecorded)]
+    finally:
+        store.close()
+        recorder.stop()
+
+
+def test_a_flight_in_images_complete_is_recorded_by_the_first_caller(tmp_path):
+    uav, store, recorder, events = _service(tmp_path)
+    try:
+        start = time.time_ns() - int(600e9)
+        store.upsert_flight(id="F2", system_id=1, start_ns=start, end_ns=start + int(60e9),
+                            state=FlightState.IMAGES_COMPLETE)
+        uav._on_images_complete("F2")
+        uav._on_images_complete("F2")        # the second caller finds it recorded
+        assert store.flight("F2").state == FlightState.RECORDED
+        assert (uav.flights_dir / "F2" / "flight.mcap").exists()
+        assert len([e for e in events if isinstance(e, FlightRecorded)]) == 1
+    finally:
+        store.close()
+        recorder.stop()
