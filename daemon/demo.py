@@ -120,7 +120,12 @@ def _run_daemon(service: Service, sim_cmd: list[str], data_dir: Path, port: int,
 def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", time_scale: float = 2.0) -> int:
     setup_logging("info")
     data_dir = data_dir.resolve()
-    data_dir.mkdir(parents=True, exist_ok=True)
+    try:  # the default is ./demo-data: from an installed package, the folder the operator runs it in
+        data_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"demo: cannot create the data dir {data_dir}: {e.strerror} (choose one with --data-dir)",
+              file=sys.stderr)
+        return 2
     site = data_dir / "site"
     sim_cmd = _sim_command(site, scenario)
     print(f"demo: building the simulated site ({scenario} scenario; the first run renders its photos)", flush=True)

@@ -22,7 +22,19 @@ fi
 install -d "$prefix" "$root/etc/slopemap" "$root/etc/systemd/system" "$root/etc/udev/rules.d"
 [ -x "$prefix/venv/bin/python" ] || "$python" -m venv "$prefix/venv"
 "$prefix/venv/bin/python" -m pip install --quiet --upgrade pip
-"$prefix/venv/bin/python" -m pip install --quiet ${PIP_EXTRA_ARGS:-} "$src"
+# The wheel, not the checkout: it carries the scenarios and the example config (`slopemap demo` runs on
+# the site computer), and nothing of the checkout is needed afterwards. Built from a copy of the tree,
+# so that the build leaves no build/ or *.egg-info (owned by root) in the checkout.
+work="$(mktemp -d)"
+trap 'rm -rf "$work"' EXIT
+tar -C "$src" --exclude=./.git --exclude=./.venv --exclude=./build --exclude=./dist --exclude=./demo-data \
+    --exclude='*.egg-info' --exclude=__pycache__ -cf - . | { mkdir "$work/src" && tar -C "$work/src" -xf -; }
+"$prefix/venv/bin/python" -m pip wheel --quiet --no-deps -w "$work/dist" "$work/src"
+wheel="$(echo "$work"/dist/slopemap-*.whl)"
+[ -f "$wheel" ] || { echo "install.sh: building the wheel gave no slopemap-*.whl" >&2; exit 1; }
+"$prefix/venv/bin/python" -m pip install --quiet ${PIP_EXTRA_ARGS:-} "$wheel"
+# An upgrade from a newer checkout keeps the version number: replace the package's files regardless.
+"$prefix/venv/bin/python" -m pip install --quiet --no-deps --force-reinstall "$wheel"
 install -m 0644 "$src/README.md" "$prefix/README.md"
 if [ ! -e "$root/etc/slopemap/slopemap.toml" ]; then
     sed -e 's#^data_dir = .*#data_dir = "/var/lib/slopemap"#' "$src/fixtures/slopemap.toml" \

@@ -107,6 +107,15 @@ def installed(tmp_path_factory) -> Installed:
     return Installed(venv, elsewhere, env, tmp / "checkout-reads.txt")
 
 
+def test_the_guard_sees_the_checkout_opened_or_listed(installed, tmp_path):
+    log = tmp_path / "reads.txt"
+    code = f"import os; open({str(ROOT / 'README.md')!r}).close(); os.listdir({str(ROOT / 'fixtures')!r})"
+    r = _run([str(installed.venv / "bin" / "python"), "-c", code], cwd=installed.elsewhere,
+             env={**installed.env, "GUARD_LOG": str(log)}, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert log.read_text().split() == ["open", str(ROOT / "README.md"), "os.listdir", str(ROOT / "fixtures")]
+
+
 def test_the_installed_package_is_the_one_imported(installed):
     code = ("import importlib, sys; from importlib.resources import files; "
             "mods = ['slopemap.daemon.cli', 'slopemap.daemon.demo', 'slopemap.drivers.sim.site.scenario', "
@@ -149,3 +158,10 @@ def test_installed_tiny_demo_finishes_with_a_map(installed):
     assert (reports[0].parent / "dem.tif").is_file()
     assert " done " in (elsewhere / "demo-data" / "monitor.txt").read_text()
     assert sorted(p for p in venv.rglob("*") if "__pycache__" not in p.parts) == before
+
+
+def test_installed_demo_names_a_data_dir_it_cannot_create(installed):
+    (installed.elsewhere / "a-file").write_text("")
+    r = installed.slopemap("demo", "--scenario", "tiny", "--data-dir", "a-file/demo-data")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stdout + r.stderr
+    assert "cannot create the data dir" in r.stderr and "a-file/demo-data" in r.stderr, r.stderr

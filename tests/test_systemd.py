@@ -64,6 +64,8 @@ def test_install_script_builds_a_tree_whose_daemon_runs(tmp_path):
     assert 'data_dir = "/var/lib/slopemap"' in cfg
     # The installed console script runs (its venv sees the test venv's packages through a .pth).
     site = next((root / "opt/slopemap/venv/lib").glob("python3*/site-packages"))
+    # Installed from the wheel, which carries the data the sim and demo commands read.
+    assert (site / "slopemap" / "fixtures" / "scenarios" / "tiny.toml").is_file()
     test_site = next(Path(sys.prefix, "lib").glob("python3*/site-packages"))
     (site / "zz_test_deps.pth").write_text(str(test_site) + "\n")
     out = subprocess.run([str(root / "opt/slopemap/venv/bin/slopemap"), "check-config",

@@ -22,10 +22,12 @@ import math
 import os
 import tomllib
 from dataclasses import dataclass
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from slopemap.core.errors import SlopemapError
+from slopemap.fixtures import scenarios as builtin_scenarios
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -810,20 +812,22 @@ def _polygon_area(poly: Sequence[Vec2]) -> float:
     return 0.5 * sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(poly, [*poly[1:], poly[0]]))
 
 
-def scenario_dirs() -> list[Path]:
-    """Where scenario names are looked up: ``$SLOPEMAP_SCENARIOS``, then the built-in fixtures."""
-    dirs = []
+def scenario_dirs() -> list[Traversable]:
+    """Where scenario names are looked up: ``$SLOPEMAP_SCENARIOS``, then the built-in ones shipped in
+    the package (`slopemap.fixtures`: the repository's ``fixtures/scenarios``, or the installed copy)."""
+    dirs: list[Traversable] = []
     if os.environ.get(SCENARIO_DIR_ENV):
         dirs.append(Path(os.environ[SCENARIO_DIR_ENV]))
-    dirs.append(Path(__file__).resolve().parents[3] / "fixtures" / "scenarios")
+    dirs.append(builtin_scenarios())
     return dirs
 
 
 def scenario_names() -> list[str]:
-    return sorted({p.stem for d in scenario_dirs() if d.is_dir() for p in d.glob("*.toml")})
+    return sorted({p.name.removesuffix(".toml") for d in scenario_dirs() if d.is_dir() for p in d.iterdir()
+                   if p.name.endswith(".toml") and p.is_file()})
 
 
-def find_scenario(name_or_path: str | os.PathLike) -> Path:
+def find_scenario(name_or_path: str | os.PathLike) -> Traversable:
     """The file for a scenario name (``paper``) or path (``./my.toml``)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.is_file() or os.sep in str(name_or_path):
