@@ -1,8 +1,9 @@
 """Installed as shipped: the wheel alone runs the site computer's own end-to-end check.
 
 The wheel is built from a copy of the source tree (a build in the checkout would leave `build/` and
-`*.egg-info` behind) and installed without its dependencies into a fresh venv in tmp; the venv sees
-this test venv's packages through a `.pth`, so nothing is downloaded. Every command then runs from a
+`*.egg-info` behind) by pip, whose isolated build takes setuptools from pip's configured index as a
+site computer's would, and installed with `--no-index --no-deps` into a fresh venv in tmp; that venv
+sees this test venv's packages through a `.pth`, so no dependency is downloaded. Every command runs from a
 folder outside the checkout, with an audit hook in each of its processes (the sim, the daemon, its
 pipeline child, the monitor) that records any file or folder of the checkout opened or listed: the
 test venv's own packages, the dependencies, are the only part of the checkout they may touch.
@@ -20,6 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+# Building the wheel and the whole tiny demo, on a machine other work may keep busy.
+pytestmark = pytest.mark.timeout(600)
 
 ROOT = Path(__file__).resolve().parents[1]
 NOT_SHIPPED = (".git", ".venv", "venv", "build", "dist", "demo-data", "__pycache__", ".pytest_cache",
