@@ -24,14 +24,14 @@ import sys
 import threading
 from pathlib import Path
 
-from .jobs import low_priority, lower_priority
+from .jobs import spawn_low_priority
 from .lifecycle import Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, PhotoDownloaded
 
 log = logging.getLogger(__name__)
 
 
 def worker_command(cache_dir: Path, preset: str) -> list[str]:
-    return low_priority([sys.executable, "-m", "slopemap.pipeline.features", str(cache_dir), preset])
+    return [sys.executable, "-m", "slopemap.pipeline.features", str(cache_dir), preset]
 
 
 class _Worker:
@@ -99,10 +99,9 @@ class FeatureWarmer:
     def _start(self, flight_id: str) -> _Worker | None:
         cache = self.flights_dir / flight_id / "features"
         try:
-            proc = subprocess.Popen(worker_command(cache, self.preset), stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                    preexec_fn=lower_priority)
-        except OSError as e:
+            proc = spawn_low_priority(worker_command(cache, self.preset), stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        except (OSError, subprocess.SubprocessError) as e:
             self._closed.add(flight_id)
             self.bus.publish(FeaturesUnavailable(flight=flight_id, reason=str(e)))
             return None

@@ -32,18 +32,73 @@ log = logging.getLogger(__name__)
 REPROCESS_REASON = "reprocess requested"
 
 
+CHILD_NICE = 10
+"""How much lower than the daemon the pipeline's children run (recording never waits for the CPU)."""
+CHILD_OOM_SCORE_ADJ = 500
+"""The children's `oom_score_adj`: out of memory, the kernel kills a child before the recorder."""
+
+_refusals_reported: set[str] = set()
+
+
 def low_priority(cmd: list[str]) -> list[str]:
-    """`cmd` in the idle I/O class (the recorder's fsyncs go first); start it with `lower_priority`."""
-    return ["ionice", "-c", "3", *cmd] if shutil.which("ionice") else cmd
+    """`cmd` in the idle I/O class (the recorder's fsyncs go first). `ionice -t` runs `cmd` even when
+    the class cannot be set (a system call filter refusing `ioprio_set`): I/O priority is a nicety."""
+    return ["ionice", "-t", "-c", "3", *cmd] if shutil.which("ionice") else cmd
 
 
 def lower_priority() -> None:
-    """preexec_fn of the pipeline's children: nice 10, so recording never waits for the CPU."""
-    os.nice(10)
+    """preexec_fn of the pipeline's children: nice +10 and a raised `oom_score_adj`; never raises.
+
+    Why in the child, between fork and exec, and not from the parent with `os.setpriority(pid)`:
+    nice is per thread, and the child starts threads (OpenBLAS, pycolmap) that a late call from the
+    parent would miss. Why it swallows every `OSError`: a preexec_fn that raises makes `Popen` raise
+    `SubprocessError`, and a sandbox that refuses `setpriority` (systemd's `~@resources`) would fail
+    the job, not just its priority. It makes plain system calls only, no logging and no locks (a
+    preexec_fn runs in a forked copy of a threaded daemon); the parent checks afterwards what took
+    effect (`check_lowered`) and says so once."""
+    try:
+        os.nice(CHILD_NICE)
+    except OSError:
+        pass
+    try:
+        fd = os.open("/proc/self/oom_score_adj", os.O_WRONLY)
+        try:
+            os.write(fd, str(CHILD_OOM_SCORE_ADJ).encode())
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
+
+
+def check_lowered(pid: int, parent_nice: int) -> list[str]:
+    """What `lower_priority` could not do for the child `pid`; the first time each, one warning."""
+    refused = []
+    try:
+        if os.getpriority(os.PRIO_PROCESS, pid) < min(parent_nice + CHILD_NICE, 19):
+            refused.append("nice")
+        if int(Path(f"/proc/{pid}/oom_score_adj").read_text()) < CHILD_OOM_SCORE_ADJ:
+            refused.append("oom_score_adj")
+    except (OSError, ValueError):
+        return []  # the child is gone already: nothing to lower
+    for what in refused:
+        if what not in _refusals_reported:
+            _refusals_reported.add(what)
+            log.warning("could not lower the pipeline's %s (refused by the system; a system call filter "
+                        "without setpriority?): it runs at the daemon's; said once", what)
+    return refused
+
+
+def spawn_low_priority(cmd: list[str], **popen_kw) -> subprocess.Popen:
+    """`Popen(cmd)` for the pipeline and the feature worker: idle I/O, nice +10, first to go when
+    memory runs out; a refused priority change is reported once and the child runs regardless."""
+    parent_nice = os.getpriority(os.PRIO_PROCESS, 0)
+    proc = subprocess.Popen(low_priority(cmd), preexec_fn=lower_priority, **popen_kw)
+    check_lowered(proc.pid, parent_nice)
+    return proc
 
 
 def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
-    return low_priority([sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf])
+    return [sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf]
 
 
 class PipelineJobs:
@@ -124,9 +179,9 @@ class PipelineJobs:
         self.bus.publish(FlightProcessing(flight=flight_id, conf=self.conf))
         t0 = time.monotonic()
         try:
-            self._child = subprocess.Popen(child_command(out / "flight.mcap", out, self.conf), stdout=subprocess.PIPE,
-                                           stderr=subprocess.PIPE, text=True, preexec_fn=lower_priority)
-        except OSError as e:
+            self._child = spawn_low_priority(child_command(out / "flight.mcap", out, self.conf),
+                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        except (OSError, subprocess.SubprocessError) as e:
             self._finish(flight_id, FlightState.FAILED, f"cannot start the pipeline: {e}", {})
             return
         rc, stderr_tail = self._follow_child(flight_id)

@@ -1,7 +1,10 @@
 """The systemd unit verifies clean and is hardened; the install script builds a working tree."""
 
+import ast
+import inspect
 import os
 import shutil
+import textwrap
 import subprocess
 import sys
 from pathlib import Path
@@ -30,13 +33,13 @@ def test_unit_verifies_without_any_warning(tmp_path):
     assert r.returncode == 0 and not (r.stdout + r.stderr).strip(), r.stdout + r.stderr
 
 
-def test_unit_security_exposure_is_2_or_lower():
+def test_unit_security_exposure_is_1_5_or_lower():
     r = subprocess.run([_analyze(), "security", "--offline=true", str(UNIT)], capture_output=True, text=True,
                        timeout=60)
     line = [l for l in (r.stdout + r.stderr).splitlines() if "Overall exposure level" in l]
     assert line, r.stdout + r.stderr
     exposure = float(line[0].split(":")[1].split()[0])
-    assert exposure <= 2.0, line[0]
+    assert exposure <= 1.5, line[0]
 
 
 def test_unit_has_the_operational_settings():
@@ -44,7 +47,7 @@ def test_unit_has_the_operational_settings():
     for setting in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "User=slopemap",
                     "SupplementaryGroups=dialout", "StateDirectory=slopemap", "ConfigurationDirectory=slopemap",
                     "ProtectSystem=strict", "DevicePolicy=closed", "DeviceAllow=char-ttyUSB rw",
-                    "DeviceAllow=char-ttyACM rw"):
+                    "DeviceAllow=char-ttyACM rw", "OOMPolicy=continue"):
         assert setting in text, setting
 
 
@@ -69,3 +72,62 @@ def test_install_script_builds_a_tree_whose_daemon_runs(tmp_path):
     out = subprocess.run([str(root / "opt/slopemap/venv/bin/slopemap"), "check-config",
                           str(root / "etc/slopemap/slopemap.toml")], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "OK" in out.stdout, out.stdout + out.stderr
+
+
+def _timeouts_in(func, **given) -> float:
+    """The seconds `func` may wait: the sum of its `.join(x)`, `.wait(x)` and `timeout=x` arguments,
+    names resolved from `given`, then its own defaults, then its module."""
+    defaults = {k: p.default for k, p in inspect.signature(func).parameters.items()
+                if p.default is not inspect.Parameter.empty}
+    names = {**vars(sys.modules[func.__module__]), **defaults, **given}
+    total = 0.0
+    for node in ast.walk(ast.parse(textwrap.dedent(inspect.getsource(func)))):
+        if not isinstance(node, ast.Call):
+            continue
+        args = [k.value for k in node.keywords if k.arg == "timeout"]
+        if isinstance(node.func, ast.Attribute) and node.func.attr in ("join", "wait") and node.args:
+            args.append(node.args[0])
+        for a in args:
+            total += float(eval(compile(ast.Expression(a), "<timeout>", "eval"), names))
+    return total
+
+
+def _stop_path_budget_s() -> dict[str, float]:
+    """Each step of the daemon's stop path (`Service._shutdown`), with how long it may take."""
+    from slopemap.daemon.feature_warmer import FeatureWarmer
+    from slopemap.daemon.jobs import PipelineJobs
+    from slopemap.daemon.photos import PhotoRetriever
+    from slopemap.daemon.publisher import Publisher
+    from slopemap.daemon.recorder import McapRecorder
+    from slopemap.drivers.imu.serial_reader import SerialImuReader
+    from slopemap.drivers.mavlink.connection import MavlinkLink
+    from slopemap.drivers.sim.imu import SimulatedImu
+
+    return {
+        "reader": _timeouts_in(SerialImuReader.stop),
+        "imu_raw": 0.0,  # a flush of what is buffered
+        "bus": 0.0,  # the DaemonStopping event, handed to listeners
+        "sim": _timeouts_in(SimulatedImu.stop),
+        "jobs": _timeouts_in(PipelineJobs.stop),
+        "uav": _timeouts_in(PhotoRetriever.stop) + _timeouts_in(MavlinkLink.stop),
+        # One feature worker at most is running: the open flight's (the others stop when processing starts).
+        "warmer": _timeouts_in(FeatureWarmer.stop_flight, timeout=_timeouts_in(FeatureWarmer.stop)),
+        "recorder": _timeouts_in(McapRecorder.stop),
+        # The zenoh session's own close has no timeout of ours; a few seconds on a quiet network.
+        "publisher": _timeouts_in(Publisher.close) + 5.0,
+        "store": 0.0,
+    }
+
+
+def test_unit_stop_timeout_covers_the_daemons_stop_path():
+    from slopemap.daemon.service import Service
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(Service._shutdown)))
+    steps = {n.func.value.attr for n in ast.walk(tree) if isinstance(n, ast.Call)
+             and isinstance(n.func, ast.Attribute) and isinstance(n.func.value, ast.Attribute)
+             and isinstance(n.func.value.value, ast.Name) and n.func.value.value.id == "self"}
+    budget = _stop_path_budget_s()
+    assert steps <= set(budget), f"new steps in the stop path, count them here: {sorted(steps - set(budget))}"
+    [value] = [line.split("=", 1)[1] for line in UNIT.read_text().splitlines() if line.startswith("TimeoutStopSec=")]
+    total = sum(budget.values())
+    assert float(value) >= total, f"TimeoutStopSec={value} is shorter than the stop path ({total:.0f} s): {budget}"
