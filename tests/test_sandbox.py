@@ -54,7 +54,10 @@ def _sandboxed(code: str, *filters: str, user: str | None = None) -> subprocess.
 def unit_user():
     """A throwaway system user standing in for the unit's `User=slopemap` (root only), or None."""
     if os.geteuid() != 0 or not shutil.which("useradd"):
-        yield None  # not root: the filter and no-new-privileges still apply, the user part is left out
+        import warnings
+
+        warnings.warn("not root: the unit's User= part is left out (the filter and NNP still apply)", stacklevel=1)
+        yield None
         return
     name = f"smt{uuid.uuid4().hex[:8]}"
     subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", name],
@@ -111,11 +114,13 @@ def _give_to(user: str | None, *paths: Path) -> None:
 
 
 @pytest.mark.slow
-def test_a_flight_reaches_done_under_the_units_sandbox(world_dir, unit_user, recwarn):
+def test_a_flight_reaches_done_under_the_units_sandbox(world_dir, unit_user):
     _need_tools()
     if unit_user is not None and not _user_can_run_the_daemon(unit_user):
         import warnings
-        warnings.warn(f"user {unit_user} cannot read this checkout or interpreter: run as root instead")
+
+        warnings.warn(f"the unit's User= part is left out: a system user cannot reach {sys.executable} or this "
+                      "checkout (under /root?); the daemon runs as root, with the unit's filter and NNP", stacklevel=1)
         unit_user = None
     site = Site.load("tiny")
     files = site.write(world_dir / "site")
