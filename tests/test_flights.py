@@ -4,7 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from slopemap.daemon.flights import FlightTracker, flight_id
+from slopemap.daemon.flights import Flight, FlightTracker, flight_id, unique_flight_id
+from slopemap.daemon.lifecycle import FlightState
 from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, ExtendedSysState,
                                                 Heartbeat, decode)
 
@@ -165,3 +166,67 @@ def test_replay_of_a_corrupt_tlog_never_crashes_and_finds_no_flight():
     tr, bad, _ = replay(DATA / "ardusub-corrupt-bytes.tlog")
     assert bad > 1000
     assert tr.finished == [] and tr.flight is None
+
+
+# -- clocks: the wall clock stamps, the monotonic clock times -------------------------------------
+def run_clocked(tracker: FlightTracker, script) -> list[str]:
+    """Like `run`, with (wall_s, mono_s, item): the two clocks given separately."""
+    kinds = []
+    for wall, mono, item in script:
+        w, m = int(wall * S), int(mono * S)
+        if isinstance(item, Heartbeat):
+            evs = tracker.on_heartbeat(item, w, m)
+        elif item == "tick":
+            evs = tracker.tick(w, m)
+        else:
+            raise AssertionError(item)
+        kinds += [e.kind for e in evs]
+    return kinds
+
+
+def test_a_wall_clock_step_back_after_disarm_still_lands_on_time():
+    tr = FlightTracker(disarm_debounce_s=2.0)
+    script = [(t, t, hb(True)) for t in range(1000, 1010)] + [(1010, 1010, hb(False))]
+    # NTP steps the clock back an hour just after the disarm.
+    script += [(t - 3600, t, hb(False)) for t in (1011, 1012)]
+    assert run_clocked(tr, script) == ["started", "landed"]
+    [f] = tr.finished
+    assert f.end_ns == 1010 * S  # the disarm, stamped before the step
+
+
+def test_a_wall_clock_step_forward_is_no_link_loss():
+    tr = FlightTracker(link_timeout_s=3.0)
+    script = [(t, t, hb(True)) for t in range(1000, 1005)]
+    script += [(t + 3600, t, item) for t in range(1005, 1010) for item in (hb(True), "tick")]
+    assert run_clocked(tr, script) == ["started"]
+    assert tr.flight.link_losses == 0
+
+
+def test_a_resumed_flight_whose_uav_is_never_heard_again_is_closed_after_the_timeout():
+    tr = FlightTracker(link_timeout_s=3.0, open_flight_timeout_s=600.0)
+    f = Flight("F", 1, 0, state=FlightState.IN_AIR)
+    tr.resume(f, 1000 * S, 50 * S)
+    assert [e.kind for e in tr.tick(1004 * S, 54 * S)] == ["link_lost"]
+    assert tr.tick(1500 * S, 549 * S) == []
+    [ev] = tr.tick(2000 * S, 651 * S)
+    assert ev.kind == "landed" and ev.detail["closed"].startswith("no heartbeat for")
+    assert f.state == FlightState.LANDED and f.end_ns == 1000 * S  # last heard: the resume
+    assert tr.flight is None
+
+
+def test_a_capture_re_requested_after_a_restart_joins_its_landed_flight_not_the_open_one():
+    tr = FlightTracker()
+    old = Flight("OLD", 1, 0, end_ns=100 * S, state=FlightState.LANDED, image_count_at_start=10,
+                 image_count_at_end=14, captures={i: cap(i, 10 + i) for i in (10, 11, 13)})
+    tr.resume_finished(old)
+    tr.on_capture_status(CameraCaptureStatus(1, 100, 14, 0), 200 * S)
+    tr.on_heartbeat(hb(True), 201 * S)               # a newer flight is open
+    tr.on_capture(cap(14, 202), 202 * S)
+    assert [e.flight.id for e in tr.on_capture(cap(12, 22), 203 * S)] == ["OLD"]
+    assert old.missing_indexes() == [] and sorted(tr.flight.captures) == [14]
+
+
+def test_flight_ids_get_a_suffix_on_collision():
+    taken = {"20260101T000000Z-s1", "20260101T000000Z-s1-2"}
+    assert unique_flight_id("20260101T000000Z-s1", taken.__contains__) == "20260101T000000Z-s1-3"
+    assert unique_flight_id("20260101T000001Z-s1", taken.__contains__) == "20260101T000001Z-s1"
