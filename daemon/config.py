@@ -99,6 +99,12 @@ class MavlinkConfig:
     """Our own MAVLink system id as a ground station."""
     component_id: int = 190
     camera_component: int = 100
+    # Restarts and clocks.
+    open_flight_timeout_s: float = 1800.0
+    """An armed/in-air flight whose UAV has not been heard for this long is closed as landed (at the
+    last time it was heard), so its photos, record and processing go ahead; 0: never."""
+    clock_offset_warn_s: float = 2.0
+    """Host clock versus the autopilot's GPS time (SYSTEM_TIME) beyond which health warns (once)."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +131,16 @@ class PipelineConfig:
     prepare_features: bool = True
     """Describe each photo (SIFT) as it arrives during the flight, in a low-priority child process, so
     that after the landing the pipeline only matches and maps (daemon/feature_warmer.py)."""
+    # Restarts and hung children.
+    max_attempts: int = 3
+    """Processing attempts that crashed (the daemon or the child killed, or timed out) before the
+    flight is `failed`."""
+    timeout_base_s: float = 1800.0
+    timeout_per_photo_s: float = 20.0
+    """The child is killed after base + per-photo × photos seconds (counted as an attempt)."""
+
+    def timeout_s(self, photos: int) -> float:
+        return self.timeout_base_s + self.timeout_per_photo_s * photos
 
 
 @dataclass(frozen=True)
@@ -262,6 +278,19 @@ def rotation_problem(m) -> str | None:
     return None
 
 
+def _validate_restart_keys(cfg: Config, problems: list[str]) -> None:
+    p, m = cfg.pipeline, cfg.mavlink
+    if p.max_attempts < 1:
+        problems.append(f"pipeline.max_attempts: must be at least 1, got {p.max_attempts}")
+    for key, val in (("pipeline.timeout_base_s", p.timeout_base_s), ("pipeline.timeout_per_photo_s",
+                     p.timeout_per_photo_s), ("mavlink.open_flight_timeout_s", m.open_flight_timeout_s),
+                     ("mavlink.clock_offset_warn_s", m.clock_offset_warn_s)):
+        if val < 0:
+            problems.append(f"{key}: must be 0 or positive, got {val}")
+    if p.timeout_base_s <= 0:
+        problems.append(f"pipeline.timeout_base_s: must be positive, got {p.timeout_base_s}")
+
+
 def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
     if not re.fullmatch(r"[A-Za-z0-9_-]+", cfg.site.name):
         problems.append(f"site.name: expected letters, digits, '-' or '_', got {cfg.site.name!r}")
@@ -295,6 +324,7 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"images.source: expected one of {', '.join(IMAGE_SOURCES)}, got {cfg.images.source!r}")
     if cfg.images.source == "directory" and cfg.images.directory is None:
         problems.append("images.directory: missing; required when images.source = \"directory\"")
+    _validate_restart_keys(cfg, problems)
     if cfg.pipeline.preset not in CONFS:
         problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {cfg.pipeline.preset!r}")
     if cfg.zenoh.mode not in ZENOH_MODES:

@@ -3,7 +3,10 @@
 A flight whose record is written is processed by the pipeline (`slopemap.pipeline.process_record`)
 in a child process at nice 10 and idle I/O priority, so recording never starves, and a crash in
 pycolmap fails the job, not the daemon. The job state lives in the store: a daemon restarted mid-job
-runs it again, and the pipeline skips every stage whose outputs already exist. Progress comes back as
+runs it again, and the pipeline skips every stage whose outputs already exist. Each attempt is counted
+in the store before it starts, so one that takes the daemon down with it (out of memory, a power cut)
+still counts: after `max_attempts` crashed or timed-out attempts the flight is failed, with the
+reason. An attempt runs at most `timeout_s(photos)`; then the child is terminated, then killed. Progress comes back as
 JSON lines on the child's stdout and goes out as `FlightProgress` events on the bus. The jobs listen
 to the same bus: a `FlightRecorded` event wakes them.
 """
@@ -24,7 +27,8 @@ from typing import Callable
 
 from ..pipeline.report import operator_summary
 from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDone, FlightFailed,
-                        FlightProcessing, FlightProgress, FlightRecorded, FlightState, IllegalTransition)
+                        FlightProcessing, FlightProgress, FlightRecorded, FlightRetry, FlightState,
+                        IllegalTransition)
 from .store import Store
 
 log = logging.getLogger(__name__)
@@ -53,8 +57,14 @@ class PipelineJobs:
     flight's pipeline starts (the feature warmer stops describing that flight's photos)."""
 
     def __init__(self, store: Store, flights_dir: Path, *, bus: EventBus, conf: str = "fast",
-                 before_process: Callable[[str], object] | None = None):
+                 before_process: Callable[[str], object] | None = None, max_attempts: int = 3,
+                 timeout_s: Callable[[int], float] = lambda photos: 1800.0 + 20.0 * photos,
+                 kill_grace_s: float = 10.0):
+        """`timeout_s(photos)`: how long one attempt may run (`PipelineConfig.timeout_s`)."""
         self.store = store
+        self.max_attempts = max_attempts
+        self._timeout_s = timeout_s
+        self.kill_grace_s = kill_grace_s
         self.flights_dir = flights_dir
         self.bus = bus
         self.conf = conf
@@ -75,6 +85,10 @@ class PipelineJobs:
         child = self._child
         if child is not None and child.poll() is None:
             child.send_signal(signal.SIGTERM)
+            try:  # a hung child ignores SIGTERM: it must not outlive the daemon
+                child.wait(min(timeout, self.kill_grace_s))
+            except subprocess.TimeoutExpired:
+                child.kill()
         self._thread.join(timeout)
 
     @property
@@ -98,12 +112,14 @@ class PipelineJobs:
             self.store.set_flight_state(flight_id, FlightState.QUEUED, REPROCESS_REASON)
         except IllegalTransition:  # it moved on since we looked
             return False
+        self.store.reset_attempts(flight_id)
         self.wake()
         return True
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            pending = [f for f in self.store.flights(PENDING_STATES)]
+            # Oldest first, but a flight whose attempts crashed goes after those that have not.
+            pending = sorted(self.store.flights(PENDING_STATES), key=lambda f: (f.attempts, f.start_ns))
             if not pending:
                 self._wake.wait(1.0)
                 self._wake.clear()
@@ -115,12 +131,18 @@ class PipelineJobs:
         self.current = flight_id
         before = self.store.flight(flight_id)
         reprocess = before is not None and before.reason == REPROCESS_REASON
+        if before is not None and before.state == FlightState.PROCESSING and before.attempts >= self.max_attempts:
+            # Found in `processing` at start-up: the daemon died during every attempt (OOM, power, watchdog).
+            self.current = None
+            self._finish(flight_id, FlightState.FAILED, f"processing never finished in {before.attempts} attempts: "
+                         "the daemon was killed during each (out of memory, power cut or watchdog?)", {})
+            return
         if self._before_process is not None:
             try:
                 self._before_process(flight_id)
             except Exception:  # noqa: BLE001
                 log.exception("before-process hook failed for %s", flight_id)
-        self.store.set_flight_state(flight_id, FlightState.PROCESSING)
+        attempt = self.store.start_attempt(flight_id)
         self.bus.publish(FlightProcessing(flight=flight_id, conf=self.conf))
         t0 = time.monotonic()
         try:
@@ -129,27 +151,54 @@ class PipelineJobs:
         except OSError as e:
             self._finish(flight_id, FlightState.FAILED, f"cannot start the pipeline: {e}", {})
             return
+        photos = photo_count(out)
+        watchdog = ChildWatchdog(self._child, self._timeout_s(photos), self.kill_grace_s)
         rc, stderr_tail = self._follow_child(flight_id)
+        watchdog.cancel()
         self.current = None
         if self._stop.is_set():
+            self.store.uncount_attempt(flight_id)  # a clean stop is no crashed attempt
             log.info("pipeline for %s stopped with the daemon; it runs again at the next start", flight_id)
             return
-        report = self._read_report(out)
+        if watchdog.fired:
+            reason = f"pipeline timed out after {watchdog.timeout_s:.0f} s ({photos} photos) and was killed"
+            self._retry_or_fail(flight_id, attempt, reason, round(time.monotonic() - t0, 1))
+            return
+        self._conclude(flight_id, attempt, rc, stderr_tail, t0,
+                       before.end_ns if before is not None and not reprocess else None)
+
+    def _conclude(self, flight_id: str, attempt: int, rc: int, stderr_tail: list[str], t0: float,
+                  end_ns: int | None) -> None:
+        """A child that exited by itself: done, crashed (a signal: retried) or failed (its report says why)."""
+        report = self._read_report(self.flights_dir / flight_id)
         seconds = round(time.monotonic() - t0, 1)
         if rc == 0 and report.get("status") == "ok":
             extra = {"processing_s": seconds}
-            if before is not None and before.end_ns and not reprocess:
+            if end_ns:
                 # The figure a crew waits on: landing (disarm) to the corrected map.
-                extra["after_disarm_s"] = round((time.time_ns() - before.end_ns) / 1e9, 1)
+                extra["after_disarm_s"] = round((time.time_ns() - end_ns) / 1e9, 1)
             self._finish(flight_id, FlightState.DONE, "", {**report, **extra})
             return
         if rc < 0:
             reason = f"pipeline crashed (signal {-rc}); last output: {' | '.join(stderr_tail[-3:])}"
-        else:
-            failure = report.get("failure") or {}
-            reason = failure.get("reason") or failure.get("message") or f"pipeline exited with {rc}: " + \
-                " | ".join(stderr_tail[-3:])
+            self._retry_or_fail(flight_id, attempt, reason, seconds, report)
+            return
+        failure = report.get("failure") or {}
+        reason = failure.get("reason") or failure.get("message") or f"pipeline exited with {rc}: " + \
+            " | ".join(stderr_tail[-3:])
         self._finish(flight_id, FlightState.FAILED, reason, {**report, "processing_s": seconds})
+
+    def _retry_or_fail(self, flight_id: str, attempt: int, reason: str, seconds: float,
+                       report: dict | None = None) -> None:
+        """A crashed or hung attempt: queued again (after the flights that have not crashed) until
+        `max_attempts`, then failed with the reason."""
+        if attempt >= self.max_attempts:
+            self._finish(flight_id, FlightState.FAILED, f"{reason} (attempt {attempt} of {self.max_attempts}; given up)",
+                         {**(report or {}), "processing_s": seconds})
+            return
+        self.store.set_flight_state(flight_id, FlightState.QUEUED, f"attempt {attempt} failed: {reason}")
+        self.bus.publish(FlightRetry(flight=flight_id, attempt=attempt, max_attempts=self.max_attempts, reason=reason))
+        self.wake()
 
     def _follow_child(self, flight_id: str) -> tuple[int, list[str]]:
         """Progress lines to events (at most twice a second) until the child exits: (rc, stderr tail)."""
@@ -193,6 +242,42 @@ class PipelineJobs:
             self.bus.publish(FlightDone(flight=flight_id, summary=summarise(report)))
         else:
             self.bus.publish(FlightFailed(flight=flight_id, reason=reason, summary=summarise(report)))
+
+
+def photo_count(out: Path) -> int:
+    """Photos of a flight on disk (what its processing time scales with)."""
+    try:
+        return sum(1 for p in (out / "photos").iterdir() if p.is_file() and not p.name.endswith(".part"))
+    except OSError:
+        return 0
+
+
+class ChildWatchdog:
+    """Kills a child that runs past `timeout_s`: SIGTERM, then SIGKILL after `grace_s`.
+
+    A hung pycolmap would otherwise hold the one job slot for ever and every later flight behind it."""
+
+    def __init__(self, child: subprocess.Popen, timeout_s: float, grace_s: float):
+        self.child, self.timeout_s, self.grace_s = child, timeout_s, grace_s
+        self.fired = False
+        self._timer = threading.Timer(timeout_s, self._fire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+    def _fire(self) -> None:
+        if self.child.poll() is not None:
+            return
+        self.fired = True
+        log.warning("pipeline child %d ran past %.0f s: terminating it", self.child.pid, self.timeout_s)
+        self.child.terminate()
+        try:
+            self.child.wait(self.grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("pipeline child %d ignored SIGTERM for %.0f s: killing it", self.child.pid, self.grace_s)
+            self.child.kill()
 
 
 def summarise(report: dict) -> dict:

@@ -40,11 +40,15 @@ class FlightState(enum.StrEnum):
 
     What a restarted daemon does in each state:
 
-    - ``armed``, ``in_air``: the flight is resumed (same id, its captures reloaded); a disarmed
-      heartbeat then ends it as usual.
-    - ``landed``: the photo retriever carries on downloading and re-requesting captures.
+    - ``armed``, ``in_air``: the newest such flight is resumed (same id, its captures reloaded); a
+      disarmed heartbeat then ends it as usual, and silence past ``mavlink.open_flight_timeout_s``
+      closes it. Older open flights are closed as landed at the next one's start.
+    - ``landed``: the photo retriever carries on downloading and re-requesting captures; the answers
+      join the flight again.
     - ``images_complete``: the flight record is written again (the photos are all there).
-    - ``recorded``, ``queued``, ``processing``: the pipeline job runs (again); finished stages are skipped.
+    - ``recorded``, ``queued``: the pipeline job runs.
+    - ``processing``: the attempt the daemon died in counts; the job runs again, finished stages
+      skipped, until ``pipeline.max_attempts`` crashed attempts make it ``failed``.
     - ``done``, ``failed``: nothing, until a reprocess request queues it again.
     """
 
@@ -67,12 +71,13 @@ TRANSITIONS: dict[FlightState, frozenset[FlightState]] = {
     S.IMAGES_COMPLETE: frozenset({S.RECORDED, S.FAILED}),
     S.RECORDED: frozenset({S.PROCESSING}),
     S.QUEUED: frozenset({S.PROCESSING}),
-    S.PROCESSING: frozenset({S.PROCESSING, S.DONE, S.FAILED}),
+    S.PROCESSING: frozenset({S.PROCESSING, S.QUEUED, S.DONE, S.FAILED}),
     S.DONE: frozenset({S.QUEUED}),
     S.FAILED: frozenset({S.QUEUED}),
 }
 """From each state, the states a flight may move to. Staying put is allowed where a component
-re-asserts the state it found (a link event while in the air, a job restarted mid-processing)."""
+re-asserts the state it found (a link event while in the air, a job restarted mid-processing).
+``processing`` → ``queued`` is a crashed or timed-out attempt waiting for its retry."""
 
 OPEN_STATES = (S.ARMED, S.IN_AIR)
 """In the air (or about to be): resumed by a restarted daemon."""
@@ -266,6 +271,17 @@ class FlightProcessing(FlightEvent):
 
 
 @dataclass(frozen=True, kw_only=True)
+class FlightRetry(FlightEvent):
+    """A processing attempt crashed or timed out; the flight is queued for attempt `attempt` + 1."""
+
+    name = "flight.retry"
+    level = "warning"
+    attempt: int
+    max_attempts: int
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
 class FlightProgress(FlightEvent):
     name = "flight.progress"
     stage: str
@@ -346,6 +362,38 @@ class RetentionDeleted(Event):
 
     def fields(self) -> dict[str, Any]:
         return {"kind": self.kind, "path": self.path, "bytes": self.size}
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatabaseRebuilt(Event):
+    """``slopemap.db`` could not be used: moved aside (never deleted) and rebuilt from ``flights/``."""
+
+    name = "store.rebuilt"
+    level = "error"
+    reason: str
+    moved_to: str
+    flights: int
+    """Flights found again in ``flights/``."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatabaseUnavailable(Event):
+    """Not even a new database could be created: flights are kept in memory until the next start."""
+
+    name = "store.unavailable"
+    level = "error"
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClockOffset(Event):
+    """The host clock is far from the autopilot's GPS time (SYSTEM_TIME): said once per daemon run."""
+
+    name = "uav.clock_offset"
+    level = "warning"
+    offset_s: float
+    """GPS time minus host time."""
+    threshold_s: float
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -44,6 +44,7 @@ from .recorder import EventRecorder, McapRecorder, recover_active_files
 from .retention import apply_retention
 from .sdnotify import SystemdNotifier
 from .store import Store
+from .store_recovery import open_store
 from .uav import UavService
 
 log = logging.getLogger("slopemap.daemon")
@@ -137,7 +138,9 @@ class Service:
         cfg = self.cfg
         rec_dir = self._prepare_recordings()
         # Always opened: retention must see every flight that still needs its recordings.
-        self.store = Store(cfg.storage.data_dir / "slopemap.db")
+        # An unreadable file is moved aside and rebuilt from flights/: recording never waits on it.
+        self.store = open_store(cfg.storage.data_dir / "slopemap.db", cfg.storage.data_dir / "flights",
+                                self.bus.publish)
         self._retention(rec_dir)
         self.recorder = self._open_recorder(rec_dir)
         if cfg.mavlink.enabled:
@@ -219,7 +222,8 @@ class Service:
     def _start_jobs(self) -> None:
         self.jobs = PipelineJobs(self.store, self.cfg.storage.data_dir / "flights", bus=self.bus,
                                  conf=self.cfg.pipeline.preset,
-                                 before_process=self.warmer.stop_flight if self.warmer else None)
+                                 before_process=self.warmer.stop_flight if self.warmer else None,
+                                 max_attempts=self.cfg.pipeline.max_attempts, timeout_s=self.cfg.pipeline.timeout_s)
         self.bus.add_listener(self.jobs)
         self.jobs.start()
 
@@ -379,7 +383,8 @@ class Service:
             return {}
         st = self.uav.link.stats
         return {"link_up": self.uav.link.link_up, "messages": st.messages, "bad_data": st.bad_data,
-                "bytes": st.bytes, "flight_state": self.uav.tracker.state}
+                "bytes": st.bytes, "flight_state": self.uav.tracker.state,
+                "clock_offset_s": self.uav.clock_offset_s()}
 
     def healthy(self) -> tuple[bool, str]:
         """Whether every worker is alive and making progress; the watchdog is petted only then."""

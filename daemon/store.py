@@ -19,9 +19,13 @@ from pathlib import Path
 
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
+from .flights import unique_flight_id
 from .lifecycle import FlightState, check_transition
 
 PHOTO_STATES = ("pending", "done", "failed")
+
+_ADDED_COLUMNS = (("flights", "attempts", "INTEGER NOT NULL DEFAULT 0"),)
+"""Columns newer than the first schema: added to an existing database when it is opened."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS flights (
@@ -36,7 +40,8 @@ CREATE TABLE IF NOT EXISTS flights (
     camera_component INTEGER,
     camera_json TEXT NOT NULL DEFAULT '',
     link_losses INTEGER NOT NULL DEFAULT 0,
-    updated_ns INTEGER NOT NULL
+    updated_ns INTEGER NOT NULL,
+    attempts INTEGER NOT NULL DEFAULT 0
 );
 CREATE TABLE IF NOT EXISTS captures (
     flight_id TEXT NOT NULL REFERENCES flights(id),
@@ -66,10 +71,12 @@ class FlightRow:
     camera_component: int | None
     camera_json: str
     link_losses: int
+    attempts: int = 0
+    """Processing attempts started and not ended cleanly (a crash, a kill, a timeout)."""
 
     @classmethod
     def of(cls, row: tuple) -> FlightRow:
-        fields = list(row[:11])
+        fields = list(row[:11]) + list(row[12:13])  # row[11] is updated_ns
         fields[4] = FlightState(fields[4])
         return cls(*fields)
 
@@ -89,14 +96,35 @@ class CaptureRow:
 
 
 class Store:
-    def __init__(self, path: Path):
-        path.parent.mkdir(parents=True, exist_ok=True)
+    """Raises `sqlite3.Error` when the file is not a usable database (`store_recovery.open_store`
+    moves such a file aside and rebuilds); ``path=None`` keeps the state in memory only."""
+
+    def __init__(self, path: Path | None):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
+        self._db = sqlite3.connect(":memory:" if path is None else str(path), check_same_thread=False,
+                                   isolation_level=None)
+        try:
+            self._open_schema()
+        except sqlite3.Error:
+            self._db.close()
+            raise
+
+    def _open_schema(self) -> None:
+        """Check the file (a torn or foreign file fails here, not in the middle of a flight), then
+        create or extend the schema."""
+        check = self._db.execute("PRAGMA quick_check").fetchone()
+        if check is None or check[0] != "ok":
+            raise sqlite3.DatabaseError(f"integrity check failed: {check[0] if check else 'no answer'}")
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
+        for table, column, decl in _ADDED_COLUMNS:
+            have = {r[1] for r in self._db.execute(f"PRAGMA table_info({table})")}
+            if column not in have:
+                self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
 
     def close(self) -> None:
         with self._lock:
@@ -110,23 +138,24 @@ class Store:
     def upsert_flight(self, *, id: str, system_id: int, start_ns: int, state: FlightState,
                       end_ns: int | None = None, image_count_at_start: int | None = None,
                       image_count_at_end: int | None = None, link_losses: int = 0,
-                      camera_component: int | None = None) -> None:
-        """Create the flight's row (in any state) or update it (a checked transition to `state`)."""
+                      camera_component: int | None = None, reason: str | None = None) -> None:
+        """Create the flight's row (in any state) or update it (a checked transition to `state`);
+        `reason` None keeps the stored one."""
         with self._lock:
             self._check(id, state)
             self._db.execute(
                 """INSERT INTO flights (id, system_id, start_ns, end_ns, state, image_count_at_start,
-                                        image_count_at_end, link_losses, camera_component, updated_ns)
-                   VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+                                        image_count_at_end, link_losses, camera_component, updated_ns, reason)
+                   VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, COALESCE(?, ''))
                    ON CONFLICT(id) DO UPDATE SET end_ns = COALESCE(excluded.end_ns, end_ns),
-                       state = excluded.state,
+                       state = excluded.state, reason = COALESCE(?, reason),
                        image_count_at_start = COALESCE(excluded.image_count_at_start, image_count_at_start),
                        image_count_at_end = COALESCE(excluded.image_count_at_end, image_count_at_end),
                        link_losses = MAX(excluded.link_losses, link_losses),
                        camera_component = COALESCE(excluded.camera_component, camera_component),
                        updated_ns = excluded.updated_ns""",
                 (id, system_id, start_ns, end_ns, FlightState(state).value, image_count_at_start,
-                 image_count_at_end, link_losses, camera_component, time.time_ns()))
+                 image_count_at_end, link_losses, camera_component, time.time_ns(), reason, reason))
 
     def set_flight_state(self, flight_id: str, state: FlightState, reason: str = "") -> None:
         """Move a flight to `state`; raises `lifecycle.IllegalTransition` (nothing written) when it
@@ -135,6 +164,28 @@ class Store:
             self._check(flight_id, state)
             self._db.execute("UPDATE flights SET state = ?, reason = ?, updated_ns = ? WHERE id = ?",
                              (FlightState(state).value, reason, time.time_ns(), flight_id))
+
+    def start_attempt(self, flight_id: str) -> int:
+        """Move to `processing` and count the attempt (kept if the daemon dies during it); the count."""
+        with self._lock:
+            self._check(flight_id, FlightState.PROCESSING)
+            self._db.execute("UPDATE flights SET state = ?, reason = '', attempts = attempts + 1, updated_ns = ? "
+                             "WHERE id = ?", (FlightState.PROCESSING.value, time.time_ns(), flight_id))
+            return self._db.execute("SELECT attempts FROM flights WHERE id = ?", (flight_id,)).fetchone()[0]
+
+    def uncount_attempt(self, flight_id: str) -> None:
+        """The attempt ended cleanly without a result (the daemon was stopped): it does not count."""
+        self._exec("UPDATE flights SET attempts = MAX(attempts - 1, 0) WHERE id = ?", (flight_id,))
+
+    def reset_attempts(self, flight_id: str) -> None:
+        self._exec("UPDATE flights SET attempts = 0 WHERE id = ?", (flight_id,))
+
+    def unused_flight_id(self, base: str) -> str:
+        """`base`, or base with a ``-2``, ``-3``… suffix when a flight already has it (two flights in
+        one UTC second, or a wall clock stepped back onto an older flight): never two in one row."""
+        with self._lock:
+            return unique_flight_id(base, lambda fid: self._db.execute(
+                "SELECT 1 FROM flights WHERE id = ?", (fid,)).fetchone() is not None)
 
     def _check(self, flight_id: str, state: FlightState) -> None:
         """Under the lock: the transition from the stored state (a new row may start anywhere)."""

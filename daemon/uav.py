@@ -24,7 +24,7 @@ from ..core import schemas
 from .config import Config
 from .flight_record import POST_FLIGHT_S, write_flight_record
 from .flights import Flight, FlightTracker, TrackerEvent, TrackerKind
-from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, FlightAirborne, FlightFailed,
+from .lifecycle import (CameraCalibrationUnreadable, ClockOffset, DeviceEvent, EventBus, FlightAirborne, FlightFailed,
                         FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightResumed,
                         FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable, OPEN_STATES,
                         PhotoCaptured)
@@ -40,6 +40,15 @@ NOT_DECODED_TO_JSON = {"FILE_TRANSFER_PROTOCOL"}
 to write as JSON arrays than everything else together."""
 
 
+def wait_for_window(ready_at_ns: int, most_s: float) -> None:
+    """Sleep until the wall clock reaches `ready_at_ns`, but never longer than `most_s` on the
+    monotonic clock: a wall clock stepped back after the landing must not hold the record for hours."""
+    left_s = min(most_s, max(0.0, (ready_at_ns - time.time_ns()) / 1e9))
+    deadline = time.monotonic() + left_s
+    while time.monotonic() < deadline:
+        time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
+
+
 class UavService:
     def __init__(self, cfg: Config, recorder: McapRecorder, store: Store, *, bus: EventBus, recordings_dir: Path):
         self.cfg = cfg
@@ -48,7 +57,8 @@ class UavService:
         self.bus = bus
         self.recordings_dir = recordings_dir
         self.flights_dir = cfg.storage.data_dir / "flights"
-        self.tracker = FlightTracker()
+        self.tracker = FlightTracker(open_flight_timeout_s=cfg.mavlink.open_flight_timeout_s)
+        self._clock_warned = False
         self._tracker_lock = threading.Lock()
         self._recording_lock = threading.Lock()
         self._recording: set[str] = set()
@@ -81,9 +91,19 @@ class UavService:
     def start(self) -> None:
         self.link.start()
         self.retriever.start()
-        for f in self.store.flights((FlightState.IMAGES_COMPLETE,)):
-            # The daemon stopped between the last photo and the flight record: build it now.
-            self._on_images_complete(f.id)
+        pending = [f.id for f in self.store.flights((FlightState.IMAGES_COMPLETE,))]
+        if pending:
+            # The daemon stopped between the last photo and the flight record: build it now, off the
+            # main thread (start-up, and recording, never wait for it; the record waits for the recorder).
+            threading.Thread(target=self._record_pending, args=(pending,), name="flight-records",
+                             daemon=True).start()
+
+    def _record_pending(self, flight_ids: list[str]) -> None:
+        for fid in flight_ids:
+            try:
+                self._on_images_complete(fid)
+            except Exception:  # noqa: BLE001 - one flight's trouble must not stop the others
+                log.exception("flight record of %s at start-up failed", fid)
 
     def stop(self) -> None:
         self.retriever.stop()
@@ -94,26 +114,56 @@ class UavService:
         """From the supervisor: link-loss and landing debounce need a clock even without messages."""
         self.raw.flush_if_due(time.time_ns())
         with self._tracker_lock:
-            events = self.tracker.tick(time.time_ns())
+            events = self.tracker.tick(time.time_ns(), time.monotonic_ns())
         self._handle_flight_events(events)
+        self._check_clock()
+
+    def clock_offset_s(self) -> float | None:
+        """The autopilot's GPS time minus the host clock (SYSTEM_TIME), None until known."""
+        off = self.link.clock.utc_offset_ns
+        return None if off is None else round(off / 1e9, 3)
+
+    def _check_clock(self) -> None:
+        """Say once when the host clock is far from GPS time: flight ids, recordings and the windows
+        they are cut from are all in host time (a site computer without an RTC boots in the past)."""
+        off, limit = self.clock_offset_s(), self.cfg.mavlink.clock_offset_warn_s
+        if off is not None and not self._clock_warned and limit and abs(off) > limit:
+            self._clock_warned = True
+            self.bus.publish(ClockOffset(offset_s=off, threshold_s=limit))
 
     @property
     def alive(self) -> bool:
         return self.link.alive and self.retriever.alive
 
     def _resume_open_flight(self) -> None:
-        """A restart in the middle of a flight: carry on with the same flight, not a new one."""
+        """A restart in the middle of a flight: carry on with the same flight, not a new one.
+
+        Only the newest open flight can still be in the air (the UAV armed again after the older
+        ones): those are closed as landed at the next one's start. Landed flights go back into the
+        tracker too, so a re-requested capture answered now joins them."""
         open_flights = self.store.flights(OPEN_STATES)
-        if not open_flights:
-            return
-        row = open_flights[-1]
-        f = Flight(row.id, row.system_id, row.start_ns, state=row.state,
-                   image_count_at_start=row.image_count_at_start, link_losses=row.link_losses)
+        for row, newer in zip(open_flights, open_flights[1:]):
+            self.store.upsert_flight(id=row.id, system_id=row.system_id, start_ns=row.start_ns,
+                                     state=FlightState.LANDED, end_ns=newer.start_ns,
+                                     reason=f"closed at a restart: flight {newer.id} had started")
+        with self._tracker_lock:
+            for row in self.store.flights((FlightState.LANDED,)):
+                self.tracker.resume_finished(self._flight_of(row))
+            if open_flights:
+                f = self._flight_of(open_flights[-1])
+                self.tracker.resume(f, time.time_ns(), time.monotonic_ns())
+        if open_flights:
+            self.bus.publish(FlightResumed(flight=f.id, photos=len(f.captures)))
+
+    def _flight_of(self, row: FlightRow) -> Flight:
+        """The tracker's view of a stored flight, its captures reloaded."""
+        f = Flight(row.id, row.system_id, row.start_ns, end_ns=row.end_ns, state=row.state,
+                   image_count_at_start=row.image_count_at_start, image_count_at_end=row.image_count_at_end,
+                   link_losses=row.link_losses)
         for c in self.store.captures(row.id):
             if c.capture is not None:
                 f.captures[c.image_index] = c.capture
-        self.tracker.resume(f)
-        self.bus.publish(FlightResumed(flight=f.id, photos=len(f.captures)))
+        return f
 
     # -- MAVLink in (reader thread) -------------------------------------------------------------
     def _channel(self, msg) -> int:
@@ -148,17 +198,18 @@ class UavService:
         if typed is None:
             return
         events: list[TrackerEvent] = []
+        mono = time.monotonic_ns()  # the arrival on the clock that timeouts use (t_ns stamps it)
         with self._tracker_lock:
             if isinstance(typed, Heartbeat):
                 if typed.is_autopilot:
                     self.heartbeat = typed
-                events = self.tracker.on_heartbeat(typed, t_ns)
+                events = self.tracker.on_heartbeat(typed, t_ns, mono)
             elif isinstance(typed, ExtendedSysState):
                 self.landed_state = typed
-                events = self.tracker.on_extended_sys_state(typed, t_ns)
+                events = self.tracker.on_extended_sys_state(typed, t_ns, mono)
             elif isinstance(typed, GlobalPosition):
                 self.position = typed
-                events = self.tracker.on_relative_altitude(typed.rel_alt_m, t_ns)
+                events = self.tracker.on_relative_altitude(typed.rel_alt_m, t_ns, mono_ns=mono)
                 self.recorder.write(self.ch_position, t_ns, schemas.location_fix_message(
                     t_ns, typed.lat_deg, typed.lon_deg, typed.alt_amsl_m))
             elif isinstance(typed, GpsRaw):
@@ -192,26 +243,27 @@ class UavService:
         elif ev.kind == TrackerKind.CAPTURE:
             self._on_capture(f, f.captures[ev.detail["image_index"]])
         else:
-            self._on_flight_state(ev.kind, f)
+            self._on_flight_state(ev.kind, f, ev.detail)
 
-    def _save_flight(self, f: Flight, state: FlightState) -> None:
+    def _save_flight(self, f: Flight, state: FlightState, reason: str | None = None) -> None:
         self.store.upsert_flight(id=f.id, system_id=f.system_id, start_ns=f.start_ns, state=state,
                                  end_ns=f.end_ns, image_count_at_start=f.image_count_at_start,
                                  image_count_at_end=f.image_count_at_end, link_losses=f.link_losses,
-                                 camera_component=self.cfg.mavlink.camera_component)
+                                 camera_component=self.cfg.mavlink.camera_component, reason=reason)
         if self.camera_info is not None:
             self.store.set_camera_info(f.id, json.dumps(self.camera_info.to_json_dict()))
 
-    def _on_flight_state(self, kind: TrackerKind, f: Flight) -> None:
+    def _on_flight_state(self, kind: TrackerKind, f: Flight, detail: dict) -> None:
         """Started, airborne or landed: the row follows the tracker, then the event goes out."""
         if kind == TrackerKind.STARTED:
+            f.id = self.store.unused_flight_id(f.id)  # a new flight never joins an older one's row
             self._save_flight(f, FlightState.ARMED)
             self.bus.publish(FlightStarted(flight=f.id, system_id=f.system_id))
         elif kind == TrackerKind.AIRBORNE:
             self._save_flight(f, FlightState.IN_AIR)
             self.bus.publish(FlightAirborne(flight=f.id, system_id=f.system_id))
         elif kind == TrackerKind.LANDED:
-            self._save_flight(f, FlightState.LANDED)
+            self._save_flight(f, FlightState.LANDED, detail.get("closed"))
             self.bus.publish(FlightLanded(flight=f.id, system_id=f.system_id,
                                           duration_s=round((f.end_ns - f.start_ns) / 1e9, 1),
                                           photos=len(f.captures), expected=len(f.expected_indexes()),
@@ -260,8 +312,7 @@ class UavService:
         """Wait until the recorder has flushed past the flight window, then assemble the flight record."""
         flight_id = row.id
         ready_at_ns = (row.end_ns or row.start_ns) + int((POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5) * 1e9)
-        while time.time_ns() < ready_at_ns:
-            time.sleep(0.1)
+        wait_for_window(ready_at_ns, POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5)
         try:
             summary = write_flight_record(row, self.store.captures(flight_id), self.recordings_dir,
                                           self.flights_dir / flight_id, extra_metadata=self._record_metadata())
@@ -279,7 +330,8 @@ class UavService:
         meta = {"imu": {"protocol": cfg.imu.protocol, "port": cfg.imu.port,
                         "mounting_matrix": json.dumps(cfg.imu.mounting().round(12).tolist())},
                 "machine": {"climb_limit_deg": str(cfg.machine.climb_limit_deg)},
-                "site": {"name": cfg.site.name, "description": cfg.site.description}}
+                "site": {"name": cfg.site.name, "description": cfg.site.description},
+                "clock": self._clock_metadata()}
         if cfg.images.camera_calibration is not None:
             try:
                 meta["camera"] = {"calibration": cfg.images.camera_calibration.read_text()}
@@ -294,6 +346,12 @@ class UavService:
                 # The flight is still recorded; the pipeline then needs --markers and says so.
                 self.bus.publish(MarkerLayoutUnreadable(path=str(layout), reason=str(e)))
         return meta
+
+    def _clock_metadata(self) -> dict[str, str]:
+        """How far the host clock (every time in the record) was from the autopilot's GPS time."""
+        off = self.clock_offset_s()
+        return {"gps_minus_host_s": "unknown" if off is None else f"{off:.3f}", "source": "SYSTEM_TIME",
+                "warn_above_s": f"{self.cfg.mavlink.clock_offset_warn_s:g}"}
 
     def status_line(self) -> str:
         hb, pos = self.heartbeat, self.position

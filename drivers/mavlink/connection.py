@@ -13,6 +13,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -31,6 +32,9 @@ FtpCallback = Callable[[int, int, int, bytes], None]
 
 def _bad_bytes(msg) -> bytes:
     return bytes(msg.data) if isinstance(msg.data, (bytes, bytearray)) else bytes(bytearray(msg.data))
+
+UTC_OFFSET_SAMPLES = 10
+"""SYSTEM_TIME samples (1 Hz) the host-clock offset is estimated from."""
 
 DEFAULT_STREAM_RATES_HZ = {
     "GLOBAL_POSITION_INT": 5.0, "ATTITUDE": 5.0, "GPS_RAW_INT": 2.0, "EXTENDED_SYS_STATE": 1.0,
@@ -88,8 +92,8 @@ class UavClock:
     timesync_rtt_ns: int | None = None
     boot_epoch_host_ns: int | None = None
     """Host time at which the autopilot's time_boot_ms was zero."""
-    utc_offset_ns: int | None = None
-    """UAV UTC minus host UTC (includes the link latency of SYSTEM_TIME: an upper bound)."""
+    utc_offsets_ns: deque = field(default_factory=lambda: deque(maxlen=UTC_OFFSET_SAMPLES))
+    """The last SYSTEM_TIME samples of UAV UTC minus host UTC at receipt."""
 
     def on_timesync_reply(self, tc1_ns: int, ts1_ns: int, now_ns: int) -> None:
         rtt = now_ns - ts1_ns
@@ -99,10 +103,17 @@ class UavClock:
             self.timesync_offset_ns = tc1_ns - (ts1_ns + now_ns) // 2
             self.timesync_rtt_ns = rtt if self.timesync_rtt_ns is None else min(rtt, self.timesync_rtt_ns)
 
+    @property
+    def utc_offset_ns(self) -> int | None:
+        """The autopilot's UTC (GPS time) minus the host's, None before a SYSTEM_TIME with a GPS time.
+
+        Each sample is low by its link latency, so the largest of the recent ones is the best; only
+        recent ones, so a step of the host clock shows within `UTC_OFFSET_SAMPLES` messages."""
+        return max(self.utc_offsets_ns) if self.utc_offsets_ns else None
+
     def on_system_time(self, time_unix_usec: int, time_boot_ms: int, now_ns: int) -> None:
         if time_unix_usec:
-            off = time_unix_usec * 1000 - now_ns
-            self.utc_offset_ns = off if self.utc_offset_ns is None else min(self.utc_offset_ns, off)
+            self.utc_offsets_ns.append(time_unix_usec * 1000 - now_ns)
         epoch = now_ns - time_boot_ms * 1_000_000
         # The smallest epoch corresponds to the least-delayed message.
         self.boot_epoch_host_ns = epoch if self.boot_epoch_host_ns is None else min(self.boot_epoch_host_ns, epoch)
