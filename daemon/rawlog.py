@@ -10,6 +10,7 @@ far less than the recorder's own flush interval.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Callable
 
 from ..core import schemas
@@ -26,19 +27,24 @@ class RawBatcher:
         self.max_bytes = max_bytes
         self._buf = bytearray()
         self._t0 = 0
+        """Wall time of the batch's first bytes: its log time."""
+        self._t0_mono = 0
+        """Monotonic time of the same: its age (a step of the wall clock must not hold a batch)."""
         self._lock = threading.Lock()
 
     def add(self, data: bytes, t_ns: int) -> None:
         with self._lock:
+            mono = time.monotonic_ns()
             if not self._buf:
-                self._t0 = t_ns
+                self._t0, self._t0_mono = t_ns, mono
             self._buf += data
-            if len(self._buf) >= self.max_bytes or t_ns - self._t0 >= self.max_age_ns:
+            if len(self._buf) >= self.max_bytes or mono - self._t0_mono >= self.max_age_ns:
                 self._flush_locked()
 
-    def flush_if_due(self, now_ns: int) -> None:
+    def flush_if_due(self, now_ns: int | None = None) -> None:
+        """`now_ns` is ignored (the age is on the monotonic clock); kept for existing callers."""
         with self._lock:
-            if self._buf and now_ns - self._t0 >= self.max_age_ns:
+            if self._buf and time.monotonic_ns() - self._t0_mono >= self.max_age_ns:
                 self._flush_locked()
 
     def flush(self) -> None:

@@ -293,3 +293,15 @@ def test_the_record_wait_is_bounded_when_the_wall_clock_steps_back():
     t0 = time.monotonic()
     threading.Thread(target=lambda: (wait_for_window(time.time_ns() + 3600 * S, 0.5), done.set()), daemon=True).start()
     assert done.wait(10) and time.monotonic() - t0 < 5
+
+
+def test_raw_batches_flush_on_time_whatever_the_wall_clock_does():
+    from slopemap.daemon.rawlog import RawBatcher
+
+    written = []
+    raw = RawBatcher(lambda t, data: written.append(t), "test", max_age_s=0.05)
+    t_wall = time.time_ns()
+    raw.add(b"a", t_wall)
+    raw.add(b"b", t_wall - 3600 * S)    # the wall clock stepped back an hour
+    assert wait(lambda: raw.flush_if_due() or written, 5)
+    assert written == [t_wall]          # stamped with the first bytes' wall time
