@@ -4,10 +4,11 @@ import ast
 import inspect
 import os
 import shutil
-import textwrap
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -110,7 +111,9 @@ def _stop_path_budget_s() -> dict[str, float]:
         "imu_raw": 0.0,  # a flush of what is buffered
         "bus": 0.0,  # the DaemonStopping event, handed to listeners
         "sim": _timeouts_in(SimulatedImu.stop),
-        "jobs": _timeouts_in(PipelineJobs.stop),
+        # A hung child gets its kill grace (an instance setting: its constructor default) before the join.
+        "jobs": _timeouts_in(PipelineJobs.stop, self=SimpleNamespace(
+            kill_grace_s=inspect.signature(PipelineJobs).parameters["kill_grace_s"].default)),
         "uav": _timeouts_in(PhotoRetriever.stop) + _timeouts_in(MavlinkLink.stop),
         # One feature worker at most is running: the open flight's (the others stop when processing starts).
         "warmer": _timeouts_in(FeatureWarmer.stop_flight, timeout=_timeouts_in(FeatureWarmer.stop)),
