@@ -29,7 +29,7 @@ from typing import TextIO
 from slopemap.core.errors import SlopemapError
 from slopemap.drivers.imu.attitude import AttitudeEstimate, AttitudeEstimator
 from slopemap.drivers.imu.protocols import SAMPLE_RATES_HZ, make_parser
-from slopemap.drivers.imu.serial_reader import SerialImuReader
+from slopemap.drivers.imu.serial_reader import SerialImuReader, sample_times
 
 from ..core import schemas
 from .config import Config
@@ -100,6 +100,8 @@ class Service:
         self.bus = EventBus([EventLog(log), self._on_bus_event])
         self.imu_raw: RawBatcher | None = None
         self._estimator: AttitudeEstimator | None = None
+        self._last_imu_ns: int | None = None
+        """Host time given to the last IMU sample recorded: the next read's samples come after it."""
         self._last_attitude_t = 0.0
         self.attitude: AttitudeEstimate | None = None
         self.bad_samples = 0
@@ -340,13 +342,13 @@ class Service:
                 rate, self._mounting, self.cfg.imu.stationary_window_s, self.cfg.imu.stationary_gyro_dps,
                 self.cfg.imu.stationary_accel_g)
             self.bus.publish(ImuProtocol(protocol=samples[0].protocol, rate_hz=rate))
-        # A read can hold several frames; the device has no clock of its own, so the earlier ones
-        # are stamped back from the read time at the nominal rate rather than all at one instant.
-        period_ns = int(1e9 / est.rate_hz)
-        last = len(samples) - 1
-        for i, s in enumerate(samples):
+        # A read can hold several frames; sample_times stamps them back from the read time, never
+        # before the previous read's last sample.
+        times = sample_times(t_ns, len(samples), int(1e9 / est.rate_hz), self._last_imu_ns)
+        self._last_imu_ns = times[-1]
+        for s, t_s in zip(samples, times):
             try:
-                rec.write(self.ch_imu, t_ns - (last - i) * period_ns, schemas.encode_json(s.to_json_dict()))
+                rec.write(self.ch_imu, t_s, schemas.encode_json(s.to_json_dict()))
             except schemas.EncodingError as e:
                 self.bad_samples += 1
                 log.warning("IMU sample not recordable (%s); its raw bytes are kept", e)

@@ -44,7 +44,9 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     expected = RtBinaryParser().feed(raw)
     assert len(decoded) == len(expected) >= 250
     counters = [m["counter"] for _, m in decoded]
-    assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:])), "a frame is missing"
+    gaps = [(i, a, b) for i, (a, b) in enumerate(zip(counters, counters[1:])) if (b - a) % 256 != 1]
+    assert not gaps, (f"a frame is missing: {len(gaps)} gap(s) of {len(counters)} frames, first at "
+                      f"{gaps[:3]}; the simulator could not write {sim.frames_unread} frame(s)")
     att = read_topic(files, "/imu/attitude")
     assert att and "gravity" in att[-1][1]
     g = att[-1][1]["gravity"]

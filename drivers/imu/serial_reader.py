@@ -40,6 +40,28 @@ class ReaderStats:
     """Updated every read loop, data or not: the watchdog's sign of life."""
 
 
+def sample_times(read_ns: int, count: int, period_ns: int, after_ns: int | None = None) -> list[int]:
+    """Host times for the `count` samples of one read made at `read_ns`, each later than `after_ns`
+    (the time given to the last sample of the previous read).
+
+    The device has no clock of its own, so the earlier samples of a read are stamped back from the
+    read time at the nominal rate. When the reader was not scheduled for a while, the kernel hands
+    over a backlog in pieces: a read can then hold more samples than fit between the previous read
+    and this one, and stamping back at the nominal rate would put them before samples already
+    recorded, so a recording read in time order would have them out of order. Such a read is
+    spread evenly over the time since the previous sample instead; times never go backwards.
+    """
+    if count <= 0:
+        return []
+    first = read_ns - (count - 1) * period_ns
+    if after_ns is None or first > after_ns:
+        return [first + i * period_ns for i in range(count)]
+    span = read_ns - after_ns
+    if span < count:  # the wall clock stepped back: keep the order, one nanosecond apart
+        return [after_ns + i + 1 for i in range(count)]
+    return [after_ns + (i + 1) * span // count for i in range(count)]
+
+
 class SerialImuReader:
     """One thread that owns the port: open, read, parse, hand out; reopen after a failure."""
 
