@@ -1,9 +1,13 @@
 """The real daemon (`slopemap run` in its own process) recording the simulated IMU on a real pty."""
 
 import base64
+import fcntl
+import os
 import socket
 import subprocess
+import struct
 import sys
+import termios
 import time
 
 import pytest
@@ -15,8 +19,32 @@ from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 from harness.config import write_config
 from harness.daemon import Daemon
 from harness.mcap import read_topic
+from harness.timing import deadline, wait_for
 
 pytestmark = pytest.mark.slow
+
+
+def unread_on_the_line(link) -> int:
+    """Bytes the device has put on the pty that its reader (the daemon) has not taken yet."""
+    fd = os.open(link, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    finally:
+        os.close(fd)
+
+
+def pause_and_wait_until_read(sim, link) -> None:
+    """Silence the device, then wait until the daemon has read every byte it sent: the device has
+    written nothing for a few polls and nothing is left in the pty."""
+    sim.pause()
+    seen = [-1]
+
+    def drained() -> bool:
+        quiet = sim.frames_written == seen[0]
+        seen[0] = sim.frames_written
+        return quiet and unread_on_the_line(link) == 0
+
+    wait_for(drained, 0.5, "the daemon to read every byte the simulated IMU sent", interval=0.05)
 
 
 def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
@@ -26,9 +54,9 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     try:
         assert daemon.wait_for("event=daemon.ready"), daemon.log()
         assert daemon.wait_for("event=imu.connected"), daemon.log()
-        time.sleep(3.0)
-        sim.pause()
-        time.sleep(0.5)
+        start = sim.frames_written
+        wait_for(lambda: sim.frames_written >= start + 300, 3.0, "three seconds of frames from the IMU")
+        pause_and_wait_until_read(sim, link)
         assert daemon.terminate() == 0, daemon.log()
     finally:
         if daemon.proc.poll() is None:
@@ -101,11 +129,11 @@ def test_inspect_reads_a_file_still_being_written(tmp_path):
     daemon = Daemon(write_config(tmp_path, link))
     try:
         assert daemon.wait_for("event=imu.connected"), daemon.log()
-        time.sleep(2.5)
-        active = list((tmp_path / "data" / "recordings").glob("*.mcap.active"))
-        assert active
+        time.sleep(2.5)  # a few flushes' worth of recording
+        active = wait_for(lambda: list((tmp_path / "data" / "recordings").glob("*.mcap.active")), 2.0,
+                          "the recording being written (*.mcap.active)")
         r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "inspect", str(active[0])],
-                           capture_output=True, text=True, timeout=60)
+                           capture_output=True, text=True, timeout=deadline(60))
         assert r.returncode == 0, r.stderr
         assert "/imu/raw" in r.stdout and "/imu" in r.stdout and "unfinished" in r.stdout.lower()
         assert daemon.terminate() == 0
@@ -125,7 +153,7 @@ def test_tells_systemd_ready_and_pets_the_watchdog(tmp_path):
     daemon = Daemon(write_config(tmp_path, link), env={"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "1000000"})
     got: list[str] = []
     try:
-        end = time.monotonic() + 15
+        end = time.monotonic() + deadline(15)
         while time.monotonic() < end and got.count("WATCHDOG=1") < 3:
             try:
                 got.extend(sock.recv(4096).decode().split("\n"))
@@ -134,7 +162,7 @@ def test_tells_systemd_ready_and_pets_the_watchdog(tmp_path):
         assert "READY=1" in got, (got, daemon.log())
         assert got.count("WATCHDOG=1") >= 3
         assert daemon.terminate() == 0
-        end = time.monotonic() + 3
+        end = time.monotonic() + deadline(3)
         while time.monotonic() < end and "STOPPING=1" not in got:
             try:
                 got.extend(sock.recv(4096).decode().split("\n"))
@@ -152,7 +180,7 @@ def test_bad_config_does_not_start(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[imu]\nprotocol = \"nmea\"\n")
     r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "run", "--config", str(cfg)],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=deadline(60))
     assert r.returncode == 2
     assert "imu.protocol" in r.stderr and "imu.port" in r.stderr
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -16,6 +15,8 @@ from slopemap.daemon.lifecycle import EventBus
 from slopemap.pipeline.confs import get_conf
 from slopemap.pipeline.features import (FeatureCache, Features, describe, extract_file, file_digest,
                                         settings_key)
+
+from harness.timing import deadline, wait_for
 
 
 def _texture(h: int = 480, w: int = 640, seed: int = 3) -> np.ndarray:
@@ -96,7 +97,7 @@ def test_worker_reads_paths_on_stdin_and_fills_the_cache(tmp_path):
     cache = tmp_path / "cache"
     lines = "".join(f"{p}\n" for p in (photos[0], bad, photos[1], photos[2], photos[0]))
     r = subprocess.run([sys.executable, "-m", "slopemap.pipeline.features", str(cache), "fast"], input=lines,
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=deadline(120))
     assert r.returncode == 0, r.stderr
     out = [json.loads(line) for line in r.stdout.splitlines()]
     assert [o["photo"] for o in out] == ["p0.png", "broken.jpg", "p1.png", "p2.png", "p0.png"]
@@ -112,9 +113,10 @@ def test_features_dataclass_len():
 
 
 def _wait_described(warmer, flight: str, n: int, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while warmer.status().get(flight, {}).get("described", 0) < n and time.monotonic() < deadline:
-        time.sleep(0.1)
+    """The worker runs at the lowest priority (nice 10, idle I/O) by design: on a busy machine it
+    is the last to get a core, so its bound is the one to scale most generously."""
+    wait_for(lambda: warmer.status().get(flight, {}).get("described", 0) >= n, timeout,
+             f"the feature worker to describe {n} photos of flight {flight}")
 
 
 def test_feature_warmer_describes_photos_as_they_arrive(tmp_path):

@@ -44,6 +44,8 @@ from slopemap.core.schemas import (
     raw_bytes_message,
 )
 
+from harness.timing import deadline, wait_for
+
 META = {"slopemap": {"site": "test-site", "config_digest": "abc123", "version": "0.1.0"}}
 
 
@@ -66,12 +68,8 @@ def tf_payload(i: int) -> bytes:
     return message.SerializeToString()
 
 
-def wait_until(predicate, timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not reached in time")
-        time.sleep(0.01)
+def wait_until(predicate, timeout: float = 5.0, what: str = "the recorder's condition") -> None:
+    wait_for(predicate, timeout, what, interval=0.01)
 
 
 def read_all(path: Path):
@@ -389,10 +387,18 @@ def test_write_never_blocks_when_the_writer_is_stalled_and_drops_are_counted(
 def test_disk_full_is_reported_recording_resumes_and_finished_files_survive(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
+    # The disk fills up during a write into a file that already holds data (armed below), and stays
+    # full until cleared. Filling it from the test thread instead raced with the writer: under load
+    # it could land between finishing one file and starting the next, so no file held data when
+    # the disk filled and none stayed .active.
+    fill_armed = threading.Event()
     disk_full = threading.Event()
     original = recorder_module._RecordingFile.write
 
     def write(self, data):
+        opened = recorder._file
+        if fill_armed.is_set() and opened is not None and opened.sink is self and opened.messages > 0:
+            disk_full.set()
         if disk_full.is_set():
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return original(self, data)
@@ -405,36 +411,36 @@ def test_disk_full_is_reported_recording_resumes_and_finished_files_survive(
     imu = recorder.add_channel(imu_sample_channel())
     recorder.start()
     i = 0
-    deadline = time.monotonic() + 20
+    end = time.monotonic() + deadline(20)
     while recorder.snapshot().files_finished < 1:
-        assert time.monotonic() < deadline, "no file was ever finished"
+        assert time.monotonic() < end, "no file was ever finished"
         recorder.write(imu, i, imu_payload(i))
         i += 1
-        time.sleep(0.0005)
-    [first] = finished_files(tmp_path)
-    first_bytes = first.read_bytes()
+        time.sleep(0.0005)  # paces the producer (about 2000 messages/s); no wait for anything
+    finished_before = {path: path.read_bytes() for path in finished_files(tmp_path)}
 
-    disk_full.set()
-    deadline = time.monotonic() + 20
+    fill_armed.set()
+    end = time.monotonic() + deadline(20)
     while recorder.snapshot().error is None:
-        assert time.monotonic() < deadline, "the full disk was never reported"
+        assert time.monotonic() < end, "the full disk was never reported"
         recorder.write(imu, i, imu_payload(i))
         i += 1
-        time.sleep(0.001)
+        time.sleep(0.001)  # pacing, as above
     failed = recorder.snapshot()
     assert "disk full" in failed.error and failed.write_errors >= 1
     assert any("RECORDING FAILED" in r.getMessage() for r in caplog.records if r.levelno == logging.ERROR)
     for _ in range(50):
         recorder.write(imu, i, imu_payload(i))  # must not raise while the disk is full
         i += 1
-    wait_until(lambda: recorder.snapshot().dropped > 0)
+    wait_until(lambda: recorder.snapshot().dropped > 0, what="messages counted as dropped on the full disk")
 
+    fill_armed.clear()
     disk_full.clear()
-    wait_until(lambda: recorder.snapshot().error is None)
+    wait_until(lambda: recorder.snapshot().error is None, what="recording to resume once there is room")
     recorder.write(imu, i, imu_payload(i))
     recorder.stop()
 
-    assert first.read_bytes() == first_bytes
+    assert finished_before and all(path.read_bytes() == data for path, data in finished_before.items())
     for path in finished_files(tmp_path):
         read_all(path)  # every finished file is still valid
     # The file that hit ENOSPC stays .active; recovery salvages or quarantines it, never deletes.

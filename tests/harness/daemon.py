@@ -9,6 +9,8 @@ import threading
 import time
 from pathlib import Path
 
+from .timing import deadline
+
 
 class Daemon:
     """`slopemap run` as a child process, with its log lines collected as they come.
@@ -33,26 +35,27 @@ class Daemon:
             self.lines.append(line.rstrip("\n"))
 
     def wait_for(self, text: str, timeout: float = 20.0) -> bool:
-        end = time.monotonic() + timeout
+        """Whether a log line containing `text` came within `timeout` (a quiet-machine bound, scaled)."""
+        end = time.monotonic() + deadline(timeout)
         while time.monotonic() < end:
             if any(text in l for l in self.lines):
                 return True
             if self.proc.poll() is not None:
-                time.sleep(0.2)
+                self._t.join(deadline(2.0))  # the daemon has exited: its last lines are in the pipe
                 return any(text in l for l in self.lines)
             time.sleep(0.05)
         return False
 
     def terminate(self, timeout: float = 20.0) -> int:
         self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(timeout)
-        self._t.join(2)
+        rc = self.proc.wait(deadline(timeout))
+        self._t.join(deadline(2))
         return rc
 
     def kill(self):
         self.proc.kill()
-        self.proc.wait(10)
-        self._t.join(2)
+        self.proc.wait(deadline(10))
+        self._t.join(deadline(2))
 
     def log(self) -> str:
         return "\n".join(self.lines)
