@@ -1,13 +1,9 @@
 """The real daemon (`slopemap run` in its own process) recording the simulated IMU on a real pty."""
 
 import base64
-import fcntl
-import os
 import socket
 import subprocess
-import struct
 import sys
-import termios
 import time
 
 import pytest
@@ -18,33 +14,11 @@ from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 
 from harness.config import write_config
 from harness.daemon import Daemon
+from harness.imu_line import pause_and_wait_until_read
 from harness.mcap import read_topic
 from harness.timing import deadline, wait_for
 
 pytestmark = pytest.mark.slow
-
-
-def unread_on_the_line(link) -> int:
-    """Bytes the device has put on the pty that its reader (the daemon) has not taken yet."""
-    fd = os.open(link, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
-    try:
-        return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-    finally:
-        os.close(fd)
-
-
-def pause_and_wait_until_read(sim, link) -> None:
-    """Silence the device, then wait until the daemon has read every byte it sent: the device has
-    written nothing for a few polls and nothing is left in the pty."""
-    sim.pause()
-    seen = [-1]
-
-    def drained() -> bool:
-        quiet = sim.frames_written == seen[0]
-        seen[0] = sim.frames_written
-        return quiet and unread_on_the_line(link) == 0
-
-    wait_for(drained, 0.5, "the daemon to read every byte the simulated IMU sent", interval=0.05)
 
 
 def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
@@ -56,7 +30,7 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
         assert daemon.wait_for("event=imu.connected"), daemon.log()
         start = sim.frames_written
         wait_for(lambda: sim.frames_written >= start + 300, 3.0, "three seconds of frames from the IMU")
-        pause_and_wait_until_read(sim, link)
+        pause_and_wait_until_read(sim)
         assert daemon.terminate() == 0, daemon.log()
     finally:
         if daemon.proc.poll() is None:

@@ -9,6 +9,9 @@ from slopemap.drivers.imu.rt_binary import RtBinaryParser
 from slopemap.drivers.imu.serial_reader import SerialImuReader
 from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 
+from harness.imu_line import pause_and_wait_until_read
+from harness.timing import deadline
+
 
 class Collector:
     def __init__(self):
@@ -33,7 +36,7 @@ class Collector:
             self.events.append(name)
 
     def wait_for(self, cond, timeout=5.0):
-        end = time.monotonic() + timeout
+        end = time.monotonic() + deadline(timeout)
         while time.monotonic() < end:
             with self.lock:
                 if cond(self):
@@ -56,8 +59,7 @@ def test_reader_gets_every_byte_after_opening(tmp_path):
     reader.start()
     try:
         assert c.wait_for(lambda c: len(c.samples) >= 100), "no samples from the pty"
-        sim.pause()
-        time.sleep(0.3)
+        pause_and_wait_until_read(sim)
     finally:
         reader.stop()
         sim.stop()
@@ -134,8 +136,7 @@ def test_frames_lost_in_the_device_are_counted(tmp_path):
     reader.start()
     try:
         assert c.wait_for(lambda c: len(c.samples) >= 300, timeout=8)
-        sim.pause()
-        time.sleep(0.2)
+        pause_and_wait_until_read(sim)
     finally:
         reader.stop()
         sim.stop()

@@ -23,6 +23,7 @@ from slopemap.drivers.sim.uav import (
 )
 
 from harness.net import free_udp_port
+from harness.timing import wait_for
 
 HOME = (47.3977, 8.5456, 488.0)
 FAST = {"HEARTBEAT": 20.0, "EXTENDED_SYS_STATE": 20.0}
@@ -349,7 +350,7 @@ def test_stop_ends_every_thread():
     before = set(threading.enumerate())
     uav = SimulatedUav(free_udp_port(), parked_mission())
     uav.start()
-    time.sleep(0.1)
+    wait_for(lambda: len(set(threading.enumerate()) - before) >= 3, 1.0, "the simulated UAV's threads")
     assert len(set(threading.enumerate()) - before) == 3
     uav.stop()
     assert set(threading.enumerate()) <= before

@@ -12,6 +12,7 @@ from harness.config import uav_config
 from harness.daemon import Daemon
 from harness.flight import check_flight, fly
 from harness.net import free_udp_port
+from harness.timing import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -52,7 +53,8 @@ def test_daemon_killed_mid_download_resumes_after_restart(tmp_path):
         assert first.wait_for("event=daemon.ready"), first.log()
         uav.start()
         assert first.wait_for("event=photo.downloaded", timeout=60), first.log()[-4000:]
-        time.sleep(0.4)  # the next photo is part way through
+        wait_for(lambda: any(p.stat().st_size for p in (tmp_path / "data" / "flights").glob("*/photos/*.part")),
+                 5.0, "the next photo part way through (a .part file with data)", interval=0.01)
         first.kill()
         second = Daemon(cfg)
         assert second.wait_for("event=flight.recorded", timeout=120), second.log()[-6000:]
