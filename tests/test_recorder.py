@@ -384,30 +384,37 @@ def test_write_never_blocks_when_the_writer_is_stalled_and_drops_are_counted(
     assert [m.log_time for _, m in messages] == accepted  # everything accepted was written
 
 
-def test_disk_full_is_reported_recording_resumes_and_finished_files_survive(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
-) -> None:
-    # The disk fills up during a write into a file that already holds data (armed below), and stays
-    # full until cleared. Filling it from the test thread instead raced with the writer: under load
-    # it could land between finishing one file and starting the next, so no file held data when
-    # the disk filled and none stayed .active.
-    fill_armed = threading.Event()
-    disk_full = threading.Event()
+def _disk_that_fills_during_a_data_write(monkeypatch: pytest.MonkeyPatch, recorder: McapRecorder):
+    """(armed, full): once `armed` is set, the disk fills during the next write into a file that
+    already holds messages, and stays full until `full` is cleared.
+
+    Filling it from the test thread raced with the writer: on a busy machine it could land between
+    finishing one file and starting the next, so no file held data when the disk filled, and none
+    stayed .active for recovery to find.
+    """
+    armed, full = threading.Event(), threading.Event()
     original = recorder_module._RecordingFile.write
 
     def write(self, data):
         opened = recorder._file
-        if fill_armed.is_set() and opened is not None and opened.sink is self and opened.messages > 0:
-            disk_full.set()
-        if disk_full.is_set():
+        if armed.is_set() and opened is not None and opened.sink is self and opened.messages > 0:
+            full.set()
+        if full.is_set():
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return original(self, data)
 
     monkeypatch.setattr(recorder_module._RecordingFile, "write", write)
+    return armed, full
+
+
+def test_disk_full_is_reported_recording_resumes_and_finished_files_survive(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     recorder = McapRecorder(
         tmp_path, prefix="full", split_bytes=20_000, chunk_size=4_000, flush_interval_s=0.05,
         retry_interval_s=0.2,
     )
+    fill_armed, disk_full = _disk_that_fills_during_a_data_write(monkeypatch, recorder)
     imu = recorder.add_channel(imu_sample_channel())
     recorder.start()
     i = 0

@@ -1,7 +1,6 @@
 """The real daemon (`slopemap run`, its own process) against the simulated UAV on real UDP sockets:
 a whole flight gives exactly one flight with every photo, byte-identical, in a complete flight record."""
 
-import time
 
 import pytest
 
