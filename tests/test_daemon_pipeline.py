@@ -14,7 +14,7 @@ from slopemap.drivers.sim.uav import SimulatedUav
 from harness.daemon import Daemon
 from harness.net import free_udp_port
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]  # its waits add up to 420 s
 
 
 def fly_tiny_site_at_the_daemon(tmp_path):

@@ -18,8 +18,9 @@ from typing import Callable, TypeVar
 
 SCALE_ENV = "SLOPEMAP_TEST_TIMEOUT_SCALE"
 DEFAULT_SCALE = 4.0
-"""Measured: the slowest wait in the suite takes about three times as long with both cores of a
-two-core machine busy as on a quiet one; four leaves room."""
+"""Measured on a two-core machine with both cores busy and other test runs beside them: the feature
+worker (nice 10 by design, so the last to get a core) overran its 60 s bound in one run of three,
+taking up to about twice it; four leaves room for that and for slower machines."""
 
 T = TypeVar("T")
 
