@@ -14,7 +14,9 @@ from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 
 from harness.config import write_config
 from harness.daemon import Daemon
+from harness.imu_line import pause_and_wait_until_read
 from harness.mcap import read_topic
+from harness.timing import deadline, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -26,9 +28,9 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     try:
         assert daemon.wait_for("event=daemon.ready"), daemon.log()
         assert daemon.wait_for("event=imu.connected"), daemon.log()
-        time.sleep(3.0)
-        sim.pause()
-        time.sleep(0.5)
+        start = sim.frames_written
+        wait_for(lambda: sim.frames_written >= start + 300, 3.0, "three seconds of frames from the IMU")
+        pause_and_wait_until_read(sim)
         assert daemon.terminate() == 0, daemon.log()
     finally:
         if daemon.proc.poll() is None:
@@ -44,7 +46,9 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     expected = RtBinaryParser().feed(raw)
     assert len(decoded) == len(expected) >= 250
     counters = [m["counter"] for _, m in decoded]
-    assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:])), "a frame is missing"
+    gaps = [(i, a, b) for i, (a, b) in enumerate(zip(counters, counters[1:])) if (b - a) % 256 != 1]
+    assert not gaps, (f"a frame is missing: {len(gaps)} gap(s) of {len(counters)} frames, first at "
+                      f"{gaps[:3]}; the simulator could not write {sim.frames_unread} frame(s)")
     att = read_topic(files, "/imu/attitude")
     assert att and "gravity" in att[-1][1]
     g = att[-1][1]["gravity"]
@@ -99,11 +103,11 @@ def test_inspect_reads_a_file_still_being_written(tmp_path):
     daemon = Daemon(write_config(tmp_path, link))
     try:
         assert daemon.wait_for("event=imu.connected"), daemon.log()
-        time.sleep(2.5)
-        active = list((tmp_path / "data" / "recordings").glob("*.mcap.active"))
-        assert active
+        time.sleep(2.5)  # a few flushes' worth of recording
+        active = wait_for(lambda: list((tmp_path / "data" / "recordings").glob("*.mcap.active")), 2.0,
+                          "the recording being written (*.mcap.active)")
         r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "inspect", str(active[0])],
-                           capture_output=True, text=True, timeout=60)
+                           capture_output=True, text=True, timeout=deadline(60))
         assert r.returncode == 0, r.stderr
         assert "/imu/raw" in r.stdout and "/imu" in r.stdout and "unfinished" in r.stdout.lower()
         assert daemon.terminate() == 0
@@ -123,7 +127,7 @@ def test_tells_systemd_ready_and_pets_the_watchdog(tmp_path):
     daemon = Daemon(write_config(tmp_path, link), env={"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "1000000"})
     got: list[str] = []
     try:
-        end = time.monotonic() + 15
+        end = time.monotonic() + deadline(15)
         while time.monotonic() < end and got.count("WATCHDOG=1") < 3:
             try:
                 got.extend(sock.recv(4096).decode().split("\n"))
@@ -132,7 +136,7 @@ def test_tells_systemd_ready_and_pets_the_watchdog(tmp_path):
         assert "READY=1" in got, (got, daemon.log())
         assert got.count("WATCHDOG=1") >= 3
         assert daemon.terminate() == 0
-        end = time.monotonic() + 3
+        end = time.monotonic() + deadline(3)
         while time.monotonic() < end and "STOPPING=1" not in got:
             try:
                 got.extend(sock.recv(4096).decode().split("\n"))
@@ -150,7 +154,7 @@ def test_bad_config_does_not_start(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[imu]\nprotocol = \"nmea\"\n")
     r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "run", "--config", str(cfg)],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=deadline(60))
     assert r.returncode == 2
     assert "imu.protocol" in r.stderr and "imu.port" in r.stderr
 
