@@ -19,6 +19,7 @@ import zlib
 from pathlib import Path
 from typing import Callable
 
+from slopemap.core.atomic import fsync_dir
 from slopemap.core.errors import SlopemapError
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
@@ -132,6 +133,7 @@ class DirectoryPhotoSource:
             tmp.unlink(missing_ok=True)
             raise PhotoSourceError(f"copy of {src} does not match the original (card removed?)")
         os.replace(tmp, dest)
+        fsync_dir(dest.parent)
 
 
 class PhotoRetriever:

@@ -88,8 +88,10 @@ detection, so an ``AdvancedSubscriber`` with ``HistoryConfig(detect_late_publish
 on declaration (this needs ``timestamping`` on, which this module sets).
 
 Files (products of a flight in ``<data_dir>/flights/<id>/``): names only, no paths. A name is
-refused (error reply) when it contains ``/``, is ``.``/``..``, starts with ``.``, holds a wildcard, is
-a symlink, or is not an existing regular file directly in that flight's folder. Large files come in
+refused (error reply) when it contains ``/``, is ``.``/``..``, starts with ``.``, names a write in
+progress (``*.tmp``, ``*.part``, ``*.part.json``, ``*.active``: `core.atomic.is_temporary`), holds a
+wildcard, is a symlink, or is not an existing regular file directly in that flight's folder; such
+names are left out of the listing too. Large files come in
 pieces: ``get <prefix>/flights/<id>/files/<name>?offset=O;length=L`` replies with bytes
 ``[O, O+L)`` as the payload (``L`` defaults to 1 MiB and is capped at 4 MiB; a piece at or past the
 end is empty) and a ``slopemap.file_piece/1`` JSON attachment: ``flight``, ``name``, ``size``,
@@ -128,6 +130,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from slopemap.core.atomic import is_temporary
 from slopemap.core.errors import SlopemapError
 
 from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne, FlightDone,
@@ -460,6 +463,8 @@ def product_name_problem(name: str) -> str | None:
         return f"{name!r}: not a file name"
     if name.startswith("."):
         return f"{name!r}: hidden and partial files are not products"
+    if is_temporary(name):
+        return f"{name!r}: a write in progress (temporary or partial file), not a product"
     if is_wildcard(name) or "\x00" in name:
         return f"{name!r}: wildcards and control characters are not allowed"
     return None

@@ -7,12 +7,12 @@ vertical correction that was decided is applied, and the model is written to ``D
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..core import atomic
 from . import correct, focal
 from .correct import MarkerFit, Sim3
 from .markers import MarkersResult
@@ -110,7 +110,6 @@ def _marker_corners_w(corners_o: dict[int, np.ndarray], layout, fit: MarkerFit, 
 
 
 def _write_model(rec, model_out: Path) -> None:
-    if model_out.exists():
-        shutil.rmtree(model_out)
-    model_out.mkdir()
-    rec.write(model_out)
+    """pycolmap writes its own files: into a temporary folder that replaces ``model/`` once fsynced."""
+    with atomic.atomic_dir(model_out) as tmp:
+        rec.write(tmp)

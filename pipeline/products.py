@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import atomic
 from . import terrain as T
 from .source import EARTH_RADIUS_M, FlightInput
 from .stages import StageRunner
@@ -46,7 +47,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> Non
     if rgb is not None:
         rgb = np.asarray(rgb).astype(np.uint8)
         arr["red"], arr["green"], arr["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    with open(path, "wb") as f:
+    with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))
         f.write(arr.tobytes())
 
@@ -95,18 +96,22 @@ def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, 
                      (33922, 12, 6, (0.0, 0.0, 0.0, lon, lat, 0.0), False),
                      (34735, 3, len(geokeys), tuple(geokeys), False),
                      (42113, 2, 4, "nan", False)]
-        tifffile.imwrite(path, data, extratags=extratags, description=description, compression=None)
+        with atomic.atomic_path(path) as tmp:
+            tifffile.imwrite(tmp, data, extratags=extratags, description=description, compression=None)
         info.update(geotiff=True, crs="EPSG:4326", corner_lat_deg=lat, corner_lon_deg=lon)
     elif tifffile is not None:
-        tifffile.imwrite(path, data, description=description)
+        with atomic.atomic_path(path) as tmp:
+            tifffile.imwrite(tmp, data, description=description)
         info["geotiff"] = False
     else:
         import cv2
 
-        cv2.imwrite(str(path), data)
+        with atomic.atomic_path(path) as tmp:
+            if not cv2.imwrite(str(tmp), data):
+                raise OSError(f"{path}: OpenCV could not write the raster")
         info["geotiff"] = False
     side = path.with_suffix(".json")
-    side.write_text(json.dumps(info, indent=1))
+    atomic.write_text(side, json.dumps(info, indent=1))
     return info
 
 
@@ -226,7 +231,7 @@ def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> N
             "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}"
             "img{max-width:100%;border:1px solid #ccc}.fail{background:#fdecea;padding:.5em}</style></head><body>"
             + "\n".join(parts) + "</body></html>")
-    path.write_text(page, encoding="utf-8")
+    atomic.write_text(path, page)
 
 
 def _html_status(r: dict) -> list[str]:
@@ -346,8 +351,9 @@ def georeference(flight: FlightInput, rec, yaw_reference: str) -> dict | None:
 
 def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
     """DIR/dem.npz: the DEM and its slope, what `slopemap measure` reads back (`load_dem`)."""
-    np.savez_compressed(path, heights=dem.heights, counts=dem.counts, x_max=dem.x_max,
-                        y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg)
+    with atomic.atomic_path(path) as tmp:
+        np.savez_compressed(tmp, heights=dem.heights, counts=dem.counts, x_max=dem.x_max,
+                            y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg)
 
 
 def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
@@ -385,5 +391,5 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
         pngs = {}
         for name, img in pictures(terrain, marker_quads_w, conf["products"]["picture_max_px"]).items():
             pngs[name] = png_bytes(img)
-            (out / f"{name}.png").write_bytes(pngs[name])
+            atomic.write_bytes(out / f"{name}.png", pngs[name])
     return ProductsResult(geo, files, pngs)

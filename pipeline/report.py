@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..core import atomic
 from .products import write_report_html
 
 if TYPE_CHECKING:
@@ -174,14 +175,12 @@ def versions() -> dict:
 
 
 def write_report(out: Path, report: PipelineReport, pictures: dict[str, bytes] | None = None) -> None:
-    """DIR/report.json (atomically) and DIR/report.html; `pictures` default to the PNGs in `out`."""
+    """DIR/report.json and DIR/report.html, each durably (`core.atomic`); `pictures` default to the PNGs in `out`."""
     out = Path(out)
     if pictures is None:
         pictures = {k: (out / f"{k}.png").read_bytes() for k in _PICTURES if (out / f"{k}.png").exists()}
     d = report.to_json_dict()
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(d, indent=1, default=_json_default, allow_nan=True))
-    tmp.replace(out / "report.json")
+    atomic.write_text(out / "report.json", json.dumps(d, indent=1, default=_json_default, allow_nan=True))
     report.path = out / "report.json"
     write_report_html(out / "report.html", d, pictures)
 
