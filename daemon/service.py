@@ -33,6 +33,7 @@ from slopemap.drivers.imu.serial_reader import SerialImuReader
 
 from ..core import schemas
 from .config import Config
+from .datalock import DataDirLock, DataDirLocked
 from .feature_warmer import FeatureWarmer
 from .jobs import PipelineJobs, summarise
 from .lifecycle import (DaemonStopping, DeviceEvent, Event, EventBus, FlightRecorded, ImuProtocol, RetentionDeleted,
@@ -97,6 +98,7 @@ class Service:
         self.warmer: FeatureWarmer | None = None
         self.publisher: Publisher | None = None
         self.store: Store | None = None
+        self.lock = DataDirLock(cfg.storage.data_dir)
         self.bus = EventBus([EventLog(log), self._on_bus_event])
         self.imu_raw: RawBatcher | None = None
         self._estimator: AttitudeEstimator | None = None
@@ -135,6 +137,7 @@ class Service:
 
     def _start(self) -> None:
         cfg = self.cfg
+        self._take_lock()
         rec_dir = self._prepare_recordings()
         # Always opened: retention must see every flight that still needs its recordings.
         self.store = Store(cfg.storage.data_dir / "slopemap.db")
@@ -153,6 +156,15 @@ class Service:
             self._start_publisher()
         if cfg.imu.enabled:
             self._start_imu_reader()
+
+    def _take_lock(self) -> None:
+        """Before anything is opened: a second daemon on this data folder would split every record."""
+        try:
+            self.lock.acquire()
+        except DataDirLocked as e:
+            raise StartupError(str(e)) from e
+        except OSError as e:
+            raise StartupError(f"cannot lock the data folder {self.lock.path}: {e.strerror or e}") from e
 
     def _prepare_recordings(self) -> Path:
         """The recordings folder, with room to record in and every leftover ``.active`` file recovered."""
@@ -212,6 +224,7 @@ class Service:
             self.uav = UavService(cfg, self.recorder, self.store, bus=self.bus, recordings_dir=rec_dir)
             self.uav.link.open()
         except (OSError, ValueError) as e:
+            self.uav = None  # never started: nothing of it to stop
             raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
         if self.warmer is not None:
             self.bus.add_listener(self.warmer)
@@ -326,6 +339,7 @@ class Service:
             self.publisher.close()
         if self.store is not None:
             self.store.close()
+        self.lock.release()
 
     # -- data path (reader thread) -------------------------------------------------------------
     def _on_imu_bytes(self, data: bytes, t_ns: int) -> None:

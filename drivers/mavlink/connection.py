@@ -3,11 +3,14 @@
 Works with any pymavlink URL (``udpin:0.0.0.0:14550``, ``udpout:host:port``, ``tcp:host:port``,
 ``/dev/ttyUSB0,57600``). Every frame that arrives is handed out raw (the exact wire bytes, corrupt
 ones included) before it is interpreted, so a decoding bug never loses what was received.
-Vehicle and autopilot type are not filtered on: some autopilots say GENERIC.
+Vehicle and autopilot type are not filtered on: some autopilots say GENERIC. A listening UDP
+socket (``udpin:``, ``udp:``) is bound without SO_REUSEADDR (`ExclusiveUdpIn`): a second listener on
+the port is refused with EADDRINUSE instead of silently taking every datagram.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import select
 import socket
@@ -51,6 +54,55 @@ def parse_url(url: str) -> tuple[str, dict]:
         return url, {"baud": 57600}
     raise ValueError(f"MAVLink URL {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
                      "or /dev/DEVICE,BAUD")
+
+
+def bind_udp_exclusive(host: str, port: int) -> socket.socket:
+    """A UDP socket bound to (host, port) *without* SO_REUSEADDR, so a second bind of the port (a
+    second daemon, or anything else listening for the UAV) fails loudly instead of silently taking
+    every datagram from the first."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        if e.errno == errno.EADDRINUSE:
+            raise OSError(errno.EADDRINUSE, f"UDP port {port} on {host or '0.0.0.0'} is already in use (another "
+                                            "slopemap, or another program listening for this UAV?)") from e
+        raise
+    return sock
+
+
+class ExclusiveUdpIn(mavutil.mavudp):
+    """pymavlink's ``udpin:`` connection on a socket bound without SO_REUSEADDR.
+
+    pymavlink sets SO_REUSEADDR before it binds a ``udpin:`` socket. On Linux that lets a second
+    socket bind the same port, and the kernel then delivers every datagram to the newest one: the
+    first program goes deaf with no error. Here the socket is bound first (`bind_udp_exclusive`) and
+    handed to pymavlink's own class, built as an unbound ``udpout`` and turned into a server, so its
+    behaviour (replies go to every client heard from) is unchanged."""
+
+    def __init__(self, address: str, **kwargs):
+        host, sep, port = address.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ValueError(f"UDP address {address!r}: expected HOST:PORT")
+        sock = bind_udp_exclusive(host, int(port))
+        try:
+            super().__init__(address, input=False, **kwargs)
+        except BaseException:
+            sock.close()
+            raise
+        self.port.close()
+        sock.setblocking(False)
+        self.port, self.fd, self.udp_server = sock, sock.fileno(), True
+
+
+def open_connection(device: str, **kwargs):
+    """pymavlink's connection for `device`, listening UDP sockets opened exclusively (`ExclusiveUdpIn`)."""
+    for scheme in ("udpin:", "udp:"):  # pymavlink's ``udp:`` listens too
+        if device.startswith(scheme):
+            kwargs.pop("baud", None)
+            return ExclusiveUdpIn(device[len(scheme):], **kwargs)
+    return mavutil.mavlink_connection(device, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -158,8 +210,8 @@ class MavlinkLink:
     # -- lifecycle ------------------------------------------------------------------------------
     def open(self) -> None:
         """Open the connection now, so a bad URL or a busy port fails at start-up, loudly."""
-        self._conn = mavutil.mavlink_connection(self.device, source_system=self.system_id,
-                                                source_component=self.component_id, **self._opts)
+        self._conn = open_connection(self.device, source_system=self.system_id,
+                                     source_component=self.component_id, **self._opts)
         self._conn.mav.robust_parsing = True
         sock = getattr(self._conn, "port", None)
         if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
