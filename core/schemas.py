@@ -307,6 +307,8 @@ def health_schema() -> dict[str, Any]:
             "uptime_s": _number("Seconds since the daemon started"),
             "imu_rate_hz": _number("IMU samples per second over the last period"),
             "disk_free_mib": _number("Free space in the recordings folder [MiB]"),
+            "disk_low": {"type": "boolean", "description": "Free space below disk_low_mib: free some soon."},
+            "disk_low_mib": _number("The disk-low threshold [MiB] (storage.disk_low_mib, at least min_free_mib)"),
             "recorder": {
                 "type": "object",
                 "description": "Recorder counters (McapRecorder.snapshot()).",

@@ -61,6 +61,9 @@ class StorageConfig:
     max_disk_use_percent: float = 90.0
     min_free_mib: float = 500.0
     """Below this much free space recording refuses to start (retention keeps the disk above it)."""
+    disk_low_mib: float = 2048.0
+    """Below this much free space (at least `min_free_mib`) health says ``disk_low`` and a
+    ``disk.low`` warning is logged: the operator's notice before the disk is full."""
 
 
 @dataclass(frozen=True)
@@ -267,7 +270,8 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"site.name: expected letters, digits, '-' or '_', got {cfg.site.name!r}")
     st = cfg.storage
     for key, val, lo in (("split_seconds", st.split_seconds, 1.0), ("split_mib", st.split_mib, 1.0),
-                         ("flush_interval_s", st.flush_interval_s, 0.05), ("min_free_mib", st.min_free_mib, 0.0)):
+                         ("flush_interval_s", st.flush_interval_s, 0.05), ("min_free_mib", st.min_free_mib, 0.0),
+                         ("disk_low_mib", st.disk_low_mib, 0.0)):
         if val < lo:
             problems.append(f"storage.{key}: must be at least {lo}, got {val}")
     if not 1 <= st.max_disk_use_percent <= 100:

@@ -43,7 +43,9 @@ class FlightState(enum.StrEnum):
     - ``armed``, ``in_air``: the flight is resumed (same id, its captures reloaded); a disarmed
       heartbeat then ends it as usual.
     - ``landed``: the photo retriever carries on downloading and re-requesting captures.
-    - ``images_complete``: the flight record is written again (the photos are all there).
+    - ``images_complete``: the flight record is written again (the photos are all there). A record
+      that cannot be written (disk full) leaves the flight here, retried with backoff: its
+      recordings stay protected from retention.
     - ``recorded``, ``queued``, ``processing``: the pipeline job runs (again); finished stages are skipped.
     - ``done``, ``failed``: nothing, until a reprocess request queues it again.
     """
@@ -237,6 +239,19 @@ class PhotoFailed(FlightEvent):
 
 
 @dataclass(frozen=True, kw_only=True)
+class PhotoWaitingForSpace(FlightEvent):
+    """A download stopped by a full disk: not an attempt, the photo stays pending. Retention runs at
+    once; the download is tried again after `retry_in_s` (growing while the disk stays full)."""
+
+    name = "photo.waiting_for_space"
+    level = "warning"
+    image_index: int
+    free_mib: float
+    retry_in_s: float
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
 class ImagesComplete(FlightEvent):
     name = "flight.images_complete"
     photos: int
@@ -257,6 +272,18 @@ class FlightRecorded(FlightEvent):
 
     def fields(self) -> dict[str, Any]:
         return {**super().fields(), "path": str(self.path)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightRecordRetry(FlightEvent):
+    """The flight record could not be written; the flight stays ``images_complete`` (so retention
+    keeps the recordings it is made from) and the record is tried again after `retry_in_s`."""
+
+    name = "flight.record_retry"
+    level = "warning"
+    attempt: int
+    retry_in_s: float
+    reason: str
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -346,6 +373,24 @@ class RetentionDeleted(Event):
 
     def fields(self) -> dict[str, Any]:
         return {"kind": self.kind, "path": self.path, "bytes": self.size}
+
+
+@dataclass(frozen=True, kw_only=True)
+class DiskLow(Event):
+    """Free space fell below ``storage.disk_low_mib``: still recording, but free some space before
+    ``storage.min_free_mib`` is reached."""
+
+    name = "disk.low"
+    level = "warning"
+    free_mib: float
+    threshold_mib: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class DiskOk(Event):
+    name = "disk.ok"
+    free_mib: float
+    threshold_mib: float
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -5,10 +5,17 @@ One worker thread. It asks the camera again for capture messages that never arri
 from a mounted SD card folder), and marks a photo done only after its size and CRC32 checked out.
 State lives in the store, so a restarted daemon picks up exactly where it stopped; the FTP client
 keeps partial files so an interrupted download resumes rather than restarts.
+
+A full disk is not the photo's fault: a download that hits ENOSPC is not counted as an attempt. The
+photo stays pending, a `PhotoWaitingForSpace` event has the service run retention at once, and the
+download is tried again with a growing backoff for as long as the disk stays full. A photo fails
+only for reasons space cannot fix. Its ``.part`` files (kept for a resume) go once it is done or
+given up, never before.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import re
@@ -24,7 +31,7 @@ from slopemap.core.errors import SlopemapError
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
 from .lifecycle import (COLLECTING_STATES, EventBus, FlightState, ImagesComplete, PhotoCaptureRequested,
-                        PhotoDownloaded, PhotoFailed, PhotoRetry)
+                        PhotoDownloaded, PhotoFailed, PhotoRetry, PhotoWaitingForSpace)
 from .store import CaptureRow, Store
 
 log = logging.getLogger(__name__)
@@ -49,6 +56,23 @@ def parse_file_url(url: str, default_component: int) -> tuple[int, str]:
 def local_photo_name(cap: CameraImageCaptured) -> str:
     base = re.sub(r"[^A-Za-z0-9._-]", "_", os.path.basename(cap.file_url.rstrip("/")) or "photo.jpg")
     return f"{cap.image_index:04d}_{base}"
+
+
+def is_disk_full(exc: BaseException | None) -> bool:
+    """Whether `exc` (or what caused it) is the disk being full, which waiting for space fixes."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def discard_partial(dest: Path) -> None:
+    """A photo's download leftovers (``.part`` and its resume state), once it is done or given up."""
+    for suffix in (".part", ".part.json"):
+        dest.with_name(dest.name + suffix).unlink(missing_ok=True)
 
 
 def file_crc32(path: Path) -> tuple[int, int]:
@@ -142,7 +166,7 @@ class PhotoRetriever:
     def __init__(self, store: Store, flights_dir: Path, source, *, bus: EventBus,
                  on_images_complete: Callable[[str], None], request_missing: Callable[[int, int], None] | None = None,
                  max_attempts: int = 6, missing_request_interval_s: float = 2.0, max_missing_requests: int = 8,
-                 retry_backoff_s: float = 2.0):
+                 retry_backoff_s: float = 2.0, space_backoff_s: float = 1.0, space_backoff_max_s: float = 30.0):
         self.store = store
         self.flights_dir = flights_dir
         self.source = source
@@ -153,6 +177,9 @@ class PhotoRetriever:
         self.missing_request_interval_s = missing_request_interval_s
         self.max_missing_requests = max_missing_requests
         self.retry_backoff_s = retry_backoff_s
+        self.space_backoff_s = space_backoff_s
+        self.space_backoff_max_s = space_backoff_max_s
+        self._space_waits: dict[tuple[str, int], int] = {}
         self._requests: dict[tuple[str, int], tuple[int, float]] = {}
         self._retry_at: dict[tuple[str, int], float] = {}
         self._wake = threading.Event()
@@ -229,27 +256,51 @@ class PhotoRetriever:
     def _fetch(self, flight_id: str, row: CaptureRow, total: int) -> None:
         cap = row.capture
         photos = self.flights_dir / flight_id / "photos"
-        photos.mkdir(parents=True, exist_ok=True)
         dest = photos / local_photo_name(cap)
         key = (flight_id, row.image_index)
         t0 = time.monotonic()
         try:
+            photos.mkdir(parents=True, exist_ok=True)
             if not dest.exists():
                 self.source.fetch(cap, dest, self._stop)
             size, crc = file_crc32(dest)
         except Exception as e:  # every failure is retried, then reported; never marked done
-            give_up = row.attempts + 1 >= self.max_attempts
-            self.store.photo_attempt_failed(flight_id, row.image_index, f"{type(e).__name__}: {e}", give_up)
-            self._retry_at[key] = time.monotonic() + self.retry_backoff_s * (row.attempts + 1)
-            kind = PhotoFailed if give_up else PhotoRetry
-            self.bus.publish(kind(flight=flight_id, image_index=row.image_index, attempt=row.attempts + 1,
-                                  reason=f"{type(e).__name__}: {e}"))
+            if is_disk_full(e):
+                self._wait_for_space(flight_id, row.image_index, photos, e)
+            else:
+                self._attempt_failed(flight_id, row, dest, e)
             return
+        self._space_waits.pop(key, None)
         self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
+        discard_partial(dest)
         done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
         dt = time.monotonic() - t0
         self.bus.publish(PhotoDownloaded(flight=flight_id, image_index=row.image_index, size=size,
                                          seconds=round(dt, 3), done=done, total=total, path=dest))
+
+    def _attempt_failed(self, flight_id: str, row: CaptureRow, dest: Path, e: Exception) -> None:
+        key = (flight_id, row.image_index)
+        give_up = row.attempts + 1 >= self.max_attempts
+        self.store.photo_attempt_failed(flight_id, row.image_index, f"{type(e).__name__}: {e}", give_up)
+        self._retry_at[key] = time.monotonic() + self.retry_backoff_s * (row.attempts + 1)
+        if give_up:
+            discard_partial(dest)
+        kind = PhotoFailed if give_up else PhotoRetry
+        self.bus.publish(kind(flight=flight_id, image_index=row.image_index, attempt=row.attempts + 1,
+                              reason=f"{type(e).__name__}: {e}"))
+
+    def _wait_for_space(self, flight_id: str, image_index: int, photos: Path, e: Exception) -> None:
+        """The disk is full: no attempt counted, the partial file kept, the photo tried again later."""
+        key = (flight_id, image_index)
+        waits = self._space_waits[key] = self._space_waits.get(key, 0) + 1
+        delay = min(self.space_backoff_max_s, self.space_backoff_s * 2 ** (waits - 1))
+        self._retry_at[key] = time.monotonic() + delay
+        try:
+            free_mib = shutil.disk_usage(photos if photos.is_dir() else self.flights_dir).free / 2**20
+        except OSError:
+            free_mib = 0.0
+        self.bus.publish(PhotoWaitingForSpace(flight=flight_id, image_index=image_index, free_mib=round(free_mib, 1),
+                                              retry_in_s=round(delay, 2), reason=f"{type(e).__name__}: {e}"))
 
     def _maybe_complete(self, flight_id: str) -> None:
         rows = self.store.captures(flight_id)

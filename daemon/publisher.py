@@ -33,7 +33,7 @@ Every put payload carries the same envelope (query replies carry at least ``sche
 
 Per schema, beyond the envelope:
 
-- ``slopemap.health/1``: whatever the daemon measures (``uptime_s``, ``disk_free_mib``, ``recorder``
+- ``slopemap.health/1``: whatever the daemon measures (``uptime_s``, ``disk_free_mib``, ``disk_low``, ``recorder``
   {messages, bytes, dropped, queue_depth, file, error}, ``imu`` {...}, ``uav`` {...}, ``imu_rate_hz``,
   later ``jobs``), plus ``publisher`` {published, dropped, rate_limited, queue_depth, errors, queries}
   added here.
@@ -57,8 +57,10 @@ Per schema, beyond the envelope:
     PhotoCaptured            photos               captured, image_index                    -
     PhotoDownloaded          photos               downloaded, total, image_index           -
     PhotoFailed              photo_failed         image_index, [attempt], reason           -
+    PhotoWaitingForSpace     waiting_for_space    image_index, free_mib, retry_in_s, reason -
     ImagesComplete           images_complete      photos, failed                           images_complete
     FlightRecorded           recorded             path, photos, messages                   recorded
+    FlightRecordRetry        record_retry         attempt, retry_in_s, reason              -
     FlightProcessing         processing           conf                                     processing
     FlightProgress           stage                stage, percent, message                  processing
     FlightDone               done                 the summary                              done
@@ -135,8 +137,8 @@ from slopemap.core.errors import SlopemapError
 
 from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne, FlightDone,
                         FlightEvent, FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightProcessing,
-                        FlightProgress, FlightRecorded, FlightResumed, FlightStarted, FlightState, ImagesComplete,
-                        PhotoCaptured, PhotoDownloaded, PhotoFailed, job_result)
+                        FlightProgress, FlightRecorded, FlightRecordRetry, FlightResumed, FlightStarted, FlightState,
+                        ImagesComplete, PhotoCaptured, PhotoDownloaded, PhotoFailed, PhotoWaitingForSpace, job_result)
 from .logs import log_event
 
 log = logging.getLogger("slopemap.daemon.publisher")
@@ -196,8 +198,10 @@ FLIGHT_EVENT_WIRE: dict[type[FlightEvent], WireKind] = {
     PhotoDownloaded: WireKind("photos", payload=lambda e: {"downloaded": e.done, "total": e.total,
                                                            "image_index": e.image_index}),
     PhotoFailed: WireKind("photo_failed"),
+    PhotoWaitingForSpace: WireKind("waiting_for_space"),
     ImagesComplete: WireKind("images_complete", FlightState.IMAGES_COMPLETE),
     FlightRecorded: WireKind("recorded", FlightState.RECORDED),
+    FlightRecordRetry: WireKind("record_retry"),
     FlightProcessing: WireKind("processing", FlightState.PROCESSING),
     FlightProgress: WireKind("stage", FlightState.PROCESSING),
     FlightDone: WireKind("done", FlightState.DONE),

@@ -36,8 +36,9 @@ from .config import Config
 from .datalock import DataDirLock, DataDirLocked
 from .feature_warmer import FeatureWarmer
 from .jobs import PipelineJobs, summarise
-from .lifecycle import (DaemonStopping, DeviceEvent, Event, EventBus, FlightRecorded, ImuProtocol, RetentionDeleted,
-                        SimImuStarted, ZenohStarted, ZenohStartFailed, job_result)
+from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightRecorded,
+                        FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace, RetentionDeleted, SimImuStarted,
+                        ZenohStarted, ZenohStartFailed, job_result)
 from .logs import EventLog, log_event
 from .publisher import Publisher, PublisherSettings, uav_state_fields
 from .rawlog import RawBatcher
@@ -106,6 +107,9 @@ class Service:
         self.attitude: AttitudeEstimate | None = None
         self.bad_samples = 0
         self._started = time.monotonic()
+        self._retention_now = threading.Event()
+        """Set when a write hit a full disk: retention runs at the supervisor's next turn, not in 60 s."""
+        self.disk_low = False
         self._mounting = cfg.imu.mounting()
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -142,6 +146,7 @@ class Service:
         # Always opened: retention must see every flight that still needs its recordings.
         self.store = Store(cfg.storage.data_dir / "slopemap.db")
         self._retention(rec_dir)
+        self._check_free_space(rec_dir)  # after retention, which may have made the room
         self.recorder = self._open_recorder(rec_dir)
         if cfg.mavlink.enabled:
             self._open_uav(rec_dir)
@@ -174,10 +179,6 @@ class Service:
             rec_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise StartupError(f"cannot create the recordings folder {rec_dir}: {e.strerror or e}") from e
-        free_mib = shutil.disk_usage(rec_dir).free / 2**20
-        if free_mib < cfg.storage.min_free_mib:
-            raise StartupError(f"only {free_mib:.0f} MiB free in {rec_dir}, below storage.min_free_mib = "
-                               f"{cfg.storage.min_free_mib:.0f}; refusing to record (free space or lower the floor)")
         # Recovering big leftovers can take longer than systemd's start timeout: ask for more.
         self.notifier.notify("EXTEND_TIMEOUT_USEC=120000000")
         for res in recover_active_files(rec_dir):
@@ -185,6 +186,14 @@ class Service:
             log_event(log, level, "recorder.recovered", path=str(res.path), messages=res.messages,
                       quarantined=res.quarantined, reason=res.reason or "")
         return rec_dir
+
+    def _check_free_space(self, rec_dir: Path) -> None:
+        st = self.cfg.storage
+        free_mib = shutil.disk_usage(rec_dir).free / 2**20
+        if free_mib < st.min_free_mib:
+            raise StartupError(f"only {free_mib:.0f} MiB free in {rec_dir} after retention, below "
+                               f"storage.min_free_mib = {st.min_free_mib:.0f}; refusing to record (free space, "
+                               "lower storage.max_disk_use_percent so retention deletes more, or lower the floor)")
 
     def _recording_metadata(self) -> dict[str, dict[str, str]]:
         cfg = self.cfg
@@ -275,7 +284,11 @@ class Service:
             self.bus.publish(RetentionDeleted(kind=c.kind, path=str(c.path), size=c.size))
 
     def _on_bus_event(self, event: Event) -> None:
-        """The service's own bookkeeping: what was recorded and processed, and when to stop."""
+        """The service's own bookkeeping: what was recorded and processed, when to run retention, and
+        when to stop."""
+        if isinstance(event, (PhotoWaitingForSpace, FlightRecordRetry)):
+            self._retention_now.set()
+            return
         if isinstance(event, FlightRecorded):
             self.flights_recorded.append((event.flight, event.path))
             if self.jobs is None:
@@ -436,7 +449,8 @@ class Service:
             if self.uav is not None:
                 self.uav.tick()
                 self._publish_uav_state()
-            if now >= next_retention:
+            if now >= next_retention or self._retention_now.is_set():
+                self._retention_now.clear()
                 next_retention = now + RETENTION_PERIOD_S
                 self._retention(recordings_dir(self.cfg))
             if now >= next_health:
@@ -465,10 +479,22 @@ class Service:
                                "error": snap.error or ""},
                   "imu": self._reader_fields(),
                   "uav": self._uav_fields(),
-                  "disk_free_mib": round(shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20, 1)}
+                  **self._disk_fields()}
         self.recorder.write(self.ch_health, time.time_ns(), schemas.encode_json(health))
         if self.publisher is not None:
             self.publisher.publish_health(health)
+
+    def _disk_fields(self) -> dict:
+        """Free space and the ``disk_low`` state, published (``disk.low``/``disk.ok``) as it changes."""
+        st = self.cfg.storage
+        threshold = max(st.disk_low_mib, st.min_free_mib)
+        free_mib = shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20
+        low = free_mib < threshold
+        if low != self.disk_low:
+            self.disk_low = low
+            kind = DiskLow if low else DiskOk
+            self.bus.publish(kind(free_mib=round(free_mib, 1), threshold_mib=threshold))
+        return {"disk_free_mib": round(free_mib, 1), "disk_low": low, "disk_low_mib": threshold}
 
     def status_line(self) -> str:
         snap = self.recorder.snapshot()

@@ -24,11 +24,11 @@ from ..core import schemas
 from .config import Config
 from .flight_record import POST_FLIGHT_S, write_flight_record
 from .flights import Flight, FlightTracker, TrackerEvent, TrackerKind
-from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, FlightAirborne, FlightFailed,
-                        FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightResumed,
+from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, FlightAirborne,
+                        FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightRecordRetry, FlightResumed,
                         FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable, OPEN_STATES,
                         PhotoCaptured)
-from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever
+from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever, is_disk_full
 from .rawlog import RawBatcher
 from .recorder import McapRecorder
 from .store import FlightRow, Store
@@ -38,6 +38,10 @@ log = logging.getLogger("slopemap.daemon.uav")
 NOT_DECODED_TO_JSON = {"FILE_TRANSFER_PROTOCOL"}
 """Kept raw only: FTP frames are the photos themselves (recorded as images) and would cost far more
 to write as JSON arrays than everything else together."""
+
+RECORD_RETRY_FIRST_S = 5.0
+RECORD_RETRY_MAX_S = 300.0
+"""A flight record that could not be written is tried again after 5 s, 10 s, … at most every 5 min."""
 
 
 class UavService:
@@ -54,6 +58,8 @@ class UavService:
         self._recording: set[str] = set()
         """Flights whose record is being written: the start-up pass and the retriever may both reach
         one flight, and only the first writes it."""
+        self._record_attempts: dict[str, int] = {}
+        self._record_timers: dict[str, threading.Timer] = {}
         self._channels: dict[str, int] = {}
         self.camera_info: CameraInformation | None = None
         self.position: GlobalPosition | None = None
@@ -86,6 +92,8 @@ class UavService:
             self._on_images_complete(f.id)
 
     def stop(self) -> None:
+        for timer in list(self._record_timers.values()):
+            timer.cancel()
         self.retriever.stop()
         self.link.stop()
         self.raw.flush()
@@ -266,13 +274,31 @@ class UavService:
             summary = write_flight_record(row, self.store.captures(flight_id), self.recordings_dir,
                                           self.flights_dir / flight_id, extra_metadata=self._record_metadata())
         except Exception as e:
-            log.exception("flight record failed")
-            self.store.set_flight_state(flight_id, FlightState.FAILED, f"flight record could not be written: {e}")
-            self.bus.publish(FlightFailed(flight=flight_id, reason=f"flight record: {e}"))
+            self._record_failed(flight_id, e)
             return
+        self._record_attempts.pop(flight_id, None)
         self.store.set_flight_state(flight_id, FlightState.RECORDED, row.reason)
         self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
                                         messages=summary.messages))
+
+    def _record_failed(self, flight_id: str, e: Exception) -> None:
+        """Nothing is given up for a record that could not be written (a full disk, most likely): the
+        flight stays ``images_complete``, so retention keeps the recordings the record is made from;
+        the partial record goes (it only takes space) and the record is tried again with backoff."""
+        if not isinstance(e, OSError):
+            log.warning("flight %s: flight record failed", flight_id, exc_info=e)
+        try:
+            (self.flights_dir / flight_id / "flight.mcap.tmp").unlink(missing_ok=True)
+        except OSError:
+            pass
+        n = self._record_attempts[flight_id] = self._record_attempts.get(flight_id, 0) + 1
+        delay = min(RECORD_RETRY_MAX_S, RECORD_RETRY_FIRST_S * 2 ** (n - 1))
+        reason = ("disk full: " if is_disk_full(e) else "") + f"{type(e).__name__}: {e}"
+        self.bus.publish(FlightRecordRetry(flight=flight_id, attempt=n, retry_in_s=delay, reason=reason))
+        timer = threading.Timer(delay, self._on_images_complete, args=(flight_id,))
+        timer.daemon = True
+        self._record_timers[flight_id] = timer
+        timer.start()
 
     def _record_metadata(self) -> dict[str, dict[str, str]]:
         cfg = self.cfg
