@@ -70,8 +70,9 @@ def is_disk_full(exc: BaseException | None) -> bool:
 
 
 def discard_partial(dest: Path) -> None:
-    """A photo's download leftovers (``.part`` and its resume state), once it is done or given up."""
-    for suffix in (".part", ".part.json"):
+    """A photo's download leftovers (``.part``, its resume state and that state's own temporary,
+    which a full disk can leave), once it is done or given up."""
+    for suffix in (".part", ".part.json", ".part.json.tmp"):
         dest.with_name(dest.name + suffix).unlink(missing_ok=True)
 
 

@@ -53,6 +53,8 @@ log = logging.getLogger("slopemap.daemon")
 ATTITUDE_PERIOD_S = 0.1
 HEALTH_PERIOD_S = 1.0
 RETENTION_PERIOD_S = 60.0
+RETENTION_SOONEST_S = 5.0
+"""Retention asked for at once (a write hit a full disk, free space under the floor) runs at most this often."""
 VERSIONED_PACKAGES = ("slopemap", "mcap", "pyserial", "pymavlink", "pycolmap", "numpy", "imufusion",
                       "opencv-python-headless", "eclipse-zenoh")
 
@@ -449,7 +451,9 @@ class Service:
             if self.uav is not None:
                 self.uav.tick()
                 self._publish_uav_state()
-            if now >= next_retention or self._retention_now.is_set():
+            last_retention = next_retention - RETENTION_PERIOD_S
+            urgent = self._retention_now.is_set() and now - last_retention >= RETENTION_SOONEST_S
+            if now >= next_retention or urgent:
                 self._retention_now.clear()
                 next_retention = now + RETENTION_PERIOD_S
                 self._retention(recordings_dir(self.cfg))
@@ -490,6 +494,8 @@ class Service:
         threshold = max(st.disk_low_mib, st.min_free_mib)
         free_mib = shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20
         low = free_mib < threshold
+        if free_mib < st.min_free_mib:  # the recorder is about to fail, if it has not: make room now
+            self._retention_now.set()
         if low != self.disk_low:
             self.disk_low = low
             kind = DiskLow if low else DiskOk

@@ -225,3 +225,37 @@ def test_a_flight_record_that_cannot_be_written_is_kept_protected_and_retried(tm
         if daemon.proc.poll() is None:
             daemon.kill()
     check_flight(tmp_path, mission)
+
+
+def test_a_disk_filling_up_mid_flight_is_cleared_by_retention_at_once_and_every_photo_arrives(tmp_path, tmpfs):
+    data = tmpfs(tmp_path / "data", "24m")
+    mission = survey_mission(6, seed=9, photo_interval_s=0.5)
+    port = free_udp_port()
+    cfg = uav_config(tmp_path, port)
+    # No floor (min_free_mib = 0), so that the download, not the floor, is what finds the disk full.
+    cfg.write_text(cfg.read_text().replace("min_free_mib = 1", "min_free_mib = 0\nmax_disk_use_percent = 50"))
+    daemon = Daemon(cfg)
+    uav = None
+    try:
+        assert daemon.wait_for("event=daemon.ready"), daemon.log()
+        uav = SimulatedUav(f"udpout:127.0.0.1:{port}", mission)
+        uav.start()
+        _flight_id(daemon)
+        rec, hours = data / "recordings", 48.0
+        while shutil.disk_usage(data).free > 1.2 * MiB:  # old recordings that retention may delete
+            old_recording(rec, hours, MiB)
+            hours -= 1
+        old_recording(rec, hours, max(0, shutil.disk_usage(data).free - 40_000))
+        t_full = time.monotonic()
+        assert daemon.wait_for("event=photo.waiting_for_space", timeout=60), daemon.log()[-4000:]
+        assert daemon.wait_for("event=flight.recorded", timeout=90), daemon.log()[-4000:]
+        assert time.monotonic() - t_full < 45, "waited for the periodic retention instead of running it at once"
+        assert "event=retention.deleted" in daemon.log() and "event=photo.failed" not in daemon.log()
+        assert daemon.terminate() == 0
+    finally:
+        if uav is not None:
+            uav.stop()
+        if daemon.proc.poll() is None:
+            daemon.kill()
+    check_flight(tmp_path, mission)
+    assert not [p for p in (data / "flights").rglob("*") if ".part" in p.name]

@@ -82,7 +82,9 @@ def test_disk_full_while_recording_reports_keeps_earlier_data_and_resumes(tmp_pa
     link = tmp_path / "imu"
     sim = SimulatedImu(link, SimImuSettings()).start()
     try:
-        cfg = write_config(tmp_path, link, split_seconds=2, min_free_mib=0.5)
+        # Retention off (100 %): here the finished files must survive the failure itself (a full disk
+        # also has retention run at once; that is test_disk_full.py).
+        cfg = write_config(tmp_path, link, split_seconds=2, min_free_mib=0.5, max_disk_use_percent=100)
         daemon = Daemon(cfg)
         assert daemon.wait_for("event=imu.connected"), daemon.log()
         assert daemon.wait_for("msg=\"finished", timeout=10), daemon.log()  # one file finished
