@@ -110,7 +110,8 @@ class Service:
         self.bad_samples = 0
         self._started = time.monotonic()
         self._retention_now = threading.Event()
-        """Set when a write hit a full disk: retention runs at the supervisor's next turn, not in 60 s."""
+        """Set when a write hit a full disk or free space fell under the floor: retention runs at the
+        supervisor's next turn (at most every RETENTION_SOONEST_S), not in up to 60 s."""
         self.disk_low = False
         self._mounting = cfg.imu.mounting()
 
@@ -174,7 +175,8 @@ class Service:
             raise StartupError(f"cannot lock the data folder {self.lock.path}: {e.strerror or e}") from e
 
     def _prepare_recordings(self) -> Path:
-        """The recordings folder, with room to record in and every leftover ``.active`` file recovered."""
+        """The recordings folder, with every leftover ``.active`` file recovered (whether there is room
+        to record in is checked after the start-up retention: `_check_free_space`)."""
         cfg = self.cfg
         rec_dir = recordings_dir(cfg)
         try:
@@ -190,6 +192,7 @@ class Service:
         return rec_dir
 
     def _check_free_space(self, rec_dir: Path) -> None:
+        """Refuse to record below the floor, but only once retention has had its chance to make room."""
         st = self.cfg.storage
         free_mib = shutil.disk_usage(rec_dir).free / 2**20
         if free_mib < st.min_free_mib:

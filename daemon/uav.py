@@ -24,8 +24,8 @@ from ..core import schemas
 from .config import Config
 from .flight_record import POST_FLIGHT_S, write_flight_record
 from .flights import Flight, FlightTracker, TrackerEvent, TrackerKind
-from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, FlightAirborne,
-                        FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightRecordRetry, FlightResumed,
+from .lifecycle import (CameraCalibrationUnreadable, DeviceEvent, EventBus, FlightAirborne, FlightLanded,
+                        FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightRecordRetry, FlightResumed,
                         FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable, OPEN_STATES,
                         PhotoCaptured)
 from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever, is_disk_full
@@ -60,6 +60,7 @@ class UavService:
         one flight, and only the first writes it."""
         self._record_attempts: dict[str, int] = {}
         self._record_timers: dict[str, threading.Timer] = {}
+        """Flights whose record failed: attempts so far, and the timer of the next try."""
         self._channels: dict[str, int] = {}
         self.camera_info: CameraInformation | None = None
         self.position: GlobalPosition | None = None
@@ -277,6 +278,7 @@ class UavService:
             self._record_failed(flight_id, e)
             return
         self._record_attempts.pop(flight_id, None)
+        self._record_timers.pop(flight_id, None)
         self.store.set_flight_state(flight_id, FlightState.RECORDED, row.reason)
         self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
                                         messages=summary.messages))
