@@ -33,7 +33,7 @@ Every put payload carries the same envelope (query replies carry at least ``sche
 
 Per schema, beyond the envelope:
 
-- ``slopemap.health/1``: whatever the daemon measures (``uptime_s``, ``disk_free_mib``, ``recorder``
+- ``slopemap.health/1``: whatever the daemon measures (``uptime_s``, ``disk_free_mib``, ``disk_low``, ``recorder``
   {messages, bytes, dropped, queue_depth, file, error}, ``imu`` {...}, ``uav`` {...}, ``imu_rate_hz``,
   later ``jobs``), plus ``publisher`` {published, dropped, rate_limited, queue_depth, errors, queries}
   added here.
@@ -57,8 +57,10 @@ Per schema, beyond the envelope:
     PhotoCaptured            photos               captured, image_index                    -
     PhotoDownloaded          photos               downloaded, total, image_index           -
     PhotoFailed              photo_failed         image_index, [attempt], reason           -
+    PhotoWaitingForSpace     waiting_for_space    image_index, free_mib, retry_in_s, reason -
     ImagesComplete           images_complete      photos, failed                           images_complete
     FlightRecorded           recorded             path, photos, messages                   recorded
+    FlightRecordRetry        record_retry         attempt, retry_in_s, reason              -
     FlightProcessing         processing           conf                                     processing
     FlightProgress           stage                stage, percent, message                  processing
     FlightDone               done                 the summary                              done
@@ -88,8 +90,10 @@ detection, so an ``AdvancedSubscriber`` with ``HistoryConfig(detect_late_publish
 on declaration (this needs ``timestamping`` on, which this module sets).
 
 Files (products of a flight in ``<data_dir>/flights/<id>/``): names only, no paths. A name is
-refused (error reply) when it contains ``/``, is ``.``/``..``, starts with ``.``, holds a wildcard, is
-a symlink, or is not an existing regular file directly in that flight's folder. Large files come in
+refused (error reply) when it contains ``/``, is ``.``/``..``, starts with ``.``, names a write in
+progress (``*.tmp``, ``*.part``, ``*.part.json``, ``*.active``: `core.atomic.is_temporary`), holds a
+wildcard, is a symlink, or is not an existing regular file directly in that flight's folder; such
+names are left out of the listing too. Large files come in
 pieces: ``get <prefix>/flights/<id>/files/<name>?offset=O;length=L`` replies with bytes
 ``[O, O+L)`` as the payload (``L`` defaults to 1 MiB and is capped at 4 MiB; a piece at or past the
 end is empty) and a ``slopemap.file_piece/1`` JSON attachment: ``flight``, ``name``, ``size``,
@@ -128,12 +132,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from slopemap.core.atomic import is_temporary
 from slopemap.core.errors import SlopemapError
 
 from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne, FlightDone,
                         FlightEvent, FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightProcessing,
-                        FlightProgress, FlightRecorded, FlightResumed, FlightStarted, FlightState, ImagesComplete,
-                        PhotoCaptured, PhotoDownloaded, PhotoFailed, job_result)
+                        FlightProgress, FlightRecorded, FlightRecordRetry, FlightResumed, FlightStarted, FlightState,
+                        ImagesComplete, PhotoCaptured, PhotoDownloaded, PhotoFailed, PhotoWaitingForSpace, job_result)
 from .logs import log_event
 
 log = logging.getLogger("slopemap.daemon.publisher")
@@ -193,8 +198,10 @@ FLIGHT_EVENT_WIRE: dict[type[FlightEvent], WireKind] = {
     PhotoDownloaded: WireKind("photos", payload=lambda e: {"downloaded": e.done, "total": e.total,
                                                            "image_index": e.image_index}),
     PhotoFailed: WireKind("photo_failed"),
+    PhotoWaitingForSpace: WireKind("waiting_for_space"),
     ImagesComplete: WireKind("images_complete", FlightState.IMAGES_COMPLETE),
     FlightRecorded: WireKind("recorded", FlightState.RECORDED),
+    FlightRecordRetry: WireKind("record_retry"),
     FlightProcessing: WireKind("processing", FlightState.PROCESSING),
     FlightProgress: WireKind("stage", FlightState.PROCESSING),
     FlightDone: WireKind("done", FlightState.DONE),
@@ -460,6 +467,8 @@ def product_name_problem(name: str) -> str | None:
         return f"{name!r}: not a file name"
     if name.startswith("."):
         return f"{name!r}: hidden and partial files are not products"
+    if is_temporary(name):
+        return f"{name!r}: a write in progress (temporary or partial file), not a product"
     if is_wildcard(name) or "\x00" in name:
         return f"{name!r}: wildcards and control characters are not allowed"
     return None

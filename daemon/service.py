@@ -33,10 +33,12 @@ from slopemap.drivers.imu.serial_reader import SerialImuReader, sample_times
 
 from ..core import schemas
 from .config import Config
+from .datalock import DataDirLock, DataDirLocked
 from .feature_warmer import FeatureWarmer
 from .jobs import PipelineJobs, summarise
-from .lifecycle import (DaemonStopping, DeviceEvent, Event, EventBus, FlightRecorded, ImuProtocol, RetentionDeleted,
-                        SimImuStarted, ZenohStarted, ZenohStartFailed, job_result)
+from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightRecorded,
+                        FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace, RetentionDeleted, SimImuStarted,
+                        ZenohStarted, ZenohStartFailed, job_result)
 from .logs import EventLog, log_event
 from .publisher import Publisher, PublisherSettings, uav_state_fields
 from .rawlog import RawBatcher
@@ -52,6 +54,8 @@ log = logging.getLogger("slopemap.daemon")
 ATTITUDE_PERIOD_S = 0.1
 HEALTH_PERIOD_S = 1.0
 RETENTION_PERIOD_S = 60.0
+RETENTION_SOONEST_S = 5.0
+"""Retention asked for at once (a write hit a full disk, free space under the floor) runs at most this often."""
 VERSIONED_PACKAGES = ("slopemap", "mcap", "pyserial", "pymavlink", "pycolmap", "numpy", "imufusion",
                       "opencv-python-headless", "eclipse-zenoh")
 
@@ -98,6 +102,7 @@ class Service:
         self.warmer: FeatureWarmer | None = None
         self.publisher: Publisher | None = None
         self.store: Store | None = None
+        self.lock = DataDirLock(cfg.storage.data_dir)
         self.bus = EventBus([EventLog(log), self._on_bus_event])
         self.imu_raw: RawBatcher | None = None
         self._estimator: AttitudeEstimator | None = None
@@ -107,6 +112,10 @@ class Service:
         self.attitude: AttitudeEstimate | None = None
         self.bad_samples = 0
         self._started = time.monotonic()
+        self._retention_now = threading.Event()
+        """Set when a write hit a full disk or free space fell under the floor: retention runs at the
+        supervisor's next turn (at most every RETENTION_SOONEST_S), not in up to 60 s."""
+        self.disk_low = False
         self._mounting = cfg.imu.mounting()
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -138,12 +147,14 @@ class Service:
 
     def _start(self) -> None:
         cfg = self.cfg
+        self._take_lock()
         rec_dir = self._prepare_recordings()
         # Always opened: retention must see every flight that still needs its recordings.
         # An unreadable file is moved aside and rebuilt from flights/: recording never waits on it.
         self.store = open_store(cfg.storage.data_dir / "slopemap.db", cfg.storage.data_dir / "flights",
                                 self.bus.publish)
         self._retention(rec_dir)
+        self._check_free_space(rec_dir)  # after retention, which may have made the room
         self.recorder = self._open_recorder(rec_dir)
         if cfg.mavlink.enabled:
             self._open_uav(rec_dir)
@@ -159,18 +170,24 @@ class Service:
         if cfg.imu.enabled:
             self._start_imu_reader()
 
+    def _take_lock(self) -> None:
+        """Before anything is opened: a second daemon on this data folder would split every record."""
+        try:
+            self.lock.acquire()
+        except DataDirLocked as e:
+            raise StartupError(str(e)) from e
+        except OSError as e:
+            raise StartupError(f"cannot lock the data folder {self.lock.path}: {e.strerror or e}") from e
+
     def _prepare_recordings(self) -> Path:
-        """The recordings folder, with room to record in and every leftover ``.active`` file recovered."""
+        """The recordings folder, with every leftover ``.active`` file recovered (whether there is room
+        to record in is checked after the start-up retention: `_check_free_space`)."""
         cfg = self.cfg
         rec_dir = recordings_dir(cfg)
         try:
             rec_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise StartupError(f"cannot create the recordings folder {rec_dir}: {e.strerror or e}") from e
-        free_mib = shutil.disk_usage(rec_dir).free / 2**20
-        if free_mib < cfg.storage.min_free_mib:
-            raise StartupError(f"only {free_mib:.0f} MiB free in {rec_dir}, below storage.min_free_mib = "
-                               f"{cfg.storage.min_free_mib:.0f}; refusing to record (free space or lower the floor)")
         # Recovering big leftovers can take longer than systemd's start timeout: ask for more.
         self.notifier.notify("EXTEND_TIMEOUT_USEC=120000000")
         for res in recover_active_files(rec_dir):
@@ -178,6 +195,15 @@ class Service:
             log_event(log, level, "recorder.recovered", path=str(res.path), messages=res.messages,
                       quarantined=res.quarantined, reason=res.reason or "")
         return rec_dir
+
+    def _check_free_space(self, rec_dir: Path) -> None:
+        """Refuse to record below the floor, but only once retention has had its chance to make room."""
+        st = self.cfg.storage
+        free_mib = shutil.disk_usage(rec_dir).free / 2**20
+        if free_mib < st.min_free_mib:
+            raise StartupError(f"only {free_mib:.0f} MiB free in {rec_dir} after retention, below "
+                               f"storage.min_free_mib = {st.min_free_mib:.0f}; refusing to record (free space, "
+                               "lower storage.max_disk_use_percent so retention deletes more, or lower the floor)")
 
     def _recording_metadata(self) -> dict[str, dict[str, str]]:
         cfg = self.cfg
@@ -217,6 +243,7 @@ class Service:
             self.uav = UavService(cfg, self.recorder, self.store, bus=self.bus, recordings_dir=rec_dir)
             self.uav.link.open()
         except (OSError, ValueError) as e:
+            self.uav = None  # never started: nothing of it to stop
             raise StartupError(f"mavlink.url {cfg.mavlink.url!r}: cannot open: {e}") from e
         if self.warmer is not None:
             self.bus.add_listener(self.warmer)
@@ -268,7 +295,11 @@ class Service:
             self.bus.publish(RetentionDeleted(kind=c.kind, path=str(c.path), size=c.size))
 
     def _on_bus_event(self, event: Event) -> None:
-        """The service's own bookkeeping: what was recorded and processed, and when to stop."""
+        """The service's own bookkeeping: what was recorded and processed, when to run retention, and
+        when to stop."""
+        if isinstance(event, (PhotoWaitingForSpace, FlightRecordRetry)):
+            self._retention_now.set()
+            return
         if isinstance(event, FlightRecorded):
             self.flights_recorded.append((event.flight, event.path))
             if self.jobs is None:
@@ -332,6 +363,7 @@ class Service:
             self.publisher.close()
         if self.store is not None:
             self.store.close()
+        self.lock.release()
 
     # -- data path (reader thread) -------------------------------------------------------------
     def _on_imu_bytes(self, data: bytes, t_ns: int) -> None:
@@ -429,7 +461,10 @@ class Service:
             if self.uav is not None:
                 self.uav.tick()
                 self._publish_uav_state()
-            if now >= next_retention:
+            last_retention = next_retention - RETENTION_PERIOD_S
+            urgent = self._retention_now.is_set() and now - last_retention >= RETENTION_SOONEST_S
+            if now >= next_retention or urgent:
+                self._retention_now.clear()
                 next_retention = now + RETENTION_PERIOD_S
                 self._retention(recordings_dir(self.cfg))
             if now >= next_health:
@@ -458,10 +493,24 @@ class Service:
                                "error": snap.error or ""},
                   "imu": self._reader_fields(),
                   "uav": self._uav_fields(),
-                  "disk_free_mib": round(shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20, 1)}
+                  **self._disk_fields()}
         self.recorder.write(self.ch_health, time.time_ns(), schemas.encode_json(health))
         if self.publisher is not None:
             self.publisher.publish_health(health)
+
+    def _disk_fields(self) -> dict:
+        """Free space and the ``disk_low`` state, published (``disk.low``/``disk.ok``) as it changes."""
+        st = self.cfg.storage
+        threshold = max(st.disk_low_mib, st.min_free_mib)
+        free_mib = shutil.disk_usage(recordings_dir(self.cfg)).free / 2**20
+        low = free_mib < threshold
+        if free_mib < st.min_free_mib:  # the recorder is about to fail, if it has not: make room now
+            self._retention_now.set()
+        if low != self.disk_low:
+            self.disk_low = low
+            kind = DiskLow if low else DiskOk
+            self.bus.publish(kind(free_mib=round(free_mib, 1), threshold_mib=threshold))
+        return {"disk_free_mib": round(free_mib, 1), "disk_low": low, "disk_low_mib": threshold}
 
     def status_line(self) -> str:
         snap = self.recorder.snapshot()
