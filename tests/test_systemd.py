@@ -121,6 +121,7 @@ def _stop_path_budget_s() -> dict[str, float]:
         # The zenoh session's own close has no timeout of ours; a few seconds on a quiet network.
         "publisher": _timeouts_in(Publisher.close) + 5.0,
         "store": 0.0,
+        "lock": 0.0,  # releasing the data folder's flock
     }
 
 
