@@ -143,7 +143,7 @@ class PipelineConfig:
     """The child is killed after base + per-photo × photos seconds (counted as an attempt)."""
 
     def timeout_s(self, photos: int) -> float:
-        return self.timeout_base_s + self.timeout_per_photo_s * photos
+        return min(self.timeout_base_s + self.timeout_per_photo_s * photos, MAX_TIMEOUT_S)
 
 
 @dataclass(frozen=True)
@@ -281,17 +281,25 @@ def rotation_problem(m) -> str | None:
     return None
 
 
+MAX_TIMEOUT_S = 365 * 86400.0
+
+
 def _validate_restart_keys(cfg: Config, problems: list[str]) -> None:
     p, m = cfg.pipeline, cfg.mavlink
     if p.max_attempts < 1:
         problems.append(f"pipeline.max_attempts: must be at least 1, got {p.max_attempts}")
-    for key, val in (("pipeline.timeout_base_s", p.timeout_base_s), ("pipeline.timeout_per_photo_s",
-                     p.timeout_per_photo_s), ("mavlink.open_flight_timeout_s", m.open_flight_timeout_s),
+    if p.timeout_base_s <= 0:
+        problems.append(f"pipeline.timeout_base_s: must be positive, got {p.timeout_base_s}")
+    for key, val in (("pipeline.timeout_per_photo_s", p.timeout_per_photo_s),
+                     ("mavlink.open_flight_timeout_s", m.open_flight_timeout_s),
                      ("mavlink.clock_offset_warn_s", m.clock_offset_warn_s)):
         if val < 0:
             problems.append(f"{key}: must be 0 or positive, got {val}")
-    if p.timeout_base_s <= 0:
-        problems.append(f"pipeline.timeout_base_s: must be positive, got {p.timeout_base_s}")
+    # The timeouts become threading.Timer intervals: past TIMEOUT_MAX the timer thread dies.
+    for key, val in (("pipeline.timeout_base_s", p.timeout_base_s), ("pipeline.timeout_per_photo_s",
+                     p.timeout_per_photo_s), ("mavlink.open_flight_timeout_s", m.open_flight_timeout_s)):
+        if val > MAX_TIMEOUT_S:
+            problems.append(f"{key}: at most {MAX_TIMEOUT_S:.0f} s (a year), got {val}")
 
 
 def _validate(cfg: Config, present: dict, problems: list[str]) -> None:

@@ -145,8 +145,9 @@ class FlightTracker:
         self._last_heard = (t_ns, t_ns if mono_ns is None else mono_ns)
 
     def resume_finished(self, flight: Flight) -> None:
-        """A landed flight still collecting photos: a re-requested capture answered now joins it."""
-        self.system_id = flight.system_id if self.system_id is None else self.system_id
+        """A landed flight still collecting photos: a re-requested capture answered now joins it.
+        It does not choose the UAV the tracker follows (the next autopilot heard does): a replacement
+        UAV with another system id must still start flights after a restart."""
         self.finished.append(flight)
         del self.finished[:-self.FINISHED_KEPT]
 

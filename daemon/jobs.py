@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from ..core.atomic import is_temporary
 from ..pipeline.report import operator_summary
 from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDone, FlightFailed,
                         FlightProcessing, FlightProgress, FlightRecorded, FlightRetry, FlightState,
@@ -34,6 +35,8 @@ from .store import Store
 log = logging.getLogger(__name__)
 
 REPROCESS_REASON = "reprocess requested"
+JOB_ERROR_PAUSE_S = 5.0
+"""How long the jobs thread waits after a job could not be run at all (the database unwritable)."""
 
 
 CHILD_NICE = 10
@@ -96,9 +99,19 @@ def spawn_low_priority(cmd: list[str], **popen_kw) -> subprocess.Popen:
     """`Popen(cmd)` for the pipeline and the feature worker: idle I/O, nice +10, first to go when
     memory runs out; a refused priority change is reported once and the child runs regardless."""
     parent_nice = os.getpriority(os.PRIO_PROCESS, 0)
-    proc = subprocess.Popen(low_priority(cmd), preexec_fn=lower_priority, **popen_kw)
+    # Its own session: a Ctrl-C meant for the daemon must not kill the child (which would count as a
+    # crashed attempt), and a kill reaches the child's own workers through its process group.
+    proc = subprocess.Popen(low_priority(cmd), preexec_fn=lower_priority, start_new_session=True, **popen_kw)
     check_lowered(proc.pid, parent_nice)
     return proc
+
+
+def signal_group(child: subprocess.Popen, sig: int) -> None:
+    """`sig` to the child and every process it started (its session's process group)."""
+    try:
+        os.killpg(child.pid, sig)
+    except ProcessLookupError:
+        pass
 
 
 def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
@@ -139,11 +152,11 @@ class PipelineJobs:
         self._wake.set()
         child = self._child
         if child is not None and child.poll() is None:
-            child.send_signal(signal.SIGTERM)
+            signal_group(child, signal.SIGTERM)
             try:  # a hung child ignores SIGTERM: it must not outlive the daemon
                 child.wait(min(timeout, self.kill_grace_s))
             except subprocess.TimeoutExpired:
-                child.kill()
+                signal_group(child, signal.SIGKILL)
         self._thread.join(timeout)
 
     @property
@@ -164,10 +177,9 @@ class PipelineJobs:
                 or not (self.flights_dir / flight_id / "flight.mcap").exists():
             return False
         try:
-            self.store.set_flight_state(flight_id, FlightState.QUEUED, REPROCESS_REASON)
+            self.store.queue_again(flight_id, REPROCESS_REASON)
         except IllegalTransition:  # it moved on since we looked
             return False
-        self.store.reset_attempts(flight_id)
         self.wake()
         return True
 
@@ -179,7 +191,13 @@ class PipelineJobs:
                 self._wake.wait(1.0)
                 self._wake.clear()
                 continue
-            self._process(pending[0].id)
+            try:
+                self._process(pending[0].id)
+            except Exception:  # noqa: BLE001 - e.g. the database on a full disk: the thread must live on
+                log.exception("pipeline job for %s could not be run; trying again in %.0f s",
+                              pending[0].id, JOB_ERROR_PAUSE_S)
+                self.current = None
+                self._stop.wait(JOB_ERROR_PAUSE_S)
 
     def _process(self, flight_id: str) -> None:
         out = self.flights_dir / flight_id
@@ -197,6 +215,9 @@ class PipelineJobs:
                 self._before_process(flight_id)
             except Exception:  # noqa: BLE001
                 log.exception("before-process hook failed for %s", flight_id)
+        if self._stop.is_set():  # told to stop while the hook ran: no child may start now
+            self.current = None
+            return
         attempt = self.store.start_attempt(flight_id)
         self.bus.publish(FlightProcessing(flight=flight_id, conf=self.conf))
         t0 = time.monotonic()
@@ -206,6 +227,8 @@ class PipelineJobs:
         except (OSError, subprocess.SubprocessError) as e:
             self._finish(flight_id, FlightState.FAILED, f"cannot start the pipeline: {e}", {})
             return
+        if self._stop.is_set():  # stop() ran while the child was being started and could not see it
+            signal_group(self._child, signal.SIGTERM)
         photos = photo_count(out)
         watchdog = ChildWatchdog(self._child, self._timeout_s(photos), self.kill_grace_s)
         rc, stderr_tail = self._follow_child(flight_id)
@@ -302,7 +325,7 @@ class PipelineJobs:
 def photo_count(out: Path) -> int:
     """Photos of a flight on disk (what its processing time scales with)."""
     try:
-        return sum(1 for p in (out / "photos").iterdir() if p.is_file() and not p.name.endswith(".part"))
+        return sum(1 for p in (out / "photos").iterdir() if p.is_file() and not is_temporary(p.name))
     except OSError:
         return 0
 
@@ -327,12 +350,12 @@ class ChildWatchdog:
             return
         self.fired = True
         log.warning("pipeline child %d ran past %.0f s: terminating it", self.child.pid, self.timeout_s)
-        self.child.terminate()
+        signal_group(self.child, signal.SIGTERM)
         try:
             self.child.wait(self.grace_s)
         except subprocess.TimeoutExpired:
             log.warning("pipeline child %d ignored SIGTERM for %.0f s: killing it", self.child.pid, self.grace_s)
-            self.child.kill()
+            signal_group(self.child, signal.SIGKILL)
 
 
 def summarise(report: dict) -> dict:

@@ -405,7 +405,8 @@ class DatabaseRebuilt(Event):
 
 @dataclass(frozen=True, kw_only=True)
 class DatabaseUnavailable(Event):
-    """Not even a new database could be created: flights are kept in memory until the next start."""
+    """The database cannot be written now (a full disk, an I/O error, no new file can be made): the
+    flights are kept in memory, from a copy of the file where it is readable, until the next start."""
 
     name = "store.unavailable"
     level = "error"

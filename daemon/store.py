@@ -95,9 +95,45 @@ class CaptureRow:
     error: str
 
 
+class CorruptDatabase(sqlite3.DatabaseError):
+    """The file's own integrity check failed."""
+
+
+CORRUPTION_CODES = frozenset({"SQLITE_NOTADB", "SQLITE_CORRUPT"})
+
+
+def is_corrupt(e: sqlite3.Error) -> bool:
+    """The file itself is damaged or foreign, as opposed to a full disk, an I/O error or a permission:
+    only then may it be moved aside (the others pass, and the file holds the flights retention needs)."""
+    return isinstance(e, CorruptDatabase) or getattr(e, "sqlite_errorname", None) in CORRUPTION_CODES
+
+
 class Store:
     """Raises `sqlite3.Error` when the file is not a usable database (`store_recovery.open_store`
     moves such a file aside and rebuilds); ``path=None`` keeps the state in memory only."""
+
+    @classmethod
+    def copy_in_memory(cls, path: Path) -> "Store":
+        """A memory-only store holding what the file at `path` holds (read-only), for a file that is
+        sound but cannot be written now (disk full, I/O error): the flights stay known to retention
+        and the jobs, and the file is left as it is for the next start."""
+        store = cls(None)
+        try:
+            store._copy_from(f"file:{path}?mode=ro")
+        except sqlite3.OperationalError:
+            # A WAL database needs room for its shared-memory file even to be read; `immutable` reads
+            # the main file alone (the last transactions of an unclean stop may be missing).
+            store._copy_from(f"file:{path}?mode=ro&immutable=1")
+        store._open_schema()
+        return store
+
+    def _copy_from(self, uri: str) -> None:
+        src = sqlite3.connect(uri, uri=True)
+        try:
+            with self._lock:
+                src.backup(self._db)
+        finally:
+            src.close()
 
     def __init__(self, path: Path | None):
         if path is not None:
@@ -117,7 +153,7 @@ class Store:
         create or extend the schema."""
         check = self._db.execute("PRAGMA quick_check").fetchone()
         if check is None or check[0] != "ok":
-            raise sqlite3.DatabaseError(f"integrity check failed: {check[0] if check else 'no answer'}")
+            raise CorruptDatabase(f"integrity check failed: {check[0] if check else 'no answer'}")
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
@@ -177,8 +213,13 @@ class Store:
         """The attempt ended cleanly without a result (the daemon was stopped): it does not count."""
         self._exec("UPDATE flights SET attempts = MAX(attempts - 1, 0) WHERE id = ?", (flight_id,))
 
-    def reset_attempts(self, flight_id: str) -> None:
-        self._exec("UPDATE flights SET attempts = 0 WHERE id = ?", (flight_id,))
+    def queue_again(self, flight_id: str, reason: str) -> None:
+        """Move to `queued` with the attempts counted from zero, in one write: the jobs thread must
+        never start an attempt in between and count it from the old number."""
+        with self._lock:
+            self._check(flight_id, FlightState.QUEUED)
+            self._db.execute("UPDATE flights SET state = ?, reason = ?, attempts = 0, updated_ns = ? WHERE id = ?",
+                             (FlightState.QUEUED.value, reason, time.time_ns(), flight_id))
 
     def unused_flight_id(self, base: str) -> str:
         """`base`, or base with a ``-2``, ``-3``… suffix when a flight already has it (two flights in

@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 
 from ..core import flight_record as fr
 from .lifecycle import DatabaseRebuilt, DatabaseUnavailable, Event, FlightState
-from .store import Store
+from .store import Store, is_corrupt
 
 log = logging.getLogger(__name__)
 
@@ -33,10 +33,17 @@ NOT_RECORDED_REASON = ("found again after the database was lost, before its flig
 
 
 def open_store(path: Path, flights_dir: Path, publish: Callable[[Event], None]) -> Store:
-    """The store at `path`; an unusable file is moved aside and a new one rebuilt from `flights_dir`."""
+    """The store at `path`; a corrupt file is moved aside and a new one rebuilt from `flights_dir`.
+
+    A sound file that cannot be opened for writing (a full disk, an I/O error) is never moved: the
+    daemon runs on a memory copy of it (`DatabaseUnavailable`) and the next start uses the file again.
+    """
+    existed = path.exists() and path.stat().st_size > 0
     try:
         return Store(path)
     except sqlite3.Error as e:
+        if not is_corrupt(e):
+            return _unwritable(path, existed, f"{path}: {e}", publish)
         reason = f"{path}: {e}"
     moved = _move_aside(path)
     try:
@@ -46,6 +53,23 @@ def open_store(path: Path, flights_dir: Path, publish: Callable[[Event], None]) 
         store = Store(None)
     found = rebuild_from_flights(store, flights_dir)
     publish(DatabaseRebuilt(reason=reason, moved_to=str(moved or ""), flights=found))
+    return store
+
+
+def _unwritable(path: Path, existed: bool, reason: str, publish: Callable[[Event], None]) -> Store:
+    """Memory only, from a read-only copy of the file when it had one; a file this attempt created
+    (empty) is removed, so that the next start does not take it for a database with no flights."""
+    if not existed:
+        for suffix in ("", "-wal", "-shm"):
+            path.with_name(path.name + suffix).unlink(missing_ok=True)
+        publish(DatabaseUnavailable(reason=f"{reason}; flights are kept in memory until the next start"))
+        return Store(None)
+    try:
+        store = Store.copy_in_memory(path)
+    except sqlite3.Error as e:
+        publish(DatabaseUnavailable(reason=f"{reason}; not even readable ({e}): flights kept in memory only"))
+        return Store(None)
+    publish(DatabaseUnavailable(reason=f"{reason}; running on a copy in memory, the file is left as it is"))
     return store
 
 

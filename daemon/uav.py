@@ -325,12 +325,13 @@ class UavService:
         try:
             summary = write_flight_record(row, self.store.captures(flight_id), self.recordings_dir,
                                           self.flights_dir / flight_id, extra_metadata=self._record_metadata())
+            # Inside the try: a database on the disk the record just filled must retry like the record.
+            self.store.set_flight_state(flight_id, FlightState.RECORDED, row.reason)
         except Exception as e:
             self._record_failed(flight_id, e)
             return
         self._record_attempts.pop(flight_id, None)
         self._record_timers.pop(flight_id, None)
-        self.store.set_flight_state(flight_id, FlightState.RECORDED, row.reason)
         self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
                                         messages=summary.messages))
 

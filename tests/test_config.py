@@ -98,3 +98,16 @@ def test_a_missing_marker_layout_file_is_named(tmp_path):
     assert "machine.marker_layout" in str(e.value) and "markers.toml" in str(e.value)
     (tmp_path / "markers.toml").write_text('dictionary = "DICT_4X4_50"\n')
     assert load_config(f).machine.marker_layout == tmp_path / "markers.toml"
+
+
+def test_restart_timeouts_are_bounded_and_each_problem_said_once():
+    data = {"imu": {"enabled": False},
+            "pipeline": {"timeout_base_s": -5, "timeout_per_photo_s": 1e10, "max_attempts": 0},
+            "mavlink": {"open_flight_timeout_s": 1e12}}
+    with pytest.raises(ConfigError) as e:
+        parse_config(data)
+    text = str(e.value)
+    assert text.count("pipeline.timeout_base_s") == 1, text
+    for key in ("pipeline.timeout_per_photo_s: at most", "mavlink.open_flight_timeout_s: at most",
+                "pipeline.max_attempts"):
+        assert key in text, text

@@ -26,6 +26,7 @@ from slopemap.daemon.lifecycle import (EventBus, FlightState, ImagesComplete, Ph
 from slopemap.daemon.photos import DirectoryPhotoSource, PhotoRetriever
 from slopemap.daemon.retention import apply_retention
 from slopemap.daemon.store import Store
+from slopemap.daemon.store_recovery import open_store
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
@@ -259,3 +260,34 @@ def test_a_disk_filling_up_mid_flight_is_cleared_by_retention_at_once_and_every_
             daemon.kill()
     check_flight(tmp_path, mission)
     assert not [p for p in (data / "flights").rglob("*") if ".part" in p.name]
+
+
+def test_a_sound_database_on_a_full_disk_is_kept_not_moved_aside(tmp_path, tmpfs):
+    """A full disk is not a corrupt file: moving it aside would lose the flights that protect their
+    recordings from retention. The daemon runs on a copy in memory and leaves the file for next time."""
+    disk = tmpfs(tmp_path / "disk", "4M")
+    db = disk / "slopemap.db"
+    store = Store(db)
+    store.upsert_flight(id="F1", system_id=1, start_ns=time.time_ns(), state=FlightState.LANDED)
+    store.close()
+    fill(disk, 0)
+    events = []
+    kept = open_store(db, disk / "flights", events.append)
+    try:
+        assert kept.flight("F1") is not None and kept.flight("F1").state == FlightState.LANDED
+        assert [type(e).__name__ for e in events] == ["DatabaseUnavailable"], events
+        assert not list(disk.glob("slopemap.db.corrupt-*"))
+        assert db.stat().st_size > 0
+    finally:
+        kept.close()
+
+
+def test_a_database_that_cannot_be_created_leaves_no_empty_file(tmp_path, tmpfs):
+    """An empty file left by a failed create would be opened next time as a database with no flights."""
+    disk = tmpfs(tmp_path / "disk", "1M")
+    fill(disk, 0)
+    events = []
+    store = open_store(disk / "slopemap.db", disk / "flights", events.append)
+    store.close()
+    assert [type(e).__name__ for e in events] == ["DatabaseUnavailable"], events
+    assert not (disk / "slopemap.db").exists()

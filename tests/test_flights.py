@@ -226,6 +226,14 @@ def test_a_capture_re_requested_after_a_restart_joins_its_landed_flight_not_the_
     assert old.missing_indexes() == [] and sorted(tr.flight.captures) == [14]
 
 
+def test_a_landed_flight_resumed_after_a_restart_does_not_hide_a_replacement_uav():
+    tr = FlightTracker()
+    tr.resume_finished(Flight("OLD", 1, 0, end_ns=100 * S, state=FlightState.LANDED, image_count_at_start=0,
+                              image_count_at_end=3, captures={0: cap(0)}))
+    kinds = [e.kind for e in tr.on_heartbeat(hb(True, sysid=2), 200 * S)]
+    assert kinds == ["started"] and tr.flight.system_id == 2
+
+
 def test_flight_ids_get_a_suffix_on_collision():
     taken = {"20260101T000000Z-s1", "20260101T000000Z-s1-2"}
     assert unique_flight_id("20260101T000000Z-s1", taken.__contains__) == "20260101T000000Z-s1-3"

@@ -63,6 +63,15 @@ def test_sample_times_spread_a_backlog_over_the_time_since_the_last_sample():
     assert all(b > a for a, b in zip(times, times[1:]))
 
 
-def test_sample_times_keep_the_order_when_the_wall_clock_steps_back():
+def test_sample_times_keep_the_order_when_the_wall_clock_steps_back_a_little():
     times = sample_times(500, 4, PERIOD_NS, after_ns=1_000)
     assert times == [1_001, 1_002, 1_003, 1_004]
+
+
+def test_sample_times_follow_the_wall_clock_when_it_steps_back_an_hour():
+    """Not a backlog: every other channel follows the new clock, and so must the IMU, or a flight in
+    the hour after the step finds no IMU in its window (no slope)."""
+    hour = 3600 * 1_000_000_000
+    last = 10 * hour
+    times = sample_times(last - hour, 3, PERIOD_NS, after_ns=last)
+    assert times == [last - hour - 2 * PERIOD_NS, last - hour - PERIOD_NS, last - hour]

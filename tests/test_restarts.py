@@ -6,6 +6,7 @@ real daemon as a child process over a corrupt database, real UDP sockets on 127.
 
 import json
 import os
+import sqlite3
 import sys
 import threading
 import time
@@ -113,6 +114,75 @@ def test_a_clean_stop_mid_processing_is_not_a_crashed_attempt(tmp_path, monkeypa
     row = store.flight("F")
     assert row.state == FlightState.PROCESSING and row.attempts == 0
     assert wait(lambda: not _alive(int((tmp_path / "pids").read_text())), 5)  # the child did not outlive it
+    store.close()
+
+
+def test_a_ctrl_c_meant_for_the_daemon_does_not_reach_the_pipeline_child(tmp_path):
+    """The child has its own session: a terminal's SIGINT to the daemon's process group would kill it,
+    and a killed child counts as a crashed attempt (three Ctrl-Cs would fail the flight)."""
+    child = jobs_mod.spawn_low_priority([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert os.getpgid(child.pid) != os.getpgid(0) and os.getsid(child.pid) == child.pid
+    finally:
+        jobs_mod.signal_group(child, 9)
+        child.wait(10)
+
+
+def test_a_kill_reaches_the_pipeline_childs_own_workers(tmp_path):
+    pids = tmp_path / "pids"
+    code = ("import subprocess, sys, time\n"
+            f"w = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+            f"open({str(pids)!r}, 'w').write(str(w.pid))\n"
+            "time.sleep(60)\n")
+    child = jobs_mod.spawn_low_priority([sys.executable, "-c", code])
+    assert wait(lambda: pids.exists() and pids.read_text())
+    worker = int(pids.read_text())
+    jobs_mod.signal_group(child, 9)
+    child.wait(10)
+    assert wait(lambda: not _alive(worker), 10), "the child's worker outlived the kill"
+
+
+def test_the_jobs_thread_survives_a_store_that_cannot_be_written(tmp_path, monkeypatch):
+    """A database on a full disk: the job is tried again later, the thread (and the watchdog) live on."""
+    store, jobs, _ = _jobs(tmp_path)
+    store.upsert_flight(id="F", system_id=1, start_ns=0, state=FlightState.RECORDED)
+    calls = []
+
+    def full(flight_id):
+        calls.append(flight_id)
+        raise sqlite3.OperationalError("database or disk is full")
+
+    monkeypatch.setattr(store, "start_attempt", full)
+    monkeypatch.setattr(jobs_mod, "JOB_ERROR_PAUSE_S", 0.1)
+    jobs.start()
+    try:
+        assert wait(lambda: len(calls) >= 2), "the job was not tried again"
+        assert jobs.alive
+    finally:
+        jobs.stop()
+        store.close()
+
+
+def test_no_pipeline_child_starts_once_the_daemon_is_stopping(tmp_path, monkeypatch):
+    """stop() during the feature warmer's hand-over (up to seconds): the child must not start after."""
+    started = []
+    monkeypatch.setattr(jobs_mod, "spawn_low_priority", lambda *a, **k: started.append(a) or 1 / 0)
+    in_hook, release = threading.Event(), threading.Event()
+
+    def hook(flight_id):
+        in_hook.set()
+        release.wait(10)
+
+    store, jobs, _ = _jobs(tmp_path, before_process=hook)
+    store.upsert_flight(id="F", system_id=1, start_ns=0, state=FlightState.RECORDED)
+    jobs.start()
+    assert in_hook.wait(10)
+    stopper = threading.Thread(target=jobs.stop, kwargs={"timeout": 10})
+    stopper.start()
+    assert wait(lambda: jobs._stop.is_set(), 5)
+    release.set()
+    stopper.join(15)
+    assert not started and store.flight("F").state == FlightState.RECORDED and store.flight("F").attempts == 0
     store.close()
 
 

@@ -40,6 +40,10 @@ class ReaderStats:
     """Updated every read loop, data or not: the watchdog's sign of life."""
 
 
+CLOCK_STEP_NS = 1_000_000_000
+"""A read this far before the previous sample means the wall clock was stepped back."""
+
+
 def sample_times(read_ns: int, count: int, period_ns: int, after_ns: int | None = None) -> list[int]:
     """Host times for the `count` samples of one read made at `read_ns`, each later than `after_ns`
     (the time given to the last sample of the previous read).
@@ -50,14 +54,18 @@ def sample_times(read_ns: int, count: int, period_ns: int, after_ns: int | None 
     and this one, and stamping back at the nominal rate would put them before samples already
     recorded, so a recording read in time order would have them out of order. Such a read is
     spread evenly over the time since the previous sample instead; times never go backwards.
+
+    A read more than `CLOCK_STEP_NS` before the previous sample is not a backlog but the wall clock
+    stepped back (no RTC, NTP catching up): the samples follow the new clock like every other channel,
+    or a flight flown in the hour after the step would find no IMU inside its window.
     """
     if count <= 0:
         return []
     first = read_ns - (count - 1) * period_ns
-    if after_ns is None or first > after_ns:
+    if after_ns is None or first > after_ns or read_ns < after_ns - CLOCK_STEP_NS:
         return [first + i * period_ns for i in range(count)]
     span = read_ns - after_ns
-    if span < count:  # the wall clock stepped back: keep the order, one nanosecond apart
+    if span < count:  # a small step back: keep the order, one nanosecond apart
         return [after_ns + i + 1 for i in range(count)]
     return [after_ns + (i + 1) * span // count for i in range(count)]
 
