@@ -46,10 +46,16 @@ def recording_span(path: Path) -> tuple[int, int] | None:
 
 
 def plan_retention(candidates: list[Candidate], protected: list[tuple[int, int]], *, used_bytes: int,
-                   total_bytes: int, max_use_percent: float) -> list[Candidate]:
-    """What to delete, oldest first, so that use falls to `max_use_percent`; protected windows kept."""
+                   total_bytes: int, max_use_percent: float, free_bytes: int | None = None,
+                   min_free_bytes: int = 0) -> list[Candidate]:
+    """What to delete, oldest first, so that use falls to `max_use_percent` and free space rises to
+    `min_free_bytes`; protected windows kept.
+
+    The free-space floor counts on its own: on a small card, with reserved blocks, or with a high
+    percentage, a disk can be under the percentage and still too full to record."""
     limit = total_bytes * max_use_percent / 100.0
-    excess = used_bytes - limit
+    free = total_bytes - used_bytes if free_bytes is None else free_bytes
+    excess = max(used_bytes - limit, min_free_bytes - free)
     if excess <= 0:
         return []
 
@@ -72,7 +78,7 @@ def _folder_size(path: Path) -> int:
 
 
 def apply_retention(recordings: Path, flights_dir: Path, store: Store | None, *, max_use_percent: float,
-                    now_ns: int | None = None) -> list[Candidate]:
+                    min_free_bytes: int = 0, now_ns: int | None = None) -> list[Candidate]:
     """Delete what `plan_retention` chooses; returns what was deleted (each also logged)."""
     now_ns = time.time_ns() if now_ns is None else now_ns
     usage = shutil.disk_usage(recordings)
@@ -91,15 +97,15 @@ def apply_retention(recordings: Path, flights_dir: Path, store: Store | None, *,
                 candidates.append(Candidate(flights_dir / f.id, _folder_size(flights_dir / f.id), f.start_ns, end,
                                             "flight"))
     plan = plan_retention(candidates, protected, used_bytes=usage.used, total_bytes=usage.total,
-                          max_use_percent=max_use_percent)
+                          max_use_percent=max_use_percent, free_bytes=usage.free, min_free_bytes=min_free_bytes)
     for c in plan:
         try:
             if c.kind == "flight":
                 shutil.rmtree(c.path)
             else:
                 c.path.unlink()
-            log.warning("retention: deleted %s %s (%.1f MiB) to keep the disk under %g %%", c.kind, c.path,
-                        c.size / 2**20, max_use_percent)
+            log.warning("retention: deleted %s %s (%.1f MiB) to keep the disk under %g %% and %.0f MiB free",
+                        c.kind, c.path, c.size / 2**20, max_use_percent, min_free_bytes / 2**20)
         except OSError as e:
             log.error("retention: cannot delete %s: %s", c.path, e)
     return plan

@@ -286,8 +286,11 @@ class Service:
 
     def _retention(self, rec_dir: Path) -> None:
         try:
-            deleted = apply_retention(rec_dir, self.cfg.storage.data_dir / "flights", self.store,
-                                      max_use_percent=self.cfg.storage.max_disk_use_percent)
+            st = self.cfg.storage
+            # Up to a quarter above the floor, so that one more minute of recording does not cross it again.
+            deleted = apply_retention(rec_dir, st.data_dir / "flights", self.store,
+                                      max_use_percent=st.max_disk_use_percent,
+                                      min_free_bytes=int(st.min_free_mib * 1.25 * 2**20))
         except OSError as e:
             log_event(log, "error", "retention.failed", str(e))
             return

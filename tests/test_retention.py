@@ -65,3 +65,11 @@ def test_apply_retention_deletes_real_files_and_keeps_protected_ones(tmp_path):
     assert {c.path for c in deleted} == {paths[0], paths[2], flights / "f-done"}
     assert paths[1].exists() and not paths[0].exists() and not (flights / "f-done").exists()
     store.close()
+
+
+def test_retention_also_frees_space_up_to_the_floor_under_the_percentage():
+    """75 % used is under a 90 % limit, but 2 MiB free is under a 3 MiB floor: the oldest goes."""
+    cands = [rec(0, 0, 6 * MiB), rec(1, 3600, 1 * MiB)]
+    plan = plan_retention(cands, [], used_bytes=6 * MiB, total_bytes=8 * MiB, max_use_percent=90,
+                          free_bytes=2 * MiB, min_free_bytes=3 * MiB)
+    assert [c.start_ns for c in plan] == [cands[0].start_ns]
