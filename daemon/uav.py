@@ -25,7 +25,7 @@ from .config import Config
 from .flight_record import POST_FLIGHT_S, write_flight_record
 from .flights import Flight, FlightTracker, TrackerEvent, TrackerKind
 from .lifecycle import (CameraCalibrationUnreadable, ClockOffset, DeviceEvent, EventBus, FlightAirborne,
-                        FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightRecordRetry,
+                        FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightRecordRetry,
                         FlightResumed, FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable,
                         OPEN_STATES, PhotoCaptured)
 from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever, is_disk_full
@@ -41,6 +41,8 @@ to write as JSON arrays than everything else together."""
 
 RECORD_RETRY_FIRST_S = 5.0
 RECORD_RETRY_MAX_S = 300.0
+RECORD_MAX_FAILURES = 5
+"""A record failing for a reason other than space or I/O is tried this often, then the flight fails."""
 """A flight record that could not be written is tried again after 5 s, 10 s, … at most every 5 min."""
 
 
@@ -346,8 +348,16 @@ class UavService:
         except OSError:
             pass
         n = self._record_attempts[flight_id] = self._record_attempts.get(flight_id, 0) + 1
-        delay = min(RECORD_RETRY_MAX_S, RECORD_RETRY_FIRST_S * 2 ** (n - 1))
         reason = ("disk full: " if is_disk_full(e) else "") + f"{type(e).__name__}: {e}"
+        if not isinstance(e, OSError) and n >= RECORD_MAX_FAILURES:
+            # Not space, not I/O: the same bytes fail the same way. Failing it ends the protection of
+            # its recordings, so only after several tries; the photos stay in its folder.
+            self._record_attempts.pop(flight_id, None)
+            self._record_timers.pop(flight_id, None)
+            self.store.set_flight_state(flight_id, FlightState.FAILED, f"flight record could not be written: {reason}")
+            self.bus.publish(FlightFailed(flight=flight_id, reason=f"flight record: {reason}"))
+            return
+        delay = min(RECORD_RETRY_MAX_S, RECORD_RETRY_FIRST_S * 2 ** (n - 1))
         self.bus.publish(FlightRecordRetry(flight=flight_id, attempt=n, retry_in_s=delay, reason=reason))
         timer = threading.Timer(delay, self._on_images_complete, args=(flight_id,))
         timer.daemon = True

@@ -10,6 +10,7 @@ import time
 
 from harness.config import uav_config
 from harness.net import free_udp_port
+from harness.timing import wait_for
 
 from slopemap.daemon.config import load_config
 from slopemap.daemon.lifecycle import EventBus, FlightRecorded, FlightState
@@ -56,6 +57,30 @@ def test_a_flight_in_images_complete_is_recorded_by_the_first_caller(tmp_path):
         assert store.flight("F2").state == FlightState.RECORDED
         assert (uav.flights_dir / "F2" / "flight.mcap").exists()
         assert len([e for e in events if isinstance(e, FlightRecorded)]) == 1
+    finally:
+        store.close()
+        recorder.stop()
+
+
+def test_a_record_that_fails_for_a_reason_space_cannot_fix_is_failed_after_a_few_tries(tmp_path, monkeypatch):
+    """A disk-full record is retried for as long as it takes (its recordings stay protected); a record
+    whose bytes fail the same way each time must not pin those recordings for ever."""
+    from slopemap.daemon import uav as uav_mod
+    from slopemap.daemon.lifecycle import FlightFailed, FlightRecordRetry
+
+    monkeypatch.setattr(uav_mod, "RECORD_RETRY_FIRST_S", 0.01)
+    monkeypatch.setattr(uav_mod, "RECORD_MAX_FAILURES", 3)
+    monkeypatch.setattr(uav_mod, "write_flight_record", lambda *a, **k: (_ for _ in ()).throw(ValueError("bad capture")))
+    uav, store, recorder, events = _service(tmp_path)
+    try:
+        start = time.time_ns() - int(600e9)
+        store.upsert_flight(id="F3", system_id=1, start_ns=start, end_ns=start + int(60e9),
+                            state=FlightState.IMAGES_COMPLETE)
+        uav._on_images_complete("F3")
+        wait_for(lambda: store.flight("F3").state == FlightState.FAILED, 20, "the flight to be failed")
+        assert "bad capture" in store.flight("F3").reason
+        assert len([e for e in events if isinstance(e, FlightRecordRetry)]) == 2
+        assert len([e for e in events if isinstance(e, FlightFailed)]) == 1
     finally:
         store.close()
         recorder.stop()
