@@ -221,12 +221,14 @@ class Store:
             self._db.execute("UPDATE flights SET state = ?, reason = ?, attempts = 0, updated_ns = ? WHERE id = ?",
                              (FlightState.QUEUED.value, reason, time.time_ns(), flight_id))
 
-    def unused_flight_id(self, base: str) -> str:
+    def unused_flight_id(self, base: str, flights_dir: Path | None = None) -> str:
         """`base`, or base with a ``-2``, ``-3``… suffix when a flight already has it (two flights in
-        one UTC second, or a wall clock stepped back onto an older flight): never two in one row."""
+        one UTC second, or a wall clock stepped back onto an older flight): never two in one row, nor
+        one folder (a folder whose row was lost with a database still holds an older flight's photos)."""
         with self._lock:
             return unique_flight_id(base, lambda fid: self._db.execute(
-                "SELECT 1 FROM flights WHERE id = ?", (fid,)).fetchone() is not None)
+                "SELECT 1 FROM flights WHERE id = ?", (fid,)).fetchone() is not None
+                or (flights_dir is not None and (flights_dir / fid).exists()))
 
     def _check(self, flight_id: str, state: FlightState) -> None:
         """Under the lock: the transition from the stored state (a new row may start anywhere)."""

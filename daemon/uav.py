@@ -267,7 +267,7 @@ class UavService:
     def _on_flight_state(self, kind: TrackerKind, f: Flight, detail: dict) -> None:
         """Started, airborne or landed: the row follows the tracker, then the event goes out."""
         if kind == TrackerKind.STARTED:
-            f.id = self.store.unused_flight_id(f.id)  # a new flight never joins an older one's row
+            f.id = self.store.unused_flight_id(f.id, self.flights_dir)  # never an older flight's row or folder
             self._save_flight(f, FlightState.ARMED)
             self.bus.publish(FlightStarted(flight=f.id, system_id=f.system_id))
         elif kind == TrackerKind.AIRBORNE:

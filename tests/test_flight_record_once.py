@@ -84,3 +84,15 @@ def test_a_record_that_fails_for_a_reason_space_cannot_fix_is_failed_after_a_few
     finally:
         store.close()
         recorder.stop()
+
+
+def test_a_new_flight_never_takes_the_folder_of_a_flight_whose_row_was_lost(tmp_path):
+    """After a database was lost, a folder can outlive its row: its photos must not join a new flight."""
+    store = Store(tmp_path / "slopemap.db")
+    try:
+        (tmp_path / "flights" / "20261216T101500Z-s1").mkdir(parents=True)
+        store.upsert_flight(id="20261216T101500Z-s1-2", system_id=1, start_ns=0, state=FlightState.DONE)
+        assert store.unused_flight_id("20261216T101500Z-s1", tmp_path / "flights") == "20261216T101500Z-s1-3"
+        assert store.unused_flight_id("20261216T101501Z-s1", tmp_path / "flights") == "20261216T101501Z-s1"
+    finally:
+        store.close()
