@@ -274,13 +274,15 @@ class UavService:
             self._save_flight(f, FlightState.IN_AIR)
             self.bus.publish(FlightAirborne(flight=f.id, system_id=f.system_id))
         elif kind == TrackerKind.LANDED:
+            # The missing captures first: the retriever completes a `landed` flight as soon as none of
+            # its rows is pending, and would record it without the photos the link lost.
+            for idx in f.missing_indexes():
+                self.store.expect_capture(f.id, idx)
             self._save_flight(f, FlightState.LANDED, detail.get("closed"))
             self.bus.publish(FlightLanded(flight=f.id, system_id=f.system_id,
                                           duration_s=round((f.end_ns - f.start_ns) / 1e9, 1),
                                           photos=len(f.captures), expected=len(f.expected_indexes()),
                                           link_losses=f.link_losses))
-            for idx in f.missing_indexes():
-                self.store.expect_capture(f.id, idx)
             self.retriever.wake()
 
     def _on_capture(self, f: Flight, cap: CameraImageCaptured) -> None:

@@ -96,3 +96,34 @@ def test_a_new_flight_never_takes_the_folder_of_a_flight_whose_row_was_lost(tmp_
         assert store.unused_flight_id("20261216T101501Z-s1", tmp_path / "flights") == "20261216T101501Z-s1"
     finally:
         store.close()
+
+
+def test_the_photos_a_lost_link_missed_are_expected_before_the_flight_is_landed(tmp_path):
+    """The retriever records a `landed` flight as soon as none of its rows is pending: the captures the
+    camera's count says are missing must be rows by then, or the flight is recorded without them."""
+    from slopemap.daemon.flights import Flight, TrackerKind
+    from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
+
+    uav, store, recorder, _ = _service(tmp_path)
+    try:
+        t0 = time.time_ns() - int(120e9)
+        caps = {i: CameraImageCaptured(1, 100, 0, 0, 0, 35.0, 139.0, 50.0, 20.0, (1, 0, 0, 0), i, 1,
+                                       f"/DCIM/IMG_{i:04d}.JPG") for i in (0, 1, 2)}
+        f = Flight("F4", 1, t0, end_ns=t0 + int(60e9), image_count_at_start=0, image_count_at_end=5, captures=caps)
+        store.upsert_flight(id="F4", system_id=1, start_ns=t0, state=FlightState.ARMED)
+        for c in caps.values():
+            store.add_capture("F4", c)
+        seen_when_landed = []
+        upsert = store.upsert_flight
+
+        def watching(**kw):
+            if kw["state"] == FlightState.LANDED:
+                seen_when_landed.extend(r.image_index for r in store.captures(kw["id"]))
+            return upsert(**kw)
+
+        store.upsert_flight = watching
+        uav._on_flight_state(TrackerKind.LANDED, f, {})
+        assert seen_when_landed == [0, 1, 2, 3, 4]
+    finally:
+        store.close()
+        recorder.stop()
