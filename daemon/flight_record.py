@@ -20,6 +20,7 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
 from ..core import flight_record as fr
+from ..core.atomic import fsync_dir
 from ..core.flight_record import FlightRecordWriter
 from .store import CaptureRow, FlightRow
 
@@ -109,7 +110,7 @@ def write_flight_record(flight: FlightRow, captures: list[CaptureRow], recording
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, final)
-    _fsync_dir(out_dir)
+    fsync_dir(out_dir)
     return FlightRecordSummary(final, count, len(done), t0, t1)
 
 
@@ -149,10 +150,3 @@ def _add_config_metadata(w: FlightRecordWriter, flight: FlightRow,
         w.add_metadata(name, record)
 
 
-def _fsync_dir(directory: Path) -> None:
-    """Make the rename durable: a crash after it must not bring the `.tmp` name back."""
-    dir_fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)

@@ -33,6 +33,7 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from ..core.atomic import fsync_dir
 from ..core.errors import SlopemapError
 from ..core.schemas import ChannelSpec, encode_json
 
@@ -123,15 +124,6 @@ def _library_identifier() -> str:
             return "unknown"
 
     return f"slopemap/{version('slopemap')} mcap-python/{version('mcap')}"
-
-
-def _fsync_directory(directory: Path) -> None:
-    """Make a create/rename in ``directory`` survive a power cut (the entry lives in the dir)."""
-    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class _RecordingFile:
@@ -549,7 +541,7 @@ class McapRecorder:
             self._register_new_channels(opened)
             writer.flush()
             sink.fsync()
-            _fsync_directory(self.directory)
+            fsync_dir(self.directory)
         except BaseException:
             # Nothing was recorded in it yet: remove it, or retries on a full disk would leave an
             # empty .active behind every retry_interval_s.
@@ -698,7 +690,7 @@ class McapRecorder:
         final = active.with_name(active.name[: -len(ACTIVE_SUFFIX)] + FINISHED_SUFFIX)
         # Rename while still holding the lock so recovery can never pick up a half-renamed file.
         os.replace(active, final)
-        _fsync_directory(self.directory)
+        fsync_dir(self.directory)
         opened.sink.close()
         self._file = None
         with self._lock:
@@ -756,9 +748,9 @@ def _recover_one(active: Path) -> RecoveryResult | None:
                 return None
             messages, last_log_time, reason = _rewrite(source, tmp, active)
             os.replace(tmp, final)
-            _fsync_directory(active.parent)
+            fsync_dir(active.parent)
         active.unlink()
-        _fsync_directory(active.parent)
+        fsync_dir(active.parent)
     except _NothingRecoverable as exc:
         _remove_quietly(tmp)
         return _quarantine(active, str(exc))
@@ -875,7 +867,7 @@ def _quarantine(active: Path, reason: str) -> RecoveryResult:
         index += 1
     try:
         os.replace(active, target)
-        _fsync_directory(active.parent)
+        fsync_dir(active.parent)
     except OSError as exc:
         logger.error("could not quarantine %s: %s", active, exc)
         return RecoveryResult(active, active, 0, None, True, f"{reason}; quarantine failed: {exc}")
