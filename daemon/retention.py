@@ -52,7 +52,10 @@ def plan_retention(candidates: list[Candidate], protected: list[tuple[int, int]]
     `min_free_bytes`; protected windows kept.
 
     The free-space floor counts on its own: on a small card, with reserved blocks, or with a high
-    percentage, a disk can be under the percentage and still too full to record."""
+    percentage, a disk can be under the percentage and still too full to record. A `max_use_percent`
+    of 100 turns retention off: the operator keeps every file and frees space by hand."""
+    if max_use_percent >= 100:
+        return []
     limit = total_bytes * max_use_percent / 100.0
     free = total_bytes - used_bytes if free_bytes is None else free_bytes
     excess = max(used_bytes - limit, min_free_bytes - free)

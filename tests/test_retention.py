@@ -73,3 +73,9 @@ def test_retention_also_frees_space_up_to_the_floor_under_the_percentage():
     plan = plan_retention(cands, [], used_bytes=6 * MiB, total_bytes=8 * MiB, max_use_percent=90,
                           free_bytes=2 * MiB, min_free_bytes=3 * MiB)
     assert [c.start_ns for c in plan] == [cands[0].start_ns]
+
+
+def test_retention_at_100_percent_deletes_nothing_even_below_the_floor():
+    cands = [rec(0, 0, 6 * MiB)]
+    assert plan_retention(cands, [], used_bytes=8 * MiB, total_bytes=8 * MiB, max_use_percent=100,
+                          free_bytes=0, min_free_bytes=3 * MiB) == []
