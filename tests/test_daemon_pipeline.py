@@ -12,6 +12,7 @@ from slopemap.drivers.sim.imu import SimulatedImu
 from slopemap.drivers.sim.site.site import Site
 from slopemap.drivers.sim.uav import SimulatedUav
 
+from harness.config import tiny_site_config
 from harness.daemon import Daemon
 from harness.net import free_udp_port
 
@@ -25,25 +26,7 @@ def fly_tiny_site_at_the_daemon(tmp_path):
     files = site.write(tmp_path / "site")
     port = free_udp_port()
     link = tmp_path / "imu.pty"
-    cfg = tmp_path / "slopemap.toml"
-    cfg.write_text(f"""
-[site]
-name = "tinysite"
-[storage]
-data_dir = "{tmp_path / 'data'}"
-min_free_mib = 1
-[imu]
-port = "{link}"
-[mavlink]
-enabled = true
-url = "udpin:127.0.0.1:{port}"
-[images]
-camera_calibration = "{files.camera}"
-[machine]
-marker_layout = "{files.markers}"
-[pipeline]
-enabled = true
-""")
+    cfg = tiny_site_config(tmp_path, port, link, files)
     imu = SimulatedImu(link, site.imu_settings()).start()
     daemon = Daemon(cfg)
     uav = SimulatedUav(f"udpout:127.0.0.1:{port}", site.uav_mission(), time_scale=2.0)

@@ -20,6 +20,7 @@ from slopemap.drivers.sim.imu import SimulatedImu
 from slopemap.drivers.sim.site.site import Site
 from slopemap.drivers.sim.uav import SimulatedUav
 
+from harness.config import tiny_site_config
 from harness.net import free_udp_port
 from harness.sandbox import SandboxedDaemon
 
@@ -77,29 +78,6 @@ def world_dir():
     shutil.rmtree(d, ignore_errors=True)
 
 
-def _tiny_site_config(d: Path, port: int, link: Path, files) -> Path:
-    cfg = d / "slopemap.toml"
-    cfg.write_text(f"""
-[site]
-name = "tinysite"
-[storage]
-data_dir = "{d / 'data'}"
-min_free_mib = 1
-[imu]
-port = "{link}"
-[mavlink]
-enabled = true
-url = "udpin:127.0.0.1:{port}"
-[images]
-camera_calibration = "{files.camera}"
-[machine]
-marker_layout = "{files.markers}"
-[pipeline]
-enabled = true
-""")
-    return cfg
-
-
 def _user_can_run_the_daemon(user: str) -> bool:
     """The unit's user reaches this interpreter and the source (a checkout under /root would not)."""
     return _sandboxed("import slopemap.daemon.cli", user=user).returncode == 0
@@ -126,7 +104,7 @@ def test_a_flight_reaches_done_under_the_units_sandbox(world_dir, unit_user):
     files = site.write(world_dir / "site")
     (world_dir / "data").mkdir()
     port, link = free_udp_port(), world_dir / "imu.pty"
-    cfg = _tiny_site_config(world_dir, port, link, files)
+    cfg = tiny_site_config(world_dir, port, link, files)
     imu = SimulatedImu(link, site.imu_settings()).start()
     _give_to(unit_user, world_dir / "data", Path(os.path.realpath(link)))  # udev gives the unit the device
     daemon = SandboxedDaemon(UNIT, cfg, user=unit_user, env={"HOME": str(world_dir / "data")})

@@ -34,3 +34,28 @@ enabled = false      # these photos are random bytes; the pipeline has its own e
 {extra}
 """)
     return cfg
+
+
+def tiny_site_config(d: Path, port: int, link: Path, files) -> Path:
+    """A config for the simulated `tiny` site (its IMU on `link`, its UAV on UDP `port`, its camera and
+    marker files) with the pipeline on, data in `d`/data."""
+    cfg = d / "slopemap.toml"
+    cfg.write_text(f"""
+[site]
+name = "tinysite"
+[storage]
+data_dir = "{d / 'data'}"
+min_free_mib = 1
+[imu]
+port = "{link}"
+[mavlink]
+enabled = true
+url = "udpin:127.0.0.1:{port}"
+[images]
+camera_calibration = "{files.camera}"
+[machine]
+marker_layout = "{files.markers}"
+[pipeline]
+enabled = true
+""")
+    return cfg
