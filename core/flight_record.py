@@ -153,6 +153,10 @@ class FlightRecordWriter:
         ch = self.channel(channel.topic, channel.message_encoding, schema)
         self._w.add_message(ch, message.log_time, message.data, message.publish_time)
 
+    def add_message(self, channel_id: int, time_ns: int, data: bytes) -> None:
+        """Bytes as they are on a registered channel (what `copy` does; tests write damaged messages)."""
+        self._w.add_message(channel_id, time_ns, data, time_ns)
+
     def add_imu_sample(self, time_ns: int, sample: dict) -> None:
         """One `slopemap.ImuSample` (JSON) on `IMU_TOPIC`."""
         ch = self.spec_channel(schemas.imu_sample_channel(IMU_TOPIC))
@@ -184,9 +188,13 @@ class RecordedPhoto:
     time_ns: int
     """Log time of the capture message (the capture time when the camera reported one)."""
     capture: dict
-    """The capture message as written (image_index, file, bytes, crc32, time_utc_us, lat_deg, q …)."""
+    """The capture message as written (image_index, file, bytes, crc32, time_utc_us, lat_deg, q …);
+    empty when the message was not a JSON object (`problem` says so)."""
     data: bytes | None
     """The photo's bytes; None when the record has a capture message without a photo before it."""
+    problem: str | None = None
+    """Why this photo cannot be used, found while reading (a photo message that does not decode, a
+    capture that is not a JSON object); None when the messages read."""
 
 
 @dataclass(frozen=True)
@@ -215,6 +223,8 @@ class FlightRecord:
     imu: ImuSeries | None = None
     attitude: list[tuple[int, dict]] = field(default_factory=list)
     """The daemon's `slopemap.Attitude` messages, (log time, message)."""
+    bad_messages: list[str] = field(default_factory=list)
+    """IMU and attitude messages left out because they do not decode, each with its reason."""
 
     @property
     def flight(self) -> FlightMetadata:
@@ -268,27 +278,72 @@ class _ImuCollector:
 
 
 def _decode_image(data: bytes) -> bytes:
+    """The photo bytes of a foxglove.CompressedImage; `ValueError` when the message does not decode."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from google.protobuf.message import DecodeError
 
     img = CompressedImage()
-    img.ParseFromString(data)
+    try:
+        img.ParseFromString(data)
+    except DecodeError as e:
+        raise ValueError(f"photo message does not decode (foxglove.CompressedImage): {e}") from None
     return bytes(img.data)
 
 
+def _json_object(data: bytes, what: str) -> dict:
+    """A message's JSON object; `ValueError` naming `what` when it is not JSON or not an object."""
+    try:
+        obj = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{what} is not JSON: {e}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{what} is not a JSON object (got a {type(obj).__name__})")
+    return obj
+
+
+class _MessageReader:
+    """Pairs photos with captures and gathers IMU and attitude messages; a message that does not
+    decode is left out with its reason (`bad`), never the whole record."""
+
+    def __init__(self, record: FlightRecord):
+        self.record = record
+        self.pending: list[bytes | ValueError] = []
+        self.imu = _ImuCollector()
+
+    def add(self, topic: str, msg: Message) -> None:
+        if topic == IMAGE_TOPIC:
+            try:
+                self.pending.append(_decode_image(msg.data))
+            except ValueError as e:
+                self.pending.append(e)
+        elif topic == CAPTURE_TOPIC:
+            self._capture(msg)
+        else:
+            try:
+                obj = _json_object(msg.data, f"{topic} message at {msg.log_time} ns")
+            except ValueError as e:
+                self.record.bad_messages.append(str(e))
+                return
+            if topic == IMU_TOPIC:
+                self.imu.add(msg.log_time, obj)
+            else:
+                self.record.attitude.append((msg.log_time, obj))
+
+    def _capture(self, msg: Message) -> None:
+        data = self.pending.pop() if self.pending else None
+        problem = str(data) if isinstance(data, ValueError) else None
+        try:
+            capture = _json_object(msg.data, "capture message")
+        except ValueError as e:
+            capture, problem = {}, str(e)
+        self.record.photos.append(RecordedPhoto(msg.log_time, capture, None if problem else data, problem))
+
+
 def _read_messages(reader, record: FlightRecord) -> None:
-    pending_images: list[bytes] = []
-    imu = _ImuCollector()
+    r = _MessageReader(record)
     for _schema, ch, msg in reader.iter_messages(topics=list(READ_TOPICS), log_time_order=False):
-        if ch.topic == IMAGE_TOPIC:
-            pending_images.append(_decode_image(msg.data))
-        elif ch.topic == CAPTURE_TOPIC:
-            data = pending_images.pop() if pending_images else None
-            record.photos.append(RecordedPhoto(msg.log_time, json.loads(msg.data), data))
-        elif ch.topic == IMU_TOPIC:
-            imu.add(msg.log_time, json.loads(msg.data))
-        elif ch.topic == ATTITUDE_TOPIC:
-            record.attitude.append((msg.log_time, json.loads(msg.data)))
-    record.imu = imu.series()
+        r.add(ch.topic, msg)
+    record.imu = r.imu.series()
 
 
 def read_flight_record(path: str | Path) -> FlightRecord:
@@ -313,5 +368,10 @@ def read_flight_record(path: str | Path) -> FlightRecord:
 
 
 def photo_order(photos: Iterable[RecordedPhoto]) -> list[RecordedPhoto]:
-    """Photos by image index, then time: the UAV's numbering is the flight's order."""
-    return sorted(photos, key=lambda p: (p.capture.get("image_index", 0), p.time_ns))
+    """Photos by image index, then time: the UAV's numbering is the flight's order (an index that is
+    not an integer sorts as 0)."""
+    def index(p: RecordedPhoto) -> int:
+        i = p.capture.get("image_index", 0)
+        return i if isinstance(i, int) and not isinstance(i, bool) else 0
+
+    return sorted(photos, key=lambda p: (index(p), p.time_ns))

@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -27,13 +28,51 @@ from .source import from_image_folder
 __all__ = ["main_evaluate", "main_measure", "main_process", "summary_text"]
 
 
-def _triple(s: str, what: str) -> tuple[float, ...]:
+NUMERIC_OPTIONS = ("--attitude", "--from", "--to", "--slope-region")
+"""Options whose value is a list of numbers, which may start with a minus sign."""
+_NEGATIVE_VALUE = re.compile(r"-(\d|\.\d|inf|nan)", re.IGNORECASE)
+
+
+def join_negative_values(argv: list[str] | None, options=NUMERIC_OPTIONS) -> list[str]:
+    """``--attitude -5.9,-6.8,160.7`` → ``--attitude=-5.9,-6.8,160.7``, as argparse needs it.
+
+    argparse takes a word starting with "-" for an option unless it is one plain negative number, so a
+    machine on a slope (negative roll or pitch) was refused with "expected one argument". A value that
+    follows one of `options` and starts with a minus and a digit (or inf/nan, refused later with a
+    reason) is joined to its option; nothing after a "--" is touched.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--":
+            out += argv[i:]
+            break
+        if a in options and i + 1 < len(argv) and _NEGATIVE_VALUE.match(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+def _numbers(s: str, what: str, sep: str = ",") -> tuple[float, ...]:
+    """Finite numbers separated by `sep`; ValueError naming `what` otherwise (nan and inf included)."""
     try:
-        v = tuple(float(x) for x in s.split(","))
+        v = tuple(float(x) for x in s.split(sep))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{what}: expected numbers separated by commas, got {s!r}") from None
+        raise ValueError(f"{what}: expected numbers separated by {sep!r}, got {s!r}") from None
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{what}: expected finite numbers, got {s!r}")
+    return v
+
+
+def _triple(s: str, what: str) -> tuple[float, ...]:
+    v = _numbers(s, what)
     if len(v) not in (2, 3):
-        raise argparse.ArgumentTypeError(f"{what}: expected X,Y or X,Y,Z, got {s!r}")
+        raise ValueError(f"{what}: expected X,Y or X,Y,Z, got {s!r}")
     return v
 
 
@@ -71,18 +110,28 @@ def _overrides(sets: list[str]) -> dict:
     return overrides
 
 
+ATTITUDE_LIMITS_DEG = (180.0, 90.0, 360.0)
+"""|roll|, |pitch|, |yaw| at most: beyond ±90° pitch the same attitude has two names."""
+
+
 def _attitude(text: str | None) -> tuple[float, ...] | None:
     if not text:
         return None
-    v = tuple(float(x) for x in text.split(","))
+    try:
+        v = _numbers(text, "--attitude")
+    except ValueError as e:
+        raise PipelineError(f"{e} (ROLL,PITCH,YAW in degrees)", code="bad_input") from None
     if len(v) != 3:
         raise PipelineError(f"--attitude: expected ROLL,PITCH,YAW, got {text!r}", code="bad_input")
+    for name, x, lim in zip(("roll", "pitch", "yaw"), v, ATTITUDE_LIMITS_DEG):
+        if abs(x) > lim:
+            raise PipelineError(f"--attitude: {name} {x:g}° is outside ±{lim:g}°", code="bad_input")
     return v
 
 
 def main_process(argv: list[str] | None = None) -> int:
     ap = _process_parser()
-    args = ap.parse_args(argv)
+    args = ap.parse_args(join_negative_values(argv))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     try:
@@ -127,11 +176,13 @@ def summary_text(r: dict) -> str:
 
 def _polygon(s: str) -> list[tuple[float, float]]:
     pts = []
-    for part in s.split(";"):
-        x, y = (float(v) for v in part.split(","))
-        pts.append((x, y))
+    for k, part in enumerate(s.split(";")):
+        v = _numbers(part, f"--slope-region vertex {k + 1}")
+        if len(v) != 2:
+            raise ValueError(f"--slope-region vertex {k + 1}: expected x,y, got {part!r}")
+        pts.append(v)
     if len(pts) < 3:
-        raise ValueError("a polygon needs at least three x,y vertices separated by ';'")
+        raise ValueError("--slope-region: a polygon needs at least three x,y vertices separated by ';'")
     return pts
 
 
@@ -140,7 +191,7 @@ def _measure(args, dem: terrain.Dem) -> dict:
     if args.a or args.b:
         if not (args.a and args.b):
             raise ValueError("--from and --to go together")
-        pa, pb = [_with_height(_triple(v, "point"), dem) for v in (args.a, args.b)]
+        pa, pb = [_with_height(_triple(v, opt), dem) for v, opt in ((args.a, "--from"), (args.b, "--to"))]
         d = np.asarray(pb) - np.asarray(pa)
         result["distance"] = {"from": pa, "to": pb, "distance_m": terrain.distance(pa, pb),
                               "horizontal_m": float(math.hypot(d[0], d[1])), "vertical_m": float(d[2])}
@@ -170,15 +221,11 @@ def main_measure(argv: list[str] | None = None) -> int:
     ap.add_argument("--to", dest="b", help="X,Y[,Z]")
     ap.add_argument("--slope-region", help='polygon "x1,y1;x2,y2;x3,y3;..." in {W} metres')
     ap.add_argument("--json", action="store_true", help="print JSON")
-    args = ap.parse_args(argv)
+    args = ap.parse_args(join_negative_values(argv))
     try:
         dem, _ = load_dem(args.dir)
-    except (OSError, KeyError) as e:
-        print(f"{args.dir}: no DEM (dem.npz): {e}", file=sys.stderr)
-        return 1
-    try:
         result = _measure(args, dem)
-    except (ValueError, argparse.ArgumentTypeError) as e:
+    except (PipelineError, ValueError) as e:
         print(f"measure: {e}", file=sys.stderr)
         return 1
     if args.json:
@@ -208,9 +255,25 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     try:
+        _check_truth(Path(args.truth))
         ev = evaluate(args.dir, args.truth)
-    except (OSError, ValueError, KeyError, PipelineError) as e:
+    except (OSError, ValueError, PipelineError) as e:
         print(f"evaluate: {e}", file=sys.stderr)
+        return 1
+    except (KeyError, TypeError, IndexError) as e:
+        print(f"evaluate: {args.truth} or {args.dir}: unexpected content ({type(e).__name__}: {e})", file=sys.stderr)
         return 1
     print(json.dumps(ev, indent=1) if args.json else format_table(ev))
     return 0
+
+
+def _check_truth(path: Path) -> None:
+    """A simulated site's truth file, or ValueError naming what it is instead."""
+    try:
+        truth = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e})") from None
+    if not isinstance(truth, dict) or truth.get("schema") != "slopemap.sim.truth":
+        raise ValueError(f"{path}: not a slopemap simulated-site truth file (no \"schema\": \"slopemap.sim.truth\")")

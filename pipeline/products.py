@@ -16,6 +16,7 @@ import base64
 import html
 import json
 import math
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import numpy as np
 
 from ..core import atomic
 from . import terrain as T
+from .errors import InputError
 from .source import EARTH_RADIUS_M, FlightInput
 from .stages import StageRunner
 
@@ -356,10 +358,40 @@ def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
                             y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg)
 
 
+DEM_KEYS = ("heights", "counts", "x_max", "y_max", "cell_m", "slope_deg")
+
+
 def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
-    d = np.load(Path(out_dir) / "dem.npz")
-    dem = T.Dem(d["heights"], d["counts"], float(d["x_max"]), float(d["y_max"]), float(d["cell_m"]))
-    return dem, d["slope_deg"]
+    """The DEM and slope grid of a processed map; `InputError` (one line) for a missing or foreign file."""
+    path = Path(out_dir) / "dem.npz"
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            missing = [k for k in DEM_KEYS if k not in d.files]
+            if missing:
+                raise InputError(f"{path}: not a slopemap DEM (no {', '.join(missing)})", code="bad_dem")
+            arrays = {k: np.asarray(d[k]) for k in DEM_KEYS}
+    except FileNotFoundError:
+        raise InputError(f"{path}: no DEM here (run `slopemap process` first)", code="no_dem") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read: {e.strerror or e}", code="bad_dem") from None
+    except (ValueError, EOFError, zipfile.BadZipFile) as e:  # what np.load says of bytes that are no .npz
+        raise InputError(f"{path}: not a readable .npz file ({e})", code="bad_dem") from None
+    return _dem_from_arrays(arrays, path)
+
+
+def _dem_from_arrays(a: dict[str, np.ndarray], path: Path) -> tuple[T.Dem, np.ndarray]:
+    h, counts, slope = a["heights"], a["counts"], a["slope_deg"]
+    scalars = [a[k] for k in ("x_max", "y_max", "cell_m")]
+    if h.ndim != 2 or counts.shape != h.shape or slope.shape != h.shape or not all(
+            np.issubdtype(x.dtype, np.number) for x in (h, counts, slope, *scalars)):
+        raise InputError(f"{path}: not a slopemap DEM (heights, counts and slope_deg must be numeric grids of "
+                         "one shape)", code="bad_dem")
+    if any(x.size != 1 for x in scalars):
+        raise InputError(f"{path}: not a slopemap DEM (x_max, y_max, cell_m must be numbers)", code="bad_dem")
+    x_max, y_max, cell = (float(x.reshape(())) for x in scalars)
+    if not (math.isfinite(x_max) and math.isfinite(y_max) and math.isfinite(cell) and cell > 0):
+        raise InputError(f"{path}: not a slopemap DEM (x_max {x_max}, y_max {y_max}, cell_m {cell})", code="bad_dem")
+    return T.Dem(h.astype(float), counts, x_max, y_max, cell), slope.astype(float)
 
 
 def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.ndarray]:

@@ -462,6 +462,7 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     warnings: list[str] = []
     records, skipped = _photos_from_record(rec.photos, images_dir, max_pixels)
     warnings.extend(f"photo {s['name']} skipped: {s['reason']}" for s in skipped)
+    warnings.extend(_bad_message_warnings(rec.bad_messages))
     if not records:
         raise InputError(f"flight record {str(path)!r}: no usable photos (/camera/image)", code="no_images",
                          details={"skipped": skipped})
@@ -491,8 +492,7 @@ def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pi
     records: list[ImageRecord] = []
     skipped: list[dict] = []
     for k, photo in enumerate(fr.photo_order(photos)):
-        info = photo.capture
-        name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
+        name = _photo_name(photo.capture, k)
         why = _photo_problem(photo, max_pixels)
         if why:
             skipped.append({"name": name, "reason": why})
@@ -502,12 +502,35 @@ def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pi
     return records, skipped
 
 
+def _photo_name(info: dict, k: int) -> str:
+    """The photo's file name from its capture (a safe base name), else one from its index."""
+    name = os.path.basename(info["file"]) if isinstance(info.get("file"), str) else ""
+    if name in ("", ".", ".."):
+        index = info.get("image_index")
+        name = f"image_{index if isinstance(index, int) else k:04d}.jpg"
+    return name
+
+
 def _photo_problem(photo: fr.RecordedPhoto, max_pixels: int = DEFAULT_MAX_PIXELS) -> str | None:
+    """Why a recorded photo is left out (None when it is usable)."""
+    if photo.problem:
+        return photo.problem
     if photo.data is None:
         return "capture without photo data"
-    if "crc32" in photo.capture and zlib.crc32(photo.data) != int(photo.capture["crc32"]):
+    crc = photo.capture.get("crc32")
+    if crc is not None and not (isinstance(crc, int) and 0 <= crc < 2**32):
+        return f"capture crc32 {crc!r} is not a 32-bit integer"
+    if crc is not None and zlib.crc32(photo.data) != crc:
         return "CRC32 mismatch: photo damaged in the record"
     return check_jpeg(photo.data, max_pixels)
+
+
+def _bad_message_warnings(bad: list[str], show: int = 3) -> list[str]:
+    """The record's undecodable IMU/attitude messages as warnings: the first few, then a count."""
+    out = [f"message left out: {why}" for why in bad[:show]]
+    if len(bad) > show:
+        out.append(f"{len(bad) - show} more IMU/attitude message(s) left out (they do not decode)")
+    return out
 
 
 def _write_once(dest: Path, data: bytes) -> None:
@@ -518,15 +541,24 @@ def _write_once(dest: Path, data: bytes) -> None:
         os.replace(tmp, dest)
 
 
+def _number(info: dict, key: str) -> float | None:
+    """A finite number from a capture message, else None (a missing or garbled value is no prior)."""
+    v = info.get(key)
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
 def _capture_record(name: str, k: int, photo: fr.RecordedPhoto) -> ImageRecord:
     info = photo.capture
     q = info.get("q")
     qt = None
-    if isinstance(q, dict) and all(c in q for c in "wxyz"):
-        qt = tuple(float(q[c]) for c in "wxyz")
-    t = int(info["time_utc_us"]) * 1000 if info.get("time_utc_us") else photo.time_ns
-    return ImageRecord(name, int(info.get("image_index", k)), t, info.get("lat_deg"), info.get("lon_deg"),
-                       info.get("alt_amsl_m"), info.get("rel_alt_m"), qt)
+    if isinstance(q, dict) and all(_number(q, c) is not None for c in "wxyz"):
+        qt = tuple(_number(q, c) for c in "wxyz")
+    t_us = info.get("time_utc_us")
+    t = int(t_us) * 1000 if _number(info, "time_utc_us") and t_us > 0 else photo.time_ns
+    index = info.get("image_index")
+    return ImageRecord(name, index if isinstance(index, int) and not isinstance(index, bool) else k, t,
+                       _number(info, "lat_deg"), _number(info, "lon_deg"), _number(info, "alt_amsl_m"),
+                       _number(info, "rel_alt_m"), qt)
 
 
 def _layout_from_record(machine: fr.MachineMetadata, path: Path, markers_file) -> MarkerLayout:

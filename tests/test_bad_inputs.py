@@ -1,0 +1,221 @@
+"""Bad input to `slopemap process / measure / evaluate`: one line naming the problem, a non-zero exit,
+never a traceback; and what a machine on a slope gives (negative angles) is accepted."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from harness.timing import deadline
+from slopemap.core import flight_record as fr
+from slopemap.core import schemas
+from slopemap.pipeline.cli import join_negative_values
+from slopemap.pipeline.source import read_flight_record
+
+LAYOUT = """dictionary = "DICT_4X4_50"
+[[markers]]
+id = 0
+corners = [[0.1, 0.1, 1.0], [0.1, -0.1, 1.0], [-0.1, -0.1, 1.0], [-0.1, 0.1, 1.0]]
+"""
+
+
+def slopemap(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=deadline(120), cwd=cwd)
+
+
+def assert_one_line_error(r: subprocess.CompletedProcess, *words: str) -> str:
+    """Exit ≠ 0, no traceback, exactly one line on stderr, and it names the problem."""
+    assert r.returncode != 0, (r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr and "Traceback" not in r.stdout, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, r.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    return lines[0]
+
+
+def _jpeg(seed: int) -> bytes:
+    rng = np.random.default_rng(seed)
+    return cv2.imencode(".jpg", (rng.random((120, 160, 3)) * 255).astype(np.uint8))[1].tobytes()
+
+
+@pytest.fixture
+def dem_dir(tmp_path) -> Path:
+    """A processed map's dem.npz: a 20 × 20 m plane rising 0.1 m per metre northwards (x)."""
+    d = tmp_path / "map"
+    d.mkdir()
+    cell, n = 0.5, 40
+    x = 10.0 - (np.arange(n) + 0.5) * cell
+    heights = np.repeat((0.1 * x)[:, None], n, axis=1)
+    np.savez(d / "dem.npz", heights=heights, counts=np.ones((n, n), np.int32), x_max=10.0, y_max=10.0,
+             cell_m=cell, slope_deg=np.full((n, n), 5.71), aspect_deg=np.zeros((n, n)))
+    return d
+
+
+@pytest.fixture
+def folder(tmp_path) -> tuple[Path, Path]:
+    d = tmp_path / "photos"
+    d.mkdir()
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    return d, tmp_path / "markers.toml"
+
+
+# -- the machine's attitude -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("value", ["nan,inf,0", "0,nan,0", "1,2,-inf", "1,2", "a,b,c", "0,95,0"])
+def test_a_non_finite_or_malformed_attitude_is_refused(folder, tmp_path, value):
+    d, markers = folder
+    r = slopemap("process", "--images", d, "--markers", markers, "--attitude", value, "--out", tmp_path / "o")
+    assert_one_line_error(r, "--attitude")
+
+
+@pytest.mark.parametrize("form", ["separate", "joined"])
+def test_a_negative_attitude_is_accepted(folder, tmp_path, form):
+    """Both spellings get past the argument parser; the (empty) folder is what stops it."""
+    d, markers = folder
+    att = ["--attitude", "-5.9,-6.8,160.7"] if form == "separate" else ["--attitude=-5.9,-6.8,160.7"]
+    r = slopemap("process", "--images", d, "--markers", markers, *att, "--out", tmp_path / "o")
+    line = assert_one_line_error(r, "no usable photos")
+    assert "--attitude" not in line and "expected one argument" not in r.stderr
+
+
+def test_negative_values_are_joined_to_their_option_only():
+    argv = ["x.mcap", "--attitude", "-5.9,-6.8,160.7", "--from", "-1,-2", "--to", "-inf,0", "--out", "-o",
+            "--", "--attitude", "-1,0,0"]
+    assert join_negative_values(argv) == ["x.mcap", "--attitude=-5.9,-6.8,160.7", "--from=-1,-2", "--to=-inf,0",
+                                          "--out", "-o", "--", "--attitude", "-1,0,0"]
+    assert join_negative_values(["--attitude", "--out"]) == ["--attitude", "--out"]
+
+
+# -- measurements ----------------------------------------------------------------------------------
+
+def test_measure_with_negative_points_works(dem_dir):
+    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "5,-5")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("distance 10.0") and "vertical +1.000 m" in r.stdout, r.stdout
+    r = slopemap("measure", dem_dir, "--slope-region", "-6,-6;-2,-6;-2,-2;-6,-2")
+    assert r.returncode == 0, r.stderr
+    assert "region slope 5.7" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--from", "nan,nan,nan", "--to", "1,1,1"], ["--from", "finite"]),
+    (["--from", "0,0,0", "--to", "1,inf"], ["--to", "finite"]),
+    (["--from", "0,0,0"], ["--from and --to"]),
+    (["--from", "1,2,3,4", "--to", "0,0"], ["--from", "X,Y"]),
+    (["--from", "99,99", "--to", "0,0"], ["no DEM height"]),
+    (["--slope-region", "-6,-6;-2,nan;-2,-2;-6,-2"], ["vertex 2", "finite"]),
+    (["--slope-region", "-6,-6;-2;-2,-2"], ["vertex 2", "x,y"]),
+    (["--slope-region", "0,0;1,1"], ["three"]),
+    (["--slope-region", "50,50;51,50;51,51"], ["inside the polygon"]),
+    ([], ["nothing to measure"]),
+])
+def test_bad_measurements_are_refused(dem_dir, args, words):
+    assert_one_line_error(slopemap("measure", dem_dir, *args), "measure:", *words)
+
+
+@pytest.mark.parametrize("content", [b"garbage, not numpy", b"PK\x03\x04 a broken zip", b""])
+def test_a_garbage_dem_is_one_line(tmp_path, content):
+    (tmp_path / "dem.npz").write_bytes(content)
+    assert_one_line_error(slopemap("measure", tmp_path, "--from", "0,0,0", "--to", "1,1,1"), "dem.npz")
+
+
+def test_a_dem_of_someone_else_is_one_line(tmp_path):
+    np.savez(tmp_path / "dem.npz", heights=np.zeros(3))
+    assert_one_line_error(slopemap("measure", tmp_path, "--from", "0,0,0", "--to", "1,1,1"), "not a slopemap DEM")
+    np.savez(tmp_path / "dem.npz", heights=np.zeros((2, 2)), counts=np.zeros((2, 2)), x_max=1.0, y_max=1.0,
+             cell_m=0.0, slope_deg=np.zeros((2, 2)))
+    assert_one_line_error(slopemap("measure", tmp_path, "--from", "0,0", "--to", "1,1"), "cell_m")
+
+
+def test_no_dem_at_all_is_one_line(tmp_path):
+    assert_one_line_error(slopemap("measure", tmp_path / "nowhere", "--from", "0,0,0", "--to", "1,1,1"),
+                          "no DEM")
+
+
+@pytest.mark.parametrize("truth", ["[1, 2]", "{not json", '{"schema": "other"}'])
+def test_evaluate_with_a_bad_truth_file_is_one_line(dem_dir, tmp_path, truth):
+    (tmp_path / "truth.json").write_text(truth)
+    assert_one_line_error(slopemap("evaluate", dem_dir, "--truth", tmp_path / "truth.json"), "evaluate:", "truth.json")
+
+
+def test_evaluate_without_a_map_is_one_line(tmp_path):
+    (tmp_path / "truth.json").write_text('{"schema": "slopemap.sim.truth"}')
+    assert_one_line_error(slopemap("evaluate", tmp_path / "nomap", "--truth", tmp_path / "truth.json"), "evaluate:")
+
+
+# -- flight records with damaged messages -----------------------------------------------------------
+
+def _damaged_record(path: Path, good: int = 3) -> Path:
+    """`good` photos, then a photo message that is no protobuf, then a capture that is a JSON list,
+    an IMU sample that is a number and an attitude that is not JSON."""
+    with open(path, "wb") as f:
+        w = fr.FlightRecordWriter(f)
+        for i in range(good):
+            data = _jpeg(i)
+            w.add_photo(10**9 * (i + 1), data, {"image_index": i, "file": f"IMG_{i:04d}.JPG", "crc32": zlib.crc32(data)})
+        img = w.spec_channel(schemas.compressed_image_channel(fr.IMAGE_TOPIC))
+        cap = w.spec_channel(schemas.capture_channel(fr.CAPTURE_TOPIC))
+        t = 10**9 * (good + 1)
+        w.add_message(img, t, b"\xff\xff\xff\xff not a protobuf")
+        w.add_message(cap, t, json.dumps({"image_index": good, "file": "IMG_BADPB.JPG"}).encode())
+        data = _jpeg(99)
+        w.add_message(img, t + 1, schemas.compressed_image_message(t + 1, data))
+        w.add_message(cap, t + 1, json.dumps([{"image_index": good + 1, "file": "IMG_LIST.JPG"}]).encode())
+        w.add_message(w.spec_channel(schemas.imu_sample_channel(fr.IMU_TOPIC)), t + 2, b"42")
+        w.add_message(w.spec_channel(schemas.attitude_channel(fr.ATTITUDE_TOPIC)), t + 3, b"{oops")
+        w.finish()
+    return path
+
+
+def test_damaged_messages_are_skipped_with_a_reason_and_the_rest_used(tmp_path):
+    path = _damaged_record(tmp_path / "flight.mcap")
+    rec = fr.read_flight_record(path)
+    assert len(rec.photos) == 5 and len(rec.bad_messages) == 2
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    flight = read_flight_record(path, tmp_path / "work", markers_file=tmp_path / "markers.toml",
+                                attitude_rpy_deg=(0.0, 0.0, 0.0))
+    assert [im.name for im in flight.images] == ["IMG_0000.JPG", "IMG_0001.JPG", "IMG_0002.JPG"]
+    reasons = {s["name"]: s["reason"] for s in flight.skipped_images}
+    assert "does not decode" in reasons["IMG_BADPB.JPG"]
+    assert [r for n, r in reasons.items() if n.startswith("image_")] == [
+        "capture message is not a JSON object (got a list)"]
+    assert any("/imu" in w for w in flight.warnings) and any("/imu/attitude" in w for w in flight.warnings)
+
+
+def test_a_record_of_only_damaged_photos_is_one_line(tmp_path):
+    path = _damaged_record(tmp_path / "flight.mcap", good=0)
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    out = tmp_path / "out"
+    r = slopemap("process", path, "--markers", tmp_path / "markers.toml", "--attitude", "-1,-2,3", "--out", out)
+    assert r.returncode != 0 and "Traceback" not in r.stderr + r.stdout, r.stderr
+    assert "no usable photos" in r.stdout, r.stdout
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["failure"]["details"]["skipped"]) == 2
+
+
+def test_a_capture_with_garbled_fields_is_no_prior_not_a_crash(tmp_path):
+    path = tmp_path / "flight.mcap"
+    with open(path, "wb") as f:
+        w = fr.FlightRecordWriter(f)
+        for i in range(2):
+            data = _jpeg(i)
+            w.add_photo(10**9 * (i + 1), data, {"image_index": "seven" if i else i, "file": ["not", "a name"],
+                                                 "crc32": "x" if i else zlib.crc32(data), "lat_deg": "north",
+                                                 "lon_deg": None, "alt_amsl_m": [1.0],
+                                                 "time_utc_us": "soon", "q": {"w": "a"}})
+        w.finish()
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    flight = read_flight_record(path, tmp_path / "work", markers_file=tmp_path / "markers.toml",
+                                attitude_rpy_deg=(0.0, 0.0, 0.0))
+    assert [im.name for im in flight.images] == ["image_0000.jpg"]
+    assert not flight.images[0].has_gps and flight.images[0].q_wxyz is None
+    assert "crc32" in flight.skipped_images[0]["reason"]
