@@ -199,8 +199,11 @@ PASSTHROUGH = {
 """Subcommands that parse their own options (`slopemap NAME --help` shows them)."""
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+EX_SOFTWARE = 70
+"""sysexits.h: an internal error (what the last line of defence in `main` exits with)."""
+
+
+def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] in PASSTHROUGH:
         import importlib
 
@@ -208,6 +211,31 @@ def main(argv: list[str] | None = None) -> int:
         return getattr(importlib.import_module(module), func)(argv[1:])
     args = build_parser().parse_args(argv)
     return args.func(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Every command; an exception no command expected is one line (the traceback goes to the debug log,
+    or to stderr with SLOPEMAP_DEBUG=1). The last line of defence: each bad input has its own message."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return _dispatch(argv)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - see the docstring
+        import logging
+        import os
+
+        logging.getLogger("slopemap").debug("unexpected error in %s", argv[:1], exc_info=True)
+        if os.environ.get("SLOPEMAP_DEBUG"):
+            import traceback
+
+            traceback.print_exc()
+        name = " ".join(["slopemap", *argv[:1]])
+        what = " ".join(str(e).split())[:300]
+        print(f"{name}: unexpected error: {type(e).__name__}: {what} (SLOPEMAP_DEBUG=1 shows the traceback)",
+              file=sys.stderr)
+        return EX_SOFTWARE
 
 
 if __name__ == "__main__":

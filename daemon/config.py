@@ -25,7 +25,7 @@ from slopemap.drivers.imu.protocols import DEVICES as IMU_DEVICES
 from slopemap.drivers.imu.protocols import PROTOCOLS
 from slopemap.pipeline.confs import CONFS
 
-from .publisher import PublisherSettings
+from .publisher import PublisherError, PublisherSettings, read_command_token
 
 IMU_PROTOCOLS = tuple(PROTOCOLS)
 COMPRESSIONS = ("zstd", "lz4", "none")
@@ -302,6 +302,83 @@ def _validate_restart_keys(cfg: Config, problems: list[str]) -> None:
             problems.append(f"{key}: at most {MAX_TIMEOUT_S:.0f} s (a year), got {val}")
 
 
+MAX_RATE_HZ = 2000.0
+"""Above any IMU the protocols speak (VectorNav: 800 Hz); the stillness windows are sized from it."""
+BAUD_RANGE = (50, 4_000_000)
+"""Linux's named serial rates run from B50 to B4000000; outside them termios refuses (a huge value
+used to kill the reader thread with an OverflowError)."""
+MAVLINK_NET_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin", "udpbcast")
+"""What the daemon's MAVLink connection opens (drivers/mavlink/connection.py `parse_url`), as SCHEME:HOST:PORT."""
+
+
+def baud_problem(baud: int) -> str | None:
+    lo, hi = BAUD_RANGE
+    if not lo <= baud <= hi:
+        return f"must be a serial rate within {lo}..{hi:,} (e.g. 115200), got {baud}"
+    return None
+
+
+def _port_problem(text: str) -> str | None:
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        return f"port {text!r} is not a number within 1..65535"
+    return None
+
+
+def mavlink_url_problem(url: str) -> str | None:
+    """Why the daemon's MAVLink connection could not open `url` (None when it can)."""
+    from slopemap.drivers.mavlink.connection import parse_url
+
+    try:
+        _device, opts = parse_url(url)
+    except ValueError as e:
+        return str(e)
+    scheme, _, rest = url.partition(":")
+    if scheme in MAVLINK_NET_SCHEMES:
+        host, sep, port = rest.rpartition(":")
+        if not sep or not host:
+            return f"MAVLink URL {url!r}: expected {scheme}:HOST:PORT"
+        return _port_problem(port)
+    if "baud" in opts:
+        return baud_problem(opts["baud"])
+    return None
+
+
+def _endpoint_port_problem(ep: str) -> str | None:
+    """A zenoh PROTO/HOST:PORT endpoint's port (the rest is checked with the zenoh settings)."""
+    proto, _, addr = ep.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic") or ":" not in addr:
+        return None
+    return _port_problem(addr.rpartition(":")[2].split("#")[0])
+
+
+def _validate_mavlink(m: MavlinkConfig, problems: list[str]) -> None:
+    if (why := mavlink_url_problem(m.url)) is not None:
+        problems.append(f"mavlink.url: {why}")
+    if not 1 <= m.system_id <= 255:
+        problems.append(f"mavlink.system_id: must be within 1..255, got {m.system_id}")
+    # 0 is MAV_COMP_ID_ALL (broadcast): a sender needs an id of its own.
+    if not 1 <= m.component_id <= 255:
+        problems.append(f"mavlink.component_id: must be within 1..255, got {m.component_id}")
+    if not 0 <= m.camera_component <= 255:
+        problems.append(f"mavlink.camera_component: must be within 0..255, got {m.camera_component}")
+
+
+def _validate_durations(cfg: Config, problems: list[str]) -> None:
+    """Every duration (a key ending in _s or _seconds) at most a year: they become sleeps and timers, which fail
+    past their C limits ("timestamp too large", TIMEOUT_MAX)."""
+    for name in _SECTIONS:
+        section = getattr(cfg, name)
+        for f in dataclasses.fields(section):
+            val = getattr(section, f.name)
+            if f.name.endswith(("_s", "_seconds")) and isinstance(val, float) and val > MAX_TIMEOUT_S \
+                    and f"{name}.{f.name}" not in _TIMEOUT_KEYS:
+                problems.append(f"{name}.{f.name}: at most {MAX_TIMEOUT_S:.0f} s (a year), got {val}")
+
+
+_TIMEOUT_KEYS = ("pipeline.timeout_base_s", "pipeline.timeout_per_photo_s", "mavlink.open_flight_timeout_s")
+"""Durations `_validate_restart_keys` already bounds (with its own message)."""
+
+
 def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
     if not re.fullmatch(r"[A-Za-z0-9_-]+", cfg.site.name):
         problems.append(f"site.name: expected letters, digits, '-' or '_', got {cfg.site.name!r}")
@@ -323,8 +400,10 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"imu.protocol: expected one of {', '.join(IMU_PROTOCOLS)}, got {imu.protocol!r}")
     if imu.rate_hz < 0:
         problems.append(f"imu.rate_hz: must be 0 (the protocol's usual rate) or positive, got {imu.rate_hz}")
-    if imu.baud <= 0:
-        problems.append(f"imu.baud: must be positive, got {imu.baud}")
+    if (why := baud_problem(imu.baud)) is not None:
+        problems.append(f"imu.baud: {why}")
+    if imu.rate_hz > MAX_RATE_HZ:
+        problems.append(f"imu.rate_hz: at most {MAX_RATE_HZ:g} Hz, got {imu.rate_hz}")
     if imu.mounting_matrix is not None:
         why = rotation_problem(imu.mounting_matrix)
         if why:
@@ -341,8 +420,15 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
         problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {cfg.pipeline.preset!r}")
     if cfg.zenoh.mode not in ZENOH_MODES:
         problems.append(f"zenoh.mode: expected one of {', '.join(ZENOH_MODES)}, got {cfg.zenoh.mode!r}")
-    if not 1 <= cfg.mavlink.system_id <= 255:
-        problems.append(f"mavlink.system_id: must be within 1..255, got {cfg.mavlink.system_id}")
+    _validate_mavlink(cfg.mavlink, problems)
+    if not 0 < cfg.machine.climb_limit_deg < 90:
+        problems.append(f"machine.climb_limit_deg: must be between 0 and 90 degrees (exclusive), got "
+                        f"{cfg.machine.climb_limit_deg}")
+    _validate_durations(cfg, problems)
+    for key in ("listen", "connect"):
+        for ep in getattr(cfg.zenoh, key):
+            if (why := _endpoint_port_problem(ep)) is not None:
+                problems.append(f"zenoh.{key}: {ep!r}: {why}")
     if cfg.sim.imu_protocol not in IMU_DEVICES:
         problems.append(f"sim.imu_protocol: expected one of {', '.join(IMU_DEVICES)}, got {cfg.sim.imu_protocol!r}")
     if cfg.sim.imu and not cfg.sim.imu_link:
@@ -352,25 +438,35 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
                         "the daemon would not read the simulated IMU")
 
 
-def parse_config(data: dict, source: str = "<dict>", digest: str = "") -> Config:
-    """Build a `Config` from parsed TOML; raise `ConfigError` listing every problem."""
-    problems: list[str] = []
+def _parse(data: dict, source: str, digest: str, problems: list[str]) -> Config:
+    """A `Config` from parsed TOML, every problem appended to `problems` (a bad key keeps its default)."""
     sections = {}
     for name in data:
         if name not in _SECTIONS:
             problems.append(f"{name}: unknown section (known sections: {', '.join(_SECTIONS)})")
-    for name, tp in _SECTIONS.items():
+    for name in _SECTIONS:
         cls = typing.get_type_hints(Config)[name]
         sections[name] = _section(cls, data.get(name, {}), name, problems)
     cfg = Config(**sections, source=source, digest=digest)
     _validate(cfg, data, problems)
+    return cfg
+
+
+def parse_config(data: dict, source: str = "<dict>", digest: str = "") -> Config:
+    """Build a `Config` from parsed TOML; raise `ConfigError` listing every problem."""
+    problems: list[str] = []
+    cfg = _parse(data, source, digest, problems)
     if problems:
         raise ConfigError(source, problems)
     return cfg
 
 
 def load_config(path: str | Path) -> Config:
-    """Read and validate a TOML config file; relative paths inside it are relative to the file."""
+    """Read and validate a TOML config file and the files it names (their content too); relative paths
+    inside it are relative to the file. Every problem is listed at once, the files' with the keys'.
+
+    `slopemap check-config` and `slopemap run` both call this: a config that fails here never starts.
+    """
     path = Path(path)
     try:
         raw = path.read_bytes()
@@ -380,27 +476,76 @@ def load_config(path: str | Path) -> Config:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(str(path), [f"not valid TOML: {e}"]) from e
-    cfg = _resolve_paths(parse_config(data, source=str(path), digest=hashlib.sha256(raw).hexdigest()), path.parent)
-    problems = []
-    layout = cfg.machine.marker_layout
-    if layout is not None and not layout.is_file():
-        problems.append(f"machine.marker_layout: no such file {str(layout)!r}")
-    calib = cfg.images.camera_calibration
-    if calib is not None:
-        try:
-            json.loads(calib.read_text())
-        except OSError:
-            problems.append(f"images.camera_calibration: no such file {str(calib)!r}")
-        except ValueError as e:
-            problems.append(f"images.camera_calibration: {str(calib)!r} is not valid JSON: {e}")
-    if cfg.images.source == "directory" and cfg.images.directory is not None and cfg.images.directory.exists() \
-            and not cfg.images.directory.is_dir():
-        problems.append(f"images.directory: {str(cfg.images.directory)!r} is not a folder")
-    if cfg.zenoh.enabled:
-        problems += PublisherSettings.config_problems(cfg)
+    problems: list[str] = []
+    cfg = _resolve_paths(_parse(data, str(path), hashlib.sha256(raw).hexdigest(), problems), path.parent)
+    problems += file_problems(cfg)
     if problems:
         raise ConfigError(str(path), problems)
     return cfg
+
+
+def file_problems(cfg: Config) -> list[str]:
+    """What is wrong with the files the config names: missing, or content the daemon could not use."""
+    problems = []
+    if cfg.machine.marker_layout is not None:
+        problems += _layout_problems(cfg.machine.marker_layout)
+    if cfg.images.camera_calibration is not None:
+        problems += _calibration_problems(cfg.images.camera_calibration)
+    d = cfg.images.directory
+    if cfg.images.source == "directory" and d is not None and d.exists() and not d.is_dir():
+        problems.append(f"images.directory: {str(d)!r} is not a folder")
+    if cfg.zenoh.enabled:
+        problems += _zenoh_problems(cfg)
+    return problems
+
+
+def _zenoh_problems(cfg: Config) -> list[str]:
+    """The zenoh settings' problems and the command token file's, each on its own (an unreadable token
+    must not hide a missing certificate)."""
+    out = PublisherSettings.config_problems(dataclasses.replace(cfg, zenoh=dataclasses.replace(
+        cfg.zenoh, command_token_file=None)))
+    if cfg.zenoh.command_token_file is not None:
+        try:
+            read_command_token(cfg.zenoh.command_token_file)
+        except PublisherError as e:
+            out.append(str(e))
+    return out
+
+
+def _layout_problems(layout: Path) -> list[str]:
+    """The layout file parsed as the pipeline will parse it (pipeline/markers_layout.py)."""
+    from slopemap.pipeline.errors import PipelineError
+    from slopemap.pipeline.markers_layout import load_marker_layout
+
+    if not layout.is_file():
+        return [f"machine.marker_layout: no such file {str(layout)!r}"]
+    try:
+        load_marker_layout(layout)
+    except PipelineError as e:
+        return [f"machine.marker_layout: {e}"]
+    return []
+
+
+def _calibration_problems(calib: Path) -> list[str]:
+    """The camera file parsed as the pipeline will parse it (pipeline/source.py `camera_from_dict`)."""
+    from slopemap.pipeline.errors import PipelineError
+    from slopemap.pipeline.source import camera_from_dict
+
+    try:
+        doc = json.loads(calib.read_text(encoding="utf-8"))
+    except OSError:
+        return [f"images.camera_calibration: no such file {str(calib)!r}"]
+    except ValueError as e:
+        return [f"images.camera_calibration: {str(calib)!r} is not valid JSON: {e}"]
+    if not isinstance(doc, dict):
+        return [f"images.camera_calibration: {str(calib)!r}: expected a JSON object, got a {type(doc).__name__}"]
+    try:
+        camera_from_dict(doc, repr(str(calib)))
+    except PipelineError as e:
+        return [f"images.camera_calibration: {e}"]
+    except (TypeError, ValueError) as e:
+        return [f"images.camera_calibration: {str(calib)!r}: {e}"]
+    return []
 
 
 def _resolve_paths(cfg: Config, base: Path) -> Config:

@@ -7,6 +7,7 @@ one value (``{"terrain": {"cell_m": 0.5}}``) without restating a preset.
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 from ..core.images import DEFAULT_MAX_PIXELS
@@ -130,7 +131,18 @@ def _merge(base: dict, over: dict, path: str) -> None:
                 raise InputError(f"pipeline conf: {path}{k} must be a table", code="bad_conf")
             _merge(base[k], v, f"{path}{k}.")
         else:
-            base[k] = v
+            base[k] = _checked(base[k], v, f"{path}{k}")
+
+
+def _checked(default, v, key: str):
+    """An override of a boolean or a number must be one too (finite; whole where the default is)."""
+    number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)  # noqa: E731
+    if isinstance(default, bool) and not isinstance(v, bool):
+        raise InputError(f"pipeline conf: {key}: expected true or false, got {v!r}", code="bad_conf")
+    if number(default) and not (number(v) and math.isfinite(v) and (isinstance(default, float) or v == int(v))):
+        kind = "a whole number" if isinstance(default, int) else "a finite number"
+        raise InputError(f"pipeline conf: {key}: expected {kind}, got {v!r}", code="bad_conf")
+    return int(v) if isinstance(default, int) and not isinstance(default, bool) else v
 
 
 def get_conf(name: str = "fast", overrides: dict | None = None) -> dict[str, Any]:

@@ -158,6 +158,6 @@ def load_marker_layout(path: str | Path) -> MarkerLayout:
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise LayoutError(f"marker layout {str(p)!r}: cannot read: {e.strerror or e}") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise LayoutError(f"marker layout {str(p)!r}: cannot read: {getattr(e, 'strerror', None) or e}") from e
     return parse_marker_layout(text, str(p))

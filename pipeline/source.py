@@ -210,12 +210,16 @@ def load_camera_file(path: str | Path, width: int | None = None, height: int | N
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise InputError(f"camera file {str(p)!r}: cannot read: {e.strerror or e}", code="bad_camera_file") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"camera file {str(p)!r}: cannot read: {getattr(e, 'strerror', None) or e}",
+                         code="bad_camera_file") from e
     try:
         doc = json.loads(text) if p.suffix.lower() == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
         raise InputError(f"camera file {str(p)!r}: cannot parse: {e}", code="bad_camera_file") from e
+    if not isinstance(doc, dict):
+        raise InputError(f"camera file {str(p)!r}: expected a table of keys, got a {type(doc).__name__}",
+                         code="bad_camera_file")
     if "camera" in doc and isinstance(doc["camera"], dict):
         doc = doc["camera"]
     return camera_from_dict(doc, str(p), width, height)
@@ -469,6 +473,8 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     layout = _layout_from_record(rec.machine, path, markers_file)
     if climb_limit_deg is None:
         climb_limit_deg = _climb_limit_from_record(rec.machine, warnings)
+    else:
+        _check_climb_limit(climb_limit_deg)
     w, h = _image_size(images_dir / records[0].name, max_pixels)
     camera, cam_info = _camera_from_record(rec.camera, w, h, camera_file, camera_model, warnings)
     photo_times = [r.time_ns for r in records if r.time_ns is not None]
@@ -575,10 +581,18 @@ def _climb_limit_from_record(machine: fr.MachineMetadata, warnings: list[str]) -
     if not machine.climb_limit_deg:
         return None
     try:
-        return float(machine.climb_limit_deg)
-    except ValueError:
-        warnings.append(f"metadata machine.climb_limit_deg {machine.climb_limit_deg!r} is not a number")
+        return _check_climb_limit(float(machine.climb_limit_deg))
+    except (ValueError, InputError):
+        warnings.append(f"metadata machine.climb_limit_deg {machine.climb_limit_deg!r} is not an angle within "
+                        "0..90°; ignored")
         return None
+
+
+def _check_climb_limit(deg: float) -> float:
+    """A climb limit is an angle strictly between 0 and 90°: nan, 0 or 95 is a typo, never a map setting."""
+    if not (isinstance(deg, (int, float)) and 0.0 < deg < 90.0):
+        raise InputError(f"climb limit {deg!r}°: expected an angle between 0 and 90°", code="bad_input")
+    return float(deg)
 
 
 def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, camera_model: str,
@@ -693,6 +707,8 @@ def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude
                       attitude_std_deg: float | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> FlightInput:
     """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles."""
     d = Path(images_dir)
+    if climb_limit_deg is not None:
+        _check_climb_limit(climb_limit_deg)
     layout = load_marker_layout(markers_file)
     records, camera, skipped = photos_in_folder(d, camera_file, camera_model, max_pixels)
     att = manual_attitude(attitude_rpy_deg)

@@ -219,3 +219,53 @@ def test_a_capture_with_garbled_fields_is_no_prior_not_a_crash(tmp_path):
     assert [im.name for im in flight.images] == ["image_0000.jpg"]
     assert not flight.images[0].has_gps and flight.images[0].q_wxyz is None
     assert "crc32" in flight.skipped_images[0]["reason"]
+
+
+# -- side files and settings of `slopemap process` --------------------------------------------------
+
+@pytest.fixture
+def photos(folder) -> tuple[Path, Path]:
+    d, markers = folder
+    for i in range(3):
+        (d / f"p{i}.jpg").write_bytes(_jpeg(i))
+    return d, markers
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--climb-limit", "nan"], ["climb limit"]),
+    (["--climb-limit", "95"], ["climb limit"]),
+    (["--set", "terrain.cell_m=abc"], ["terrain.cell_m", "finite number"]),
+    (["--set", "features.max_num_features=1.5"], ["max_num_features", "whole number"]),
+    (["--set", "nosuch.key=1"], ["unknown key"]),
+    (["--camera", "{list}"], ["camera file", "got a list"]),
+    (["--camera", "{binary}"], ["camera file", "cannot read"]),
+])
+def test_bad_side_files_and_settings_are_one_line(photos, tmp_path, extra, words):
+    d, markers = photos
+    (tmp_path / "list.json").write_text("[1, 2]")
+    (tmp_path / "binary.json").write_bytes(b"\xff\xfe\x00\x81")
+    extra = [e.format(list=tmp_path / "list.json", binary=tmp_path / "binary.json") for e in extra]
+    r = slopemap("process", "--images", d, "--markers", markers, "--attitude", "0,0,0", *extra, "--out", tmp_path / "o")
+    assert_one_line_error(r, *words)
+
+
+def test_a_binary_marker_layout_is_one_line_naming_it(photos, tmp_path):
+    d, _ = photos
+    (tmp_path / "bin.toml").write_bytes(b"\x85\x00\xff garbage")
+    r = slopemap("process", "--images", d, "--markers", tmp_path / "bin.toml", "--attitude", "0,0,0",
+                 "--out", tmp_path / "o")
+    assert_one_line_error(r, "marker layout", "bin.toml")
+
+
+def test_an_unexpected_error_is_one_line_with_the_traceback_on_request(monkeypatch, capsys):
+    """The last line of defence (daemon/cli.py `main`), fed a command that fails as no command expects."""
+    from slopemap.daemon import cli
+
+    monkeypatch.setitem(cli.PASSTHROUGH, "process", ("json", "loads", "a command that raises TypeError"))
+    assert cli.main(["process", "x"]) == cli.EX_SOFTWARE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("slopemap process: unexpected error: TypeError")
+    assert "Traceback" not in err and "SLOPEMAP_DEBUG=1" in err
+    monkeypatch.setenv("SLOPEMAP_DEBUG", "1")
+    assert cli.main(["process", "x"]) == cli.EX_SOFTWARE
+    assert "Traceback" in capsys.readouterr().err

@@ -96,7 +96,8 @@ def test_a_missing_marker_layout_file_is_named(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config(f)
     assert "machine.marker_layout" in str(e.value) and "markers.toml" in str(e.value)
-    (tmp_path / "markers.toml").write_text('dictionary = "DICT_4X4_50"\n')
+    (tmp_path / "markers.toml").write_text('dictionary = "DICT_4X4_50"\n[[markers]]\nid = 0\n'
+                                           'corners = [[0, 0, 1], [0, -0.2, 1], [-0.2, -0.2, 1], [-0.2, 0, 1]]\n')
     assert load_config(f).machine.marker_layout == tmp_path / "markers.toml"
 
 

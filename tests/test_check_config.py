@@ -1,0 +1,154 @@
+"""`slopemap check-config` (and `slopemap run`, which validates the same way): the files a config names
+are parsed as the daemon will use them, the MAVLink URL is one the connection opens, numbers are in
+range, and every problem is listed at once."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness.timing import deadline
+from slopemap.daemon.config import ConfigError, load_config
+
+GOOD_LAYOUT = """dictionary = "DICT_4X4_50"
+[[markers]]
+id = 0
+corners = [[0.1, 0.1, 1.0], [0.1, -0.1, 1.0], [-0.1, -0.1, 1.0], [-0.1, 0.1, 1.0]]
+"""
+GOOD_CAMERA = {"width": 640, "height": 480, "opencv": {"fx": 500, "fy": 500, "cx": 319.5, "cy": 239.5}}
+
+
+def slopemap(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=deadline(60))
+
+
+def config(tmp_path: Path, **sections: str) -> Path:
+    """A valid config (IMU on /dev/null, MAVLink on, a good layout and camera file) with `sections`
+    appended to (or replacing) its tables: TOML text per section name."""
+    (tmp_path / "markers.toml").write_text(GOOD_LAYOUT)
+    (tmp_path / "camera.json").write_text(json.dumps(GOOD_CAMERA))
+    base = {"site": 'name = "t"', "storage": f'data_dir = "{tmp_path / "data"}"', "imu": 'port = "/dev/null"',
+            "mavlink": 'enabled = true\nurl = "udpin:127.0.0.1:14550"', "images": 'camera_calibration = "camera.json"',
+            "machine": 'marker_layout = "markers.toml"'}
+    base.update(sections)
+    p = tmp_path / "slopemap.toml"
+    p.write_text("".join(f"[{name}]\n{text}\n" for name, text in base.items()))
+    return p
+
+
+def problems(path: Path) -> list[str]:
+    r = slopemap("check-config", path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, (r.returncode, r.stderr)
+    lines = r.stderr.splitlines()
+    assert lines[0].endswith(f"{len(lines) - 1} problem(s):"), r.stderr
+    return [line.strip() for line in lines[1:]]
+
+
+def test_the_valid_config_passes(tmp_path):
+    r = slopemap("check-config", config(tmp_path))
+    assert r.returncode == 0 and ": OK" in r.stdout, r.stderr
+
+
+@pytest.mark.parametrize("text, words", [
+    ("garbage, not TOML [[", ["not valid TOML"]),
+    ('dictionary = "DICT_4X4_50"\n', ["at least one [[markers]]"]),
+    ('dictionary = "DICT_NOPE"\n[[markers]]\nid = 0\ncorners = [[0, 0, 1], [0, 1, 1], [1, 1, 1], [1, 0, 1]]\n',
+     ["dictionary"]),
+])
+def test_a_garbage_marker_layout_is_refused(tmp_path, text, words):
+    p = config(tmp_path)
+    (tmp_path / "markers.toml").write_text(text)
+    [line] = problems(p)
+    assert line.startswith("machine.marker_layout:") and all(w in line for w in words), line
+
+
+@pytest.mark.parametrize("content, words", [
+    ("[1, 2]", ["expected a JSON object"]),
+    ('{"width": 640}', ["width/height"]),
+    ('{"width": 640, "height": 480, "opencv": {"fx": "x"}}', ["opencv"]),
+])
+def test_a_camera_file_the_pipeline_cannot_use_is_refused(tmp_path, content, words):
+    p = config(tmp_path)
+    (tmp_path / "camera.json").write_text(content)
+    [line] = problems(p)
+    assert line.startswith("images.camera_calibration:") and all(w in line for w in words), line
+
+
+@pytest.mark.parametrize("url, words", [
+    ("nonsense://x", ["expected udpin"]),
+    ("udpin:127.0.0.1:99999", ["port", "1..65535"]),
+    ("udpin:14550", ["HOST:PORT"]),
+    ("tcp:localhost:http", ["port 'http'"]),
+    ("/dev/ttyACM0,100000000000000000000", ["serial rate"]),
+])
+def test_a_mavlink_url_the_connection_cannot_open_is_refused(tmp_path, url, words):
+    [line] = problems(config(tmp_path, mavlink=f'enabled = true\nurl = "{url}"'))
+    assert line.startswith("mavlink.url:") and all(w in line for w in words), line
+
+
+@pytest.mark.parametrize("url", ["udpin:0.0.0.0:14550", "udpout:10.0.0.2:14550", "tcp:127.0.0.1:5760",
+                                 "/dev/ttyACM0,921600", "/dev/serial/by-id/usb-ArduPilot"])
+def test_the_mavlink_urls_the_connection_opens_pass(tmp_path, url):
+    assert load_config(config(tmp_path, mavlink=f'enabled = true\nurl = "{url}"')).mavlink.url == url
+
+
+@pytest.mark.parametrize("section, text, key", [
+    ("machine", 'marker_layout = "markers.toml"\nclimb_limit_deg = -45', "machine.climb_limit_deg"),
+    ("machine", 'marker_layout = "markers.toml"\nclimb_limit_deg = 90', "machine.climb_limit_deg"),
+    ("mavlink", "component_id = -7", "mavlink.component_id"),
+    ("mavlink", "component_id = 0", "mavlink.component_id"),
+    ("mavlink", "system_id = 300", "mavlink.system_id"),
+    ("mavlink", "camera_component = 256", "mavlink.camera_component"),
+    ("imu", 'port = "/dev/null"\nbaud = 100000000000000000000', "imu.baud"),
+    ("imu", 'port = "/dev/null"\nbaud = 1e20', "imu.baud"),
+    ("imu", 'port = "/dev/null"\nbaud = 0', "imu.baud"),
+    ("imu", 'port = "/dev/null"\nrate_hz = 1e9', "imu.rate_hz"),
+    ("imu", 'port = "/dev/null"\nreconnect_interval_s = 1e12', "imu.reconnect_interval_s"),
+    ("imu", 'port = "/dev/null"\nreconnect_interval_s = 0', "imu.reconnect_interval_s"),
+    ("storage", 'split_seconds = 1e300', "storage.split_seconds"),
+    ("zenoh", 'listen = ["tcp/127.0.0.1:70000"]', "zenoh.listen"),
+    ("zenoh", 'connect = ["tcp/127.0.0.1:0"]', "zenoh.connect"),
+])
+def test_numbers_out_of_range_are_refused(tmp_path, section, text, key):
+    extra = {"storage": f'data_dir = "{tmp_path / "data"}"\n'} if section == "storage" else {}
+    p = config(tmp_path, **{section: extra.get(section, "") + text})
+    found = problems(p)
+    assert len(found) == 1 and found[0].startswith(f"{key}:"), found
+
+
+def test_every_problem_is_listed_missing_files_each_named(tmp_path):
+    p = config(tmp_path, images='camera_calibration = "no-camera.json"',
+               machine='marker_layout = "no-markers.toml"\nclimb_limit_deg = -45',
+               mavlink='enabled = true\nurl = "nonsense://x"\ncomponent_id = -7',
+               zenoh='enabled = true\ncommand_token_file = "no-token"\ntls_certificate = "no-cert.pem"\n'
+                     'tls_private_key = "no-key.pem"\nlisten = ["tls/127.0.0.1:7447"]',
+               imu='port = "/dev/null"\nbaud = 100000000000000000000')
+    found = problems(p)
+    keys = [line.split(":")[0] for line in found]
+    for key in ("machine.marker_layout", "images.camera_calibration", "machine.climb_limit_deg", "mavlink.url",
+                "mavlink.component_id", "imu.baud", "zenoh.tls_certificate", "zenoh.tls_private_key"):
+        assert key in keys, found
+    text = "\n".join(found)
+    for name in ("no-markers.toml", "no-camera.json", "no-cert.pem", "no-key.pem"):
+        assert name in text, found
+
+
+def test_run_refuses_the_same_config_before_starting_anything(tmp_path):
+    p = config(tmp_path, mavlink='enabled = true\nurl = "nonsense://x"')
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "run", "--config", str(p), "--duration", "30"],
+                       capture_output=True, text=True, timeout=deadline(60))
+    assert r.returncode == 2 and "mavlink.url" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "data").exists()
+
+
+def test_load_config_raises_with_every_problem(tmp_path):
+    p = config(tmp_path, machine='marker_layout = "gone.toml"\nclimb_limit_deg = 0',
+               images='camera_calibration = "gone.json"')
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert len(e.value.problems) == 3, e.value.problems
