@@ -28,10 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.exif import jpeg_size
 from .confs import get_conf
 from .errors import InputError
-from .source import _image_size as decoded_size
+from .source import _image_size as header_size
 
 log = logging.getLogger(__name__)
 
@@ -188,10 +187,9 @@ class FeatureCache:
 
 
 def _image_size(path) -> tuple[int, int]:
-    """From the JPEG header where there is one (no decode: this runs for every photo, cached or not)."""
-    with open(path, "rb") as f:
-        size = jpeg_size(f.read(256 * 1024))
-    return size if size is not None else decoded_size(Path(path))
+    """From the header, no decode (this runs for every photo, cached or not); a photo over the pixel
+    limit is an `InputError` here, before OpenCV would abort on it."""
+    return header_size(Path(path))
 
 
 def extract_all(paths: list[Path], fconf: dict, cache: FeatureCache, *, workers: int = 0,

@@ -156,3 +156,22 @@ def test_trailers_are_kept_byte_identical_in_the_record(tmp_path):
         assert (Path(flight.images_dir) / im.name).read_bytes() == photos[im.name]
     assert [s["name"] for s in flight.skipped_images] == ["IMG_0004.JPG"]
     assert "truncated" in flight.skipped_images[0]["reason"]
+
+
+def test_the_feature_worker_refuses_a_huge_header_and_goes_on(tmp_path):
+    """The daemon describes photos in flight with this worker: one bad photo is a line, not its death."""
+    import json
+    import subprocess
+    import sys
+
+    from harness.timing import deadline
+
+    huge, good = tmp_path / "huge.jpg", tmp_path / "good.jpg"
+    huge.write_bytes(_with_sof_size(_jpeg(), 65_500, 65_500))
+    good.write_bytes(_jpeg(seed=5))
+    r = subprocess.run([sys.executable, "-m", "slopemap.pipeline.features", str(tmp_path / "cache"), "fast"],
+                       input=f"{huge}\n{good}\n", capture_output=True, text=True, timeout=deadline(120))
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    out = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [o["photo"] for o in out] == ["huge.jpg", "good.jpg"]
+    assert "too large" in out[0]["error"] and out[1]["features"] > 0
