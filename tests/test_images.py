@@ -175,3 +175,14 @@ def test_the_feature_worker_refuses_a_huge_header_and_goes_on(tmp_path):
     out = [json.loads(line) for line in r.stdout.splitlines()]
     assert [o["photo"] for o in out] == ["huge.jpg", "good.jpg"]
     assert "too large" in out[0]["error"] and out[1]["features"] > 0
+
+
+BRIGHTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton-beach"
+
+
+@pytest.mark.skipif(not BRIGHTON.is_dir(), reason="the real photos (../shared/data/brighton-beach) are not here")
+def test_real_dji_photos_with_mpf_previews_are_accepted():
+    files = sorted(BRIGHTON.glob("*.JPG"))
+    assert len(files) == 18
+    assert [image_problem(f) for f in files] == [None] * 18
+    assert {image_size(f) for f in files} == {(4000, 2250)}
