@@ -50,7 +50,7 @@ def _open(src: str | Path | bytes) -> Image.Image:
         claim = f"{int(m.group(1)) / 1e6:,.0f} MP" if m else f"over {2 * Image.MAX_IMAGE_PIXELS / 1e6:,.0f} MP"
         raise ImageCheckError(f"image too large: its header claims {claim} (refused before decoding)") from None
     except Image.UnidentifiedImageError:
-        raise ImageCheckError("not an image (unknown format)") from None
+        raise ImageCheckError("not an image (unknown format, or its header is cut off)") from None
     except OSError as e:
         if e.errno is not None:  # the file itself (missing, a folder, no permission)
             raise ImageCheckError(f"unreadable: {e.strerror or e}") from None
