@@ -1,10 +1,16 @@
-"""GPS position from a photo's EXIF (and DJI's XMP relative altitude), without a third-party parser.
+"""What a photo says about itself: EXIF (with `exifread`) and DJI's XMP, read from the file's header.
 
-Drone photos carry their position in the EXIF GPS IFD: latitude/longitude as three rationals
-(degrees, minutes, seconds) with N/S, E/W references, and altitude as a rational with a
-below-sea-level flag. DJI cameras add the height over the take-off point as XMP
-(``drone-dji:RelativeAltitude="+30.10"``), which is what footprint pairing wants. Only these few
-tags are read: a photo with anything odd in them simply has no GPS prior (never a failure).
+Drone photos carry their position in the EXIF GPS IFD (latitude/longitude as degrees, minutes,
+seconds with N/S, E/W references; altitude with a below-sea-level flag) and their lens in the EXIF
+IFD (FocalLength in mm, FocalLengthIn35mmFilm, sometimes FocalPlaneXResolution). DJI cameras add XMP
+(plain XML in an APP1 segment): ``drone-dji:RelativeAltitude`` (barometric height over the take-off
+point, far better than GPS altitude) and, on newer models, ``drone-dji:CalibratedFocalLength`` and
+``CalibratedOpticalCenterX/Y`` in pixels. EXIF is read with `exifread` (the maintained library);
+the XMP packet is parsed with the standard library's XML parser. A photo with anything odd in its
+metadata simply has fewer priors: reading never fails.
+
+The small header walker (`_segments`) stays hand-written: `exifread` neither returns the XMP packet
+of a JPEG nor its frame size (SOFn), and `jpeg_size` must not decode the photo.
 
 `gps_exif_segment` builds the APP1 segment the simulated camera writes, so the folder-of-photos path
 is exercised with the same bytes a real drone's photos have.
@@ -12,16 +18,25 @@ is exercised with the same bytes a real drone's photos have.
 
 from __future__ import annotations
 
-import re
+import io
+import logging
+import math
 import struct
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 
-__all__ = ["GpsTag", "gps_exif_segment", "jpeg_size", "parse_jpeg_gps", "read_gps", "with_gps_exif"]
+__all__ = ["GpsTag", "PhotoMeta", "gps_exif_segment", "jpeg_size", "parse_jpeg_gps", "parse_photo_meta",
+           "read_gps", "read_photo_meta", "with_gps_exif"]
 
-_TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 7: 1, 9: 4, 10: 8}
 _GPS_IFD_POINTER = 0x8825
-_XMP_REL_ALT = re.compile(rb'RelativeAltitude\s*=\s*"([+-]?[0-9.]+)"|<drone-dji:RelativeAltitude>([+-]?[0-9.]+)<')
+_XMP_HEADER = b"http://ns.adobe.com/xap/1.0/\0"
+_DJI_NS = "http://www.dji.com/drone-dji/1.0/"
+_HEADER_BYTES = 256 * 1024
+"""EXIF and XMP sit in the first segments (64 KiB each at most); a thumbnail can push XMP past 64 KiB."""
+
+logging.getLogger("exifread").setLevel(logging.ERROR)  # it warns on every maker note it does not know
 
 
 class GpsTag(tuple):
@@ -36,6 +51,30 @@ class GpsTag(tuple):
     lon = property(lambda self: self[1])
     alt = property(lambda self: self[2])
     rel_alt = property(lambda self: self[3])
+
+
+@dataclass(frozen=True)
+class PhotoMeta:
+    """The few EXIF/XMP facts the pipeline uses; None where the photo does not say."""
+
+    make: str | None = None
+    model: str | None = None
+    focal_mm: float | None = None
+    focal_35mm: float | None = None
+    focal_plane_px_per_mm: float | None = None
+    """EXIF FocalPlaneXResolution in pixels per mm (of an image `exif_width` pixels wide)."""
+    exif_width: int | None = None
+    """EXIF ExifImageWidth: the width the focal-plane resolution refers to."""
+    gps: GpsTag | None = None
+    xmp: dict[str, str] = field(default_factory=dict)
+    """The ``drone-dji:`` XMP fields, by local name (``RelativeAltitude`` → ``"+39.80"``)."""
+
+    def xmp_float(self, key: str) -> float | None:
+        try:
+            v = float(self.xmp[key])
+        except (KeyError, ValueError):
+            return None
+        return v if math.isfinite(v) else None
 
 
 def _segments(data: bytes):
@@ -57,80 +96,117 @@ def _segments(data: bytes):
         i += 2 + length
 
 
-def _ifd(tiff: bytes, offset: int, endian: str) -> dict[int, tuple[int, int, bytes]]:
-    """{tag: (type, count, value bytes)} of the IFD at `offset`."""
-    (n,) = struct.unpack(endian + "H", tiff[offset:offset + 2])
-    out = {}
-    for k in range(n):
-        e = offset + 2 + 12 * k
-        tag, typ, count = struct.unpack(endian + "HHI", tiff[e:e + 8])
-        size = _TYPE_SIZE.get(typ, 1) * count
-        if size <= 4:
-            value = tiff[e + 8:e + 8 + size]
-        else:
-            (ptr,) = struct.unpack(endian + "I", tiff[e + 8:e + 12])
-            value = tiff[ptr:ptr + size]
-            if len(value) != size:
-                raise ValueError(f"EXIF tag {tag:#x} points outside the segment")
-        out[tag] = (typ, count, value)
-    return out
-
-
-def _rationals(entry, endian: str) -> list[float]:
-    typ, count, value = entry
-    if typ not in (5, 10):
-        raise ValueError("not a rational")
-    fmt = endian + ("I" if typ == 5 else "i") * (2 * count)
-    v = struct.unpack(fmt, value)
-    return [v[2 * k] / v[2 * k + 1] if v[2 * k + 1] else float("nan") for k in range(count)]
-
-
-def _ascii(entry) -> str:
-    return entry[2].split(b"\0")[0].decode("ascii", "replace").strip()
-
-
-def parse_jpeg_gps(data: bytes) -> GpsTag | None:
-    lat = lon = alt = rel = None
+def _dji_xmp(data: bytes) -> dict[str, str]:
+    """The ``drone-dji:`` fields of the XMP packet (attributes or elements), {} when there is none."""
     for marker, payload in _segments(data):
-        if marker != 0xE1:
-            continue
-        if payload.startswith(b"Exif\0\0") and lat is None:
+        if marker == 0xE1 and payload.startswith(_XMP_HEADER):
             try:
-                lat, lon, alt = _gps_from_tiff(payload[6:])
-            except (ValueError, struct.error, KeyError, IndexError, ZeroDivisionError):
-                lat = lon = alt = None
-        elif b"http://ns.adobe.com/xap/1.0/" in payload[:40]:
-            m = _XMP_REL_ALT.search(payload)
-            if m:
-                rel = float(m.group(1) or m.group(2))
-    if lat is None or lon is None:
+                root = ET.fromstring(payload[len(_XMP_HEADER):].rstrip(b"\0 \n\r\t"))
+            except ET.ParseError:
+                return {}
+            out: dict[str, str] = {}
+            for el in root.iter():
+                for k, v in el.attrib.items():
+                    if k.startswith("{" + _DJI_NS + "}"):
+                        out[k[len(_DJI_NS) + 2:]] = v.strip()
+                if el.tag.startswith("{" + _DJI_NS + "}") and el.text and el.text.strip():
+                    out[el.tag[len(_DJI_NS) + 2:]] = el.text.strip()
+            return out
+    return {}
+
+
+def _ratio(tag) -> float | None:
+    """A numeric EXIF value (a rational or an integer) as a finite float, else None."""
+    try:
+        v = tag.values[0]
+        v = float(v.num) / float(v.den) if hasattr(v, "den") else float(v)
+    except (AttributeError, IndexError, TypeError, ValueError, ZeroDivisionError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _text(tags: dict, key: str) -> str | None:
+    t = tags.get(key)
+    if t is None:
+        return None
+    s = str(t.values).replace("\0", "").strip() if isinstance(t.values, str) else str(t).strip()
+    return s or None
+
+
+def _dms(tags: dict, key: str, ref_key: str, negative: str) -> float | None:
+    t = tags.get(key)
+    try:
+        d, m, s = (float(v.num) / float(v.den) for v in t.values[:3])
+    except (AttributeError, TypeError, ValueError, ZeroDivisionError):
+        return None
+    v = d + m / 60.0 + s / 3600.0
+    return -v if (_text(tags, ref_key) or "").upper().startswith(negative) else v
+
+
+def _gps(tags: dict, rel_alt: float | None) -> GpsTag | None:
+    lat = _dms(tags, "GPS GPSLatitude", "GPS GPSLatitudeRef", "S")
+    lon = _dms(tags, "GPS GPSLongitude", "GPS GPSLongitudeRef", "W")
+    if lat is None or lon is None or not (math.isfinite(lat) and math.isfinite(lon)):
         return None
     if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0) or (lat == 0.0 and lon == 0.0):
         return None  # a camera without a fix often writes zeros
-    return GpsTag(lat, lon, alt, rel)
+    alt = _ratio(tags["GPS GPSAltitude"]) if "GPS GPSAltitude" in tags else None
+    ref = tags.get("GPS GPSAltitudeRef")
+    if alt is not None and ref is not None and list(getattr(ref, "values", [0]))[:1] == [1]:
+        alt = -alt
+    return GpsTag(lat, lon, alt, rel_alt)
 
 
-def _gps_from_tiff(tiff: bytes) -> tuple[float, float, float | None]:
-    endian = {b"II": "<", b"MM": ">"}[tiff[:2]]
-    (ifd0,) = struct.unpack(endian + "I", tiff[4:8])
-    ifd = _ifd(tiff, ifd0, endian)
-    typ, _, value = ifd[_GPS_IFD_POINTER]
-    (gps_off,) = struct.unpack(endian + "I", value[:4])
-    gps = _ifd(tiff, gps_off, endian)
+_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
+"""EXIF FocalPlaneResolutionUnit → millimetres per unit (2 inch, 3 cm, 4 mm, 5 µm)."""
 
-    def dms(tag_ref: int, tag: int, negative: str) -> float:
-        d, m, s = _rationals(gps[tag], endian)
-        v = d + m / 60.0 + s / 3600.0
-        return -v if _ascii(gps[tag_ref]).upper() == negative else v
 
-    lat = dms(1, 2, "S")
-    lon = dms(3, 4, "W")
-    alt = None
-    if 6 in gps:
-        alt = _rationals(gps[6], endian)[0]
-        if 5 in gps and gps[5][2][:1] == b"\x01":
-            alt = -alt
-    return lat, lon, alt
+def _focal_plane(tags: dict) -> float | None:
+    res = _ratio(tags["EXIF FocalPlaneXResolution"]) if "EXIF FocalPlaneXResolution" in tags else None
+    unit = _ratio(tags["EXIF FocalPlaneResolutionUnit"]) if "EXIF FocalPlaneResolutionUnit" in tags else 2.0
+    if not res or res <= 0 or unit not in _UNIT_MM:
+        return None
+    return res / _UNIT_MM[int(unit)]
+
+
+def parse_photo_meta(data: bytes) -> PhotoMeta:
+    """EXIF and DJI XMP of a photo's first bytes; an empty `PhotoMeta` for anything unreadable."""
+    try:
+        tags = exifread_tags(data)
+    except Exception:  # noqa: BLE001 - odd metadata means fewer priors, never a failure
+        tags = {}
+    xmp = _dji_xmp(data)
+    rel = None
+    if "RelativeAltitude" in xmp:
+        try:
+            rel = float(xmp["RelativeAltitude"])
+        except ValueError:
+            rel = None
+        rel = rel if rel is not None and math.isfinite(rel) else None
+    f35 = _ratio(tags["EXIF FocalLengthIn35mmFilm"]) if "EXIF FocalLengthIn35mmFilm" in tags else None
+    fmm = _ratio(tags["EXIF FocalLength"]) if "EXIF FocalLength" in tags else None
+    width = _ratio(tags["EXIF ExifImageWidth"]) if "EXIF ExifImageWidth" in tags else None
+    return PhotoMeta(_text(tags, "Image Make"), _text(tags, "Image Model"), fmm if fmm and fmm > 0 else None,
+                     f35 if f35 and f35 > 0 else None, _focal_plane(tags), int(width) if width else None,
+                     _gps(tags, rel), xmp)
+
+
+def exifread_tags(data: bytes) -> dict:
+    """`exifread.process_file` on bytes (no maker notes, no thumbnail)."""
+    import exifread
+
+    return exifread.process_file(io.BytesIO(data), details=False, extract_thumbnail=False)
+
+
+def read_photo_meta(path: str | Path) -> PhotoMeta:
+    """`parse_photo_meta` of the photo's header (its first 256 KiB)."""
+    with open(path, "rb") as f:
+        return parse_photo_meta(f.read(_HEADER_BYTES))
+
+
+def parse_jpeg_gps(data: bytes) -> GpsTag | None:
+    """The GPS tag of a JPEG's bytes (with DJI's relative altitude), or None."""
+    return parse_photo_meta(data).gps
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -144,9 +220,7 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
 
 def read_gps(path: str | Path) -> GpsTag | None:
     """The photo's GPS tag, or None (no EXIF, no fix, or an unreadable one)."""
-    with open(path, "rb") as f:
-        head = f.read(256 * 1024)  # EXIF and XMP sit in the first segments
-    return parse_jpeg_gps(head)
+    return read_photo_meta(path).gps
 
 
 # -- writing (the simulated camera) -----------------------------------------------------------------
@@ -160,7 +234,12 @@ def _rational_bytes(values, endian: str) -> bytes:
 
 
 def gps_exif_segment(lat: float, lon: float, alt: float, rel_alt: float | None = None) -> bytes:
-    """An APP1 EXIF segment with a GPS IFD (big-endian TIFF), plus DJI-style XMP when `rel_alt` is given."""
+    """An APP1 EXIF segment with a GPS IFD (big-endian TIFF), plus DJI-style XMP when `rel_alt` is given.
+
+    Hand-written on purpose: `exifread` only reads, and the simulated camera must write a GPS IFD and
+    DJI's XMP packet into the JPEG bytes OpenCV encoded (Pillow would re-encode the photo and drop the
+    XMP). Forty lines of struct packing, checked against `exifread` by tests/test_exif.py.
+    """
     e = ">"
 
     def dms(v: float) -> list[float]:

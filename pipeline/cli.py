@@ -46,9 +46,11 @@ def _process_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="slopemap process", description="Build the corrected map of a flight.")
     ap.add_argument("flight", nargs="?", help="flight record (flight.mcap)")
     ap.add_argument("--images", help="folder of photos (instead of a flight record)")
-    ap.add_argument("--markers", help="marker layout TOML (overrides the record's)")
+    ap.add_argument("--markers", help="marker layout TOML (overrides the record's); without one the map is "
+                    "scaled and levelled from the photos' GPS and marked degraded")
     ap.add_argument("--attitude", help="machine ROLL,PITCH,YAW in degrees, R = Rz(yaw) Ry(pitch) Rx(roll)")
-    ap.add_argument("--camera", help="camera file (TOML/JSON: model, width, height, params)")
+    ap.add_argument("--camera", help="camera file (TOML/JSON: model, width, height, params); else the photos' "
+                    "EXIF/XMP focal length")
     ap.add_argument("--climb-limit", type=float, help="machine climb limit [deg]")
     ap.add_argument("--conf", default="fast", help="preset: fast or accurate")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -89,15 +91,16 @@ def main_process(argv: list[str] | None = None) -> int:
         conf = get_conf(args.conf, _overrides(args.set))
         att = _attitude(args.attitude)
         if args.images:
-            if not args.markers or att is None:
-                raise PipelineError("--images needs --markers FILE and --attitude ROLL,PITCH,YAW", code="bad_input")
+            if args.markers and att is None:
+                raise PipelineError("--images with --markers needs --attitude ROLL,PITCH,YAW (the machine's); "
+                                    "without --markers the map is scaled from the photos' GPS", code="bad_input")
             flight = from_image_folder(args.images, args.markers, att, args.camera, climb_limit_deg=args.climb_limit,
                                        camera_model=conf["camera"]["model"])
         elif args.flight:
             report = process_record(args.flight, out, conf, progress=_print_progress, markers_file=args.markers,
                                     attitude_rpy_deg=att, camera_file=args.camera, climb_limit_deg=args.climb_limit)
             print(summary_text(report.data))
-            return 0 if report.ok else 1
+            return 0 if report.status in ("ok", "degraded") else 1
         else:
             ap.error("give a flight record or --images DIR")
             return 2
@@ -109,18 +112,20 @@ def main_process(argv: list[str] | None = None) -> int:
         return 1
     report = process(flight, out, conf, progress=_print_progress)
     print(summary_text(report.data))
-    return 0 if report.ok else 1
+    return 0 if report.status in ("ok", "degraded") else 1
 
 
 def summary_text(r: dict) -> str:
-    if r.get("status") != "ok":
+    if r.get("status") not in ("ok", "degraded"):
         f = r.get("failure") or {}
         return f"failed: {f.get('code')}: {f.get('reason')}"
     s = r["scale"]
     st = r["terrain"]["slope_statistics"]
-    lines = [f"ok: {r['sfm']['registered']}/{r['sfm']['images']} photos, {r['sfm']['points']} points, "
-             f"scale {s['scale']:.6g}, marker RMS {1000 * s['rms_m']:.1f} mm, "
+    rms = "GPS RMS" if s.get("method") == "gps" else "marker RMS"
+    lines = [f"{r['status']}: {r['sfm']['registered']}/{r['sfm']['images']} photos, {r['sfm']['points']} points, "
+             f"scale {s['scale']:.6g}, {rms} {1000 * s['rms_m']:.1f} mm, "
              f"slope mean {st.get('mean_deg', float('nan')):.2f}°, total {r['timings_s']['total']:.1f} s"]
+    lines += [f"degraded: {d.get('code')}: {d.get('reason')}" for d in r.get("degraded") or []]
     lines += [f"warning: {w}" for w in r.get("warnings", [])]
     return "\n".join(lines)
 

@@ -29,7 +29,9 @@ __all__ = [
     "apply_sim3_to_reconstruction",
     "apply_to_reconstruction",
     "attitude_matrix",
+    "GpsFit",
     "compose_world_from_model",
+    "estimate_gps_sim3",
     "estimate_marker_sim3",
     "estimate_vertical_stretch",
     "one_pair_scale",
@@ -95,6 +97,86 @@ def umeyama_sim3(src, dst, weights=None) -> Sim3:
     s = float((d * e).sum() / var_s)
     t = mu_d - s * r @ mu_s
     return Sim3(s, r, t)
+
+
+# -- GPS (no markers) -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GpsFit:
+    """{O} → {W} from the camera centres to their GPS/baro positions (a map without markers)."""
+
+    sim3: Sim3
+    inliers: tuple[str, ...]
+    outliers: tuple[str, ...]
+    rms_horizontal_m: float
+    rms_vertical_m: float
+    spread_m: float
+    """RMS horizontal distance of the inlier positions from their centroid: the lever arm of the fit."""
+    expected_scale_error_pct: float
+    expected_slope_error_deg: float
+
+    @property
+    def rms_m(self) -> float:
+        return math.hypot(self.rms_horizontal_m, self.rms_vertical_m)
+
+    def to_json_dict(self) -> dict:
+        return {"method": "gps", "scale": self.sim3.s, "sim3_W_from_O": self.sim3.to_json_dict(),
+                "inlier_images": list(self.inliers), "outlier_images": list(self.outliers),
+                "rms_m": self.rms_m, "rms_horizontal_m": self.rms_horizontal_m, "rms_vertical_m": self.rms_vertical_m,
+                "spread_m": self.spread_m, "expected_scale_error_pct": self.expected_scale_error_pct,
+                "expected_slope_error_deg": self.expected_slope_error_deg}
+
+
+def estimate_gps_sim3(names: list[str], centres_o, priors_w, *, min_images: int = 3, threshold_m: float = 2.0,
+                      iterations: int = 3, sigma_floor_m: tuple[float, float] = (0.0, 0.0)) -> GpsFit:
+    """Robust similarity from camera centres {O} to GPS positions {W} (x north, y west, z up), with its error.
+
+    Umeyama on all pairs, then again on those within ``max(threshold_m, 3 × 1.4826 × MAD)`` of the fit,
+    `iterations` times (a photo whose GPS jumped leaves the fit). Expected errors, 1σ, from the inlier
+    residuals (σ per axis, with the 7 degrees of freedom of a similarity taken off):
+
+    * scale: the fitted scale is ``Σ y·(sRx) / Σ |x|²``; noise σ_h on each horizontal coordinate gives
+      ``σ_s / s = σ_h / sqrt(Σ |y_i − ȳ|²)`` (horizontal lever arms of the N positions);
+    * level (slope): a tilt about a horizontal axis is fixed by the heights along the other one:
+      ``σ_θ = σ_v / sqrt(λ_min)``, λ_min the smaller eigenvalue of the horizontal scatter matrix
+      ``Σ (p_i − p̄)(p_i − p̄)ᵀ``. A slope measured on the map carries that tilt.
+
+    Residuals measure the noise between photos only: a GPS bias common to the flight is invisible to
+    them (it shifts the map, not its scale or slope), a slow barometric drift is not (it tilts the map
+    and shows as a vertical residual); `sigma_floor_m` (horizontal, vertical) bounds σ from below for
+    the correlated part the residuals cannot see. Raises ValueError when fewer than `min_images` pairs remain or
+    the positions lie on a line (a single straight flight line cannot level the map).
+    """
+    c = np.asarray(centres_o, dtype=float).reshape(-1, 3)
+    g = np.asarray(priors_w, dtype=float).reshape(-1, 3)
+    if len(c) < min_images:
+        raise ValueError(f"only {len(c)} registered photos with GPS (at least {min_images} needed)")
+    keep = np.ones(len(c), dtype=bool)
+    for _ in range(max(1, iterations)):
+        if keep.sum() < min_images:
+            break
+        sim = umeyama_sim3(c[keep], g[keep])
+        r = np.linalg.norm(g - sim.apply(c), axis=1)
+        med = float(np.median(r[keep]))
+        mad = float(np.median(np.abs(r[keep] - med)))
+        keep = r <= max(threshold_m, med + 3.0 * 1.4826 * mad)
+    if keep.sum() < min_images:
+        raise ValueError(f"only {int(keep.sum())} photos agree with their GPS positions (at least {min_images})")
+    gi = g[keep]
+    scatter = np.linalg.eigvalsh(np.cov((gi[:, :2] - gi[:, :2].mean(axis=0)).T, bias=True) * len(gi))
+    if scatter[0] < 1e-4 * max(scatter[1], 1e-12) or scatter[0] <= 1e-6:
+        raise ValueError("the GPS positions lie on one line: a single flight line cannot level the map")
+    sim = umeyama_sim3(c[keep], gi)
+    res = gi - sim.apply(c[keep])
+    dof = max(1.0, len(gi) - 7.0 / 3.0)
+    sig_h = max(sigma_floor_m[0], float(np.sqrt((res[:, :2] ** 2).sum() / (2 * dof))))
+    sig_v = max(sigma_floor_m[1], float(np.sqrt((res[:, 2] ** 2).sum() / dof)))
+    lever2 = float(scatter.sum())
+    name = np.asarray(names, dtype=object)
+    return GpsFit(sim, tuple(name[keep]), tuple(name[~keep]),
+                  float(np.sqrt((res[:, :2] ** 2).sum(axis=1).mean())), float(np.sqrt((res[:, 2] ** 2).mean())),
+                  float(np.sqrt(lever2 / len(gi))), 100.0 * sig_h / math.sqrt(lever2),
+                  math.degrees(sig_v / math.sqrt(float(scatter[0]))))
 
 
 # -- markers ----------------------------------------------------------------------------------------

@@ -3,6 +3,11 @@
 Decisions first, each a pure function on arrays (`correct.estimate_marker_sim3` for scale and the
 machine frame, `focal` for the vertical scale); then the edge: the model is moved into {W}, each
 vertical correction that was decided is applied, and the model is written to ``DIR/model``.
+
+Without markers (no layout, or none seen) `run_gps` scales and levels the model from the photos'
+GPS/baro positions instead (`correct.estimate_gps_sim3`): {W} is then x north, y west, z up around the
+mean fix, and the result says how far to trust it (`GpsFit.expected_*`); the report marks such a map
+degraded.
 """
 
 from __future__ import annotations
@@ -14,18 +19,24 @@ import numpy as np
 
 from ..core import atomic
 from . import correct, focal
-from .correct import MarkerFit, Sim3
+from .correct import GpsFit, MarkerFit, Sim3
+from .errors import PipelineError
 from .markers import MarkersResult
 from .source import FlightInput
 from .stages import StageRunner
 
-__all__ = ["CorrectionResult", "run"]
+__all__ = ["CorrectionResult", "run", "run_gps"]
+
+GPS_SIGMA_FLOOR_M = {"relative_altitude": (0.5, 0.1), "gps_altitude": (0.5, 1.0)}
+"""Least per-axis noise (horizontal, vertical) assumed between photos for the expected errors of a GPS
+fit: consumer GNSS wanders by decimetres within a flight even when the residuals look smaller, a
+barometer by about 0.1 m, GNSS altitude by a metre."""
 
 
 @dataclass(frozen=True)
 class CorrectionResult:
-    fit: MarkerFit
-    """{O} → {R} over the marker corners."""
+    fit: MarkerFit | GpsFit
+    """{O} → {R} over the marker corners, or {O} → {W} over the GPS positions (`method` "gps")."""
     M: np.ndarray
     """{R} → {W}: ``T(t_W) Rz Ry Rx`` from the machine's attitude."""
     sim_w: Sim3
@@ -35,14 +46,22 @@ class CorrectionResult:
     """The corrected pycolmap.Reconstruction in {W} (also written to ``DIR/model``)."""
 
     @property
+    def method(self) -> str:
+        """"markers" or "gps"."""
+        return "gps" if isinstance(self.fit, GpsFit) else "markers"
+
+    @property
     def warnings(self) -> list[str]:
-        return list(self.fit.warnings) + self.focal_check.warnings
+        return list(getattr(self.fit, "warnings", ())) + self.focal_check.warnings
 
     def correction_json(self) -> dict:
-        return {"M": self.M.tolist(), "formula": "x_W = M (s R x_O + t)", "sim3_W_from_O": self.sim_w.to_json_dict()}
+        return {"method": self.method, "M": self.M.tolist(), "formula": "x_W = M (s R x_O + t)",
+                "sim3_W_from_O": self.sim_w.to_json_dict()}
 
-    def marker_quads_w(self, corners_o: dict[int, np.ndarray], layout) -> np.ndarray:
+    def marker_quads_w(self, corners_o: dict[int, np.ndarray] | None, layout) -> np.ndarray:
         """The markers' corners in {W} (those fully triangulated), for drawing the machine on the map."""
+        if self.method == "gps" or layout is None or corners_o is None:
+            return np.zeros((0, 4, 3))
         s = self.fit.sim3
         return np.array([correct.apply_to_points(corners_o[m.id], s.s, s.R, s.t, self.M)
                          for m in layout.markers if np.isfinite(corners_o[m.id]).all()])
@@ -72,6 +91,43 @@ def run(conf: dict, flight: FlightInput, rec, markers: MarkersResult, out_dir: P
         focal.apply_stretch(rec, on_markers)
         _write_model(rec, Path(out_dir) / "model")
     return CorrectionResult(fit, M, sim_w, focal.FocalCheck(priors, priors_warning, ground, on_markers), rec)
+
+
+def run_gps(conf: dict, flight: FlightInput, rec, out_dir: Path, stages: StageRunner) -> CorrectionResult:
+    """Scale and level `rec` from the camera centres' GPS/baro positions (no markers); writes ``out_dir/model``.
+
+    Raises `PipelineError` ("no_scale") when the photos have no usable GPS: nothing else can scale the map."""
+    with stages.timed("correct"):
+        names, centres, priors = _centres_and_priors(flight, rec)
+        if not flight.has_gps or len(names) < 3:
+            raise PipelineError(f"no marker and no GPS: {len(names)} registered photos have a GPS position, so "
+                                "nothing gives the map its scale or level; put the machine's markers in view or "
+                                "use photos with GPS", code="no_scale")
+        try:
+            fit = correct.estimate_gps_sim3(names, centres, priors,
+                                            sigma_floor_m=GPS_SIGMA_FLOOR_M[flight.heights_source])
+        except ValueError as e:
+            raise PipelineError(f"cannot scale the map from GPS: {e}", code="no_scale") from e
+        priors_check, priors_warning = focal.priors_check(centres, priors, conf["gravity_stretch"]) \
+            if conf["gravity_stretch"]["enabled"] else (None, None)
+        correct.apply_sim3_to_reconstruction(rec, fit.sim3)
+        _write_model(rec, Path(out_dir) / "model")
+    skipped = focal.StretchDecision({"note": "no markers: no vertical check on the machine"})
+    return CorrectionResult(fit, np.eye(4), fit.sim3, focal.FocalCheck(priors_check, priors_warning, None, skipped),
+                            rec)
+
+
+def _centres_and_priors(flight: FlightInput, rec) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(names, camera centres in {O}, local GPS/baro positions) of the registered photos with GPS."""
+    ok, pos = flight.local_positions()
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    names, c, p = [], [], []
+    for im, q in zip([im for im, g in zip(flight.images, ok) if g], pos):
+        if im.name in by_name:
+            names.append(im.name)
+            c.append(by_name[im.name].projection_center())
+            p.append(q)
+    return names, np.array(c, dtype=float).reshape(-1, 3), np.array(p, dtype=float).reshape(-1, 3)
 
 
 def _priors_check(flight: FlightInput, rec, gc: dict) -> tuple[dict | None, str | None]:

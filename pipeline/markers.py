@@ -196,13 +196,21 @@ class MarkersResult:
                 "corners": [c.to_json_dict() for c in self.triangulation.corners],
                 "warnings": self.triangulation.warnings}
 
+    @property
+    def seen(self) -> bool:
+        """Whether any marker of the layout was detected in a registered photo."""
+        return any(self.views.values())
+
+    def not_seen_reason(self) -> str:
+        lay = self.layout
+        return (f"no marker of the layout ({lay.dictionary}, ids {lay.ids}) was detected in any of the "
+                f"{self.photos} registered photos")
+
     def require_seen(self) -> None:
         """Raise `MarkerError` when no marker of the layout was seen: no scale, no machine frame."""
-        if any(self.views.values()):
+        if self.seen:
             return
-        lay = self.layout
-        raise MarkerError(f"no marker of the layout ({lay.dictionary}, ids {lay.ids}) was detected in any of the "
-                          f"{self.photos} registered photos: no scale, no machine frame", code="no_markers",
+        raise MarkerError(f"{self.not_seen_reason()}: no scale, no machine frame", code="no_markers",
                           details={"unknown_ids": sorted(self.detections.unknown_ids)})
 
 

@@ -6,7 +6,9 @@ Each stage is a module with a `run` returning a typed result (`reconstruct`, `ma
 `terrain_stage`, `products`); `stages.StageRunner` times them, reports progress and skips the cached
 ones; `report.PipelineReport` is assembled from their results. Every failure ends up in
 ``report.json`` as ``status: "failed"`` with ``failure.code`` and ``failure.reason`` (and
-``report.html`` says the same): never a crash and never a map that looks fine but is wrong.
+``report.html`` says the same): never a crash and never a map that looks fine but is wrong. A map
+made with less than the pipeline needs for its accuracy (no marker seen: scaled from GPS; fewer than
+90 % of the photos registered) is ``status: "degraded"`` with each reason in ``degraded``.
 
 Output folder::
 
@@ -28,11 +30,13 @@ import time
 import traceback
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
 from . import correction, markers, products, reconstruct, terrain_stage
 from .confs import get_conf
 from .errors import PipelineError
+from .markers_layout import MarkerLayout, MarkerSpec
 from .report import PipelineReport, Report, write_report
 from .source import FlightInput, read_flight_record
 from .stages import Progress, StageRunner
@@ -54,7 +58,7 @@ def process(flight: FlightInput, out_dir, conf: dict | str | None = None, progre
     with _quiet_colmap():
         try:
             pictures = _run_stages(conf, flight, out, stages, report)
-            report.status = "ok"
+            report.status = "degraded" if report.degraded else "ok"
         except PipelineError as e:
             report.status, report.failure = "failed", e.to_json_dict()
             log.warning("pipeline failed: %s: %s", e.code, e.reason)
@@ -76,18 +80,55 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
     sfm = reconstruct.run(conf, flight, out / "work", stages, feature_cache=out / "features")
     report.add_sfm(sfm)
     rec = sfm.load()
-    mk = markers.run(conf, rec, flight.layout, flight.images_dir, out / "work", stages, stages.stamp("sfm.mapping"))
-    report.add_markers(mk)
-    mk.require_seen()
-    cor = correction.run(conf, flight, rec, mk, out, stages)
+    mk = None
+    if flight.layout is not None:
+        mk = markers.run(conf, rec, flight.layout, flight.images_dir, out / "work", stages,
+                         stages.stamp("sfm.mapping"))
+        report.add_markers(mk)
+    cor = _correct(conf, flight, rec, mk, out, stages, report, sfm.camera.get("focal_change_pct", 0.0))
     report.add_correction(cor)
     climb = flight.climb_limit_deg if flight.climb_limit_deg is not None else conf["terrain"]["climb_limit_deg"]
-    ground = terrain_stage.run(conf, cor.rec, cor.M, flight.layout, climb, stages)
+    machine = flight.layout if cor.method == "markers" else NO_MACHINE
+    ground = terrain_stage.run(conf, cor.rec, cor.M, machine, climb, stages)
     report.add_terrain(ground)
-    quads = cor.marker_quads_w(mk.triangulation.corners_o, flight.layout)
+    quads = cor.marker_quads_w(mk.triangulation.corners_o if mk is not None else None, flight.layout)
     made = products.run(conf, flight, cor.rec, ground, quads, out, stages)
     report.add_products(made)
     return made.pictures
+
+
+def _focal_note(focal_change_pct: float) -> str:
+    if abs(focal_change_pct) <= 10.0:
+        return ""
+    return (f"; bundle adjustment moved the focal length {focal_change_pct:+.0f} % from the photos' value: "
+            "heights and slopes may be stretched by up to as much (give --camera with a calibration)")
+
+
+NO_MACHINE = MarkerLayout("none", (MarkerSpec(-1, np.full((4, 3), np.nan)),))
+"""The layout the terrain stage gets for a map without markers: its footprint is NaN, so no point is
+"on the machine" (every comparison with NaN is false) and nothing leaves the DEM for it."""
+
+
+def _correct(conf: dict, flight: FlightInput, rec, mk: markers.MarkersResult | None, out: Path,
+             stages: StageRunner, report: PipelineReport, focal_change_pct: float) -> correction.CorrectionResult:
+    """Markers when one was seen; else GPS, with the map marked degraded ("no_markers"); else a failure.
+
+    The expected errors are those of the GPS fit (`correct.estimate_gps_sim3`); a focal length that bundle
+    adjustment moved far from the prior adds a vertical stretch no GPS fit at one flying height can see,
+    so the reason says so."""
+    if mk is not None and mk.seen:
+        return correction.run(conf, flight, rec, mk, out, stages)
+    why = "no marker layout was given" if mk is None else mk.not_seen_reason()
+    if mk is not None and not flight.has_gps:
+        mk.require_seen()  # the markers' own failure, with its details
+    cor = correction.run_gps(conf, flight, rec, out, stages)
+    fit = cor.fit
+    report.add_degraded("no_markers", f"{why}: the map is scaled and levelled from the photos' GPS "
+                        f"({flight.heights_source.replace('_', ' ')}), not marker-corrected; expected scale error "
+                        f"~{fit.expected_scale_error_pct:.2g} %, slope error ~{fit.expected_slope_error_deg:.2g}° (1σ)"
+                        + _focal_note(focal_change_pct), expected_scale_error_pct=fit.expected_scale_error_pct,
+                        expected_slope_error_deg=fit.expected_slope_error_deg)
+    return cor
 
 
 def process_record(record, out_dir, conf: dict | str | None = None, progress: Progress | None = None,

@@ -237,8 +237,13 @@ def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> N
 def _html_status(r: dict) -> list[str]:
     parts = [f"<h1>slopemap — flight {html.escape(str(r.get('flight_id', '')))}</h1>"]
     status = r.get("status")
-    colour = "#2e7d32" if status == "ok" else "#c62828"
+    colour = {"ok": "#2e7d32", "degraded": "#e65100"}.get(str(status), "#c62828")
     parts.append(f"<p class=status style='color:{colour}'>Status: <b>{html.escape(str(status))}</b></p>")
+    for d in r.get("degraded") or []:
+        missing = d.get("missing")
+        extra = f" Not in the map: {html.escape(', '.join(missing))}." if missing else ""
+        parts.append(f"<p class=fail><b>degraded: {html.escape(str(d.get('code', '')))}</b>: "
+                     f"{html.escape(str(d.get('reason', '')))}{extra}</p>")
     if r.get("failure"):
         f = r["failure"]
         parts.append(f"<p class=fail><b>{html.escape(f.get('code', ''))}</b>: {html.escape(f.get('reason', ''))}</p>")
@@ -254,8 +259,18 @@ def _summary_rows(r: dict) -> list[list]:
         summary += [["photos registered", f"{sfm.get('registered')} / {sfm.get('images')}"],
                     ["3D points", sfm.get("points")], ["mean reprojection error [px]", sfm.get("mean_reproj_px")],
                     ["pairs", f"{sfm.get('pairs')} ({sfm.get('pairing')})"]]
+    cam = (r.get("input") or {}).get("camera") or {}
+    if cam:
+        summary.append(["camera (focal length source)", f"{cam.get('params', [0])[0]:.1f} px ({cam.get('source')})"])
     sc = r.get("scale") or {}
-    if sc:
+    if sc.get("method") == "gps":
+        summary += [["scale s (Sim3 to the GPS positions, not marker-corrected)", f"{sc.get('scale'):.7g}"],
+                    ["GPS residual RMS [m] (horizontal / vertical)",
+                     f"{sc.get('rms_horizontal_m', 0):.3f} / {sc.get('rms_vertical_m', 0):.3f}"],
+                    ["expected scale / slope error (1σ)",
+                     f"{sc.get('expected_scale_error_pct', 0):.2g} % / {sc.get('expected_slope_error_deg', 0):.2g}°"],
+                    ["photos used / left out", f"{len(sc.get('inlier_images', []))} / {sc.get('outlier_images')}"]]
+    elif sc:
         summary += [["scale s (Sim3 over all corners)", f"{sc.get('scale'):.7g}"],
                     ["marker corner RMS [m] (horizontal / vertical)",
                      f"{sc.get('rms_m', 0):.4f} ({sc.get('rms_horizontal_m', 0):.4f} / {sc.get('rms_vertical_m', 0):.4f})"],

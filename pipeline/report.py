@@ -5,7 +5,15 @@
 `read_report` / `PipelineReport.from_json_dict` read it back for the daemon, the demo and `evaluate`.
 A section a run did not reach is left out of the file; keys this version does not know are kept.
 
-``schema_version`` counts changes that break a reader of the fields; adding a field does not.
+``schema_version`` counts changes that break a reader of the fields; adding a field does not
+(``degraded``, ``correction.method`` and ``scale.method`` were added at version 1: a reader that only
+knows "ok" and "failed" sees a degraded map as not ok, which is the safe reading).
+
+``status`` is "ok", "degraded" or "failed". "degraded": a map was made, with every product, but with
+less than its accuracy needs; ``degraded`` lists why, each ``{"code", "reason", ...}`` (codes
+``no_markers``: scaled from GPS, with ``expected_scale_error_pct`` and ``expected_slope_error_deg``;
+``few_registered``: under 90 % of the usable photos in the model, with ``missing``). ``degraded`` is
+[] when the status is "ok".
 This module imports no stage module (nor pycolmap): the daemon reads reports without loading SfM.
 """
 
@@ -37,6 +45,9 @@ __all__ = ["SCHEMA_VERSION", "PipelineReport", "Report", "operator_summary", "re
 
 SCHEMA_VERSION = 1
 
+DEGRADED_REGISTERED_FRACTION = 0.9
+"""Fewer registered photos than this fraction of the usable ones: the map has holes where they were."""
+
 _PICTURES = ("map", "slope", "traversability")
 
 
@@ -46,7 +57,9 @@ class PipelineReport:
 
     schema_version: int = SCHEMA_VERSION
     status: str = "running"
-    """"running" while the stages run, then "ok" or "failed" (with `failure`)."""
+    """"running" while the stages run, then "ok", "degraded" (with `degraded`) or "failed" (with `failure`)."""
+    degraded: list[dict] | None = None
+    """Why a map that was made is less than it should be: [{"code", "reason", ...}]; [] when ok."""
     flight_id: str | None = None
     conf: str | None = None
     versions: dict | None = None
@@ -82,6 +95,7 @@ class PipelineReport:
         x = "north" if att.yaw_reference == "north" else "the machine's heading (yaw given/unknown)"
         rep = cls(flight_id=flight.flight_id, conf=conf.get("name", "custom"), versions=versions(),
                   input=flight.summary(), warnings=list(flight.warnings), timings_s={}, skipped_stages=[],
+                  degraded=[],
                   attitude=att.to_json_dict(),
                   frames={"W": "z up against gravity; x " + x + "; origin at the machine frame's origin",
                           "R": "machine: x forward, y left, z up"})
@@ -98,6 +112,16 @@ class PipelineReport:
     def add_sfm(self, sfm: SfmResult) -> None:
         self.sfm = sfm.to_json_dict()
         self.warnings += sfm.warnings
+        if sfm.registered < DEGRADED_REGISTERED_FRACTION * sfm.images:
+            self.add_degraded("few_registered", f"only {sfm.registered} of {sfm.images} usable photos registered "
+                              f"(under {100 * DEGRADED_REGISTERED_FRACTION:.0f} %): the map has gaps where the "
+                              "missing ones looked", missing=list(sfm.unregistered))
+
+    def add_degraded(self, code: str, reason: str, **details: Any) -> None:
+        """One reason the map is degraded (the status becomes "degraded" when the run ends)."""
+        if self.degraded is None:
+            self.degraded = []
+        self.degraded.append({"code": code, "reason": reason, **details})
 
     def add_markers(self, markers: MarkersResult) -> None:
         self.markers = markers.to_json_dict()

@@ -79,7 +79,9 @@ class CameraPrior:
     height: int
     params: tuple[float, ...]
     source: str
-    """"camera_file", "camera_information", "default"."""
+    """Where the focal length came from: "camera_file", "calibration" (the record's), "xmp" (DJI's
+    calibrated focal), "camera_information" (MAVLink), "exif_sensor_table", "exif_focal_plane",
+    "exif_35mm" (`intrinsics`), or "default" (the 1.2 × long side guess)."""
     known: bool
     """True when the parameters come from a calibration or the camera itself (not a guess)."""
 
@@ -126,7 +128,8 @@ class FlightInput:
     images: list[ImageRecord]
     camera: CameraPrior
     attitude: AttitudeInput
-    layout: MarkerLayout
+    layout: MarkerLayout | None
+    """None: no marker layout (a survey without the machine); the map is then scaled from GPS."""
     climb_limit_deg: float | None = None
     source: str = "images"
     warnings: list[str] = field(default_factory=list)
@@ -139,17 +142,31 @@ class FlightInput:
         return sum(im.has_gps for im in self.images) >= max(3, len(self.images) // 2)
 
     def local_positions(self) -> tuple[np.ndarray, np.ndarray]:
-        """(names mask, (N, 3) positions) in a local x north, y west, z up frame [m] around the mean fix."""
+        """(names mask, (N, 3) positions) in a local x north, y west, z up frame [m] around the mean fix.
+
+        Heights are the relative (barometric) altitude when every photo with GPS has one (DJI XMP
+        RelativeAltitude, MAVLink relative_alt): decimetres between photos, where GPS altitude wanders
+        by metres. Only differences are used, so the two kinds are never mixed.
+        """
         ok = np.array([im.has_gps for im in self.images])
         if not ok.any():
             return ok, np.zeros((0, 3))
         lat = np.array([im.lat_deg for im in self.images if im.has_gps])
         lon = np.array([im.lon_deg for im in self.images if im.has_gps])
         alt = np.array([im.alt_amsl_m for im in self.images if im.has_gps])
+        rel = [im.rel_alt_m for im in self.images if im.has_gps]
+        if all(r is not None and math.isfinite(r) for r in rel):
+            alt = np.array(rel, dtype=float)
         lat0, lon0, alt0 = lat.mean(), lon.mean(), alt.mean()
         x = np.radians(lat - lat0) * EARTH_RADIUS_M
         y = -np.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
         return ok, np.column_stack([x, y, alt - alt0])
+
+    @property
+    def heights_source(self) -> str:
+        """"relative_altitude" or "gps_altitude": what `local_positions` takes its heights from."""
+        rel = [im.rel_alt_m for im in self.images if im.has_gps]
+        return "relative_altitude" if rel and all(r is not None and math.isfinite(r) for r in rel) else "gps_altitude"
 
     def geo_origin(self) -> tuple[float, float, float] | None:
         fixes = [(im.lat_deg, im.lon_deg, im.alt_amsl_m) for im in self.images if im.has_gps]
@@ -161,7 +178,7 @@ class FlightInput:
     def summary(self) -> dict:
         return {"flight_id": self.flight_id, "source": self.source, "images": len(self.images),
                 "images_with_gps": sum(im.has_gps for im in self.images), "camera": self.camera.to_json_dict(),
-                "attitude": self.attitude.to_json_dict(), "markers": self.layout.ids,
+                "attitude": self.attitude.to_json_dict(), "markers": self.layout.ids if self.layout is not None else None,
                 "climb_limit_deg": self.climb_limit_deg, "skipped_images": list(self.skipped_images),
                 "warnings": list(self.warnings)}
 
@@ -237,7 +254,8 @@ def load_camera_file(path: str | Path, width: int | None = None, height: int | N
     return camera_from_dict(doc, str(p), width, height)
 
 
-def camera_from_dict(doc: dict, source: str, width: int | None = None, height: int | None = None) -> CameraPrior:
+def camera_from_dict(doc: dict, source: str, width: int | None = None, height: int | None = None, *,
+                     origin: str = "camera_file") -> CameraPrior:
     import pycolmap
 
     def fail(key: str, msg: str):
@@ -284,7 +302,7 @@ def camera_from_dict(doc: dict, source: str, width: int | None = None, height: i
         cam.params = list(params)
         cam.rescale(width, height)
         params, w, h = tuple(float(v) for v in cam.params), width, height
-    return CameraPrior(model, w, h, params, "camera_file", True)
+    return CameraPrior(model, w, h, params, origin, True)
 
 
 def camera_from_information(info: dict, width: int, height: int, model: str) -> CameraPrior | None:
@@ -299,6 +317,31 @@ def camera_from_information(info: dict, width: int, height: int, model: str) -> 
     f = f_mm / sw * width
     return CameraPrior(model, width, height, _model_params(model, f, width / 2.0, height / 2.0),
                        "camera_information", True)
+
+
+def camera_from_photo(path: Path | None, width: int, height: int, model: str, warnings: list[str]) -> CameraPrior:
+    """The focal length the photo's EXIF/XMP gives (`intrinsics.focal_from_photo`), else the default guess.
+
+    What was used goes into `warnings` (the report shows it): a nominal lens value is refined by bundle
+    adjustment, and only a calibration keeps slopes exact.
+    """
+    from ..core.exif import read_photo_meta
+    from .intrinsics import focal_from_photo
+
+    est = None
+    if path is not None:
+        try:
+            est = focal_from_photo(read_photo_meta(path), width, height)
+        except OSError:
+            est = None
+    if est is None:
+        warnings.append("no focal length in the photos' EXIF/XMP or a camera file: focal length guessed "
+                        "(1.2 × the long side) and refined by bundle adjustment; give --camera for the slope accuracy")
+        return default_camera(width, height, model)
+    warnings.append(f"camera from the photos ({est.source}): {est.note}; refined by bundle adjustment"
+                    if not est.known else f"camera from the photos ({est.source}): {est.note}")
+    return CameraPrior(model, width, height, _model_params(model, est.focal_px, est.cx, est.cy), est.source,
+                       est.known)
 
 
 def default_camera(width: int, height: int, model: str) -> CameraPrior:
@@ -480,11 +523,12 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     if not records:
         raise InputError(f"flight record {str(path)!r}: no usable photos (/camera/image)", code="no_images",
                          details={"skipped": skipped})
-    layout = _layout_from_record(rec.machine, path, markers_file)
+    layout = _layout_from_record(rec.machine, path, markers_file, warnings)
     if climb_limit_deg is None:
         climb_limit_deg = _climb_limit_from_record(rec.machine, warnings)
     w, h = _image_size(images_dir / records[0].name)
-    camera, cam_info = _camera_from_record(rec.camera, w, h, camera_file, camera_model, warnings)
+    camera, cam_info = _camera_from_record(rec.camera, w, h, camera_file, camera_model, warnings,
+                                           images_dir / records[0].name)
     photo_times = [r.time_ns for r in records if r.time_ns is not None]
     if mounting is None:
         mounting = _mounting_from_record(rec.imu_metadata, warnings)
@@ -543,14 +587,16 @@ def _capture_record(name: str, k: int, photo: fr.RecordedPhoto) -> ImageRecord:
                        info.get("alt_amsl_m"), info.get("rel_alt_m"), qt)
 
 
-def _layout_from_record(machine: fr.MachineMetadata, path: Path, markers_file) -> MarkerLayout:
-    """The layout file given, else the one the daemon copied into the record."""
+def _layout_from_record(machine: fr.MachineMetadata, path: Path, markers_file, warnings: list[str]
+                        ) -> MarkerLayout | None:
+    """The layout file given, else the one the daemon copied into the record, else None (a GPS-only map)."""
     if markers_file is not None:
         return load_marker_layout(markers_file)
     if machine.marker_layout_toml:
         return parse_marker_layout(machine.marker_layout_toml, f"{path.name}: metadata machine.marker_layout_toml")
-    raise InputError("no marker layout: the flight record has no \"machine\" metadata with marker_layout_toml; "
-                     "give one with --markers FILE", code="no_marker_layout")
+    warnings.append("no marker layout (the flight record has no \"machine\" metadata with marker_layout_toml; "
+                    "--markers FILE gives one): the map can only be scaled from GPS")
+    return None
 
 
 def _climb_limit_from_record(machine: fr.MachineMetadata, warnings: list[str]) -> float | None:
@@ -564,8 +610,9 @@ def _climb_limit_from_record(machine: fr.MachineMetadata, warnings: list[str]) -
 
 
 def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, camera_model: str,
-                        warnings: list[str]) -> tuple[CameraPrior, dict | None]:
-    """Camera: the file given, else the record's calibration, else CAMERA_INFORMATION, else a guess."""
+                        warnings: list[str], first_photo: Path | None = None) -> tuple[CameraPrior, dict | None]:
+    """Camera: the file given, else the record's calibration, else CAMERA_INFORMATION, else the photos'
+    EXIF/XMP (`camera_from_photo`), else a guess."""
     cam_info = None
     if meta.information:
         try:
@@ -575,7 +622,8 @@ def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, ca
     calib = None
     if meta.calibration:
         try:
-            calib = camera_from_dict(json.loads(meta.calibration), "metadata camera.calibration", w, h)
+            calib = camera_from_dict(json.loads(meta.calibration), "metadata camera.calibration", w, h,
+                                     origin="calibration")
         except (json.JSONDecodeError, InputError) as e:
             warnings.append(f"metadata camera.calibration ignored: {e}")
     if camera_file is not None:
@@ -586,8 +634,7 @@ def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, ca
         warnings.append("camera from CAMERA_INFORMATION: focal length only, lens distortion estimated by bundle "
                         "adjustment; a calibration (metadata camera.calibration or --camera) keeps slopes exact")
         return c, cam_info
-    warnings.append("no camera information in the record: focal length guessed (1.2 × image size) and refined")
-    return default_camera(w, h, camera_model), cam_info
+    return camera_from_photo(first_photo, w, h, camera_model, warnings), cam_info
 
 
 def _mounting_from_record(meta: fr.ImuMetadata, warnings: list[str]) -> np.ndarray | None:
@@ -670,27 +717,38 @@ def attitude_from_recorded(recorded: list[tuple[int, dict]], photo_times) -> Att
 
 # -- image folders ----------------------------------------------------------------------------------
 
-def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude_rpy_deg, camera_file=None, *,
-                      camera_model: str = "OPENCV", climb_limit_deg: float | None = None,
+def from_image_folder(images_dir: str | Path, markers_file: str | Path | None = None, attitude_rpy_deg=None,
+                      camera_file=None, *, camera_model: str = "OPENCV", climb_limit_deg: float | None = None,
                       attitude_std_deg: float | None = None) -> FlightInput:
-    """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles."""
+    """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles.
+
+    Without a marker layout (a survey without the machine) `layout` is None and the attitude is zero
+    with {W} x north: the map is then scaled and levelled from the photos' GPS (`correction`).
+    """
     d = Path(images_dir)
-    layout = load_marker_layout(markers_file)
-    records, camera, skipped = photos_in_folder(d, camera_file, camera_model)
-    att = manual_attitude(attitude_rpy_deg)
+    layout = load_marker_layout(markers_file) if markers_file is not None else None
+    warnings: list[str] = []
+    records, camera, skipped = photos_in_folder(d, camera_file, camera_model, warnings)
+    if attitude_rpy_deg is None:
+        att = AttitudeInput(0.0, 0.0, 0.0, None, None, None, "north", "none")
+    else:
+        att = manual_attitude(attitude_rpy_deg)
     if attitude_std_deg is not None:
         att = AttitudeInput(att.roll_deg, att.pitch_deg, att.yaw_deg, attitude_std_deg, attitude_std_deg, None,
                             "given", "manual")
-    warnings = [f"photo {s['name']} skipped: {s['reason']}" for s in skipped]
-    if camera_file is None:
-        warnings.append("no camera file: focal length guessed and refined by bundle adjustment (nadir photos "
-                        "constrain it weakly: give --camera for the slope accuracy)")
+    warnings[:0] = [f"photo {s['name']} skipped: {s['reason']}" for s in skipped]
+    if layout is None:
+        warnings.append("no marker layout (--markers): the map is scaled and levelled from the photos' GPS only")
     return FlightInput(d.name, d, records, camera, att, layout, climb_limit_deg, "images", warnings, skipped)
 
 
-def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
+def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV", warnings: list[str] | None = None
                      ) -> tuple[list[ImageRecord], CameraPrior, list[dict]]:
-    """The usable photos of a folder with their EXIF GPS, the camera, and the photos left out (why)."""
+    """The usable photos of a folder with their EXIF GPS, the camera, and the photos left out (why).
+
+    The camera: the file given, else what the first photo's EXIF/XMP says (`camera_from_photo`), else
+    the default guess; how it was chosen is appended to `warnings`.
+    """
     if not d.is_dir():
         raise InputError(f"images folder {str(d)!r} does not exist", code="no_images")
     files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
@@ -705,12 +763,16 @@ def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
         raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})",
                          code="no_images", details={"skipped": skipped})
     w, h = _image_size(d / records[0].name)
-    camera = load_camera_file(camera_file, w, h) if camera_file is not None else default_camera(w, h, camera_model)
+    notes = warnings if warnings is not None else []
+    if camera_file is not None:
+        camera = load_camera_file(camera_file, w, h)
+    else:
+        camera = camera_from_photo(d / records[0].name, w, h, camera_model, notes)
     return records, camera, skipped
 
 
 def _exif_record(path: Path, index: int) -> ImageRecord:
-    """GPS from EXIF when the photo has it (DJI and most drones); else no prior."""
+    """GPS from EXIF (and DJI's XMP relative altitude) when the photo has it; else no prior."""
     try:
         from ..core.exif import read_gps
         gps = read_gps(path)
