@@ -17,8 +17,10 @@ matching, incremental mapping — timed per stage, with its registered photos, p
 error. It has no scale or slope (those need our marker and IMU stages), so its accuracy is the model's
 own: camera centres against the truth after the best similarity transform.
 
-Real photos (`--images DIR`): any folder of drone photos with GPS in EXIF; SfM only (no markers or
-IMU): our SfM stages (GPS footprint pairs) against the same baseline.
+Real photos (`--images DIR`): any folder of drone photos with GPS in EXIF, no markers: our whole
+pipeline (camera from EXIF, GPS footprint pairs, scaled and levelled from GPS) against the same
+baseline, side by side: registered photos, points, SfM time, and camera centres against the photos'
+GPS/baro positions after the same robust similarity.
 
 Targets: for `paper`, the corrected map within 120 s of disarm on two cores, and ≥ 10× faster than
 the baseline.
@@ -58,21 +60,42 @@ def run_ours(record: Path, out: Path, camera: Path | None, truth: Path | None, s
     return result
 
 
-def run_ours_sfm_only(images: Path, camera: Path | None, work: Path) -> dict:
-    """Our SfM stages on a folder of photos (no markers, no IMU: nothing to correct)."""
-    from slopemap.pipeline import reconstruct
-    from slopemap.pipeline.confs import get_conf
-    from slopemap.pipeline.source import AttitudeInput, FlightInput, photos_in_folder
-    from slopemap.pipeline.stages import StageRunner
+def run_ours_folder(images: Path, camera: Path | None, out: Path) -> dict:
+    """Our whole pipeline on a folder of photos without markers: scaled and levelled from their GPS."""
+    from slopemap.pipeline.process import process
+    from slopemap.pipeline.source import from_image_folder
 
-    conf = get_conf("fast")
-    records, cam, skipped = photos_in_folder(images, camera, conf["camera"]["model"])
-    flight = FlightInput(images.name, images, records, cam, AttitudeInput(0, 0, 0, 0, 0, None, "given", "manual"),
-                         None, skipped_images=skipped)
+    if out.exists():
+        shutil.rmtree(out)
     t0 = time.perf_counter()
-    sfm = reconstruct.run(conf, flight, work, StageRunner(), feature_cache=work / "features")
-    return {"wall_s": time.perf_counter() - t0, "sfm": sfm.to_json_dict(),
-            "gps_photos": sum(r.has_gps for r in records), "skipped": skipped}
+    flight = from_image_folder(images, None, None, camera)
+    report = process(flight, out, "fast")
+    rep = report.data
+    return {"wall_s": time.perf_counter() - t0, "status": rep.get("status"), "sfm": rep.get("sfm") or {},
+            "camera": rep["input"]["camera"], "timings_s": rep.get("timings_s"), "gps_fit": rep.get("scale"),
+            "degraded": rep.get("degraded"), "failure": rep.get("failure"),
+            "gps_photos": sum(r.has_gps for r in flight.images), "skipped": flight.skipped_images}
+
+
+def centres_vs_gps(model_dir: Path, images: Path) -> dict | None:
+    """Camera centres of a model against the photos' GPS/baro positions after the robust GPS similarity."""
+    import pycolmap
+
+    from slopemap.pipeline.correct import estimate_gps_sim3
+    from slopemap.pipeline.source import from_image_folder
+
+    flight = from_image_folder(images)
+    ok, pos = flight.local_positions()
+    prior = {im.name: p for im, p in zip([im for im, g in zip(flight.images, ok) if g], pos)}
+    rec = pycolmap.Reconstruction(str(model_dir))
+    ims = [rec.image(i) for i in rec.reg_image_ids() if rec.image(i).name in prior]
+    try:
+        fit = estimate_gps_sim3([im.name for im in ims], [im.projection_center() for im in ims],
+                                [prior[im.name] for im in ims])
+    except ValueError as e:
+        return {"note": str(e)}
+    return {"images": len(ims), "rms_horizontal_m": fit.rms_horizontal_m, "rms_vertical_m": fit.rms_vertical_m,
+            "outliers": list(fit.outliers)}
 
 
 def run_baseline(photos: Path, work: Path) -> dict:
@@ -187,21 +210,43 @@ def bench_site(args, work: Path) -> dict:
 
 def bench_images(args, work: Path) -> dict:
     images = args.images.resolve()
-    ours = run_ours_sfm_only(images, args.camera, work / "ours")
+    ours = run_ours_folder(images, args.camera, work / "ours")
     s = ours["sfm"]
-    n = s["images"]
-    print(f"\nours (fast preset, SfM only): {n} photos ({ours['gps_photos']} with GPS EXIF), wall {ours['wall_s']:.1f} s")
-    for stage, secs in s["timings_s"].items():
+    n = s.get("images", 0)
+    cam = ours["camera"]
+    print(f"\nours (fast preset, no markers: scaled from GPS): {n} photos ({ours['gps_photos']} with GPS EXIF), "
+          f"camera f = {cam['params'][0]:.0f} px from {cam['source']}, status {ours['status']}, "
+          f"wall {ours['wall_s']:.1f} s")
+    for stage, secs in (ours["timings_s"] or {}).items():
         print(f"  {stage:<14} {secs:8.1f} s")
-    print(f"  registered {s['registered']}/{n}, points {s['points']}, pairs {s['pairs']} ({s['pairing']}), "
-          f"reprojection {s['mean_reproj_px']:.3f} px")
+    if ours["failure"]:
+        print(f"  failure: {ours['failure']}")
     out = {"images": str(images), "ours": ours}
     if not args.skip_baseline:
         base = run_baseline(images, work)
+        base["centres_vs_gps"] = centres_vs_gps(work / "baseline", images) if base["registered"] >= 3 else None
         _print_baseline(base, n)
         out["baseline"] = base
-        _print_ratios(base["timings_s"]["total"], sum(s["timings_s"].values()), None)
+        _print_side_by_side(ours, base, n)
+        _print_ratios(base["timings_s"]["total"], (ours["timings_s"] or {}).get("sfm"), None)
     return out
+
+
+def _print_side_by_side(ours: dict, base: dict, n: int) -> None:
+    """The table bench/README.md records: registered photos, points, time, camera centres against GPS."""
+    def gps(d):
+        return "–" if not d or "rms_horizontal_m" not in d else \
+            f"{d['rms_horizontal_m']:.2f} / {d['rms_vertical_m']:.2f}"
+    s = ours["sfm"]
+    rows = [("", "ours (fast)", "pycolmap defaults"),
+            ("registered", f"{s.get('registered', 0)}/{n}", f"{base['registered']}/{n}"),
+            ("3D points", f"{s.get('points', 0)}", f"{base['points']}"),
+            ("SfM time [s]", f"{(ours['timings_s'] or {}).get('sfm', float('nan')):.1f}",
+             f"{base['timings_s']['total']:.1f}"),
+            ("centres vs GPS RMS h / v [m]", gps(ours["gps_fit"]), gps(base.get("centres_vs_gps")))]
+    print()
+    for a, b, c in rows:
+        print(f"  {a:<30} {b:>14} {c:>18}")
 
 
 def _print_ratios(base_total: float, ours_sfm: float | None, ours_after_disarm: float | None) -> None:

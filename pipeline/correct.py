@@ -127,6 +127,15 @@ class GpsFit:
                 "expected_slope_error_deg": self.expected_slope_error_deg}
 
 
+def _horizontal_scatter(g: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending) of ``Σ (p_i − p̄)(p_i − p̄)ᵀ`` over the horizontal positions; ValueError on a line."""
+    h = g[:, :2] - g[:, :2].mean(axis=0)
+    scatter = np.linalg.eigvalsh(h.T @ h)
+    if scatter[0] < 1e-4 * max(scatter[1], 1e-12) or scatter[0] <= 1e-6:
+        raise ValueError("the GPS positions lie on one line: a single flight line cannot level the map")
+    return scatter
+
+
 def estimate_gps_sim3(names: list[str], centres_o, priors_w, *, min_images: int = 3, threshold_m: float = 2.0,
                       iterations: int = 3, sigma_floor_m: tuple[float, float] = (0.0, 0.0)) -> GpsFit:
     """Robust similarity from camera centres {O} to GPS positions {W} (x north, y west, z up), with its error.
@@ -151,6 +160,7 @@ def estimate_gps_sim3(names: list[str], centres_o, priors_w, *, min_images: int 
     g = np.asarray(priors_w, dtype=float).reshape(-1, 3)
     if len(c) < min_images:
         raise ValueError(f"only {len(c)} registered photos with GPS (at least {min_images} needed)")
+    _horizontal_scatter(g)
     keep = np.ones(len(c), dtype=bool)
     for _ in range(max(1, iterations)):
         if keep.sum() < min_images:
@@ -163,9 +173,7 @@ def estimate_gps_sim3(names: list[str], centres_o, priors_w, *, min_images: int 
     if keep.sum() < min_images:
         raise ValueError(f"only {int(keep.sum())} photos agree with their GPS positions (at least {min_images})")
     gi = g[keep]
-    scatter = np.linalg.eigvalsh(np.cov((gi[:, :2] - gi[:, :2].mean(axis=0)).T, bias=True) * len(gi))
-    if scatter[0] < 1e-4 * max(scatter[1], 1e-12) or scatter[0] <= 1e-6:
-        raise ValueError("the GPS positions lie on one line: a single flight line cannot level the map")
+    scatter = _horizontal_scatter(gi)
     sim = umeyama_sim3(c[keep], gi)
     res = gi - sim.apply(c[keep])
     dof = max(1.0, len(gi) - 7.0 / 3.0)

@@ -39,5 +39,8 @@ def test_bench_on_a_folder_of_photos_with_gps_exif(tmp_path):
     text, fig = _bench("--images", str(files.photos_dir), "--camera", str(files.camera), tmp_path=tmp_path)
     assert fig["ours"]["gps_photos"] == 16
     assert fig["ours"]["sfm"]["pairing"] == "gps_footprints" and fig["ours"]["sfm"]["registered"] == 16
+    assert fig["ours"]["status"] == "degraded" and fig["ours"]["gps_fit"]["method"] == "gps"
     assert fig["baseline"]["registered"] >= 12
+    assert fig["baseline"]["centres_vs_gps"]["rms_horizontal_m"] < 1.0
+    assert "centres vs GPS RMS" in text
     assert "SfM speed-up, ours (cold) vs defaults" in text

@@ -151,23 +151,59 @@ def test_one_wrong_marker_entry_is_flagged_and_left_out(processed, tiny, tmp_pat
     assert report["scale"]["scale"] == pytest.approx(good, rel=0.01)
 
 
-def test_no_layout_marker_seen_fails_clearly(processed, tiny, tmp_path):
-    from slopemap.pipeline.process import process_record
-
+def _layout_nobody_wears(tiny, tmp_path) -> Path:
     _, d = tiny
-    _, good_out, rec, _ = processed
     text = (d / "markers.toml").read_text()
     for i in range(4):
         text = text.replace(f"id = {i}\n", f"id = {20 + i}\n")
     (tmp_path / "markers.toml").write_text(text)
+    return tmp_path / "markers.toml"
+
+
+def test_no_layout_marker_seen_maps_from_gps_as_degraded(processed, tiny, tmp_path):
+    """No marker of the layout in view but GPS on every photo: a map scaled from GPS, labelled degraded."""
+    from slopemap.pipeline.process import process_record
+
+    _, good_out, rec, _ = processed
     out = tmp_path / "out"
     _reuse_sfm(good_out, out)
-    report = process_record(rec, out, "fast", markers_file=tmp_path / "markers.toml")
-    assert not report.ok
+    report = process_record(rec, out, "fast", markers_file=_layout_nobody_wears(tiny, tmp_path))
+    assert report.status == "degraded", report.failure
+    (deg,) = report["degraded"]
+    assert deg["code"] == "no_markers" and "no marker of the layout" in deg["reason"]
+    assert "not marker-corrected" in deg["reason"] and deg["expected_scale_error_pct"] > 0
+    assert report["correction"]["method"] == "gps" and report["scale"]["method"] == "gps"
+    # The GPS scale agrees with the markers' (the same model, the same metres) within its stated error.
+    good = processed[0]["scale"]["scale"]
+    err = abs(report["scale"]["scale"] / good - 1) * 100
+    assert err < 3 * deg["expected_scale_error_pct"] + 0.5, (err, deg)
+    assert (out / "model").is_dir() and (out / "cloud.ply").exists() and (out / "dem.npz").exists()
+    assert report["terrain"]["points_on_machine"] == 0
+    html = (out / "report.html").read_text()
+    assert "degraded" in html and "no_markers" in html
+
+
+def test_no_marker_seen_and_no_gps_fails_clearly(processed, tiny, tmp_path):
+    import dataclasses
+
+    from slopemap.pipeline.process import process
+    from slopemap.pipeline.source import read_flight_record
+
+    _, good_out, rec, _ = processed
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    flight = read_flight_record(rec, out / "work", markers_file=_layout_nobody_wears(tiny, tmp_path))
+    flight.images = [dataclasses.replace(im, lat_deg=None, lon_deg=None) for im in flight.images]
+    report = process(flight, out, "fast")
+    assert not report.ok and report.status == "failed"
     assert report.failure["code"] == "no_markers"
     assert "no marker" in report.failure["reason"]
     assert not (out / "model").exists() and not (out / "cloud.ply").exists()
     assert "no_markers" in (out / "report.html").read_text()
+    flight.layout = None
+    _reuse_sfm(good_out, tmp_path / "out2")
+    report = process(flight, tmp_path / "out2", "fast")
+    assert report.failure["code"] == "no_scale" and "no GPS" in report.failure["reason"]
 
 
 def test_too_few_images_fails_clearly(tiny, tmp_path):

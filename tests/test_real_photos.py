@@ -1,0 +1,93 @@
+"""Real drone photos: the brighton-beach folder (18 DJI FC300S photos) mapped through the real CLI.
+
+No camera file and no markers: the focal length comes from the photos' EXIF (3.61 mm lens, 6.17 mm
+sensor → 2,340 px), the map is scaled and levelled from their GPS and barometric heights, and the
+report says it is degraded. One SfM of 18 photos (about 15 s on a quiet machine, 40 s on two busy
+cores). The folder lives beside the clone (``shared/data``) and is never copied into the project;
+the tests skip where it is absent.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+
+def _shared_data() -> Path | None:
+    """``shared/data`` beside the clone: /work/main → /work/shared, a worktree /work/wt/x → /work/shared."""
+    for up in Path(__file__).resolve().parents[1:]:
+        if (up / "shared" / "data").is_dir():
+            return up / "shared" / "data"
+    return None
+
+
+DATA = _shared_data()
+BRIGHTON = DATA / "brighton-beach" if DATA else None
+needs_brighton = pytest.mark.skipif(BRIGHTON is None or not BRIGHTON.is_dir(),
+                                    reason="shared/data/brighton-beach is not beside the clone")
+
+FC300S_FOCAL_PX = 3.61 / 6.17 * 4000
+GPS_HORIZONTAL_M = 1.5
+"""DJI's stated hover accuracy of the Phantom 3 with GPS: ±1.5 m horizontally, ±0.5 m vertically."""
+GPS_VERTICAL_M = 0.5
+
+
+@pytest.fixture(scope="module")
+def brighton(tmp_path_factory):
+    out = tmp_path_factory.mktemp("brighton") / "out"
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", "--images", str(BRIGHTON),
+                        "--out", str(out)], capture_output=True, text=True, timeout=380)
+    return r, out
+
+
+@needs_brighton
+def test_brighton_maps_without_camera_file_or_markers(brighton):
+    r, out = brighton
+    assert r.returncode == 0, r.stderr[-2000:] + r.stdout[-2000:]
+    assert "Traceback" not in r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "degraded"
+    assert [d["code"] for d in rep["degraded"]] == ["no_markers"]
+    assert "not marker-corrected" in rep["degraded"][0]["reason"]
+    assert rep["sfm"]["registered"] >= 17 and rep["sfm"]["images"] == 18
+    cam = rep["input"]["camera"]
+    assert cam["source"] == "exif_sensor_table"
+    assert cam["params"][0] == pytest.approx(FC300S_FOCAL_PX, abs=1.0) == pytest.approx(2340, abs=1)
+    assert rep["correction"]["method"] == "gps"
+    for f in ("dem.npz", "dem.tif", "cloud.ply", "map.png", "slope.png", "report.html"):
+        assert (out / f).exists(), f
+    assert rep["georeference"] is not None
+    html = (out / "report.html").read_text()
+    assert "exif_sensor_table" in html and "no_markers" in html
+    assert r.stdout.startswith("degraded:")
+
+
+@needs_brighton
+def test_brighton_camera_centres_agree_with_gps_within_its_noise(brighton):
+    """The corrected model's camera centres against the photos' GPS/baro positions, in metres."""
+    import pycolmap
+
+    from slopemap.pipeline.source import from_image_folder
+
+    _, out = brighton
+    rep = json.loads((out / "report.json").read_text())
+    sc = rep["scale"]
+    assert sc["outlier_images"] == []
+    assert sc["rms_horizontal_m"] < GPS_HORIZONTAL_M and sc["rms_vertical_m"] < 1.5 * GPS_VERTICAL_M, sc
+    # The same figures from the written model (in {W}) and the photos themselves, not the report.
+    flight = from_image_folder(BRIGHTON)
+    ok, pos = flight.local_positions()
+    prior = {im.name: p for im, p in zip([im for im, g in zip(flight.images, ok) if g], pos)}
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    d = np.array([rec.image(i).projection_center() - prior[rec.image(i).name] for i in rec.reg_image_ids()])
+    assert len(d) >= 17
+    assert np.sqrt((d[:, :2] ** 2).sum(axis=1).mean()) == pytest.approx(sc["rms_horizontal_m"], abs=0.01)
+    assert np.abs(d[:, :2]).max() < 2 * GPS_HORIZONTAL_M and np.abs(d[:, 2]).max() < 3 * GPS_VERTICAL_M
+    assert sc["expected_scale_error_pct"] < 2.0 and sc["expected_slope_error_deg"] < 1.0
