@@ -251,6 +251,10 @@ def operator_summary(report: dict) -> dict:
     for key in ("processing_s", "after_disarm_s"):
         if key in r.extra:
             out[key] = r.extra[key]
+    if r.degraded:
+        out["degraded"] = r.degraded
+    if isinstance((r.correction or {}).get("method"), str):
+        out["correction_method"] = r.correction["method"]  # "gps": scale_rms_m is then against GPS, not markers
     if r.failure:
         out["failure"] = r.failure
     return out

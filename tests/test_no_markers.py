@@ -110,6 +110,9 @@ def test_few_registered_is_degraded_with_the_missing_photos(tmp_path):
     back = read_report(tmp_path)
     assert back.status == "degraded" and not back.ok
     assert [x["code"] for x in back.degraded] == ["few_registered", "no_markers"]
+    from slopemap.pipeline.report import operator_summary
+
+    assert [x["code"] for x in operator_summary(back.data)["degraded"]] == ["few_registered", "no_markers"]
     html = (tmp_path / "report.html").read_text()
     assert "few_registered" in html and "DJI_0011.JPG" in html and "no_markers" in html
     # 17 of 18 (94 %) is not degraded; an ok report has an empty list.
