@@ -121,7 +121,8 @@ def run_baseline(photos: Path, work: Path) -> dict:
     best = max(maps.values(), key=lambda r: r.num_reg_images()) if maps else None
     res = {"timings_s": times, "registered": best.num_reg_images() if best else 0,
            "points": best.num_points3D() if best else 0,
-           "mean_reproj_px": float(best.compute_mean_reprojection_error()) if best else None}
+           "mean_reproj_px": float(best.compute_mean_reprojection_error()) if best else None,
+           "focal_px": [float(c.mean_focal_length()) for c in best.cameras.values()] if best else None}
     if best is not None:
         best.write(out)
     return res
@@ -172,7 +173,8 @@ def _print_baseline(base: dict, n: int) -> None:
         print(f"  {stage:<14} {secs:8.1f} s")
     reproj = base.get("mean_reproj_px")
     print(f"  registered {base['registered']}/{n}, points {base['points']}"
-          + (f", reprojection {reproj:.3f} px" if reproj is not None else ""))
+          + (f", reprojection {reproj:.3f} px" if reproj is not None else "")
+          + (f", focal {', '.join(f'{f:.0f}' for f in base['focal_px'])} px" if base.get("focal_px") else ""))
     if base.get("cameras"):
         c = base["cameras"]
         print(f"  camera centres vs truth after a similarity: RMSE {c['rmse_after_sim3_m']:.4f} m "
@@ -241,6 +243,8 @@ def _print_side_by_side(ours: dict, base: dict, n: int) -> None:
     rows = [("", "ours (fast)", "pycolmap defaults"),
             ("registered", f"{s.get('registered', 0)}/{n}", f"{base['registered']}/{n}"),
             ("3D points", f"{s.get('points', 0)}", f"{base['points']}"),
+            ("focal after BA [px]", f"{(s.get('camera') or {}).get('params', [float('nan')])[0]:.0f}",
+             ", ".join(f"{f:.0f}" for f in base.get("focal_px") or [])),
             ("SfM time [s]", f"{(ours['timings_s'] or {}).get('sfm', float('nan')):.1f}",
              f"{base['timings_s']['total']:.1f}"),
             ("centres vs GPS RMS h / v [m]", gps(ours["gps_fit"]), gps(base.get("centres_vs_gps")))]

@@ -121,7 +121,10 @@ def _correct(conf: dict, flight: FlightInput, rec, mk: markers.MarkersResult | N
     why = "no marker layout was given" if mk is None else mk.not_seen_reason()
     if mk is not None and not flight.has_gps:
         mk.require_seen()  # the markers' own failure, with its details
-    cor = correction.run_gps(conf, flight, rec, out, stages)
+    try:
+        cor = correction.run_gps(conf, flight, rec, out, stages)
+    except PipelineError as e:
+        raise PipelineError(f"{why}; {e.reason}", code=e.code, details=e.details) from e
     fit = cor.fit
     report.add_degraded("no_markers", f"{why}: the map is scaled and levelled from the photos' GPS "
                         f"({flight.heights_source.replace('_', ' ')}), not marker-corrected; expected scale error "
