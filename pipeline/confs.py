@@ -102,6 +102,30 @@ _BASE: dict[str, Any] = {
         "max_points_ply": 2_000_000,
         "machine_margin_m": 0.6,
         "stray_point_m": 1.0,
+        # Empty cells inside the footprint with measured neighbours this close are interpolated
+        # (confidence band 1); slope and traversability use measured cells only.
+        "fill_holes_m": 0.5,
+        # The footprint coverage is counted in: cells seen by at least this many registered photos.
+        "footprint_min_views": 2,
+    },
+    "dense": {
+        # Dense ground points from pairs of registered photos (pipeline/dense.py), CPU only: the
+        # sparse SfM points of a 12-megapixel survey fill a fraction of the DEM's cells.
+        "enabled": True,
+        "max_image_size": 1000,         # long side of the photos the flow runs on
+        "partners": 3,                  # candidate partners per photo (most shared SfM points first)
+        "max_pairs": 40,                # pairs densified at most (greedy cover of the footprint)
+        "cover_times": 2,               # each footprint cell wanted from this many pairs (agreement)
+        "min_gain_fraction": 0.01,      # stop adding pairs that add fewer new cells than this
+        "min_shared_points": 30,
+        "min_angle_deg": 3.0,           # triangulation angle
+        "max_reproj_px": 1.0,           # in both photos, at max_image_size
+        "max_fb_px": 1.0,               # forward-backward flow consistency
+        "min_texture": 2.0,             # grey-level standard deviation in 7 × 7 pixels
+        "sample_step_px": 2,
+        "dis_preset": 1,                # OpenCV DIS: 0 ultrafast, 1 fast, 2 medium
+        "agree_m": 0.2,                 # pairs' heights in a cell within this of their median
+        "min_pairs": 1,
     },
     "products": {"picture_max_px": 1200},
 }

@@ -18,10 +18,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Dem", "RegionSlope", "SlopeMap", "build_dem", "distance", "fit_plane", "points_in_polygon",
-           "region_slope", "slope_map", "slope_statistics", "traversability"]
+__all__ = ["CONFIDENCE_LEGEND", "Dem", "RegionSlope", "SlopeMap", "build_dem", "confidence_band", "coverage",
+           "distance", "fill_holes", "fit_plane", "points_in_polygon", "region_slope", "slope_map",
+           "slope_statistics", "traversability"]
 
 TRAVERSABLE, CAUTION, TOO_STEEP, UNKNOWN = 1, 2, 3, 0
+
+# The DEM's per-cell confidence band: how each cell's height was obtained.
+EMPTY, INTERPOLATED, SPARSE, DENSE = 0, 1, 2, 3
+CONFIDENCE_LEGEND = "0 empty, 1 interpolated from neighbours, 2 measured by SfM points only, 3 measured dense"
 
 
 @dataclass(frozen=True)
@@ -32,6 +37,8 @@ class Dem:
     x_max: float
     y_max: float
     cell_m: float
+    confidence: np.ndarray | None = None
+    """(rows, cols) uint8 band: `EMPTY`, `INTERPOLATED`, `SPARSE` or `DENSE` (None: not computed)."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -98,6 +105,45 @@ def build_dem(points: np.ndarray, cell_m: float, min_points: int = 1, bounds=Non
     heights[uniq[keep]] = med[keep]
     cnt[uniq] = counts
     return Dem(heights.reshape(rows, cols), cnt.reshape(rows, cols), x_max, y_max, cell_m)
+
+
+def confidence_band(sparse_counts: np.ndarray, dense_counts: np.ndarray, filled: np.ndarray) -> np.ndarray:
+    """Each cell's confidence: dense points win over SfM points, measured over interpolated."""
+    band = np.full(sparse_counts.shape, EMPTY, dtype=np.uint8)
+    band[filled] = INTERPOLATED
+    band[sparse_counts > 0] = SPARSE
+    band[dense_counts > 0] = DENSE
+    return band
+
+
+def fill_holes(heights: np.ndarray, allowed: np.ndarray, radius_cells: int, min_neighbours: int = 3
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(heights, filled): empty cells inside `allowed` with at least `min_neighbours` measured cells
+    within `radius_cells` get their mean. Only small holes close: a wide gap stays empty, never invented."""
+    measured = np.isfinite(heights)
+    if radius_cells < 1:
+        return heights, np.zeros(heights.shape, dtype=bool)
+    n = _box_sum(measured.astype(float), radius_cells)
+    total = _box_sum(np.where(measured, heights, 0.0), radius_cells)
+    filled = ~measured & allowed & (n >= min_neighbours)
+    out = heights.copy()
+    out[filled] = total[filled] / n[filled]
+    return out, filled
+
+
+def coverage(band: np.ndarray, footprint: np.ndarray) -> dict:
+    """Fractions of the footprint's cells measured (dense or SfM), dense, interpolated and empty."""
+    n = int(footprint.sum())
+    if n == 0:
+        return {"footprint_cells": 0}
+    inside = band[footprint]
+
+    def frac(mask) -> float:
+        return round(float(mask.sum()) / n, 4)
+
+    return {"footprint_cells": n, "measured_fraction": frac(inside >= SPARSE), "dense_fraction": frac(inside == DENSE),
+            "sparse_only_fraction": frac(inside == SPARSE), "interpolated_fraction": frac(inside == INTERPOLATED),
+            "empty_fraction": frac(inside == EMPTY)}
 
 
 def _box_sum(a: np.ndarray, k: int) -> np.ndarray:
