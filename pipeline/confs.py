@@ -123,6 +123,7 @@ _BASE: dict[str, Any] = {
         "max_fb_px": 1.0,               # forward-backward flow consistency
         "min_texture": 2.0,             # grey-level standard deviation in 7 × 7 pixels
         "sample_step_px": 2,
+        "guide_sigma_px": 40.0,         # reach of each SfM match in the flow's initial guess
         "dis_preset": 1,                # OpenCV DIS: 0 ultrafast, 1 fast, 2 medium
         "agree_m": 0.2,                 # pairs' heights in a cell within this of their median
         "min_pairs": 1,

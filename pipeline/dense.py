@@ -255,13 +255,50 @@ def _textured(gray: np.ndarray, min_std: float) -> np.ndarray:
     return v >= min_std * min_std
 
 
-def _flow_matches(p1: _Photo, p2: _Photo, H: np.ndarray, dc: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels of photo 1 (OpenCV coordinates, reduced) and where they are in photo 2, flow-consistent."""
+def guide_field(src: np.ndarray, dst: np.ndarray, H: np.ndarray, shape: tuple[int, int], sigma_px: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(map_x, map_y): where each pixel of photo 1 is expected in photo 2, from the shared SfM points.
+
+    The homography of the shared points (the ground plane) plus a smooth, Gaussian-weighted mean of
+    the SfM matches' residuals from it: trees, walls and banks stand far off that plane (tens of pixels
+    of parallax), more than the flow finds on its own; near an SfM match the guide follows the match,
+    far from every match it is the homography. Computed on a grid 8× coarser, then upsampled."""
+    import cv2
+
+    h, w = shape
+    Hinv = np.linalg.inv(H)
+    f = 8
+    gh, gw = (h + f - 1) // f, (w + f - 1) // f
+    acc = np.zeros((gh, gw, 3), np.float32)
+    pred = np.column_stack([src, np.ones(len(src))]) @ Hinv.T
+    res = dst - pred[:, :2] / pred[:, 2:3]
+    gi = np.clip((src[:, 1] / f).astype(int), 0, gh - 1)
+    gj = np.clip((src[:, 0] / f).astype(int), 0, gw - 1)
+    np.add.at(acc, (gi, gj), np.column_stack([res, np.ones(len(res))]).astype(np.float32))
+    acc = cv2.GaussianBlur(acc, (0, 0), sigma_px / f)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corr = np.where(acc[..., 2:3] > 1e-3, acc[..., :2] / acc[..., 2:3], 0.0).astype(np.float32)
+    # Far from every match the weight fades, and the guide with it, back to the homography.
+    fade = np.clip(acc[..., 2:3] / 1e-2, 0.0, 1.0)
+    corr = cv2.resize(corr * fade, (w, h), interpolation=cv2.INTER_LINEAR)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    q = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ Hinv.T.astype(np.float32)
+    return q[..., 0] / q[..., 2] + corr[..., 0], q[..., 1] / q[..., 2] + corr[..., 1]
+
+
+def _flow_matches(p1: _Photo, p2: _Photo, guide: tuple[np.ndarray, np.ndarray], dc: dict
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of photo 1 (OpenCV coordinates, reduced) and where they are in photo 2, flow-consistent.
+
+    Photo 2 is resampled along the guide (`guide_field`) so the flow only measures what the sparse
+    model does not know; forward and backward flows must agree within `max_fb_px`."""
     import cv2
 
     h, w = p1.gray.shape
-    warped = cv2.warpPerspective(p2.gray, H, (w, h), flags=cv2.INTER_LINEAR)
-    inside = cv2.warpPerspective(np.full(p2.gray.shape, 255, np.uint8), H, (w, h), flags=cv2.INTER_NEAREST)
+    gx, gy = guide
+    warped = cv2.remap(p2.gray, gx, gy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    inside = cv2.remap(np.full(p2.gray.shape, 255, np.uint8), gx, gy, cv2.INTER_NEAREST,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     dis = cv2.DISOpticalFlow_create(int(dc["dis_preset"]))
     fwd = dis.calc(p1.gray, warped, None)
     bwd = dis.calc(warped, p1.gray, None)
@@ -273,10 +310,20 @@ def _flow_matches(p1: _Photo, p2: _Photo, H: np.ndarray, dc: dict) -> tuple[np.n
     ok_in = cv2.remap(inside, qx, qy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) == 255
     ok = ok_in & (np.linalg.norm(f + back, axis=-1) <= dc["max_fb_px"]) & _textured(p1.gray, dc["min_texture"])[ys, xs]
     src = np.column_stack([xs[ok], ys[ok]]).astype(float)
-    q = np.column_stack([qx[ok], qy[ok], np.ones(int(ok.sum()))]) @ np.linalg.inv(H).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dst = q[:, :2] / q[:, 2:3]
+    dst = np.column_stack([bilinear(gx, qx[ok], qy[ok]), bilinear(gy, qx[ok], qy[ok])])
     return src, dst
+
+
+def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """`img` at the points (x, y), bilinearly, clamped to the edges (cv2.remap takes at most 32,767 points)."""
+    h, w = img.shape
+    x = np.clip(np.asarray(x, float), 0, w - 1.001)
+    y = np.clip(np.asarray(y, float), 0, h - 1.001)
+    x0, y0 = x.astype(int), y.astype(int)
+    fx, fy = x - x0, y - y0
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bottom = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
 
 
 def _to_colmap(px_cv: np.ndarray, scale: float) -> np.ndarray:
@@ -300,7 +347,8 @@ def measure_pair(rec, a: View, b: View, ia: int, ib: int, photos: dict, dc: dict
     H, _ = cv2.findHomography(s2, s1, cv2.RANSAC, 3.0)
     if H is None:
         return PairPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8)), info
-    src, dst = _flow_matches(p1, p2, H, dc)
+    guide = guide_field(s1, s2, H, p1.gray.shape, dc["guide_sigma_px"])
+    src, dst = _flow_matches(p1, p2, guide, dc)
     cam1, cam2 = rec.cameras[im1.camera_id], rec.cameras[im2.camera_id]
     n1 = cam1.cam_from_img(_to_colmap(src, p1.scale))
     n2 = cam2.cam_from_img(_to_colmap(dst, p2.scale))
