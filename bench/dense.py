@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -95,13 +96,16 @@ def bench_site(args) -> dict:
     files = site.write(work / "site")
     record = write_sim_flight_record(site, files.out_dir, work / "flight.mcap")
     out = {}
-    for label, enabled in (("without", False), ("with", True)):
-        rep = process_record(record, work / f"out-{label}", {"dense": {"enabled": enabled}} and
-                             _conf({"dense": {"enabled": enabled}}))
-        ev = evaluate(work / f"out-{label}", files.truth, write=False) if rep.ok else None
+    for label, enabled in (("with", True), ("without", False)):
+        dst = work / f"out-{label}"
+        if label == "without" and (work / "out-with" / "work" / "sfm").is_dir() and not dst.exists():
+            # The same SfM (every stage's record hits): only the dense stage differs.
+            shutil.copytree(work / "out-with" / "work" / "sfm", dst / "work" / "sfm")
+        rep = process_record(record, dst, _conf({"dense": {"enabled": enabled}}))
+        ev = evaluate(dst, files.truth, write=False) if rep.ok else None
         t = rep.data.get("terrain") or {}
-        out[label] = {"status": rep.status, "timings_s": rep.data.get("timings_s"), "coverage": t.get("coverage"),
-                      "points": t.get("points"), "points_dense": t.get("points_dense"),
+        out[label] = {"status": rep.status, "failure": rep.data.get("failure"), "timings_s": rep.data.get("timings_s"),
+                      "coverage": t.get("coverage"), "points": t.get("points"), "points_dense": t.get("points_dense"),
                       "dense": {k: v for k, v in (t.get("dense") or {}).items() if k != "per_pair"},
                       "evaluation": ev}
     return out

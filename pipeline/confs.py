@@ -112,20 +112,24 @@ _BASE: dict[str, Any] = {
         # Dense ground points from pairs of registered photos (pipeline/dense.py), CPU only: the
         # sparse SfM points of a 12-megapixel survey fill a fraction of the DEM's cells.
         "enabled": True,
-        "max_image_size": 1000,         # long side of the photos the flow runs on
-        "partners": 3,                  # candidate partners per photo (most shared SfM points first)
+        "max_image_size": 1000,         # long side of the photos the matcher runs on
+        "partners": 5,                  # candidate partners per photo (most shared SfM points first)
         "max_pairs": 40,                # pairs densified at most (greedy cover of the footprint)
-        "cover_times": 2,               # each footprint cell wanted from this many pairs (agreement)
+        "cover_times": 4,               # each footprint cell wanted from this many pairs (agreement)
         "min_gain_fraction": 0.01,      # stop adding pairs that add fewer new cells than this
         "min_shared_points": 30,
         "min_angle_deg": 3.0,           # triangulation angle
         "max_reproj_px": 1.0,           # in both photos, at max_image_size
-        "max_fb_px": 1.0,               # forward-backward flow consistency
-        "min_texture": 2.0,             # grey-level standard deviation in 7 × 7 pixels
+        "max_lr_px": 2,                 # SGBM left-right consistency (disp12MaxDiff)
+        "uniqueness": 5,                # SGBM uniqueness ratio [%]
+        "block_px": 5,
+        "speckle_window_px": 0,         # SGBM drops disparity blobs smaller than this (0: keeps them)
+        "disparity_margin_px": 16.0,    # beyond the SfM points' disparities
+        "max_disparities": 256,
+        "min_texture": 1.0,             # grey-level standard deviation in 7 × 7 pixels
         "sample_step_px": 2,
-        "guide_sigma_px": 40.0,         # reach of each SfM match in the flow's initial guess
-        "dis_preset": 1,                # OpenCV DIS: 0 ultrafast, 1 fast, 2 medium
-        "agree_m": 0.2,                 # pairs' heights in a cell within this of their median
+        "agree_m": 0.2,                 # pairs' heights in a cell within this of their median,
+        "rough_sigma": 3.0,             # or within this many robust sigmas of the local spread
         "min_pairs": 1,
     },
     "products": {"picture_max_px": 1200},

@@ -7,16 +7,18 @@ pair by pair, with the poses the model already has:
 1. pairs: each photo's best covisible partners (shared SfM points) whose rays meet at a useful angle;
    then a greedy cover keeps, pair by pair, the one that adds most uncovered footprint cells, so a
    survey of 81 photos is densified with a dozen or two pairs, not 81 × k (the daemon's budget);
-2. correspondence: the partner is warped onto the photo by the homography of their shared SfM points
-   (the ground plane), and OpenCV's DIS optical flow finds the small parallax left, forward and back
-   (left-right consistency), on photos reduced to `max_image_size`;
+2. correspondence: both photos rectified with their poses (`cv2.stereoRectify`), reduced to
+   `max_image_size`, matched along rows by OpenCV's semi-global matcher (StereoSGBM, with its
+   left-right check) over the disparities of their shared SfM points. A 2-D optical flow (DIS) was
+   tried first: over tree canopies it locked onto wrong matches tens of pixels away, where the 1-D
+   search along the epipolar line does not;
 3. triangulation with the known poses (`triangulate_midpoint`), kept where the rays meet at
    `min_angle_deg` or more and reproject within `max_reproj_px` in both photos;
 4. fusion per DEM cell (`fuse_cells`): each pair's median height in the cell, then the median over the
    pairs that agree within `agree_m` of it; one point per cell, at the cell centre.
 
 Pixel coordinates follow COLMAP (pixel centres at +0.5) wherever they meet the model, OpenCV's
-(centres at integers) on the reduced images; `_to_colmap` converts.
+(centres at integers) on the reduced images; `opencv_intrinsics` converts.
 """
 
 from __future__ import annotations
@@ -133,12 +135,24 @@ class PairPoints:
     rgb: np.ndarray
 
 
-def fuse_cells(pairs: list[PairPoints], cell_m: float, agree_m: float, min_pairs: int = 1
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def _tolerance(gcell: np.ndarray, dev: np.ndarray, span: int, agree_m: float, rough_sigma: float) -> np.ndarray:
+    """Per pair-cell: `agree_m`, or `rough_sigma` robust sigmas of the pairs' spread over the 4 × 4
+    cells around (tree crowns, rocks: pairs see different sides of a rough surface, and that spread
+    is the surface's, not a mismatch's)."""
+    if rough_sigma <= 0:
+        return np.full(len(dev), agree_m)
+    block = (gcell // span // 4) * (span // 4 + 1) + (gcell % span) // 4
+    bu, bmad, _ = _group_median(block, dev)
+    return np.maximum(agree_m, rough_sigma * 1.4826 * bmad[np.searchsorted(bu, block)])
+
+
+def fuse_cells(pairs: list[PairPoints], cell_m: float, agree_m: float, min_pairs: int = 1,
+               rough_sigma: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """One point per cell (the grid snapped to multiples of `cell_m`, as `terrain.build_dem` snaps it).
 
-    Each pair's median height in the cell, then the median of those within `agree_m` of the median
-    over all the cell's pairs: a pair that matched the wrong texture in a cell is outvoted there.
+    Each pair's median height in the cell, then the median of those within a tolerance of the median
+    over all the cell's pairs (`agree_m`, wider on rough ground: `_tolerance`): a pair that matched the
+    wrong texture in a cell is outvoted there, a cell whose two pairs disagree is left out.
     Returns (xyz at the cell centres, rgb, agreeing pairs per cell, counts for the report)."""
     pairs = [p for p in pairs if len(p.xyz)]
     if not pairs:
@@ -156,7 +170,7 @@ def fuse_cells(pairs: list[PairPoints], cell_m: float, agree_m: float, min_pairs
     gcell = gkey // npairs
     cuniq, cmed, ccount = _group_median(gcell, gmed)
     ref = cmed[np.searchsorted(cuniq, gcell)]
-    agree = np.abs(gmed - ref) <= agree_m
+    agree = np.abs(gmed - ref) <= _tolerance(gcell, np.abs(gmed - ref), span, agree_m, rough_sigma)
     funiq, fz, fcount = _group_median(gcell[agree], gmed[agree])
     keep = fcount >= min_pairs
     funiq, fz, fcount = funiq[keep], fz[keep], fcount[keep]
@@ -255,116 +269,179 @@ def _textured(gray: np.ndarray, min_std: float) -> np.ndarray:
     return v >= min_std * min_std
 
 
-def guide_field(src: np.ndarray, dst: np.ndarray, H: np.ndarray, shape: tuple[int, int], sigma_px: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(map_x, map_y): where each pixel of photo 1 is expected in photo 2, from the shared SfM points.
+def opencv_intrinsics(model: str, params, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(K, distortion) in OpenCV's convention for the photo reduced by `scale`; None for a model OpenCV
+    has no distortion for (the pair is then skipped)."""
+    p = [float(v) for v in params]
+    if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        fx = fy = p[0]
+        cx, cy = p[1], p[2]
+        dist = {"SIMPLE_PINHOLE": [0, 0, 0, 0], "SIMPLE_RADIAL": [p[3], 0, 0, 0],
+                "RADIAL": [p[3], p[4], 0, 0]}[model]
+    elif model in ("PINHOLE", "OPENCV"):
+        fx, fy, cx, cy = p[:4]
+        dist = p[4:8] if model == "OPENCV" else [0, 0, 0, 0]
+    else:
+        return None
+    # COLMAP puts pixel centres at +0.5, OpenCV at integers.
+    K = np.array([[fx * scale, 0, cx * scale - 0.5], [0, fy * scale, cy * scale - 0.5], [0, 0, 1.0]])
+    return K, np.array(dist, float)
 
-    The homography of the shared points (the ground plane) plus a smooth, Gaussian-weighted mean of
-    the SfM matches' residuals from it: trees, walls and banks stand far off that plane (tens of pixels
-    of parallax), more than the flow finds on its own; near an SfM match the guide follows the match,
-    far from every match it is the homography. Computed on a grid 8× coarser, then upsampled."""
+
+@dataclass(frozen=True)
+class Rectified:
+    """A pair rectified so that matches share a row: rectified photo 1 → rays, disparity → photo 2."""
+
+    K: np.ndarray
+    """Intrinsics of both rectified photos."""
+    R1: np.ndarray
+    R2: np.ndarray
+    """Rotations original camera → rectified camera."""
+    vertical: bool
+    """Baseline along the image's y: the photos are transposed for the matcher."""
+    flip: bool
+    """Photo 2 sits on the negative side: the photos are mirrored so disparities are positive."""
+
+
+def rectify(K1, D1, K2, D2, size: tuple[int, int], R: np.ndarray, T: np.ndarray) -> tuple[Rectified, tuple]:
+    """OpenCV's rectification of two posed photos (x2 = R x1 + T) and the remap tables of both."""
     import cv2
 
-    h, w = shape
-    Hinv = np.linalg.inv(H)
-    f = 8
-    gh, gw = (h + f - 1) // f, (w + f - 1) // f
-    acc = np.zeros((gh, gw, 3), np.float32)
-    pred = np.column_stack([src, np.ones(len(src))]) @ Hinv.T
-    res = dst - pred[:, :2] / pred[:, 2:3]
-    gi = np.clip((src[:, 1] / f).astype(int), 0, gh - 1)
-    gj = np.clip((src[:, 0] / f).astype(int), 0, gw - 1)
-    np.add.at(acc, (gi, gj), np.column_stack([res, np.ones(len(res))]).astype(np.float32))
-    acc = cv2.GaussianBlur(acc, (0, 0), sigma_px / f)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        corr = np.where(acc[..., 2:3] > 1e-3, acc[..., :2] / acc[..., 2:3], 0.0).astype(np.float32)
-    # Far from every match the weight fades, and the guide with it, back to the homography.
-    fade = np.clip(acc[..., 2:3] / 1e-2, 0.0, 1.0)
-    corr = cv2.resize(corr * fade, (w, h), interpolation=cv2.INTER_LINEAR)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    q = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ Hinv.T.astype(np.float32)
-    return q[..., 0] / q[..., 2] + corr[..., 0], q[..., 1] / q[..., 2] + corr[..., 1]
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(K1, D1, K2, D2, size, np.asarray(R, float), np.asarray(T, float).reshape(3, 1),
+                                         flags=cv2.CALIB_ZERO_DISPARITY, alpha=1)
+    vertical = abs(P2[1, 3]) > abs(P2[0, 3])
+    flip = (P2[1, 3] if vertical else P2[0, 3]) > 0
+    maps = (cv2.initUndistortRectifyMap(K1, D1, R1, P1, size, cv2.CV_32FC1),
+            cv2.initUndistortRectifyMap(K2, D2, R2, P2, size, cv2.CV_32FC1))
+    return Rectified(P1[:, :3].copy(), R1, R2, bool(vertical), bool(flip)), maps
 
 
-def _flow_matches(p1: _Photo, p2: _Photo, guide: tuple[np.ndarray, np.ndarray], dc: dict
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels of photo 1 (OpenCV coordinates, reduced) and where they are in photo 2, flow-consistent.
+def _orient(img: np.ndarray, r: Rectified) -> np.ndarray:
+    """Into the matcher's orientation (baseline along +x, disparities positive)."""
+    out = img.T if r.vertical else img
+    return np.ascontiguousarray(out[:, ::-1] if r.flip else out)
 
-    Photo 2 is resampled along the guide (`guide_field`) so the flow only measures what the sparse
-    model does not know; forward and backward flows must agree within `max_fb_px`."""
+
+def disparity_range(d: np.ndarray, margin: float, max_disparities: int) -> tuple[int, int] | None:
+    """(minDisparity, numDisparities) for SGBM from the sparse matches' disparities `d`, with a margin;
+    None when they span more than `max_disparities` (the search would cost too much)."""
+    d = d[np.isfinite(d)]
+    if len(d) < 8:
+        return None
+    lo, hi = np.percentile(d, [1, 99])
+    lo, hi = math.floor(lo - margin), math.ceil(hi + margin)
+    n = int(math.ceil((hi - lo) / 16.0)) * 16
+    return (lo, max(16, n)) if n <= max_disparities else None
+
+
+def rectified_points(px: np.ndarray, K, D, R, P) -> np.ndarray:
+    """Original (reduced, OpenCV) pixel coordinates → rectified pixel coordinates."""
     import cv2
 
-    h, w = p1.gray.shape
-    gx, gy = guide
-    warped = cv2.remap(p2.gray, gx, gy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    inside = cv2.remap(np.full(p2.gray.shape, 255, np.uint8), gx, gy, cv2.INTER_NEAREST,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    dis = cv2.DISOpticalFlow_create(int(dc["dis_preset"]))
-    fwd = dis.calc(p1.gray, warped, None)
-    bwd = dis.calc(warped, p1.gray, None)
+    return cv2.undistortPoints(px.reshape(-1, 1, 2).astype(np.float64), K, D, R=R, P=P).reshape(-1, 2)
+
+
+def match_rows(g1: np.ndarray, g2: np.ndarray, r: Rectified, maps, drange: tuple[int, int], dc: dict
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(x1, x2): matched pixels of the rectified photos (each (N, 2), in rectified coordinates).
+
+    StereoSGBM with its own left-right check (disp12MaxDiff) and uniqueness test, on photos oriented so
+    the baseline runs along +x; textureless pixels (`min_texture`) are left out."""
+    import cv2
+
+    rect1 = cv2.remap(g1, *maps[0], cv2.INTER_LINEAR)
+    rect2 = cv2.remap(g2, *maps[1], cv2.INTER_LINEAR)
+    a, b = _orient(rect1, r), _orient(rect2, r)
+    block = int(dc["block_px"])
+    sgbm = cv2.StereoSGBM_create(minDisparity=drange[0], numDisparities=drange[1], blockSize=block,
+                                 P1=8 * block * block, P2=32 * block * block, disp12MaxDiff=int(dc["max_lr_px"]),
+                                 uniquenessRatio=int(dc["uniqueness"]), speckleWindowSize=int(dc["speckle_window_px"]), speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    disp = sgbm.compute(a, b).astype(np.float32) / 16.0
     step = int(dc["sample_step_px"])
-    ys, xs = np.mgrid[0:h:step, 0:w:step]
-    f = fwd[ys, xs]
-    qx, qy = (xs + f[..., 0]).astype(np.float32), (ys + f[..., 1]).astype(np.float32)
-    back = cv2.remap(bwd, qx, qy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e6, 1e6))
-    ok_in = cv2.remap(inside, qx, qy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) == 255
-    ok = ok_in & (np.linalg.norm(f + back, axis=-1) <= dc["max_fb_px"]) & _textured(p1.gray, dc["min_texture"])[ys, xs]
-    src = np.column_stack([xs[ok], ys[ok]]).astype(float)
-    dst = np.column_stack([bilinear(gx, qx[ok], qy[ok]), bilinear(gy, qx[ok], qy[ok])])
-    return src, dst
+    ok = (disp > drange[0] - 0.5) & _textured(a, dc["min_texture"]) & (a > 0)
+    ys, xs = np.nonzero(ok[::step, ::step])
+    ys, xs = ys * step, xs * step
+    d = disp[ys, xs]
+    pa = np.column_stack([xs, ys]).astype(float)
+    pb = np.column_stack([xs - d, ys]).astype(float)
+    return _unorient(pa, a.shape, r), _unorient(pb, a.shape, r)
 
 
-def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """`img` at the points (x, y), bilinearly, clamped to the edges (cv2.remap takes at most 32,767 points)."""
-    h, w = img.shape
-    x = np.clip(np.asarray(x, float), 0, w - 1.001)
-    y = np.clip(np.asarray(y, float), 0, h - 1.001)
-    x0, y0 = x.astype(int), y.astype(int)
-    fx, fy = x - x0, y - y0
-    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
-    bottom = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+def _unorient(p: np.ndarray, shape: tuple[int, int], r: Rectified) -> np.ndarray:
+    """Matcher coordinates → rectified photo coordinates (undo the mirror, then the transpose)."""
+    q = p.copy()
+    if r.flip:
+        q[:, 0] = shape[1] - 1 - q[:, 0]
+    return q[:, ::-1].copy() if r.vertical else q
 
 
-def _to_colmap(px_cv: np.ndarray, scale: float) -> np.ndarray:
-    """Reduced OpenCV pixel coordinates → full-size COLMAP ones (pixel centres at +0.5)."""
-    return (px_cv + 0.5) / scale
+def rays_world(px_rect: np.ndarray, K: np.ndarray, R_rect: np.ndarray, R_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rays in {W}, normalised coordinates in the original camera) of rectified pixels."""
+    h = np.column_stack([px_rect, np.ones(len(px_rect))]) @ np.linalg.inv(K).T
+    cam = h @ R_rect          # R_rect.T @ ray, row-wise: rectified → original camera frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        norm = cam[:, :2] / cam[:, 2:3]
+    return cam @ R_cam, norm  # R_cam.T @ ray: camera → {W}
 
 
 def measure_pair(rec, a: View, b: View, ia: int, ib: int, photos: dict, dc: dict) -> tuple[PairPoints, dict]:
-    """The ground points one pair measures: flow on the homography-warped partner, triangulated, filtered."""
-    import cv2
-
+    """The ground points one pair measures: rectified, matched along rows, triangulated, filtered."""
     im1, im2 = rec.image(ia), rec.image(ib)
-    o1, o2 = _observations(im1), _observations(im2)
-    common = sorted(set(o1) & set(o2))
-    info = {"a": a.name, "b": b.name, "shared": len(common), "kept": 0}
-    if len(common) < 8:
-        return PairPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8)), info
     p1, p2 = photos[a.name], photos[b.name]
-    s1 = np.array([o1[k] for k in common]) * p1.scale - 0.5
-    s2 = np.array([o2[k] for k in common]) * p2.scale - 0.5
-    H, _ = cv2.findHomography(s2, s1, cv2.RANSAC, 3.0)
-    if H is None:
-        return PairPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8)), info
-    guide = guide_field(s1, s2, H, p1.gray.shape, dc["guide_sigma_px"])
-    src, dst = _flow_matches(p1, p2, guide, dc)
-    cam1, cam2 = rec.cameras[im1.camera_id], rec.cameras[im2.camera_id]
-    n1 = cam1.cam_from_img(_to_colmap(src, p1.scale))
-    n2 = cam2.cam_from_img(_to_colmap(dst, p2.scale))
-    d1 = np.column_stack([n1, np.ones(len(n1))]) @ a.R
-    d2 = np.column_stack([n2, np.ones(len(n2))]) @ b.R
-    X, s, u, angle = triangulate_midpoint(a.centre[None, :], d1, b.centre[None, :], d2)
-    f1 = cam1.mean_focal_length() * p1.scale
-    f2 = cam2.mean_focal_length() * p2.scale
+    info = {"a": a.name, "b": b.name, "kept": 0}
+    empty = PairPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    c1, c2 = rec.cameras[im1.camera_id], rec.cameras[im2.camera_id]
+    in1, in2 = opencv_intrinsics(c1.model.name, c1.params, p1.scale), opencv_intrinsics(c2.model.name, c2.params, p2.scale)
+    if in1 is None or in2 is None or p1.gray.shape != p2.gray.shape:
+        return empty, dict(info, skipped="camera model or photo size")
+    R = b.R @ a.R.T
+    size = (p1.gray.shape[1], p1.gray.shape[0])
+    r, maps = rectify(*in1, *in2, size, R, b.t - R @ a.t)
+    drange = _pair_disparities(im1, im2, p1, p2, in1, in2, r, dc)
+    if drange is None:
+        return empty, dict(info, skipped="disparity range")
+    x1, x2 = match_rows(p1.gray, p2.gray, r, maps, drange, dc)
+    d1, n1 = rays_world(x1, r.K, r.R1, a.R)
+    d2, n2 = rays_world(x2, r.K, r.R2, b.R)
+    X, s, u, angle = triangulate_midpoint(a.centre, d1, b.centre, d2)
+    f = r.K[0, 0]
     with np.errstate(invalid="ignore"):
         ok = (s > 0) & (u > 0) & (angle >= dc["min_angle_deg"]) & \
-             (reprojection_px(X, a.R, a.t, n1, f1) <= dc["max_reproj_px"]) & \
-             (reprojection_px(X, b.R, b.t, n2, f2) <= dc["max_reproj_px"])
+             (reprojection_px(X, a.R, a.t, n1, f) <= dc["max_reproj_px"]) & \
+             (reprojection_px(X, b.R, b.t, n2, f) <= dc["max_reproj_px"])
     ok &= np.isfinite(X).all(axis=1)
-    xi, yi = src[ok, 0].astype(int), src[ok, 1].astype(int)
-    info.update(pixels=int(len(src)), kept=int(ok.sum()))
-    return PairPoints(X[ok], p1.rgb[yi, xi]), info
+    px = rectified_points_inverse(x1[ok], maps[0], size)
+    info.update(disparities=list(drange), pixels=int(len(x1)), kept=int(ok.sum()))
+    return PairPoints(X[ok], p1.rgb[px[:, 1], px[:, 0]]), info
+
+
+def rectified_points_inverse(x_rect: np.ndarray, maps, size: tuple[int, int]) -> np.ndarray:
+    """Original pixels (integers, clipped) of rectified photo-1 pixels, read from the remap table."""
+    mx, my = maps
+    xi = np.clip(np.round(x_rect[:, 0]).astype(int), 0, mx.shape[1] - 1)
+    yi = np.clip(np.round(x_rect[:, 1]).astype(int), 0, mx.shape[0] - 1)
+    ox = np.clip(np.round(mx[yi, xi]).astype(int), 0, size[0] - 1)
+    oy = np.clip(np.round(my[yi, xi]).astype(int), 0, size[1] - 1)
+    return np.column_stack([ox, oy])
+
+
+def _pair_disparities(im1, im2, p1: "_Photo", p2: "_Photo", in1, in2, r: Rectified, dc: dict):
+    """The SGBM search range from the pair's shared SfM points, in the matcher's orientation."""
+    import cv2
+
+    o1, o2 = _observations(im1), _observations(im2)
+    common = sorted(set(o1) & set(o2))
+    if len(common) < 8:
+        return None
+    s1 = np.array([o1[k] for k in common]) * p1.scale - 0.5
+    s2 = np.array([o2[k] for k in common]) * p2.scale - 0.5
+    P = np.hstack([r.K, np.zeros((3, 1))])
+    q1 = rectified_points(s1, *in1, r.R1, P)
+    q2 = rectified_points(s2, *in2, r.R2, P)
+    k = 1 if r.vertical else 0
+    d = q1[:, k] - q2[:, k]
+    return disparity_range(-d if r.flip else d, dc["disparity_margin_px"], dc["max_disparities"])
 
 
 def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tuple[int, int]], images_dir: Path,
@@ -444,7 +521,7 @@ def run(conf: dict, rec, images_dir: Path, stages: StageRunner) -> DenseResult:
         pairs = choose_pairs(views, _covisibility(rec, index), quads, dc, conf["terrain"]["cell_m"])
         measured, per_pair = measure_pairs(rec, views, index, pairs, Path(images_dir), dc)
         xyz, rgb, agreeing, stats = fuse_cells(measured, conf["terrain"]["cell_m"], dc["agree_m"],
-                                               dc["min_pairs"])
+                                               dc["min_pairs"], dc["rough_sigma"])
     summary = {"enabled": True, "pairs": len(pairs), "image_size": dc["max_image_size"],
                "pixels_triangulated": int(sum(len(p.xyz) for p in measured)), "per_pair": per_pair, **stats,
                "seconds": stages.timings_s.get("dense")}

@@ -91,9 +91,7 @@ def ground_surface(xyz: np.ndarray, rgb: np.ndarray, M: np.ndarray, layout, tc: 
     on_machine = machine_mask((xyz - M[:3, 3]) @ M[:3, :3], layout, tc.get("machine_margin_m", 0.6))
     # Stray points far off the ground (a badly triangulated track) leave the cloud and the DEM: judged
     # against the median of a coarse grid, where one stray point cannot make its own cell.
-    coarse = terrain.build_dem(xyz[~on_machine], max(1.0, 4 * tc["cell_m"]), 5)
-    off = np.abs(xyz[:, 2] - coarse.sample(xyz[:, 0], xyz[:, 1]))
-    stray = np.isfinite(off) & (off > tc["stray_point_m"]) & ~on_machine
+    stray = _strays(xyz, on_machine, tc)
     keep = ~stray
     xyz, rgb, on_machine, is_dense = xyz[keep], rgb[keep], on_machine[keep], is_dense[keep]
     ground, ground_dense = xyz[~on_machine], is_dense[~on_machine]
@@ -103,6 +101,23 @@ def ground_surface(xyz: np.ndarray, rgb: np.ndarray, M: np.ndarray, layout, tc: 
     dem, cover = _with_confidence(measured, ground, ground_dense, footprints, tc)
     return TerrainResult(xyz, rgb, int(on_machine.sum()), int(stray.sum()), dem, sm, trav, climb_limit_deg,
                          tc["caution_fraction"], cover, dense_pts.to_json_dict() if dense_pts is not None else None)
+
+
+def _strays(xyz: np.ndarray, on_machine: np.ndarray, tc: dict) -> np.ndarray:
+    """Points far off the median of a coarse grid: farther than `stray_point_m`, or than 6 robust
+    sigmas of their coarse cell where the ground itself is rough (trees, rocks, a bank), so a rough
+    cell keeps its real relief while a single wild point on flat ground still goes."""
+    cell = max(1.0, 4 * tc["cell_m"])
+    coarse = terrain.build_dem(xyz[~on_machine], cell, 5)
+    off = np.abs(xyz[:, 2] - coarse.sample(xyz[:, 0], xyz[:, 1]))
+    x0, x1, y0, y1 = _grid_bounds(coarse)
+    fin = np.isfinite(off) & ~on_machine
+    limit = np.full(len(xyz), float(tc["stray_point_m"]))
+    if fin.sum() >= 5:
+        mad = terrain.build_dem(np.column_stack([xyz[fin, :2], off[fin]]), cell, 5, bounds=(x0, x1, y0, y1))
+        rough = 6 * 1.4826 * mad.sample(xyz[:, 0], xyz[:, 1])
+        limit = np.fmax(limit, np.nan_to_num(rough, nan=0.0))
+    return fin & (off > limit)
 
 
 def _with_confidence(measured: terrain.Dem, ground: np.ndarray, ground_dense: np.ndarray, footprints, tc: dict
