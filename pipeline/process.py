@@ -1,9 +1,9 @@
 """The whole pipeline: `process(flight_input, out_dir, conf)` composes the stages.
 
-    sfm → markers → correct → terrain → products
+    sfm → markers → correct → dense → terrain → products
 
 Each stage is a module with a `run` returning a typed result (`reconstruct`, `markers`, `correction`,
-`terrain_stage`, `products`); `stages.StageRunner` times them, reports progress and skips the cached
+`dense`, `terrain_stage`, `products`); `stages.StageRunner` times them, reports progress and skips the cached
 ones; `report.PipelineReport` is assembled from their results. Every failure ends up in
 ``report.json`` as ``status: "failed"`` with ``failure.code`` and ``failure.reason`` (and
 ``report.html`` says the same): never a crash and never a map that looks fine but is wrong.
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import pycolmap
 
-from . import correction, markers, products, reconstruct, terrain_stage
+from . import correction, dense, markers, products, reconstruct, terrain_stage
 from .confs import get_conf
 from .errors import PipelineError
 from .report import PipelineReport, Report, write_report
@@ -82,7 +82,8 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
     cor = correction.run(conf, flight, rec, mk, out, stages)
     report.add_correction(cor)
     climb = flight.climb_limit_deg if flight.climb_limit_deg is not None else conf["terrain"]["climb_limit_deg"]
-    ground = terrain_stage.run(conf, cor.rec, cor.M, flight.layout, climb, stages)
+    dense_pts = dense.run(conf, cor.rec, flight.images_dir, stages)
+    ground = terrain_stage.run(conf, cor.rec, cor.M, flight.layout, climb, stages, dense_pts)
     report.add_terrain(ground)
     quads = cor.marker_quads_w(mk.triangulation.corners_o, flight.layout)
     made = products.run(conf, flight, cor.rec, ground, quads, out, stages)

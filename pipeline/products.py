@@ -68,13 +68,17 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 # -- rasters ----------------------------------------------------------------------------------------
 
-def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, description: str) -> dict:
-    """Write a float32 raster; returns what was written (for the report)."""
+def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, description: str,
+                 bands: list[str] | None = None) -> dict:
+    """Write a float32 raster (several bands: `grid` (bands, rows, cols), named in `bands`); returns
+    what was written (for the report)."""
     data = np.asarray(grid, dtype=np.float32)
-    info = {"file": path.name, "description": description, "cell_m": dem.cell_m, "rows": int(data.shape[0]),
-            "cols": int(data.shape[1]), "frame": "W", "x_max": dem.x_max, "y_max": dem.y_max,
+    info = {"file": path.name, "description": description, "cell_m": dem.cell_m, "rows": int(data.shape[-2]),
+            "cols": int(data.shape[-1]), "frame": "W", "x_max": dem.x_max, "y_max": dem.y_max,
             "layout": "north-up: row i at x = x_max - (i + 0.5) cell, column j at y = y_max - (j + 0.5) cell",
             "nodata": "NaN"}
+    if bands:
+        info["bands"] = bands
     try:
         import tifffile
     except ImportError:
@@ -97,22 +101,36 @@ def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, 
                      (34735, 3, len(geokeys), tuple(geokeys), False),
                      (42113, 2, 4, "nan", False)]
         with atomic.atomic_path(path) as tmp:
-            tifffile.imwrite(tmp, data, extratags=extratags, description=description, compression=None)
+            tifffile.imwrite(tmp, data, extratags=extratags, description=description, compression=None,
+                             **_band_layout(data))
         info.update(geotiff=True, crs="EPSG:4326", corner_lat_deg=lat, corner_lon_deg=lon)
     elif tifffile is not None:
         with atomic.atomic_path(path) as tmp:
-            tifffile.imwrite(tmp, data, description=description)
+            tifffile.imwrite(tmp, data, description=description, **_band_layout(data))
         info["geotiff"] = False
     else:
         import cv2
 
         with atomic.atomic_path(path) as tmp:
-            if not cv2.imwrite(str(tmp), data):
+            if not cv2.imwrite(str(tmp), data if data.ndim == 2 else np.ascontiguousarray(np.moveaxis(data, 0, -1))):
                 raise OSError(f"{path}: OpenCV could not write the raster")
         info["geotiff"] = False
     side = path.with_suffix(".json")
     atomic.write_text(side, json.dumps(info, indent=1))
     return info
+
+
+def _band_layout(data: np.ndarray) -> dict:
+    """Several bands as one page of separate planes: what GDAL and QGIS read as bands 1, 2, …"""
+    return {"photometric": "minisblack", "planarconfig": "separate"} if data.ndim == 3 else {}
+
+
+def dem_bands(dem: T.Dem) -> tuple[np.ndarray, list[str] | None]:
+    """dem.tif's bands: the heights and, where computed, the confidence band (`terrain.CONFIDENCE_LEGEND`)."""
+    if dem.confidence is None:
+        return dem.heights, None
+    return (np.stack([dem.heights, dem.confidence.astype(np.float32)]),
+            ["height above the machine origin [m] (NaN: no data)", "confidence: " + T.CONFIDENCE_LEGEND])
 
 
 # -- pictures ---------------------------------------------------------------------------------------
@@ -350,10 +368,13 @@ def georeference(flight: FlightInput, rec, yaw_reference: str) -> dict | None:
 
 
 def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
-    """DIR/dem.npz: the DEM and its slope, what `slopemap measure` reads back (`load_dem`)."""
+    """DIR/dem.npz: the DEM and its slope, what `slopemap measure` reads back (`load_dem`); with the
+    per-cell ``confidence`` band (uint8, `terrain.CONFIDENCE_LEGEND`) where it was computed."""
+    extra = {} if dem.confidence is None else {"confidence": dem.confidence}
     with atomic.atomic_path(path) as tmp:
         np.savez_compressed(tmp, heights=dem.heights, counts=dem.counts, x_max=dem.x_max,
-                            y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg)
+                            y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg,
+                            **extra)
 
 
 def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
@@ -382,8 +403,10 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
         write_ply(out / "cloud.ply", terrain.xyz, terrain.rgb)
         geo = georeference(flight, rec, flight.attitude.yaw_reference)
         dem, sm = terrain.dem, terrain.slope
-        files = {"dem": write_raster(out / "dem.tif", dem.heights, dem, geo=geo,
-                                     description="DEM: height above the machine origin [m], frame W"),
+        grid, bands = dem_bands(dem)
+        files = {"dem": write_raster(out / "dem.tif", grid, dem, geo=geo, bands=bands,
+                                     description="DEM: height above the machine origin [m], frame W"
+                                     + ("; band 2: confidence " + T.CONFIDENCE_LEGEND if bands else "")),
                  "slope": write_raster(out / "slope.tif", sm.slope_deg, dem, geo=geo,
                                        description=f"slope [deg], plane fits over {sm.window_m:.2f} m"),
                  "cloud": "cloud.ply", "model": "model/"}
