@@ -93,21 +93,25 @@ def bench_site(args) -> dict:
 
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench-dense-"))
     site = Site.load(args.scenario)
-    files = site.write(work / "site")
-    record = write_sim_flight_record(site, files.out_dir, work / "flight.mcap")
+    record, truth = work / "flight.mcap", work / "site" / "truth.json"
+    if not (record.exists() and truth.exists()):  # a kept work folder: the same site and record
+        files = site.write(work / "site")
+        record = write_sim_flight_record(site, files.out_dir, record)
+        truth = files.truth
     out = {}
     for label, enabled in (("with", True), ("without", False)):
         dst = work / f"out-{label}"
+        t0 = time.perf_counter()
         if label == "without" and (work / "out-with" / "work" / "sfm").is_dir() and not dst.exists():
             # The same SfM (every stage's record hits): only the dense stage differs.
             shutil.copytree(work / "out-with" / "work" / "sfm", dst / "work" / "sfm")
         rep = process_record(record, dst, _conf({"dense": {"enabled": enabled}}))
-        ev = evaluate(dst, files.truth, write=False) if rep.ok else None
+        ev = evaluate(dst, truth, write=False) if rep.ok else None
         t = rep.data.get("terrain") or {}
         out[label] = {"status": rep.status, "failure": rep.data.get("failure"), "timings_s": rep.data.get("timings_s"),
                       "coverage": t.get("coverage"), "points": t.get("points"), "points_dense": t.get("points_dense"),
                       "dense": {k: v for k, v in (t.get("dense") or {}).items() if k != "per_pair"},
-                      "evaluation": ev}
+                      "wall_s": round(time.perf_counter() - t0, 1), "evaluation": ev}
     return out
 
 

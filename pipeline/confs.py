@@ -112,7 +112,13 @@ _BASE: dict[str, Any] = {
         # Dense ground points from pairs of registered photos (pipeline/dense.py), CPU only: the
         # sparse SfM points of a 12-megapixel survey fill a fraction of the DEM's cells.
         "enabled": True,
-        "max_image_size": 1000,         # long side of the photos the matcher runs on
+        # Long side of the photos the matcher runs on: `cell_px` pixels across a DEM cell at the
+        # median flying height, within [min_image_size, max_image_size]. Brighton (4000 px from 46 m):
+        # 1485 px, 91 % of its footprint measured (4 px per cell: 990 px, 86 %); the paper flight
+        # (1600 px from 19 m): 671 px, the same accuracy as without the dense points (bench/README.md).
+        "cell_px": 6.0,
+        "min_image_size": 320,
+        "max_image_size": 1600,
         "partners": 5,                  # candidate partners per photo (most shared SfM points first)
         "max_pairs": 40,                # pairs densified at most (greedy cover of the footprint)
         "cover_times": 4,               # each footprint cell wanted from this many pairs (agreement)

@@ -84,11 +84,13 @@ def reprojection_px(X: np.ndarray, R: np.ndarray, t: np.ndarray, normalised: np.
 
 
 def footprint_quad(R: np.ndarray, t: np.ndarray, corners_norm: np.ndarray, ground_z: float,
-                   max_range_factor: float = 5.0) -> np.ndarray | None:
+                   max_range_factor: float = 2.5) -> np.ndarray | None:
     """The photo's corners (normalised coordinates, (4, 2)) projected onto the plane z = ground_z: (4, 2) xy.
 
-    None when the photo does not look down at the plane (a corner ray is level or rising); a ray
-    near the horizon is cut at `max_range_factor` × the height above the plane."""
+    None when the photo does not look down at the plane (a corner ray is level or rising). A ray is
+    cut at `max_range_factor` × the height above the plane: farther out an oblique photo sees the
+    ground too flat to map it (on the tiny site's oblique photos the footprint would double, with
+    cells no pair can measure)."""
     c = -R.T @ t
     h = c[2] - ground_z
     if h <= 0:
@@ -216,6 +218,19 @@ def choose_pairs(views: list[View], shared: dict[tuple[int, int], int], quads: l
         chosen.append(cands[k])
         covered += masks[k]
     return chosen
+
+
+def matching_size(long_side: int, focal_px: float, height_m: float, cell_m: float, dc: dict) -> int:
+    """Long side [px] the photos are matched at: `cell_px` pixels across one DEM cell at the median
+    height, within [`min_image_size`, `max_image_size`] and never above the photo's own size.
+
+    Finer than a few pixels per cell buys nothing (fusion keeps one height per cell) and costs the
+    square: the paper flight's 1600-px photos from 19 m see a 0.25 m cell over 14 px, and matching them
+    at 1000 px took 34 s where ~360 px gives the same coverage in a few seconds."""
+    if not (height_m > 0 and focal_px > 0):
+        return int(min(long_side, dc["max_image_size"]))
+    want = long_side * dc["cell_px"] * height_m / (cell_m * focal_px)
+    return int(min(long_side, dc["max_image_size"], max(dc["min_image_size"], round(want))))
 
 
 def _baseline_ok(a: View, b: View, dc: dict) -> bool:
@@ -359,13 +374,30 @@ def match_rows(g1: np.ndarray, g2: np.ndarray, r: Rectified, maps, drange: tuple
                                  mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     disp = sgbm.compute(a, b).astype(np.float32) / 16.0
     step = int(dc["sample_step_px"])
-    ok = (disp > drange[0] - 0.5) & _textured(a, dc["min_texture"]) & (a > 0)
+    # At either end of the search range the matcher has found no minimum; near the rectified photos'
+    # borders its windows straddle the black outside (both made wrong patches metres off the ground).
+    lo, hi = drange[0] + 1.0, drange[0] + drange[1] - 2.0
+    inside_a, inside_b = _valid_area(a, block), _valid_area(b, block)
+    ok = (disp >= lo) & (disp <= hi) & _textured(a, dc["min_texture"]) & inside_a
     ys, xs = np.nonzero(ok[::step, ::step])
     ys, xs = ys * step, xs * step
     d = disp[ys, xs]
+    xb = np.round(xs - d).astype(int)
+    keep = (xb >= 0) & (xb < b.shape[1])
+    keep[keep] = inside_b[ys[keep], xb[keep]]
+    ys, xs, d = ys[keep], xs[keep], d[keep]
     pa = np.column_stack([xs, ys]).astype(float)
     pb = np.column_stack([xs - d, ys]).astype(float)
     return _unorient(pa, a.shape, r), _unorient(pb, a.shape, r)
+
+
+def _valid_area(img: np.ndarray, block: int) -> np.ndarray:
+    """Pixels of a rectified photo at least a matching window away from its black outside."""
+    import cv2
+
+    inside = (img > 0).astype(np.uint8)
+    k = block // 2 + 1
+    return cv2.erode(inside, np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
 
 
 def _unorient(p: np.ndarray, shape: tuple[int, int], r: Rectified) -> np.ndarray:
@@ -519,10 +551,14 @@ def run(conf: dict, rec, images_dir: Path, stages: StageRunner) -> DenseResult:
             return DenseResult(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32), quads,
                                {"enabled": False})
         pairs = choose_pairs(views, _covisibility(rec, index), quads, dc, conf["terrain"]["cell_m"])
-        measured, per_pair = measure_pairs(rec, views, index, pairs, Path(images_dir), dc)
+        cam = next(iter(rec.cameras.values()))
+        size = matching_size(max(cam.width, cam.height), cam.mean_focal_length(),
+                             float(np.nanmedian([v.centre[2] - v.ground_z for v in views])),
+                             conf["terrain"]["cell_m"], dc)
+        measured, per_pair = measure_pairs(rec, views, index, pairs, Path(images_dir), dict(dc, max_image_size=size))
         xyz, rgb, agreeing, stats = fuse_cells(measured, conf["terrain"]["cell_m"], dc["agree_m"],
                                                dc["min_pairs"], dc["rough_sigma"])
-    summary = {"enabled": True, "pairs": len(pairs), "image_size": dc["max_image_size"],
+    summary = {"enabled": True, "pairs": len(pairs), "image_size": size,
                "pixels_triangulated": int(sum(len(p.xyz) for p in measured)), "per_pair": per_pair, **stats,
                "seconds": stages.timings_s.get("dense")}
     return DenseResult(xyz, rgb, agreeing, quads, summary)

@@ -290,6 +290,11 @@ def _summary_rows(r: dict) -> list[list]:
                     ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
                     ["yaw [°] / {W} x axis", f"{att.get('yaw_deg', 0):.2f} / {att.get('yaw_reference')}"],
                     ["attitude source", att.get("source")]]
+    cov = (r.get("terrain") or {}).get("coverage") or {}
+    if cov.get("footprint_cells"):
+        summary.append(["DEM cells measured / interpolated (photos' common footprint)",
+                        f"{100 * cov['measured_fraction']:.1f} % / {100 * cov['interpolated_fraction']:.1f} %"
+                        f" of {cov['footprint_cells']}"])
     st = (r.get("terrain") or {}).get("slope_statistics") or {}
     if st.get("cells"):
         summary += [["slope mean / p95 / max [°]", f"{st['mean_deg']:.2f} / {st['p95_deg']:.2f} / {st['max_deg']:.2f}"],

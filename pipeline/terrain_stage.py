@@ -106,18 +106,37 @@ def ground_surface(xyz: np.ndarray, rgb: np.ndarray, M: np.ndarray, layout, tc: 
 def _strays(xyz: np.ndarray, on_machine: np.ndarray, tc: dict) -> np.ndarray:
     """Points far off the median of a coarse grid: farther than `stray_point_m`, or than 6 robust
     sigmas of their coarse cell where the ground itself is rough (trees, rocks, a bank), so a rough
-    cell keeps its real relief while a single wild point on flat ground still goes."""
-    cell = max(1.0, 4 * tc["cell_m"])
-    coarse = terrain.build_dem(xyz[~on_machine], cell, 5)
-    off = np.abs(xyz[:, 2] - coarse.sample(xyz[:, 0], xyz[:, 1]))
-    x0, x1, y0, y1 = _grid_bounds(coarse)
-    fin = np.isfinite(off) & ~on_machine
-    limit = np.full(len(xyz), float(tc["stray_point_m"]))
-    if fin.sum() >= 5:
-        mad = terrain.build_dem(np.column_stack([xyz[fin, :2], off[fin]]), cell, 5, bounds=(x0, x1, y0, y1))
-        rough = 6 * 1.4826 * mad.sample(xyz[:, 0], xyz[:, 1])
+    cell keeps its real relief while a single wild point on flat ground still goes. A point whose
+    coarse cell has too few points is judged on a grid 4× coarser (the thin edges of the map)."""
+    ground = ~on_machine
+    stray = _far_off(xyz[ground], xyz, max(1.0, 4 * tc["cell_m"]), tc["stray_point_m"], 5)
+    return stray & ground
+
+
+def _far_off(ref: np.ndarray, pts: np.ndarray, cell: float, floor_m: float, min_points: int) -> np.ndarray:
+    """Which `pts` lie farther off the median of the `ref` points in their cell than the limit; a
+    cell with fewer than `min_points` is judged on a grid 4× coarser, and one still thinner not at all."""
+    off, limit = _off_ground(ref, pts, cell, floor_m, min_points)
+    far_off, far_limit = _off_ground(ref, pts, 4 * cell, floor_m, min_points)
+    thin = ~np.isfinite(off)
+    off, limit = np.where(thin, far_off, off), np.where(thin, far_limit, limit)
+    return np.isfinite(off) & (off > limit)
+
+
+def _off_ground(ref: np.ndarray, pts: np.ndarray, cell: float, floor_m: float, min_points: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(|z − the median of `ref` in the cell|, the stray limit) of every point (NaN: cell too thin)."""
+    coarse = terrain.build_dem(ref, cell, min_points)
+    off = np.abs(pts[:, 2] - coarse.sample(pts[:, 0], pts[:, 1]))
+    dev = np.abs(ref[:, 2] - coarse.sample(ref[:, 0], ref[:, 1]))
+    fin = np.isfinite(dev)
+    limit = np.full(len(pts), float(floor_m))
+    if fin.sum() >= min_points:
+        mad = terrain.build_dem(np.column_stack([ref[fin, :2], dev[fin]]), cell, min_points,
+                                bounds=_grid_bounds(coarse))
+        rough = 6 * 1.4826 * mad.sample(pts[:, 0], pts[:, 1])
         limit = np.fmax(limit, np.nan_to_num(rough, nan=0.0))
-    return fin & (off > limit)
+    return off, limit
 
 
 def _with_confidence(measured: terrain.Dem, ground: np.ndarray, ground_dense: np.ndarray, footprints, tc: dict

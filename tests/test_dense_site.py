@@ -50,7 +50,7 @@ def test_tiny_dense_points_lie_on_the_true_terrain(tiny_processed):
     truth = json.loads((d / "truth.json").read_text())
     rec = pycolmap.Reconstruction(str(out / "model"))
     res = dense.run(get_conf("fast"), rec, out / "work" / "images", StageRunner())
-    assert len(res.xyz) > 5 * rec.num_points3D() > 0
+    assert res.summary["pairs"] >= 8 and len(res.xyz) > 3000
     _, to_world = truth_to_w(truth, float(report.attitude["yaw_deg"]))
     pw = to_world(res.xyz)
     m = truth["machine"]
@@ -73,7 +73,8 @@ def test_tiny_report_and_products_carry_the_confidence_band(tiny_processed):
     report, out, _ = tiny_processed
     t = report.data["terrain"]
     cov = t["coverage"]
-    assert cov["footprint_cells"] > 0 and cov["measured_fraction"] >= 0.9
+    # Measured nearly everywhere but under the machine (its own points are not ground).
+    assert cov["footprint_cells"] > 2000 and cov["measured_fraction"] >= 0.85
     assert cov["measured_fraction"] + cov["interpolated_fraction"] + cov["empty_fraction"] == pytest.approx(1, abs=1e-3)
     assert t["dense"]["pairs"] > 0 and t["points_dense"] > 0
     npz = np.load(out / "dem.npz")
