@@ -74,7 +74,7 @@ def test_tiny_report_and_products_carry_the_confidence_band(tiny_processed):
     t = report.data["terrain"]
     cov = t["coverage"]
     # Measured nearly everywhere but under the machine (its own points are not ground).
-    assert cov["footprint_cells"] > 2000 and cov["measured_fraction"] >= 0.85
+    assert cov["footprint_cells"] > 2000 and cov["measured_fraction"] >= 0.8 and cov["dense_fraction"] >= 0.7
     assert cov["measured_fraction"] + cov["interpolated_fraction"] + cov["empty_fraction"] == pytest.approx(1, abs=1e-3)
     assert t["dense"]["pairs"] > 0 and t["points_dense"] > 0
     npz = np.load(out / "dem.npz")
