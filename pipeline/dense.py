@@ -479,6 +479,8 @@ def _pair_disparities(im1, im2, p1: "_Photo", p2: "_Photo", in1, in2, r: Rectifi
 def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tuple[int, int]], images_dir: Path,
                   dc: dict) -> tuple[list[PairPoints], list[dict]]:
     """Every chosen pair measured; each photo decoded once (reduced), a photo that cannot be read skipped."""
+    import cv2
+
     ids = {k: iid for iid, k in index.items()}
     photos: dict[str, _Photo] = {}
     out, info = [], []
@@ -491,7 +493,12 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
         except OSError as e:
             info.append({"a": views[a].name, "b": views[b].name, "error": str(e)})
             continue
-        pts, i = measure_pair(rec, views[a], views[b], ids[a], ids[b], photos, dc)
+        try:
+            pts, i = measure_pair(rec, views[a], views[b], ids[a], ids[b], photos, dc)
+        except (cv2.error, ValueError, np.linalg.LinAlgError) as e:
+            # One pair OpenCV cannot rectify or match costs its points, never the map.
+            info.append({"a": views[a].name, "b": views[b].name, "error": f"{type(e).__name__}: {e}"[:200]})
+            continue
         out.append(pts)
         info.append(i)
     return out, info
