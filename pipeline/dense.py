@@ -7,15 +7,17 @@ pair by pair, with the poses the model already has:
 1. pairs: each photo's best covisible partners (shared SfM points) whose rays meet at a useful angle;
    then a greedy cover keeps, pair by pair, the one that adds most uncovered footprint cells, so a
    survey of 81 photos is densified with a dozen or two pairs, not 81 × k (the daemon's budget);
-2. correspondence: both photos rectified with their poses (`cv2.stereoRectify`), reduced to
-   `max_image_size`, matched along rows by OpenCV's semi-global matcher (StereoSGBM, with its
+2. correspondence: both photos rectified with their poses (`cv2.stereoRectify`), reduced to a
+   few pixels per DEM cell (`matching_size`), matched along rows by OpenCV's semi-global matcher (StereoSGBM, with its
    left-right check) over the disparities of their shared SfM points. A 2-D optical flow (DIS) was
    tried first: over tree canopies it locked onto wrong matches tens of pixels away, where the 1-D
-   search along the epipolar line does not;
+   search along the epipolar line does not. Disparities at either end of the search range and
+   windows touching the rectified photos' black border are dropped (wrong patches metres off);
 3. triangulation with the known poses (`triangulate_midpoint`), kept where the rays meet at
    `min_angle_deg` or more and reproject within `max_reproj_px` in both photos;
 4. fusion per DEM cell (`fuse_cells`): each pair's median height in the cell, then the median over the
-   pairs that agree within `agree_m` of it; one point per cell, at the cell centre.
+   pairs that agree with it (within `agree_m`, or `rough_sigma` robust sigmas of the local spread
+   on rough ground); one point per cell, at the cell centre.
 
 Pixel coordinates follow COLMAP (pixel centres at +0.5) wherever they meet the model, OpenCV's
 (centres at integers) on the reduced images; `opencv_intrinsics` converts.
@@ -225,8 +227,8 @@ def matching_size(long_side: int, focal_px: float, height_m: float, cell_m: floa
     height, within [`min_image_size`, `max_image_size`] and never above the photo's own size.
 
     Finer than a few pixels per cell buys nothing (fusion keeps one height per cell) and costs the
-    square: the paper flight's 1600-px photos from 19 m see a 0.25 m cell over 14 px, and matching them
-    at 1000 px took 34 s where ~360 px gives the same coverage in a few seconds."""
+    square: the paper flight's 1600-px photos from 19 m see a 0.25 m cell over 14 px; matched at
+    1000 px the stage took 34 s, at 671 px (6 px per cell) 5.6 s for 96 % of the footprint."""
     if not (height_m > 0 and focal_px > 0):
         return int(min(long_side, dc["max_image_size"]))
     want = long_side * dc["cell_px"] * height_m / (cell_m * focal_px)
