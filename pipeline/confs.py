@@ -104,6 +104,41 @@ _BASE: dict[str, Any] = {
         "max_points_ply": 2_000_000,
         "machine_margin_m": 0.6,
         "stray_point_m": 1.0,
+        # Empty cells inside the footprint with measured neighbours this close are interpolated
+        # (confidence band 1); slope and traversability use measured cells only.
+        "fill_holes_m": 0.5,
+        # The footprint coverage is counted in: cells seen by at least this many registered photos.
+        "footprint_min_views": 2,
+    },
+    "dense": {
+        # Dense ground points from pairs of registered photos (pipeline/dense.py), CPU only: the
+        # sparse SfM points of a 12-megapixel survey fill a fraction of the DEM's cells.
+        "enabled": True,
+        # Long side of the photos the matcher runs on: `cell_px` pixels across a DEM cell at the
+        # median flying height, within [min_image_size, max_image_size]. Brighton (4000 px from 46 m):
+        # 1485 px, 91 % of its footprint measured (4 px per cell: 990 px, 86 %); the paper flight
+        # (1600 px from 19 m): 671 px, the same accuracy as without the dense points (bench/README.md).
+        "cell_px": 6.0,
+        "min_image_size": 320,
+        "max_image_size": 1600,
+        "partners": 5,                  # candidate partners per photo (most shared SfM points first)
+        "max_pairs": 40,                # pairs densified at most (greedy cover of the footprint)
+        "cover_times": 4,               # each footprint cell wanted from this many pairs (agreement)
+        "min_gain_fraction": 0.01,      # stop adding pairs that add fewer new cells than this
+        "min_shared_points": 30,
+        "min_angle_deg": 3.0,           # triangulation angle
+        "max_reproj_px": 1.0,           # in both photos, at max_image_size
+        "max_lr_px": 2,                 # SGBM left-right consistency (disp12MaxDiff)
+        "uniqueness": 5,                # SGBM uniqueness ratio [%]
+        "block_px": 5,
+        "speckle_window_px": 0,         # SGBM drops disparity blobs smaller than this (0: keeps them)
+        "disparity_margin_px": 16.0,    # beyond the SfM points' disparities
+        "max_disparities": 256,
+        "min_texture": 1.0,             # grey-level standard deviation in 7 × 7 pixels
+        "sample_step_px": 2,
+        "agree_m": 0.2,                 # pairs' heights in a cell within this of their median,
+        "rough_sigma": 3.0,             # or within this many robust sigmas of the local spread
+        "min_pairs": 1,
     },
     "products": {"picture_max_px": 1200},
     # Photos whose header claims more pixels are refused before decoding (core/images.py says why 160 MP).

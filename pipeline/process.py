@@ -1,9 +1,9 @@
 """The whole pipeline: `process(flight_input, out_dir, conf)` composes the stages.
 
-    sfm → markers → correct → terrain → products
+    sfm → markers → correct → dense → terrain → products
 
 Each stage is a module with a `run` returning a typed result (`reconstruct`, `markers`, `correction`,
-`terrain_stage`, `products`); `stages.StageRunner` times them, reports progress and skips the cached
+`dense`, `terrain_stage`, `products`); `stages.StageRunner` times them, reports progress and skips the cached
 ones; `report.PipelineReport` is assembled from their results. Every failure ends up in
 ``report.json`` as ``status: "failed"`` with ``failure.code`` and ``failure.reason`` (and
 ``report.html`` says the same): never a crash and never a map that looks fine but is wrong. A map
@@ -30,13 +30,11 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
 import pycolmap
 
-from . import correction, markers, products, reconstruct, terrain_stage
+from . import correction, dense, markers, products, reconstruct, terrain_stage
 from .confs import get_conf
 from .errors import PipelineError
-from .markers_layout import MarkerLayout, MarkerSpec
 from .report import PipelineReport, Report, write_report
 from .source import FlightInput, read_flight_record
 from .stages import Progress, StageRunner
@@ -88,8 +86,9 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
     cor = _correct(conf, flight, rec, mk, out, stages, report, sfm.camera.get("focal_change_pct", 0.0))
     report.add_correction(cor)
     climb = flight.climb_limit_deg if flight.climb_limit_deg is not None else conf["terrain"]["climb_limit_deg"]
-    machine = flight.layout if cor.method == "markers" else NO_MACHINE
-    ground = terrain_stage.run(conf, cor.rec, cor.M, machine, climb, stages)
+    machine = flight.layout if cor.method == "markers" else None     # no machine to cut out of a GPS-only map
+    dense_pts = dense.run(conf, cor.rec, flight.images_dir, stages)
+    ground = terrain_stage.run(conf, cor.rec, cor.M, machine, climb, stages, dense_pts)
     report.add_terrain(ground)
     quads = cor.marker_quads_w(mk.triangulation.corners_o if mk is not None else None, flight.layout)
     made = products.run(conf, flight, cor.rec, ground, quads, out, stages)
@@ -102,9 +101,6 @@ def _focal_note(focal_change_pct: float) -> str:
         return ""
     return (f"; bundle adjustment moved the focal length {focal_change_pct:+.0f} % from the photos' value: "
             "heights and slopes may be stretched by up to as much (give --camera with a calibration)")
-
-
-NO_MACHINE = MarkerLayout("none", (MarkerSpec(-1, np.full((4, 3), np.nan)),))
 """The layout the terrain stage gets for a map without markers: its footprint is NaN, so no point is
 "on the machine" (every comparison with NaN is false) and nothing leaves the DEM for it."""
 
