@@ -100,7 +100,7 @@ def write_flight_record(flight: FlightRow, captures: list[CaptureRow], recording
         w = FlightRecordWriter(f)
         count = _copy_window(w, recordings, t0, t1)
         count += _add_photos(w, flight, done)
-        failed = [c.image_index for c in captures if c.status != "done"]
+        failed = [c.image_index for c in captures if c.status not in ("done", "not_taken")]
         w.add_metadata(fr.META_FLIGHT, fr.FlightMetadata(
             id=flight.id, system_id=flight.system_id, start_ns=flight.start_ns, end_ns=end, window_start_ns=t0,
             window_end_ns=t1, photos=len(done), photos_missing=failed, link_losses=flight.link_losses,

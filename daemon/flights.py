@@ -58,22 +58,35 @@ class Flight:
     image_count_at_end: int | None = None
     captures: dict[int, CameraImageCaptured] = field(default_factory=dict)
     link_losses: int = 0
+    heights_heard: bool = False
+    """A relative altitude or a landed state came while armed: the telemetry could have seen a
+    take-off, so none seen (`airborne_ns` None) means the vehicle stayed on the ground."""
+
+    @property
+    def ground_only(self) -> bool:
+        """Armed, and never left the ground as far as the telemetry could tell (see the tracker)."""
+        return self.airborne_ns is None and self.heights_heard and self.state != IN_AIR
 
     def expected_indexes(self) -> list[int]:
         """Image indexes that belong to this flight, including ones whose message never came.
 
-        CAMERA_CAPTURE_STATUS.image_count counts every photo the camera took; its values at arming
-        and at the end bracket this flight's indexes. Without them, gaps between seen indexes.
+        The captures' own indexes bracket the flight: every index from the first seen to the last
+        seen, whatever the camera counts from (0 or 1). CAMERA_CAPTURE_STATUS.image_count at arming
+        and at the end says how many shots were counted: where that is more than the bracket holds
+        (the first or last message lost, or a camera that counts failed shots) the indexes just
+        outside it are expected too. Those may never exist: an index never answered after the
+        re-requests is "not taken", not a failure (`photos.PhotoRetriever`). No capture seen at all:
+        the counted indexes, from the count at arming.
         """
         seen = sorted(self.captures)
-        lo = self.image_count_at_start if self.image_count_at_start is not None else (seen[0] if seen else 0)
-        if self.image_count_at_end is not None:
-            hi = self.image_count_at_end - 1
-        else:
-            hi = seen[-1] if seen else lo - 1
-        if seen:
-            lo, hi = min(lo, seen[0]), max(hi, seen[-1])
-        return list(range(lo, hi + 1))
+        start, end = self.image_count_at_start, self.image_count_at_end
+        counted = max(0, end - start) if start is not None and end is not None else None
+        if not seen:
+            return list(range(start, start + counted)) if counted else []
+        lo, hi = seen[0], seen[-1]
+        extra = max(0, counted - (hi - lo + 1)) if counted is not None else 0
+        first = max(lo - extra, start if start is not None else lo - extra, 0)
+        return list(range(min(first, lo), hi + 1 + extra))
 
     def missing_indexes(self) -> list[int]:
         return [i for i in self.expected_indexes() if i not in self.captures]
@@ -100,6 +113,11 @@ class TrackerEvent:
 
 class FlightTracker:
     """Turns one UAV's telemetry into flights. Call `tick` regularly (link loss, debounce).
+
+    Take-off: EXTENDED_SYS_STATE saying ``takeoff`` or ``in_air``; from an autopilot that does not
+    stream it, GLOBAL_POSITION_INT's relative altitude above 1 m. An armed window in which one of
+    those came and none said airborne never left the ground (`Flight.ground_only`); one with neither
+    message cannot tell, and counts as a flight.
 
     `open_flight_timeout_s`: an open flight whose UAV has not been heard for this long (a link that
     never came back, or a flight resumed after a restart whose UAV is gone) is closed as landed at the
@@ -185,6 +203,8 @@ class FlightTracker:
             return []
         self._landed_state, self._landed_state_mono = ess, m
         f = self.flight
+        if f is not None:
+            f.heights_heard = True
         if f is not None and f.state == ARMED and ess.landed_state_name in ("in_air", "takeoff"):
             f.state, f.airborne_ns = IN_AIR, t_ns
             return [TrackerEvent(TrackerKind.AIRBORNE, f, t_ns)]
@@ -195,6 +215,8 @@ class FlightTracker:
         """Airborne detection for autopilots that do not stream EXTENDED_SYS_STATE."""
         m = t_ns if mono_ns is None else mono_ns
         f = self.flight
+        if f is not None:
+            f.heights_heard = True
         if f is not None and f.state == ARMED and rel_alt_m > threshold_m and not self._streams_landed_state(m):
             f.state, f.airborne_ns = IN_AIR, t_ns
             return [TrackerEvent(TrackerKind.AIRBORNE, f, t_ns)]

@@ -27,9 +27,9 @@ from typing import Callable
 
 from ..core.atomic import is_temporary
 from ..pipeline.report import operator_summary
-from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDone, FlightFailed,
+from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDegraded, FlightDone, FlightFailed,
                         FlightProcessing, FlightProgress, FlightRecorded, FlightRetry, FlightState,
-                        IllegalTransition)
+                        IllegalTransition, degraded_reasons)
 from .store import Store
 
 log = logging.getLogger(__name__)
@@ -250,12 +250,13 @@ class PipelineJobs:
         """A child that exited by itself: done, crashed (a signal: retried) or failed (its report says why)."""
         report = self._read_report(self.flights_dir / flight_id)
         seconds = round(time.monotonic() - t0, 1)
-        if rc == 0 and report.get("status") == "ok":
+        if rc == 0 and report.get("status") in ("ok", "degraded"):
             extra = {"processing_s": seconds}
             if end_ns:
                 # The figure a crew waits on: landing (disarm) to the corrected map.
                 extra["after_disarm_s"] = round((time.time_ns() - end_ns) / 1e9, 1)
-            self._finish(flight_id, FlightState.DONE, "", {**report, **extra})
+            degraded = report.get("status") == "degraded"
+            self._finish(flight_id, FlightState.DEGRADED if degraded else FlightState.DONE, "", {**report, **extra})
             return
         if rc < 0:
             reason = f"pipeline crashed (signal {-rc}); last output: {' | '.join(stderr_tail[-3:])}"
@@ -315,6 +316,12 @@ class PipelineJobs:
             return {}
 
     def _finish(self, flight_id: str, state: FlightState, reason: str, report: dict) -> None:
+        if state == FlightState.DEGRADED:
+            degraded, missing = degradation(report)
+            self.store.set_flight_state(flight_id, state, "; ".join(degraded_reasons(degraded)))
+            self.bus.publish(FlightDegraded(flight=flight_id, summary=summarise(report), degraded=degraded,
+                                            missing=missing))
+            return
         self.store.set_flight_state(flight_id, state, reason)
         if state == FlightState.DONE:
             self.bus.publish(FlightDone(flight=flight_id, summary=summarise(report)))
@@ -356,6 +363,22 @@ class ChildWatchdog:
         except subprocess.TimeoutExpired:
             log.warning("pipeline child %d ignored SIGTERM for %.0f s: killing it", self.child.pid, self.grace_s)
             signal_group(self.child, signal.SIGKILL)
+
+
+def degradation(report: dict) -> tuple[list[dict], list[str]]:
+    """A degraded report's reasons (``[{code, reason, ...}]``, entries that are not objects dropped)
+    and every photo any of them lists as ``missing``, in order, once."""
+    raw = report.get("degraded")
+    degraded = [d for d in raw if isinstance(d, dict)] if isinstance(raw, list) else []
+    if not degraded:
+        degraded = [{"code": "unspecified", "reason": "the pipeline said degraded without a reason"}]
+    missing: list[str] = []
+    for d in degraded:
+        names = d.get("missing")
+        for name in names if isinstance(names, list) else ():
+            if str(name) not in missing:
+                missing.append(str(name))
+    return degraded, missing
 
 
 def summarise(report: dict) -> dict:

@@ -51,7 +51,12 @@ class FlightState(enum.StrEnum):
     - ``recorded``, ``queued``: the pipeline job runs.
     - ``processing``: the attempt the daemon died in counts; the job runs again, finished stages
       skipped, until ``pipeline.max_attempts`` crashed attempts make it ``failed``.
-    - ``done``, ``failed``: nothing, until a reprocess request queues it again.
+    - ``done``, ``degraded``, ``failed``: nothing, until a reprocess request queues it again.
+      ``degraded`` is a map that was made but falls short (no marker seen, too few photos
+      registered): published with the pipeline's reasons and the missing photos.
+    - ``no_photos``, ``ground_only``: final. The arming was recorded (its flight record kept) but is
+      not a survey: it never left the ground (`flights.FlightTracker` says how that is decided), or
+      no photo came of it. Never sent to the pipeline.
     """
 
     ARMED = "armed"
@@ -62,7 +67,10 @@ class FlightState(enum.StrEnum):
     QUEUED = "queued"
     PROCESSING = "processing"
     DONE = "done"
+    DEGRADED = "degraded"
     FAILED = "failed"
+    NO_PHOTOS = "no_photos"
+    GROUND_ONLY = "ground_only"
 
 
 S = FlightState
@@ -70,12 +78,15 @@ TRANSITIONS: dict[FlightState, frozenset[FlightState]] = {
     S.ARMED: frozenset({S.ARMED, S.IN_AIR, S.LANDED}),
     S.IN_AIR: frozenset({S.IN_AIR, S.LANDED}),
     S.LANDED: frozenset({S.IMAGES_COMPLETE}),
-    S.IMAGES_COMPLETE: frozenset({S.RECORDED, S.FAILED}),
+    S.IMAGES_COMPLETE: frozenset({S.RECORDED, S.FAILED, S.NO_PHOTOS, S.GROUND_ONLY}),
     S.RECORDED: frozenset({S.PROCESSING}),
     S.QUEUED: frozenset({S.PROCESSING}),
-    S.PROCESSING: frozenset({S.PROCESSING, S.QUEUED, S.DONE, S.FAILED}),
+    S.PROCESSING: frozenset({S.PROCESSING, S.QUEUED, S.DONE, S.DEGRADED, S.FAILED}),
     S.DONE: frozenset({S.QUEUED}),
+    S.DEGRADED: frozenset({S.QUEUED}),
     S.FAILED: frozenset({S.QUEUED}),
+    S.NO_PHOTOS: frozenset(),
+    S.GROUND_ONLY: frozenset(),
 }
 """From each state, the states a flight may move to. Staying put is allowed where a component
 re-asserts the state it found (a link event while in the air, a job restarted mid-processing).
@@ -89,9 +100,16 @@ UNRECORDED_STATES = (S.ARMED, S.IN_AIR, S.LANDED, S.IMAGES_COMPLETE)
 """No flight record yet: the continuous recordings of its window are still needed."""
 PENDING_STATES = (S.RECORDED, S.QUEUED, S.PROCESSING)
 """Waiting for (or in) the pipeline."""
-REPROCESSABLE_STATES = (S.DONE, S.FAILED)
+REPROCESSABLE_STATES = (S.DONE, S.DEGRADED, S.FAILED)
 """Finished: may be queued again by a reprocess request."""
+NOT_A_SURVEY_STATES = (S.NO_PHOTOS, S.GROUND_ONLY)
+"""Recorded, final, never processed: an arming that was no survey."""
 del S
+
+GROUND_ONLY_REASON = "never left the ground"
+NO_PHOTOS_REASON = "no photo was taken or retrieved"
+"""How the reason of each begins, in the store and in the flight record (a database rebuilt from
+``flights/`` finds the state again from it)."""
 
 
 class IllegalTransition(SlopemapError):
@@ -244,6 +262,18 @@ class PhotoFailed(FlightEvent):
 
 
 @dataclass(frozen=True, kw_only=True)
+class PhotoNotTaken(FlightEvent):
+    """An index the camera's numbering or count implied, never answered after `requests` re-requests
+    (or announced as a failed shot): the camera took no photo there. Not a failure: cameras count
+    from 0 or 1, and some count failed shots."""
+
+    name = "photo.not_taken"
+    image_index: int
+    requests: int
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
 class PhotoWaitingForSpace(FlightEvent):
     """A download stopped by a full disk: not an attempt, the photo stays pending. Retention runs at
     once; the download is tried again after `retry_in_s` (growing while the disk stays full)."""
@@ -261,6 +291,14 @@ class ImagesComplete(FlightEvent):
     name = "flight.images_complete"
     photos: int
     failed: int
+    not_taken: int = 0
+    """Indexes the camera never took a photo at (`PhotoNotTaken`); left out of the fields when 0."""
+
+    def fields(self) -> dict[str, Any]:
+        out = super().fields()
+        if not self.not_taken:
+            del out["not_taken"]
+        return out
 
     @property
     def level(self) -> str:  # type: ignore[override]
@@ -324,6 +362,51 @@ class FlightDone(FlightEvent):
 
     def fields(self) -> dict[str, Any]:
         return {"flight": self.flight, **self.summary}
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightDegraded(FlightEvent):
+    """A map was made but falls short; `degraded` is the pipeline's list of ``{code, reason, ...}``
+    and `missing` the photos that are not in the map. Info, not an error: the map is usable, labelled."""
+
+    name = "flight.degraded"
+    summary: dict[str, Any]
+    degraded: list[dict[str, Any]]
+    missing: list[str]
+
+    def fields(self) -> dict[str, Any]:
+        return {"flight": self.flight, **self.summary, "reasons": "; ".join(degraded_reasons(self.degraded)),
+                "missing": len(self.missing)}
+
+
+def degraded_reasons(degraded: list[dict[str, Any]]) -> list[str]:
+    """``code: reason`` of each entry of a report's ``degraded`` list, for a person."""
+    return [f"{d.get('code', '?')}: {d.get('reason', '')}".rstrip(": ") for d in degraded]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightNoPhotos(FlightEvent):
+    """Armed and flown, but no photo came of it: recorded, not processed (not a failure)."""
+
+    name = "flight.no_photos"
+    path: Path
+    reason: str
+
+    def fields(self) -> dict[str, Any]:
+        return {**super().fields(), "path": str(self.path)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightGroundOnly(FlightEvent):
+    """Armed, never left the ground: recorded, not processed (not a failure)."""
+
+    name = "flight.ground_only"
+    path: Path
+    photos: int
+    reason: str
+
+    def fields(self) -> dict[str, Any]:
+        return {**super().fields(), "path": str(self.path)}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -585,6 +668,9 @@ def job_result(event: Event) -> dict[str, Any] | None:
     when `event` is not the end of a job (a flight record that failed is not: nothing was processed)."""
     if isinstance(event, FlightDone):
         return {"state": FlightState.DONE.value, "reason": "", **event.summary}
+    if isinstance(event, FlightDegraded):
+        return {"state": FlightState.DEGRADED.value, "reason": "; ".join(degraded_reasons(event.degraded)),
+                **event.summary, "degraded": event.degraded, "missing": event.missing}
     if isinstance(event, FlightFailed) and event.summary is not None:
         return {"state": FlightState.FAILED.value, "reason": event.reason, **event.summary}
     return None

@@ -113,8 +113,12 @@ class FlightView:
             self.photos_total = ev.get("expected", self.photos_total)
         elif kind == "stage":
             self.stage, self.percent = str(ev.get("stage", "")), ev.get("percent")
-        elif kind == "failed":
+        elif kind in ("failed", "no_photos", "ground_only"):
             self.reason = str(ev.get("reason", ""))
+        elif kind == "degraded":
+            self.reason = "; ".join(f"{d.get('code', '?')}: {d.get('reason', '')}" for d in ev.get("degraded") or ()
+                                    if isinstance(d, dict))
+            self.percent = 100.0
         elif kind == "done":
             self.percent = 100.0
 
@@ -322,7 +326,7 @@ class MonitorState:
             parts.append(f"photos {fv.photos_captured}" + (f"/{fv.photos_total}" if fv.photos_total else ""))
         if fv.stage and fv.state == "processing":
             parts.append(f"stage {fv.stage}" + (f" {fv.percent:.0f}%" if isinstance(fv.percent, (int, float)) else ""))
-        if fv.state == "failed" and fv.reason:
+        if fv.state in ("failed", "degraded", "no_photos", "ground_only") and fv.reason:
             parts.append(f"reason: {fv.reason}")
         if fv.last_event is not None:
             parts.append(f"(last {fv.last_event.get('kind')}, {_ago(now - fv.last_event_at)})")

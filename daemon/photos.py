@@ -22,7 +22,11 @@ import re
 import shutil
 import threading
 import time
+import urllib.error
+import urllib.parse
+import urllib.request
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -31,30 +35,64 @@ from slopemap.core.errors import SlopemapError
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
 from .lifecycle import (COLLECTING_STATES, EventBus, FlightState, ImagesComplete, PhotoCaptureRequested,
-                        PhotoDownloaded, PhotoFailed, PhotoRetry, PhotoWaitingForSpace)
+                        PhotoDownloaded, PhotoFailed, PhotoNotTaken, PhotoRetry, PhotoWaitingForSpace)
 from .store import CaptureRow, Store
 
 log = logging.getLogger(__name__)
 
-_MFTP = re.compile(r"^mftp://(?:\[;comp=(\d+)\])?(/.*)$")
+_MFTP = re.compile(r"^mftp://(?:\[?;comp=(\d+)\]?)?(.*)$", re.IGNORECASE)
+_NUMBERED = re.compile(r"^(.*?)(\d+)(\.[A-Za-z0-9]+)$")
+PHOTO_FOLDER_HINTS = ("dcim", "photo", "image", "media", "camera", "sd")
+"""Folder names (any case, as a prefix or whole) searched below the storage root for a bare name."""
+HTTP_TRIES = 3
+HTTP_TIMEOUT_S = 10.0
+HTTP_MAX_BYTES = 512 * 2**20
+"""No photo is larger: a server that sends more is not sending a photo."""
 
 
 class PhotoSourceError(SlopemapError):
     """A capture whose photo cannot be fetched from this source; says why."""
 
 
-def parse_file_url(url: str, default_component: int) -> tuple[int, str]:
-    """(component, remote path) of a capture's file_url (``mftp://[;comp=100]/DCIM/x.jpg`` or a path)."""
+@dataclass(frozen=True)
+class FileUrl:
+    """Where a capture says its photo is, by kind: ``ftp`` (an absolute path on component
+    `component`), ``relative`` (a name under the camera's storage root, found by listing it),
+    ``http`` (a web server's URL) or ``none`` (no usable URL: found by the camera's numbering)."""
+
+    kind: str
+    path: str = ""
+    component: int = 0
+
+
+def parse_file_url(url: str, default_component: int) -> FileUrl:
+    """The kind and location of a CAMERA_IMAGE_CAPTURED.file_url. Accepted: ``mftp://[;comp=N]/path``
+    (with or without ``;comp``, with or without the brackets), ``/path``, ``http(s)://…``, a bare name
+    or relative path (``DJI_0003.JPG``, ``100MEDIA/DJI_0003.JPG``); an empty URL or another scheme
+    gives ``none`` or the URL's last path part as a bare name. Never raises: what cannot be found is
+    the fetch's failure, with its reason."""
+    url = url.strip().strip("\0")
     m = _MFTP.match(url)
     if m:
-        return (int(m.group(1)) if m.group(1) else default_component), m.group(2)
+        comp = int(m.group(1)) if m.group(1) else default_component
+        path = m.group(2)
+        return FileUrl("ftp", path, comp) if path.startswith("/") else FileUrl("relative", path, comp)
     if url.startswith("/"):
-        return default_component, url
-    raise PhotoSourceError(f"unsupported file_url {url!r}: expected mftp://[;comp=N]/path or /path")
+        return FileUrl("ftp", url, default_component)
+    low = url.lower()
+    if low.startswith(("http://", "https://")):
+        return FileUrl("http", url, default_component)
+    if "://" in url:
+        name = urllib.parse.urlsplit(url).path.rsplit("/", 1)[-1]
+        return FileUrl("relative", name, default_component) if name else FileUrl("none", "", default_component)
+    if url:
+        return FileUrl("relative", url, default_component)
+    return FileUrl("none", "", default_component)
 
 
 def local_photo_name(cap: CameraImageCaptured) -> str:
-    base = re.sub(r"[^A-Za-z0-9._-]", "_", os.path.basename(cap.file_url.rstrip("/")) or "photo.jpg")
+    path = urllib.parse.urlsplit(cap.file_url).path if "://" in cap.file_url else cap.file_url
+    base = re.sub(r"[^A-Za-z0-9._-]", "_", os.path.basename(path.rstrip("/")) or "photo.jpg")
     return f"{cap.image_index:04d}_{base}"
 
 
@@ -86,8 +124,84 @@ def file_crc32(path: Path) -> tuple[int, int]:
     return size, crc
 
 
+def http_download(url: str, dest: Path, cancel: threading.Event, *, tries: int = HTTP_TRIES,
+                  timeout_s: float = HTTP_TIMEOUT_S, max_bytes: int = HTTP_MAX_BYTES) -> None:
+    """`url` to `dest` (through ``dest.part``, fsynced), checked against the server's
+    Content-Length; `tries` attempts with a short backoff, then one `PhotoSourceError` naming the
+    last reason. Stdlib `urllib`: a camera's web server needs nothing more."""
+    part = dest.with_name(dest.name + ".part")
+    last = ""
+    for attempt in range(1, tries + 1):
+        if cancel.is_set():
+            raise PhotoSourceError(f"download of {url} cancelled")
+        try:
+            _http_get(url, part, timeout_s, max_bytes)
+            os.replace(part, dest)
+            fsync_dir(dest.parent)
+            return
+        except (OSError, PhotoSourceError) as e:  # urllib's errors are OSErrors
+            part.unlink(missing_ok=True)
+            if is_disk_full(e):
+                raise
+            last = str(getattr(e, "reason", None) or e)
+            if isinstance(e, urllib.error.HTTPError) and e.code == 404:
+                break  # no such photo: asking again will not make one
+            cancel.wait(min(2.0, 0.25 * 2 ** (attempt - 1)))
+    raise PhotoSourceError(f"{url}: not downloaded after {attempt} tries: {last}")
+
+
+def _http_get(url: str, part: Path, timeout_s: float, max_bytes: int) -> None:
+    with urllib.request.urlopen(url, timeout=timeout_s) as resp:  # noqa: S310 - http(s) only, checked by the parser
+        length = resp.headers.get("Content-Length")
+        expected = int(length) if length and length.isdigit() else None
+        if expected is not None and expected > max_bytes:
+            raise PhotoSourceError(f"{url} is {expected} bytes, more than any photo ({max_bytes})")
+        got = 0
+        with open(part, "wb") as f:
+            while chunk := resp.read(1 << 16):
+                got += len(chunk)
+                if got > max_bytes:
+                    raise PhotoSourceError(f"{url} sent more than {max_bytes} bytes")
+                f.write(chunk)
+            f.flush()
+            os.fsync(f.fileno())
+    if expected is not None and got != expected:
+        raise PhotoSourceError(f"{url}: got {got} bytes of {expected} (connection cut?)")
+    if got == 0:
+        raise PhotoSourceError(f"{url}: the server sent an empty file")
+
+
+@dataclass(frozen=True)
+class CameraNaming:
+    """How a camera names its files, learnt from a capture that gave a name: the folder, the name's
+    prefix and suffix, the number's width and number − image index (cameras count from 0 or 1)."""
+
+    folder: str
+    prefix: str
+    width: int
+    offset: int
+    suffix: str
+
+    @classmethod
+    def learn(cls, remote: str, image_index: int) -> CameraNaming | None:
+        folder, _, name = remote.rpartition("/")
+        m = _NUMBERED.match(name)
+        if m is None:
+            return None
+        return cls(folder or "/", m.group(1), len(m.group(2)), int(m.group(2)) - image_index, m.group(3))
+
+    def name_of(self, image_index: int) -> str:
+        return f"{self.prefix}{image_index + self.offset:0{self.width}d}{self.suffix}"
+
+
 class FtpPhotoSource:
-    """Downloads a capture's photo from the UAV over MAVLink FTP (one client per camera component)."""
+    """Downloads a capture's photo from the UAV over MAVLink FTP (one client per camera component),
+    or from the camera's web server for an ``http(s)://`` file_url.
+
+    A bare name is looked for under the storage root: ``/`` and its photo folders (DCIM-like names,
+    and one level below them, e.g. ``/DCIM/100MEDIA``), listed with ListDirectory; the folder found
+    is tried first for the camera's next photos. A capture without a usable URL is matched by the
+    camera's numbering, learnt from its captures that had a name (`CameraNaming`)."""
 
     def __init__(self, link, make_client: Callable[[Callable[[bytes], None]], object], default_component: int):
         self.link = link
@@ -95,6 +209,8 @@ class FtpPhotoSource:
         self._make_client = make_client
         self._clients: dict[tuple[int, int], object] = {}
         self._lock = threading.Lock()
+        self._roots: dict[tuple[int, int], str] = {}
+        self._naming: dict[tuple[int, int], CameraNaming] = {}
 
     def client_for(self, system_id: int, component: int):
         with self._lock:
@@ -116,9 +232,84 @@ class FtpPhotoSource:
 
     def fetch(self, cap: CameraImageCaptured, dest: Path, cancel: threading.Event,
               progress: Callable[[int, int], None] | None = None) -> None:
-        component, remote = parse_file_url(cap.file_url, self.default_component)
-        client = self.client_for(cap.system_id, component)
+        where = parse_file_url(cap.file_url, self.default_component)
+        if where.kind == "http":
+            http_download(where.path, dest, cancel)
+            return
+        key = (cap.system_id, where.component)
+        client = self.client_for(*key)
+        if where.kind == "ftp":
+            remote = where.path
+        elif where.kind == "relative":
+            remote = self._find_relative(client, key, where.path)
+        else:
+            remote = self._find_by_numbering(client, key, cap)
         client.download(remote, dest, progress=progress, cancel=cancel)
+        if where.kind != "none":
+            naming = CameraNaming.learn(remote, cap.image_index)
+            if naming is not None:
+                self._naming[key] = naming
+
+    def _find_relative(self, client, key: tuple[int, int], name: str) -> str:
+        """The absolute path of a bare name: in the folder that held the last one, else by listing."""
+        known = self._roots.get(key)
+        if known is not None and self._listed(client, _join(known, _parent(name)), _leaf(name)):
+            return _join(known, name)
+        for root in self._photo_folders(client):
+            if self._listed(client, _join(root, _parent(name)), _leaf(name)):
+                self._roots[key] = root
+                return _join(root, name)
+        raise PhotoSourceError(f"file_url {name!r} is a bare name and no such file is under the camera's "
+                               f"storage root (/ and its photo folders)")
+
+    def _find_by_numbering(self, client, key: tuple[int, int], cap: CameraImageCaptured) -> str:
+        naming = self._naming.get(key)
+        if naming is None:
+            raise PhotoSourceError(f"capture {cap.image_index}: file_url {cap.file_url!r} names no file, and no "
+                                   f"photo of this camera named one yet to learn its numbering from")
+        name = naming.name_of(cap.image_index)
+        if not self._listed(client, naming.folder, name):
+            raise PhotoSourceError(f"capture {cap.image_index}: file_url {cap.file_url!r} names no file, and "
+                                   f"{_join(naming.folder, name)} (the camera's numbering) is not on the camera")
+        return _join(naming.folder, name)
+
+    @staticmethod
+    def _listed(client, folder: str, name: str) -> bool:
+        try:
+            entries = client.list_directory(folder)
+        except SlopemapError:
+            return False
+        return any(not e.is_dir and e.name == name for e in entries)
+
+    @staticmethod
+    def _photo_folders(client) -> list[str]:
+        """``/``, the DCIM-like folders in it and the folders one level below those."""
+        folders = ["/"]
+        try:
+            top = [e.name for e in client.list_directory("/") if e.is_dir and e.name not in (".", "..")]
+        except SlopemapError:
+            return folders
+        for name in top:
+            if name.lower().startswith(PHOTO_FOLDER_HINTS):
+                folders.append("/" + name)
+                try:
+                    folders += [f"/{name}/{e.name}" for e in client.list_directory("/" + name)
+                                if e.is_dir and e.name not in (".", "..")]
+                except SlopemapError:
+                    continue
+        return folders
+
+
+def _join(folder: str, name: str) -> str:
+    return (folder.rstrip("/") + "/" + name.lstrip("/")) if name else folder
+
+
+def _parent(name: str) -> str:
+    return name.rpartition("/")[0]
+
+
+def _leaf(name: str) -> str:
+    return name.rpartition("/")[2]
 
 
 class DirectoryPhotoSource:
@@ -134,7 +325,7 @@ class DirectoryPhotoSource:
         return self.directory.is_dir()
 
     def find(self, cap: CameraImageCaptured) -> Path:
-        wanted = os.path.basename(cap.file_url.rstrip("/")).lower()
+        wanted = local_photo_name(cap).split("_", 1)[1].lower() if cap.file_url.strip() else ""
         candidates = [p for p in self.directory.rglob("*") if p.is_file()]
         for p in candidates:
             if wanted and p.name.lower() == wanted:
@@ -219,7 +410,7 @@ class PhotoRetriever:
         """One pass over the open flights; True when something was done (so go again at once)."""
         did = False
         for flight in self.store.flights(COLLECTING_STATES):
-            rows = self.store.captures(flight.id)
+            rows = self._skip_failed_shots(flight.id, self.store.captures(flight.id))
             self._request_missing_captures(flight, rows)
             for row in rows:
                 if self._stop.is_set():
@@ -232,6 +423,15 @@ class PhotoRetriever:
                 self._maybe_complete(flight.id)
         return did
 
+    def _skip_failed_shots(self, flight_id: str, rows: list[CaptureRow]) -> list[CaptureRow]:
+        """Captures the camera announced as failed (capture_result 0) are not taken: nothing to fetch."""
+        failed = [r for r in rows if r.status == "pending" and r.capture is not None and not r.capture.ok]
+        for r in failed:
+            reason = f"the camera reported the shot as failed (capture_result {r.capture.capture_result})"
+            self.store.photo_not_taken(flight_id, r.image_index, reason)
+            self.bus.publish(PhotoNotTaken(flight=flight_id, image_index=r.image_index, requests=0, reason=reason))
+        return self.store.captures(flight_id) if failed else rows
+
     def _request_missing_captures(self, flight, rows: list[CaptureRow]) -> None:
         now = time.monotonic()
         for row in rows:
@@ -242,11 +442,10 @@ class PhotoRetriever:
             if now - last < self.missing_request_interval_s:
                 continue
             if count >= self.max_missing_requests:
-                self.store.photo_attempt_failed(flight.id, row.image_index,
-                                                f"capture message never received after {count} requests",
-                                                give_up=True)
-                self.bus.publish(PhotoFailed(flight=flight.id, image_index=row.image_index,
-                                             reason="capture message never received"))
+                reason = f"never answered after {count} requests: the camera took no photo there"
+                self.store.photo_not_taken(flight.id, row.image_index, reason)
+                self.bus.publish(PhotoNotTaken(flight=flight.id, image_index=row.image_index, requests=count,
+                                               reason=reason))
                 continue
             if self._request_missing is not None and self.source.available:
                 self._request_missing(flight.system_id, row.image_index)
@@ -308,8 +507,9 @@ class PhotoRetriever:
         if any(r.status == "pending" for r in rows):
             return
         failed = [r.image_index for r in rows if r.status == "failed"]
+        not_taken = sum(1 for r in rows if r.status == "not_taken")
         reason = f"{len(failed)} photo(s) could not be retrieved: {failed}" if failed else ""
         self.store.set_flight_state(flight_id, FlightState.IMAGES_COMPLETE, reason)
         self.bus.publish(ImagesComplete(flight=flight_id, photos=sum(1 for r in rows if r.status == "done"),
-                                        failed=len(failed)))
+                                        failed=len(failed), not_taken=not_taken))
         self._on_images_complete(flight_id)

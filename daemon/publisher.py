@@ -64,7 +64,12 @@ Per schema, beyond the envelope:
     FlightProcessing         processing           conf                                     processing
     FlightProgress           stage                stage, percent, message                  processing
     FlightDone               done                 the summary                              done
+    FlightDegraded           degraded             the summary, degraded [{code, reason,    degraded
+                                                  ...}], missing [photo names]
     FlightFailed             failed               reason                                   failed
+    FlightNoPhotos           no_photos            path, reason                             no_photos
+    FlightGroundOnly         ground_only          path, photos, reason                     ground_only
+    PhotoNotTaken            photo_not_taken      image_index, requests, reason            -
     FeaturesUnavailable      unavailable          reason                                   -
     FeaturesWorkerDied       worker_died          returncode, described, note              -
     FeaturesPrepared         prepared             photos_sent, described, failed,          -
@@ -73,7 +78,8 @@ Per schema, beyond the envelope:
     (reserved)               queued               -                                        queued
 
   Other events (photo retries and re-requests, device and daemon events) are not published.
-  A `FlightDone`, or a `FlightFailed` of a pipeline job, also publishes the flight's result.
+  A `FlightDone`, a `FlightDegraded` (its result also carries ``degraded`` and ``missing``), or a
+  `FlightFailed` of a pipeline job, also publishes the flight's result.
 - ``slopemap.result/1``: ``flight``, ``summary`` (the pipeline's summary dict, as given) and
   ``files`` [{name, size, mtime_ns}] (the products that can be fetched).
 - ``slopemap.flights/1`` (reply): ``flights`` [{id, state, reason, system_id, start_ns, end_ns,
@@ -135,8 +141,9 @@ from typing import Any
 from slopemap.core.atomic import is_temporary
 from slopemap.core.errors import SlopemapError
 
-from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne, FlightDone,
-                        FlightEvent, FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightProcessing,
+from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne,
+                        FlightDegraded, FlightDone, FlightEvent, FlightFailed, FlightGroundOnly, FlightLanded,
+                        FlightNoPhotos, PhotoNotTaken, FlightLinkLost, FlightLinkRegained, FlightProcessing,
                         FlightProgress, FlightRecorded, FlightRecordRetry, FlightResumed, FlightStarted, FlightState,
                         ImagesComplete, PhotoCaptured, PhotoDownloaded, PhotoFailed, PhotoWaitingForSpace, job_result)
 from .logs import log_event
@@ -205,7 +212,12 @@ FLIGHT_EVENT_WIRE: dict[type[FlightEvent], WireKind] = {
     FlightProcessing: WireKind("processing", FlightState.PROCESSING),
     FlightProgress: WireKind("stage", FlightState.PROCESSING),
     FlightDone: WireKind("done", FlightState.DONE),
+    FlightDegraded: WireKind("degraded", FlightState.DEGRADED,
+                             payload=lambda e: {**e.summary, "degraded": e.degraded, "missing": e.missing}),
     FlightFailed: WireKind("failed", FlightState.FAILED),
+    FlightNoPhotos: WireKind("no_photos", FlightState.NO_PHOTOS),
+    FlightGroundOnly: WireKind("ground_only", FlightState.GROUND_ONLY),
+    PhotoNotTaken: WireKind("photo_not_taken"),
     FeaturesUnavailable: WireKind("unavailable"),
     FeaturesWorkerDied: WireKind("worker_died"),
     FeaturesPrepared: WireKind("prepared"),

@@ -22,9 +22,10 @@ from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 from .flights import unique_flight_id
 from .lifecycle import FlightState, check_transition
 
-PHOTO_STATES = ("pending", "done", "failed")
+PHOTO_STATES = ("pending", "done", "failed", "not_taken")
 
-_ADDED_COLUMNS = (("flights", "attempts", "INTEGER NOT NULL DEFAULT 0"),)
+_ADDED_COLUMNS = (("flights", "attempts", "INTEGER NOT NULL DEFAULT 0"),
+                  ("flights", "ground_only", "INTEGER NOT NULL DEFAULT 0"))
 """Columns newer than the first schema: added to an existing database when it is opened."""
 
 _SCHEMA = """
@@ -73,11 +74,15 @@ class FlightRow:
     link_losses: int
     attempts: int = 0
     """Processing attempts started and not ended cleanly (a crash, a kill, a timeout)."""
+    ground_only: bool = False
+    """The tracker saw the arming end without a take-off (`flights.Flight.ground_only`)."""
 
     @classmethod
     def of(cls, row: tuple) -> FlightRow:
-        fields = list(row[:11]) + list(row[12:13])  # row[11] is updated_ns
+        fields = list(row[:11]) + list(row[12:14])  # row[11] is updated_ns
         fields[4] = FlightState(fields[4])
+        if len(fields) > 12:
+            fields[12] = bool(fields[12])
         return cls(*fields)
 
 
@@ -193,6 +198,10 @@ class Store:
                 (id, system_id, start_ns, end_ns, FlightState(state).value, image_count_at_start,
                  image_count_at_end, link_losses, camera_component, time.time_ns(), reason, reason))
 
+    def set_ground_only(self, flight_id: str) -> None:
+        """Mark a landed flight as one that never left the ground (kept for its final state)."""
+        self._exec("UPDATE flights SET ground_only = 1 WHERE id = ?", (flight_id,))
+
     def set_flight_state(self, flight_id: str, state: FlightState, reason: str = "") -> None:
         """Move a flight to `state`; raises `lifecycle.IllegalTransition` (nothing written) when it
         cannot get there from where it is."""
@@ -277,6 +286,11 @@ class Store:
     def photo_done(self, flight_id: str, image_index: int, local_path: str, size: int, crc32: int) -> None:
         self._exec("""UPDATE captures SET status = 'done', local_path = ?, size = ?, crc32 = ?, error = ''
                       WHERE flight_id = ? AND image_index = ?""", (local_path, size, crc32, flight_id, image_index))
+
+    def photo_not_taken(self, flight_id: str, image_index: int, reason: str) -> None:
+        """An index the camera never took a photo at (never answered, or a failed shot): not a failure."""
+        self._exec("UPDATE captures SET status = 'not_taken', error = ? WHERE flight_id = ? AND image_index = ?",
+                   (reason, flight_id, image_index))
 
     def photo_attempt_failed(self, flight_id: str, image_index: int, error: str, give_up: bool) -> None:
         self._exec("""UPDATE captures SET attempts = attempts + 1, error = ?, status = ?

@@ -22,7 +22,8 @@ from typing import Callable
 from mcap.reader import make_reader
 
 from ..core import flight_record as fr
-from .lifecycle import DatabaseRebuilt, DatabaseUnavailable, Event, FlightState
+from .lifecycle import (GROUND_ONLY_REASON, NO_PHOTOS_REASON, DatabaseRebuilt, DatabaseUnavailable, Event,
+                        FlightState, degraded_reasons)
 from .store import Store, is_corrupt
 
 log = logging.getLogger(__name__)
@@ -119,8 +120,14 @@ def _flight_from_folder(folder: Path) -> dict | None:
     report = _report(folder / "report.json")
     if meta is None:
         state, reason = FlightState.FAILED, NOT_RECORDED_REASON.format(id=folder.name)
+    elif (meta.reason or "").startswith(GROUND_ONLY_REASON):
+        state, reason = FlightState.GROUND_ONLY, meta.reason
+    elif (meta.reason or "").startswith(NO_PHOTOS_REASON):
+        state, reason = FlightState.NO_PHOTOS, meta.reason
     elif report.get("status") == "ok":
         state, reason = FlightState.DONE, ""
+    elif report.get("status") == "degraded":
+        state, reason = FlightState.DEGRADED, "; ".join(degraded_reasons(report.get("degraded") or []))
     elif report.get("status") == "failed":
         failure = report.get("failure") or {}
         state, reason = FlightState.FAILED, str(failure.get("reason") or failure.get("message") or "pipeline failed")

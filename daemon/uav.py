@@ -8,6 +8,7 @@ complete gets its flight record, and a `FlightRecorded` event tells whoever is n
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -25,8 +26,8 @@ from .config import Config
 from .flight_record import POST_FLIGHT_S, write_flight_record
 from .flights import Flight, FlightTracker, TrackerEvent, TrackerKind
 from .lifecycle import (CameraCalibrationUnreadable, ClockOffset, DeviceEvent, EventBus, FlightAirborne,
-                        FlightFailed, FlightLanded, FlightLinkLost, FlightLinkRegained, FlightRecorded, FlightRecordRetry,
-                        FlightResumed, FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable,
+                        FlightFailed, FlightGroundOnly, FlightLanded, FlightLinkLost, FlightLinkRegained,
+                        FlightNoPhotos, FlightRecorded, GROUND_ONLY_REASON, NO_PHOTOS_REASON, FlightRecordRetry, FlightResumed, FlightStarted, FlightState, IllegalTransition, MarkerLayoutUnreadable,
                         OPEN_STATES, PhotoCaptured)
 from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever, is_disk_full
 from .rawlog import RawBatcher
@@ -53,6 +54,17 @@ def wait_for_window(ready_at_ns: int, most_s: float) -> None:
     deadline = time.monotonic() + left_s
     while time.monotonic() < deadline:
         time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
+
+
+def final_state(row: FlightRow, photos: int) -> tuple[FlightState, str]:
+    """Where a recorded flight goes next, and why: an arming that never left the ground, or a flight
+    without a single photo, is kept (its record written) but is no survey, so it is never processed."""
+    if row.ground_only:
+        armed_s = ((row.end_ns or row.start_ns) - row.start_ns) / 1e9
+        return FlightState.GROUND_ONLY, f"{GROUND_ONLY_REASON} (armed {armed_s:.0f} s): not processed"
+    if photos == 0:
+        return FlightState.NO_PHOTOS, f"{NO_PHOTOS_REASON}: nothing to process"
+    return FlightState.RECORDED, ""
 
 
 class UavService:
@@ -279,6 +291,8 @@ class UavService:
             for idx in f.missing_indexes():
                 self.store.expect_capture(f.id, idx)
             self._save_flight(f, FlightState.LANDED, detail.get("closed"))
+            if f.ground_only:
+                self.store.set_ground_only(f.id)
             self.bus.publish(FlightLanded(flight=f.id, system_id=f.system_id,
                                           duration_s=round((f.end_ns - f.start_ns) / 1e9, 1),
                                           photos=len(f.captures), expected=len(f.expected_indexes()),
@@ -326,18 +340,27 @@ class UavService:
         flight_id = row.id
         window_s = POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5
         wait_for_window((row.end_ns or row.start_ns) + int(window_s * 1e9), window_s)
+        captures = self.store.captures(flight_id)
+        state, why = final_state(row, sum(1 for c in captures if c.status == "done"))
         try:
-            summary = write_flight_record(row, self.store.captures(flight_id), self.recordings_dir,
-                                          self.flights_dir / flight_id, extra_metadata=self._record_metadata())
+            # The reason goes into the record too: a database rebuilt from flights/ finds the state again.
+            summary = write_flight_record(dataclasses.replace(row, reason=why) if why else row, captures,
+                                          self.recordings_dir, self.flights_dir / flight_id,
+                                          extra_metadata=self._record_metadata())
             # Inside the try: a database on the disk the record just filled must retry like the record.
-            self.store.set_flight_state(flight_id, FlightState.RECORDED, row.reason)
+            self.store.set_flight_state(flight_id, state, why or row.reason)
         except Exception as e:
             self._record_failed(flight_id, e)
             return
         self._record_attempts.pop(flight_id, None)
         self._record_timers.pop(flight_id, None)
-        self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
-                                        messages=summary.messages))
+        if state == FlightState.GROUND_ONLY:
+            self.bus.publish(FlightGroundOnly(flight=flight_id, path=summary.path, photos=summary.photos, reason=why))
+        elif state == FlightState.NO_PHOTOS:
+            self.bus.publish(FlightNoPhotos(flight=flight_id, path=summary.path, reason=why))
+        else:
+            self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
+                                            messages=summary.messages))
 
     def _record_failed(self, flight_id: str, e: Exception) -> None:
         """Nothing is given up for a record that could not be written (a full disk, most likely): the

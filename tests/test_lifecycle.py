@@ -14,7 +14,8 @@ from slopemap.daemon.store import Store
 
 def test_states_are_the_stored_strings():
     assert [s.value for s in FlightState] == ["armed", "in_air", "landed", "images_complete", "recorded", "queued",
-                                              "processing", "done", "failed"]
+                                              "processing", "done", "degraded", "failed", "no_photos",
+                                              "ground_only"]
     assert set(TRANSITIONS) == set(FlightState)
 
 
