@@ -83,15 +83,23 @@ def parse_file_url(url: str, default_component: int) -> FileUrl:
     if low.startswith(("http://", "https://")):
         return FileUrl("http", url, default_component)
     if "://" in url:
-        name = urllib.parse.urlsplit(url).path.rsplit("/", 1)[-1]
+        name = _url_path(url).rsplit("/", 1)[-1]
         return FileUrl("relative", name, default_component) if name else FileUrl("none", "", default_component)
     if url:
         return FileUrl("relative", url, default_component)
     return FileUrl("none", "", default_component)
 
 
+def _url_path(url: str) -> str:
+    """The path of ``scheme://host/path?query`` by hand: `urllib.parse.urlsplit` raises on
+    ``mftp://[;comp=100]/…`` (it reads the brackets as an IPv6 host)."""
+    rest = url.split("://", 1)[1] if "://" in url else url
+    path = rest[rest.index("/"):] if "/" in rest else ""
+    return urllib.parse.unquote(path.split("?", 1)[0].split("#", 1)[0])
+
+
 def local_photo_name(cap: CameraImageCaptured) -> str:
-    path = urllib.parse.urlsplit(cap.file_url).path if "://" in cap.file_url else cap.file_url
+    path = _url_path(cap.file_url) if "://" in cap.file_url else cap.file_url
     base = re.sub(r"[^A-Za-z0-9._-]", "_", os.path.basename(path.rstrip("/")) or "photo.jpg")
     return f"{cap.image_index:04d}_{base}"
 

@@ -120,3 +120,48 @@ class LinkFaults:
         """A copy of the counters."""
         with self._lock:
             return replace(self._stats)
+
+
+# -- camera quirks ---------------------------------------------------------------------------------
+
+FILE_URL_FORMS = ("mftp", "mftp_nocomp", "absolute", "bare", "http", "empty")
+"""How a simulated camera writes CAMERA_IMAGE_CAPTURED.file_url: ``mftp://[;comp=N]/DCIM/x.JPG`` (the
+MAVLink camera protocol's form), ``mftp:///DCIM/x.JPG`` (no component), ``/DCIM/x.JPG``, ``x.JPG`` (a
+bare name relative to the storage root, as DJI's and some Sony payloads send), an ``http://127.0.0.1``
+URL of the camera's own web server, or (``empty``) an empty string for every other photo, the others
+with a bare name: a camera that names some files, from which the daemon learns its numbering."""
+
+
+@dataclass(frozen=True)
+class CameraQuirks:
+    """What real MAVLink cameras do that the protocol's reference camera does not.
+
+    - `index_base`: the first image_index (0 by the spec; MAVSDK's camera and many others start at 1).
+    - `count_failed_shots`: CAMERA_CAPTURE_STATUS.image_count is this much above the photos announced
+      once the first is taken (a camera that counts a shot that failed and was never announced).
+    - `file_url_form`: one of `FILE_URL_FORMS`.
+    - `pad_every`: every n-th photo (the n-th, 2n-th, …) carries bytes after its JPEG end marker,
+      alternately random and zeros, `pad_bytes` of them (MAVSDK's camera pads like this).
+    - `camera`: False for a vehicle without a camera (no camera heartbeat, status, captures or FTP).
+    """
+
+    index_base: int = 0
+    count_failed_shots: int = 0
+    file_url_form: str = "mftp"
+    pad_every: int = 0
+    pad_bytes: int = 4096
+    camera: bool = True
+
+    def __post_init__(self) -> None:
+        if self.file_url_form not in FILE_URL_FORMS:
+            raise ValueError(f"file_url_form {self.file_url_form!r}: expected one of {', '.join(FILE_URL_FORMS)}")
+        if self.index_base < 0 or self.count_failed_shots < 0 or self.pad_every < 0 or self.pad_bytes < 0:
+            raise ValueError("CameraQuirks: index_base, count_failed_shots, pad_every and pad_bytes must be >= 0")
+
+    def served_bytes(self, order: int, data: bytes, rng: random.Random) -> bytes:
+        """The photo as the camera's card holds it: `data`, padded after EOI where the quirk says."""
+        n = order + 1
+        if not self.pad_every or n % self.pad_every:
+            return data
+        pad = rng.randbytes(self.pad_bytes) if (n // self.pad_every) % 2 else bytes(self.pad_bytes)
+        return data + pad

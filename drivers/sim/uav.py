@@ -32,7 +32,8 @@ from typing import Callable, Iterable, Iterator, Literal, Mapping, Sequence
 
 from .ftp_server import FtpServer
 from ..mavlink.mav import mavlink
-from .faults import LinkFaults
+from .faults import CameraQuirks, LinkFaults
+from .http_server import PhotoHttpServer
 
 log = logging.getLogger(__name__)
 
@@ -304,6 +305,14 @@ def survey_mission(n_photos: int = 20, *, home_lat_deg: float = 35.6812, home_lo
     return UavMission(path, captures, arm_t_s=arm_t_s, disarm_delay_s=disarm_delay_s)
 
 
+def ground_arming_mission(armed_s: float = 5.0, *, arm_t_s: float = 0.5, home_lat_deg: float = 35.6812,
+                          home_lon_deg: float = 139.7671, home_alt_amsl_m: float = 40.0) -> UavMission:
+    """Armed for `armed_s` on the ground and disarmed, no take-off, no photo (a motor test, a pre-flight
+    check): what a real log's short arm cycles look like."""
+    home = Waypoint(0.0, home_lat_deg, home_lon_deg, home_alt_amsl_m, 0.0)
+    return UavMission([home], (), arm_t_s=arm_t_s, disarm_t_s=arm_t_s + armed_s)
+
+
 # -- the vehicle -----------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -389,13 +398,14 @@ class SimulatedUav:
                  stream_rates_hz: Mapping[str, float] | None = None,
                  miss_capture_messages: Iterable[int] = (), link_rate_bytes_s: float | None = None,
                  ftp_quirk_eof_offset_zero: bool = False, ftp_quirk_foreign_session_after_read: bool = False,
-                 ftp_burst_packets: int = 0, seed: int = 0):
+                 ftp_burst_packets: int = 0, camera_quirks: CameraQuirks | None = None, seed: int = 0):
         """`faults` acts on every datagram out and in: a `LinkFaults` is one direction, so incoming
         datagrams get a twin with the same probabilities (and `faults`' blackouts hold both ways).
         Give `faults_in` (another `LinkFaults`, or None for a clean incoming side) to set it apart.
         `stream_rates_hz` overrides default rates by message name (e.g. ``{"HEARTBEAT": 10}``, for
         fast tests). `link_rate_bytes_s` paces everything sent like a radio of that capacity; None
-        sends as fast as the socket takes them."""
+        sends as fast as the socket takes them. `camera_quirks` makes the camera behave like the
+        third-party cameras `CameraQuirks` describes (indexes from 1, padded photos, bare names, …)."""
         if time_scale <= 0:
             raise ValueError("time_scale must be positive")
         self.mode, self.address = parse_udp_url(url_or_port)
@@ -412,6 +422,10 @@ class SimulatedUav:
         self.autopilot_type = autopilot
         self.vehicle_type = vehicle_type
         self.miss_capture_messages = frozenset(miss_capture_messages)
+        """Announced image indexes whose CAMERA_IMAGE_CAPTURED is not broadcast (re-requests answer)."""
+        self.quirks = camera_quirks or CameraQuirks()
+        self._pad_rng = random.Random(seed + 104729)
+        self._http: PhotoHttpServer | None = None
         self.link_rate_bytes_s = link_rate_bytes_s
         self._link_drops: list[tuple[float, float]] = []
         self._ftp = FtpServer(self._served_files, quirk_eof_offset_zero=ftp_quirk_eof_offset_zero,
@@ -444,7 +458,7 @@ class SimulatedUav:
 
         self._autopilot = _Component(system_id, AUTOPILOT_COMPONENT, ids(ap_builders), ids(ap_rates))
         self._camera = _Component(system_id, camera_component, ids(cam_builders), ids(cam_rates))
-        self._components = (self._autopilot, self._camera)
+        self._components = (self._autopilot, self._camera) if self.quirks.camera else (self._autopilot,)
 
         self._sock: socket.socket | None = None
         self._peer: tuple[str, int] | None = self.address if self.mode == "out" else None
@@ -471,6 +485,8 @@ class SimulatedUav:
         sock.bind(self.address if self.mode == "in" else ("0.0.0.0", 0))
         sock.settimeout(0.05)
         self._sock = sock
+        if self.quirks.file_url_form == "http":
+            self._http = PhotoHttpServer(self._served_files).start()
         self._t0 = self._boot_monotonic = time.monotonic()
         for name, target in (("clock", self._clock_loop), ("rx", self._receive_loop), ("ftp", self._ftp_loop)):
             th = threading.Thread(target=target, name=f"sim-uav{self.system_id}-{name}", daemon=True)
@@ -484,6 +500,8 @@ class SimulatedUav:
         self._stop.set()
         for th in self._threads:
             th.join(timeout)
+        if self._http is not None:
+            self._http.stop()
         if self._sock is not None:
             self._sock.close()
 
@@ -646,7 +664,7 @@ class SimulatedUav:
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:  # a request; tc1 != 0 is someone's reply
                 self._send(self._autopilot, self._autopilot.mav.timesync_encode(self._uav_time_ns(), msg.ts1))
-        elif kind == "FILE_TRANSFER_PROTOCOL":
+        elif kind == "FILE_TRANSFER_PROTOCOL" and self.quirks.camera:
             if msg.target_system in (0, self.system_id) and msg.target_component in (0, self.camera_component):
                 try:
                     self._ftp_queue.put_nowait((msg.get_srcSystem(), msg.get_srcComponent(), bytes(msg.payload)))
@@ -751,23 +769,46 @@ class SimulatedUav:
         alt = pose.alt_amsl_m if c.alt_amsl_m is None else c.alt_amsl_m
         rel = pose.rel_alt_m if c.rel_alt_m is None else c.rel_alt_m
         yaw = pose.yaw_deg if c.yaw_deg is None else c.yaw_deg
-        taken = _TakenCapture(index, c, self._boot_ms(), self._uav_time_ns() // 1000, round(lat * 1e7),
+        announced = index + self.quirks.index_base
+        taken = _TakenCapture(announced, c, self._boot_ms(), self._uav_time_ns() // 1000, round(lat * 1e7),
                               round(lon * 1e7), round(alt * 1000), round(rel * 1000),
-                              euler_to_quaternion(c.roll_deg, c.pitch_deg, yaw),
-                              self.mission.file_url(c, self.camera_component))
+                              euler_to_quaternion(c.roll_deg, c.pitch_deg, yaw), self._file_url(c, index))
+        if not self.quirks.camera:
+            return
         with self._state_lock:
             self._taken.append(taken)
-            self._files[self.mission.file_path(c)] = c.data
-        if index in self.miss_capture_messages:
-            log.info("simulated UAV: photo %d taken, its CAMERA_IMAGE_CAPTURED deliberately not sent", index)
+            self._files[self.mission.file_path(c)] = self.quirks.served_bytes(index, c.data, self._pad_rng)
+        if announced in self.miss_capture_messages:
+            log.info("simulated UAV: photo %d taken, its CAMERA_IMAGE_CAPTURED deliberately not sent", announced)
             return
         self._send_captured(taken)
+
+    def _file_url(self, c: PlannedCapture, order: int) -> str:
+        form, path = self.quirks.file_url_form, self.mission.file_path(c)
+        if form == "mftp":
+            return self.mission.file_url(c, self.camera_component)
+        if form == "mftp_nocomp":
+            return f"mftp://{path}"
+        if form == "absolute":
+            return path
+        if form == "bare":
+            return c.name
+        if form == "http":
+            assert self._http is not None
+            return self._http.url(path)
+        return "" if order % 2 else c.name
+
+    def served_photo(self, name: str) -> bytes | None:
+        """The bytes the camera's card holds for photo `name` (padding included), once it is taken."""
+        with self._state_lock:
+            return next((d for p, d in self._files.items() if p.rsplit("/", 1)[-1] == name), None)
 
     def _taken_capture(self, index: int) -> _TakenCapture | None:
         with self._state_lock:
             if index == -1:  # MAVLink: -1 asks for the latest image
                 return self._taken[-1] if self._taken else None
-            return self._taken[index] if 0 <= index < len(self._taken) else None
+            order = index - self.quirks.index_base
+            return self._taken[order] if 0 <= order < len(self._taken) else None
 
     def _send_captured(self, c: _TakenCapture) -> None:
         cam = self._camera
@@ -848,8 +889,10 @@ class SimulatedUav:
         t = self.mission_time_s
         caps = self.mission.captures
         busy = bool(caps) and caps[0].t_s <= t <= caps[-1].t_s
+        taken = self.captures_taken
+        count = taken + (self.quirks.count_failed_shots if taken else 0)
         return self._camera.mav.camera_capture_status_encode(
-            self._boot_ms(), 3 if busy else 0, 0, 0.0, 0, self.mission.camera.capacity_mib, self.captures_taken)
+            self._boot_ms(), 3 if busy else 0, 0, 0.0, 0, self.mission.camera.capacity_mib, count)
 
     def _camera_information(self):
         cam = self.mission.camera
