@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+from ..core.images import DEFAULT_MAX_PIXELS
 from .errors import InputError
 
 _BASE: dict[str, Any] = {
@@ -104,6 +105,8 @@ _BASE: dict[str, Any] = {
         "stray_point_m": 1.0,
     },
     "products": {"picture_max_px": 1200},
+    # Photos whose header claims more pixels are refused before decoding (core/images.py says why 160 MP).
+    "input": {"max_pixels": DEFAULT_MAX_PIXELS},
 }
 
 CONFS: dict[str, dict[str, Any]] = {

@@ -98,6 +98,7 @@ def process_record(record, out_dir, conf: dict | str | None = None, progress: Pr
     try:
         conf = _conf(conf)
         read_kwargs.setdefault("camera_model", conf["camera"]["model"])
+        read_kwargs.setdefault("max_pixels", conf["input"]["max_pixels"])
         flight = read_flight_record(record, out / "work", **read_kwargs)
     except PipelineError as e:
         report = PipelineReport.failed_input(e.to_json_dict(), input={"record": str(record)}, timings_s={})

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import flight_record as fr
+from ..core.images import DEFAULT_MAX_PIXELS, ImageCheckError, image_problem, image_size
 from ..core.rotations import roll_pitch_from_gravity
 from ..core.stillness import StillnessCriteria, gravity_angles, still_samples, still_windows
 from ..drivers.imu.attitude import AttitudeEstimator
@@ -168,45 +169,28 @@ class FlightInput:
 
 # -- images -----------------------------------------------------------------------------------------
 
-def check_jpeg(data: bytes) -> str | None:
+def check_jpeg(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -> str | None:
     """Why these bytes are not a whole, decodable JPEG (None when they are).
 
-    A truncated JPEG still decodes (OpenCV fills the missing rows with grey and only warns), which
-    would feed SfM a half-grey photo; requiring the end-of-image marker catches that.
+    Decoded in full (`core.images`): data after the end-of-image marker (MPF previews, maker
+    trailers, padding) is fine, a truncated stream is not.
     """
     if len(data) < 4 or data[:2] != b"\xff\xd8":
         return "not a JPEG (no start-of-image marker)"
-    if b"\xff\xd9" not in data[-64:].rstrip(b"\0"):
-        return "truncated JPEG (no end-of-image marker)"
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
-    if img is None or img.size == 0:
-        return "JPEG does not decode"
-    return None
+    return image_problem(data, max_pixels)
 
 
-def _check_image_file(path: Path) -> str | None:
+def _check_image_file(path: Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> str | None:
+    """Why the photo at `path` is not usable (None when it decodes in full within the pixel limit)."""
+    return image_problem(path, max_pixels)
+
+
+def _image_size(path: Path, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[int, int]:
+    """(width, height) from the header, without decoding."""
     try:
-        data = path.read_bytes()
-    except OSError as e:
-        return f"unreadable: {e.strerror or e}"
-    if path.suffix.lower() in (".jpg", ".jpeg"):
-        return check_jpeg(data)
-    import cv2
-
-    if cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
-        return "image does not decode"
-    return None
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise InputError(f"{path}: cannot read the image")
-    return img.shape[1], img.shape[0]
+        return image_size(path, max_pixels)
+    except ImageCheckError as e:
+        raise InputError(f"{path}: {e}", code="bad_image") from None
 
 
 # -- cameras ----------------------------------------------------------------------------------------
@@ -465,7 +449,8 @@ def _magnetic_yaw(acc, gyr, mag, a: int, b: int, rate: float, criteria: Stillnes
 def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: str | Path | None = None,
                        attitude_rpy_deg: tuple[float, float, float] | None = None,
                        camera_file: str | Path | None = None, mounting: np.ndarray | None = None,
-                       camera_model: str = "OPENCV", climb_limit_deg: float | None = None) -> FlightInput:
+                       camera_model: str = "OPENCV", climb_limit_deg: float | None = None,
+                       max_pixels: int = DEFAULT_MAX_PIXELS) -> FlightInput:
     """Read `flight.mcap`; photos are written to ``workdir/images/``. Arguments override the record."""
     path = Path(path)
     images_dir = Path(workdir) / "images"
@@ -475,7 +460,7 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     except fr.FlightRecordError as e:
         raise InputError(str(e), code=e.code) from e
     warnings: list[str] = []
-    records, skipped = _photos_from_record(rec.photos, images_dir)
+    records, skipped = _photos_from_record(rec.photos, images_dir, max_pixels)
     warnings.extend(f"photo {s['name']} skipped: {s['reason']}" for s in skipped)
     if not records:
         raise InputError(f"flight record {str(path)!r}: no usable photos (/camera/image)", code="no_images",
@@ -483,7 +468,7 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     layout = _layout_from_record(rec.machine, path, markers_file)
     if climb_limit_deg is None:
         climb_limit_deg = _climb_limit_from_record(rec.machine, warnings)
-    w, h = _image_size(images_dir / records[0].name)
+    w, h = _image_size(images_dir / records[0].name, max_pixels)
     camera, cam_info = _camera_from_record(rec.camera, w, h, camera_file, camera_model, warnings)
     photo_times = [r.time_ns for r in records if r.time_ns is not None]
     if mounting is None:
@@ -500,14 +485,15 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
                         "record": str(path)})
 
 
-def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path) -> tuple[list[ImageRecord], list[dict]]:
+def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pixels: int = DEFAULT_MAX_PIXELS
+                        ) -> tuple[list[ImageRecord], list[dict]]:
     """The record's usable photos, written to `images_dir`, and those left out (why)."""
     records: list[ImageRecord] = []
     skipped: list[dict] = []
     for k, photo in enumerate(fr.photo_order(photos)):
         info = photo.capture
         name = os.path.basename(str(info.get("file") or f"image_{info.get('image_index', k):04d}.jpg"))
-        why = _photo_problem(photo)
+        why = _photo_problem(photo, max_pixels)
         if why:
             skipped.append({"name": name, "reason": why})
             continue
@@ -516,12 +502,12 @@ def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path) -> tup
     return records, skipped
 
 
-def _photo_problem(photo: fr.RecordedPhoto) -> str | None:
+def _photo_problem(photo: fr.RecordedPhoto, max_pixels: int = DEFAULT_MAX_PIXELS) -> str | None:
     if photo.data is None:
         return "capture without photo data"
     if "crc32" in photo.capture and zlib.crc32(photo.data) != int(photo.capture["crc32"]):
         return "CRC32 mismatch: photo damaged in the record"
-    return check_jpeg(photo.data)
+    return check_jpeg(photo.data, max_pixels)
 
 
 def _write_once(dest: Path, data: bytes) -> None:
@@ -672,11 +658,11 @@ def attitude_from_recorded(recorded: list[tuple[int, dict]], photo_times) -> Att
 
 def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude_rpy_deg, camera_file=None, *,
                       camera_model: str = "OPENCV", climb_limit_deg: float | None = None,
-                      attitude_std_deg: float | None = None) -> FlightInput:
+                      attitude_std_deg: float | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> FlightInput:
     """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles."""
     d = Path(images_dir)
     layout = load_marker_layout(markers_file)
-    records, camera, skipped = photos_in_folder(d, camera_file, camera_model)
+    records, camera, skipped = photos_in_folder(d, camera_file, camera_model, max_pixels)
     att = manual_attitude(attitude_rpy_deg)
     if attitude_std_deg is not None:
         att = AttitudeInput(att.roll_deg, att.pitch_deg, att.yaw_deg, attitude_std_deg, attitude_std_deg, None,
@@ -688,7 +674,7 @@ def from_image_folder(images_dir: str | Path, markers_file: str | Path, attitude
     return FlightInput(d.name, d, records, camera, att, layout, climb_limit_deg, "images", warnings, skipped)
 
 
-def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
+def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV", max_pixels: int = DEFAULT_MAX_PIXELS
                      ) -> tuple[list[ImageRecord], CameraPrior, list[dict]]:
     """The usable photos of a folder with their EXIF GPS, the camera, and the photos left out (why)."""
     if not d.is_dir():
@@ -696,7 +682,7 @@ def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
     files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     skipped, records = [], []
     for i, p in enumerate(files):
-        why = _check_image_file(p)
+        why = _check_image_file(p, max_pixels)
         if why:
             skipped.append({"name": p.name, "reason": why})
             continue
@@ -704,7 +690,7 @@ def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV"
     if not records:
         raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})",
                          code="no_images", details={"skipped": skipped})
-    w, h = _image_size(d / records[0].name)
+    w, h = _image_size(d / records[0].name, max_pixels)
     camera = load_camera_file(camera_file, w, h) if camera_file is not None else default_camera(w, h, camera_model)
     return records, camera, skipped
 
