@@ -13,7 +13,7 @@ from harness.net import free_udp_port
 from harness.timing import wait_for
 
 from slopemap.daemon.config import load_config
-from slopemap.daemon.lifecycle import EventBus, FlightRecorded, FlightState
+from slopemap.daemon.lifecycle import EventBus, FlightNoPhotos, FlightRecorded, FlightState
 from slopemap.daemon.recorder import McapRecorder
 from slopemap.daemon.store import Store
 from slopemap.daemon.uav import UavService
@@ -54,9 +54,10 @@ def test_a_flight_in_images_complete_is_recorded_by_the_first_caller(tmp_path):
                             state=FlightState.IMAGES_COMPLETE)
         uav._on_images_complete("F2")
         uav._on_images_complete("F2")        # the second caller finds it recorded
-        assert store.flight("F2").state == FlightState.RECORDED
+        # Without a photo the record is kept and the flight ends `no_photos` (never processed).
+        assert store.flight("F2").state == FlightState.NO_PHOTOS
         assert (uav.flights_dir / "F2" / "flight.mcap").exists()
-        assert len([e for e in events if isinstance(e, FlightRecorded)]) == 1
+        assert len([e for e in events if isinstance(e, (FlightRecorded, FlightNoPhotos))]) == 1
     finally:
         store.close()
         recorder.stop()

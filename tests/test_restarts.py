@@ -10,6 +10,7 @@ import sqlite3
 import sys
 import threading
 import time
+import zlib
 
 from harness.config import uav_config
 from harness.daemon import Daemon
@@ -321,8 +322,13 @@ def test_a_new_flight_never_merges_into_an_older_row_with_the_same_id(tmp_path):
 def test_images_complete_is_recorded_after_a_restart_without_holding_up_the_start(tmp_path):
     now = time.time_ns()
 
+    photo = tmp_path / "IMG_0000.JPG"
+    photo.write_bytes(b"\xff\xd8" + bytes(100) + b"\xff\xd9")
+
     def setup(store):
         store.upsert_flight(id="IC", system_id=1, start_ns=now - 60 * S, end_ns=now, state=FlightState.IMAGES_COMPLETE)
+        store.add_capture("IC", cap(0, (now - 30 * S) / S))  # one photo: a flight without any ends `no_photos`
+        store.photo_done("IC", 0, str(photo), photo.stat().st_size, zlib.crc32(photo.read_bytes()))
 
     uav, store, recorder, events = _uav(tmp_path, setup)
     recorder.start()
