@@ -36,9 +36,9 @@ from .config import Config
 from .datalock import DataDirLock, DataDirLocked
 from .feature_warmer import FeatureWarmer
 from .jobs import PipelineJobs, summarise
-from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightRecorded,
-                        FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace, RetentionDeleted, SimImuStarted,
-                        ZenohStarted, ZenohStartFailed, job_result)
+from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightGroundOnly,
+                        FlightNoPhotos, FlightRecorded, FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace,
+                        RetentionDeleted, SimImuStarted, ZenohStarted, ZenohStartFailed, job_result)
 from .logs import EventLog, log_event
 from .publisher import Publisher, PublisherSettings, uav_state_fields
 from .rawlog import RawBatcher
@@ -307,6 +307,9 @@ class Service:
             self.flights_recorded.append((event.flight, event.path))
             if self.jobs is None:
                 self._flight_finished(event.flight)
+            return
+        if isinstance(event, (FlightGroundOnly, FlightNoPhotos)):  # recorded, and never processed
+            self._flight_finished(event.flight)
             return
         result = job_result(event)
         if result is not None:

@@ -16,6 +16,7 @@ from slopemap.drivers.sim.uav import SimulatedUav
 from harness.config import tiny_site_config
 from harness.daemon import Daemon
 from harness.net import free_udp_port
+from harness.timing import wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -35,8 +36,9 @@ def test_a_padding_camera_counting_from_1_with_bare_names_maps_with_every_photo(
         time.sleep(3.0)  # the machine stands still before the UAV arms: the slope data
         uav.start()
         assert daemon.wait_for("event=flight.recorded", timeout=120), daemon.log()[-4000:]
-        assert daemon.wait_for("event=flight.done", timeout=300) or daemon.wait_for("event=flight.degraded", 1), \
-            daemon.log()[-6000:]
+        assert daemon.wait_for("event=flight.processing", timeout=60), daemon.log()[-4000:]
+        wait_for(lambda: any(f"event=flight.{end} " in line for line in daemon.lines
+                             for end in ("done", "degraded", "failed")), 300, "the end of the flight's processing")
         assert daemon.terminate() == 0
     finally:
         uav.stop()
@@ -57,4 +59,4 @@ def test_a_padding_camera_counting_from_1_with_bare_names_maps_with_every_photo(
     log = daemon.log()
     assert "event=photo.failed" not in log and "failed=0" in next(
         line for line in log.splitlines() if "event=flight.images_complete" in line)
-    assert state in ("done", "degraded")
+    assert state in ("done", "degraded"), daemon.log()[-4000:]
