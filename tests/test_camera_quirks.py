@@ -2,7 +2,6 @@
 padded after the JPEG end marker, bare file names, http URLs, empty URLs, armings that never leave
 the ground, flights without a camera, and a real ArduSub log replayed at the daemon over UDP."""
 
-import json
 import sqlite3
 import threading
 from pathlib import Path
