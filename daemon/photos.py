@@ -32,6 +32,7 @@ from typing import Callable
 
 from slopemap.core.atomic import fsync_dir
 from slopemap.core.errors import SlopemapError
+from slopemap.drivers.mavlink.ftp_client import FtpFileNotFoundError
 from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 
 from .lifecycle import (COLLECTING_STATES, EventBus, FlightState, ImagesComplete, PhotoCaptureRequested,
@@ -246,6 +247,16 @@ class FtpPhotoSource:
             return
         key = (cap.system_id, where.component)
         client = self.client_for(*key)
+        if where.kind == "relative" and key in self._roots:
+            # The folder that held the last bare name, tried without a listing (a DCIM folder of a
+            # thousand photos is some sixty ListDirectory packets); not there: search again.
+            try:
+                remote = _join(self._roots[key], where.path)
+                client.download(remote, dest, progress=progress, cancel=cancel)
+                self._learn(key, remote, cap.image_index)
+                return
+            except FtpFileNotFoundError:
+                self._roots.pop(key, None)
         if where.kind == "ftp":
             remote = where.path
         elif where.kind == "relative":
@@ -254,15 +265,16 @@ class FtpPhotoSource:
             remote = self._find_by_numbering(client, key, cap)
         client.download(remote, dest, progress=progress, cancel=cancel)
         if where.kind != "none":
-            naming = CameraNaming.learn(remote, cap.image_index)
-            if naming is not None:
-                self._naming[key] = naming
+            self._learn(key, remote, cap.image_index)
+
+    def _learn(self, key: tuple[int, int], remote: str, image_index: int) -> None:
+        """Remember the camera's numbering from a photo that had a name (for captures without one)."""
+        naming = CameraNaming.learn(remote, image_index)
+        if naming is not None:
+            self._naming[key] = naming
 
     def _find_relative(self, client, key: tuple[int, int], name: str) -> str:
-        """The absolute path of a bare name: in the folder that held the last one, else by listing."""
-        known = self._roots.get(key)
-        if known is not None and self._listed(client, _join(known, _parent(name)), _leaf(name)):
-            return _join(known, name)
+        """The absolute path of a bare name, found by listing the storage root's photo folders."""
         for root in self._photo_folders(client):
             if self._listed(client, _join(root, _parent(name)), _leaf(name)):
                 self._roots[key] = root

@@ -263,3 +263,43 @@ def test_a_real_ardusub_log_replayed_over_udp_arms_16_s_never_takes_off_and_is_n
     assert "duration_s=" in landed
     assert "event=flight.processing" not in log and "event=flight.failed" not in log
     assert trouble(log) == []
+
+
+# -- http(s) file_urls: bounded tries, a size check, one-line reasons -----------------------------
+def test_http_download_checks_the_size_and_gives_up_after_a_few_tries_with_one_reason(tmp_path):
+    import http.server
+
+    from slopemap.daemon.photos import PhotoSourceError, http_download
+    from slopemap.drivers.sim.http_server import PhotoHttpServer
+
+    served = PhotoHttpServer(lambda: {"/DCIM/a.jpg": b"\xff\xd8" + bytes(5000) + b"\xff\xd9"}).start()
+    hits = []
+
+    class Liar(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802
+            hits.append(self.path)
+            self.send_response(200)
+            self.send_header("Content-Length", "9000")  # says 9000, sends 100, then closes
+            self.end_headers()
+            self.wfile.write(bytes(100))
+
+        def log_message(self, *a):
+            pass
+
+    liar = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Liar)
+    threading.Thread(target=liar.serve_forever, daemon=True).start()
+    cancel = threading.Event()
+    try:
+        http_download(served.url("/DCIM/a.jpg"), tmp_path / "a.jpg", cancel)
+        assert (tmp_path / "a.jpg").read_bytes()[:2] == b"\xff\xd8" and (tmp_path / "a.jpg").stat().st_size == 5004
+        with pytest.raises(PhotoSourceError, match=r"not downloaded after 1 tries: .*(404|no such photo)"):
+            http_download(served.url("/DCIM/missing.jpg"), tmp_path / "m.jpg", cancel)
+        port = liar.server_address[1]
+        with pytest.raises(PhotoSourceError, match=r"not downloaded after 3 tries") as e:
+            http_download(f"http://127.0.0.1:{port}/x.jpg", tmp_path / "x.jpg", cancel)
+        assert "\n" not in str(e.value) and len(hits) == 3
+        assert not (tmp_path / "x.jpg").exists() and not (tmp_path / "x.jpg.part").exists()
+    finally:
+        served.stop()
+        liar.shutdown()
+        liar.server_close()
