@@ -65,7 +65,7 @@ class Flight:
     @property
     def ground_only(self) -> bool:
         """Armed, and never left the ground as far as the telemetry could tell (see the tracker)."""
-        return self.airborne_ns is None and self.heights_heard and self.state != IN_AIR
+        return self.airborne_ns is None and self.heights_heard
 
     def expected_indexes(self) -> list[int]:
         """Image indexes that belong to this flight, including ones whose message never came.
@@ -159,6 +159,8 @@ class FlightTracker:
         link loss, and past `open_flight_timeout_s` closes the flight."""
         self.flight = flight
         self.system_id = flight.system_id
+        if flight.state == IN_AIR and flight.airborne_ns is None:
+            flight.airborne_ns = flight.start_ns  # airborne before the restart (the time is not stored)
         self._armed = True
         self._last_heard = (t_ns, t_ns if mono_ns is None else mono_ns)
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from slopemap.daemon.flights import Flight, FlightTracker
+from slopemap.daemon.lifecycle import FlightState
 from slopemap.daemon.photos import FileUrl, parse_file_url
 from slopemap.drivers.mavlink.telemetry import CameraCaptureStatus, CameraImageCaptured, ExtendedSysState, Heartbeat
 from slopemap.drivers.sim.faults import CameraQuirks
@@ -95,6 +96,15 @@ def test_an_arming_that_never_takes_off_is_ground_only_and_one_without_heights_c
     for t in range(65, 70):
         tr.on_heartbeat(Heartbeat(1, 1, 2, 3, 0, 0, 4), t * S)
     assert not tr.finished[-1].ground_only
+
+
+def test_a_flight_resumed_in_the_air_after_a_restart_is_not_ground_only():
+    tr = FlightTracker()
+    tr.resume(Flight("F", 1, 0, state=FlightState.IN_AIR), 10 * S)
+    tr.on_relative_altitude(0.1, 11 * S)  # heard again only on the ground, after it landed
+    for t in range(12, 18):
+        tr.on_heartbeat(Heartbeat(1, 1, 2, 3, 0, 0, 4), t * S)
+    assert tr.finished[-1].id == "F" and not tr.finished[-1].ground_only
 
 
 # -- through the real daemon ---------------------------------------------------------------------
