@@ -278,6 +278,17 @@ class Store:
         """An index the camera's count says exists but whose message has not arrived (yet)."""
         self._exec("INSERT OR IGNORE INTO captures (flight_id, image_index) VALUES (?, ?)", (flight_id, image_index))
 
+    def forget_expected(self, flight_id: str, keep: set[int]) -> list[int]:
+        """Drop the still-unanswered expected indexes that are no longer in `keep` (a re-requested
+        capture answered at one end of the bracket settles which side the count meant); the dropped."""
+        with self._lock:
+            rows = self._db.execute("""SELECT image_index FROM captures WHERE flight_id = ? AND capture_json IS NULL
+                                       AND status = 'pending'""", (flight_id,)).fetchall()
+            gone = [i for (i,) in rows if i not in keep]
+            self._db.executemany("DELETE FROM captures WHERE flight_id = ? AND image_index = ? AND capture_json IS NULL",
+                                 [(flight_id, i) for i in gone])
+            return gone
+
     def captures(self, flight_id: str) -> list[CaptureRow]:
         rows = self._exec("SELECT * FROM captures WHERE flight_id = ? ORDER BY image_index", (flight_id,))
         return [CaptureRow(r[0], r[1], CameraImageCaptured.from_json_dict(json.loads(r[2])) if r[2] else None,

@@ -305,6 +305,7 @@ class UavService:
         self.store.add_capture(f.id, cap)
         for idx in f.missing_indexes():
             self.store.expect_capture(f.id, idx)
+        self.store.forget_expected(f.id, set(f.expected_indexes()))
         self.bus.publish(PhotoCaptured(flight=f.id, image_index=cap.image_index, file_url=cap.file_url,
                                        photos=len(f.captures)))
         self.retriever.wake()

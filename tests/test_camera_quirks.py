@@ -74,6 +74,21 @@ def test_a_count_above_the_captures_expects_the_indexes_just_outside_them():
     assert f.missing_indexes() == [12]
 
 
+def test_an_answered_end_of_the_bracket_drops_the_other_side(tmp_path):
+    from slopemap.daemon.store import Store
+
+    f = fly_captures(range(1, 6), 0, 6)  # index 0's message lost, or a phantom after 5: both expected
+    store = Store(tmp_path / "db.sqlite")
+    store.upsert_flight(id=f.id, system_id=1, start_ns=0, state=FlightState.ARMED)
+    for i in f.missing_indexes():
+        store.expect_capture(f.id, i)
+    f.captures[0] = cap(0, "/DCIM/IMG_0000.JPG")  # the re-request answered: index 0 was real
+    store.add_capture(f.id, f.captures[0])
+    assert store.forget_expected(f.id, set(f.expected_indexes())) == [6]
+    assert [r.image_index for r in store.captures(f.id)] == [0]
+    store.close()
+
+
 def test_an_arming_that_never_takes_off_is_ground_only_and_one_without_heights_cannot_tell():
     tr = FlightTracker()
     tr.on_heartbeat(Heartbeat(1, 1, 2, 3, 128, 0, 4), 1 * S)
