@@ -22,9 +22,10 @@ from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
 from .flights import unique_flight_id
 from .lifecycle import FlightState, check_transition
 
-PHOTO_STATES = ("pending", "done", "failed")
+PHOTO_STATES = ("pending", "done", "failed", "not_taken")
 
-_ADDED_COLUMNS = (("flights", "attempts", "INTEGER NOT NULL DEFAULT 0"),)
+_ADDED_COLUMNS = (("flights", "attempts", "INTEGER NOT NULL DEFAULT 0"),
+                  ("flights", "ground_only", "INTEGER NOT NULL DEFAULT 0"))
 """Columns newer than the first schema: added to an existing database when it is opened."""
 
 _SCHEMA = """
@@ -73,11 +74,15 @@ class FlightRow:
     link_losses: int
     attempts: int = 0
     """Processing attempts started and not ended cleanly (a crash, a kill, a timeout)."""
+    ground_only: bool = False
+    """The tracker saw the arming end without a take-off (`flights.Flight.ground_only`)."""
 
     @classmethod
     def of(cls, row: tuple) -> FlightRow:
-        fields = list(row[:11]) + list(row[12:13])  # row[11] is updated_ns
+        fields = list(row[:11]) + list(row[12:14])  # row[11] is updated_ns
         fields[4] = FlightState(fields[4])
+        if len(fields) > 12:
+            fields[12] = bool(fields[12])
         return cls(*fields)
 
 
@@ -193,6 +198,10 @@ class Store:
                 (id, system_id, start_ns, end_ns, FlightState(state).value, image_count_at_start,
                  image_count_at_end, link_losses, camera_component, time.time_ns(), reason, reason))
 
+    def set_ground_only(self, flight_id: str) -> None:
+        """Mark a landed flight as one that never left the ground (kept for its final state)."""
+        self._exec("UPDATE flights SET ground_only = 1 WHERE id = ?", (flight_id,))
+
     def set_flight_state(self, flight_id: str, state: FlightState, reason: str = "") -> None:
         """Move a flight to `state`; raises `lifecycle.IllegalTransition` (nothing written) when it
         cannot get there from where it is."""
@@ -269,6 +278,17 @@ class Store:
         """An index the camera's count says exists but whose message has not arrived (yet)."""
         self._exec("INSERT OR IGNORE INTO captures (flight_id, image_index) VALUES (?, ?)", (flight_id, image_index))
 
+    def forget_expected(self, flight_id: str, keep: set[int]) -> list[int]:
+        """Drop the still-unanswered expected indexes that are no longer in `keep` (a re-requested
+        capture answered at one end of the bracket settles which side the count meant); the dropped."""
+        with self._lock:
+            rows = self._db.execute("""SELECT image_index FROM captures WHERE flight_id = ? AND capture_json IS NULL
+                                       AND status = 'pending'""", (flight_id,)).fetchall()
+            gone = [i for (i,) in rows if i not in keep]
+            self._db.executemany("DELETE FROM captures WHERE flight_id = ? AND image_index = ? AND capture_json IS NULL",
+                                 [(flight_id, i) for i in gone])
+            return gone
+
     def captures(self, flight_id: str) -> list[CaptureRow]:
         rows = self._exec("SELECT * FROM captures WHERE flight_id = ? ORDER BY image_index", (flight_id,))
         return [CaptureRow(r[0], r[1], CameraImageCaptured.from_json_dict(json.loads(r[2])) if r[2] else None,
@@ -277,6 +297,11 @@ class Store:
     def photo_done(self, flight_id: str, image_index: int, local_path: str, size: int, crc32: int) -> None:
         self._exec("""UPDATE captures SET status = 'done', local_path = ?, size = ?, crc32 = ?, error = ''
                       WHERE flight_id = ? AND image_index = ?""", (local_path, size, crc32, flight_id, image_index))
+
+    def photo_not_taken(self, flight_id: str, image_index: int, reason: str) -> None:
+        """An index the camera never took a photo at (never answered, or a failed shot): not a failure."""
+        self._exec("UPDATE captures SET status = 'not_taken', error = ? WHERE flight_id = ? AND image_index = ?",
+                   (reason, flight_id, image_index))
 
     def photo_attempt_failed(self, flight_id: str, image_index: int, error: str, give_up: bool) -> None:
         self._exec("""UPDATE captures SET attempts = attempts + 1, error = ?, status = ?
