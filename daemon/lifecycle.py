@@ -104,6 +104,9 @@ REPROCESSABLE_STATES = (S.DONE, S.DEGRADED, S.FAILED)
 """Finished: may be queued again by a reprocess request."""
 NOT_A_SURVEY_STATES = (S.NO_PHOTOS, S.GROUND_ONLY)
 """Recorded, final, never processed: an arming that was no survey."""
+RETIRABLE_STATES = (S.DONE, S.DEGRADED, S.NO_PHOTOS, S.GROUND_ONLY)
+"""Finished and published: the flight's folder is one retention may delete when the disk is full
+(a failed flight's folder stays: someone has to look at it)."""
 del S
 
 GROUND_ONLY_REASON = "never left the ground"

@@ -2,9 +2,9 @@
 
 The rule that matters: nothing a flight still needs is ever deleted. A continuous recording that
 overlaps the window of a flight whose flight record is not yet written is protected (the record is
-assembled from it), and a flight's own folder goes only once the flight is processed and published
-(`FlightState.DONE`). What is left to delete is, oldest first: finished continuous recordings, then done
-flights. The choice is a pure function, tested with made-up disks; `apply_retention` does the I/O.
+assembled from it), and a flight's own folder goes only once the flight is finished and published
+(`RETIRABLE_STATES`: done, degraded, no_photos, ground_only; a failed flight stays for someone to look
+at). What is left to delete is, oldest first: finished continuous recordings, then finished flights. The choice is a pure function, tested with made-up disks; `apply_retention` does the I/O.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .flight_record import POST_FLIGHT_S, PRE_FLIGHT_S
-from .lifecycle import UNRECORDED_STATES, FlightState
+from .lifecycle import RETIRABLE_STATES, UNRECORDED_STATES
 from .store import Store
 
 log = logging.getLogger(__name__)
@@ -96,7 +96,7 @@ def apply_retention(recordings: Path, flights_dir: Path, store: Store | None, *,
             end = f.end_ns if f.end_ns is not None else now_ns
             if f.state in UNRECORDED_STATES:
                 protected.append((f.start_ns - int(PRE_FLIGHT_S * 1e9), end + int(POST_FLIGHT_S * 1e9)))
-            elif f.state == FlightState.DONE and (flights_dir / f.id).is_dir():
+            elif f.state in RETIRABLE_STATES and (flights_dir / f.id).is_dir():
                 candidates.append(Candidate(flights_dir / f.id, _folder_size(flights_dir / f.id), f.start_ns, end,
                                             "flight"))
     plan = plan_retention(candidates, protected, used_bytes=usage.used, total_bytes=usage.total,

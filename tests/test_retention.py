@@ -60,9 +60,17 @@ def test_apply_retention_deletes_real_files_and_keeps_protected_ones(tmp_path):
     (flights / "f-done" / "flight.mcap").write_bytes(b"y" * 1000)
     store.upsert_flight(id="f-done", system_id=1, start_ns=int((now - 6 * 3600) * 1e9), state="done",
                         end_ns=int((now - 6 * 3600 + 100) * 1e9))
+    # Finished flights of every kind may go; a failed one stays for someone to look at.
+    for i, state in enumerate(("degraded", "ground_only", "no_photos", "failed")):
+        (flights / f"f-{state}").mkdir(parents=True)
+        (flights / f"f-{state}" / "flight.mcap").write_bytes(b"y" * 1000)
+        store.upsert_flight(id=f"f-{state}", system_id=1, start_ns=int((now - (7 + i) * 3600) * 1e9), state=state,
+                            end_ns=int((now - (7 + i) * 3600 + 100) * 1e9))
     assert recording_span(paths[0])[0] // S == int(now - 5 * 3600)
     deleted = apply_retention(recs, flights, store, max_use_percent=0.0001)  # any use is too much
-    assert {c.path for c in deleted} == {paths[0], paths[2], flights / "f-done"}
+    assert {c.path for c in deleted} == {paths[0], paths[2], flights / "f-done", flights / "f-degraded",
+                                         flights / "f-ground_only", flights / "f-no_photos"}
+    assert (flights / "f-failed").exists()
     assert paths[1].exists() and not paths[0].exists() and not (flights / "f-done").exists()
     store.close()
 
