@@ -1,15 +1,12 @@
-"""The dense stage on the simulated tiny site (against the simulator's true terrain) and on the real
-brighton-beach survey (its DEM must be measured over ≥ 90 % of the photos' common footprint).
+"""The dense stage on the simulated tiny site, against the simulator's true terrain.
 
-The real photos are read from ``../shared/data/brighton-beach`` (or ``$SLOPEMAP_SHARED_DATA``) and
-never copied; the test skips where they are absent.
+The real brighton-beach survey's coverage (≥ 90 % of the common footprint measured) is checked on
+the real CLI's output in test_real_photos.py, so the suite runs one SfM of it, not two.
 """
 
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,8 +15,6 @@ from harness.simrecord import write_sim_flight_record
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-SHARED = Path(os.environ.get("SLOPEMAP_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-BRIGHTON = SHARED / "brighton-beach"
 
 
 @pytest.fixture(scope="module")
@@ -88,46 +83,3 @@ def test_tiny_report_and_products_carry_the_confidence_band(tiny_processed):
     side = json.loads((out / "dem.json").read_text())
     assert len(side["bands"]) == 2 and "confidence" in side["bands"][1]
 
-
-def _gps_aligned_brighton(work: Path, camera: Path):
-    import pycolmap
-
-    from slopemap.pipeline import reconstruct
-    from slopemap.pipeline.confs import get_conf
-    from slopemap.pipeline.correct import apply_sim3_to_reconstruction, umeyama_sim3
-    from slopemap.pipeline.source import AttitudeInput, FlightInput, photos_in_folder
-    from slopemap.pipeline.stages import StageRunner
-
-    conf = get_conf("fast")
-    records, cam, skipped = photos_in_folder(BRIGHTON, camera, conf["camera"]["model"])
-    flight = FlightInput("brighton", BRIGHTON, records, cam, AttitudeInput(0, 0, 0, 0, 0, None, "given", "manual"),
-                         None, skipped_images=skipped)
-    sfm = reconstruct.run(conf, flight, work, StageRunner(), feature_cache=work / "features")
-    rec = pycolmap.Reconstruction(str(sfm.model_dir))
-    ok, pos = flight.local_positions()
-    gps = dict(zip([im.name for im, g in zip(flight.images, ok) if g], pos))
-    ids = [i for i in rec.reg_image_ids() if rec.image(i).name in gps]
-    src = np.array([rec.image(i).projection_center() for i in ids])
-    apply_sim3_to_reconstruction(rec, umeyama_sim3(src, np.array([gps[rec.image(i).name] for i in ids])))
-    return conf, flight, rec
-
-
-@pytest.mark.skipif(not BRIGHTON.is_dir(), reason="real photos absent (../shared/data/brighton-beach)")
-def test_brighton_dem_is_measured_over_90_percent_of_the_common_footprint(tmp_path):
-    """SfM with f = 2,340 px (the EXIF focal), placed on the GPS positions (no markers), then dense."""
-    from slopemap.pipeline import dense, terrain_stage
-    from slopemap.pipeline.stages import StageRunner
-
-    camera = tmp_path / "camera.toml"
-    camera.write_text('model = "OPENCV"\nwidth = 4000\nheight = 2250\n'
-                      "params = [2340.0, 2340.0, 2000.0, 1125.0, 0.0, 0.0, 0.0, 0.0]\n")
-    conf, flight, rec = _gps_aligned_brighton(tmp_path / "work", camera)
-    assert rec.num_reg_images() == 18
-    stages = StageRunner()
-    res = dense.run(conf, rec, flight.images_dir, stages)
-    before = terrain_stage.run(conf, rec, np.eye(4), None, 20.0, StageRunner())
-    after = terrain_stage.run(conf, rec, np.eye(4), None, 20.0, StageRunner(), res)
-    assert before.coverage["measured_fraction"] < 0.1
-    assert after.coverage["footprint_cells"] == before.coverage["footprint_cells"] > 50_000
-    assert after.coverage["measured_fraction"] >= 0.90, after.coverage
-    assert after.coverage["interpolated_fraction"] < 0.10

@@ -4,13 +4,15 @@ from pathlib import Path
 
 import pytest
 
+from harness.shared_data import shared_data
+
 from slopemap.daemon.flights import Flight, FlightTracker, flight_id, unique_flight_id
 from slopemap.daemon.lifecycle import FlightState
 from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, ExtendedSysState,
                                                 Heartbeat, decode)
 
 S = 1_000_000_000
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data() or Path("/nonexistent")
 
 
 def hb(armed: bool, sysid: int = 1, autopilot: int = 3) -> Heartbeat:

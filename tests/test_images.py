@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from harness.shared_data import shared_file
+
 from slopemap.core import flight_record as fr
 from slopemap.core.images import DEFAULT_MAX_PIXELS, image_problem, image_size
 from slopemap.pipeline.errors import InputError
@@ -177,7 +179,7 @@ def test_the_feature_worker_refuses_a_huge_header_and_goes_on(tmp_path):
     assert "too large" in out[0]["error"] and out[1]["features"] > 0
 
 
-BRIGHTON = Path(__file__).resolve().parents[2] / "shared" / "data" / "brighton-beach"
+BRIGHTON = shared_file("brighton-beach") or Path("/nonexistent")
 
 
 @pytest.mark.skipif(not BRIGHTON.is_dir(), reason="the real photos (../shared/data/brighton-beach) are not here")

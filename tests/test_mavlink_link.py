@@ -10,6 +10,7 @@ from slopemap.drivers.mavlink.mav import mavlink
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
 from harness.net import free_udp_port
+from harness.shared_data import shared_data
 
 
 class Sink:
@@ -137,7 +138,7 @@ def test_malformed_and_truncated_bytes_never_stop_the_link_and_are_counted():
     assert len(sink.raw) >= link.stats.bytes * 0.99  # every byte handed out raw, bad ones included
 
 
-DATA = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_data() or __import__("pathlib").Path("/nonexistent")
 
 
 def test_serial_link_reads_a_real_autopilot_stream_with_damaged_bytes(tmp_path):

@@ -12,24 +12,16 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from harness.shared_data import shared_file
+
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 
-def _shared_data() -> Path | None:
-    """``shared/data`` beside the clone: /work/main → /work/shared, a worktree /work/wt/x → /work/shared."""
-    for up in Path(__file__).resolve().parents[1:]:
-        if (up / "shared" / "data").is_dir():
-            return up / "shared" / "data"
-    return None
-
-
-DATA = _shared_data()
-BRIGHTON = DATA / "brighton-beach" if DATA else None
+BRIGHTON = shared_file("brighton-beach")
 needs_brighton = pytest.mark.skipif(BRIGHTON is None or not BRIGHTON.is_dir(),
                                     reason="shared/data/brighton-beach is not beside the clone")
 
@@ -91,3 +83,23 @@ def test_brighton_camera_centres_agree_with_gps_within_its_noise(brighton):
     assert np.sqrt((d[:, :2] ** 2).sum(axis=1).mean()) == pytest.approx(sc["rms_horizontal_m"], abs=0.01)
     assert np.abs(d[:, :2]).max() < 2 * GPS_HORIZONTAL_M and np.abs(d[:, 2]).max() < 3 * GPS_VERTICAL_M
     assert sc["expected_scale_error_pct"] < 2.0 and sc["expected_slope_error_deg"] < 1.0
+
+
+@needs_brighton
+def test_brighton_dem_is_measured_over_90_percent_of_the_common_footprint(brighton):
+    """The 12-megapixel survey's DEM: measured (not interpolated) over ≥ 90 % of the footprint cells.
+
+    The figures come from the report; the per-cell confidence band in dem.npz must say the same, so
+    the check does not rest on the report's own arithmetic.
+    """
+    _, out = brighton
+    rep = json.loads((out / "report.json").read_text())
+    cov = rep["terrain"]["coverage"]
+    assert cov["footprint_cells"] > 50_000
+    assert cov["measured_fraction"] >= 0.90, cov
+    assert cov["interpolated_fraction"] < 0.10, cov
+    assert rep["terrain"]["dense"]["pairs"] > 0
+    with np.load(out / "dem.npz") as z:
+        conf = z["confidence"]
+    assert ((conf >= 2).sum()) >= 0.90 * cov["footprint_cells"]
+    assert (conf == 3).sum() > 10 * (conf == 2).sum()      # the dense step, not SfM points, fills the map
