@@ -65,8 +65,10 @@ _BASE: dict[str, Any] = {
     "camera": {
         # Model used when intrinsics are estimated; OPENCV when a calibration gives k1,k2,p1,p2.
         "model": "OPENCV",
-        # A camera file or CAMERA_INFORMATION gives f; keep it fixed in BA unless refine_known is set.
-        "refine_known": True,
+        # A calibration (camera file, the record's, DJI XMP) or CAMERA_INFORMATION gives f: kept fixed
+        # in BA unless refine_known is set. A nominal EXIF focal is fixed too when nothing observes the
+        # vertical stretch it trades with (no markers, photos at one height): `focal.focal_policy`.
+        "refine_known": False,
     },
     "gravity_stretch": {
         # The focal-length trap: for nadir photos f and the depth scale trade off, so a wrong f

@@ -6,7 +6,8 @@ vertical correction that was decided is applied, and the model is written to ``D
 
 Without markers (no layout, or none seen) `run_gps` scales and levels the model from the photos'
 GPS/baro positions instead (`correct.estimate_gps_sim3`): {W} is then x north, y west, z up around the
-mean fix, and the result says how far to trust it (`GpsFit.expected_*`); the report marks such a map
+mean fix horizontally and z = 0 at the take-off point (relative altitudes) or the GPS altitude datum,
+and the result says how far to trust it (`GpsFit.expected_*`); the report marks such a map
 degraded.
 """
 
@@ -118,8 +119,11 @@ def run_gps(conf: dict, flight: FlightInput, rec, out_dir: Path, stages: StageRu
 
 
 def _centres_and_priors(flight: FlightInput, rec) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(names, camera centres in {O}, local GPS/baro positions) of the registered photos with GPS."""
-    ok, pos = flight.local_positions()
+    """(names, camera centres in {O}, local GPS/baro positions) of the registered photos with GPS.
+
+    The positions keep their heights' own zero (`FlightInput.height_datum`: the take-off point, or the
+    GPS altitude datum), so the map's heights are above that, not above the photos' mean height."""
+    ok, pos = flight.local_positions(vertical="datum")
     by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
     names, c, p = [], [], []
     for im, q in zip([im for im, g in zip(flight.images, ok) if g], pos):

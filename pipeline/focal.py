@@ -23,8 +23,60 @@ import numpy as np
 from . import correct
 from .correct import MarkerFit, Sim3
 
-__all__ = ["FocalCheck", "StretchDecision", "apply_stretch", "ground_decision", "marker_decision",
-           "priors_check"]
+__all__ = ["FocalCheck", "FocalPolicy", "NOMINAL_FOCAL_SIGMA", "StretchDecision", "apply_stretch", "focal_policy", "focal_slope_error",
+           "ground_decision", "marker_decision", "priors_check"]
+
+NOMINAL_FOCAL_SIGMA = {"exif_sensor_table": 0.025, "exif_focal_plane": 0.025, "exif_35mm": 0.03}
+"""1σ relative error of a nominal focal length. A lens's marked focal length is a design value: ISO 517
+lets the real one differ by up to ±5 %, and consumer drone lenses measured against their EXIF value
+(e.g. OpenDroneMap's calibrations) sit within 2–3 %; FocalLengthIn35mmFilm adds its integer rounding
+(up to ±2.5 % at 20 mm), hence 3 %. A calibration counts as exact here (its own error is far smaller)."""
+
+
+@dataclass(frozen=True)
+class FocalPolicy:
+    """Whether bundle adjustment may move the focal length, and why (``report.json`` → ``sfm.camera``)."""
+
+    fixed: bool
+    reason: str
+
+    def to_json_dict(self) -> dict:
+        return {"focal_fixed": self.fixed, "focal_fixed_reason": self.reason}
+
+
+def focal_policy(source: str, known: bool, has_layout: bool, prior_heights_m, conf: dict) -> FocalPolicy:
+    """Decided before SfM, from the camera prior and the photos' GPS/baro heights alone.
+
+    * ``mapper.ba_refine_focal_length`` false: fixed.
+    * A calibration or the camera's own value (`known`: camera file, the record's calibration, DJI XMP
+      calibrated focal, CAMERA_INFORMATION): fixed, unless ``camera.refine_known``.
+    * The 1.2 × long-side guess (source "default"): refined (it is only a start).
+    * A nominal EXIF focal: nadir photos cannot tell a focal error from a vertical stretch of the map;
+      bundle adjustment then moves the focal freely (+28 % on brighton's 18 photos) and nothing shows
+      it. It is refined only when that stretch is observable — a marker layout is given (the markers'
+      heights measure it) or the photos' prior heights span at least
+      ``gravity_stretch.min_height_span_m`` (two flying heights) — and fixed otherwise.
+    """
+    if not conf["mapper"]["ba_refine_focal_length"]:
+        return FocalPolicy(True, "mapper.ba_refine_focal_length is false")
+    if known:
+        if conf["camera"]["refine_known"]:
+            return FocalPolicy(False, f"a calibration ({source}), refined because camera.refine_known is set")
+        return FocalPolicy(True, f"a calibration ({source}): kept as given (camera.refine_known is false)")
+    if source == "default":
+        return FocalPolicy(False, "no focal length in the photos or a camera file: the guess is refined")
+    if has_layout:
+        return FocalPolicy(False, f"nominal focal ({source}) refined: the markers check the vertical scale")
+    h = np.asarray(prior_heights_m if prior_heights_m is not None else [], dtype=float)
+    h = h[np.isfinite(h)]
+    span = float(np.ptp(h)) if len(h) else 0.0
+    need = float(conf["gravity_stretch"]["min_height_span_m"])
+    if span >= need:
+        return FocalPolicy(False, f"nominal focal ({source}) refined: the photos' heights span {span:.1f} m "
+                                  f"(≥ {need:g} m), so the GPS heights check the vertical scale")
+    return FocalPolicy(True, f"nominal focal ({source}) kept: no markers and the photos' heights span only "
+                             f"{span:.1f} m (< gravity_stretch.min_height_span_m {need:g} m), so bundle adjustment "
+                             "could not tell a focal error from a vertical stretch")
 
 
 @dataclass(frozen=True)
@@ -94,6 +146,36 @@ def priors_check(centres_o: np.ndarray, priors: np.ndarray, gc: dict) -> tuple[d
                    f"(± {100 * k_std:.1f} %): if real, a focal-length "
                    "error tilts slopes; give calibrated intrinsics or fly oblique photos")
     return d, warning
+
+
+def focal_slope_error(sfm_camera: dict, climb_limit_deg: float, priors: dict | None = None) -> dict:
+    """The focal length's share of a GPS-only map's slope error, at the climb limit (1σ).
+
+    A focal error k stretches heights by k and turns a slope θ into ``atan((1 + k) tan θ)``. Fixed at a
+    calibration: k = 0. Fixed at a nominal EXIF value: k = `NOMINAL_FOCAL_SIGMA` of its source. Refined:
+    k is what the GPS heights measured (``priors.k_std_correlated``, two flying heights) or else
+    unknown (``stretch_pct`` and ``slope_error_deg`` None): bundle adjustment may have traded the focal
+    for a vertical stretch that nothing measured.
+    """
+    fixed, source = bool(sfm_camera.get("focal_fixed")), (sfm_camera.get("prior") or {}).get("source")
+    known = bool((sfm_camera.get("prior") or {}).get("known"))
+    k, why = None, None
+    if fixed and known:
+        k, why = 0.0, f"focal held at its calibration ({source})"
+    elif fixed and source in NOMINAL_FOCAL_SIGMA:
+        k = NOMINAL_FOCAL_SIGMA[source]
+        why = f"focal held at its nominal EXIF value ({source}, assumed within ±{100 * k:.1f} %)"
+    elif not fixed and priors and isinstance(priors.get("k_std_correlated"), (int, float)):
+        k, why = float(priors["k_std_correlated"]), "focal refined; the vertical stretch measured on the GPS heights"
+    if k is None:
+        moved = float(sfm_camera.get("focal_change_pct") or 0.0)
+        return {"stretch_pct": None, "slope_error_deg": None,
+                "note": f"focal refined by bundle adjustment ({moved:+.1f} % from the prior) with nothing to check "
+                        "the vertical scale: the height stretch is unknown"}
+    t = math.tan(math.radians(climb_limit_deg))
+    err = math.degrees(math.atan((1.0 + k) * t)) - climb_limit_deg
+    return {"stretch_pct": 100.0 * k, "slope_error_deg": err,
+            "note": f"{why}: heights ±{100 * k:.1f} %, ±{err:.2f}° at the {climb_limit_deg:g}° climb limit"}
 
 
 def ground_decision(points_w: np.ndarray, layout, fit: MarkerFit, M: np.ndarray, ground_z_m: float | None,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import time
 import traceback
 from pathlib import Path
@@ -35,6 +36,7 @@ import pycolmap
 from . import correction, dense, markers, products, reconstruct, terrain_stage
 from .confs import get_conf
 from .errors import PipelineError
+from .focal import focal_slope_error
 from .report import PipelineReport, Report, write_report
 from .source import FlightInput, read_flight_record
 from .stages import Progress, StageRunner
@@ -76,42 +78,35 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
     """The stages in order, each result added to `report` as soon as it exists; the pictures made."""
     # The daemon fills out/features while the UAV is still flying (pipeline/features.py).
     sfm = reconstruct.run(conf, flight, out / "work", stages, feature_cache=out / "features")
-    report.add_sfm(sfm)
+    report.add_sfm(sfm, flight.skipped_images)
     rec = sfm.load()
     mk = None
     if flight.layout is not None:
         mk = markers.run(conf, rec, flight.layout, flight.images_dir, out / "work", stages,
                          stages.stamp("sfm.mapping"))
         report.add_markers(mk)
-    cor = _correct(conf, flight, rec, mk, out, stages, report, sfm.camera.get("focal_change_pct", 0.0))
-    report.add_correction(cor)
     climb = flight.climb_limit_deg if flight.climb_limit_deg is not None else conf["terrain"]["climb_limit_deg"]
+    cor = _correct(conf, flight, rec, mk, out, stages, report, sfm.camera, climb)
+    report.add_correction(cor)
+    report.frames["W"] = products.map_frame(cor.method, flight)["W"]
     machine = flight.layout if cor.method == "markers" else None     # no machine to cut out of a GPS-only map
     dense_pts = dense.run(conf, cor.rec, flight.images_dir, stages)
     ground = terrain_stage.run(conf, cor.rec, cor.M, machine, climb, stages, dense_pts)
     report.add_terrain(ground)
     quads = cor.marker_quads_w(mk.triangulation.corners_o if mk is not None else None, flight.layout)
-    made = products.run(conf, flight, cor.rec, ground, quads, out, stages)
+    made = products.run(conf, flight, cor.rec, ground, quads, out, stages, method=cor.method)
     report.add_products(made)
     return made.pictures
 
 
-def _focal_note(focal_change_pct: float) -> str:
-    if abs(focal_change_pct) <= 10.0:
-        return ""
-    return (f"; bundle adjustment moved the focal length {focal_change_pct:+.0f} % from the photos' value: "
-            "heights and slopes may be stretched by up to as much (give --camera with a calibration)")
-"""The layout the terrain stage gets for a map without markers: its footprint is NaN, so no point is
-"on the machine" (every comparison with NaN is false) and nothing leaves the DEM for it."""
-
-
 def _correct(conf: dict, flight: FlightInput, rec, mk: markers.MarkersResult | None, out: Path,
-             stages: StageRunner, report: PipelineReport, focal_change_pct: float) -> correction.CorrectionResult:
+             stages: StageRunner, report: PipelineReport, sfm_camera: dict,
+             climb_deg: float) -> correction.CorrectionResult:
     """Markers when one was seen; else GPS, with the map marked degraded ("no_markers"); else a failure.
 
-    The expected errors are those of the GPS fit (`correct.estimate_gps_sim3`); a focal length that bundle
-    adjustment moved far from the prior adds a vertical stretch no GPS fit at one flying height can see,
-    so the reason says so."""
+    The expected slope error of a GPS map is the GPS fit's level error (`correct.estimate_gps_sim3`) and
+    the focal length's vertical stretch at the climb limit (`focal.focal_slope_error`), in quadrature;
+    None when the focal was refined with nothing to check the stretch (the reason says it is unknown)."""
     if mk is not None and mk.seen:
         return correction.run(conf, flight, rec, mk, out, stages)
     why = "no marker layout was given" if mk is None else mk.not_seen_reason()
@@ -121,12 +116,21 @@ def _correct(conf: dict, flight: FlightInput, rec, mk: markers.MarkersResult | N
         cor = correction.run_gps(conf, flight, rec, out, stages)
     except PipelineError as e:
         raise PipelineError(f"{why}; {e.reason}", code=e.code, details=e.details) from e
+    if flight.attitude.source != "none":
+        report.warnings.append(f"the machine attitude ({flight.attitude.source}) was not used: with no marker seen "
+                               "the map is levelled and turned north-up from the GPS, not put in the machine's frame")
     fit = cor.fit
+    fe = focal_slope_error(sfm_camera, climb_deg, cor.focal_check.priors)
+    total = None if fe["slope_error_deg"] is None else math.hypot(fit.expected_slope_error_deg, fe["slope_error_deg"])
+    slope_txt = f"slope error ~{total:.2g}° at the {climb_deg:g}° climb limit (1σ; level ~" \
+                f"{fit.expected_slope_error_deg:.2g}° from the GPS fit, {fe['note']})" if total is not None else \
+        f"level error ~{fit.expected_slope_error_deg:.2g}° from the GPS fit (1σ), but {fe['note']}"
     report.add_degraded("no_markers", f"{why}: the map is scaled and levelled from the photos' GPS "
                         f"({flight.heights_source.replace('_', ' ')}), not marker-corrected; expected scale error "
-                        f"~{fit.expected_scale_error_pct:.2g} %, slope error ~{fit.expected_slope_error_deg:.2g}° (1σ)"
-                        + _focal_note(focal_change_pct), expected_scale_error_pct=fit.expected_scale_error_pct,
-                        expected_slope_error_deg=fit.expected_slope_error_deg)
+                        f"~{fit.expected_scale_error_pct:.2g} %, {slope_txt}",
+                        expected_scale_error_pct=fit.expected_scale_error_pct, expected_slope_error_deg=total,
+                        expected_level_error_deg=fit.expected_slope_error_deg,
+                        expected_height_stretch_pct=fe["stretch_pct"], focal_slope_error_deg=fe["slope_error_deg"])
     return cor
 
 

@@ -2,9 +2,10 @@
 
 Rasters are north-up (`terrain` stores them so): row 0 is the largest x, column 0 the largest y. A
 GeoTIFF (EPSG:4326, written with `tifffile` and its GeoKeys) is written when the map is georeferenced
-— {W} x points north and the photos carry GPS, which places {W}'s origin on the Earth — otherwise a
-plain float32 TIFF with a JSON sidecar giving the grid in {W}. Heights are metres above {W}'s origin
-(the machine's reference point), not above the geoid.
+— {W} x points north (a compass yaw, or a map levelled from the GPS) and the photos carry GPS, which
+places {W}'s origin on the Earth — otherwise a plain float32 TIFF with a JSON sidecar giving the grid in
+{W}. Heights are metres above {W}'s origin: the machine's reference point on a marker-corrected map;
+on a GPS-only map the take-off point (relative altitudes) or the GPS altitude datum (`map_frame`).
 
 OpenCV is imported by the functions that draw: the daemon reads reports through `report`, which writes
 the HTML page with this module, and has no use for it.
@@ -28,7 +29,7 @@ from .errors import InputError
 from .source import EARTH_RADIUS_M, FlightInput
 from .stages import StageRunner
 
-__all__ = ["ProductsResult", "colourise", "georeference", "load_dem", "read_ply", "render_map_picture", "run",
+__all__ = ["ProductsResult", "colourise", "georeference", "load_dem", "map_frame", "read_ply", "render_map_picture", "run",
            "write_ply", "write_raster", "write_report_html"]
 
 
@@ -127,12 +128,13 @@ def _band_layout(data: np.ndarray) -> dict:
     return {"photometric": "minisblack", "planarconfig": "separate"} if data.ndim == 3 else {}
 
 
-def dem_bands(dem: T.Dem) -> tuple[np.ndarray, list[str] | None]:
-    """dem.tif's bands: the heights and, where computed, the confidence band (`terrain.CONFIDENCE_LEGEND`)."""
+def dem_bands(dem: T.Dem, height: str = "height above the machine origin") -> tuple[np.ndarray, list[str] | None]:
+    """dem.tif's bands: the heights (`height` says above what) and, where computed, the confidence band
+    (`terrain.CONFIDENCE_LEGEND`)."""
     if dem.confidence is None:
         return dem.heights, None
     return (np.stack([dem.heights, dem.confidence.astype(np.float32)]),
-            ["height above the machine origin [m] (NaN: no data)", "confidence: " + T.CONFIDENCE_LEGEND])
+            [f"{height} [m] (NaN: no data)", "confidence: " + T.CONFIDENCE_LEGEND])
 
 
 # -- pictures ---------------------------------------------------------------------------------------
@@ -279,17 +281,17 @@ def _summary_rows(r: dict) -> list[list]:
         summary += [["photos registered", f"{sfm.get('registered')} / {sfm.get('images')}"],
                     ["3D points", sfm.get("points")], ["mean reprojection error [px]", sfm.get("mean_reproj_px")],
                     ["pairs", f"{sfm.get('pairs')} ({sfm.get('pairing')})"]]
-    cam = (r.get("input") or {}).get("camera") or {}
-    if cam:
-        summary.append(["camera (focal length source)", f"{cam.get('params', [0])[0]:.1f} px ({cam.get('source')})"])
+    summary += _camera_rows(r)
     sc = r.get("scale") or {}
     if sc.get("method") == "gps":
+        out = sc.get("outlier_images") or []
         summary += [["scale s (Sim3 to the GPS positions, not marker-corrected)", f"{sc.get('scale'):.7g}"],
                     ["GPS residual RMS [m] (horizontal / vertical)",
                      f"{sc.get('rms_horizontal_m', 0):.3f} / {sc.get('rms_vertical_m', 0):.3f}"],
-                    ["expected scale / slope error (1σ)",
+                    ["expected scale error / level error from the GPS fit (1σ)",
                      f"{sc.get('expected_scale_error_pct', 0):.2g} % / {sc.get('expected_slope_error_deg', 0):.2g}°"],
-                    ["photos used / left out", f"{len(sc.get('inlier_images', []))} / {sc.get('outlier_images')}"]]
+                    ["photos in the GPS fit / GPS outliers left out of it",
+                     f"{len(sc.get('inlier_images', []))} / " + (f"{len(out)}: {', '.join(out)}" if out else "none")]]
     elif sc:
         summary += [["scale s (Sim3 over all corners)", f"{sc.get('scale'):.7g}"],
                     ["marker corner RMS [m] (horizontal / vertical)",
@@ -299,14 +301,7 @@ def _summary_rows(r: dict) -> list[list]:
         if ops:
             summary.append(["the study's one-pair scale", f"{ops['scale']:.6g} (markers {ops['markers']}, "
                             f"{ops['vs_sim3_pct']:+.3f} % vs Sim3)"])
-    att = r.get("attitude") or {}
-    if att:
-        def sd(v):
-            return "" if v is None else f" ± {v:.3f}"
-        summary += [["machine roll [°]", f"{att.get('roll_deg', 0):.3f}{sd(att.get('roll_std_deg'))}"],
-                    ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
-                    ["yaw [°] / {W} x axis", f"{att.get('yaw_deg', 0):.2f} / {att.get('yaw_reference')}"],
-                    ["attitude source", att.get("source")]]
+    summary += _attitude_rows(r)
     cov = (r.get("terrain") or {}).get("coverage") or {}
     if cov.get("footprint_cells"):
         summary.append(["DEM cells measured / interpolated (photos' common footprint)",
@@ -317,6 +312,39 @@ def _summary_rows(r: dict) -> list[list]:
         summary += [["slope mean / p95 / max [°]", f"{st['mean_deg']:.2f} / {st['p95_deg']:.2f} / {st['max_deg']:.2f}"],
                     ["area over the climb limit", f"{100 * st['fraction_over_limit']:.1f} % (limit {st['climb_limit_deg']}°)"]]
     return summary
+
+
+def _camera_rows(r: dict) -> list[list]:
+    """The focal length the photos or camera file gave, and the one bundle adjustment used."""
+    cam = (r.get("input") or {}).get("camera") or {}
+    if not cam:
+        return []
+    rows = [["focal length prior [px] (source)", f"{cam.get('params', [0])[0]:.1f} ({cam.get('source')})"]]
+    used = (r.get("sfm") or {}).get("camera") or {}
+    if isinstance(used.get("focal_px"), (int, float)):
+        how = "held fixed" if used.get("focal_fixed") else "refined"
+        rows.append(["focal length used after bundle adjustment [px]",
+                     f"{used['focal_px']:.1f} ({used.get('focal_change_pct', 0):+.1f} %, {how}: "
+                     f"{used.get('focal_fixed_reason', '')})"])
+    return rows
+
+
+def _attitude_rows(r: dict) -> list[list]:
+    """The machine's attitude, when the map was put in the machine's frame; else what frame the map is in."""
+    att = r.get("attitude") or {}
+    if (r.get("correction") or {}).get("method") == "gps":
+        used = "" if att.get("source") in (None, "none") else f" (the attitude given, {att.get('source')}, not used)"
+        return [["map frame", "north-up and level from the photos' GPS, no machine attitude" + used]]
+    if not att or att.get("source") == "none":
+        return []
+
+    def sd(v):
+        return "" if v is None else f" ± {v:.3f}"
+    x_axis = "north (compass)" if att.get("yaw_reference") == "north" else "the machine's heading"
+    return [["machine roll [°]", f"{att.get('roll_deg', 0):.3f}{sd(att.get('roll_std_deg'))}"],
+            ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
+            ["machine yaw [°] / map x axis", f"{att.get('yaw_deg', 0):.2f} / {x_axis}"],
+            ["attitude source", att.get("source")]]
 
 
 def _html_evaluation(ev: dict | None) -> list[str]:
@@ -365,9 +393,30 @@ class ProductsResult:
     """map, slope, traversability as PNG bytes (also written as DIR/<name>.png)."""
 
 
-def georeference(flight: FlightInput, rec, yaw_reference: str) -> dict | None:
-    """Where {W}'s origin is on the Earth, from the photos' GPS against their positions in {W}."""
-    if yaw_reference != "north" or not flight.has_gps:
+def map_frame(method: str, flight: FlightInput) -> dict:
+    """What {W} is for this map, for the labels: {"north_up", "height" (what a DEM height is above), "W"}.
+
+    Marker-corrected: the machine's frame levelled by its attitude, x north only when the yaw is a compass
+    heading, heights above the machine origin. GPS-only (`correction.run_gps`): x north, y west from the
+    GPS whatever attitude was given, the horizontal origin at the photos' mean fix (the georeference's
+    lat/lon), heights above `FlightInput.height_datum` (the take-off point, or the GPS altitude datum).
+    """
+    if method == "gps":
+        height = "height above " + flight.height_datum
+        return {"north_up": True, "height": height,
+                "W": "x north, y west, z up, from the photos' GPS (not marker-corrected); horizontal origin at "
+                     f"the photos' mean GPS position (georeference lat/lon); z = 0 at {flight.height_datum}"}
+    north = flight.attitude.yaw_reference == "north"
+    x = "north" if north else "the machine's heading (yaw given/unknown)"
+    return {"north_up": north, "height": "height above the machine origin",
+            "W": "z up against gravity; x " + x + "; origin at the machine frame's origin"}
+
+
+def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | None = None) -> dict | None:
+    """Where {W}'s origin is on the Earth, from the photos' GPS against their positions in {W}.
+
+    Only for a north-up {W} (a compass yaw, or a map levelled from the GPS itself)."""
+    if not north_up or not flight.has_gps:
         return None
     ok, pos = flight.local_positions()
     names = [im.name for im, g in zip(flight.images, ok) if g]
@@ -384,9 +433,12 @@ def georeference(flight: FlightInput, rec, yaw_reference: str) -> dict | None:
     a = cw[:, :2] - cw[:, :2].mean(axis=0)
     b = pg[:, :2] - pg[:, :2].mean(axis=0)
     ang = math.degrees(math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b))))
-    return {"lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
-            "earth_radius_m": EARTH_RADIUS_M, "heading_vs_gps_deg": ang,
-            "gps_residual_rms_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))}
+    geo = {"lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
+           "earth_radius_m": EARTH_RADIUS_M, "heading_vs_gps_deg": ang,
+           "gps_residual_rms_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))}
+    if height_datum:
+        geo["height_datum"] = height_datum
+    return geo
 
 
 def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
@@ -448,16 +500,19 @@ def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.n
 
 
 def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarray, out_dir: Path,
-        stages: StageRunner) -> ProductsResult:
-    """Write the cloud, the rasters (GeoTIFF when georeferenced), dem.npz and the pictures into `out_dir`."""
+        stages: StageRunner, method: str = "markers") -> ProductsResult:
+    """Write the cloud, the rasters (GeoTIFF when georeferenced), dem.npz and the pictures into `out_dir`.
+
+    `method`: the correction's ("markers" or "gps"), which decides what {W} is (`map_frame`)."""
     out = Path(out_dir)
     with stages.timed("products"):
         write_ply(out / "cloud.ply", terrain.xyz, terrain.rgb)
-        geo = georeference(flight, rec, flight.attitude.yaw_reference)
+        frame = map_frame(method, flight)
+        geo = georeference(flight, rec, frame["north_up"], frame["height"])
         dem, sm = terrain.dem, terrain.slope
-        grid, bands = dem_bands(dem)
+        grid, bands = dem_bands(dem, frame["height"])
         files = {"dem": write_raster(out / "dem.tif", grid, dem, geo=geo, bands=bands,
-                                     description="DEM: height above the machine origin [m], frame W"
+                                     description=f"DEM: {frame['height']} [m], frame W"
                                      + ("; band 2: confidence " + T.CONFIDENCE_LEGEND if bands else "")),
                  "slope": write_raster(out / "slope.tif", sm.slope_deg, dem, geo=geo,
                                        description=f"slope [deg], plane fits over {sm.window_m:.2f} m"),

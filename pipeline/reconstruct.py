@@ -28,6 +28,7 @@ import pycolmap
 
 from ..core.rotations import quaternion_to_matrix
 from .errors import ReconstructionError
+from .focal import FocalPolicy, focal_policy
 from .features import FeatureCache, extract_all, write_database
 from .source import FlightInput
 from .stages import Cached, Progress, StageRunner
@@ -266,6 +267,13 @@ def match(db: Path, pairs_path: Path, conf: dict) -> dict:
     return {"pairs_matched": True}
 
 
+def flight_focal_policy(flight: FlightInput, conf: dict) -> FocalPolicy:
+    """`focal.focal_policy` for this flight: its camera prior, its layout and its photos' prior heights."""
+    ok, pos = flight.local_positions()
+    heights = pos[:, 2] if flight.has_gps else None
+    return focal_policy(flight.camera.source, flight.camera.known, flight.layout is not None, heights, conf)
+
+
 def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress):
     mc = conf["mapper"]
     out = sfm_dir / "mapper"
@@ -279,8 +287,7 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     opts.multiple_models = True
     opts.max_num_models = 5
     opts.extract_colors = True
-    known = flight.camera.known
-    refine = bool(mc["ba_refine_focal_length"]) and (not known or bool(conf["camera"]["refine_known"]))
+    refine = not flight_focal_policy(flight, conf).fixed
     opts.ba_refine_focal_length = refine
     opts.ba_refine_principal_point = bool(mc["ba_refine_principal_point"])
     opts.ba_refine_extra_params = bool(mc["ba_refine_extra_params"])
@@ -333,7 +340,8 @@ def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: P
     cam = next(iter(rec.cameras.values()))
     camera = {"model": cam.model.name, "width": cam.width, "height": cam.height,
               "params": [float(v) for v in cam.params], "prior": flight.camera.to_json_dict(),
-              "focal_change_pct": 100.0 * (cam.mean_focal_length() / flight.camera.focal_px - 1.0)}
+              "focal_change_pct": 100.0 * (cam.mean_focal_length() / flight.camera.focal_px - 1.0),
+              "focal_px": float(cam.mean_focal_length()), **flight_focal_policy(flight, conf).to_json_dict()}
     return ModelSummary(reg, n, rec.num_points3D(), float(rec.compute_mean_reprojection_error()),
                         float(rec.compute_mean_track_length()), camera, tuple(unregistered))
 
@@ -388,7 +396,8 @@ def run(conf: dict, flight: FlightInput, workdir: Path, stages: StageRunner,
                    cache=_file_cache(sfm_dir / "matching.json", db))
         model = stages.run("sfm.mapping", lambda: build_model(db, flight, sfm_dir, conf, stages.say),
                            key={"matching": stages.stamp("sfm.matching"), "mapper": conf["mapper"],
-                                "camera": conf["camera"], "cam": flight.camera.to_json_dict()},
+                                "camera": conf["camera"], "cam": flight.camera.to_json_dict(),
+                                "focal": flight_focal_policy(flight, conf).to_json_dict()},
                            cache=_model_cache(sfm_dir))
     steps = ("features", "pairs", "matching", "mapping")
     return SfmResult(sfm_dir / "model", db, model.registered, model.images, model.points, model.mean_reproj_px,

@@ -12,7 +12,8 @@ knows "ok" and "failed" sees a degraded map as not ok, which is the safe reading
 ``status`` is "ok", "degraded" or "failed". "degraded": a map was made, with every product, but with
 less than its accuracy needs; ``degraded`` lists why, each ``{"code", "reason", ...}`` (codes
 ``no_markers``: scaled from GPS, with ``expected_scale_error_pct`` and ``expected_slope_error_deg``;
-``few_registered``: under 90 % of the usable photos in the model, with ``missing``). ``degraded`` is
+``few_registered``: under 90 % of the photos offered — usable and skipped — in the model, with ``missing``
+(names) and ``skipped`` ({name, reason})). ``degraded`` is
 [] when the status is "ok".
 This module imports no stage module (nor pycolmap): the daemon reads reports without loading SfM.
 """
@@ -109,13 +110,20 @@ class PipelineReport:
         """A run that failed before its first stage (bad arguments, an unreadable flight record)."""
         return cls(status="failed", failure=failure, versions=versions(), **known)
 
-    def add_sfm(self, sfm: SfmResult) -> None:
+    def add_sfm(self, sfm: SfmResult, skipped: list[dict] | None = None) -> None:
+        """The SfM section; degraded ("few_registered") when under 90 % of every photo offered — usable
+        ones and `skipped` ones ({"name", "reason"}: unreadable, truncated) alike — is in the model."""
         self.sfm = sfm.to_json_dict()
         self.warnings += sfm.warnings
-        if sfm.registered < DEGRADED_REGISTERED_FRACTION * sfm.images:
-            self.add_degraded("few_registered", f"only {sfm.registered} of {sfm.images} usable photos registered "
-                              f"(under {100 * DEGRADED_REGISTERED_FRACTION:.0f} %): the map has gaps where the "
-                              "missing ones looked", missing=list(sfm.unregistered))
+        skipped = list(skipped or [])
+        offered = sfm.images + len(skipped)
+        if sfm.registered < DEGRADED_REGISTERED_FRACTION * offered:
+            left = f"; {len(skipped)} left out before SfM ({_reasons(skipped)})" if skipped else ""
+            self.add_degraded("few_registered", f"only {sfm.registered} of {offered} photos in the map "
+                              f"(under {100 * DEGRADED_REGISTERED_FRACTION:.0f} %): {len(sfm.unregistered)} did "
+                              f"not register{left}; the map has gaps where the missing ones looked",
+                              missing=list(sfm.unregistered) + [str(s.get("name")) for s in skipped],
+                              skipped=skipped, offered=offered)
 
     def add_degraded(self, code: str, reason: str, **details: Any) -> None:
         """One reason the map is degraded (the status becomes "degraded" when the run ends)."""
@@ -215,6 +223,10 @@ def read_report(path: Path) -> PipelineReport:
     if path.is_dir():
         path = path / "report.json"
     return PipelineReport.from_json_dict(json.loads(path.read_text()), path)
+
+
+def _reasons(skipped: list[dict]) -> str:
+    return "; ".join(f"{s.get('name')}: {s.get('reason')}" for s in skipped[:5]) + ("…" if len(skipped) > 5 else "")
 
 
 def _json_default(o):

@@ -142,12 +142,14 @@ class FlightInput:
     def has_gps(self) -> bool:
         return sum(im.has_gps for im in self.images) >= max(3, len(self.images) // 2)
 
-    def local_positions(self) -> tuple[np.ndarray, np.ndarray]:
+    def local_positions(self, vertical: str = "mean") -> tuple[np.ndarray, np.ndarray]:
         """(names mask, (N, 3) positions) in a local x north, y west, z up frame [m] around the mean fix.
 
         Heights are the relative (barometric) altitude when every photo with GPS has one (DJI XMP
         RelativeAltitude, MAVLink relative_alt): decimetres between photos, where GPS altitude wanders
-        by metres. Only differences are used, so the two kinds are never mixed.
+        by metres. Only differences are used, so the two kinds are never mixed. `vertical`: "mean" puts
+        z = 0 at the photos' mean height; "datum" keeps the heights' own zero (`height_datum`): a camera
+        at relative altitude h has z = h (the take-off point is z = 0), or z = its GPS altitude.
         """
         ok = np.array([im.has_gps for im in self.images])
         if not ok.any():
@@ -158,10 +160,18 @@ class FlightInput:
         rel = [im.rel_alt_m for im in self.images if im.has_gps]
         if all(r is not None and math.isfinite(r) for r in rel):
             alt = np.array(rel, dtype=float)
-        lat0, lon0, alt0 = lat.mean(), lon.mean(), alt.mean()
+        lat0, lon0 = lat.mean(), lon.mean()
+        alt0 = alt.mean() if vertical == "mean" else 0.0
         x = np.radians(lat - lat0) * EARTH_RADIUS_M
         y = -np.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
         return ok, np.column_stack([x, y, alt - alt0])
+
+    @property
+    def height_datum(self) -> str:
+        """What z = 0 is in `local_positions(vertical="datum")`, in words (for labels)."""
+        if self.heights_source == "relative_altitude":
+            return "the take-off point (the photos' relative altitude)"
+        return "the GPS altitude datum (the photos' GPS altitude, as the receiver reports it)"
 
     @property
     def heights_source(self) -> str:
