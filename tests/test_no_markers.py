@@ -129,3 +129,49 @@ def test_images_with_markers_but_no_attitude_is_a_clear_bad_input(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert "--attitude" in r.stderr
     assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "failed"
+
+
+def test_local_positions_keep_the_take_off_or_gps_datum_when_asked():
+    """DJI RelativeAltitude is above the take-off point: a camera at rel_alt h has z = h in the GPS map."""
+    a = ImageRecord("a", 0, None, 46.0, 8.0, 500.0, 30.0)
+    b = ImageRecord("b", 1, None, 46.0001, 8.0, 503.5, 30.4)
+    f = _flight([a, b])
+    _, pos = f.local_positions(vertical="datum")
+    assert pos[:, 2].tolist() == pytest.approx([30.0, 30.4]) and "take-off" in f.height_datum
+    _, mean = f.local_positions()
+    assert mean[:, :2] == pytest.approx(pos[:, :2]) and mean[:, 2].mean() == pytest.approx(0.0)
+    g = _flight([a, ImageRecord("b", 1, None, 46.0001, 8.0, 503.5, None)])
+    _, pos = g.local_positions(vertical="datum")
+    assert pos[:, 2].tolist() == pytest.approx([500.0, 503.5]) and "GPS altitude" in g.height_datum
+
+
+def test_skipped_photos_count_towards_few_registered(tmp_path):
+    """10 JPEGs (one truncated) and a bad PNG: 9 of 11 offered photos in the map is under 90 %."""
+    rep = PipelineReport(status="running", degraded=[])
+    skipped = [{"name": "DJI_0010.JPG", "reason": "truncated JPEG"}, {"name": "x.png", "reason": "not an image"}]
+    rep.add_sfm(_sfm(9, 9, []), skipped)
+    (d,) = rep.degraded
+    assert d["code"] == "few_registered" and "9 of 11" in d["reason"] and "truncated JPEG" in d["reason"]
+    assert d["missing"] == ["DJI_0010.JPG", "x.png"] and d["skipped"] == skipped
+    ok = PipelineReport(status="running", degraded=[])
+    ok.add_sfm(_sfm(18, 18, []), skipped[:1])          # 18 of 19: 95 %
+    assert ok.degraded == []
+
+
+def test_html_of_a_gps_map_has_no_machine_attitude_and_says_what_the_counts_are(tmp_path):
+    rep = PipelineReport(status="degraded", degraded=[],
+                         input={"camera": {"params": [2340.0], "source": "exif_sensor_table"}},
+                         attitude={"roll_deg": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0, "yaw_reference": "north",
+                                   "source": "none"},
+                         sfm={"registered": 9, "images": 9, "camera": {"focal_px": 2340.0, "focal_change_pct": 0.0,
+                                                                       "focal_fixed": True,
+                                                                       "focal_fixed_reason": "nominal focal kept"}},
+                         correction={"method": "gps"},
+                         scale={"method": "gps", "scale": 1.0, "inlier_images": ["a"] * 8, "outlier_images": ["b.JPG"],
+                                "expected_scale_error_pct": 0.4, "expected_slope_error_deg": 0.3})
+    write_report(tmp_path, rep, {})
+    html = (tmp_path / "report.html").read_text()
+    assert "machine roll" not in html and "attitude source" not in html and "{W} x axis" not in html
+    assert "north-up and level from the photos&#x27; GPS" in html
+    assert "GPS outliers left out of it</td><td>8 / 1: b.JPG" in html and "[]" not in html
+    assert "focal length used after bundle adjustment" in html and "held fixed" in html

@@ -181,6 +181,30 @@ def test_no_layout_marker_seen_maps_from_gps_as_degraded(processed, tiny, tmp_pa
     assert report["terrain"]["points_on_machine"] == 0
     html = (out / "report.html").read_text()
     assert "degraded" in html and "no_markers" in html
+    # A GPS map is north-up from the GPS: georeferenced, heights above the take-off point.
+    assert report["georeference"] is not None and report["products"]["dem"]["geotiff"] is True
+    assert "from the photos' GPS" in report["frames"]["W"] and "take-off" in report["frames"]["W"]
+    assert "take-off" in report["products"]["dem"]["bands"][0]
+    assert any("attitude (imu) was not used" in w for w in report["warnings"])
+    assert deg["expected_slope_error_deg"] is not None and deg["focal_slope_error_deg"] is not None
+
+
+def test_a_given_attitude_without_a_marker_seen_keeps_the_georeference(processed, tiny, tmp_path):
+    """`--attitude` with markers that are never seen: the GPS map stays georeferenced; the attitude is a warning."""
+    from slopemap.pipeline.process import process
+    from slopemap.pipeline.source import manual_attitude, read_flight_record
+
+    _, good_out, rec, _ = processed
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    flight = read_flight_record(rec, out / "work", markers_file=_layout_nobody_wears(tiny, tmp_path))
+    flight.attitude = manual_attitude((-5.9, -6.8, 160.7))
+    report = process(flight, out, "fast")
+    assert report.status == "degraded" and report["correction"]["method"] == "gps"
+    assert report["georeference"] is not None and report["products"]["dem"]["geotiff"] is True
+    assert "machine's heading" not in report["frames"]["W"]
+    assert any("attitude (manual) was not used" in w for w in report["warnings"])
+    assert "machine roll" not in (out / "report.html").read_text()
 
 
 def test_no_marker_seen_and_no_gps_fails_clearly(processed, tiny, tmp_path):

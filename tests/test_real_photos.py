@@ -59,6 +59,15 @@ def test_brighton_maps_without_camera_file_or_markers(brighton):
     html = (out / "report.html").read_text()
     assert "exif_sensor_table" in html and "no_markers" in html
     assert r.stdout.startswith("degraded:")
+    # One flying height and no markers: the nominal EXIF focal is held (BA moved it +28 % when free), and
+    # the stated slope error includes the nominal focal's stretch at the climb limit.
+    assert rep["sfm"]["camera"]["focal_fixed"] is True and rep["sfm"]["camera"]["focal_change_pct"] == 0.0
+    deg = rep["degraded"][0]
+    assert deg["focal_slope_error_deg"] > 0.3 and deg["expected_slope_error_deg"] > deg["expected_level_error_deg"]
+    # Heights above the take-off point (DJI RelativeAltitude), not the photos' mean height: the beach near 0.
+    assert "take-off" in rep["products"]["dem"]["bands"][0] and "take-off" in rep["frames"]["W"]
+    with np.load(out / "dem.npz") as z:
+        assert abs(float(np.nanmedian(z["heights"]))) < 10.0
 
 
 @needs_brighton
@@ -75,7 +84,7 @@ def test_brighton_camera_centres_agree_with_gps_within_its_noise(brighton):
     assert sc["rms_horizontal_m"] < GPS_HORIZONTAL_M and sc["rms_vertical_m"] < 1.5 * GPS_VERTICAL_M, sc
     # The same figures from the written model (in {W}) and the photos themselves, not the report.
     flight = from_image_folder(BRIGHTON)
-    ok, pos = flight.local_positions()
+    ok, pos = flight.local_positions(vertical="datum")
     prior = {im.name: p for im, p in zip([im for im, g in zip(flight.images, ok) if g], pos)}
     rec = pycolmap.Reconstruction(str(out / "model"))
     d = np.array([rec.image(i).projection_center() - prior[rec.image(i).name] for i in rec.reg_image_ids()])
@@ -83,6 +92,23 @@ def test_brighton_camera_centres_agree_with_gps_within_its_noise(brighton):
     assert np.sqrt((d[:, :2] ** 2).sum(axis=1).mean()) == pytest.approx(sc["rms_horizontal_m"], abs=0.01)
     assert np.abs(d[:, :2]).max() < 2 * GPS_HORIZONTAL_M and np.abs(d[:, 2]).max() < 3 * GPS_VERTICAL_M
     assert sc["expected_scale_error_pct"] < 2.0 and sc["expected_slope_error_deg"] < 1.0
+
+
+@needs_brighton
+def test_a_camera_file_is_held_fixed_in_bundle_adjustment(tmp_path):
+    """A calibration given with --camera stays as given (it moved +28.5 % when BA refined it)."""
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"model": "OPENCV", "width": 4000, "height": 2250, "focal_px": 2340}))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", "--images", str(BRIGHTON),
+                        "--camera", str(cam), "--out", str(out)], capture_output=True, text=True, timeout=380)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["input"]["camera"]["known"] is True
+    assert rep["sfm"]["camera"]["focal_fixed"] is True
+    assert rep["sfm"]["camera"]["focal_px"] == pytest.approx(2340.0, abs=0.01)
+    deg = rep["degraded"][0]
+    assert "give --camera" not in deg["reason"] and deg["focal_slope_error_deg"] == 0.0
 
 
 @needs_brighton
