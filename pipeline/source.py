@@ -336,7 +336,8 @@ def camera_from_photo(path: Path | None, width: int, height: int, model: str, wa
         warnings.append("no focal length in the photos' EXIF/XMP or a camera file: focal length guessed "
                         "(1.2 × the long side) and refined by bundle adjustment; give --camera for the slope accuracy")
         return default_camera(width, height, model)
-    warnings.append(f"camera from the photos ({est.source}): {est.note}; refined by bundle adjustment"
+    warnings.append(f"camera from the photos ({est.source}): {est.note}; a nominal value (sfm.camera.focal_fixed "
+                    "says whether bundle adjustment refined it)"
                     if not est.known else f"camera from the photos ({est.source}): {est.note}")
     return CameraPrior(model, width, height, _model_params(model, est.focal_px, est.cx, est.cy), est.source,
                        est.known)
