@@ -362,7 +362,8 @@ def read_flight_record(path: str | Path) -> FlightRecord:
                 record.metadata[m.name] = dict(m.metadata)
             _read_messages(reader, record)
     except (McapError, ValueError, OSError, EOFError) as e:
-        raise FlightRecordError(f"flight record {str(path)!r}: not a readable MCAP file: {e}",
+        why = str(e) or ("the file is empty" if _size(path) == 0 else type(e).__name__)
+        raise FlightRecordError(f"flight record {str(path)!r}: not a readable MCAP file: {why}",
                                 "bad_flight_record") from e
     return record
 
@@ -375,3 +376,10 @@ def photo_order(photos: Iterable[RecordedPhoto]) -> list[RecordedPhoto]:
         return i if isinstance(i, int) and not isinstance(i, bool) else 0
 
     return sorted(photos, key=lambda p: (index(p), p.time_ns))
+
+
+def _size(path) -> int | None:
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return None

@@ -89,8 +89,9 @@ def check_image(src: str | Path | bytes, max_pixels: int = DEFAULT_MAX_PIXELS) -
             im.load()
         except (OSError, SyntaxError, ValueError, EOFError) as e:
             truncated = "truncated" in str(e).lower()
-            raise ImageCheckError(f"truncated {im.format} (the data ends before the image does)" if truncated
-                                  else f"{im.format} does not decode: {e}") from None
+            kind = "JPEG" if im.format == "MPO" else im.format  # Pillow's name for a JPEG with MPF previews
+            raise ImageCheckError(f"truncated {kind} (the data ends before the image does)" if truncated
+                                  else f"{kind} does not decode: {e}") from None
         return w, h
 
 

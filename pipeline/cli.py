@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import re
 import sys
 from pathlib import Path
@@ -131,38 +132,72 @@ def _attitude(text: str | None) -> tuple[float, ...] | None:
     return v
 
 
+def _out_problem(out: Path) -> str | None:
+    """Why `out` cannot be the output folder (None when it is one, or could be made, and is writable)."""
+    if out.exists() and not out.is_dir():
+        return f"--out {str(out)!r} is a file, not a folder"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return f"--out {str(out)!r}: cannot make the folder: {e.strerror or e}"
+    if not os.access(out, os.W_OK | os.X_OK):
+        return f"--out {str(out)!r}: the folder is not writable"
+    return None
+
+
+class _NotTheFailure(logging.Filter):
+    """Drops process.py's "pipeline failed" log line: the CLI prints the failure itself (`summary_text`)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.name.endswith("pipeline.process") and str(record.msg).startswith("pipeline failed"))
+
+
+def _setup_logging() -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    for h in logging.getLogger().handlers:
+        h.addFilter(_NotTheFailure())
+
+
 def main_process(argv: list[str] | None = None) -> int:
     ap = _process_parser()
     args = ap.parse_args(join_negative_values(argv))
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _setup_logging()
     out = Path(args.out)
+    if (why := _out_problem(out)) is not None:
+        print(f"failed: bad_out: {why}", file=sys.stderr)
+        return 1
+    if args.flight and args.images:
+        print(f"failed: bad_input: give a flight record or --images DIR, not both (got {args.flight!r} and "
+              f"--images {args.images!r})", file=sys.stderr)
+        return 1
+    if not (args.flight or args.images):
+        ap.error("give a flight record or --images DIR")
     try:
         conf = get_conf(args.conf, _overrides(args.set))
         att = _attitude(args.attitude)
-        if args.images:
-            if args.markers and att is None:
-                raise PipelineError("--images with --markers needs --attitude ROLL,PITCH,YAW (the machine's); "
-                                    "without --markers the map is scaled from the photos' GPS", code="bad_input")
-            flight = from_image_folder(args.images, args.markers, att, args.camera, climb_limit_deg=args.climb_limit,
-                                       camera_model=conf["camera"]["model"],
-                                       max_pixels=conf["input"]["max_pixels"])
-        elif args.flight:
+        if args.flight:
             report = process_record(args.flight, out, conf, progress=_print_progress, markers_file=args.markers,
                                     attitude_rpy_deg=att, camera_file=args.camera, climb_limit_deg=args.climb_limit)
             print(summary_text(report.data))
             return 0 if report.status in ("ok", "degraded") else 1
-        else:
-            ap.error("give a flight record or --images DIR")
-            return 2
+        flight = _folder_input(args, att, conf)
     except (PipelineError, ValueError) as e:
         fail = e.to_json_dict() if isinstance(e, PipelineError) else {"code": "bad_input", "reason": str(e)}
-        out.mkdir(parents=True, exist_ok=True)
         write_report(out, PipelineReport.failed_input(fail), {})
         print(f"failed: {fail['code']}: {fail['reason']}", file=sys.stderr)
         return 1
     report = process(flight, out, conf, progress=_print_progress)
     print(summary_text(report.data))
     return 0 if report.status in ("ok", "degraded") else 1
+
+
+def _folder_input(args, att, conf):
+    """`from_image_folder` with the CLI's checks of what only makes sense together."""
+    if args.markers and att is None:
+        raise PipelineError("--images with --markers needs --attitude ROLL,PITCH,YAW (the machine's); "
+                            "without --markers the map is scaled from the photos' GPS", code="bad_input")
+    return from_image_folder(args.images, args.markers, att, args.camera, climb_limit_deg=args.climb_limit,
+                             camera_model=conf["camera"]["model"], max_pixels=conf["input"]["max_pixels"])
 
 
 def summary_text(r: dict) -> str:
@@ -189,7 +224,38 @@ def _polygon(s: str) -> list[tuple[float, float]]:
         pts.append(v)
     if len(pts) < 3:
         raise ValueError("--slope-region: a polygon needs at least three x,y vertices separated by ';'")
+    if (crossing := _self_crossing(pts)) is not None:
+        i, j = crossing
+        raise ValueError(f"--slope-region: the polygon crosses itself (its edges from vertex {i + 1} and from "
+                         f"vertex {j + 1}): give its vertices in order around it")
     return pts
+
+
+def _self_crossing(pts) -> tuple[int, int] | None:
+    """The first two non-adjacent edges of the closed polygon `pts` that touch or cross (None: simple)."""
+    n = len(pts)
+    edges = [(pts[i], pts[(i + 1) % n]) for i in range(n)]
+    for i in range(n):
+        for j in range(i + 2, n):
+            if i == 0 and j == n - 1:
+                continue  # adjacent through the closing vertex
+            if _segments_touch(*edges[i], *edges[j]):
+                return i, j
+    return None
+
+
+def _segments_touch(p1, p2, q1, q2) -> bool:
+    def orient(a, b, c) -> float:
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    def on(a, b, c) -> bool:  # c on segment ab, given collinear
+        return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+
+    d1, d2, d3, d4 = orient(q1, q2, p1), orient(q1, q2, p2), orient(p1, p2, q1), orient(p1, p2, q2)
+    if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and 0 not in (d1, d2, d3, d4):
+        return True
+    return any(d == 0 and on(a, b, c) for d, a, b, c in ((d1, q1, q2, p1), (d2, q1, q2, p2), (d3, p1, p2, q1),
+                                                         (d4, p1, p2, q2)))
 
 
 def _measure(args, dem: terrain.Dem) -> dict:
@@ -229,16 +295,38 @@ def main_measure(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(join_negative_values(argv))
     try:
+        run = _run_report(Path(args.dir))
         dem, _ = load_dem(args.dir)
         result = _measure(args, dem)
     except (PipelineError, ValueError) as e:
         print(f"measure: {e}", file=sys.stderr)
         return 1
+    degraded = [str(d.get("code")) for d in run.get("degraded") or [] if isinstance(d, dict)]
+    if run.get("status") == "degraded":
+        result["degraded"] = degraded
     if args.json:
         print(json.dumps(result, indent=1))
     else:
         _print_measurement(result)
+        if run.get("status") == "degraded":
+            print(f"degraded map (not marker-corrected or incomplete; see report.json): {', '.join(degraded)}")
     return 0
+
+
+def _run_report(out: Path) -> dict:
+    """The run's report.json beside the DEM ({} when there is none or it is unreadable); ValueError when
+    the run failed, with its reason (a failed run leaves no DEM, and "run process first" misleads)."""
+    try:
+        r = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(r, dict):
+        return {}
+    if r.get("status") == "failed":
+        f = r.get("failure") if isinstance(r.get("failure"), dict) else {}
+        raise ValueError(f"{out}: the run in this folder failed ({f.get('code')}: {f.get('reason')}); "
+                         "no map to measure")
+    return r
 
 
 def _fmt(p) -> str:

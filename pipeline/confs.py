@@ -170,14 +170,54 @@ def _merge(base: dict, over: dict, path: str) -> None:
 
 
 def _checked(default, v, key: str):
-    """An override of a boolean or a number must be one too (finite; whole where the default is)."""
+    """An override of a boolean or a number must be one too (finite; whole where the default is), and
+    within the key's range (`_range_problem`): a zero cell size or a negative feature count would
+    otherwise surface later as an OverflowError or a "negative dimensions" traceback."""
     number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)  # noqa: E731
+    if key == "features.first_octave":
+        if v != "auto" and not (number(v) and v == int(v) and -1 <= v <= 4):
+            raise InputError(f"pipeline conf: {key}: expected \"auto\" or a whole number -1..4, got {v!r}",
+                             code="bad_conf")
+        return v if v == "auto" else int(v)
     if isinstance(default, bool) and not isinstance(v, bool):
         raise InputError(f"pipeline conf: {key}: expected true or false, got {v!r}", code="bad_conf")
     if number(default) and not (number(v) and math.isfinite(v) and (isinstance(default, float) or v == int(v))):
         kind = "a whole number" if isinstance(default, int) else "a finite number"
         raise InputError(f"pipeline conf: {key}: expected {kind}, got {v!r}", code="bad_conf")
+    if number(default) and (why := _range_problem(key, v, isinstance(default, int))) is not None:
+        raise InputError(f"pipeline conf: {key}: {why}, got {v!r}", code="bad_conf")
     return int(v) if isinstance(default, int) and not isinstance(default, bool) else v
+
+
+_FRACTIONS = {"pairs.min_footprint_overlap", "matching.max_ratio", "mapper.min_registered_fraction",
+              "terrain.caution_fraction", "dense.min_gain_fraction"}
+"""Keys that are fractions: within 0..1."""
+_ZERO_ALLOWED = {"markers.detect_max_image_size", "mapper.random_seed", "terrain.machine_margin_m",
+                 "terrain.fill_holes_m", "dense.speckle_window_px", "dense.disparity_margin_px",
+                 "dense.min_texture", "dense.max_lr_px", "dense.uniqueness"}
+"""Keys where 0 means something (off, none, full size); every other number must be positive."""
+_THREADS = {"features.num_threads", "mapper.num_threads"}
+_OWN_SECTIONS = ("camera.", "gravity_stretch.")
+"""Sections whose values are checked where they are used (pipeline/correction.py, intrinsics)."""
+
+
+def _range_problem(key: str, v: float, whole: bool) -> str | None:
+    """Why `v` is out of range for `key` (None when it is in range); `whole`: a count."""
+    if key.startswith(_OWN_SECTIONS):
+        return None
+    if key in _FRACTIONS:
+        return None if 0.0 <= v <= 1.0 else "expected a fraction within 0..1"
+    if key in _THREADS:
+        return None if v == -1 or v >= 1 else "expected -1 (one per core) or at least 1"
+    if key == "terrain.climb_limit_deg":
+        return None if 0 < v < 90 else "expected an angle within (0, 90) degrees"
+    if key == "terrain.cell_m":
+        return None if v >= 0.01 else "expected a DEM cell of at least 0.01 m"
+    if key in _ZERO_ALLOWED:
+        return None if v >= 0 else "expected zero or more"
+    if whole:
+        return None if v >= 1 else "expected at least 1"
+    return None if v > 0 else "expected a positive number"
 
 
 def get_conf(name: str = "fast", overrides: dict | None = None) -> dict[str, Any]:

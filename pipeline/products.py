@@ -415,8 +415,10 @@ def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
         raise InputError(f"{path}: no DEM here (run `slopemap process` first)", code="no_dem") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read: {e.strerror or e}", code="bad_dem") from None
-    except (ValueError, EOFError, zipfile.BadZipFile) as e:  # what np.load says of bytes that are no .npz
-        raise InputError(f"{path}: not a readable .npz file ({e})", code="bad_dem") from None
+    except (ValueError, EOFError, zipfile.BadZipFile):  # what np.load says of bytes that are no .npz
+        # (numpy's own words for random bytes are advice to allow pickles: never for a DEM.)
+        raise InputError(f"{path}: not a DEM written by slopemap (not a readable .npz file)",
+                         code="bad_dem") from None
     return _dem_from_arrays(arrays, path)
 
 

@@ -223,7 +223,9 @@ def _model_params(model: str, f: float, cx: float, cy: float) -> tuple[float, ..
     return tuple(float(v) for v in params)
 
 
-def load_camera_file(path: str | Path, width: int | None = None, height: int | None = None) -> CameraPrior:
+def load_camera_file(path: str | Path, width: int | None = None, height: int | None = None,
+                     warnings: list[str] | None = None) -> CameraPrior:
+    """A camera file (module docstring) at the photos' size `width` × `height` (`camera_from_dict`)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -239,58 +241,113 @@ def load_camera_file(path: str | Path, width: int | None = None, height: int | N
                          code="bad_camera_file")
     if "camera" in doc and isinstance(doc["camera"], dict):
         doc = doc["camera"]
-    return camera_from_dict(doc, str(p), width, height)
+    return camera_from_dict(doc, repr(str(p)), width, height, warnings=warnings)
+
+
+class _CameraFileError(Exception):
+    """A camera file's key and what is wrong with it (`camera_from_dict` adds the file)."""
+
+
+def _positive(d: dict, key: str, default=None) -> float:
+    """`d[key]` as a finite positive number (JSON gives NaN and 1e400 = inf; a bool is no number)."""
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise _CameraFileError(key, f"expected a finite positive number, got {v!r}")
+    return float(v)
+
+
+def _finite(d: dict, key: str, default=None) -> float:
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise _CameraFileError(key, f"expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _camera_params(doc: dict, model: str, w: int, h: int) -> tuple[str, tuple[float, ...]]:
+    """(model, COLMAP params) from the camera file's `opencv`, `params`, `focal_px` or
+    `focal_length_mm` + `sensor_width_mm` (module docstring)."""
+    import pycolmap
+
+    if isinstance(doc.get("opencv"), dict):
+        # OpenCV convention (pixel centres at integers): COLMAP's principal point is 0.5 px larger.
+        o = doc["opencv"]
+        return "OPENCV", (_positive(o, "fx"), _positive(o, "fy"), _finite(o, "cx") + 0.5, _finite(o, "cy") + 0.5,
+                          *(_finite(o, k, 0.0) for k in ("k1", "k2", "p1", "p2")))
+    if "params" in doc:
+        params = doc["params"]
+        if not isinstance(params, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                   for v in params):
+            raise _CameraFileError("params", "expected an array of numbers in the model's COLMAP order")
+        if not all(math.isfinite(v) for v in params):
+            raise _CameraFileError("params", f"expected finite numbers, got {params}")
+        try:
+            cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
+        except Exception:  # noqa: BLE001 - pycolmap's error for an unknown model name
+            raise _CameraFileError("model", f"{model!r} is not a COLMAP camera model") from None
+        if len(params) != len(cam.params):
+            raise _CameraFileError("params", f"{model} takes {len(cam.params)} parameters ({cam.params_info}), "
+                                   f"got {len(params)}")
+        if any(params[i] <= 0 for i in cam.focal_length_idxs()):
+            raise _CameraFileError("params", f"the focal length(s) must be positive, got {params}")
+        return model, tuple(float(v) for v in params)
+    if "focal_length_mm" in doc or "sensor_width_mm" in doc:
+        f = _positive(doc, "focal_length_mm") / _positive(doc, "sensor_width_mm") * w
+        return model, _model_params(model, f, w / 2.0, h / 2.0)
+    if "focal_px" in doc:
+        return model, _model_params(model, _positive(doc, "focal_px"), _finite(doc, "cx", w / 2.0),
+                                    _finite(doc, "cy", h / 2.0))
+    raise _CameraFileError("params", "expected opencv, params, focal_px, or focal_length_mm with sensor_width_mm")
 
 
 def camera_from_dict(doc: dict, source: str, width: int | None = None, height: int | None = None, *,
-                     origin: str = "camera_file") -> CameraPrior:
-    import pycolmap
-
+                     origin: str = "camera_file", warnings: list[str] | None = None) -> CameraPrior:
+    """The camera a camera file's keys describe, at the photos' size when given (`_fit_to_photos`);
+    `InputError` naming `source` and the key otherwise."""
     def fail(key: str, msg: str):
         raise InputError(f"camera file {source}: {key}: {msg}", code="bad_camera_file")
 
     model = doc.get("model", "OPENCV")
     if not isinstance(model, str):
         fail("model", "expected a COLMAP camera model name such as \"OPENCV\"")
-    w = doc.get("width", width)
-    h = doc.get("height", height)
-    if not isinstance(w, int) or not isinstance(h, int) or w <= 0 or h <= 0:
-        fail("width/height", "expected positive integers (pixels)")
-    if isinstance(doc.get("opencv"), dict):
-        # OpenCV convention (pixel centres at integers): COLMAP's principal point is 0.5 px larger.
-        o = doc["opencv"]
-        try:
-            params = (float(o["fx"]), float(o["fy"]), float(o["cx"]) + 0.5, float(o["cy"]) + 0.5,
-                      float(o.get("k1", 0.0)), float(o.get("k2", 0.0)), float(o.get("p1", 0.0)), float(o.get("p2", 0.0)))
-        except (KeyError, TypeError, ValueError):
-            fail("opencv", "expected fx, fy, cx, cy and optionally k1, k2, p1, p2 (numbers)")
-        model = "OPENCV"
-    elif "params" in doc:
-        params = doc["params"]
-        if not isinstance(params, list) or not all(isinstance(v, (int, float)) for v in params):
-            fail("params", "expected an array of numbers in the model's COLMAP order")
-        try:
-            cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
-        except Exception:
-            fail("model", f"{model!r} is not a COLMAP camera model")
-        if len(params) != len(cam.params):
-            fail("params", f"{model} takes {len(cam.params)} parameters ({cam.params_info}), got {len(params)}")
-        params = tuple(float(v) for v in params)
-    elif "focal_length_mm" in doc and "sensor_width_mm" in doc:
-        f = float(doc["focal_length_mm"]) / float(doc["sensor_width_mm"]) * w
-        params = _model_params(model, f, w / 2.0, h / 2.0)
-    elif "focal_px" in doc:
-        params = _model_params(model, float(doc["focal_px"]), float(doc.get("cx", w / 2.0)),
-                               float(doc.get("cy", h / 2.0)))
-    else:
-        fail("params", "expected params, focal_px, or focal_length_mm with sensor_width_mm")
-    # Image size differs from the calibration's: scale the pixel parameters.
+    w, h = doc.get("width", width), doc.get("height", height)
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (w, h)):
+        fail("width/height", f"expected positive integers (pixels), got {w!r} × {h!r}")
+    try:
+        model, params = _camera_params(doc, model, w, h)
+    except _CameraFileError as e:
+        fail(*e.args)
     if width and height and (width, height) != (w, h):
-        cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, w, h)
-        cam.params = list(params)
-        cam.rescale(width, height)
-        params, w, h = tuple(float(v) for v in cam.params), width, height
+        params = _fit_to_photos(model, params, (w, h), (width, height), source, warnings)
+        w, h = width, height
     return CameraPrior(model, w, h, params, origin, True)
+
+
+def _fit_to_photos(model: str, params, calib_wh: tuple[int, int], photo_wh: tuple[int, int], source: str,
+                   warnings: list[str] | None) -> tuple[float, ...]:
+    """A calibration of another size applied to the photos: scaled when the aspect is the same, else the
+    photos are taken as the centre crop of the scaled sensor (a 16:9 mode of a 4:3 sensor): f kept, the
+    principal point shifted, and a warning. Scaling each axis on its own would make the pixels
+    anisotropic (fx 2340, fy 1755), which no camera mode does. A photo in the other orientation is
+    refused: that is another camera, or a rotated one."""
+    import pycolmap
+
+    (cw, ch), (pw, ph) = calib_wh, photo_wh
+    if (cw >= ch) != (pw >= ph) and cw != ch and pw != ph:
+        raise InputError(f"camera file {source}: calibrated for {cw} × {ch} but the photos are {pw} × {ph} "
+                         "(the other orientation): give a calibration of this camera mode", code="bad_camera_file")
+    s = max(pw / cw, ph / ch)
+    cam = pycolmap.Camera.create_from_model_name(0, model, 1.0, cw, ch)
+    out = list(params)
+    crop = ((cw * s - pw) / 2.0, (ch * s - ph) / 2.0)
+    for i in cam.focal_length_idxs():
+        out[i] *= s
+    for i, off in zip(cam.principal_point_idxs(), crop):
+        out[i] = out[i] * s - off
+    if max(crop) > 0.5 and warnings is not None:
+        warnings.append(f"camera file {source}: calibrated for {cw} × {ch}, the photos are {pw} × {ph}: taken "
+                        f"as the sensor's centre crop (scaled by {s:.4g}, principal point shifted by "
+                        f"{crop[0]:.1f}, {crop[1]:.1f} px); give a calibration of this camera mode to be sure")
+    return tuple(float(v) for v in out)
 
 
 def camera_from_information(info: dict, width: int, height: int, model: str) -> CameraPrior | None:
@@ -659,7 +716,7 @@ def _camera_from_record(meta: fr.CameraMetadata, w: int, h: int, camera_file, ca
         except (json.JSONDecodeError, InputError) as e:
             warnings.append(f"metadata camera.calibration ignored: {e}")
     if camera_file is not None:
-        return load_camera_file(camera_file, w, h), cam_info
+        return load_camera_file(camera_file, w, h, warnings), cam_info
     if calib is not None:
         return calib, cam_info
     if cam_info and (c := camera_from_information(cam_info, w, h, camera_model)) is not None:
@@ -763,6 +820,11 @@ def from_image_folder(images_dir: str | Path, markers_file: str | Path | None = 
     layout = load_marker_layout(markers_file) if markers_file is not None else None
     warnings: list[str] = []
     records, camera, skipped = photos_in_folder(d, camera_file, camera_model, warnings, max_pixels)
+    if layout is None and not any(r.has_gps for r in records):
+        # correction.py would refuse the same after feature extraction and SfM: say it before any work.
+        raise InputError(f"images folder {str(d)!r}: no photo has a GPS position and no --markers were given, so "
+                         "nothing gives the map its scale or level; give --markers (with --attitude) or use "
+                         "photos with GPS", code="no_scale")
     if attitude_rpy_deg is None:
         att = AttitudeInput(0.0, 0.0, 0.0, None, None, None, "north", "none")
     else:
@@ -784,8 +846,11 @@ def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV", wa
     The camera: the file given, else what the first photo's EXIF/XMP says (`camera_from_photo`), else
     the default guess; how it was chosen is appended to `warnings`.
     """
-    if not d.is_dir():
+    if not d.exists():
         raise InputError(f"images folder {str(d)!r} does not exist", code="no_images")
+    if not d.is_dir():
+        raise InputError(f"--images {str(d)!r} is not a folder (give the folder the photos are in)",
+                         code="no_images")
     files = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     skipped, records = [], []
     for i, p in enumerate(files):
@@ -795,15 +860,24 @@ def photos_in_folder(d: Path, camera_file=None, camera_model: str = "OPENCV", wa
             continue
         records.append(_exif_record(p, i))
     if not records:
-        raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})",
-                         code="no_images", details={"skipped": skipped})
+        raise InputError(f"images folder {str(d)!r}: no usable photos ({', '.join(IMAGE_SUFFIXES)})"
+                         + _refused_text(skipped), code="no_images", details={"skipped": skipped})
     w, h = _image_size(d / records[0].name, max_pixels)
     notes = warnings if warnings is not None else []
     if camera_file is not None:
-        camera = load_camera_file(camera_file, w, h)
+        camera = load_camera_file(camera_file, w, h, notes)
     else:
         camera = camera_from_photo(d / records[0].name, w, h, camera_model, notes)
     return records, camera, skipped
+
+
+def _refused_text(skipped: list[dict], show: int = 3) -> str:
+    """": 5 photo(s) refused: a.jpg: why; b.jpg: why; c.jpg: why; 2 more" (all of them are in the report)."""
+    if not skipped:
+        return ""
+    text = "; ".join(f"{s['name']}: {s['reason']}" for s in skipped[:show])
+    more = f"; {len(skipped) - show} more (report.json)" if len(skipped) > show else ""
+    return f": {len(skipped)} photo(s) refused: {text}{more}"
 
 
 def _exif_record(path: Path, index: int) -> ImageRecord:

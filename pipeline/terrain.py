@@ -301,12 +301,22 @@ def region_slope(points_or_dem, polygon) -> RegionSlope:
     inside = points_in_polygon(pts[:, :2], polygon)
     sel = pts[inside]
     if len(sel) < 3:
-        raise ValueError(f"region_slope: only {len(sel)} point(s) inside the polygon")
+        raise ValueError(_too_few_inside(points_or_dem, len(sel)))
     (a, b, _), rms, _ = fit_plane(sel)
     normal = np.array([-a, -b, 1.0])
     normal /= np.linalg.norm(normal)
     return RegionSlope(math.degrees(math.atan(math.hypot(a, b))), math.degrees(math.atan2(b, -a)) % 360.0,
                        normal, int(len(sel)), rms)
+
+
+def _too_few_inside(points_or_dem, n: int) -> str:
+    """What to say of a region with fewer than three measured cells (or points): where the map is."""
+    if not isinstance(points_or_dem, Dem):
+        return f"region_slope: only {n} point(s) inside the polygon (three are needed)"
+    d = points_or_dem
+    rows, cols = d.shape
+    return (f"region slope: only {n} measured DEM cells inside the polygon (three are needed); the map spans "
+            f"x {d.x_max - rows * d.cell_m:.2f}..{d.x_max:.2f} m, y {d.y_max - cols * d.cell_m:.2f}..{d.y_max:.2f} m")
 
 
 def distance(a, b) -> float:

@@ -269,3 +269,162 @@ def test_an_unexpected_error_is_one_line_with_the_traceback_on_request(monkeypat
     monkeypatch.setenv("SLOPEMAP_DEBUG", "1")
     assert cli.main(["process", "x"]) == cli.EX_SOFTWARE
     assert "Traceback" in capsys.readouterr().err
+
+
+# -- a fresh user's mistakes (each one line, exit 1, before any work) -------------------------------
+
+def _folder_of(tmp_path: Path, n: int = 3, size=(120, 160)) -> Path:
+    d = tmp_path / "synth"
+    d.mkdir(exist_ok=True)
+    for i in range(n):
+        rng = np.random.default_rng(i)
+        cv2.imwrite(str(d / f"p{i}.jpg"), (rng.random((*size, 3)) * 255).astype(np.uint8))
+    return d
+
+
+@pytest.mark.parametrize("camera, words", [
+    ('{"width": 160, "height": 120, "focal_px": NaN}', ["focal_px", "finite"]),
+    ('{"width": 160, "height": 120, "opencv": {"fx": 1e400, "fy": 100, "cx": 80, "cy": 60}}', ["fx", "finite"]),
+    ('{"width": 160, "height": 120, "focal_px": "abc"}', ["focal_px", "number"]),
+    ('{"width": 160, "height": 120, "focal_length_mm": 3.6, "sensor_width_mm": 0}', ["sensor_width_mm", "positive"]),
+    ('{"width": 160, "height": 120, "focal_px": -100}', ["focal_px", "positive"]),
+    ('{"width": 160, "height": 120, "focal_px": 0}', ["focal_px", "positive"]),
+    ('{"width": true, "height": 120, "focal_px": 100}', ["width", "positive integers"]),
+    ('{"width": 160, "height": 120, "model": "PINHOLE", "params": [100, NaN, 80, 60]}', ["params", "finite"]),
+    ('{"width": 120, "height": 160, "focal_px": 100}', ["120 × 160", "160 × 120"]),
+])
+def test_a_camera_file_with_bad_values_is_one_line_naming_file_and_key(tmp_path, camera, words):
+    d = _folder_of(tmp_path)
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    (tmp_path / "cam.json").write_text(camera)
+    r = slopemap("process", "--images", d, "--markers", tmp_path / "markers.toml", "--attitude", "0,0,0",
+                 "--camera", tmp_path / "cam.json", "--out", tmp_path / "o")
+    line = assert_one_line_error(r, "camera file", "cam.json", *words)
+    assert "unexpected error" not in line
+
+
+def test_a_calibration_of_the_full_sensor_on_a_cropped_mode_keeps_f_and_shifts_the_centre():
+    """A 16:9 mode of a 4:3 sensor is its centre crop: same f, principal point moved, and said so."""
+    from slopemap.pipeline.source import camera_from_dict
+
+    doc = {"width": 4000, "height": 3000, "opencv": {"fx": 2340, "fy": 2340, "cx": 1999.5, "cy": 1499.5}}
+    notes: list[str] = []
+    cam = camera_from_dict(doc, "cam.json", 4000, 2250, warnings=notes)
+    fx, fy, cx, cy = cam.params[:4]
+    assert (cam.width, cam.height) == (4000, 2250) and fx == fy == 2340
+    assert cx == pytest.approx(2000) and cy == pytest.approx(1125)
+    assert len(notes) == 1 and "crop" in notes[0] and "4000 × 3000" in notes[0], notes
+    half = camera_from_dict(doc, "cam.json", 2000, 1125, warnings=notes)  # scaled and cropped
+    assert half.params[0] == half.params[1] == 1170 and half.params[3] == pytest.approx(562.5)
+
+
+@pytest.mark.parametrize("out", ["{file}", "{file}/sub", "/proc/slopemap-x"])
+def test_an_out_that_is_no_writable_folder_is_one_line(tmp_path, out):
+    d = _folder_of(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    out = out.format(file=tmp_path / "afile")
+    r = slopemap("process", "--images", d, "--out", out)
+    line = assert_one_line_error(r, "--out")
+    assert r.returncode == 1 and "unexpected error" not in line
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert_one_line_error(slopemap("process", "--images", empty, "--out", out), "--out")
+
+
+def test_a_record_and_a_folder_together_is_refused(tmp_path):
+    d = _folder_of(tmp_path)
+    (tmp_path / "g.mcap").write_bytes(b"")
+    assert_one_line_error(slopemap("process", tmp_path / "g.mcap", "--images", d, "--out", tmp_path / "o"),
+                          "not both")
+
+
+def test_images_naming_a_file_says_it_is_not_a_folder(tmp_path):
+    d = _folder_of(tmp_path)
+    assert_one_line_error(slopemap("process", "--images", d / "p0.jpg", "--out", tmp_path / "o"), "is not a folder")
+
+
+def test_an_empty_mcap_says_it_is_empty(tmp_path):
+    (tmp_path / "g.mcap").write_bytes(b"")
+    r = slopemap("process", tmp_path / "g.mcap", "--out", tmp_path / "o")
+    lines = [x for x in (r.stdout + r.stderr).splitlines() if x.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and "Traceback" not in r.stderr, (r.stdout, r.stderr)
+    assert "g.mcap" in lines[0] and not lines[0].rstrip().endswith(":") and "empty" in lines[0], lines
+
+
+def test_every_photo_refused_prints_the_reasons(tmp_path):
+    d = tmp_path / "bad"
+    d.mkdir()
+    for i in range(5):
+        (d / f"b{i}.jpg").write_bytes(b"not a photo %d" % i)
+    line = assert_one_line_error(slopemap("process", "--images", d, "--out", tmp_path / "o"), "no usable photos")
+    assert "5 photo(s) refused" in line and "b0.jpg: not an image" in line and "2 more" in line, line
+
+
+def test_photos_without_gps_and_no_markers_are_refused_before_any_work(tmp_path):
+    d = _folder_of(tmp_path)
+    r = slopemap("process", "--images", d, "--out", tmp_path / "o")
+    assert_one_line_error(r, "no_scale", "GPS", "--markers")
+    assert json.loads((tmp_path / "o" / "report.json").read_text())["failure"]["code"] == "no_scale"
+
+
+def test_a_failure_after_work_is_printed_once(tmp_path):
+    d = _folder_of(tmp_path)
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    r = slopemap("process", "--images", d, "--markers", tmp_path / "markers.toml", "--attitude", "0,0,0",
+                 "--out", tmp_path / "o")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    failures = [x for x in (r.stdout + r.stderr).splitlines() if "too_few_images" in x]
+    assert len(failures) == 1, (r.stdout, r.stderr)
+
+
+@pytest.mark.parametrize("setting, words", [
+    ("terrain.cell_m=-1", ["terrain.cell_m"]),
+    ("terrain.cell_m=0", ["terrain.cell_m"]),
+    ("features.max_num_features=0", ["features.max_num_features", "at least 1"]),
+    ("features.max_image_size=-5", ["features.max_image_size"]),
+    ("pairs.min_footprint_overlap=1.5", ["pairs.min_footprint_overlap", "0..1"]),
+    ("matching.max_ratio=-0.1", ["matching.max_ratio", "0..1"]),
+    ("mapper.num_threads=0", ["mapper.num_threads", "-1"]),
+    ("terrain.climb_limit_deg=95", ["terrain.climb_limit_deg"]),
+    ("features.first_octave=\"x\"", ["features.first_octave", "auto"]),
+    ("dense.max_disparities=0", ["dense.max_disparities"]),
+])
+def test_conf_values_out_of_range_are_one_line(tmp_path, setting, words):
+    d = _folder_of(tmp_path)
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    r = slopemap("process", "--images", d, "--markers", tmp_path / "markers.toml", "--attitude", "0,0,0",
+                 "--set", setting, "--out", tmp_path / "o")
+    assert_one_line_error(r, "bad_conf", *words)
+
+
+def test_random_bytes_for_a_dem_say_it_is_not_ours(tmp_path):
+    (tmp_path / "dem.npz").write_bytes(np.random.default_rng(0).bytes(4096))
+    line = assert_one_line_error(slopemap("measure", tmp_path, "--from", "0,0,0", "--to", "1,1,1"), "dem.npz")
+    assert "not a DEM written by slopemap" in line and "pickle" not in line, line
+
+
+def test_a_polygon_outside_the_map_gives_cells_and_the_extent(dem_dir):
+    line = assert_one_line_error(slopemap("measure", dem_dir, "--slope-region", "50,50;51,50;51,51"), "measure:")
+    assert "cells" in line and "point(s)" not in line and "-10" in line and "10" in line, line
+
+
+def test_a_self_intersecting_polygon_is_refused(dem_dir):
+    assert_one_line_error(slopemap("measure", dem_dir, "--slope-region", "0,0;10,10;10,0;0,10"), "measure:",
+                          "crosses itself")
+
+
+def test_measure_on_a_degraded_map_says_so(dem_dir):
+    (dem_dir / "report.json").write_text(json.dumps({"status": "degraded", "degraded": [
+        {"code": "no_markers", "reason": "scaled from GPS"}, {"code": "few_registered", "reason": "x"}]}))
+    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "5,-5")
+    assert r.returncode == 0 and "degraded" in r.stdout and "no_markers, few_registered" in r.stdout, r.stdout
+    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "5,-5", "--json")
+    assert json.loads(r.stdout)["degraded"] == ["no_markers", "few_registered"]
+
+
+def test_measure_on_a_failed_run_says_it_failed_and_why(tmp_path):
+    (tmp_path / "report.json").write_text(json.dumps({"status": "failed", "failure": {
+        "code": "too_few_images", "reason": "SfM could not start a model"}}))
+    line = assert_one_line_error(slopemap("measure", tmp_path, "--from", "0,0,0", "--to", "1,1,1"),
+                                 "failed", "too_few_images", "SfM could not start")
+    assert "run `slopemap process` first" not in line
