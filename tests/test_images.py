@@ -188,3 +188,18 @@ def test_real_dji_photos_with_mpf_previews_are_accepted():
     assert len(files) == 18
     assert [image_problem(f) for f in files] == [None] * 18
     assert {image_size(f) for f in files} == {(4000, 2250)}
+
+
+@pytest.mark.skipif(not BRIGHTON.is_dir(), reason="the real photos (../shared/data/brighton-beach) are not here")
+def test_a_truncated_dji_photo_is_called_a_truncated_jpeg(tmp_path):
+    """Pillow names a JPEG with MPF previews "MPO"; the user knows it as a JPEG (`slopemap process`)."""
+    data = sorted(BRIGHTON.glob("*.JPG"))[0].read_bytes()
+    assert image_problem(data[: len(data) // 3]).startswith("truncated JPEG")
+    d = tmp_path / "cut"
+    d.mkdir()
+    (d / "DJI_CUT.JPG").write_bytes(data[: len(data) // 3])
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", "--images", d, "--out", tmp_path / "o"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "DJI_CUT.JPG: truncated JPEG" in r.stderr and "MPO" not in r.stderr, r.stderr
