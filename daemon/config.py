@@ -359,8 +359,9 @@ def _validate_mavlink(m: MavlinkConfig, problems: list[str]) -> None:
     # 0 is MAV_COMP_ID_ALL (broadcast): a sender needs an id of its own.
     if not 1 <= m.component_id <= 255:
         problems.append(f"mavlink.component_id: must be within 1..255, got {m.component_id}")
-    if not 0 <= m.camera_component <= 255:
-        problems.append(f"mavlink.camera_component: must be within 0..255, got {m.camera_component}")
+    # 0 would address every component (MAV_COMP_ID_ALL): re-requests and FTP need the camera's own id.
+    if not 1 <= m.camera_component <= 255:
+        problems.append(f"mavlink.camera_component: must be within 1..255, got {m.camera_component}")
 
 
 def _validate_durations(cfg: Config, problems: list[str]) -> None:
@@ -477,7 +478,7 @@ def load_config(path: str | Path) -> Config:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(str(path), [f"not valid TOML: {e}"]) from e
     problems: list[str] = []
-    cfg = _resolve_paths(_parse(data, str(path), hashlib.sha256(raw).hexdigest(), problems), path.parent)
+    cfg = _resolve_paths(_parse(data, str(path), hashlib.sha256(raw).hexdigest(), problems), path.absolute().parent)
     problems += file_problems(cfg)
     if problems:
         raise ConfigError(str(path), problems)
@@ -504,6 +505,7 @@ def _zenoh_problems(cfg: Config) -> list[str]:
     must not hide a missing certificate)."""
     out = PublisherSettings.config_problems(dataclasses.replace(cfg, zenoh=dataclasses.replace(
         cfg.zenoh, command_token_file=None)))
+    out = [p for p in out if not p.startswith("zenoh.mode:")]  # `_validate` says it, zenoh on or off
     if cfg.zenoh.command_token_file is not None:
         try:
             read_command_token(cfg.zenoh.command_token_file)

@@ -271,8 +271,11 @@ def _camera_params(doc: dict, model: str, w: int, h: int) -> tuple[str, tuple[fl
     if isinstance(doc.get("opencv"), dict):
         # OpenCV convention (pixel centres at integers): COLMAP's principal point is 0.5 px larger.
         o = doc["opencv"]
-        return "OPENCV", (_positive(o, "fx"), _positive(o, "fy"), _finite(o, "cx") + 0.5, _finite(o, "cy") + 0.5,
-                          *(_finite(o, k, 0.0) for k in ("k1", "k2", "p1", "p2")))
+        try:
+            return "OPENCV", (_positive(o, "fx"), _positive(o, "fy"), _finite(o, "cx") + 0.5,
+                              _finite(o, "cy") + 0.5, *(_finite(o, k, 0.0) for k in ("k1", "k2", "p1", "p2")))
+        except _CameraFileError as e:
+            raise _CameraFileError(f"opencv.{e.args[0]}", e.args[1]) from None
     if "params" in doc:
         params = doc["params"]
         if not isinstance(params, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)

@@ -152,3 +152,21 @@ def test_load_config_raises_with_every_problem(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config(p)
     assert len(e.value.problems) == 3, e.value.problems
+
+
+def test_a_bad_zenoh_mode_is_reported_once(tmp_path):
+    found = problems(config(tmp_path, zenoh='enabled = true\nmode = "mesh"'))
+    assert [p for p in found if p.startswith("zenoh.mode")] == [found[0]] and len(found) == 1, found
+
+
+def test_missing_files_of_a_config_named_relatively_are_shown_resolved(tmp_path):
+    config(tmp_path, machine='marker_layout = "no-markers.toml"', images='camera_calibration = "no-camera.json"')
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "check-config", "slopemap.toml"],
+                       capture_output=True, text=True, timeout=deadline(60), cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert str(tmp_path / "no-markers.toml") in r.stderr and str(tmp_path / "no-camera.json") in r.stderr, r.stderr
+
+
+def test_camera_component_zero_is_refused_as_the_readme_says(tmp_path):
+    found = problems(config(tmp_path, mavlink='enabled = true\nurl = "udpin:127.0.0.1:14550"\ncamera_component = 0'))
+    assert len(found) == 1 and found[0].startswith("mavlink.camera_component:") and "1..255" in found[0], found
