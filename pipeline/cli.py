@@ -89,8 +89,9 @@ def _process_parser() -> argparse.ArgumentParser:
     ap.add_argument("--markers", help="marker layout TOML (overrides the record's); without one the map is "
                     "scaled and levelled from the photos' GPS and marked degraded")
     ap.add_argument("--attitude", help="machine ROLL,PITCH,YAW in degrees, R = Rz(yaw) Ry(pitch) Rx(roll)")
-    ap.add_argument("--camera", help="camera file (TOML/JSON: model, width, height, params); else the photos' "
-                    "EXIF/XMP focal length")
+    ap.add_argument("--camera", help="camera file (TOML/JSON: width, height and one of opencv = {fx, fy, cx, cy, "
+                    "k1, k2, p1, p2}, model + params, focal_px, or focal_length_mm + sensor_width_mm); else the "
+                    "photos' EXIF/XMP focal length")
     ap.add_argument("--climb-limit", type=float, help="machine climb limit [deg]")
     ap.add_argument("--conf", default="fast", help="preset: fast or accurate")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",

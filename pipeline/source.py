@@ -12,13 +12,19 @@ cross-check), yaw is the AHRS heading (magnetometer) when the samples carry a ma
 a refusal; a machine that moved between stationary stretches is a warning (`moved`), and the stretch
 covering most photos is used.
 
-Camera file (TOML or JSON) for `--camera`::
+Camera file (TOML or JSON; `--camera`, `images.camera_calibration`), the README's words::
 
-    model = "OPENCV"            # a COLMAP camera model
-    width = 1600
+    width = 1600                # pixels of the calibrated mode
     height = 1200
+    # then one of:
+    opencv = {fx = 1400.0, fy = 1400.0, cx = 799.5, cy = 599.5, k1 = 0.0, k2 = 0.0, p1 = 0.0, p2 = 0.0}
+    model = "OPENCV"            # a COLMAP camera model (default OPENCV), with
     params = [fx, fy, cx, cy, k1, k2, p1, p2]   # the model's COLMAP parameter order
-    # or, instead of params: focal_length_mm = 8.8, sensor_width_mm = 13.2 (principal point centred)
+    focal_px = 1400.0           # (cx, cy optional: centred)
+    focal_length_mm = 8.8       # with sensor_width_mm = 13.2 (principal point centred)
+
+Values must be finite, focal lengths positive. Photos of another size are the calibration's scaled
+centre crop (`_fit_to_photos`).
 """
 
 from __future__ import annotations
