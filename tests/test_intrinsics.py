@@ -20,6 +20,7 @@ from PIL.TiffImagePlugin import IFDRational
 from slopemap.core import flight_record as fr
 from slopemap.core.exif import parse_photo_meta, read_photo_meta, with_gps_exif
 from slopemap.pipeline.intrinsics import focal_35mm_px, focal_from_photo, sensor_width_mm
+from slopemap.pipeline.errors import InputError
 from slopemap.pipeline.source import _camera_from_record, from_image_folder, photos_in_folder
 
 
@@ -142,10 +143,13 @@ def test_folder_priority_camera_file_then_exif_then_default(tmp_path):
     _, cam, _ = photos_in_folder(d, camfile)
     assert (cam.source, cam.focal_px) == ("camera_file", 300.0)
     bare = _folder(tmp_path / "b", _jpeg())
-    flight = from_image_folder(bare)
-    assert flight.camera.source == "default" and flight.camera.focal_px == pytest.approx(480.0)
-    assert flight.layout is None and flight.attitude.source == "none"
-    assert any("guessed" in w for w in flight.warnings)
+    notes = []
+    _, cam, _ = photos_in_folder(bare, None, "OPENCV", notes)
+    assert cam.source == "default" and cam.focal_px == pytest.approx(480.0)
+    assert any("guessed" in w for w in notes)
+    with pytest.raises(InputError, match="no photo has a GPS position") as e:  # nothing would scale the map
+        from_image_folder(bare)
+    assert e.value.code == "no_scale"
 
 
 def test_record_priority_camera_information_before_exif(tmp_path):
