@@ -19,8 +19,8 @@ from PIL.TiffImagePlugin import IFDRational
 
 from slopemap.core import flight_record as fr
 from slopemap.core.exif import parse_photo_meta, read_photo_meta, with_gps_exif
-from slopemap.pipeline.intrinsics import focal_35mm_px, focal_from_photo, sensor_width_mm
 from slopemap.pipeline.errors import InputError
+from slopemap.pipeline.intrinsics import focal_35mm_px, focal_from_photo, sensor_width_mm
 from slopemap.pipeline.source import _camera_from_record, from_image_folder, photos_in_folder
 
 
