@@ -65,9 +65,10 @@ _BASE: dict[str, Any] = {
     "camera": {
         # Model used when intrinsics are estimated; OPENCV when a calibration gives k1,k2,p1,p2.
         "model": "OPENCV",
-        # A calibration (camera file, the record's, DJI XMP) or CAMERA_INFORMATION gives f: kept fixed
-        # in BA unless refine_known is set. A nominal EXIF focal is fixed too when nothing observes the
-        # vertical stretch it trades with (no markers, photos at one height): `focal.focal_policy`.
+        # A calibration (camera file, the record's, DJI XMP) gives f: kept fixed in BA unless
+        # refine_known is set. A nominal focal (EXIF, CAMERA_INFORMATION: the marked lens value) is
+        # refined where markers or two flying heights check the vertical stretch it trades with, and
+        # fixed otherwise: `focal.focal_policy`.
         "refine_known": False,
     },
     "gravity_stretch": {

@@ -23,14 +23,19 @@ import numpy as np
 from . import correct
 from .correct import MarkerFit, Sim3
 
-__all__ = ["FocalCheck", "FocalPolicy", "NOMINAL_FOCAL_SIGMA", "StretchDecision", "apply_stretch", "focal_policy", "focal_slope_error",
+__all__ = ["FocalCheck", "FocalPolicy", "NOMINAL_FOCAL_SIGMA", "NOMINAL_SOURCES", "StretchDecision", "apply_stretch", "focal_policy", "focal_slope_error",
            "ground_decision", "marker_decision", "priors_check"]
 
-NOMINAL_FOCAL_SIGMA = {"exif_sensor_table": 0.025, "exif_focal_plane": 0.025, "exif_35mm": 0.03}
+NOMINAL_FOCAL_SIGMA = {"exif_sensor_table": 0.025, "exif_focal_plane": 0.025, "exif_35mm": 0.03,
+                       "camera_information": 0.025}
 """1σ relative error of a nominal focal length. A lens's marked focal length is a design value: ISO 517
 lets the real one differ by up to ±5 %, and consumer drone lenses measured against their EXIF value
 (e.g. OpenDroneMap's calibrations) sit within 2–3 %; FocalLengthIn35mmFilm adds its integer rounding
-(up to ±2.5 % at 20 mm), hence 3 %. A calibration counts as exact here (its own error is far smaller)."""
+(up to ±2.5 % at 20 mm), hence 3 %. MAVLink CAMERA_INFORMATION carries the same marked focal length
+and sensor size, so it is nominal too. A calibration counts as exact here (its own error is far smaller)."""
+
+NOMINAL_SOURCES = frozenset(NOMINAL_FOCAL_SIGMA)
+"""Camera priors that are a lens's marked value, not a calibration, whatever `CameraPrior.known` says."""
 
 
 @dataclass(frozen=True)
@@ -48,10 +53,10 @@ def focal_policy(source: str, known: bool, has_layout: bool, prior_heights_m, co
     """Decided before SfM, from the camera prior and the photos' GPS/baro heights alone.
 
     * ``mapper.ba_refine_focal_length`` false: fixed.
-    * A calibration or the camera's own value (`known`: camera file, the record's calibration, DJI XMP
-      calibrated focal, CAMERA_INFORMATION): fixed, unless ``camera.refine_known``.
+    * A calibration (`known`: camera file, the record's calibration, DJI XMP calibrated focal): fixed,
+      unless ``camera.refine_known``.
     * The 1.2 × long-side guess (source "default"): refined (it is only a start).
-    * A nominal EXIF focal: nadir photos cannot tell a focal error from a vertical stretch of the map;
+    * A nominal focal (EXIF, or MAVLink CAMERA_INFORMATION's marked lens value): nadir photos cannot tell a focal error from a vertical stretch of the map;
       bundle adjustment then moves the focal freely (+28 % on brighton's 18 photos) and nothing shows
       it. It is refined only when that stretch is observable — a marker layout is given (the markers'
       heights measure it) or the photos' prior heights span at least
@@ -59,7 +64,7 @@ def focal_policy(source: str, known: bool, has_layout: bool, prior_heights_m, co
     """
     if not conf["mapper"]["ba_refine_focal_length"]:
         return FocalPolicy(True, "mapper.ba_refine_focal_length is false")
-    if known:
+    if known and source not in NOMINAL_SOURCES:
         if conf["camera"]["refine_known"]:
             return FocalPolicy(False, f"a calibration ({source}), refined because camera.refine_known is set")
         return FocalPolicy(True, f"a calibration ({source}): kept as given (camera.refine_known is false)")
@@ -158,7 +163,7 @@ def focal_slope_error(sfm_camera: dict, climb_limit_deg: float, priors: dict | N
     for a vertical stretch that nothing measured.
     """
     fixed, source = bool(sfm_camera.get("focal_fixed")), (sfm_camera.get("prior") or {}).get("source")
-    known = bool((sfm_camera.get("prior") or {}).get("known"))
+    known = bool((sfm_camera.get("prior") or {}).get("known")) and source not in NOMINAL_SOURCES
     k, why = None, None
     if fixed and known:
         k, why = 0.0, f"focal held at its calibration ({source})"

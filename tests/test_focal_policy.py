@@ -15,7 +15,7 @@ FLAT = [50.0, 50.2, 49.9, 50.3]
 TWO_LEVELS = [30.0, 30.1, 45.0, 45.2]
 
 
-@pytest.mark.parametrize("source", ["camera_file", "calibration", "xmp", "camera_information"])
+@pytest.mark.parametrize("source", ["camera_file", "calibration", "xmp"])
 def test_a_calibration_is_held_fixed_by_default(source):
     conf = get_conf("fast")
     assert conf["camera"]["refine_known"] is False
@@ -23,6 +23,17 @@ def test_a_calibration_is_held_fixed_by_default(source):
     assert p.fixed and source in p.reason
     conf["camera"]["refine_known"] = True
     assert not focal_policy(source, True, False, TWO_LEVELS, conf).fixed
+
+
+def test_camera_information_is_a_nominal_lens_value_not_a_calibration():
+    """MAVLink CAMERA_INFORMATION gives the marked focal length and sensor size: refined where the
+    markers or two flying heights check the vertical scale (the simulated cameras report theirs 2 % off)."""
+    conf = get_conf("fast")
+    assert not focal_policy("camera_information", True, True, FLAT, conf).fixed
+    assert not focal_policy("camera_information", True, False, TWO_LEVELS, conf).fixed
+    assert focal_policy("camera_information", True, False, FLAT, conf).fixed
+    fe = focal_slope_error({"focal_fixed": True, "prior": {"source": "camera_information", "known": True}}, 20.0)
+    assert fe["stretch_pct"] == pytest.approx(100 * NOMINAL_FOCAL_SIGMA["camera_information"])
 
 
 def test_a_nominal_exif_focal_is_fixed_only_when_the_stretch_is_not_observable():
