@@ -186,7 +186,12 @@ def test_no_layout_marker_seen_maps_from_gps_as_degraded(processed, tiny, tmp_pa
     assert "from the photos' GPS" in report["frames"]["W"] and "take-off" in report["frames"]["W"]
     assert "take-off" in report["products"]["dem"]["bands"][0]
     assert any("attitude (imu) was not used" in w for w in report["warnings"])
-    assert deg["expected_slope_error_deg"] is not None and deg["focal_slope_error_deg"] is not None
+    # The simulated camera's CAMERA_INFORMATION focal is a nominal lens value (2 % off): refined because a
+    # layout was given, and with none of its markers seen nothing checked the vertical scale, so the
+    # stated slope error says the height stretch is unknown instead of a figure it cannot back.
+    assert report["sfm"]["camera"]["focal_fixed"] is False
+    assert deg["focal_slope_error_deg"] is None and deg["expected_slope_error_deg"] is None
+    assert "height stretch is unknown" in deg["reason"]
 
 
 def test_a_given_attitude_without_a_marker_seen_keeps_the_georeference(processed, tiny, tmp_path):
