@@ -195,30 +195,24 @@ def fly_quirky_camera(tmp_path: Path, quirks: CameraQuirks, n: int = 9, until: s
     return mission, holder[0], daemon
 
 
-def test_padded_photos_from_a_camera_counting_from_1_with_bare_names_all_arrive_byte_identical(tmp_path):
-    quirks = CameraQuirks(index_base=1, file_url_form="bare", pad_every=3)
-    mission, uav, daemon = fly_quirky_camera(tmp_path, quirks)
-    [(fid, state, _)], caps = flight_rows(tmp_path)
-    assert state == "recorded"
-    assert [(i, s) for i, s, _, _ in caps] == [(i, "done") for i in range(1, len(mission.captures) + 1)]
-    padded = 0
-    for c in mission.captures:
-        served = uav.served_photo(c.name)
-        [local] = [Path(p) for _, _, p, _ in caps if p.endswith(c.name)]
-        assert local.read_bytes() == served  # the trailer kept, byte for byte
-        padded += len(served) > len(c.data)
-    assert padded == len(mission.captures) // 3
-    assert trouble(daemon.log()) == []
+# Padded photos, indexes from 1 and bare names: flown through the pipeline in test_camera_quirks_map.py.
 
 
-def test_http_urls_are_downloaded_from_the_cameras_web_server(tmp_path):
-    mission, uav, daemon = fly_quirky_camera(tmp_path, CameraQuirks(file_url_form="http"), n=5)
+def test_http_urls_are_downloaded_and_a_counted_failed_shot_is_not_taken_not_failed(tmp_path):
+    """One flight, two quirks: a camera with a web server whose count also counts a failed shot."""
+    quirks = CameraQuirks(file_url_form="http", count_failed_shots=1)
+    mission, uav, daemon = fly_quirky_camera(tmp_path, quirks, n=4)
     _, caps = flight_rows(tmp_path)
-    assert [s for _, s, _, _ in caps] == ["done"] * 5
+    assert [(i, s) for i, s, _, _ in caps] == [(0, "done"), (1, "done"), (2, "done"), (3, "done"), (4, "not_taken")]
     for c in mission.captures:
-        [local] = [Path(p) for _, _, p, _ in caps if p.endswith(c.name)]
+        [local] = [Path(p) for _, _, p, _ in caps if p and p.endswith(c.name)]
         assert local.read_bytes() == c.data
-    assert uav._http.requests >= 5 and trouble(daemon.log()) == []
+    assert uav._http.requests >= 4
+    log = daemon.log()
+    assert "event=photo.not_taken" in log and "image_index=4" in log
+    assert any("event=flight.images_complete" in line and "failed=0" in line and "not_taken=1" in line
+               for line in log.splitlines()), log
+    assert trouble(log) == []
 
 
 def test_empty_urls_are_found_by_the_cameras_numbering(tmp_path):
@@ -227,18 +221,6 @@ def test_empty_urls_are_found_by_the_cameras_numbering(tmp_path):
     assert [s for _, s, _, _ in caps] == ["done"] * 6, caps
     by_index = {i: Path(p).read_bytes() for i, _, p, _ in caps}
     assert [by_index[i + 1] for i in range(6)] == [c.data for c in mission.captures]  # each the right photo
-
-
-def test_a_counted_failed_shot_is_not_taken_not_failed(tmp_path):
-    quirks = CameraQuirks(count_failed_shots=1)
-    mission, uav, daemon = fly_quirky_camera(tmp_path, quirks, n=4)
-    _, caps = flight_rows(tmp_path)
-    assert [(i, s) for i, s, _, _ in caps] == [(0, "done"), (1, "done"), (2, "done"), (3, "done"), (4, "not_taken")]
-    log = daemon.log()
-    assert "event=photo.not_taken" in log and "image_index=4" in log
-    assert any("event=flight.images_complete" in line and "failed=0" in line and "not_taken=1" in line
-               for line in log.splitlines()), log
-    assert trouble(log) == []
 
 
 def test_arming_5_s_on_the_ground_is_recorded_ground_only_and_never_processed(tmp_path):

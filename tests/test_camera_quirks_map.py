@@ -5,6 +5,7 @@ maps with every photo, through the real daemon, its photo retrieval and its pipe
 import json
 import sqlite3
 import time
+from pathlib import Path
 
 import pytest
 
@@ -52,6 +53,11 @@ def test_a_padding_camera_counting_from_1_with_bare_names_maps_with_every_photo(
     [(fid, state)] = db.execute("SELECT id, state FROM flights").fetchall()
     statuses = [s for (s,) in db.execute("SELECT status FROM captures ORDER BY image_index")]
     assert statuses == ["done"] * n
+    # Every photo as the camera served it, the trailer after the end marker kept byte for byte.
+    paths = {Path(p).name: Path(p) for (p,) in db.execute("SELECT local_path FROM captures")}
+    for c in mission.captures:
+        [local] = [q for name, q in paths.items() if name.endswith(c.name)]
+        assert local.read_bytes() == uav.served_photo(c.name)
     indexes = [i for (i,) in db.execute("SELECT image_index FROM captures ORDER BY image_index")]
     assert indexes == list(range(1, n + 1))
     report = json.loads((tmp_path / "data" / "flights" / fid / "report.json").read_text())
