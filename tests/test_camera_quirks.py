@@ -15,6 +15,7 @@ from slopemap.drivers.mavlink.telemetry import CameraCaptureStatus, CameraImageC
 from slopemap.drivers.sim.faults import CameraQuirks
 from slopemap.drivers.sim.uav import SimulatedUav, ground_arming_mission, survey_mission
 
+from harness.config import uav_config
 from harness.daemon import Daemon
 from harness.net import free_udp_port
 from harness.shared_data import shared_file
@@ -123,30 +124,10 @@ def test_a_flight_resumed_in_the_air_after_a_restart_is_not_ground_only():
 
 
 # -- through the real daemon ---------------------------------------------------------------------
-def quirk_config(tmp_path: Path, port: int, *, pipeline: bool) -> Path:
-    cfg = tmp_path / "slopemap.toml"
-    cfg.write_text(f"""
-[site]
-name = "quirks"
-[storage]
-data_dir = "{tmp_path / 'data'}"
-min_free_mib = 1
-flush_interval_s = 0.5
-[imu]
-enabled = false
-[mavlink]
-enabled = true
-url = "udpin:127.0.0.1:{port}"
-[pipeline]
-enabled = {"true" if pipeline else "false"}
-""")
-    return cfg
-
-
 def run_daemon(tmp_path: Path, until: str, fly, *, pipeline: bool = False, timeout: float = 120.0) -> Daemon:
     """The daemon, `fly(port)` against it (in a thread), until a log line with `until`; stopped cleanly."""
     port = free_udp_port()
-    daemon = Daemon(quirk_config(tmp_path, port, pipeline=pipeline))
+    daemon = Daemon(uav_config(tmp_path, port, pipeline=pipeline))
     flying = None
     try:
         assert daemon.wait_for("event=daemon.ready"), daemon.log()

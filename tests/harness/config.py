@@ -14,8 +14,9 @@ def write_config(tmp_path: Path, link: Path, imu_extra: str = "", **storage) -> 
     return cfg
 
 
-def uav_config(tmp_path: Path, port: int, extra: str = "") -> Path:
-    """A config listening for a UAV's MAVLink on UDP `port`, with the IMU and the pipeline off."""
+def uav_config(tmp_path: Path, port: int, extra: str = "", *, pipeline: bool = False) -> Path:
+    """A config listening for a UAV's MAVLink on UDP `port`, with the IMU off and the pipeline off
+    unless `pipeline` (flights that must prove they are never processed need it on)."""
     cfg = tmp_path / "slopemap.toml"
     cfg.write_text(f"""
 [site]
@@ -30,7 +31,7 @@ enabled = false
 enabled = true
 url = "udpin:127.0.0.1:{port}"
 [pipeline]
-enabled = false      # these photos are random bytes; the pipeline has its own end-to-end tests
+enabled = {"true" if pipeline else "false"}      # off: these photos are random bytes; the pipeline has its own tests
 {extra}
 """)
     return cfg
