@@ -40,7 +40,13 @@ def test_a_second_daemon_on_one_config_is_refused_and_the_first_records_every_fr
         refusal = [l for l in second.lines if "daemon.start_failed" in l]
         assert len(refusal) == 1 and f"pid {first.proc.pid}" in refusal[0], second.log()
         assert "Traceback" not in second.log() and "imu.connected" not in second.log()
-        time.sleep(1.5)  # the first goes on recording after the refusal
+        # The first goes on recording after the refusal: wait for 250 more frames from the device
+        # (a condition, not a fixed sleep: a busy machine starts the daemons slower).
+        target = sim.frames_written + 250
+        deadline = time.monotonic() + 60
+        while sim.frames_written < target and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert sim.frames_written >= target, (sim.frames_written, target)
         sim.pause()
         time.sleep(0.5)
         assert first.terminate() == 0, first.log()
