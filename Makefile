@@ -18,7 +18,7 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/slopemap demo
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra -n 2 --dist loadgroup
 
 bench: $(VENV)/.installed
 	$(PY) bench/recorder.py

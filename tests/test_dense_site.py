@@ -11,25 +11,16 @@ import json
 import numpy as np
 import pytest
 
-from harness.simrecord import write_sim_flight_record
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 
 
-@pytest.fixture(scope="module")
-def tiny_processed(tmp_path_factory):
-    from slopemap.drivers.sim.site.scenario import load_scenario
-    from slopemap.drivers.sim.site.site import Site
-    from slopemap.pipeline.process import process_record
-
-    site = Site(load_scenario("tiny"), workers=2)
-    d = tmp_path_factory.mktemp("tiny-site")
-    site.write(d)
-    rec = write_sim_flight_record(site, d, tmp_path_factory.mktemp("rec") / "flight.mcap")
-    out = tmp_path_factory.mktemp("out")
-    report = process_record(rec, out, "fast")
-    return report, out, d
+@pytest.fixture
+def tiny_processed(processed, tiny):
+    """(report, output folder, site folder) of the session's processed `tiny` flight (conftest)."""
+    report, out, _, _ = processed
+    return report, out, tiny[1]
 
 
 def test_tiny_dense_points_lie_on_the_true_terrain(tiny_processed):

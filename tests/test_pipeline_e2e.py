@@ -18,29 +18,6 @@ from harness.simrecord import write_sim_flight_record
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    from slopemap.drivers.sim.site.scenario import load_scenario
-    from slopemap.drivers.sim.site.site import Site
-
-    site = Site(load_scenario("tiny"), workers=2)
-    d = tmp_path_factory.mktemp("tiny-site")
-    site.write(d)
-    return site, d
-
-
-@pytest.fixture(scope="module")
-def processed(tiny, tmp_path_factory):
-    from slopemap.pipeline.process import process_record
-
-    site, d = tiny
-    rec = write_sim_flight_record(site, d, tmp_path_factory.mktemp("rec") / "flight.mcap")
-    out = tmp_path_factory.mktemp("out")
-    stages = []
-    report = process_record(rec, out, "fast", progress=lambda s, f, m: stages.append((s, f)))
-    return report, out, rec, stages
-
-
 def _reuse_sfm(src_out: Path, dst_out: Path) -> None:
     """Seed a new output folder with the SfM of an earlier run (same photos, same conf)."""
     (dst_out / "work").mkdir(parents=True, exist_ok=True)
