@@ -288,11 +288,11 @@ def _print_measurement(result: dict) -> None:
 
 
 def main_measure(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="slopemap measure", description="Distances and slopes on a processed map ({W}).")
+    ap = argparse.ArgumentParser(prog="slopemap measure", description="Distances and slopes on a processed map ({W}: x east, y north, z up, metres).")
     ap.add_argument("dir", help="output folder of `slopemap process`")
-    ap.add_argument("--from", dest="a", help="X,Y[,Z] in {W} metres (Z from the DEM when left out)")
+    ap.add_argument("--from", dest="a", help="X,Y[,Z] in {W} metres, x east, y north (Z from the DEM when left out)")
     ap.add_argument("--to", dest="b", help="X,Y[,Z]")
-    ap.add_argument("--slope-region", help='polygon "x1,y1;x2,y2;x3,y3;..." in {W} metres')
+    ap.add_argument("--slope-region", help='polygon "x1,y1;x2,y2;x3,y3;..." in {W} metres (x east, y north)')
     ap.add_argument("--json", action="store_true", help="print JSON")
     args = ap.parse_args(join_negative_values(argv))
     try:

@@ -4,8 +4,12 @@ Pure maths on numpy arrays (OpenSfM style), tested with exact answers; only
 `apply_to_reconstruction`, `apply_sim3_to_reconstruction` and `stretch_reconstruction_vertical` touch a
 pycolmap object (and import pycolmap, so the maths loads without it).
 
-Frames: {O} the SfM model (arbitrary similarity), {R} the machine (marker layout), {W} world with z up
-against gravity. A map point is ``x_W = M · (s R x_O + t)`` with ``M = T(t_W) Rz(γ) Ry(β) Rx(α)``.
+Frames: {O} the SfM model (arbitrary similarity), {R} the machine (marker layout), {W} world
+east-north-up (x east, y north, z up against gravity). A map point is ``x_W = M · (s R x_O + t)`` with
+``M = T(t_W) Rz(γ) Ry(β) Rx(α)``; γ is the machine's yaw counter-clockwise from east, i.e. 90° plus
+the yaw from north that the IMU and the report give (`yaw_from_north_to_enu`). Which north: the
+photos' GPS where there is any (`fit_heading`), else the magnetometer with the declination
+(`declination_deg`), decided in `decide_north`.
 """
 
 from __future__ import annotations
@@ -29,6 +33,13 @@ __all__ = [
     "apply_sim3_to_reconstruction",
     "apply_to_reconstruction",
     "attitude_matrix",
+    "HeadingFit",
+    "North",
+    "declination_deg",
+    "decide_north",
+    "fit_heading",
+    "yaw_before_gps",
+    "yaw_from_north_to_enu",
     "GpsFit",
     "compose_world_from_model",
     "estimate_gps_sim3",
@@ -138,7 +149,7 @@ def _horizontal_scatter(g: np.ndarray) -> np.ndarray:
 
 def estimate_gps_sim3(names: list[str], centres_o, priors_w, *, min_images: int = 3, threshold_m: float = 2.0,
                       iterations: int = 3, sigma_floor_m: tuple[float, float] = (0.0, 0.0)) -> GpsFit:
-    """Robust similarity from camera centres {O} to GPS positions {W} (x north, y west, z up), with its error.
+    """Robust similarity from camera centres {O} to GPS positions {W} (east-north-up), with its error.
 
     Umeyama on all pairs, then again on those within ``max(threshold_m, 3 × 1.4826 × MAD)`` of the fit,
     `iterations` times (a photo whose GPS jumped leaves the fit). Expected errors, 1σ, from the inlier
@@ -706,3 +717,186 @@ def estimate_marker_vertical_stretch(mapped_w: np.ndarray, layout_w: np.ndarray)
     sigma2 = f0 / dof
     k_std = math.sqrt(2.0 * sigma2 / curv) if curv > 0 else float("inf")
     return float(k), float(k_std)
+
+
+# -- north ------------------------------------------------------------------------------------------
+
+DEFAULT_LEVER_ARM_M = 0.1
+"""GNSS antenna to camera centre on a small UAV: a decimetre, unknown in direction."""
+WMM_SIGMA_DEG = 0.5
+"""The World Magnetic Model's own declination error at mid latitudes (its stated 1σ is ~0.4°)."""
+MACHINE_DISTURBANCE_SIGMA_DEG = 5.0
+"""What a steel machine's field can do to a compass on it, unmeasured: several degrees."""
+
+
+def yaw_from_north_to_enu(yaw_from_north_deg: float) -> float:
+    """The yaw about z counter-clockwise from east ({W}'s x) of a heading given counter-clockwise from north.
+
+    The AHRS, the simulator and the report give yaw from north (NWU); in east-north-up a machine facing
+    north has its x axis along +y, a turn of 90°."""
+    return float(yaw_from_north_deg) + 90.0
+
+
+@dataclass(frozen=True)
+class HeadingFit:
+    """A 2D rigid fit of map positions to GPS positions: ``gps ≈ Rz(rotation) map + offset`` (horizontal)."""
+
+    rotation_deg: float
+    """Counter-clockwise turn about z that takes the map's horizontal axes onto east/north."""
+    offset_m: np.ndarray
+    """(east, north) of the map's origin in the GPS frame, after the turn."""
+    sigma_deg: float
+    """1σ of `rotation_deg`: the residual noise over the positions' spread, and the lever arm."""
+    residual_rms_m: float
+    inliers: int
+    used: int
+    spread_m: float
+
+    def to_json_dict(self) -> dict:
+        return {"rotation_deg": self.rotation_deg, "offset_m": [float(v) for v in self.offset_m],
+                "sigma_deg": self.sigma_deg, "residual_rms_m": self.residual_rms_m, "inliers": self.inliers,
+                "photos": self.used, "spread_m": self.spread_m}
+
+
+def _rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray]:
+    """(angle rad, offset): the least-squares ``b ≈ R(angle) a + offset`` (2D Kabsch: one atan2)."""
+    am, bm = a.mean(axis=0), b.mean(axis=0)
+    p, q = a - am, b - bm
+    ang = math.atan2(float(np.sum(p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0])), float(np.sum(p * q)))
+    c, s = math.cos(ang), math.sin(ang)
+    return ang, bm - np.array([[c, -s], [s, c]]) @ am
+
+
+def fit_heading(map_xy, gps_xy, *, threshold_m: float = 2.0, iterations: int = 3,
+                lever_arm_m: float = DEFAULT_LEVER_ARM_M, min_points: int = 3) -> HeadingFit:
+    """Turn about z between camera centres in a levelled, metric map and their local GPS east/north.
+
+    Scale and level are the map's own (markers and IMU); only the heading and the horizontal offset are
+    fitted, on all pairs and then `iterations` times on those within ``max(threshold_m, median + 3 ×
+    1.4826 × MAD)`` of the fit (a photo whose GPS jumped leaves it). 1σ of the angle: noise σ per axis
+    on N positions at RMS distance ρ from their centroid gives ``σ_θ = σ / (ρ √N)`` (σ from the inlier
+    residuals, 3 parameters taken off); an unknown lever arm ℓ between the antenna and the camera
+    centre turns with the UAV's heading and can bias the angle by up to ``ℓ / ρ``, added in quadrature.
+    ValueError with fewer than `min_points` pairs, or positions that do not spread (a turn needs a lever).
+    """
+    a = np.asarray(map_xy, dtype=float).reshape(-1, 2)
+    b = np.asarray(gps_xy, dtype=float).reshape(-1, 2)
+    if len(a) < min_points or len(a) != len(b):
+        raise ValueError(f"only {len(a)} photos with both a map position and GPS (at least {min_points} needed)")
+    keep = np.ones(len(a), dtype=bool)
+    for _ in range(max(1, iterations)):
+        ang, off = _rigid_2d(a[keep], b[keep])
+        r = np.linalg.norm(b - _turn(a, ang) - off, axis=1)
+        med = float(np.median(r[keep]))
+        keep = r <= max(threshold_m, med + 3.0 * 1.4826 * float(np.median(np.abs(r[keep] - med))))
+        if keep.sum() < min_points:
+            raise ValueError(f"only {int(keep.sum())} photos agree with their GPS positions (at least {min_points})")
+    ang, off = _rigid_2d(a[keep], b[keep])
+    res = b[keep] - _turn(a[keep], ang) - off
+    n = int(keep.sum())
+    rho = float(np.sqrt(np.mean(np.sum((a[keep] - a[keep].mean(axis=0)) ** 2, axis=1))))
+    if rho < 1e-3:
+        raise ValueError("the photos' positions do not spread horizontally: no heading can be fitted")
+    sigma = float(np.sqrt(np.sum(res ** 2) / max(1.0, 2.0 * n - 3.0)))
+    sig = math.hypot(sigma / (rho * math.sqrt(n)), lever_arm_m / rho)
+    return HeadingFit(math.degrees(ang), off, math.degrees(sig), float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))),
+                      n, len(a), rho)
+
+
+def _turn(xy: np.ndarray, ang: float) -> np.ndarray:
+    c, s = math.cos(ang), math.sin(ang)
+    return xy @ np.array([[c, -s], [s, c]]).T
+
+
+def declination_deg(lat_deg: float, lon_deg: float, height_m: float, decimal_year: float) -> float:
+    """Magnetic declination (east positive, degrees) from the World Magnetic Model (`pygeomag`).
+
+    A date outside the model's five-year span is allowed (the secular variation extrapolated; a
+    fraction of a degree per year) rather than refusing a map."""
+    from pygeomag import GeoMag
+
+    r = GeoMag().calculate(glat=float(lat_deg), glon=float(lon_deg), alt=float(height_m) / 1000.0,
+                           time=float(decimal_year), allow_date_outside_lifespan=True)
+    return float(r.d)
+
+
+@dataclass(frozen=True)
+class North:
+    """Where {W}'s y axis points and how the machine's yaw stands against true north."""
+
+    label: str
+    """The georeference's ``north``: "true north (GPS)", "true north (magnetometer + declination)",
+    "magnetic north", "machine heading", "given (by hand)"."""
+    source: str
+    """"gps", "magnetometer+declination", "magnetometer", "machine", "given"."""
+    sigma_deg: float | None
+    yaw_deg: float
+    """The machine's yaw from {W}'s y axis (counter-clockwise), what M is built with (+ 90°)."""
+    magnetic_yaw_deg: float | None = None
+    declination_deg: float | None = None
+    heading: HeadingFit | None = None
+    note: str = ""
+
+    @property
+    def true(self) -> bool:
+        return self.label.startswith("true north")
+
+    @property
+    def disturbance_deg(self) -> float | None:
+        """Measured compass error of the machine: GPS true heading − (magnetic heading + declination).
+
+        Headings clockwise (compass); with yaws counter-clockwise that is (mag yaw − decl) − true yaw."""
+        if self.source != "gps" or self.magnetic_yaw_deg is None or self.declination_deg is None:
+            return None
+        return _wrap180(self.magnetic_yaw_deg - self.declination_deg - self.yaw_deg)
+
+    def to_json_dict(self) -> dict:
+        """The report's ``attitude`` north fields (added to the IMU's attitude)."""
+        ym = _wrap180(self.yaw_deg) if math.isfinite(self.yaw_deg) else None
+        yt = ym if self.true else None
+        d = {"north_source": self.label, "north_sigma_deg": self.sigma_deg, "yaw_true_deg": yt,
+             "heading_true_deg": None if yt is None else (-yt) % 360.0, "yaw_map_deg": ym,
+             "yaw_magnetic_deg": self.magnetic_yaw_deg, "declination_deg": self.declination_deg,
+             "magnetic_disturbance_deg": self.disturbance_deg}
+        if self.heading is not None:
+            d["gps_heading_fit"] = self.heading.to_json_dict()
+        if self.note:
+            d["north_note"] = self.note
+        return d
+
+
+def _wrap180(deg: float) -> float:
+    return (float(deg) + 180.0) % 360.0 - 180.0
+
+
+def decide_north(yaw_deg: float, yaw_reference: str, declination: float | None,
+                 heading: HeadingFit | None) -> North:
+    """North for a marker-corrected map, best first: the GPS heading fit (`heading`, found with the map
+    turned by the yaw below), else the magnetometer yaw less the declination, else what the yaw is.
+
+    `yaw_deg` is the IMU's yaw from its reference (magnetic north for "north"); `declination` None
+    when the site's position is unknown."""
+    mag = float(yaw_deg) if yaw_reference == "north" else None
+    start = yaw_before_gps(yaw_deg, yaw_reference, declination)
+    if heading is not None:
+        return North("true north (GPS)", "gps", heading.sigma_deg, start + heading.rotation_deg, mag, declination,
+                     heading, "the map is turned onto the photos' GPS positions (the camera centres' fit)")
+    if mag is not None and declination is not None:
+        return North("true north (magnetometer + declination)", "magnetometer+declination",
+                     math.hypot(WMM_SIGMA_DEG, MACHINE_DISTURBANCE_SIGMA_DEG), start, mag, declination, None,
+                     "magnetometer yaw corrected by the World Magnetic Model's declination; the machine's own "
+                     "magnetic disturbance is unmeasured: several degrees")
+    if mag is not None:
+        return North("magnetic north", "magnetometer", None, start, mag, None, None,
+                     "the site's position is unknown (no GPS), so no declination: north is magnetic")
+    if yaw_reference == "given":
+        return North("given (by hand)", "given", None, start)
+    return North("machine heading", "machine", None, start)
+
+
+def yaw_before_gps(yaw_deg: float, yaw_reference: str, declination: float | None) -> float:
+    """The yaw the map is first built with: a magnetic yaw turned to true north where the declination is
+    known (a compass heading h_true = h_mag + D, so a counter-clockwise yaw loses D)."""
+    if yaw_reference == "north" and declination is not None:
+        return float(yaw_deg) - float(declination)
+    return float(yaw_deg)

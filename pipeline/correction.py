@@ -5,10 +5,16 @@ machine frame, `focal` for the vertical scale); then the edge: the model is move
 vertical correction that was decided is applied, and the model is written to ``DIR/model``.
 
 Without markers (no layout, or none seen) `run_gps` scales and levels the model from the photos'
-GPS/baro positions instead (`correct.estimate_gps_sim3`): {W} is then x north, y west, z up around the
+GPS/baro positions instead (`correct.estimate_gps_sim3`): {W} is then east-north-up around the
 mean fix horizontally and z = 0 at the take-off point (relative altitudes) or the GPS altitude datum,
 and the result says how far to trust it (`GpsFit.expected_*`); the report marks such a map
 degraded.
+
+{W} is east-north-up. Its north, on a marker-corrected map (`_north`): the photos' GPS where enough
+registered photos have it (the map, levelled by the IMU, turned about z onto the camera centres' GPS
+positions, `correct.fit_heading`); else the magnetometer's yaw less the World Magnetic Model's
+declination at the photos' or the site's position; else magnetic north or the machine's heading, and
+the report says which (`correct.North`).
 """
 
 from __future__ import annotations
@@ -16,11 +22,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import datetime as _dt
+import math
+
 import numpy as np
 
 from ..core import atomic
 from . import correct, focal
-from .correct import GpsFit, MarkerFit, Sim3
+from .correct import GpsFit, MarkerFit, North, Sim3
 from .errors import PipelineError
 from .markers import MarkersResult
 from .source import FlightInput
@@ -45,6 +54,8 @@ class CorrectionResult:
     focal_check: focal.FocalCheck
     rec: object
     """The corrected pycolmap.Reconstruction in {W} (also written to ``DIR/model``)."""
+    north: North | None = None
+    """Where {W}'s y axis points, and the machine's yaw against it (the report's attitude north fields)."""
 
     @property
     def method(self) -> str:
@@ -79,7 +90,8 @@ def run(conf: dict, flight: FlightInput, rec, markers: MarkersResult, out_dir: P
         fit = correct.estimate_marker_sim3(tri.corners_o, {m.id: m.corners for m in layout.markers},
                                            threshold_m=thr, min_markers=mk["min_markers"])
         att = flight.attitude
-        M = correct.world_from_machine(att.roll_deg, att.pitch_deg, att.yaw_deg)
+        north = _north(flight, rec, fit.sim3)
+        M = correct.world_from_machine(att.roll_deg, att.pitch_deg, correct.yaw_from_north_to_enu(north.yaw_deg))
         priors, priors_warning = _priors_check(flight, rec, gc)
         sim_w = correct.apply_to_reconstruction(rec, fit.sim3.s, fit.sim3.R, fit.sim3.t, M)
         ground = None
@@ -91,7 +103,46 @@ def run(conf: dict, flight: FlightInput, rec, markers: MarkersResult, out_dir: P
         on_markers = focal.marker_decision(map_w, layout_w, gc)
         focal.apply_stretch(rec, on_markers)
         _write_model(rec, Path(out_dir) / "model")
-    return CorrectionResult(fit, M, sim_w, focal.FocalCheck(priors, priors_warning, ground, on_markers), rec)
+    return CorrectionResult(fit, M, sim_w, focal.FocalCheck(priors, priors_warning, ground, on_markers), rec, north)
+
+
+def _north(flight: FlightInput, rec, sim_r: Sim3) -> North:
+    """`correct.decide_north` for this flight: the declination at its position, the GPS heading fit.
+
+    The heading is fitted with the map already turned by the compass yaw (less the declination) so that
+    the fitted turn is the compass's own error; photos whose GPS disagrees leave the fit, and too few or
+    no spread leaves the compass yaw in charge (the reason is in `North.note`)."""
+    att = flight.attitude
+    decl = _declination(flight) if att.yaw_reference == "north" else None
+    heading, why = None, ""
+    names, centres, priors = _centres_and_priors(flight, rec)
+    if flight.has_gps and len(names) >= 3:
+        start = correct.yaw_before_gps(att.yaw_deg, att.yaw_reference, decl)
+        m0 = correct.world_from_machine(att.roll_deg, att.pitch_deg, correct.yaw_from_north_to_enu(start))
+        cw = correct.apply_to_points(centres, sim_r.s, sim_r.R, sim_r.t, m0)
+        try:
+            heading = correct.fit_heading(cw[:, :2], priors[:, :2])
+        except ValueError as e:
+            why = f"no GPS heading: {e}"
+    north = correct.decide_north(att.yaw_deg, att.yaw_reference, decl, heading)
+    if why:
+        north = North(north.label, north.source, north.sigma_deg, north.yaw_deg, north.magnetic_yaw_deg,
+                      north.declination_deg, None, f"{why}; {north.note}".strip("; "))
+    return north
+
+
+def _declination(flight: FlightInput) -> float | None:
+    """WMM declination at the photos' mean GPS position on the flight's date; None where no photo has GPS."""
+    origin = flight.geo_origin()
+    if origin is None:
+        return None
+    lat, lon, alt = origin
+    times = [im.time_ns for im in flight.images if im.time_ns is not None]
+    when = _dt.datetime.fromtimestamp(float(np.median(times)) / 1e9, _dt.timezone.utc) if times else \
+        _dt.datetime.now(_dt.timezone.utc)
+    start = _dt.datetime(when.year, 1, 1, tzinfo=_dt.timezone.utc)
+    year = when.year + (when - start).total_seconds() / (365.25 * 86400)
+    return correct.declination_deg(lat, lon, alt if alt is not None and math.isfinite(alt) else 0.0, year)
 
 
 def run_gps(conf: dict, flight: FlightInput, rec, out_dir: Path, stages: StageRunner) -> CorrectionResult:
@@ -115,7 +166,21 @@ def run_gps(conf: dict, flight: FlightInput, rec, out_dir: Path, stages: StageRu
         _write_model(rec, Path(out_dir) / "model")
     skipped = focal.StretchDecision({"note": "no markers: no vertical check on the machine"})
     return CorrectionResult(fit, np.eye(4), fit.sim3, focal.FocalCheck(priors_check, priors_warning, None, skipped),
-                            rec)
+                            rec, _gps_north(fit, names, centres, priors))
+
+
+def _gps_north(fit: GpsFit, names: list[str], centres: np.ndarray, priors: np.ndarray) -> North:
+    """A GPS-only map is east-north-up from the fit itself; the heading's 1σ from its inlier residuals.
+
+    The machine is not in such a map, so no machine yaw is reported against it (`yaw_deg` NaN)."""
+    keep = [i for i, n in enumerate(names) if n in set(fit.inliers)]
+    try:
+        h = correct.fit_heading(fit.sim3.apply(centres[keep])[:, :2], priors[keep][:, :2])
+        sigma = h.sigma_deg
+    except ValueError:
+        h, sigma = None, None
+    return North("true north (GPS)", "gps", sigma, float("nan"), None, None, h,
+                 "the map is fitted to the photos' GPS positions (no markers)")
 
 
 def _centres_and_priors(flight: FlightInput, rec) -> tuple[list[str], np.ndarray, np.ndarray]:

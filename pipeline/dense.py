@@ -104,17 +104,18 @@ def footprint_quad(R: np.ndarray, t: np.ndarray, corners_norm: np.ndarray, groun
     return (c[None, :] + s[:, None] * rays)[:, :2]
 
 
-def footprint_mask(quads: list[np.ndarray], x_max: float, y_max: float, cell_m: float, shape: tuple[int, int],
+def footprint_mask(quads: list[np.ndarray], x_min: float, y_max: float, cell_m: float, shape: tuple[int, int],
                    min_views: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(mask, views): cells of the north-up grid whose centre lies in at least `min_views` quads."""
+    """(mask, views): cells of the north-up grid (row 0 at `y_max`, column 0 at `x_min`, as `terrain.Dem`)
+    whose centre lies in at least `min_views` quads."""
     import cv2
 
     views = np.zeros(shape, dtype=np.int32)
     one = np.zeros(shape, dtype=np.uint8)
     for q in quads:
         # Grid coordinates (column, row) of the corners; fillConvexPoly wants pixel-centre units.
-        col = (y_max - q[:, 1]) / cell_m - 0.5
-        row = (x_max - q[:, 0]) / cell_m - 0.5
+        col = (q[:, 0] - x_min) / cell_m - 0.5
+        row = (y_max - q[:, 1]) / cell_m - 0.5
         pts = np.round(np.column_stack([col, row]) * 16).astype(np.int32)
         one[:] = 0
         cv2.fillConvexPoly(one, pts.reshape(-1, 1, 2), 1, lineType=cv2.LINE_8, shift=4)
@@ -205,9 +206,9 @@ def choose_pairs(views: list[View], shared: dict[tuple[int, int], int], quads: l
     if not cands:
         return []
     allq = np.concatenate([quads[k] for c in cands for k in c])
-    x_max, y_max = allq[:, 0].max() + cell_m, allq[:, 1].max() + cell_m
-    shape = (int((x_max - allq[:, 0].min()) / cell_m) + 2, int((y_max - allq[:, 1].min()) / cell_m) + 2)
-    masks = [footprint_mask([quads[a], quads[b]], x_max, y_max, cell_m, shape)[0].ravel() for a, b in cands]
+    x_min, y_max = allq[:, 0].min() - cell_m, allq[:, 1].max() + cell_m
+    shape = (int((y_max - allq[:, 1].min()) / cell_m) + 2, int((allq[:, 0].max() - x_min) / cell_m) + 2)
+    masks = [footprint_mask([quads[a], quads[b]], x_min, y_max, cell_m, shape)[0].ravel() for a, b in cands]
     covered = np.zeros(shape[0] * shape[1], dtype=np.int32)
     total = max(1, int(np.logical_or.reduce(masks).sum()))
     chosen: list[tuple[int, int]] = []

@@ -1,10 +1,12 @@
 """Accuracy of a processed map against the simulated site's truth (`drivers/sim/site/truth.py`).
 
-The truth is in the site's world frame (x north, y west, z up, origin at the site centre); the map in
-the pipeline's {W} (origin at the machine's reference point, z up, x north or the machine's heading).
-Truth goes into {W} by translating to the machine's origin and turning by the difference between the
-yaw the pipeline used and the true one (so the comparison is yaw-aligned; slope and distances do not
-depend on it).
+The truth is in the site's world frame (x true north, y west, z up, origin at the site centre); the
+map in the pipeline's {W} (east-north-up, origin at the machine's reference point, y north as the
+report's `attitude.north_source` says). Truth goes into {W} by translating to the machine's origin,
+turning by the difference between the yaw the map was built with (`attitude.yaw_map_deg`) and the
+true one (so the comparison is yaw-aligned; slope and distances do not depend on it), and then from
+north-west-up to east-north-up (E = −y, N = x). How far the map's north is off true north is reported
+on its own (`north`). A report of the older x-north {W} (no `yaw_map_deg`) is compared in that frame.
 
 Gauges (the study's Table I) are measured the way an operator would: each true endpoint is projected
 into the photos with the *true* cameras (that is where it appears in the pixels) and triangulated with
@@ -36,11 +38,11 @@ def _rz(deg: float) -> np.ndarray:
     return np.array([[math.cos(g), -math.sin(g), 0.0], [math.sin(g), math.cos(g), 0.0], [0.0, 0.0, 1.0]])
 
 
-def truth_to_w(truth: dict, yaw_used_deg: float):
-    """(function world → {W}, function {W} → world) for the pipeline's {W}."""
+def truth_to_w(truth: dict, yaw_used_deg: float, enu: bool = True):
+    """(function world → {W}, function {W} → world) for the pipeline's {W} (east-north-up with `enu`)."""
     m = truth["machine"]
     pos = np.asarray(m["position"], float)
-    r = _rz(yaw_used_deg - float(m["yaw_deg"]))
+    r = _rz((90.0 if enu else 0.0) + yaw_used_deg - float(m["yaw_deg"]))
 
     def to_w(p):
         return (np.asarray(p, float) - pos) @ r.T
@@ -162,7 +164,8 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
     if report.status != "ok":
         raise ValueError(f"{out}: the map was not built ({(report.failure or {}).get('reason')})")
     att = report.attitude
-    to_w, to_world = truth_to_w(truth, float(att["yaw_deg"]))
+    enu = att.get("yaw_map_deg") is not None
+    to_w, to_world = truth_to_w(truth, float(att["yaw_map_deg"] if enu else att["yaw_deg"]), enu)
     rec = pycolmap.Reconstruction(str(out / "model"))
     ev: dict = {"truth": str(truth_path), "scenario": truth["scenario"]["name"],
                 "gauges": [_gauge(rec, truth, g, to_w) for g in truth["gauges"]]}
@@ -173,6 +176,7 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
     ev["attitude"] = {"true": {"roll_deg": m["roll_deg"], "pitch_deg": m["pitch_deg"], "yaw_deg": m["yaw_deg"]},
                       "used": {k: att[k] for k in ("roll_deg", "pitch_deg", "yaw_deg")},
                       "tilt_error_deg": _tilt_between(att["roll_deg"], att["pitch_deg"], m["roll_deg"], m["pitch_deg"])}
+    ev["north"] = _north_error(att, truth)
     ev.update(_point_errors(out, truth_path, truth, to_world))
     ev["cameras"] = _camera_alignment(rec, truth, to_w)
     ev["scale"] = (report.scale or {}).get("scale")
@@ -181,6 +185,20 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
         report.evaluation = ev
         write_report(out, report)
     return ev
+
+
+def _north_error(att: dict, truth: dict) -> dict:
+    """The map's north against true north: the yaw the map holds the machine at less its true yaw (both
+    counter-clockwise from north), where the map claims true north; the compass error it measured."""
+    m, n = truth["machine"], truth.get("north") or {}
+    true_dist = float(n.get("declination_deg", 0.0)) + float(n.get("mag_disturbance_deg", 0.0))
+    out = {"source": att.get("north_source"), "claimed_sigma_deg": att.get("north_sigma_deg"),
+           "true_declination_deg": n.get("declination_deg"), "true_mag_disturbance_deg": n.get("mag_disturbance_deg"),
+           "map_north_error_deg": None, "measured_disturbance_deg": att.get("magnetic_disturbance_deg"),
+           "true_compass_error_deg": true_dist}
+    if att.get("yaw_true_deg") is not None:
+        out["map_north_error_deg"] = (float(att["yaw_true_deg"]) - float(m["yaw_deg"]) + 180.0) % 360.0 - 180.0
+    return out
 
 
 def _gauge(rec, truth: dict, g: dict, to_w) -> dict:
@@ -280,6 +298,11 @@ def format_table(ev: dict) -> str:
         hr = "" if c.get("height_ratio") is None else f", height ratio {c['height_ratio']:.4f}"
         lines.append(f"camera centres vs truth: RMSE {c['rmse_m']:.3f} m; the map's own scale error "
                      f"{c['scale_error_pct']:+.3f} %, tilt {c['tilt_error_deg']:.3f}°{hr}")
+    n = ev.get("north") or {}
+    if n.get("map_north_error_deg") is not None:
+        lines.append(f"map north vs true north: {n['map_north_error_deg']:+.3f}° ({n.get('source')}); compass "
+                     f"error measured {n.get('measured_disturbance_deg') or 0:+.2f}°, true disturbance "
+                     f"{n.get('true_mag_disturbance_deg') or 0:+.2f}°")
     a = ev.get("attitude")
     if a:
         lines.append(f"machine tilt error (IMU estimate vs truth): {a['tilt_error_deg']:.3f}°")

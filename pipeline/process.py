@@ -88,13 +88,15 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
     climb = flight.climb_limit_deg if flight.climb_limit_deg is not None else conf["terrain"]["climb_limit_deg"]
     cor = _correct(conf, flight, rec, mk, out, stages, report, sfm.camera, climb)
     report.add_correction(cor)
-    report.frames["W"] = products.map_frame(cor.method, flight)["W"]
+    if cor.north is not None:
+        report.attitude = {**(report.attitude or {}), **cor.north.to_json_dict()}
+    report.frames["W"] = products.map_frame(cor.method, flight, cor.north)["W"]
     machine = flight.layout if cor.method == "markers" else None     # no machine to cut out of a GPS-only map
     dense_pts = dense.run(conf, cor.rec, flight.images_dir, stages)
     ground = terrain_stage.run(conf, cor.rec, cor.M, machine, climb, stages, dense_pts)
     report.add_terrain(ground)
     quads = cor.marker_quads_w(mk.triangulation.corners_o if mk is not None else None, flight.layout)
-    made = products.run(conf, flight, cor.rec, ground, quads, out, stages, method=cor.method)
+    made = products.run(conf, flight, cor.rec, ground, quads, out, stages, method=cor.method, north=cor.north)
     report.add_products(made)
     return made.pictures
 
@@ -118,7 +120,7 @@ def _correct(conf: dict, flight: FlightInput, rec, mk: markers.MarkersResult | N
         raise PipelineError(f"{why}; {e.reason}", code=e.code, details=e.details) from e
     if flight.attitude.source != "none":
         report.warnings.append(f"the machine attitude ({flight.attitude.source}) was not used: with no marker seen "
-                               "the map is levelled and turned north-up from the GPS, not put in the machine's frame")
+                               "the map is levelled and turned to true north from the GPS, not put in the machine's frame")
     fit = cor.fit
     fe = focal_slope_error(sfm_camera, climb_deg, cor.focal_check.priors)
     total = None if fe["slope_error_deg"] is None else math.hypot(fit.expected_slope_error_deg, fe["slope_error_deg"])

@@ -1,8 +1,8 @@
 """Products in {W}: point cloud (binary PLY), rasters (GeoTIFF or local TIFF + JSON), pictures, report.
 
-Rasters are north-up (`terrain` stores them so): row 0 is the largest x, column 0 the largest y. A
-GeoTIFF (EPSG:4326, written with `tifffile` and its GeoKeys) is written when the map is georeferenced
-— {W} x points north (a compass yaw, or a map levelled from the GPS) and the photos carry GPS, which
+Rasters are north-up (`terrain` stores them so): {W} is east-north-up, row 0 the north edge, column 0
+the west edge. A GeoTIFF (EPSG:4326, written with `tifffile` and its GeoKeys) is written when the map
+is georeferenced — {W}'s y points north (`map_frame`) and the photos carry GPS, which
 places {W}'s origin on the Earth — otherwise a plain float32 TIFF with a JSON sidecar giving the grid in
 {W}. Heights are metres above {W}'s origin: the machine's reference point on a marker-corrected map;
 on a GPS-only map the take-off point (relative altitudes) or the GPS altitude datum (`map_frame`).
@@ -26,7 +26,8 @@ import numpy as np
 from ..core import atomic
 from . import terrain as T
 from .errors import InputError
-from .source import EARTH_RADIUS_M, FlightInput
+from .correct import North
+from .source import EARTH_RADIUS_M, FlightInput, geodetic_from_enu
 from .stages import StageRunner
 
 __all__ = ["ProductsResult", "colourise", "georeference", "load_dem", "map_frame", "read_ply", "render_map_picture", "run",
@@ -77,8 +78,8 @@ def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, 
     what was written (for the report)."""
     data = np.asarray(grid, dtype=np.float32)
     info = {"file": path.name, "description": description, "cell_m": dem.cell_m, "rows": int(data.shape[-2]),
-            "cols": int(data.shape[-1]), "frame": "W", "x_max": dem.x_max, "y_max": dem.y_max,
-            "layout": "north-up: row i at x = x_max - (i + 0.5) cell, column j at y = y_max - (j + 0.5) cell",
+            "cols": int(data.shape[-1]), "frame": "W", "x_min": dem.x_min, "y_max": dem.y_max,
+            "layout": "north-up: row i at y = y_max - (i + 0.5) cell, column j at x = x_min + (j + 0.5) cell",
             "nodata": "NaN"}
     if bands:
         info["bands"] = bands
@@ -88,10 +89,10 @@ def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, 
         tifffile = None
     if tifffile is not None and geo is not None:
         lat0, lon0 = geo["lat_deg"], geo["lon_deg"]
-        # Grid corner (x_max, y_max) in {W} → geodetic; {W} x north, y west (so −y is east).
-        cx, cy = dem.x_max + geo["dx_m"], dem.y_max + geo["dy_m"]
-        lat = lat0 + math.degrees(cx / geo["earth_radius_m"])
-        lon = lon0 - math.degrees(cy / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
+        # Grid corner (x_min, y_max) (north-west) in {W} → geodetic; {W} is east-north-up.
+        cx, cy = dem.x_min + geo["dx_m"], dem.y_max + geo["dy_m"]
+        lat = lat0 + math.degrees(cy / geo["earth_radius_m"])
+        lon = lon0 + math.degrees(cx / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
         dlat = math.degrees(dem.cell_m / geo["earth_radius_m"])
         dlon = math.degrees(dem.cell_m / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
         geokeys = [1, 1, 0, 4,
@@ -177,10 +178,10 @@ def render_map_picture(xyz: np.ndarray, rgb: np.ndarray, max_px: int = 1200, bou
         x_min, x_max, y_min, y_max = bounds
     span = max(x_max - x_min, y_max - y_min, 1e-6)
     px = span / max_px
-    rows = max(1, int(math.ceil((x_max - x_min) / px)))
-    cols = max(1, int(math.ceil((y_max - y_min) / px)))
-    r = np.clip(((x_max - xyz[:, 0]) / px).astype(int), 0, rows - 1)
-    c = np.clip(((y_max - xyz[:, 1]) / px).astype(int), 0, cols - 1)
+    rows = max(1, int(math.ceil((y_max - y_min) / px)))
+    cols = max(1, int(math.ceil((x_max - x_min) / px)))
+    r = np.clip(((y_max - xyz[:, 1]) / px).astype(int), 0, rows - 1)
+    c = np.clip(((xyz[:, 0] - x_min) / px).astype(int), 0, cols - 1)
     order = np.argsort(xyz[:, 2])
     img = np.zeros((rows, cols, 3), dtype=np.uint8)
     have = np.zeros((rows, cols), dtype=np.uint8)
@@ -196,15 +197,15 @@ def render_map_picture(xyz: np.ndarray, rgb: np.ndarray, max_px: int = 1200, bou
         img[hole] = grown[hole]
         have[hole] = 255
     img[have == 0] = (235, 235, 235)
-    return img, {"metres_per_pixel": px, "x_max": x_max, "y_max": y_max}
+    return img, {"metres_per_pixel": px, "x_min": x_min, "y_max": y_max}
 
 
-def draw_machine(img: np.ndarray, corners_w_xy: np.ndarray, x_max: float, y_max: float, px: float) -> np.ndarray:
+def draw_machine(img: np.ndarray, corners_w_xy: np.ndarray, x_min: float, y_max: float, px: float) -> np.ndarray:
     import cv2
 
     out = img.copy()
     for quad in corners_w_xy:
-        pts = np.column_stack([(y_max - quad[:, 1]) / px, (x_max - quad[:, 0]) / px]).astype(np.int32)
+        pts = np.column_stack([(quad[:, 0] - x_min) / px, (y_max - quad[:, 1]) / px]).astype(np.int32)
         cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (30, 30, 220), max(1, img.shape[0] // 300))
     return out
 
@@ -340,10 +341,10 @@ def _attitude_rows(r: dict) -> list[list]:
 
     def sd(v):
         return "" if v is None else f" ± {v:.3f}"
-    x_axis = "north (compass)" if att.get("yaw_reference") == "north" else "the machine's heading"
+    x_axis = att.get("north_source") or ("magnetic north" if att.get("yaw_reference") == "north" else "machine heading")
     return [["machine roll [°]", f"{att.get('roll_deg', 0):.3f}{sd(att.get('roll_std_deg'))}"],
             ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
-            ["machine yaw [°] / map x axis", f"{att.get('yaw_deg', 0):.2f} / {x_axis}"],
+            ["machine yaw [°] / map north", f"{att.get('yaw_map_deg', att.get('yaw_deg', 0)):.2f} / {x_axis}"],
             ["attitude source", att.get("source")]]
 
 
@@ -393,35 +394,42 @@ class ProductsResult:
     """map, slope, traversability as PNG bytes (also written as DIR/<name>.png)."""
 
 
-def map_frame(method: str, flight: FlightInput) -> dict:
-    """What {W} is for this map, for the labels: {"north_up", "height" (what a DEM height is above), "W"}.
+def map_frame(method: str, flight: FlightInput, north: North | None = None) -> dict:
+    """What {W} is for this map, for the labels: {"north_up", "north", "height" (what a DEM height is above), "W"}.
 
-    Marker-corrected: the machine's frame levelled by its attitude, x north only when the yaw is a compass
-    heading, heights above the machine origin. GPS-only (`correction.run_gps`): x north, y west from the
-    GPS whatever attitude was given, the horizontal origin at the photos' mean fix (the georeference's
-    lat/lon), heights above `FlightInput.height_datum` (the take-off point, or the GPS altitude datum).
+    {W} is east-north-up; `north` (`correction`'s `North`) says what its y axis is: true north from
+    the photos' GPS, true north from the magnetometer and the declination, magnetic north, or the
+    machine's heading. Marker-corrected heights are above the machine origin; GPS-only
+    (`correction.run_gps`) ones above `FlightInput.height_datum` (the take-off point, or the GPS
+    altitude datum), the horizontal origin at the photos' mean fix.
     """
     if method == "gps":
-        height = "height above " + flight.height_datum
-        return {"north_up": True, "height": height,
-                "W": "x north, y west, z up, from the photos' GPS (not marker-corrected); horizontal origin at "
-                     f"the photos' mean GPS position (georeference lat/lon); z = 0 at {flight.height_datum}"}
-    north = flight.attitude.yaw_reference == "north"
-    x = "north" if north else "the machine's heading (yaw given/unknown)"
-    return {"north_up": north, "height": "height above the machine origin",
-            "W": "z up against gravity; x " + x + "; origin at the machine frame's origin"}
+        label = north.label if north is not None else "true north (GPS)"
+        return {"north_up": True, "north": label, "height": "height above " + flight.height_datum,
+                "W": "x east, y north (" + label + "), z up, from the photos' GPS (not marker-corrected); horizontal "
+                     f"origin at the photos' mean GPS position; z = 0 at {flight.height_datum}"}
+    if north is None:
+        label = "magnetic north" if flight.attitude.yaw_reference == "north" else "machine heading"
+    else:
+        label = north.label
+    return {"north_up": label != "machine heading", "north": label, "height": "height above the machine origin",
+            "W": f"x east, y north ({label}), z up against gravity; origin at the machine frame's origin"}
 
 
-def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | None = None) -> dict | None:
-    """Where {W}'s origin is on the Earth, from the photos' GPS against their positions in {W}.
+def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | None = None,
+                 north: North | None = None) -> dict | None:
+    """Where {W}'s origin is on the Earth, from the photos' GPS against the camera centres in {W}.
 
-    Only for a north-up {W} (a compass yaw, or a map levelled from the GPS itself)."""
+    Only for a north-referenced {W} with GPS photos (`map_frame`'s north_up). The keys every product
+    reads: ``origin_lat_deg``/``origin_lon_deg`` (WGS 84 position of {W}'s (0, 0)), ``origin_height_m``
+    (height of {W}'s z = 0 in ``vertical_reference``), ``north`` and ``north_sigma_deg``; kept for older
+    readers: ``lat_deg``/``lon_deg`` (the photos' mean fix), ``dx_m``/``dy_m`` (a {W} point (x, y) lies at
+    local east/north (x + dx, y + dy) around that mean fix).
+    ``heading_vs_gps_deg`` is the turn still left between the map and the GPS (≈ 0 once the map's
+    north comes from the GPS; the compass's error when it does not)."""
     if not north_up or not flight.has_gps:
         return None
-    ok, pos = flight.local_positions()
-    names = [im.name for im, g in zip(flight.images, ok) if g]
-    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
-    pairs = [(by_name[n].projection_center(), p) for n, p in zip(names, pos) if n in by_name]
+    pairs = _centres_with_gps(flight, rec)
     if len(pairs) < 3:
         return None
     cw = np.array([a for a, _ in pairs])
@@ -429,40 +437,70 @@ def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | N
     d = pg[:, :2] - cw[:, :2]
     off = np.median(d, axis=0)
     lat0, lon0, _alt0 = flight.geo_origin()
-    # 2D rotation between {W} and GPS, as a check of the compass heading.
+    olat, olon = geodetic_from_enu(float(off[0]), float(off[1]), lat0, lon0)
     a = cw[:, :2] - cw[:, :2].mean(axis=0)
     b = pg[:, :2] - pg[:, :2].mean(axis=0)
     ang = math.degrees(math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b))))
-    geo = {"lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
-           "earth_radius_m": EARTH_RADIUS_M, "heading_vs_gps_deg": ang,
+    geo = {"origin_lat_deg": olat, "origin_lon_deg": olon, **_vertical(flight, cw, pg, height_datum),
+           "north": north.label if north is not None else "true north (GPS)",
+           "north_sigma_deg": north.sigma_deg if north is not None else None,
+           "lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
+           "earth_radius_m": EARTH_RADIUS_M, "heading_vs_gps_deg": ang, "frame": "W east-north-up",
            "gps_residual_rms_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))}
     if height_datum:
         geo["height_datum"] = height_datum
     return geo
 
 
+def _centres_with_gps(flight: FlightInput, rec) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(camera centre in {W}, local ENU position with the heights' own zero) of each registered GPS photo."""
+    ok, pos = flight.local_positions(vertical="datum")
+    names = [im.name for im, g in zip(flight.images, ok) if g]
+    by_name = {rec.image(i).name: rec.image(i) for i in rec.reg_image_ids()}
+    return [(np.asarray(by_name[n].projection_center(), float), p) for n, p in zip(names, pos) if n in by_name]
+
+
+def _vertical(flight: FlightInput, cw: np.ndarray, pg: np.ndarray, height_datum: str | None) -> dict:
+    """``origin_height_m`` and ``vertical_reference``: {W}'s z = 0 in the photos' own heights (the
+    median of GPS/baro height − map height), the reference those heights have."""
+    h = float(np.median(pg[:, 2] - cw[:, 2]))
+    if flight.heights_source == "relative_altitude":
+        ref = "relative to the take-off point"
+    else:
+        ref = "above mean sea level (GPS)"
+    return {"origin_height_m": h, "vertical_reference": ref}
+
+
 def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
     """DIR/dem.npz: the DEM and its slope, what `slopemap measure` reads back (`load_dem`); with the
-    per-cell ``confidence`` band (uint8, `terrain.CONFIDENCE_LEGEND`) where it was computed."""
+    per-cell ``confidence`` band (uint8, `terrain.CONFIDENCE_LEGEND`) where it was computed. ``frame``
+    "ENU" marks the east-north-up grid (``x_min`` west edge, ``y_max`` north edge)."""
     extra = {} if dem.confidence is None else {"confidence": dem.confidence}
     with atomic.atomic_path(path) as tmp:
-        np.savez_compressed(tmp, heights=dem.heights, counts=dem.counts, x_max=dem.x_max,
+        np.savez_compressed(tmp, heights=dem.heights, counts=dem.counts, x_min=dem.x_min,
                             y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg,
-                            **extra)
+                            frame=np.array("ENU"), **extra)
 
 
-DEM_KEYS = ("heights", "counts", "x_max", "y_max", "cell_m", "slope_deg")
+DEM_KEYS = ("heights", "counts", "cell_m", "slope_deg")
+GRID_KEYS = {"ENU": ("x_min", "y_max"), "NWU": ("x_max", "y_max")}
 
 
 def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
-    """The DEM and slope grid of a processed map; `InputError` (one line) for a missing or foreign file."""
+    """The DEM and slope grid of a processed map; `InputError` (one line) for a missing or foreign file.
+
+    A dem.npz of the older x-north/y-west {W} (``x_max``/``y_max``, no ``frame``) is read too and its grid
+    converted to east-north-up: the pixels are the same (north-up, west on the left), only the
+    corner's numbers change (west edge easting = −old y_max, north edge northing = old x_max)."""
     path = Path(out_dir) / "dem.npz"
     try:
         with np.load(path, allow_pickle=False) as d:
-            missing = [k for k in DEM_KEYS if k not in d.files]
+            frame = "ENU" if "x_min" in d.files else "NWU"
+            keys = DEM_KEYS + GRID_KEYS[frame]
+            missing = [k for k in keys if k not in d.files]
             if missing:
                 raise InputError(f"{path}: not a slopemap DEM (no {', '.join(missing)})", code="bad_dem")
-            arrays = {k: np.asarray(d[k]) for k in DEM_KEYS}
+            arrays = {k: np.asarray(d[k]) for k in keys}
     except FileNotFoundError:
         raise InputError(f"{path}: no DEM here (run `slopemap process` first)", code="no_dem") from None
     except OSError as e:
@@ -476,24 +514,28 @@ def load_dem(out_dir) -> tuple[T.Dem, np.ndarray]:
 
 def _dem_from_arrays(a: dict[str, np.ndarray], path: Path) -> tuple[T.Dem, np.ndarray]:
     h, counts, slope = a["heights"], a["counts"], a["slope_deg"]
-    scalars = [a[k] for k in ("x_max", "y_max", "cell_m")]
+    names = GRID_KEYS["ENU" if "x_min" in a else "NWU"] + ("cell_m",)
+    scalars = [a[k] for k in names]
     if h.ndim != 2 or counts.shape != h.shape or slope.shape != h.shape or not all(
             np.issubdtype(x.dtype, np.number) for x in (h, counts, slope, *scalars)):
         raise InputError(f"{path}: not a slopemap DEM (heights, counts and slope_deg must be numeric grids of "
                          "one shape)", code="bad_dem")
     if any(x.size != 1 for x in scalars):
-        raise InputError(f"{path}: not a slopemap DEM (x_max, y_max, cell_m must be numbers)", code="bad_dem")
-    x_max, y_max, cell = (float(x.reshape(())) for x in scalars)
-    if not (math.isfinite(x_max) and math.isfinite(y_max) and math.isfinite(cell) and cell > 0):
-        raise InputError(f"{path}: not a slopemap DEM (x_max {x_max}, y_max {y_max}, cell_m {cell})", code="bad_dem")
-    return T.Dem(h.astype(float), counts, x_max, y_max, cell), slope.astype(float)
+        raise InputError(f"{path}: not a slopemap DEM ({', '.join(names)} must be numbers)", code="bad_dem")
+    u, v, cell = (float(x.reshape(())) for x in scalars)
+    if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(cell) and cell > 0):
+        raise InputError(f"{path}: not a slopemap DEM ({names[0]} {u}, {names[1]} {v}, cell_m {cell})",
+                         code="bad_dem")
+    # Old frame (x north, y west): the north edge is x_max, the west edge y_max; E = −y, N = x.
+    x_min, y_max = (u, v) if "x_min" in a else (-v, u)
+    return T.Dem(h.astype(float), counts, x_min, y_max, cell), slope.astype(float)
 
 
 def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.ndarray]:
     """The map (machine drawn on it), slope and traversability pictures, north up."""
     mp, minfo = render_map_picture(terrain.xyz, terrain.rgb, max_px, terrain.bounds)
     if len(marker_quads_w):
-        mp = draw_machine(mp, marker_quads_w[:, :, :2], minfo["x_max"], minfo["y_max"], minfo["metres_per_pixel"])
+        mp = draw_machine(mp, marker_quads_w[:, :, :2], minfo["x_min"], minfo["y_max"], minfo["metres_per_pixel"])
     slope_img = upscale(colourise(terrain.slope.slope_deg, terrain.climb_limit_deg), max_px)
     trav_img = np.zeros(terrain.traversability.shape + (3,), np.uint8)
     for k, c in TRAV_COLOURS.items():
@@ -502,15 +544,15 @@ def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.n
 
 
 def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarray, out_dir: Path,
-        stages: StageRunner, method: str = "markers") -> ProductsResult:
+        stages: StageRunner, method: str = "markers", north: North | None = None) -> ProductsResult:
     """Write the cloud, the rasters (GeoTIFF when georeferenced), dem.npz and the pictures into `out_dir`.
 
     `method`: the correction's ("markers" or "gps"), which decides what {W} is (`map_frame`)."""
     out = Path(out_dir)
     with stages.timed("products"):
         write_ply(out / "cloud.ply", terrain.xyz, terrain.rgb)
-        frame = map_frame(method, flight)
-        geo = georeference(flight, rec, frame["north_up"], frame["height"])
+        frame = map_frame(method, flight, north)
+        geo = georeference(flight, rec, frame["north_up"], frame["height"], north)
         dem, sm = terrain.dem, terrain.slope
         grid, bands = dem_bands(dem, frame["height"])
         files = {"dem": write_raster(out / "dem.tif", grid, dem, geo=geo, bands=bands,

@@ -93,12 +93,12 @@ class PipelineReport:
     @classmethod
     def started(cls, flight: FlightInput, conf: dict) -> "PipelineReport":
         att = flight.attitude
-        x = "north" if att.yaw_reference == "north" else "the machine's heading (yaw given/unknown)"
+        x = "magnetic north" if att.yaw_reference == "north" else "the machine's heading (yaw given/unknown)"
         rep = cls(flight_id=flight.flight_id, conf=conf.get("name", "custom"), versions=versions(),
                   input=flight.summary(), warnings=list(flight.warnings), timings_s={}, skipped_stages=[],
                   degraded=[],
                   attitude=att.to_json_dict(),
-                  frames={"W": "z up against gravity; x " + x + "; origin at the machine frame's origin",
+                  frames={"W": "x east, y north (" + x + "), z up against gravity; origin at the machine frame's origin",
                           "R": "machine: x forward, y left, z up"})
         if att.moved:
             rep.warnings.append("the machine moved during the flight: the map is corrected with the attitude "

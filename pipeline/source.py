@@ -7,8 +7,9 @@ flag, and the marker layout. Everything later stages need, nothing they have to 
 Machine attitude from a flight record: roll and pitch are the mean gravity direction over the
 stationary stretch of the machine's IMU that covers the photos (recomputed from the raw `/imu` samples
 with the mounting rotation; the daemon's recorded `/imu/attitude` gravity is the fallback and a
-cross-check), yaw is the AHRS heading (magnetometer) when the samples carry a magnetic field — then
-{W} x is north — else 0 and {W} x is the machine's heading. No stationary stretch during the photos is
+cross-check), yaw is the AHRS heading (magnetometer, against magnetic north) when the samples carry a
+magnetic field, else 0 (the machine's heading). Where {W}'s north finally comes from (the photos' GPS,
+the declination, …) is the correction's decision (`correct.decide_north`). No stationary stretch during the photos is
 a refusal; a machine that moved between stationary stretches is a warning (`moved`), and the stretch
 covering most photos is used.
 
@@ -52,10 +53,30 @@ from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layou
 log = logging.getLogger(__name__)
 
 __all__ = ["AttitudeInput", "CameraPrior", "FlightInput", "ImageRecord", "attitude_from_imu",
-           "check_jpeg", "from_image_folder", "load_camera_file", "read_flight_record"]
+           "check_jpeg", "enu_from_geodetic", "from_image_folder", "geodetic_from_enu", "load_camera_file",
+           "read_flight_record"]
 
 EARTH_RADIUS_M = 6_371_000.0
 """The same sphere the simulated UAV and site use; for a few hundred metres any radius near it is exact enough."""
+
+
+def enu_from_geodetic(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float) -> np.ndarray:
+    """(N, 2) local east, north [m] of WGS 84 positions around (lat0, lon0): the tangent plane on a sphere.
+
+    Equirectangular on `EARTH_RADIUS_M`: within 1 km of the origin it is off by < 1e-4 of the distance
+    (the sphere against the ellipsoid's radii) — millimetres over a site, far below GNSS noise, so no
+    projection library is needed for the local frame (the rasters' CRS is another matter)."""
+    lat, lon = np.asarray(lat_deg, float), np.asarray(lon_deg, float)
+    e = np.radians(lon - lon0_deg) * EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))
+    n = np.radians(lat - lat0_deg) * EARTH_RADIUS_M
+    return np.column_stack([np.ravel(e), np.ravel(n)])
+
+
+def geodetic_from_enu(east_m: float, north_m: float, lat0_deg: float, lon0_deg: float) -> tuple[float, float]:
+    """(lat, lon) degrees of a local east/north offset from (lat0, lon0): the inverse of `enu_from_geodetic`."""
+    lat = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
+    return lat, lon
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
 
@@ -111,7 +132,8 @@ class AttitudeInput:
     pitch_std_deg: float | None
     yaw_std_deg: float | None
     yaw_reference: str
-    """"north" (x north, magnetometer/AHRS) or "machine" ({W} x is the machine's heading)."""
+    """"north" (yaw from the magnetometer/AHRS: counter-clockwise from magnetic north, the NWU convention the
+    AHRS uses), "machine" (yaw 0: the machine's heading is the reference), "given" (by hand)."""
     source: str
     """"imu" (recomputed from /imu), "recorded" (/imu/attitude), "manual"."""
     stationary_s: float = 0.0
@@ -149,7 +171,7 @@ class FlightInput:
         return sum(im.has_gps for im in self.images) >= max(3, len(self.images) // 2)
 
     def local_positions(self, vertical: str = "mean") -> tuple[np.ndarray, np.ndarray]:
-        """(names mask, (N, 3) positions) in a local x north, y west, z up frame [m] around the mean fix.
+        """(names mask, (N, 3) positions) in a local east-north-up frame [m] around the mean fix (`geo_origin`).
 
         Heights are the relative (barometric) altitude when every photo with GPS has one (DJI XMP
         RelativeAltitude, MAVLink relative_alt): decimetres between photos, where GPS altitude wanders
@@ -166,11 +188,9 @@ class FlightInput:
         rel = [im.rel_alt_m for im in self.images if im.has_gps]
         if all(r is not None and math.isfinite(r) for r in rel):
             alt = np.array(rel, dtype=float)
-        lat0, lon0 = lat.mean(), lon.mean()
         alt0 = alt.mean() if vertical == "mean" else 0.0
-        x = np.radians(lat - lat0) * EARTH_RADIUS_M
-        y = -np.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
-        return ok, np.column_stack([x, y, alt - alt0])
+        en = enu_from_geodetic(lat, lon, float(lat.mean()), float(lon.mean()))
+        return ok, np.column_stack([en, alt - alt0])
 
     @property
     def height_datum(self) -> str:
@@ -469,8 +489,8 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
         yaw = _magnetic_yaw(acc, gyr, mag, best["_a"], best["_b"], rate, criteria)
         yaw_ref = "north"
         yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
-        warnings.append("yaw from the magnetometer (AHRS): {W} x is magnetic north; steel and motors "
-                        "nearby bias it by degrees (slope and scale do not depend on it)")
+        warnings.append("yaw from the magnetometer (AHRS), against magnetic north; steel and motors nearby bias "
+                        "it by degrees (slope and scale do not depend on it)")
     for s in segments:
         s.pop("_a", None)
         s.pop("_b", None)
@@ -832,7 +852,7 @@ def from_image_folder(images_dir: str | Path, markers_file: str | Path | None = 
     """Photos from a folder (an SD card), the attitude measured by hand; {W} is the frame of those angles.
 
     Without a marker layout (a survey without the machine) `layout` is None and the attitude is zero
-    with {W} x north: the map is then scaled and levelled from the photos' GPS (`correction`).
+    and {W} east-north-up: the map is then scaled, levelled and turned from the photos' GPS (`correction`).
     """
     d = Path(images_dir)
     if climb_limit_deg is not None:

@@ -7,8 +7,9 @@ raw per-cell slopes read steeper than the ground. A plane fitted over many cells
 The DEM height of a cell is the median of its points (robust to stray points); after a first plane
 pass, cells far off their local plane are dropped and the planes refitted.
 
-Rasters are stored north-up: row 0 is the largest x (north when {W} is north-referenced), column 0 the
-largest y (west), so a raster drawn as an image is a map with north at the top.
+{W} is east-north-up (x east, y north, z up). Rasters are stored north-up like every GIS raster: row 0
+is the north edge (largest y, `Dem.y_max`), column 0 the west edge (smallest x, `Dem.x_min`), so a
+raster drawn as an image is a map with north at the top and east on the right.
 """
 
 from __future__ import annotations
@@ -34,8 +35,10 @@ class Dem:
     heights: np.ndarray
     """(rows, cols) median height [m] per cell, NaN where no point fell."""
     counts: np.ndarray
-    x_max: float
+    x_min: float
+    """Easting of the grid's west edge (column 0's left side) in {W}, m."""
     y_max: float
+    """Northing of the grid's north edge (row 0's top side) in {W}, m."""
     cell_m: float
     confidence: np.ndarray | None = None
     """(rows, cols) uint8 band: `EMPTY`, `INTERPOLATED`, `SPARSE` or `DENSE` (None: not computed)."""
@@ -47,14 +50,22 @@ class Dem:
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """(X, Y) of every cell centre, each (rows, cols)."""
         rows, cols = self.shape
-        x = self.x_max - (np.arange(rows) + 0.5) * self.cell_m
-        y = self.y_max - (np.arange(cols) + 0.5) * self.cell_m
-        return np.meshgrid(x, y, indexing="ij")
+        x = self.x_min + (np.arange(cols) + 0.5) * self.cell_m
+        y = self.y_max - (np.arange(rows) + 0.5) * self.cell_m
+        X, Y = np.meshgrid(x, y, indexing="xy")
+        return X, Y
 
     def index(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        r = np.floor((self.x_max - np.asarray(x, float)) / self.cell_m).astype(int)
-        c = np.floor((self.y_max - np.asarray(y, float)) / self.cell_m).astype(int)
+        """(row, col) of the cells holding points (x, y) (may fall outside the grid)."""
+        r = np.floor((self.y_max - np.asarray(y, float)) / self.cell_m).astype(int)
+        c = np.floor((np.asarray(x, float) - self.x_min) / self.cell_m).astype(int)
         return r, c
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid in {W}."""
+        rows, cols = self.shape
+        return self.x_min, self.x_min + cols * self.cell_m, self.y_max - rows * self.cell_m, self.y_max
 
     def sample(self, x, y) -> np.ndarray:
         r, c = self.index(x, y)
@@ -85,10 +96,10 @@ def build_dem(points: np.ndarray, cell_m: float, min_points: int = 1, bounds=Non
         y_min = math.floor(y_min / cell_m) * cell_m
     else:
         x_min, x_max, y_min, y_max = (float(v) for v in bounds)
-    rows = max(1, int(round((x_max - x_min) / cell_m)))
-    cols = max(1, int(round((y_max - y_min) / cell_m)))
-    r = np.floor((x_max - p[:, 0]) / cell_m).astype(np.int64)
-    c = np.floor((y_max - p[:, 1]) / cell_m).astype(np.int64)
+    rows = max(1, int(round((y_max - y_min) / cell_m)))
+    cols = max(1, int(round((x_max - x_min) / cell_m)))
+    r = np.floor((y_max - p[:, 1]) / cell_m).astype(np.int64)
+    c = np.floor((p[:, 0] - x_min) / cell_m).astype(np.int64)
     ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
     r, c, z = r[ok], c[ok], p[ok, 2]
     flat = r * cols + c
@@ -104,7 +115,7 @@ def build_dem(points: np.ndarray, cell_m: float, min_points: int = 1, bounds=Non
     keep = counts >= min_points
     heights[uniq[keep]] = med[keep]
     cnt[uniq] = counts
-    return Dem(heights.reshape(rows, cols), cnt.reshape(rows, cols), x_max, y_max, cell_m)
+    return Dem(heights.reshape(rows, cols), cnt.reshape(rows, cols), x_min, y_max, cell_m)
 
 
 def confidence_band(sparse_counts: np.ndarray, dense_counts: np.ndarray, filled: np.ndarray) -> np.ndarray:
@@ -158,7 +169,7 @@ def _box_sum(a: np.ndarray, k: int) -> np.ndarray:
 class SlopeMap:
     slope_deg: np.ndarray
     aspect_deg: np.ndarray
-    """Compass bearing of the downhill direction, clockwise from +x (north), degrees in [0, 360)."""
+    """Compass bearing of the downhill direction, clockwise from +y (north), degrees in [0, 360)."""
     gradient: np.ndarray
     """(rows, cols, 2): dz/dx, dz/dy."""
     window_m: float
@@ -210,8 +221,8 @@ def slope_map(dem: Dem, window_m: float = 1.5, outlier_sigma: float = 3.5) -> Sl
     a = np.where(valid, a, np.nan)
     b = np.where(valid, b, np.nan)
     slope = np.degrees(np.arctan(np.hypot(a, b)))
-    # Downhill direction (−a, −b) in (x north, y west); bearing clockwise from north = atan2(east, north).
-    aspect = np.degrees(np.arctan2(b, -a)) % 360.0
+    # Downhill direction (−a, −b) in (x east, y north); bearing clockwise from north = atan2(east, north).
+    aspect = np.degrees(np.arctan2(-a, -b)) % 360.0
     return SlopeMap(slope, aspect, np.stack([a, b], axis=-1), 2 * k * dem.cell_m + dem.cell_m, n)
 
 
@@ -305,7 +316,7 @@ def region_slope(points_or_dem, polygon) -> RegionSlope:
     (a, b, _), rms, _ = fit_plane(sel)
     normal = np.array([-a, -b, 1.0])
     normal /= np.linalg.norm(normal)
-    return RegionSlope(math.degrees(math.atan(math.hypot(a, b))), math.degrees(math.atan2(b, -a)) % 360.0,
+    return RegionSlope(math.degrees(math.atan(math.hypot(a, b))), math.degrees(math.atan2(-a, -b)) % 360.0,
                        normal, int(len(sel)), rms)
 
 
@@ -314,9 +325,9 @@ def _too_few_inside(points_or_dem, n: int) -> str:
     if not isinstance(points_or_dem, Dem):
         return f"region_slope: only {n} point(s) inside the polygon (three are needed)"
     d = points_or_dem
-    rows, cols = d.shape
+    x0, x1, y0, y1 = d.bounds
     return (f"region slope: only {n} measured DEM cells inside the polygon (three are needed); the map spans "
-            f"x {d.x_max - rows * d.cell_m:.2f}..{d.x_max:.2f} m, y {d.y_max - cols * d.cell_m:.2f}..{d.y_max:.2f} m")
+            f"x (east) {x0:.2f}..{x1:.2f} m, y (north) {y0:.2f}..{y1:.2f} m")
 
 
 def distance(a, b) -> float:

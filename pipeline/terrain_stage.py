@@ -39,8 +39,7 @@ class TerrainResult:
     @property
     def bounds(self) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) of the DEM grid in {W}."""
-        d = self.dem
-        return (d.x_max - d.shape[0] * d.cell_m, d.x_max, d.y_max - d.shape[1] * d.cell_m, d.y_max)
+        return self.dem.bounds
 
     def to_json_dict(self) -> dict:
         dem, climb = self.dem, self.climb_limit_deg
@@ -161,12 +160,12 @@ def _with_confidence(measured: terrain.Dem, ground: np.ndarray, ground_dense: np
     cover = dict(terrain.coverage(big, foot), footprint=f"cells seen by >= {tc['footprint_min_views']} registered "
                  "photos (image corners projected onto the plane of the SfM points each photo sees)",
                  band=terrain.CONFIDENCE_LEGEND)
-    dem = terrain.Dem(heights, measured.counts, measured.x_max, measured.y_max, measured.cell_m, band)
+    dem = terrain.Dem(heights, measured.counts, measured.x_min, measured.y_max, measured.cell_m, band)
     return dem, cover
 
 
 def _grid_bounds(d: terrain.Dem) -> tuple[float, float, float, float]:
-    return d.x_max - d.shape[0] * d.cell_m, d.x_max, d.y_max - d.shape[1] * d.cell_m, d.y_max
+    return d.bounds
 
 
 def _footprint_grid(d: terrain.Dem, quads: list, min_views: int):
@@ -178,9 +177,9 @@ def _footprint_grid(d: terrain.Dem, quads: list, min_views: int):
         q = np.concatenate(quads)
         x0, y0 = min(x0, math.floor(q[:, 0].min() / c) * c), min(y0, math.floor(q[:, 1].min() / c) * c)
         x1, y1 = max(x1, math.ceil(q[:, 0].max() / c) * c), max(y1, math.ceil(q[:, 1].max() / c) * c)
-    shape = (int(round((x1 - x0) / c)), int(round((y1 - y0) / c)))
-    r0, c0 = int(round((x1 - d.x_max) / c)), int(round((y1 - d.y_max) / c))
-    foot = dense.footprint_mask(quads, x1, y1, c, shape, min_views)[0] if quads else np.zeros(shape, bool)
+    shape = (int(round((y1 - y0) / c)), int(round((x1 - x0) / c)))
+    r0, c0 = int(round((y1 - d.y_max) / c)), int(round((d.x_min - x0) / c))
+    foot = dense.footprint_mask(quads, x0, y1, c, shape, min_views)[0] if quads else np.zeros(shape, bool)
     return np.zeros(shape, np.uint8), r0, c0, foot
 
 

@@ -49,15 +49,29 @@ def _jpeg(seed: int) -> bytes:
 
 @pytest.fixture
 def dem_dir(tmp_path) -> Path:
-    """A processed map's dem.npz: a 20 × 20 m plane rising 0.1 m per metre northwards (x)."""
+    """A processed map's dem.npz: a 20 × 20 m plane rising 0.1 m per metre northwards (y, {W} east-north-up)."""
     d = tmp_path / "map"
     d.mkdir()
     cell, n = 0.5, 40
-    x = 10.0 - (np.arange(n) + 0.5) * cell
-    heights = np.repeat((0.1 * x)[:, None], n, axis=1)
-    np.savez(d / "dem.npz", heights=heights, counts=np.ones((n, n), np.int32), x_max=10.0, y_max=10.0,
-             cell_m=cell, slope_deg=np.full((n, n), 5.71), aspect_deg=np.zeros((n, n)))
+    y = 10.0 - (np.arange(n) + 0.5) * cell
+    heights = np.repeat((0.1 * y)[:, None], n, axis=1)
+    np.savez(d / "dem.npz", heights=heights, counts=np.ones((n, n), np.int32), x_min=-10.0, y_max=10.0,
+             cell_m=cell, slope_deg=np.full((n, n), 5.71), aspect_deg=np.zeros((n, n)), frame=np.array("ENU"))
     return d
+
+
+def test_a_dem_of_the_older_x_north_frame_still_loads_in_east_north_up(tmp_path):
+    """dem.npz of the x-north/y-west {W} (x_max, y_max): the same pixels, the corner converted (E = −y, N = x)."""
+    from slopemap.pipeline.products import load_dem
+
+    heights = np.arange(12.0).reshape(3, 4)
+    np.savez(tmp_path / "dem.npz", heights=heights, counts=np.ones((3, 4), np.int32), x_max=7.0, y_max=2.0,
+             cell_m=0.5, slope_deg=np.zeros((3, 4)), aspect_deg=np.zeros((3, 4)))
+    dem, _ = load_dem(tmp_path)
+    assert (dem.x_min, dem.y_max, dem.cell_m) == (-2.0, 7.0, 0.5)
+    np.testing.assert_array_equal(dem.heights, heights)
+    # The old north-west cell centre (x 6.75 north, y 1.75 west) is east −1.75, north 6.75 now.
+    assert dem.sample([-1.75], [6.75])[0] == 0.0 and dem.sample([-0.25], [6.25])[0] == 7.0
 
 
 @pytest.fixture
@@ -98,7 +112,7 @@ def test_negative_values_are_joined_to_their_option_only():
 # -- measurements ----------------------------------------------------------------------------------
 
 def test_measure_with_negative_points_works(dem_dir):
-    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "5,-5")
+    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "-5,5")
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("distance 10.0") and "vertical +1.000 m" in r.stdout, r.stdout
     r = slopemap("measure", dem_dir, "--slope-region", "-6,-6;-2,-6;-2,-2;-6,-2")
@@ -416,7 +430,7 @@ def test_a_self_intersecting_polygon_is_refused(dem_dir):
 def test_measure_on_a_degraded_map_says_so(dem_dir):
     (dem_dir / "report.json").write_text(json.dumps({"status": "degraded", "degraded": [
         {"code": "no_markers", "reason": "scaled from GPS"}, {"code": "few_registered", "reason": "x"}]}))
-    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "5,-5")
+    r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "-5,5")
     assert r.returncode == 0 and "degraded" in r.stdout and "no_markers, few_registered" in r.stdout, r.stdout
     r = slopemap("measure", dem_dir, "--from", "-5,-5", "--to", "5,-5", "--json")
     assert json.loads(r.stdout)["degraded"] == ["no_markers", "few_registered"]

@@ -63,13 +63,17 @@ def test_footprint_quad_of_a_nadir_camera_and_none_looking_up():
 def test_footprint_mask_counts_cells_seen_twice():
     a = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
     b = a + [5, 0]
-    mask, views = dense.footprint_mask([a, b], x_max=20.0, y_max=20.0, cell_m=0.5, shape=(40, 40))
+    mask, views = dense.footprint_mask([a, b], x_min=0.0, y_max=20.0, cell_m=0.5, shape=(40, 40))
     assert views.max() == 2
     # The overlap is 5 m × 10 m = 200 cells of 0.25 m².
     assert abs(int(mask.sum()) - 200) <= 30
-    X = 20.0 - (np.arange(40) + 0.5) * 0.5
+    # North-up grid: columns run east from x_min, rows south from y_max.
+    X = 0.0 + (np.arange(40) + 0.5) * 0.5
+    cols = np.nonzero(mask.any(axis=0))[0]
+    assert X[cols].min() > 4.5 and X[cols].max() < 10.5
+    Y = 20.0 - (np.arange(40) + 0.5) * 0.5
     rows = np.nonzero(mask.any(axis=1))[0]
-    assert X[rows].min() > 4.5 and X[rows].max() < 10.5
+    assert Y[rows].min() > -0.5 and Y[rows].max() < 10.5
 
 
 def test_fuse_cells_median_outvotes_a_wrong_pair_and_drops_a_split_cell():

@@ -270,10 +270,10 @@ def test_plane_fit_slope_on_noisy_7_degree_plane_is_unbiased():
     sm = terrain.slope_map(dem, window_m=1.5)
     inner = sm.slope_deg[8:-8, 8:-8]
     assert abs(float(np.nanmean(inner)) - 7.0) < 0.02
-    # Downhill towards +x: bearing 0 (north).
+    # Downhill towards +x: bearing 90 ({W} is east-north-up).
     aspect = sm.aspect_deg[8:-8, 8:-8]
     a = np.radians(aspect[np.isfinite(aspect)])
-    assert abs(math.degrees(math.atan2(np.sin(a).mean(), np.cos(a).mean()))) < 0.5
+    assert abs(math.degrees(math.atan2(np.sin(a).mean(), np.cos(a).mean())) - 90.0) < 0.5
     # The naive per-cell gradient of the same noisy DEM reads steeper (what the plane fit avoids).
     gx, gy = np.gradient(dem.heights, dem.cell_m)
     naive = np.degrees(np.arctan(np.hypot(gx, gy)))[8:-8, 8:-8]
@@ -289,12 +289,15 @@ def test_dem_is_the_median_per_cell_and_north_up():
     pts = np.array([[0.1, 0.1, 1.0], [0.2, 0.2, 2.0], [0.15, 0.1, 100.0], [0.9, 0.1, 5.0], [0.1, 0.9, 7.0]])
     dem = terrain.build_dem(pts, 0.5, bounds=(0.0, 1.0, 0.0, 1.0))
     assert dem.shape == (2, 2)
-    # Row 0 is the north (large x) half, column 0 the west (large y) half.
-    assert dem.heights[1, 1] == 2.0  # median of 1, 2, 100
-    assert dem.heights[0, 1] == 5.0
-    assert dem.heights[1, 0] == 7.0
-    assert math.isnan(dem.heights[0, 0])
+    # {W} east-north-up: row 0 is the north (large y) half, column 0 the west (small x) half.
+    assert (dem.x_min, dem.y_max) == (0.0, 1.0)
+    assert dem.heights[1, 0] == 2.0  # median of 1, 2, 100 (south-west)
+    assert dem.heights[1, 1] == 5.0  # south-east
+    assert dem.heights[0, 0] == 7.0  # north-west
+    assert math.isnan(dem.heights[0, 1])
     assert dem.sample([0.1], [0.1])[0] == 2.0
+    X, Y = dem.centres()
+    assert (X[0, 1], Y[0, 1]) == (0.75, 0.75) and dem.bounds == (0.0, 1.0, 0.0, 1.0)
 
 
 def test_region_slope_polygon_and_robustness():
@@ -304,7 +307,7 @@ def test_region_slope_polygon_and_robustness():
     tri = [(-10, -10), (10, -10), (0, 10)]
     rs = terrain.region_slope(pts, tri)
     assert abs(rs.slope_deg - 12.0) < 0.05
-    assert abs(rs.aspect_deg - 270.0) < 0.5  # downhill towards +y = west
+    assert abs((rs.aspect_deg + 180.0) % 360.0 - 180.0) < 0.5  # downhill towards +y = north
     inside = terrain.points_in_polygon(np.array([[0, 0], [9, 9], [0, -9.9]]), tri)
     assert inside.tolist() == [True, False, True]
     with pytest.raises(ValueError):
@@ -534,3 +537,73 @@ def test_dem_npz_can_be_written_after_importing_the_sfm_stage_first(tmp_path):
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "x.npz")], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+# -- {W} east-north-up and true north ---------------------------------------------------------------
+
+def test_enu_from_geodetic_is_east_then_north_and_inverts():
+    from slopemap.pipeline.source import EARTH_RADIUS_M, enu_from_geodetic, geodetic_from_enu
+
+    lat0, lon0 = 35.0, 139.0
+    d = math.degrees(100.0 / EARTH_RADIUS_M)
+    en = enu_from_geodetic([lat0 + d, lat0], [lon0, lon0 + d / math.cos(math.radians(lat0))], lat0, lon0)
+    np.testing.assert_allclose(en, [[0.0, 100.0], [100.0, 0.0]], atol=1e-9)
+    lat, lon = geodetic_from_enu(30.0, -40.0, lat0, lon0)
+    np.testing.assert_allclose(enu_from_geodetic([lat], [lon], lat0, lon0), [[30.0, -40.0]], atol=1e-9)
+
+
+def test_fit_heading_finds_an_exact_turn_and_leaves_a_jumped_fix_out():
+    rng = np.random.default_rng(3)
+    m = rng.uniform(-20, 20, size=(12, 2))
+    g = math.radians(-5.0)
+    rot = np.array([[math.cos(g), -math.sin(g)], [math.sin(g), math.cos(g)]])
+    gps = m @ rot.T + [3.0, -2.0]
+    gps[4] += [15.0, 0.0]  # a GPS jump
+    h = correct.fit_heading(m, gps, lever_arm_m=0.0)
+    assert h.rotation_deg == pytest.approx(-5.0, abs=1e-9)
+    np.testing.assert_allclose(h.offset_m, [3.0, -2.0], atol=1e-9)
+    assert h.inliers == 11 and h.used == 12 and h.residual_rms_m < 1e-9 and h.sigma_deg < 1e-6
+
+
+def test_fit_heading_sigma_is_noise_over_lever_and_the_antenna_lever_arm():
+    # Four points at radius 10 m: rho = 10, N = 4; zero noise leaves the lever arm: atan(0.1 / 10).
+    m = np.array([[10.0, 0.0], [0.0, 10.0], [-10.0, 0.0], [0.0, -10.0]])
+    h = correct.fit_heading(m, m, lever_arm_m=0.1)
+    assert h.sigma_deg == pytest.approx(math.degrees(0.1 / 10.0), rel=1e-9)
+    noisy = m + np.array([[0.0, 0.1], [-0.1, 0.0], [0.0, 0.1], [-0.1, 0.0]])
+    h = correct.fit_heading(m, noisy, lever_arm_m=0.0)
+    assert h.sigma_deg > 0 and h.residual_rms_m > 0
+    with pytest.raises(ValueError):
+        correct.fit_heading(m[:2], m[:2])
+    with pytest.raises(ValueError):
+        correct.fit_heading(np.zeros((5, 2)), np.zeros((5, 2)))
+
+
+def test_decide_north_prefers_gps_and_measures_the_compass_error():
+    h = correct.fit_heading(np.array([[10.0, 0], [0, 10.0], [-10.0, 0], [0, -10.0]]),
+                            np.array([[10.0, 0], [0, 10.0], [-10.0, 0], [0, -10.0]]) @ correct.attitude_matrix(
+                                0, 0, -5.0)[:2, :2].T)
+    # Compass yaw 30 (true 32.9 + declination −7.9 + disturbance 5), declination −7.9.
+    n = correct.decide_north(30.0, "north", -7.9, h)
+    assert n.label == "true north (GPS)" and n.yaw_deg == pytest.approx(37.9 - 5.0)
+    assert n.disturbance_deg == pytest.approx(5.0)
+    j = n.to_json_dict()
+    assert j["yaw_true_deg"] == pytest.approx(32.9) and j["heading_true_deg"] == pytest.approx(360 - 32.9)
+    m = correct.decide_north(30.0, "north", -7.9, None)
+    assert m.label == "true north (magnetometer + declination)" and m.yaw_deg == pytest.approx(37.9)
+    assert m.sigma_deg > 4.0 and m.disturbance_deg is None
+    assert correct.decide_north(30.0, "north", None, None).label == "magnetic north"
+    assert correct.decide_north(0.0, "machine", None, None).to_json_dict()["yaw_true_deg"] is None
+
+
+def test_declination_from_the_world_magnetic_model():
+    # WMM2025 at Tokyo, early 2027: about 7.9° west.
+    assert correct.declination_deg(35.6812, 139.7671, 40.0, 2027.0) == pytest.approx(-7.93, abs=0.05)
+
+
+def test_world_from_machine_in_enu_faces_north_at_yaw_zero():
+    M = correct.world_from_machine(0.0, 0.0, correct.yaw_from_north_to_enu(0.0))
+    np.testing.assert_allclose(M[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+    # Yaw 90 (counter-clockwise from north) faces west: −x in east-north-up.
+    M = correct.world_from_machine(0.0, 0.0, correct.yaw_from_north_to_enu(90.0))
+    np.testing.assert_allclose(M[:3, :3] @ [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], atol=1e-12)

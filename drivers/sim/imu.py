@@ -27,7 +27,21 @@ from .imu_frames import ImuTruth, make_encoder
 log = logging.getLogger(__name__)
 
 EARTH_FIELD_UT = (20.0, 0.0, -45.0)
-"""A mid-latitude geomagnetic field in the world frame (x north, y west, z up), microtesla."""
+"""A mid-latitude geomagnetic field in the world frame (x true north, y west, z up), microtesla, with no
+declination; `SimImuSettings.declination_deg` and `mag_disturbance_deg` turn its horizontal part."""
+
+
+def magnetic_field_world(declination_deg: float = 0.0, disturbance_deg: float = 0.0) -> np.ndarray:
+    """The field the IMU sees, in the world frame (x true north, y west, z up), microtesla.
+
+    Magnetic north lies `declination_deg` east of true north (a compass bearing, east positive); the
+    machine's steel turns the field it measures by `disturbance_deg` more (modelled as a turn of the
+    horizontal field, which is what a compass on a stationary machine reads). East is −y, so the
+    horizontal field turns clockwise seen from above: a counter-clockwise yaw read from it is the true
+    yaw plus declination plus disturbance."""
+    g = -math.radians(declination_deg + disturbance_deg)
+    rz = np.array([[math.cos(g), -math.sin(g), 0.0], [math.sin(g), math.cos(g), 0.0], [0.0, 0.0, 1.0]])
+    return rz @ np.asarray(EARTH_FIELD_UT, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -44,6 +58,10 @@ class SimImuSettings:
     """White noise per sample; an MPU-9250-class part at 100 Hz shows about 3 mg rms."""
     gyro_noise_dps: float = 0.05
     mag_noise_ut: float = 0.3
+    declination_deg: float = 0.0
+    """Magnetic declination at the site (east positive): magnetic north's compass bearing."""
+    mag_disturbance_deg: float = 0.0
+    """What the machine's steel adds to the compass error (degrees, the same sense as the declination)."""
     accel_bias_g: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gyro_bias_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     temperature_c: float = 25.0
@@ -160,7 +178,8 @@ class SimulatedImu:
         f = self._world_to_sensor @ np.array([0.0, 0.0, 1.0])
         acc = f + np.asarray(s.accel_bias_g) + rng.normal(0.0, s.accel_noise_g, 3)
         gyr = np.asarray(s.gyro_bias_dps) + rng.normal(0.0, s.gyro_noise_dps, 3)
-        mag = self._world_to_sensor @ np.asarray(EARTH_FIELD_UT) + rng.normal(0.0, s.mag_noise_ut, 3)
+        field_w = magnetic_field_world(s.declination_deg, s.mag_disturbance_deg)
+        mag = self._world_to_sensor @ field_w + rng.normal(0.0, s.mag_noise_ut, 3)
         return ImuTruth(tuple(gyr.tolist()), tuple(acc.tolist()), tuple(mag.tolist()), s.temperature_c)
 
     def inject_garbage(self, n: int | None = None) -> None:

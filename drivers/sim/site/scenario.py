@@ -159,6 +159,10 @@ class ImuSpec:
     gyro_bias_dps: Vec3 = (0.0, 0.0, 0.0)
     mounting_deg: Vec3 = (0.0, 0.0, 0.0)
     """Roll, pitch, yaw of the IMU in the machine frame (the daemon's imu.mounting_rotation_deg)."""
+    declination_deg: float = 0.0
+    """Magnetic declination at the site (east positive); world x stays true north."""
+    mag_disturbance_deg: float = 0.0
+    """The machine's own magnetic disturbance of the compass heading (east positive), degrees."""
 
 
 @dataclass(frozen=True)
@@ -587,7 +591,10 @@ def _parse_imu(t: _Table) -> ImuSpec:
         mag_noise_ut=_or(t.number("mag_noise_ut", d.mag_noise_ut, lo=0.0, hi=20.0), d.mag_noise_ut),
         accel_bias_g=_or(t.vector("accel_bias_g", 3, d.accel_bias_g, lo=-0.2, hi=0.2), d.accel_bias_g),
         gyro_bias_dps=_or(t.vector("gyro_bias_dps", 3, d.gyro_bias_dps, lo=-10, hi=10), d.gyro_bias_dps),
-        mounting_deg=_or(t.vector("mounting_deg", 3, d.mounting_deg, lo=-360, hi=360), d.mounting_deg))
+        mounting_deg=_or(t.vector("mounting_deg", 3, d.mounting_deg, lo=-360, hi=360), d.mounting_deg),
+        declination_deg=_or(t.number("declination_deg", d.declination_deg, lo=-180, hi=180), d.declination_deg),
+        mag_disturbance_deg=_or(t.number("mag_disturbance_deg", d.mag_disturbance_deg, lo=-180, hi=180),
+                                d.mag_disturbance_deg))
     t.finish()
     return spec
 

@@ -188,6 +188,7 @@ class Site:
                               yaw_deg=p.yaw_deg, mounting_deg=tuple(s.mounting_deg), accel_noise_g=s.accel_noise_g,
                               gyro_noise_dps=s.gyro_noise_dps, mag_noise_ut=s.mag_noise_ut,
                               accel_bias_g=tuple(s.accel_bias_g), gyro_bias_dps=tuple(s.gyro_bias_dps),
+                              declination_deg=s.declination_deg, mag_disturbance_deg=s.mag_disturbance_deg,
                               seed=self.scenario.seed + 1 if seed is None else seed)
 
     def imu_expected_gravity_attitude(self) -> tuple[float, float]:

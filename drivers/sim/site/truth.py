@@ -35,7 +35,8 @@ DETECTABLE_MAX_VIEW_ANGLE_DEG = 60.0
 """... seen at most this far off its normal, counts as detectable (a detector must find it)."""
 
 FRAMES = {
-    "world": "x north, y west, z up; metres; origin at the site centre at nominal ground level",
+    "world": "x true north, y west, z up (NWU; the pipeline's {W} is east-north-up: E = -y, N = x); metres; "
+             "origin at the site centre at nominal ground level",
     "machine": "x forward, y left, z up; metres; origin at the centre of the machine's footprint on the ground",
     "attitude": "R_world_machine = Rz(yaw) Ry(pitch) Rx(roll); angles in degrees; yaw about world z from north "
                 "towards west",
@@ -151,6 +152,11 @@ def build_truth(site: "Site") -> dict:
         "scenario": {"name": sc.name, "description": sc.description, "seed": sc.seed, "source": sc.source,
                      "digest": sc.digest(), "parameters": sc.to_dict()},
         "frames": FRAMES,
+        "north": {"true_north": "world +x", "east": "world -y",
+                  "declination_deg": imu.declination_deg, "mag_disturbance_deg": imu.mag_disturbance_deg,
+                  "note": "magnetic north is declination_deg east of true north (compass bearing); the machine's "
+                          "compass reads a further mag_disturbance_deg; a yaw from the magnetometer is the true "
+                          "yaw plus both"},
         "geodetic_origin": {"lat_deg": sc.origin.lat_deg, "lon_deg": sc.origin.lon_deg,
                             "alt_amsl_m": sc.origin.alt_amsl_m, "earth_radius_m": 6371000.0},
         "terrain": {
@@ -173,6 +179,8 @@ def build_truth(site: "Site") -> dict:
             "accel_bias_g": list(imu.accel_bias_g), "gyro_bias_dps": list(imu.gyro_bias_dps), "seed": imu.seed,
             "true_roll_deg": pose.roll_deg, "true_pitch_deg": pose.pitch_deg, "true_yaw_deg": pose.yaw_deg,
             "expected_gravity_roll_deg": exp_roll, "expected_gravity_pitch_deg": exp_pitch,
+            "declination_deg": imu.declination_deg, "mag_disturbance_deg": imu.mag_disturbance_deg,
+            "magnetic_yaw_deg": pose.yaw_deg + imu.declination_deg + imu.mag_disturbance_deg,
             "note": "expected_gravity_*: what a perfect stationary-gravity estimate reads with this bias (after the "
                     "mounting rotation); the difference to the truth is the IMU's own attitude error",
         },
