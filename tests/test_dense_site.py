@@ -46,7 +46,7 @@ def test_tiny_dense_points_lie_on_the_true_terrain(tiny_processed):
     rec = pycolmap.Reconstruction(str(out / "model"))
     res = dense.run(get_conf("fast"), rec, out / "work" / "images", StageRunner())
     assert res.summary["pairs"] >= 8 and len(res.xyz) > 3000
-    _, to_world = truth_to_w(truth, float(report.attitude["yaw_deg"]))
+    _, to_world = truth_to_w(truth, float(report.attitude["yaw_map_deg"]))
     pw = to_world(res.xyz)
     m = truth["machine"]
     pr = (pw - np.asarray(m["position"], float)) @ np.asarray(m["R_world_machine"], float)

@@ -7,6 +7,7 @@ where the photos are the same, so each shows its own failure without paying for 
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -264,4 +265,32 @@ def test_flight_record_attitude_matches_the_imu_truth(processed, tiny):
     assert att["roll_deg"] == pytest.approx(truth["imu"]["expected_gravity_roll_deg"], abs=0.03)
     assert att["pitch_deg"] == pytest.approx(truth["imu"]["expected_gravity_pitch_deg"], abs=0.03)
     assert att["roll_std_deg"] < 0.01
-    assert abs(((att["yaw_deg"] - truth["machine"]["yaw_deg"]) + 180) % 360 - 180) < 3.0
+    # The compass reads true + declination + the machine's disturbance (tiny: −7.9° + 5°).
+    compass = truth["machine"]["yaw_deg"] + truth["north"]["declination_deg"] + truth["north"]["mag_disturbance_deg"]
+    assert abs(((att["yaw_deg"] - compass) + 180) % 360 - 180) < 1.0
+
+
+def test_the_map_north_is_true_north_from_the_gps_despite_the_compass(processed, tiny):
+    """A site with a declination and a 5° machine-induced disturbance: {W}'s north within 0.5° of true north
+    from the photos' GPS, and the report says what it used and the compass error it measured."""
+    site, d = tiny
+    truth = json.loads((d / "truth.json").read_text())
+    assert truth["north"]["mag_disturbance_deg"] == 5.0 and truth["north"]["declination_deg"] != 0.0
+    r = processed[0].data
+    att, geo = r["attitude"], r["georeference"]
+    assert att["north_source"] == geo["north"] == "true north (GPS)"
+    err = ((att["yaw_true_deg"] - truth["machine"]["yaw_deg"]) + 180) % 360 - 180
+    print("north error", err, "sigma", att["north_sigma_deg"], "measured disturbance", att["magnetic_disturbance_deg"])
+    assert abs(err) < 0.5, att
+    assert 0 < att["north_sigma_deg"] < 2.0 and geo["north_sigma_deg"] == att["north_sigma_deg"]
+    assert att["declination_deg"] == pytest.approx(truth["north"]["declination_deg"], abs=0.1)
+    assert att["magnetic_disturbance_deg"] == pytest.approx(5.0, abs=1.0)
+    assert abs(geo["heading_vs_gps_deg"]) < 0.5
+    # {W}'s origin (the machine's reference point) on the Earth: the truth's machine position.
+    o = truth["geodetic_origin"]
+    m = truth["machine"]["position"]
+    from slopemap.pipeline.source import enu_from_geodetic
+
+    east, north = enu_from_geodetic([geo["origin_lat_deg"]], [geo["origin_lon_deg"]], o["lat_deg"], o["lon_deg"])[0]
+    assert math.hypot(east - (-m[1]), north - m[0]) < 3.0, (east, north, m)
+    assert geo["vertical_reference"] == "relative to the take-off point" and geo["origin_height_m"] is not None
