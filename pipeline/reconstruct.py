@@ -94,8 +94,8 @@ class SfmResult:
 # -- pairs ------------------------------------------------------------------------------------------
 
 def _optical_axes(images, fallback_down: bool = True) -> np.ndarray:
-    """World (x north, y west, z up) direction of each photo's optical axis, from the capture quaternion."""
-    r_world_ned = np.diag([1.0, -1.0, -1.0])
+    """World ({W} east-north-up) direction of each photo's optical axis, from the capture quaternion (NED)."""
+    r_world_ned = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
     out = []
     for im in images:
         if im.q_wxyz is None or not all(math.isfinite(v) for v in im.q_wxyz) or sum(v * v for v in im.q_wxyz) < 0.5:
