@@ -19,7 +19,7 @@ from slopemap.pipeline.source import AttitudeInput, FlightInput, ImageRecord
 
 
 def _survey(n_lines: int = 3, per_line: int = 8, spacing: float = 10.0, height: float = 40.0) -> np.ndarray:
-    """Camera positions of a lawnmower survey at one height (x north, y west, z up) [m]."""
+    """Camera positions of a lawnmower survey at one height ({W} east-north-up) [m]."""
     return np.array([[i * spacing * 1.5, j * spacing, height] for i in range(n_lines) for j in range(per_line)])
 
 

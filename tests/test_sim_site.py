@@ -479,3 +479,17 @@ def test_simulated_uav_reports_each_photo_as_the_site_planned(tiny):
         # The reported quaternion is the nominal camera attitude: within the gimbal jitter of the truth.
         reported = R_WORLD_NED @ quaternion_to_matrix(*msg.q) @ R_BODY_CV
         assert rotation_angle_deg(reported, shot.rotation) < 3 * tiny.scenario.flight.attitude_jitter_deg + 0.01
+
+
+def test_the_simulated_compass_reads_true_yaw_plus_declination_and_machine_disturbance(tmp_path):
+    """World x is true north; the simulated IMU's field is turned by the declination and the machine's
+    disturbance, so a yaw read from it is the true yaw plus both (counter-clockwise, degrees)."""
+    from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu, magnetic_field_world
+    from slopemap.drivers.sim.imu_frames import device_euler_deg
+
+    s = SimImuSettings(roll_deg=3.0, pitch_deg=-2.0, yaw_deg=30.0, declination_deg=-7.9, mag_disturbance_deg=5.0,
+                       accel_noise_g=0.0, gyro_noise_dps=0.0, mag_noise_ut=0.0)
+    yaw = device_euler_deg(SimulatedImu(tmp_path / "imu.pty", s).truth())[2]
+    assert yaw == pytest.approx(30.0 - 7.9 + 5.0, abs=1e-6)
+    f = magnetic_field_world(10.0)  # magnetic north 10° east of true north: east is −y
+    assert math.degrees(math.atan2(-f[1], f[0])) == pytest.approx(10.0)
