@@ -288,7 +288,8 @@ def _print_measurement(result: dict) -> None:
 
 
 def main_measure(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="slopemap measure", description="Distances and slopes on a processed map ({W}: x east, y north, z up, metres).")
+    ap = argparse.ArgumentParser(prog="slopemap measure",
+                                 description="Distances and slopes on a processed map ({W}: x east, y north, z up, m).")
     ap.add_argument("dir", help="output folder of `slopemap process`")
     ap.add_argument("--from", dest="a", help="X,Y[,Z] in {W} metres, x east, y north (Z from the DEM when left out)")
     ap.add_argument("--to", dest="b", help="X,Y[,Z]")

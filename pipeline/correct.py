@@ -768,7 +768,8 @@ def _rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 def fit_heading(map_xy, gps_xy, *, threshold_m: float = 2.0, iterations: int = 3,
-                lever_arm_m: float = DEFAULT_LEVER_ARM_M, min_points: int = 3) -> HeadingFit:
+                lever_arm_m: float = DEFAULT_LEVER_ARM_M, min_points: int = 3, sigma_floor_m: float = 0.0
+                ) -> HeadingFit:
     """Turn about z between camera centres in a levelled, metric map and their local GPS east/north.
 
     Scale and level are the map's own (markers and IMU); only the heading and the horizontal offset are
@@ -777,6 +778,9 @@ def fit_heading(map_xy, gps_xy, *, threshold_m: float = 2.0, iterations: int = 3
     on N positions at RMS distance ρ from their centroid gives ``σ_θ = σ / (ρ √N)`` (σ from the inlier
     residuals, 3 parameters taken off); an unknown lever arm ℓ between the antenna and the camera
     centre turns with the UAV's heading and can bias the angle by up to ``ℓ / ρ``, added in quadrature.
+    GNSS wander is correlated over a flight, which the residuals do not see (the simulated demo: 1 m
+    σ with a 60 s correlation turned a 31-photo map by 1.06° while its residuals said 0.59°):
+    `sigma_floor_m` bounds σ from below, as `estimate_gps_sim3` does.
     ValueError with fewer than `min_points` pairs, or positions that do not spread (a turn needs a lever).
     """
     a = np.asarray(map_xy, dtype=float).reshape(-1, 2)
@@ -797,7 +801,7 @@ def fit_heading(map_xy, gps_xy, *, threshold_m: float = 2.0, iterations: int = 3
     rho = float(np.sqrt(np.mean(np.sum((a[keep] - a[keep].mean(axis=0)) ** 2, axis=1))))
     if rho < 1e-3:
         raise ValueError("the photos' positions do not spread horizontally: no heading can be fitted")
-    sigma = float(np.sqrt(np.sum(res ** 2) / max(1.0, 2.0 * n - 3.0)))
+    sigma = max(sigma_floor_m, float(np.sqrt(np.sum(res ** 2) / max(1.0, 2.0 * n - 3.0))))
     sig = math.hypot(sigma / (rho * math.sqrt(n)), lever_arm_m / rho)
     return HeadingFit(math.degrees(ang), off, math.degrees(sig), float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))),
                       n, len(a), rho)

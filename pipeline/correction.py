@@ -121,7 +121,8 @@ def _north(flight: FlightInput, rec, sim_r: Sim3) -> North:
         m0 = correct.world_from_machine(att.roll_deg, att.pitch_deg, correct.yaw_from_north_to_enu(start))
         cw = correct.apply_to_points(centres, sim_r.s, sim_r.R, sim_r.t, m0)
         try:
-            heading = correct.fit_heading(cw[:, :2], priors[:, :2])
+            heading = correct.fit_heading(cw[:, :2], priors[:, :2],
+                                          sigma_floor_m=GPS_SIGMA_FLOOR_M[flight.heights_source][0])
         except ValueError as e:
             why = f"no GPS heading: {e}"
     north = correct.decide_north(att.yaw_deg, att.yaw_reference, decl, heading)
@@ -165,17 +166,18 @@ def run_gps(conf: dict, flight: FlightInput, rec, out_dir: Path, stages: StageRu
         correct.apply_sim3_to_reconstruction(rec, fit.sim3)
         _write_model(rec, Path(out_dir) / "model")
     skipped = focal.StretchDecision({"note": "no markers: no vertical check on the machine"})
+    north = _gps_north(fit, names, centres, priors, GPS_SIGMA_FLOOR_M[flight.heights_source][0])
     return CorrectionResult(fit, np.eye(4), fit.sim3, focal.FocalCheck(priors_check, priors_warning, None, skipped),
-                            rec, _gps_north(fit, names, centres, priors))
+                            rec, north)
 
 
-def _gps_north(fit: GpsFit, names: list[str], centres: np.ndarray, priors: np.ndarray) -> North:
+def _gps_north(fit: GpsFit, names: list[str], centres: np.ndarray, priors: np.ndarray, floor_m: float) -> North:
     """A GPS-only map is east-north-up from the fit itself; the heading's 1σ from its inlier residuals.
 
     The machine is not in such a map, so no machine yaw is reported against it (`yaw_deg` NaN)."""
     keep = [i for i, n in enumerate(names) if n in set(fit.inliers)]
     try:
-        h = correct.fit_heading(fit.sim3.apply(centres[keep])[:, :2], priors[keep][:, :2])
+        h = correct.fit_heading(fit.sim3.apply(centres[keep])[:, :2], priors[keep][:, :2], sigma_floor_m=floor_m)
         sigma = h.sigma_deg
     except ValueError:
         h, sigma = None, None

@@ -282,7 +282,7 @@ def test_the_map_north_is_true_north_from_the_gps_despite_the_compass(processed,
     err = ((att["yaw_true_deg"] - truth["machine"]["yaw_deg"]) + 180) % 360 - 180
     print("north error", err, "sigma", att["north_sigma_deg"], "measured disturbance", att["magnetic_disturbance_deg"])
     assert abs(err) < 0.5, att
-    assert 0 < att["north_sigma_deg"] < 2.0 and geo["north_sigma_deg"] == att["north_sigma_deg"]
+    assert 0 < att["north_sigma_deg"] < 3.0 and geo["north_sigma_deg"] == att["north_sigma_deg"]
     assert att["declination_deg"] == pytest.approx(truth["north"]["declination_deg"], abs=0.1)
     assert att["magnetic_disturbance_deg"] == pytest.approx(5.0, abs=1.0)
     assert abs(geo["heading_vs_gps_deg"]) < 0.5

@@ -607,3 +607,9 @@ def test_world_from_machine_in_enu_faces_north_at_yaw_zero():
     # Yaw 90 (counter-clockwise from north) faces west: −x in east-north-up.
     M = correct.world_from_machine(0.0, 0.0, correct.yaw_from_north_to_enu(90.0))
     np.testing.assert_allclose(M[:3, :3] @ [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_fit_heading_sigma_floor_stands_for_the_gnss_wander_the_residuals_miss():
+    m = np.array([[10.0, 0.0], [0.0, 10.0], [-10.0, 0.0], [0.0, -10.0]])
+    h = correct.fit_heading(m, m, lever_arm_m=0.0, sigma_floor_m=0.5)
+    assert h.sigma_deg == pytest.approx(math.degrees(0.5 / (10.0 * 2.0)), rel=1e-9)
