@@ -344,7 +344,7 @@ def _attitude_rows(r: dict) -> list[list]:
     x_axis = att.get("north_source") or ("magnetic north" if att.get("yaw_reference") == "north" else "machine heading")
     return [["machine roll [°]", f"{att.get('roll_deg', 0):.3f}{sd(att.get('roll_std_deg'))}"],
             ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
-            ["machine yaw [°] / map north", f"{att.get('yaw_map_deg', att.get('yaw_deg', 0)):.2f} / {x_axis}"],
+            ["machine yaw [°] / map north", f"{att['yaw_map_deg'] if att.get('yaw_map_deg') is not None else att.get('yaw_deg', 0):.2f} / {x_axis}"],
             ["attitude source", att.get("source")]]
 
 
