@@ -1,11 +1,13 @@
-"""Products in {W}: point cloud (binary PLY), rasters (GeoTIFF or local TIFF + JSON), pictures, report.
+"""Products in {W}: point cloud (binary PLY with frame comments, and LAZ), rasters (GeoTIFF + JSON), pictures, report.
 
-Rasters are north-up (`terrain` stores them so): row 0 is the largest x, column 0 the largest y. A
-GeoTIFF (EPSG:4326, written with `tifffile` and its GeoKeys) is written when the map is georeferenced
-— {W} x points north (a compass yaw, or a map levelled from the GPS) and the photos carry GPS, which
-places {W}'s origin on the Earth — otherwise a plain float32 TIFF with a JSON sidecar giving the grid in
-{W}. Heights are metres above {W}'s origin: the machine's reference point on a marker-corrected map;
-on a GPS-only map the take-off point (relative altitudes) or the GPS altitude datum (`map_frame`).
+Rasters are north-up (`terrain` stores them so): row 0 is the north edge, column 0 the west edge.
+`gis` writes them: reprojected into the site's UTM zone when the map is georeferenced — {W}'s north
+axis is north (a compass yaw, or a map levelled from the GPS) and the photos carry GPS, which places {W}'s
+origin on the Earth — otherwise on {W}'s own metric grid in a local engineering CRS. Heights are metres
+above {W}'s origin (the machine's reference point on a marker-corrected map; on a GPS-only map the
+take-off point or the GPS altitude datum, `map_frame`), or in the georeference's vertical reference where
+it gives {W}'s origin a height. `_enu_grid`, `_enu_xyz` and `_geo_origin` are the only places that know
+today's {W} axes (x north, y west) and georeference keys.
 
 OpenCV is imported by the functions that draw: the daemon reads reports through `report`, which writes
 the HTML page with this module, and has no use for it.
@@ -24,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import atomic
+from . import gis
 from . import terrain as T
 from .errors import InputError
 from .source import EARTH_RADIUS_M, FlightInput
@@ -35,12 +38,15 @@ __all__ = ["ProductsResult", "colourise", "georeference", "load_dem", "map_frame
 
 # -- point clouds -----------------------------------------------------------------------------------
 
-def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None, comments: list[str] = ()) -> None:
+    """Binary little-endian PLY; `comments` become header ``comment`` lines (frame, units, origin: what a
+    reader of the bare file needs, since PLY itself has no CRS)."""
     xyz = np.asarray(xyz, dtype=np.float64)
     n = len(xyz)
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
-              "property double x", "property double y", "property double z"]
+    header = ["ply", "format binary_little_endian 1.0"]
+    header += ["comment " + " ".join(c.encode("ascii", "replace").decode().split()) for c in comments]
+    header += [f"element vertex {n}", "property double x", "property double y", "property double z"]
     if rgb is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
         header += ["property uchar red", "property uchar green", "property uchar blue"]
@@ -71,70 +77,72 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 # -- rasters ----------------------------------------------------------------------------------------
 
-def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, description: str,
-                 bands: list[str] | None = None) -> dict:
-    """Write a float32 raster (several bands: `grid` (bands, rows, cols), named in `bands`); returns
-    what was written (for the report)."""
-    data = np.asarray(grid, dtype=np.float32)
-    info = {"file": path.name, "description": description, "cell_m": dem.cell_m, "rows": int(data.shape[-2]),
-            "cols": int(data.shape[-1]), "frame": "W", "x_max": dem.x_max, "y_max": dem.y_max,
-            "layout": "north-up: row i at x = x_max - (i + 0.5) cell, column j at y = y_max - (j + 0.5) cell",
-            "nodata": "NaN"}
-    if bands:
-        info["bands"] = bands
-    try:
-        import tifffile
-    except ImportError:
-        tifffile = None
-    if tifffile is not None and geo is not None:
-        lat0, lon0 = geo["lat_deg"], geo["lon_deg"]
-        # Grid corner (x_max, y_max) in {W} → geodetic; {W} x north, y west (so −y is east).
-        cx, cy = dem.x_max + geo["dx_m"], dem.y_max + geo["dy_m"]
-        lat = lat0 + math.degrees(cx / geo["earth_radius_m"])
-        lon = lon0 - math.degrees(cy / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
-        dlat = math.degrees(dem.cell_m / geo["earth_radius_m"])
-        dlon = math.degrees(dem.cell_m / (geo["earth_radius_m"] * math.cos(math.radians(lat0))))
-        geokeys = [1, 1, 0, 4,
-                   1024, 0, 1, 2,      # GTModelTypeGeoKey = geographic
-                   1025, 0, 1, 1,      # GTRasterTypeGeoKey = PixelIsArea
-                   2048, 0, 1, 4326,   # GeographicTypeGeoKey = WGS 84
-                   2054, 0, 1, 9102]   # GeogAngularUnitsGeoKey = degree
-        extratags = [(33550, 12, 3, (dlon, dlat, 0.0), False),
-                     (33922, 12, 6, (0.0, 0.0, 0.0, lon, lat, 0.0), False),
-                     (34735, 3, len(geokeys), tuple(geokeys), False),
-                     (42113, 2, 4, "nan", False)]
-        with atomic.atomic_path(path) as tmp:
-            tifffile.imwrite(tmp, data, extratags=extratags, description=description, compression=None,
-                             **_band_layout(data))
-        info.update(geotiff=True, crs="EPSG:4326", corner_lat_deg=lat, corner_lon_deg=lon)
-    elif tifffile is not None:
-        with atomic.atomic_path(path) as tmp:
-            tifffile.imwrite(tmp, data, description=description, **_band_layout(data))
-        info["geotiff"] = False
-    else:
-        import cv2
+def _enu_grid(dem: T.Dem) -> tuple[float, float, float]:
+    """(x_min, y_max, cell_m) of the DEM grid in east-north-up {W}: the west edge's easting, the north
+    edge's northing. Today's Dem keeps x north / y west (x_max: north edge, y_max: west edge)."""
+    return -dem.y_max, dem.x_max, dem.cell_m
 
-        with atomic.atomic_path(path) as tmp:
-            if not cv2.imwrite(str(tmp), data if data.ndim == 2 else np.ascontiguousarray(np.moveaxis(data, 0, -1))):
-                raise OSError(f"{path}: OpenCV could not write the raster")
-        info["geotiff"] = False
-    side = path.with_suffix(".json")
-    atomic.write_text(side, json.dumps(info, indent=1))
+
+def _enu_xyz(xyz: np.ndarray) -> np.ndarray:
+    """{W} points as east, north, up (today's {W}: x north, y west)."""
+    xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
+    return np.column_stack([-xyz[:, 1], xyz[:, 0], xyz[:, 2]])
+
+
+def _geo_origin(geo: dict | None) -> dict | None:
+    """The georeference with `origin_lat_deg`/`origin_lon_deg` (WGS 84 position of {W}'s origin), built from
+    the older keys (the photos' mean fix `lat_deg`/`lon_deg` and {W}'s offset `dx_m` north, `dy_m` west
+    from it on a sphere) when the georeference does not carry them."""
+    if geo is None or geo.get("origin_lat_deg") is not None:
+        return geo
+    r, lat0 = geo["earth_radius_m"], geo["lat_deg"]
+    return {**geo, "origin_lat_deg": lat0 + math.degrees(geo["dx_m"] / r),
+            "origin_lon_deg": geo["lon_deg"] - math.degrees(geo["dy_m"] / (r * math.cos(math.radians(lat0)))),
+            "origin_height_m": geo.get("origin_height_m"),
+            "vertical_reference": geo.get("vertical_reference") or geo.get("height_datum")}
+
+
+def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, description: str,
+                 bands: list[str] | None = None, units: list[str] | None = None,
+                 resampling: list[str] | None = None) -> dict:
+    """Write a float32 raster on the DEM's grid (several bands: `grid` (bands, rows, cols), named in
+    `bands`) as a GeoTIFF (`gis.write_geotiff`: the UTM zone when georeferenced, else {W}'s local grid),
+    with a JSON sidecar of the same facts; returns them (for the report)."""
+    data = np.asarray(grid, dtype=np.float32)
+    n = 1 if data.ndim == 2 else len(data)
+    names = bands or [description]
+    x_min, y_max, cell = _enu_grid(dem)
+    info = gis.write_geotiff(path, data, x_min=x_min, y_max=y_max, cell_m=cell, geo=_geo_origin(geo), band_names=names,
+                             units=units or ["m"] * n, description=description, resampling=resampling)
+    info.update(frame="W (east-north-up)", grid_w={"x_min": x_min, "y_max": y_max, "cell_m": cell,
+                                                   "rows": int(data.shape[-2]), "cols": int(data.shape[-1])})
+    atomic.write_text(path.with_suffix(".json"), json.dumps(info, indent=1))
     return info
 
 
-def _band_layout(data: np.ndarray) -> dict:
-    """Several bands as one page of separate planes: what GDAL and QGIS read as bands 1, 2, …"""
-    return {"photometric": "minisblack", "planarconfig": "separate"} if data.ndim == 3 else {}
-
-
-def dem_bands(dem: T.Dem, height: str = "height above the machine origin") -> tuple[np.ndarray, list[str] | None]:
-    """dem.tif's bands: the heights (`height` says above what) and, where computed, the confidence band
-    (`terrain.CONFIDENCE_LEGEND`)."""
+def dem_bands(dem: T.Dem, height: str = "height above the machine origin",
+              geo: dict | None = None) -> tuple[np.ndarray, list[str], list[str], list[str]]:
+    """dem.tif's bands, names, units and resampling: the heights (`height` says above what; shifted into
+    the georeference's vertical reference where `origin_height_m` is known) and, where computed, the
+    confidence band (`terrain.CONFIDENCE_LEGEND`, resampled nearest: it is a class)."""
+    h0 = (geo or {}).get("origin_height_m")
+    heights = dem.heights if h0 is None else dem.heights + h0
+    if h0 is not None:
+        height = f"height {geo.get('vertical_reference') or ''} (z = 0 of W at {h0:.3f} m)".replace("  ", " ")
+    names, units, how = [f"{height} [m] (NaN: no data)"], ["m"], ["bilinear"]
     if dem.confidence is None:
-        return dem.heights, None
-    return (np.stack([dem.heights, dem.confidence.astype(np.float32)]),
-            [f"{height} [m] (NaN: no data)", "confidence: " + T.CONFIDENCE_LEGEND])
+        return heights[None], names, units, how
+    return (np.stack([heights, dem.confidence.astype(np.float32)]), names + ["confidence: " + T.CONFIDENCE_LEGEND],
+            units + [""], how + ["nearest"])
+
+
+def ply_comments(frame: dict, geo: dict | None) -> list[str]:
+    """The PLY header's comments: {W}'s axes and origin, the units, and where {W}'s origin is on the Earth."""
+    lines = [f"frame W: {frame['W']}", "units: metres (x, y, z); colour 8-bit sRGB",
+             f"z: {frame['height']}"]
+    if geo is not None:
+        lines.append(f"W origin: lat {geo['origin_lat_deg']:.9f} lon {geo['origin_lon_deg']:.9f} (WGS 84)")
+    return lines
 
 
 # -- pictures ---------------------------------------------------------------------------------------
@@ -508,17 +516,20 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
     `method`: the correction's ("markers" or "gps"), which decides what {W} is (`map_frame`)."""
     out = Path(out_dir)
     with stages.timed("products"):
-        write_ply(out / "cloud.ply", terrain.xyz, terrain.rgb)
         frame = map_frame(method, flight)
         geo = georeference(flight, rec, frame["north_up"], frame["height"])
+        origin = _geo_origin(geo)
+        write_ply(out / "cloud.ply", terrain.xyz, terrain.rgb, ply_comments(frame, origin))
         dem, sm = terrain.dem, terrain.slope
-        grid, bands = dem_bands(dem, frame["height"])
-        files = {"dem": write_raster(out / "dem.tif", grid, dem, geo=geo, bands=bands,
-                                     description=f"DEM: {frame['height']} [m], frame W"
-                                     + ("; band 2: confidence " + T.CONFIDENCE_LEGEND if bands else "")),
-                 "slope": write_raster(out / "slope.tif", sm.slope_deg, dem, geo=geo,
+        grid, bands, units, how = dem_bands(dem, frame["height"], origin)
+        files = {"dem": write_raster(out / "dem.tif", grid, dem, geo=geo, bands=bands, units=units, resampling=how,
+                                     description=f"DEM: {bands[0]}, frame W"
+                                     + ("; band 2: confidence " + T.CONFIDENCE_LEGEND if len(bands) > 1 else "")),
+                 "slope": write_raster(out / "slope.tif", sm.slope_deg, dem, geo=geo, units=["degree"],
+                                       bands=[f"slope [deg], plane fits over {sm.window_m:.2f} m (NaN: no data)"],
                                        description=f"slope [deg], plane fits over {sm.window_m:.2f} m"),
-                 "cloud": "cloud.ply", "model": "model/"}
+                 "cloud": "cloud.ply", "model": "model/",
+                 "laz": gis.write_laz(out / "cloud.laz", _enu_xyz(terrain.xyz), terrain.rgb, origin)}
         write_dem(out / "dem.npz", dem, sm)
         pngs = {}
         for name, img in pictures(terrain, marker_quads_w, conf["products"]["picture_max_px"]).items():

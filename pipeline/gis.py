@@ -1,0 +1,211 @@
+"""Products a GIS opens as they are: GeoTIFF rasters in the site's UTM zone and a LAZ point cloud with its CRS.
+
+{W} is east-north-up in metres. Where the map is tied to the Earth (a `geo` dict with `origin_lat_deg`,
+`origin_lon_deg`: the WGS 84 position of {W}'s origin), {W}'s horizontal plane is described to PROJ as an
+azimuthal-equidistant projection centred on that origin (`local_crs`). Over a site that is the tangent
+plane, save for the height factor every projection has: distances on the ellipsoid are shorter than
+at height h above it by h/R (1.6e-4 per km of height). For a site within 20 m of the ellipsoid a point
+of the tangent plane 100 m from the origin lands within 0.31 mm of its {W} easting/northing
+(tests/test_gis_products.py measures it against PROJ's topocentric conversion). Heights are not bent to
+the ellipsoid: a {W} height differs from the height above the ellipsoid's curved surface by d²/2R
+(0.8 mm at 100 m from the origin). What the map CRS does to distances (UTM's point scale times the
+height factor) is reported as `grid_scale_factor` (grid metres per ground metre at {W}'s origin).
+
+Rasters are reprojected (GDAL's warper through rasterio, bilinear for continuous bands, nearest for
+classes) onto a north-up grid of the site's UTM zone with the same cell size, snapped to whole cells of
+the zone so that two rasters of one map share their grid, and written as a cloud-optimised GeoTIFF
+(deflate, tiled). Without a georeference they stay on {W}'s own grid, in a local engineering CRS
+("slopemap local frame W", metres, east/north axes), so GIS tools still measure metres and slopes.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..core import atomic
+
+__all__ = ["local_crs", "utm_crs", "enu_to_map", "write_geotiff", "write_laz"]
+
+LOCAL_WKT = ('ENGCRS["slopemap local frame W (east-north-up)",EDATUM["machine origin"],CS[Cartesian,2],'
+             'AXIS["easting (E)",east,ORDER[1],LENGTHUNIT["metre",1]],'
+             'AXIS["northing (N)",north,ORDER[2],LENGTHUNIT["metre",1]]]')
+"""The CRS of a map not tied to the Earth: metres east and north of {W}'s origin."""
+
+
+def _tied(geo: dict | None) -> bool:
+    return bool(geo) and geo.get("origin_lat_deg") is not None and geo.get("origin_lon_deg") is not None
+
+
+def local_crs(geo: dict):
+    """{W}'s horizontal plane as a PROJ CRS: azimuthal equidistant on WGS 84 centred on {W}'s origin."""
+    from pyproj import CRS
+
+    return CRS.from_proj4(f"+proj=aeqd +lat_0={geo['origin_lat_deg']!r} +lon_0={geo['origin_lon_deg']!r} "
+                          "+x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs +type=crs")
+
+
+def utm_crs(lat_deg: float, lon_deg: float):
+    """The WGS 84 UTM zone holding this point, from PROJ's database (its areas of use are the plain 6° zones:
+    no Norway or Svalbard exceptions)."""
+    from pyproj import CRS
+    from pyproj.aoi import AreaOfInterest
+    from pyproj.database import query_utm_crs_info
+
+    infos = query_utm_crs_info(datum_name="WGS 84", area_of_interest=AreaOfInterest(lon_deg, lat_deg, lon_deg, lat_deg))
+    if not infos:
+        raise ValueError(f"no WGS 84 UTM zone holds lat {lat_deg}, lon {lon_deg} (polar site?)")
+    # Several zones touch a point on a zone edge: take the one whose central meridian is nearest.
+    def off_centre(i):
+        zone = int(i.code) % 100
+        return abs(((lon_deg - (zone * 6 - 183)) + 180) % 360 - 180)
+    return CRS.from_epsg(int(min(infos, key=off_centre).code))
+
+
+def _vertical(geo: dict | None) -> dict:
+    """What the heights are above, for tags and report.json."""
+    if not _tied(geo):
+        return {"vertical_reference": (geo or {}).get("vertical_reference") or "relative to {W}'s origin",
+                "origin_height_m": None}
+    h = geo.get("origin_height_m")
+    return {"vertical_reference": geo.get("vertical_reference") or "relative to {W}'s origin",
+            "origin_height_m": None if h is None else float(h)}
+
+
+def enu_to_map(xyz_w: np.ndarray, geo: dict | None) -> tuple[np.ndarray, object, dict]:
+    """{W} points (x east, y north, z up) → (points in the map CRS, that CRS (pyproj), origin info).
+
+    Tied to the Earth: UTM easting/northing, and z + `origin_height_m` where that is known (heights in
+    `vertical_reference`); otherwise {W} itself in `LOCAL_WKT`."""
+    from pyproj import CRS, Proj, Transformer
+
+    xyz = np.asarray(xyz_w, dtype=np.float64).reshape(-1, 3)
+    vert = _vertical(geo)
+    if not _tied(geo):
+        return xyz.copy(), CRS.from_wkt(LOCAL_WKT), {"crs": "local", **vert}
+    crs = utm_crs(geo["origin_lat_deg"], geo["origin_lon_deg"])
+    tr = Transformer.from_crs(local_crs(geo), crs, always_xy=True)
+    e, n = tr.transform(xyz[:, 0], xyz[:, 1])
+    e0, n0 = tr.transform(0.0, 0.0)
+    dz = vert["origin_height_m"] or 0.0
+    k = Proj(crs).get_factors(geo["origin_lon_deg"], geo["origin_lat_deg"]).meridional_scale
+    origin = {"crs": crs.to_string(), "utm_zone": crs.utm_zone, "epsg": crs.to_epsg(),
+              "grid_scale_factor": round(k * 6_371_000.0 / (6_371_000.0 + dz), 7),
+              "origin_lat_deg": float(geo["origin_lat_deg"]), "origin_lon_deg": float(geo["origin_lon_deg"]),
+              "origin_easting_m": float(e0), "origin_northing_m": float(n0), **vert}
+    return np.column_stack([e, n, xyz[:, 2] + dz]), crs, origin
+
+
+# -- rasters ----------------------------------------------------------------------------------------
+
+def _utm_grid(src_crs, dst_crs, shape: tuple[int, int], x_min: float, y_max: float, cell_m: float):
+    """The north-up UTM grid covering the {W} grid: same cell, edges on whole cells of the zone."""
+    from rasterio.transform import from_origin
+    from rasterio.warp import transform_bounds
+
+    rows, cols = shape
+    left, bottom, right, top = transform_bounds(src_crs, dst_crs, x_min, y_max - rows * cell_m,
+                                                x_min + cols * cell_m, y_max, densify_pts=21)
+    left, bottom = math.floor(left / cell_m) * cell_m, math.floor(bottom / cell_m) * cell_m
+    right, top = math.ceil(right / cell_m) * cell_m, math.ceil(top / cell_m) * cell_m
+    return from_origin(left, top, cell_m, cell_m), (round((top - bottom) / cell_m), round((right - left) / cell_m))
+
+
+def _reproject(bands: np.ndarray, src_transform, src_crs, dst_transform, dst_crs, dst_shape, resampling,
+               nodata: float) -> np.ndarray:
+    from rasterio.warp import Resampling, reproject
+
+    out = np.full((len(bands),) + tuple(dst_shape), nodata, np.float32)
+    for i, band in enumerate(bands):
+        reproject(band, out[i], src_transform=src_transform, src_crs=src_crs, src_nodata=nodata,
+                  dst_transform=dst_transform, dst_crs=dst_crs, dst_nodata=nodata,
+                  resampling=Resampling[resampling[i]])
+    return out
+
+
+def write_geotiff(path: Path, bands: np.ndarray, *, x_min: float, y_max: float, cell_m: float, geo: dict | None,
+                  band_names: list[str], units: list[str], nodata: float = math.nan, description: str,
+                  resampling: list[str] | None = None) -> dict:
+    """Write `bands` ((bands, rows, cols) or (rows, cols), float32, row 0 the north edge at `y_max`,
+    column 0 the west edge at `x_min`, {W} metres) as a GeoTIFF; returns what was written (for
+    report.json): CRS, UTM zone and EPSG code, bounds, grid, bands and units, vertical reference and
+    the map position of {W}'s origin.
+
+    `resampling`: per band, "bilinear" (heights, slopes: the default) or "nearest" (classes, confidence)."""
+    import rasterio
+    from rasterio.crs import CRS as RioCRS
+    from rasterio.transform import from_origin
+
+    data = np.asarray(bands, dtype=np.float32)
+    data = data[None] if data.ndim == 2 else data
+    if len(band_names) != len(data) or len(units) != len(data):
+        raise ValueError(f"{path.name}: {len(data)} bands but {len(band_names)} names and {len(units)} units")
+    resampling = resampling or ["bilinear"] * len(data)
+    src_t = from_origin(x_min, y_max, cell_m, cell_m)
+    _, crs, origin = enu_to_map(np.zeros((1, 3)), geo)
+    if _tied(geo):
+        src_crs = RioCRS.from_wkt(local_crs(geo).to_wkt())
+        dst_crs = RioCRS.from_epsg(origin["epsg"])
+        dst_t, shape = _utm_grid(src_crs, dst_crs, data.shape[1:], x_min, y_max, cell_m)
+        data = _reproject(data, src_t, src_crs, dst_t, dst_crs, shape, resampling, nodata)
+    else:
+        dst_crs, dst_t = RioCRS.from_wkt(LOCAL_WKT), src_t
+    tags = _dataset_tags(description, origin)
+    profile = dict(driver="COG", width=data.shape[2], height=data.shape[1], count=len(data), dtype="float32",
+                   crs=dst_crs, transform=dst_t, nodata=nodata, compress="deflate", predictor="YES", blocksize=256)
+    with atomic.atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as dst:
+        dst.write(data)
+        dst.update_tags(**tags)
+        for i, (name, unit) in enumerate(zip(band_names, units), start=1):
+            dst.set_band_description(i, name)
+            dst.set_band_unit(i, unit)
+    return _raster_info(path, data, dst_t, cell_m, band_names, units, origin, description)
+
+
+def _dataset_tags(description: str, origin: dict) -> dict:
+    """GDAL metadata: the description (written once: TIFFTAG_IMAGEDESCRIPTION) and the vertical reference."""
+    tags = {"TIFFTAG_IMAGEDESCRIPTION": description, "TIFFTAG_SOFTWARE": "slopemap",
+            "VERTICAL_REFERENCE": origin["vertical_reference"], "FRAME_W": "x east, y north, z up, metres"}
+    if origin.get("origin_height_m") is not None:
+        tags["W_ORIGIN_HEIGHT_M"] = f"{origin['origin_height_m']:.4f}"
+    if origin["crs"] != "local":
+        tags.update(W_ORIGIN_LAT_DEG=f"{origin['origin_lat_deg']:.9f}", W_ORIGIN_LON_DEG=f"{origin['origin_lon_deg']:.9f}",
+                    W_ORIGIN_EASTING_M=f"{origin['origin_easting_m']:.4f}",
+                    W_ORIGIN_NORTHING_M=f"{origin['origin_northing_m']:.4f}")
+    return tags
+
+
+def _raster_info(path: Path, data: np.ndarray, t, cell_m: float, names, units, origin: dict, description: str) -> dict:
+    rows, cols = data.shape[1:]
+    left, top = t.c, t.f
+    return {"file": path.name, "description": description, "format": "GeoTIFF (cloud-optimised, deflate)",
+            "geotiff": True, **origin, "cell_m": cell_m, "rows": int(rows), "cols": int(cols),
+            "bounds": {"left": left, "bottom": top - rows * cell_m, "right": left + cols * cell_m, "top": top},
+            "bands": [{"name": n, "unit": u} for n, u in zip(names, units)], "nodata": "NaN"}
+
+
+# -- point clouds -----------------------------------------------------------------------------------
+
+def write_laz(path: Path, xyz_w: np.ndarray, rgb: np.ndarray | None, geo: dict | None) -> dict:
+    """Write {W} points as LAZ 1.4 (point format 7: xyz + RGB), 1 mm scale, offsets at the data's whole
+    metres, the CRS as a WKT VLR: UTM where the map is tied to the Earth (`enu_to_map`), else the local
+    engineering CRS. Returns what was written (for report.json)."""
+    import laspy
+
+    pts, crs, origin = enu_to_map(xyz_w, geo)
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(pts.min(axis=0)) if len(pts) else np.zeros(3)
+    header.add_crs(crs)
+    header.generating_software = "slopemap"
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    if rgb is not None and len(pts):
+        c = np.asarray(rgb).astype(np.uint16) * 257  # 8-bit → LAS's 16-bit colour
+        las.red, las.green, las.blue = c[:, 0], c[:, 1], c[:, 2]
+    with atomic.atomic_path(path) as tmp:
+        las.write(str(tmp), laz_backend=laspy.LazBackend.Lazrs)
+    return {"file": path.name, "format": "LAZ 1.4, point format 7", "points": int(len(pts)), "scale_m": 0.001,
+            **origin}
