@@ -95,6 +95,8 @@ def enu_to_map(xyz_w: np.ndarray, geo: dict | None) -> tuple[np.ndarray, object,
               "grid_scale_factor": round(k * 6_371_000.0 / (6_371_000.0 + dz), 7),
               "origin_lat_deg": float(geo["origin_lat_deg"]), "origin_lon_deg": float(geo["origin_lon_deg"]),
               "origin_easting_m": float(e0), "origin_northing_m": float(n0), **vert}
+    if geo.get("north"):
+        origin["north"] = geo["north"]
     return np.column_stack([e, n, xyz[:, 2] + dz]), crs, origin
 
 
@@ -161,7 +163,8 @@ def write_geotiff(path: Path, bands: np.ndarray, *, x_min: float, y_max: float, 
         for i, (name, unit) in enumerate(zip(band_names, units), start=1):
             dst.set_band_description(i, name)
             dst.set_band_unit(i, unit)
-    return _raster_info(path, data, dst_t, cell_m, band_names, units, origin, description)
+    info = _raster_info(path, data, dst_t, cell_m, origin, description)
+    return {**info, "bands": list(band_names), "units": list(units), "resampling": resampling}
 
 
 def _dataset_tags(description: str, origin: dict) -> dict:
@@ -174,16 +177,18 @@ def _dataset_tags(description: str, origin: dict) -> dict:
         tags.update(W_ORIGIN_LAT_DEG=f"{origin['origin_lat_deg']:.9f}", W_ORIGIN_LON_DEG=f"{origin['origin_lon_deg']:.9f}",
                     W_ORIGIN_EASTING_M=f"{origin['origin_easting_m']:.4f}",
                     W_ORIGIN_NORTHING_M=f"{origin['origin_northing_m']:.4f}")
+    if origin.get("north"):
+        tags["W_NORTH"] = origin["north"]
     return tags
 
 
-def _raster_info(path: Path, data: np.ndarray, t, cell_m: float, names, units, origin: dict, description: str) -> dict:
+def _raster_info(path: Path, data: np.ndarray, t, cell_m: float, origin: dict, description: str) -> dict:
     rows, cols = data.shape[1:]
     left, top = t.c, t.f
     return {"file": path.name, "description": description, "format": "GeoTIFF (cloud-optimised, deflate)",
             "geotiff": True, **origin, "cell_m": cell_m, "rows": int(rows), "cols": int(cols),
             "bounds": {"left": left, "bottom": top - rows * cell_m, "right": left + cols * cell_m, "top": top},
-            "bands": [{"name": n, "unit": u} for n, u in zip(names, units)], "nodata": "NaN"}
+            "nodata": "NaN"}
 
 
 # -- point clouds -----------------------------------------------------------------------------------

@@ -61,7 +61,7 @@ def test_tiny_dense_points_lie_on_the_true_terrain(tiny_processed):
 
 
 def test_tiny_report_and_products_carry_the_confidence_band(tiny_processed):
-    import tifffile
+    import rasterio
 
     from slopemap.pipeline import terrain
 
@@ -77,9 +77,12 @@ def test_tiny_report_and_products_carry_the_confidence_band(tiny_processed):
     assert band.shape == npz["heights"].shape and set(np.unique(band)) <= {0, 1, 2, 3}
     assert np.isfinite(npz["heights"][band >= terrain.INTERPOLATED]).all()
     assert not np.isfinite(npz["heights"][band == terrain.EMPTY]).any()
-    tif = tifffile.imread(out / "dem.tif")
-    assert tif.shape == (2,) + band.shape
-    np.testing.assert_array_equal(tif[1], band)
+    with rasterio.open(out / "dem.tif") as f:  # reprojected (nearest) into the UTM zone when georeferenced
+        tif = f.read()
+    conf = tif[1][np.isfinite(tif[1])]
+    assert tif.shape[0] == 2 and set(np.unique(conf)) <= {0, 1, 2, 3}
+    for k in range(4):
+        assert abs(np.mean(conf == k) - np.mean(band == k)) < 0.03, k
     side = json.loads((out / "dem.json").read_text())
     assert len(side["bands"]) == 2 and "confidence" in side["bands"][1]
 

@@ -63,7 +63,7 @@ def test_tiny_flight_record_processes_end_to_end(processed, tiny):
     for key in ("sfm", "markers", "correct", "terrain", "products", "total"):
         assert key in r["timings_s"]
     assert {s for s, _ in stages} >= {"features", "matching", "mapping", "markers", "terrain", "done"}
-    for name in ("report.json", "report.html", "cloud.ply", "dem.tif", "slope.tif", "map.png", "slope.png",
+    for name in ("report.json", "report.html", "cloud.ply", "cloud.laz", "dem.tif", "slope.tif", "map.png", "slope.png",
                  "traversability.png", "dem.npz"):
         assert (out / name).stat().st_size > 0, name
     html = (out / "report.html").read_text()
@@ -72,6 +72,15 @@ def test_tiny_flight_record_processes_end_to_end(processed, tiny):
     assert model.num_reg_images() == 16 and model.num_points3D() > 1000
     # The model is in {W}: the markers' corners sit where the layout and the attitude put them.
     assert r["products"]["dem"]["geotiff"] in (True, False)
+
+
+def test_tiny_products_open_in_gis_tools(processed):
+    """dem.tif, slope.tif and cloud.laz through rasterio, laspy, gdalinfo and gdaldem (test_gis_products)."""
+    from test_gis_products import check_pipeline_products
+
+    report, out, _, _ = processed
+    figures = check_pipeline_products(out, report.data)
+    assert figures["georeferenced"] and figures["crs"].startswith("326")  # the tiny site is north of the equator
 
 
 def test_tiny_accuracy_against_truth(processed, tiny):
