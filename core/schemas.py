@@ -427,21 +427,48 @@ _MAVLINK_JSON_TYPES = {
 }
 
 
+_MAVLINK_TEXT_BYTES = {("CAMERA_INFORMATION", "vendor_name"), ("CAMERA_INFORMATION", "model_name")}
+"""Fields MAVLink's XML declares ``uint8_t[N]`` but documents as text (the camera's vendor and model
+names): pymavlink decodes them as lists of integers, so they are written as NUL-terminated UTF-8 strings
+instead. A ``char[N]`` field needs no entry: pymavlink already gives it as ``str`` (or ``bytes``)."""
+
+
+def _mavlink_fields(msg_class: Any) -> list[tuple[str, str, int]]:
+    """(name, JSON type, array length or 0) of each field, in XML order.
+
+    pymavlink's ``fieldnames`` and ``fieldtypes`` are in XML order but ``array_lengths`` is in wire
+    order (``ordered_fieldnames``: sorted by type size, extensions last), so the lengths are paired by
+    name; pairing them by position gives half the fields another field's shape."""
+    lengths = dict(zip(msg_class.ordered_fieldnames, getattr(msg_class, "array_lengths", None)
+                       or [0] * len(msg_class.ordered_fieldnames)))
+    out = []
+    for name, ftype in zip(msg_class.fieldnames, msg_class.fieldtypes):
+        text = ftype == "char" or (msg_class.msgname, name) in _MAVLINK_TEXT_BYTES
+        out.append((name, "string" if text else _MAVLINK_JSON_TYPES.get(ftype, "number"), lengths.get(name, 0)))
+    return out
+
+
 def mavlink_message_schema(msg_class: Any) -> dict[str, Any]:
     """A JSON schema for one pymavlink message class, from its field names, types and array lengths,
-    so each decoded MAVLink type records (and plots in Foxglove) with its real field types."""
-    properties: dict[str, Any] = {}
-    lengths = getattr(msg_class, "array_lengths", None) or [0] * len(msg_class.fieldnames)
-    for name, ftype, length in zip(msg_class.fieldnames, msg_class.fieldtypes, lengths):
-        base = _MAVLINK_JSON_TYPES.get(ftype, "number")
-        if length and base != "string":
-            properties[name] = {"type": "array", "items": {"type": base}, "maxItems": length}
+    so each decoded MAVLink type records (and plots in Foxglove) with its real field types.
+
+    Integer and text fields are required: pymavlink gives every field, extension fields a MAVLink 1
+    frame or a trimmed MAVLink 2 payload lacks included (as zeros). Float fields (and float arrays)
+    are not: one that is NaN ("unknown" in MAVLink) is left out of the JSON (`mavlink_message_json`)."""
+    properties: dict[str, Any] = {"_system_id": {"type": "integer"}, "_component_id": {"type": "integer"}}
+    required = ["_system_id", "_component_id"]
+    for name, base, length in _mavlink_fields(msg_class):
+        if base == "string":
+            properties[name] = {"type": "string", **({"maxLength": length} if length else {})}
+        elif length:
+            properties[name] = {"type": "array", "items": {"type": base}, "minItems": length, "maxItems": length}
         else:
             properties[name] = {"type": base}
-    properties["_system_id"] = {"type": "integer"}
-    properties["_component_id"] = {"type": "integer"}
+        if base != "number":
+            required.append(name)
     return {"$schema": "https://json-schema.org/draft/2020-12/schema",
-            "title": f"mavlink.{msg_class.msgname}", "type": "object", "properties": properties}
+            "title": f"mavlink.{msg_class.msgname}", "type": "object", "properties": properties,
+            "required": required}
 
 
 def mavlink_message_channel(msg_class: Any) -> ChannelSpec:
@@ -450,20 +477,29 @@ def mavlink_message_channel(msg_class: Any) -> ChannelSpec:
 
 
 def mavlink_message_json(msg: Any) -> bytes:
-    """A decoded pymavlink message as JSON (char arrays as strings, NaN fields left out)."""
+    """A decoded pymavlink message as JSON, each field of the type `mavlink_message_schema` gives it:
+    text as strings (cut at the first NUL), NaN floats and float arrays holding a NaN left out."""
     d: dict[str, Any] = {"_system_id": msg.get_srcSystem(), "_component_id": msg.get_srcComponent()}
-    for name in msg.fieldnames:
+    for name, base, _length in _mavlink_fields(type(msg)):
         v = getattr(msg, name)
-        if isinstance(v, (bytes, bytearray)):
-            v = bytes(v).split(b"\0", 1)[0].decode("utf-8", "replace")
+        if base == "string":
+            v = _mavlink_text(v)
         elif isinstance(v, float) and not math.isfinite(v):
             continue
         elif isinstance(v, list):
-            v = [x for x in v] if all(not isinstance(x, float) or math.isfinite(x) for x in v) else None
-            if v is None:
+            if not all(not isinstance(x, float) or math.isfinite(x) for x in v):
                 continue
+            v = list(v)
         d[name] = v
     return encode_json(d)
+
+
+def _mavlink_text(v: Any) -> str:
+    """A text field as pymavlink gives it (str, bytes, or a list of byte values) as a string."""
+    if isinstance(v, str):
+        return v.split("\0", 1)[0]
+    raw = bytes(v) if isinstance(v, (bytes, bytearray)) else bytes(int(x) & 0xFF for x in v)
+    return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
 
 
 def location_fix_channel(topic: str = "/uav/position") -> ChannelSpec:

@@ -1,0 +1,148 @@
+"""Every MAVLink message we record validates against the JSON schema recorded with it.
+
+Checked three ways with `jsonschema` (a third-party validator): the message types whose field order
+differs between the XML and the wire (where a schema built from mismatched lists fails), a daemon
+flight of the simulated UAV (every JSON channel of every MCAP file it wrote), and every message of the
+real ArduSub tlogs in ``shared/data`` decoded by pymavlink (skipped when that folder is absent).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from slopemap.core import schemas
+from slopemap.drivers.mavlink.mav import mavlink
+
+from harness.shared_data import shared_file
+
+jsonschema = pytest.importorskip("jsonschema")
+
+
+def _validator(schema: dict):
+    cls = jsonschema.validators.validator_for(schema)
+    cls.check_schema(schema)
+    return cls(schema)
+
+
+_VALIDATORS: dict = {}
+
+
+def _errors(msg) -> list[str]:
+    """What jsonschema finds wrong with `msg`'s JSON against its type's schema (one validator a type)."""
+    cls = type(msg)
+    if cls not in _VALIDATORS:
+        _VALIDATORS[cls] = _validator(schemas.mavlink_message_schema(cls))
+    data = json.loads(schemas.mavlink_message_json(msg))
+    return [f"{msg.get_type()}.{'.'.join(map(str, e.absolute_path))}: {e.message}"
+            for e in _VALIDATORS[cls].iter_errors(data)]
+
+
+def _mav():
+    return mavlink.MAVLink(None, srcSystem=1, srcComponent=100)
+
+
+def _decoded(msg):
+    """`msg` through the wire and back, as the link hands it to the recorder."""
+    mav = _mav()
+    return mav.decode(bytearray(msg.pack(mav)))
+
+
+def test_battery_status_arrays_are_paired_with_their_own_fields():
+    msg = _decoded(mavlink.MAVLink_battery_status_message(
+        0, 1, 1, 2500, [3700] * 10, 120, 300, 4000, 80, 600, 1, [0, 0, 0, 0], 0, 0))
+    assert _errors(msg) == []
+    props = schemas.mavlink_message_schema(type(msg))["properties"]
+    assert props["temperature"]["type"] == "integer"
+    assert props["voltages"] == {"type": "array", "items": {"type": "integer"}, "minItems": 10, "maxItems": 10}
+    assert props["voltages_ext"]["maxItems"] == 4
+
+
+def test_camera_image_captured_q_is_four_numbers_and_the_url_a_string():
+    msg = _decoded(mavlink.MAVLink_camera_image_captured_message(
+        1000, 1_700_000_000_000_000, 0, 356_812_000, 1_397_671_000, 60_000, 20_000,
+        [1.0, 0.0, 0.0, 0.0], 3, 1, b"/DCIM/IMG_0003.JPG"))
+    assert _errors(msg) == []
+    props = schemas.mavlink_message_schema(type(msg))["properties"]
+    assert props["q"]["type"] == "array" and props["q"]["maxItems"] == 4
+    assert props["relative_alt"]["type"] == "integer" and props["file_url"]["type"] == "string"
+    assert json.loads(schemas.mavlink_message_json(msg))["file_url"] == "/DCIM/IMG_0003.JPG"
+
+
+def test_camera_information_names_are_strings_and_nan_fields_may_be_left_out():
+    msg = _decoded(mavlink.MAVLink_camera_information_message(
+        10, b"SimCam".ljust(32, b"\0"), b"Survey 20MP".ljust(32, b"\0"), 1, float("nan"), 13.2, 8.8,
+        5472, 3648, 0, 0, 1, b"", 0, 0))
+    assert _errors(msg) == []
+    data = json.loads(schemas.mavlink_message_json(msg))
+    assert data["vendor_name"] == "SimCam" and data["model_name"] == "Survey 20MP"
+    assert "focal_length" not in data
+    schema = schemas.mavlink_message_schema(type(msg))
+    assert schema["properties"]["vendor_name"]["type"] == "string"
+    assert "focal_length" not in schema["required"] and "resolution_h" in schema["required"]
+
+
+def _json_channel_errors(paths) -> tuple[int, dict[str, int], list[str]]:
+    """(messages checked, per topic, failures) over every jsonschema channel of `paths`."""
+    from mcap.reader import make_reader
+
+    checked, per_topic, failures, validators = 0, {}, [], {}
+    for p in paths:
+        with open(p, "rb") as f:
+            for schema, channel, message in make_reader(f).iter_messages():
+                if schema is None or schema.encoding != "jsonschema":
+                    continue
+                if channel.topic not in validators:
+                    validators[channel.topic] = _validator(json.loads(schema.data))
+                for e in validators[channel.topic].iter_errors(json.loads(message.data)):
+                    failures.append(f"{channel.topic}.{'.'.join(map(str, e.absolute_path))}: {e.message}")
+                checked += 1
+                per_topic[channel.topic] = per_topic.get(channel.topic, 0) + 1
+    return checked, per_topic, failures
+
+
+@pytest.mark.slow
+def test_every_message_of_a_daemon_flight_validates_against_its_schema(tmp_path):
+    from slopemap.drivers.sim.uav import survey_mission
+
+    from harness.flight import fly
+
+    fly(tmp_path, survey_mission(4, seed=7), time_scale=2.0)
+    files = sorted((tmp_path / "data").rglob("*.mcap"))
+    checked, per_topic, failures = _json_channel_errors(files)
+    mavlink_topics = {t for t in per_topic if t.startswith("/mavlink/")}
+    assert {"/mavlink/CAMERA_INFORMATION", "/mavlink/CAMERA_IMAGE_CAPTURED", "/mavlink/HEARTBEAT"} <= mavlink_topics
+    assert checked > 100
+    assert failures == [], f"{len(failures)} of {checked} messages fail their schema: {failures[:10]}"
+    from mcap.reader import make_reader
+
+    with open(next(p for p in files if p.name == "flight.mcap"), "rb") as f:
+        info = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/CAMERA_INFORMATION"])]
+    assert info and all(isinstance(i["vendor_name"], str) and i["vendor_name"] for i in info)
+
+
+@pytest.mark.parametrize("name", ["ardusub-small.tlog", "ardusub-corrupt-bytes.tlog"])
+def test_every_message_of_a_real_tlog_validates_against_its_schema(name):
+    path = shared_file(name)
+    if path is None:
+        pytest.skip(f"shared/data/{name} is absent (real ArduSub telemetry)")
+    conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
+    checked, kinds, failures = 0, set(), []
+    try:
+        while (msg := conn.recv_match()) is not None:
+            if msg.get_type() == "BAD_DATA":
+                continue
+            try:
+                errors = _errors(msg)
+            except schemas.EncodingError:
+                continue  # not recordable as JSON: the recorder keeps its raw bytes instead
+            failures += errors
+            checked += 1
+            kinds.add(msg.get_type())
+    finally:
+        conn.close()
+    assert checked > 30_000 and len(kinds) > 20
+    assert failures == [], f"{len(failures)} of {checked} messages fail: {sorted(set(failures))[:10]}"
