@@ -40,16 +40,21 @@ __all__ = [
     "SchemaError",
     "attitude_channel",
     "attitude_schema",
+    "camera_calibration_message",
     "encode_json",
     "event_channel",
     "event_schema",
+    "foxglove_channel",
     "frame_transform_channel",
     "frame_transform_message",
+    "frame_transforms_message",
+    "grid_message",
     "health_channel",
     "health_schema",
     "imu_sample_channel",
     "imu_sample_schema",
     "json_channel",
+    "point_cloud_message",
     "protobuf_channel",
     "raw_bytes_channel",
     "raw_bytes_message",
@@ -558,3 +563,96 @@ def capture_schema() -> dict[str, Any]:
 
 def capture_channel(topic: str = "/camera/capture") -> ChannelSpec:
     return json_channel(topic, CAPTURE, capture_schema())
+
+
+# --------------------------------------------------------------------------------------------
+# The map in Foxglove (products.mcap): cloud, grids, scene entities, transform tree, calibrations.
+
+
+def _foxglove_class(name: str) -> type:
+    """The foxglove_schemas_protobuf message class `name` (e.g. "PointCloud")."""
+    import importlib
+
+    return getattr(importlib.import_module(f"foxglove_schemas_protobuf.{name}_pb2"), name)
+
+
+def foxglove_channel(topic: str, name: str) -> ChannelSpec:
+    """A protobuf channel of the well-known schema ``foxglove.<name>`` (Grid, SceneUpdate, ...)."""
+    return protobuf_channel(topic, _foxglove_class(name))
+
+
+def _set_pose(pose: Any, translation, quaternion) -> None:
+    """`quaternion` (w, x, y, z), as everywhere in our code, into a foxglove Pose (x, y, z, w fields)."""
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in translation)
+    w, x, y, z = (float(v) for v in quaternion)
+    pose.orientation.w, pose.orientation.x, pose.orientation.y, pose.orientation.z = w, x, y, z
+
+
+def point_cloud_message(time_ns: int, frame_id: str, xyz, rgb=None) -> bytes:
+    """foxglove.PointCloud: x, y, z float32 then red, green, blue, alpha uint8 (16 bytes a point),
+    the colour fields Foxglove's 3D panel reads; float32 keeps millimetres within a few km of the origin."""
+    import numpy as np
+
+    cls = _foxglove_class("PointCloud")
+    field_cls = _foxglove_class("PackedElementField")
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    arr = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+                                     ("blue", "u1"), ("alpha", "u1")])
+    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rgb = np.full((len(xyz), 3), 200, np.uint8) if rgb is None else np.asarray(rgb).astype(np.uint8)
+    arr["red"], arr["green"], arr["blue"], arr["alpha"] = rgb[:, 0], rgb[:, 1], rgb[:, 2], 255
+    msg = cls(frame_id=frame_id, point_stride=16, data=arr.tobytes())
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    msg.pose.orientation.w = 1.0
+    for name, offset, kind in (("x", 0, "FLOAT32"), ("y", 4, "FLOAT32"), ("z", 8, "FLOAT32"), ("red", 12, "UINT8"),
+                               ("green", 13, "UINT8"), ("blue", 14, "UINT8"), ("alpha", 15, "UINT8")):
+        msg.fields.add(name=name, offset=offset, type=field_cls.NumericType.Value(kind))
+    return msg.SerializeToString()
+
+
+def grid_message(time_ns: int, frame_id: str, values, cell_m: float, translation, quaternion,
+                 field: str) -> bytes:
+    """foxglove.Grid of one float32 `field`: ``values[i, j]`` is the cell i cells along the pose's +y
+    and j along its +x from the grid's origin corner (the pose); NaN where there is no data."""
+    import numpy as np
+
+    cls = _foxglove_class("Grid")
+    field_cls = _foxglove_class("PackedElementField")
+    v = np.ascontiguousarray(values, dtype="<f4")
+    rows, cols = v.shape
+    msg = cls(frame_id=frame_id, column_count=cols, row_stride=4 * cols, cell_stride=4, data=v.tobytes())
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    msg.cell_size.x = msg.cell_size.y = float(cell_m)
+    _set_pose(msg.pose, translation, quaternion)
+    msg.fields.add(name=field, offset=0, type=field_cls.NumericType.FLOAT32)
+    return msg.SerializeToString()
+
+
+def frame_transforms_message(time_ns: int, transforms) -> bytes:
+    """foxglove.FrameTransforms: each of `transforms` is (parent, child, quaternion (w, x, y, z),
+    translation), the child frame's pose in its parent (what tf means by parent → child)."""
+    msg = _foxglove_class("FrameTransforms")()
+    for parent, child, quaternion, translation in transforms:
+        tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
+        tf.timestamp.FromNanoseconds(int(time_ns))
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in translation)
+        w, x, y, z = (float(v) for v in quaternion)
+        tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z = w, x, y, z
+    return msg.SerializeToString()
+
+
+def camera_calibration_message(time_ns: int, frame_id: str, width: int, height: int, K, D=(),
+                               distortion_model: str = "plumb_bob") -> bytes:
+    """foxglove.CameraCalibration of a camera without rectification: K (3×3, row-major), D in OpenCV's
+    order (plumb_bob: k1, k2, p1, p2, k3; rational_polynomial: k1 … k6), R = I and P = [K | 0]."""
+    import numpy as np
+
+    k = np.asarray(K, dtype=float).reshape(3, 3)
+    msg = _foxglove_class("CameraCalibration")(frame_id=frame_id, width=int(width), height=int(height),
+                                               distortion_model=distortion_model)
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    msg.K.extend(k.ravel().tolist())
+    msg.D.extend(float(d) for d in D)
+    msg.R.extend([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
+    msg.P.extend(np.hstack([k, np.zeros((3, 1))]).ravel().tolist())
+    return msg.SerializeToString()

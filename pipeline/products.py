@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import atomic
+from . import scene
 from . import terrain as T
 from .errors import InputError
 from .source import EARTH_RADIUS_M, FlightInput
@@ -524,4 +525,5 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
         for name, img in pictures(terrain, marker_quads_w, conf["products"]["picture_max_px"]).items():
             pngs[name] = png_bytes(img)
             atomic.write_bytes(out / f"{name}.png", pngs[name])
+        files["scene"] = scene.write_scene(out / "products.mcap", flight, rec, terrain, marker_quads_w, method)
     return ProductsResult(geo, files, pngs)

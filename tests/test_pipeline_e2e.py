@@ -74,6 +74,73 @@ def test_tiny_flight_record_processes_end_to_end(processed, tiny):
     assert r["products"]["dem"]["geotiff"] in (True, False)
 
 
+def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_world(processed):
+    """products.mcap read as Foxglove reads it (harness.foxglove: the mcap reader and the schemas embedded
+    in the file, not our classes): the PLY's points, the DEM's grid where the cloud is, every frame
+    reaching `world`, the machine at M and each photo's calibration and pose as in the COLMAP model."""
+    import pycolmap
+
+    from harness import foxglove as fx
+    from slopemap.pipeline.scene import camera_frame
+
+    report, out, _, _ = processed
+    decoded = fx.read_decoded(out / "products.mcap")
+    by = {}
+    for topic, messages in decoded.items():
+        for name, m in messages:
+            by.setdefault(name, []).append((topic, m))
+    assert set(by) == {"foxglove.PointCloud", "foxglove.Grid", "foxglove.SceneUpdate", "foxglove.FrameTransforms",
+                       "foxglove.CameraCalibration"}
+    tree = fx.parents(decoded)
+    header = (out / "cloud.ply").read_bytes().split(b"end_header")[0].decode("ascii")
+    n_ply = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
+    (_, cloud), = by["foxglove.PointCloud"]
+    xyz = fx.point_cloud_xyz(cloud)
+    assert len(xyz) == n_ply and {f.name for f in cloud.fields} >= {"x", "y", "z", "red", "green", "blue"}
+    R_c, t_c = fx.pose_in(cloud.frame_id, tree)
+    xyz = xyz @ R_c.T + t_c
+    grids = dict(by["foxglove.Grid"])
+    terrain = report.data["terrain"]
+    assert set(grids) == {"/map/dem", "/map/slope"}
+    for g in grids.values():
+        assert fx.grid_values(g).shape == (terrain["rows"], terrain["cols"]) and g.cell_size.x == terrain["cell_m"]
+    # Each DEM cell holds the median height of the cloud's points that fall in it (wherever the pose puts it).
+    dem = grids["/map/dem"]
+    R_g, t_g = fx.pose_in(dem.frame_id, tree)
+    corner = np.array([dem.pose.position.x, dem.pose.position.y, dem.pose.position.z])
+    local = ((xyz - t_g) @ R_g - corner) @ fx.quaternion_matrix(dem.pose.orientation)
+    values = fx.grid_values(dem)
+    i, j = (np.floor(local[:, 1] / dem.cell_size.y).astype(int), np.floor(local[:, 0] / dem.cell_size.x).astype(int))
+    inside = (i >= 0) & (i < values.shape[0]) & (j >= 0) & (j < values.shape[1])
+    assert inside.mean() > 0.95
+    cells = {}
+    for a, b, z in zip(i[inside], j[inside], xyz[inside, 2]):
+        cells.setdefault((a, b), []).append(z)
+    diffs = [np.median(zs) - values[a, b] for (a, b), zs in cells.items() if len(zs) >= 5 and np.isfinite(values[a, b])]
+    assert len(diffs) > 100 and np.median(np.abs(diffs)) < 0.03, (len(diffs), np.median(np.abs(diffs)))
+    used = {cloud.frame_id} | {g.frame_id for g in grids.values()} | {m.frame_id for _, m in by["foxglove.CameraCalibration"]}
+    used |= {e.frame_id for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
+    assert all(fx.pose_in(f, tree) is not None for f in used), {f: fx.pose_in(f, tree) for f in used}
+    R_m, t_m = fx.pose_in("machine", tree)
+    M = np.asarray(report.data["correction"]["M"])
+    assert np.allclose(R_m, M[:3, :3], atol=1e-9) and np.allclose(t_m, M[:3, 3])
+    model = pycolmap.Reconstruction(str(out / "model"))
+    calibrations = {m.frame_id: m for _, m in by["foxglove.CameraCalibration"]}
+    assert len(calibrations) == model.num_reg_images() == 16
+    for image in model.images.values():
+        cam, cal = model.cameras[image.camera_id], calibrations[camera_frame(image.name)]
+        K = np.asarray(cal.K).reshape(3, 3)
+        # COLMAP puts pixel centres at +0.5, Foxglove (like OpenCV and ROS) at integers.
+        assert np.allclose(K, np.asarray(cam.calibration_matrix()) - [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+        assert (cal.width, cal.height) == (cam.width, cam.height) and cal.distortion_model == "plumb_bob"
+        R, t = fx.pose_in(cal.frame_id, tree)
+        assert np.allclose(t, image.projection_center(), atol=1e-6)
+        assert np.allclose(R, np.asarray(image.cam_from_world().rotation.matrix()).T, atol=1e-6)
+    entities = {e.id for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
+    assert "machine" in entities and sum(e.startswith("marker_") for e in entities) == 4
+    assert sum(e.startswith("frustum_") for e in entities) == 16
+
+
 def test_tiny_accuracy_against_truth(processed, tiny):
     from slopemap.pipeline.evaluate import evaluate, format_table
 

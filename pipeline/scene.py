@@ -1,0 +1,212 @@
+"""products.mcap: the processed map as a Foxglove scene, beside the other products.
+
+One MCAP file that Foxglove's 3D panel opens as it is (well-known ``foxglove.*`` protobuf schemas, each
+channel carrying its FileDescriptorSet): the corrected cloud (`/map/cloud`), the DEM and the slope as
+grids (`/map/dem`, `/map/slope`), the machine box, the markers and the cameras' frusta as scene entities
+(`/map/scene`), the transform tree (`/tf`: world → machine, world → camera_<photo>) and each registered
+photo's calibration (`/camera_<photo>/calibration`). Every message is stamped with one time (the first
+photo's, else 0): the map is one static picture of the site.
+
+Frames are taken as given — the corrected pycolmap model's poses in {W}, the correction's M ({R} → {W})
+— so nothing here depends on which way {W}'s x axis points; only `_grid_origin` knows the DEM's layout.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core import atomic, schemas
+from . import correct
+from .dense import opencv_intrinsics
+
+__all__ = ["SCENE_TOPICS", "camera_frame", "write_scene"]
+
+WORLD, MACHINE = "world", "machine"
+SCENE_TOPICS = {"cloud": "/map/cloud", "dem": "/map/dem", "slope": "/map/slope", "scene": "/map/scene",
+                "tf": "/tf"}
+FRUSTUM_M = 1.0
+"""Depth of the drawn camera frusta [m]: visible from a survey height, small beside the map."""
+
+
+@dataclass(frozen=True)
+class _Camera:
+    frame: str
+    name: str
+    quaternion: tuple[float, float, float, float]
+    """(w, x, y, z) of the camera frame (COLMAP's: x right, y down, z forward, Foxglove's too) in {W}."""
+    centre: np.ndarray
+    K: np.ndarray | None
+    D: np.ndarray | None
+    width: int
+    height: int
+
+
+def camera_frame(image_name: str) -> str:
+    """The frame of one photo: ``camera_`` and its name with anything but letters, digits and _ as _."""
+    return "camera_" + re.sub(r"[^A-Za-z0-9_]", "_", Path(image_name).stem)
+
+
+def _grid_origin(dem) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """Pose (translation, quaternion w x y z) in {W} of the grid's origin corner, for the DEM's rows
+    written south to north (`np.flipud`: foxglove.Grid's rows run along the pose's +y, its columns
+    along +x, and its frame must be right-handed).
+
+    Today's Dem: row 0 is the largest x (north), column 0 the largest y (west), {W} x north, y west.
+    Flipped, the first row is the south edge (x = x_max − rows·cell) and the columns run east (−y): the
+    origin is the south-west corner (x_max − rows·cell, y_max) and the grid's +x is {W}'s −y, its +y
+    {W}'s +x, a −90° turn about z.
+    After the switch to east-north-up (row 0 the north edge at y_max, column 0 the west edge at x_min):
+    the origin is again the south-west corner, (x_min, y_max − rows·cell), with no turn:
+    ``return (dem.x_min, dem.y_max - dem.shape[0] * dem.cell_m, 0.0), (1.0, 0.0, 0.0, 0.0)``."""
+    half = float(np.sqrt(0.5))
+    return (dem.x_max - dem.shape[0] * dem.cell_m, dem.y_max, 0.0), (half, 0.0, 0.0, -half)
+
+
+def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of a rotation matrix, by pycolmap (which stores x, y, z, w)."""
+    import pycolmap
+
+    x, y, z, w = (float(v) for v in pycolmap.Rotation3d(np.ascontiguousarray(R, dtype=np.float64)).quat)
+    return w, x, y, z
+
+
+def _cameras(rec) -> list[_Camera]:
+    """Every registered photo's frame, pose in {W} and calibration (None for a lens model that has no
+    OpenCV equivalent)."""
+    out = []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        if not image.has_pose:
+            continue
+        pose = image.cam_from_world()
+        R_w_c = np.asarray(pose.rotation.matrix()).T
+        cam = rec.cameras[image.camera_id]
+        cal = opencv_intrinsics(cam.model.name, cam.params, 1.0)
+        K, D = (None, None) if cal is None else (cal[0], np.concatenate([cal[1], [0.0]]))
+        out.append(_Camera(camera_frame(image.name), image.name, _quaternion(R_w_c),
+                           np.asarray(image.projection_center(), float), K, D, int(cam.width), int(cam.height)))
+    return out
+
+
+def _machine_pose(flight, method: str) -> np.ndarray | None:
+    """{R} → {W} as the correction made it (`correction.run`: M from the machine's attitude); None on a
+    GPS-only map, which has no machine."""
+    if method != "markers" or flight.layout is None:
+        return None
+    att = flight.attitude
+    return correct.world_from_machine(att.roll_deg, att.pitch_deg, att.yaw_deg)
+
+
+def _transforms(M: np.ndarray | None, cameras: list[_Camera]) -> list:
+    tfs = [] if M is None else [(WORLD, MACHINE, _quaternion(M[:3, :3]), M[:3, 3])]
+    return tfs + [(WORLD, c.frame, c.quaternion, c.centre) for c in cameras]
+
+
+def write_scene(path: Path, flight, rec, terrain, marker_quads_w: np.ndarray, method: str = "markers",
+                M: np.ndarray | None = None) -> dict:
+    """Write products.mcap; returns what it holds (topics, counts) for the report.
+
+    `M`: the correction's {R} → {W}; None takes it as the correction computed it (`_machine_pose`)."""
+    from mcap.writer import CompressionType, Writer
+
+    M = _machine_pose(flight, method) if M is None else np.asarray(M, float)
+    cameras = _cameras(rec)
+    t = next((im.time_ns for im in flight.images if im.time_ns), 0) or 0
+    with atomic.atomic_path(path) as tmp, open(tmp, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="slopemap")
+        ids: dict[str, int] = {}
+
+        def put(spec: schemas.ChannelSpec, data: bytes) -> None:
+            if spec.topic not in ids:
+                sid = w.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
+                ids[spec.topic] = w.register_channel(spec.topic, spec.message_encoding, sid)
+            w.add_message(ids[spec.topic], log_time=t, data=data, publish_time=t)
+
+        put(schemas.foxglove_channel(SCENE_TOPICS["tf"], "FrameTransforms"),
+            schemas.frame_transforms_message(t, _transforms(M, cameras)))
+        put(schemas.foxglove_channel(SCENE_TOPICS["cloud"], "PointCloud"),
+            schemas.point_cloud_message(t, WORLD, terrain.xyz, terrain.rgb))
+        _put_grids(put, t, terrain)
+        put(schemas.foxglove_channel(SCENE_TOPICS["scene"], "SceneUpdate"),
+            _scene_update(t, flight.layout if M is not None else None, marker_quads_w, cameras))
+        for c in cameras:
+            if c.K is not None:
+                put(schemas.foxglove_channel(f"/{c.frame}/calibration", "CameraCalibration"),
+                    schemas.camera_calibration_message(t, c.frame, c.width, c.height, c.K, c.D))
+        w.finish()
+    return {"file": Path(path).name, "topics": sorted(ids), "points": int(len(terrain.xyz)),
+            "cameras": len(cameras), "calibrations": sum(c.K is not None for c in cameras),
+            "machine": M is not None}
+
+
+def _put_grids(put, t: int, terrain) -> None:
+    """DEM and slope as foxglove.Grid, rows south to north (`_grid_origin`), the plane at the lowest
+    height so it lies under the cloud."""
+    dem = terrain.dem
+    (x0, y0, _), q = _grid_origin(dem)
+    heights = np.asarray(dem.heights, float)
+    z = float(np.nanmin(heights)) if np.isfinite(heights).any() else 0.0
+    for key, values, field in (("dem", heights, "height_m"), ("slope", terrain.slope.slope_deg, "slope_deg")):
+        put(schemas.foxglove_channel(SCENE_TOPICS[key], "Grid"),
+            schemas.grid_message(t, WORLD, np.flipud(np.asarray(values, float)), dem.cell_m, (x0, y0, z), q, field))
+
+
+def _scene_update(t: int, layout, marker_quads_w: np.ndarray, cameras: list[_Camera]) -> bytes:
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    update = SceneUpdate()
+    if layout is not None and layout.markers:
+        _machine_box(update.entities.add(), t, layout)
+    for i, quad in enumerate(np.asarray(marker_quads_w, float).reshape(-1, 4, 3)):
+        e = _entity(update.entities.add(), t, WORLD, f"marker_{i}")
+        _line_loop(e, quad, (0.1, 0.4, 1.0, 1.0), 0.02)
+    for c in cameras:
+        if c.K is not None:
+            _frustum(_entity(update.entities.add(), t, c.frame, f"frustum_{c.frame}"), c)
+    return update.SerializeToString()
+
+
+def _entity(e, t: int, frame: str, eid: str):
+    e.timestamp.FromNanoseconds(int(t))
+    e.frame_id, e.id, e.frame_locked = frame, eid, True
+    return e
+
+
+def _machine_box(e, t: int, layout) -> None:
+    """The machine as the box its markers span in {R} (down to the ground when the layout gives it)."""
+    pts = np.concatenate([m.corners for m in layout.markers])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if layout.ground_z_m is not None:
+        lo[2] = min(lo[2], layout.ground_z_m)
+    _entity(e, t, MACHINE, "machine")
+    cube = e.cubes.add()
+    schemas._set_pose(cube.pose, (lo + hi) / 2, (1.0, 0.0, 0.0, 0.0))
+    cube.size.x, cube.size.y, cube.size.z = (float(v) for v in np.maximum(hi - lo, 0.05))
+    cube.color.r, cube.color.g, cube.color.b, cube.color.a = 1.0, 0.75, 0.1, 0.4
+
+
+def _line_loop(e, points: np.ndarray, rgba, thickness: float, closed: bool = True):
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+
+    line = e.lines.add(type=LinePrimitive.LINE_LOOP if closed else LinePrimitive.LINE_LIST,
+                       thickness=thickness, scale_invariant=False)
+    line.pose.orientation.w = 1.0
+    for p in points:
+        pt = line.points.add()
+        pt.x, pt.y, pt.z = (float(v) for v in p)
+    line.color.r, line.color.g, line.color.b, line.color.a = rgba
+    return line
+
+
+def _frustum(e, c: _Camera) -> None:
+    """The photo's field of view to FRUSTUM_M in its own frame: the image rectangle and the four rays."""
+    fx, fy, cx, cy = c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]
+    corners = np.array([[(u - cx) / fx * FRUSTUM_M, (v - cy) / fy * FRUSTUM_M, FRUSTUM_M]
+                        for u, v in ((0, 0), (c.width, 0), (c.width, c.height), (0, c.height))])
+    _line_loop(e, corners, (1.0, 1.0, 1.0, 0.8), 0.01)
+    rays = np.concatenate([[np.zeros(3), k] for k in corners])
+    _line_loop(e, rays, (1.0, 1.0, 1.0, 0.8), 0.01, closed=False)
