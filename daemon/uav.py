@@ -33,6 +33,7 @@ from .photos import DirectoryPhotoSource, FtpPhotoSource, PhotoRetriever, is_dis
 from .rawlog import RawBatcher
 from .recorder import McapRecorder
 from .store import FlightRow, Store
+from .uav_frames import CALIBRATION_TOPIC, UavFrames
 
 log = logging.getLogger("slopemap.daemon.uav")
 
@@ -93,6 +94,9 @@ class UavService:
         self.gps: GpsRaw | None = None
         self.ch_raw = recorder.add_channel(schemas.raw_bytes_channel("/mavlink/raw"))
         self.ch_position = recorder.add_channel(schemas.location_fix_channel("/uav/position"))
+        self.ch_tf = recorder.add_channel(schemas.frame_transform_channel("/tf"))
+        self.ch_calibration = recorder.add_channel(schemas.foxglove_channel(CALIBRATION_TOPIC, "CameraCalibration"))
+        self.frames = UavFrames()
         self.raw = RawBatcher(lambda t, data: recorder.write(self.ch_raw, t, data), cfg.mavlink.url)
         m = cfg.mavlink
         self.link = MavlinkLink(m.url, system_id=m.system_id, component_id=m.component_id,
@@ -217,6 +221,8 @@ class UavService:
                 self.recorder.write(self._channel(msg), t_ns, schemas.mavlink_message_json(msg), pub or t_ns)
             except schemas.EncodingError as e:
                 log.debug("MAVLink %s not recordable as JSON: %s", kind, e)
+        if kind == "ATTITUDE" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+            self.frames.on_attitude(msg)
         typed = decode(msg)
         if typed is None:
             return
@@ -235,6 +241,7 @@ class UavService:
                 events = self.tracker.on_relative_altitude(typed.rel_alt_m, t_ns, mono_ns=mono)
                 self.recorder.write(self.ch_position, t_ns, schemas.location_fix_message(
                     t_ns, typed.lat_deg, typed.lon_deg, typed.alt_amsl_m))
+                self._record_frames(t_ns, typed)
             elif isinstance(typed, GpsRaw):
                 self.gps = typed
             elif isinstance(typed, CameraCaptureStatus):
@@ -244,6 +251,14 @@ class UavService:
             elif isinstance(typed, CameraInformation):
                 self.camera_info = typed
         self._handle_flight_events(events)
+
+    def _record_frames(self, t_ns: int, fix: GlobalPosition) -> None:
+        """The UAV and its camera in /tf (`uav_frames`), and the images' calibration once it is known."""
+        for tf in self.frames.transforms(t_ns, fix.lat_deg, fix.lon_deg, fix.alt_amsl_m):
+            self.recorder.write(self.ch_tf, t_ns, tf)
+        cal = self.frames.calibration(t_ns, self.camera_info)
+        if cal is not None:
+            self.recorder.write(self.ch_calibration, t_ns, cal)
 
     def _request_capture(self, system_id: int, image_index: int) -> None:
         self.link.request_message(system_id, self.cfg.mavlink.camera_component,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
@@ -104,24 +105,56 @@ def _json_channel_errors(paths) -> tuple[int, dict[str, int], list[str]]:
     return checked, per_topic, failures
 
 
-@pytest.mark.slow
-def test_every_message_of_a_daemon_flight_validates_against_its_schema(tmp_path):
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory):
+    """One daemon flight of the simulated UAV (4 photos): the MCAP files it wrote and the mission."""
     from slopemap.drivers.sim.uav import survey_mission
 
     from harness.flight import fly
 
-    fly(tmp_path, survey_mission(4, seed=7), time_scale=2.0)
-    files = sorted((tmp_path / "data").rglob("*.mcap"))
+    d = tmp_path_factory.mktemp("flight")
+    mission = survey_mission(4, seed=7)
+    fly(d, mission, time_scale=2.0)
+    files = sorted((d / "data").rglob("*.mcap"))
+    return files, next(p for p in files if p.name == "flight.mcap"), mission
+
+
+@pytest.mark.slow
+def test_every_message_of_a_daemon_flight_validates_against_its_schema(flown):
+    from mcap.reader import make_reader
+
+    files, record, _ = flown
     checked, per_topic, failures = _json_channel_errors(files)
     mavlink_topics = {t for t in per_topic if t.startswith("/mavlink/")}
     assert {"/mavlink/CAMERA_INFORMATION", "/mavlink/CAMERA_IMAGE_CAPTURED", "/mavlink/HEARTBEAT"} <= mavlink_topics
     assert checked > 100
     assert failures == [], f"{len(failures)} of {checked} messages fail their schema: {failures[:10]}"
-    from mcap.reader import make_reader
-
-    with open(next(p for p in files if p.name == "flight.mcap"), "rb") as f:
+    with open(record, "rb") as f:
         info = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/mavlink/CAMERA_INFORMATION"])]
     assert info and all(isinstance(i["vendor_name"], str) and i["vendor_name"] for i in info)
+
+
+@pytest.mark.slow
+def test_the_flight_records_images_and_fixes_hang_from_world_with_a_calibration(flown):
+    """In the flight record, decoded from its own schemas: the images' `camera` frame and the fixes' `uav`
+    frame reach `world` through /tf, and the images' calibration is CAMERA_INFORMATION's pinhole."""
+    from harness import foxglove as fx
+
+    _, record, mission = flown
+    decoded = fx.read_decoded(record, topics=["/tf", "/camera/image", "/uav/position", "/uav/camera/calibration"])
+    tree = fx.parents(decoded)
+    frames = {m.frame_id for topic in ("/camera/image", "/uav/position", "/uav/camera/calibration")
+              for _, m in decoded.get(topic, [])}
+    assert frames == {"camera", "uav"}
+    for frame in frames:
+        assert fx.pose_in(frame, tree) is not None, (frame, sorted(tree))
+    R, _ = fx.pose_in("camera", tree)
+    assert R[:, 2] @ [0, 0, 1] < -0.99  # the camera looks down
+    cam = mission.camera
+    _, cal = decoded["/uav/camera/calibration"][-1]
+    w, h = cam.resolution
+    assert (cal.width, cal.height) == (w, h)
+    assert np.allclose(np.asarray(cal.K).reshape(3, 3)[0], [cam.focal_length_mm * w / cam.sensor_width_mm, 0, (w - 1) / 2])
 
 
 @pytest.mark.parametrize("name", ["ardusub-small.tlog", "ardusub-corrupt-bytes.tlog"])

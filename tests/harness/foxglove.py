@@ -20,11 +20,12 @@ def _message_class(schema):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
 
 
-def read_decoded(path) -> dict[str, list]:
-    """topic → [(schema name, decoded message)] of every message of the file (all protobuf)."""
+def read_decoded(path, topics=None) -> dict[str, list]:
+    """topic → [(schema name, decoded message)] of every message of the file (or of `topics`), all of
+    which must be protobuf."""
     out, classes = defaultdict(list), {}
     with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        for schema, channel, message in make_reader(f).iter_messages(topics=topics):
             assert schema is not None and schema.encoding == "protobuf", channel.topic
             assert channel.message_encoding == "protobuf", channel.topic
             if schema.id not in classes:
