@@ -105,19 +105,8 @@ def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_wor
     for g in grids.values():
         assert fx.grid_values(g).shape == (terrain["rows"], terrain["cols"]) and g.cell_size.x == terrain["cell_m"]
     # Each DEM cell holds the median height of the cloud's points that fall in it (wherever the pose puts it).
-    dem = grids["/map/dem"]
-    R_g, t_g = fx.pose_in(dem.frame_id, tree)
-    corner = np.array([dem.pose.position.x, dem.pose.position.y, dem.pose.position.z])
-    local = ((xyz - t_g) @ R_g - corner) @ fx.quaternion_matrix(dem.pose.orientation)
-    values = fx.grid_values(dem)
-    i, j = (np.floor(local[:, 1] / dem.cell_size.y).astype(int), np.floor(local[:, 0] / dem.cell_size.x).astype(int))
-    inside = (i >= 0) & (i < values.shape[0]) & (j >= 0) & (j < values.shape[1])
-    assert inside.mean() > 0.95
-    cells = {}
-    for a, b, z in zip(i[inside], j[inside], xyz[inside, 2]):
-        cells.setdefault((a, b), []).append(z)
-    diffs = [np.median(zs) - values[a, b] for (a, b), zs in cells.items() if len(zs) >= 5 and np.isfinite(values[a, b])]
-    assert len(diffs) > 100 and np.median(np.abs(diffs)) < 0.03, (len(diffs), np.median(np.abs(diffs)))
+    inside, diffs = fx.grid_against_points(grids["/map/dem"], tree, xyz)
+    assert inside > 0.95 and len(diffs) > 100 and np.median(np.abs(diffs)) < 0.03, (inside, len(diffs))
     used = {cloud.frame_id} | {g.frame_id for g in grids.values()} | {m.frame_id for _, m in by["foxglove.CameraCalibration"]}
     used |= {e.frame_id for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
     assert all(fx.pose_in(f, tree) is not None for f in used), {f: fx.pose_in(f, tree) for f in used}

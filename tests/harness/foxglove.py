@@ -88,3 +88,20 @@ def point_cloud_xyz(cloud) -> np.ndarray:
     offsets = {f.name: f.offset for f in cloud.fields}
     raw = np.frombuffer(cloud.data, np.uint8).reshape(-1, cloud.point_stride)
     return np.column_stack([raw[:, offsets[k]:offsets[k] + 4].copy().view("<f4")[:, 0] for k in "xyz"]).astype(float)
+
+
+def grid_against_points(grid, tree: dict, xyz_world: np.ndarray, min_points: int = 5) -> tuple[float, list]:
+    """(fraction of the points over the grid, [median height of a cell's points − the cell's value] for
+    each finite cell holding at least `min_points`): where the grid's frame and pose put its cells."""
+    R_g, t_g = pose_in(grid.frame_id, tree)
+    corner = np.array([grid.pose.position.x, grid.pose.position.y, grid.pose.position.z])
+    local = ((xyz_world - t_g) @ R_g - corner) @ quaternion_matrix(grid.pose.orientation)
+    values = grid_values(grid)
+    i, j = np.floor(local[:, 1] / grid.cell_size.y).astype(int), np.floor(local[:, 0] / grid.cell_size.x).astype(int)
+    inside = (i >= 0) & (i < values.shape[0]) & (j >= 0) & (j < values.shape[1])
+    cells = defaultdict(list)
+    for a, b, z in zip(i[inside], j[inside], xyz_world[inside, 2]):
+        cells[(a, b)].append(z)
+    diffs = [float(np.median(zs) - values[a, b]) for (a, b), zs in cells.items()
+             if len(zs) >= min_points and np.isfinite(values[a, b])]
+    return float(inside.mean()), diffs
