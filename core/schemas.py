@@ -59,6 +59,7 @@ __all__ = [
     "raw_bytes_channel",
     "raw_bytes_message",
     "raw_bytes_schema",
+    "set_pose",
 ]
 
 IMU_SAMPLE = "slopemap.ImuSample"
@@ -581,7 +582,7 @@ def foxglove_channel(topic: str, name: str) -> ChannelSpec:
     return protobuf_channel(topic, _foxglove_class(name))
 
 
-def _set_pose(pose: Any, translation, quaternion) -> None:
+def set_pose(pose: Any, translation, quaternion) -> None:
     """`quaternion` (w, x, y, z), as everywhere in our code, into a foxglove Pose (x, y, z, w fields)."""
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in translation)
     w, x, y, z = (float(v) for v in quaternion)
@@ -623,7 +624,7 @@ def grid_message(time_ns: int, frame_id: str, values, cell_m: float, translation
     msg = cls(frame_id=frame_id, column_count=cols, row_stride=4 * cols, cell_stride=4, data=v.tobytes())
     msg.timestamp.FromNanoseconds(int(time_ns))
     msg.cell_size.x = msg.cell_size.y = float(cell_m)
-    _set_pose(msg.pose, translation, quaternion)
+    set_pose(msg.pose, translation, quaternion)
     msg.fields.add(name=field, offset=0, type=field_cls.NumericType.FLOAT32)
     return msg.SerializeToString()
 

@@ -184,7 +184,7 @@ def _machine_box(e, t: int, layout) -> None:
         lo[2] = min(lo[2], layout.ground_z_m)
     _entity(e, t, MACHINE, "machine")
     cube = e.cubes.add()
-    schemas._set_pose(cube.pose, (lo + hi) / 2, (1.0, 0.0, 0.0, 0.0))
+    schemas.set_pose(cube.pose, (lo + hi) / 2, (1.0, 0.0, 0.0, 0.0))
     cube.size.x, cube.size.y, cube.size.z = (float(v) for v in np.maximum(hi - lo, 0.05))
     cube.color.r, cube.color.g, cube.color.b, cube.color.a = 1.0, 0.75, 0.1, 0.4
 
