@@ -40,20 +40,26 @@ __all__ = [
     "SchemaError",
     "attitude_channel",
     "attitude_schema",
+    "camera_calibration_message",
     "encode_json",
     "event_channel",
     "event_schema",
+    "foxglove_channel",
     "frame_transform_channel",
     "frame_transform_message",
+    "frame_transforms_message",
+    "grid_message",
     "health_channel",
     "health_schema",
     "imu_sample_channel",
     "imu_sample_schema",
     "json_channel",
+    "point_cloud_message",
     "protobuf_channel",
     "raw_bytes_channel",
     "raw_bytes_message",
     "raw_bytes_schema",
+    "set_pose",
 ]
 
 IMU_SAMPLE = "slopemap.ImuSample"
@@ -427,21 +433,48 @@ _MAVLINK_JSON_TYPES = {
 }
 
 
+_MAVLINK_TEXT_BYTES = {("CAMERA_INFORMATION", "vendor_name"), ("CAMERA_INFORMATION", "model_name")}
+"""Fields MAVLink's XML declares ``uint8_t[N]`` but documents as text (the camera's vendor and model
+names): pymavlink decodes them as lists of integers, so they are written as NUL-terminated UTF-8 strings
+instead. A ``char[N]`` field needs no entry: pymavlink already gives it as ``str`` (or ``bytes``)."""
+
+
+def _mavlink_fields(msg_class: Any) -> list[tuple[str, str, int]]:
+    """(name, JSON type, array length or 0) of each field, in XML order.
+
+    pymavlink's ``fieldnames`` and ``fieldtypes`` are in XML order but ``array_lengths`` is in wire
+    order (``ordered_fieldnames``: sorted by type size, extensions last), so the lengths are paired by
+    name; pairing them by position gives half the fields another field's shape."""
+    lengths = dict(zip(msg_class.ordered_fieldnames, getattr(msg_class, "array_lengths", None)
+                       or [0] * len(msg_class.ordered_fieldnames)))
+    out = []
+    for name, ftype in zip(msg_class.fieldnames, msg_class.fieldtypes):
+        text = ftype == "char" or (msg_class.msgname, name) in _MAVLINK_TEXT_BYTES
+        out.append((name, "string" if text else _MAVLINK_JSON_TYPES.get(ftype, "number"), lengths.get(name, 0)))
+    return out
+
+
 def mavlink_message_schema(msg_class: Any) -> dict[str, Any]:
     """A JSON schema for one pymavlink message class, from its field names, types and array lengths,
-    so each decoded MAVLink type records (and plots in Foxglove) with its real field types."""
-    properties: dict[str, Any] = {}
-    lengths = getattr(msg_class, "array_lengths", None) or [0] * len(msg_class.fieldnames)
-    for name, ftype, length in zip(msg_class.fieldnames, msg_class.fieldtypes, lengths):
-        base = _MAVLINK_JSON_TYPES.get(ftype, "number")
-        if length and base != "string":
-            properties[name] = {"type": "array", "items": {"type": base}, "maxItems": length}
+    so each decoded MAVLink type records (and plots in Foxglove) with its real field types.
+
+    Integer and text fields are required: pymavlink gives every field, extension fields a MAVLink 1
+    frame or a trimmed MAVLink 2 payload lacks included (as zeros). Float fields (and float arrays)
+    are not: one that is NaN ("unknown" in MAVLink) is left out of the JSON (`mavlink_message_json`)."""
+    properties: dict[str, Any] = {"_system_id": {"type": "integer"}, "_component_id": {"type": "integer"}}
+    required = ["_system_id", "_component_id"]
+    for name, base, length in _mavlink_fields(msg_class):
+        if base == "string":
+            properties[name] = {"type": "string", **({"maxLength": length} if length else {})}
+        elif length:
+            properties[name] = {"type": "array", "items": {"type": base}, "minItems": length, "maxItems": length}
         else:
             properties[name] = {"type": base}
-    properties["_system_id"] = {"type": "integer"}
-    properties["_component_id"] = {"type": "integer"}
+        if base != "number":
+            required.append(name)
     return {"$schema": "https://json-schema.org/draft/2020-12/schema",
-            "title": f"mavlink.{msg_class.msgname}", "type": "object", "properties": properties}
+            "title": f"mavlink.{msg_class.msgname}", "type": "object", "properties": properties,
+            "required": required}
 
 
 def mavlink_message_channel(msg_class: Any) -> ChannelSpec:
@@ -450,20 +483,29 @@ def mavlink_message_channel(msg_class: Any) -> ChannelSpec:
 
 
 def mavlink_message_json(msg: Any) -> bytes:
-    """A decoded pymavlink message as JSON (char arrays as strings, NaN fields left out)."""
+    """A decoded pymavlink message as JSON, each field of the type `mavlink_message_schema` gives it:
+    text as strings (cut at the first NUL), NaN floats and float arrays holding a NaN left out."""
     d: dict[str, Any] = {"_system_id": msg.get_srcSystem(), "_component_id": msg.get_srcComponent()}
-    for name in msg.fieldnames:
+    for name, base, _length in _mavlink_fields(type(msg)):
         v = getattr(msg, name)
-        if isinstance(v, (bytes, bytearray)):
-            v = bytes(v).split(b"\0", 1)[0].decode("utf-8", "replace")
+        if base == "string":
+            v = _mavlink_text(v)
         elif isinstance(v, float) and not math.isfinite(v):
             continue
         elif isinstance(v, list):
-            v = [x for x in v] if all(not isinstance(x, float) or math.isfinite(x) for x in v) else None
-            if v is None:
+            if not all(not isinstance(x, float) or math.isfinite(x) for x in v):
                 continue
+            v = list(v)
         d[name] = v
     return encode_json(d)
+
+
+def _mavlink_text(v: Any) -> str:
+    """A text field as pymavlink gives it (str, bytes, or a list of byte values) as a string."""
+    if isinstance(v, str):
+        return v.split("\0", 1)[0]
+    raw = bytes(v) if isinstance(v, (bytes, bytearray)) else bytes(int(x) & 0xFF for x in v)
+    return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
 
 
 def location_fix_channel(topic: str = "/uav/position") -> ChannelSpec:
@@ -522,3 +564,96 @@ def capture_schema() -> dict[str, Any]:
 
 def capture_channel(topic: str = "/camera/capture") -> ChannelSpec:
     return json_channel(topic, CAPTURE, capture_schema())
+
+
+# --------------------------------------------------------------------------------------------
+# The map in Foxglove (products.mcap): cloud, grids, scene entities, transform tree, calibrations.
+
+
+def _foxglove_class(name: str) -> type:
+    """The foxglove_schemas_protobuf message class `name` (e.g. "PointCloud")."""
+    import importlib
+
+    return getattr(importlib.import_module(f"foxglove_schemas_protobuf.{name}_pb2"), name)
+
+
+def foxglove_channel(topic: str, name: str) -> ChannelSpec:
+    """A protobuf channel of the well-known schema ``foxglove.<name>`` (Grid, SceneUpdate, ...)."""
+    return protobuf_channel(topic, _foxglove_class(name))
+
+
+def set_pose(pose: Any, translation, quaternion) -> None:
+    """`quaternion` (w, x, y, z), as everywhere in our code, into a foxglove Pose (x, y, z, w fields)."""
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in translation)
+    w, x, y, z = (float(v) for v in quaternion)
+    pose.orientation.w, pose.orientation.x, pose.orientation.y, pose.orientation.z = w, x, y, z
+
+
+def point_cloud_message(time_ns: int, frame_id: str, xyz, rgb=None) -> bytes:
+    """foxglove.PointCloud: x, y, z float32 then red, green, blue, alpha uint8 (16 bytes a point),
+    the colour fields Foxglove's 3D panel reads; float32 keeps millimetres within a few km of the origin."""
+    import numpy as np
+
+    cls = _foxglove_class("PointCloud")
+    field_cls = _foxglove_class("PackedElementField")
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    arr = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+                                     ("blue", "u1"), ("alpha", "u1")])
+    arr["x"], arr["y"], arr["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    rgb = np.full((len(xyz), 3), 200, np.uint8) if rgb is None else np.asarray(rgb).astype(np.uint8)
+    arr["red"], arr["green"], arr["blue"], arr["alpha"] = rgb[:, 0], rgb[:, 1], rgb[:, 2], 255
+    msg = cls(frame_id=frame_id, point_stride=16, data=arr.tobytes())
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    msg.pose.orientation.w = 1.0
+    for name, offset, kind in (("x", 0, "FLOAT32"), ("y", 4, "FLOAT32"), ("z", 8, "FLOAT32"), ("red", 12, "UINT8"),
+                               ("green", 13, "UINT8"), ("blue", 14, "UINT8"), ("alpha", 15, "UINT8")):
+        msg.fields.add(name=name, offset=offset, type=field_cls.NumericType.Value(kind))
+    return msg.SerializeToString()
+
+
+def grid_message(time_ns: int, frame_id: str, values, cell_m: float, translation, quaternion,
+                 field: str) -> bytes:
+    """foxglove.Grid of one float32 `field`: ``values[i, j]`` is the cell i cells along the pose's +y
+    and j along its +x from the grid's origin corner (the pose); NaN where there is no data."""
+    import numpy as np
+
+    cls = _foxglove_class("Grid")
+    field_cls = _foxglove_class("PackedElementField")
+    v = np.ascontiguousarray(values, dtype="<f4")
+    rows, cols = v.shape
+    msg = cls(frame_id=frame_id, column_count=cols, row_stride=4 * cols, cell_stride=4, data=v.tobytes())
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    msg.cell_size.x = msg.cell_size.y = float(cell_m)
+    set_pose(msg.pose, translation, quaternion)
+    msg.fields.add(name=field, offset=0, type=field_cls.NumericType.FLOAT32)
+    return msg.SerializeToString()
+
+
+def frame_transforms_message(time_ns: int, transforms) -> bytes:
+    """foxglove.FrameTransforms: each of `transforms` is (parent, child, quaternion (w, x, y, z),
+    translation), the child frame's pose in its parent (what tf means by parent → child)."""
+    msg = _foxglove_class("FrameTransforms")()
+    for parent, child, quaternion, translation in transforms:
+        tf = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
+        tf.timestamp.FromNanoseconds(int(time_ns))
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in translation)
+        w, x, y, z = (float(v) for v in quaternion)
+        tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z = w, x, y, z
+    return msg.SerializeToString()
+
+
+def camera_calibration_message(time_ns: int, frame_id: str, width: int, height: int, K, D=(),
+                               distortion_model: str = "plumb_bob") -> bytes:
+    """foxglove.CameraCalibration of a camera without rectification: K (3×3, row-major), D in OpenCV's
+    order (plumb_bob: k1, k2, p1, p2, k3; rational_polynomial: k1 … k6), R = I and P = [K | 0]."""
+    import numpy as np
+
+    k = np.asarray(K, dtype=float).reshape(3, 3)
+    msg = _foxglove_class("CameraCalibration")(frame_id=frame_id, width=int(width), height=int(height),
+                                               distortion_model=distortion_model)
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    msg.K.extend(k.ravel().tolist())
+    msg.D.extend(float(d) for d in D)
+    msg.R.extend([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
+    msg.P.extend(np.hstack([k, np.zeros((3, 1))]).ravel().tolist())
+    return msg.SerializeToString()

@@ -96,7 +96,8 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
     ground = terrain_stage.run(conf, cor.rec, cor.M, machine, climb, stages, dense_pts)
     report.add_terrain(ground)
     quads = cor.marker_quads_w(mk.triangulation.corners_o if mk is not None else None, flight.layout)
-    made = products.run(conf, flight, cor.rec, ground, quads, out, stages, method=cor.method, north=cor.north)
+    made = products.run(conf, flight, cor.rec, ground, quads, out, stages, method=cor.method, north=cor.north,
+                         M=cor.M)
     report.add_products(made)
     return made.pictures
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..core import atomic
 from . import gis
+from . import scene
 from . import terrain as T
 from .errors import InputError
 from .correct import North
@@ -532,10 +533,12 @@ def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.n
 
 
 def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarray, out_dir: Path,
-        stages: StageRunner, method: str = "markers", north: North | None = None) -> ProductsResult:
+        stages: StageRunner, method: str = "markers", north: North | None = None,
+        M: np.ndarray | None = None) -> ProductsResult:
     """Write the cloud, the rasters (GeoTIFF when georeferenced), dem.npz and the pictures into `out_dir`.
 
-    `method`: the correction's ("markers" or "gps"), which decides what {W} is (`map_frame`)."""
+    `method`: the correction's ("markers" or "gps"), which decides what {W} is (`map_frame`); `M` the
+    correction's {R} → {W}, which places the machine in products.mcap."""
     out = Path(out_dir)
     with stages.timed("products"):
         frame = map_frame(method, flight, north)
@@ -557,4 +560,5 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
         for name, img in pictures(terrain, marker_quads_w, conf["products"]["picture_max_px"]).items():
             pngs[name] = png_bytes(img)
             atomic.write_bytes(out / f"{name}.png", pngs[name])
+        files["scene"] = scene.write_scene(out / "products.mcap", flight, rec, terrain, marker_quads_w, method, M)
     return ProductsResult(geo, files, pngs)
