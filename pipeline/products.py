@@ -7,14 +7,11 @@ places {W}'s origin on the Earth — otherwise a plain float32 TIFF with a JSON 
 {W}. Heights are metres above {W}'s origin: the machine's reference point on a marker-corrected map;
 on a GPS-only map the take-off point (relative altitudes) or the GPS altitude datum (`map_frame`).
 
-OpenCV is imported by the functions that draw: the daemon reads reports through `report`, which writes
-the HTML page with this module, and has no use for it.
+The pictures are drawn by `pictures`, the page by `report_html`.
 """
 
 from __future__ import annotations
 
-import base64
-import html
 import json
 import math
 import zipfile
@@ -26,11 +23,11 @@ import numpy as np
 from ..core import atomic
 from . import terrain as T
 from .errors import InputError
+from .pictures import pictures, png_bytes
 from .source import EARTH_RADIUS_M, FlightInput
 from .stages import StageRunner
 
-__all__ = ["ProductsResult", "colourise", "georeference", "load_dem", "map_frame", "read_ply", "render_map_picture", "run",
-           "write_ply", "write_raster", "write_report_html"]
+__all__ = ["ProductsResult", "georeference", "load_dem", "map_frame", "read_ply", "run", "write_ply", "write_raster"]
 
 
 # -- point clouds -----------------------------------------------------------------------------------
@@ -135,251 +132,6 @@ def dem_bands(dem: T.Dem, height: str = "height above the machine origin") -> tu
         return dem.heights, None
     return (np.stack([dem.heights, dem.confidence.astype(np.float32)]),
             [f"{height} [m] (NaN: no data)", "confidence: " + T.CONFIDENCE_LEGEND])
-
-
-# -- pictures ---------------------------------------------------------------------------------------
-
-_SLOPE_STOPS = [(0.0, (46, 125, 50)), (0.5, (139, 195, 74)), (0.75, (255, 235, 59)), (1.0, (244, 67, 54)),
-                (1.5, (120, 20, 20))]
-TRAV_COLOURS = {T.UNKNOWN: (200, 200, 200), T.TRAVERSABLE: (76, 175, 80), T.CAUTION: (255, 167, 38),
-                T.TOO_STEEP: (229, 57, 53)}
-
-
-def colourise(values: np.ndarray, vmax: float, stops=_SLOPE_STOPS, nan_rgb=(220, 220, 220)) -> np.ndarray:
-    v = np.asarray(values, dtype=float) / max(vmax, 1e-9)
-    xs = np.array([s[0] for s in stops])
-    cs = np.array([s[1] for s in stops], dtype=float)
-    out = np.empty(v.shape + (3,), dtype=np.uint8)
-    for k in range(3):
-        out[..., k] = np.clip(np.interp(np.nan_to_num(v, nan=0.0), xs, cs[:, k]), 0, 255)
-    out[~np.isfinite(v)] = nan_rgb
-    return out
-
-
-def upscale(img: np.ndarray, max_px: int) -> np.ndarray:
-    import cv2
-
-    h, w = img.shape[:2]
-    f = max(1, int(max_px // max(h, w)))
-    if f > 1:
-        img = cv2.resize(img, (w * f, h * f), interpolation=cv2.INTER_NEAREST)
-    return img
-
-
-def render_map_picture(xyz: np.ndarray, rgb: np.ndarray, max_px: int = 1200, bounds=None) -> tuple[np.ndarray, dict]:
-    """Orthographic top view of the coloured cloud, north up: the highest point wins each pixel."""
-    import cv2
-
-    if bounds is None:
-        x_min, x_max = float(xyz[:, 0].min()), float(xyz[:, 0].max())
-        y_min, y_max = float(xyz[:, 1].min()), float(xyz[:, 1].max())
-    else:
-        x_min, x_max, y_min, y_max = bounds
-    span = max(x_max - x_min, y_max - y_min, 1e-6)
-    px = span / max_px
-    rows = max(1, int(math.ceil((x_max - x_min) / px)))
-    cols = max(1, int(math.ceil((y_max - y_min) / px)))
-    r = np.clip(((x_max - xyz[:, 0]) / px).astype(int), 0, rows - 1)
-    c = np.clip(((y_max - xyz[:, 1]) / px).astype(int), 0, cols - 1)
-    order = np.argsort(xyz[:, 2])
-    img = np.zeros((rows, cols, 3), dtype=np.uint8)
-    have = np.zeros((rows, cols), dtype=np.uint8)
-    img[r[order], c[order]] = rgb[order]
-    have[r[order], c[order]] = 255
-    # Sparse clouds leave holes between points: fill them from the neighbours, a few pixels at most.
-    for _ in range(4):
-        if have.all():
-            break
-        grown = cv2.dilate(img, np.ones((3, 3), np.uint8))
-        grown_have = cv2.dilate(have, np.ones((3, 3), np.uint8))
-        hole = (have == 0) & (grown_have > 0)
-        img[hole] = grown[hole]
-        have[hole] = 255
-    img[have == 0] = (235, 235, 235)
-    return img, {"metres_per_pixel": px, "x_max": x_max, "y_max": y_max}
-
-
-def draw_machine(img: np.ndarray, corners_w_xy: np.ndarray, x_max: float, y_max: float, px: float) -> np.ndarray:
-    import cv2
-
-    out = img.copy()
-    for quad in corners_w_xy:
-        pts = np.column_stack([(y_max - quad[:, 1]) / px, (x_max - quad[:, 0]) / px]).astype(np.int32)
-        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (30, 30, 220), max(1, img.shape[0] // 300))
-    return out
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-# -- the human-readable report ----------------------------------------------------------------------
-
-def _table(rows: list[list], head: list[str]) -> str:
-    def cell(v):
-        if isinstance(v, float):
-            return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.1f}"
-        return html.escape(str(v))
-    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
-    for r in rows:
-        out.append("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>")
-    out.append("</table>")
-    return "\n".join(out)
-
-
-def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> None:
-    """A self-contained page: the pictures embedded as data URIs, the key tables, every warning."""
-    r = report
-    parts = _html_status(r)
-    summary = _summary_rows(r)
-    if summary:
-        parts.append("<h2>Summary</h2>" + _table(summary, ["", ""]))
-    for key, title in (("map", "Map (top view of the coloured point cloud, north up)"),
-                       ("slope", "Slope"), ("traversability", "Traversability against the climb limit")):
-        if key in pictures:
-            b64 = base64.b64encode(pictures[key]).decode("ascii")
-            parts.append(f"<h2>{html.escape(title)}</h2><img alt='{key}' src='data:image/png;base64,{b64}'>")
-    if key := r.get("traversability_legend"):
-        parts.append(f"<p>{html.escape(key)}</p>")
-    parts += _html_evaluation(r.get("evaluation"))
-    parts += _html_details(r)
-    page = ("<!doctype html><html><head><meta charset='utf-8'><title>slopemap report</title><style>"
-            "body{font-family:sans-serif;max-width:1250px;margin:1em auto;color:#222}"
-            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left}"
-            "img{max-width:100%;border:1px solid #ccc}.fail{background:#fdecea;padding:.5em}</style></head><body>"
-            + "\n".join(parts) + "</body></html>")
-    atomic.write_text(path, page)
-
-
-def _html_status(r: dict) -> list[str]:
-    parts = [f"<h1>slopemap — flight {html.escape(str(r.get('flight_id', '')))}</h1>"]
-    status = r.get("status")
-    colour = {"ok": "#2e7d32", "degraded": "#e65100"}.get(str(status), "#c62828")
-    parts.append(f"<p class=status style='color:{colour}'>Status: <b>{html.escape(str(status))}</b></p>")
-    for d in r.get("degraded") or []:
-        missing = d.get("missing")
-        extra = f" Not in the map: {html.escape(', '.join(missing))}." if missing else ""
-        parts.append(f"<p class=fail><b>degraded: {html.escape(str(d.get('code', '')))}</b>: "
-                     f"{html.escape(str(d.get('reason', '')))}{extra}</p>")
-    if r.get("failure"):
-        f = r["failure"]
-        parts.append(f"<p class=fail><b>{html.escape(f.get('code', ''))}</b>: {html.escape(f.get('reason', ''))}</p>")
-    if r.get("warnings"):
-        parts.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in r["warnings"]) + "</ul>")
-    return parts
-
-
-def _summary_rows(r: dict) -> list[list]:
-    summary = []
-    sfm = r.get("sfm") or {}
-    if sfm:
-        summary += [["photos registered", f"{sfm.get('registered')} / {sfm.get('images')}"],
-                    ["3D points", sfm.get("points")], ["mean reprojection error [px]", sfm.get("mean_reproj_px")],
-                    ["pairs", f"{sfm.get('pairs')} ({sfm.get('pairing')})"]]
-    summary += _camera_rows(r)
-    sc = r.get("scale") or {}
-    if sc.get("method") == "gps":
-        out = sc.get("outlier_images") or []
-        summary += [["scale s (Sim3 to the GPS positions, not marker-corrected)", f"{sc.get('scale'):.7g}"],
-                    ["GPS residual RMS [m] (horizontal / vertical)",
-                     f"{sc.get('rms_horizontal_m', 0):.3f} / {sc.get('rms_vertical_m', 0):.3f}"],
-                    ["expected scale error / level error from the GPS fit (1σ)",
-                     f"{sc.get('expected_scale_error_pct', 0):.2g} % / {sc.get('expected_slope_error_deg', 0):.2g}°"],
-                    ["photos in the GPS fit / GPS outliers left out of it",
-                     f"{len(sc.get('inlier_images', []))} / " + (f"{len(out)}: {', '.join(out)}" if out else "none")]]
-    elif sc:
-        summary += [["scale s (Sim3 over all corners)", f"{sc.get('scale'):.7g}"],
-                    ["marker corner RMS [m] (horizontal / vertical)",
-                     f"{sc.get('rms_m', 0):.4f} ({sc.get('rms_horizontal_m', 0):.4f} / {sc.get('rms_vertical_m', 0):.4f})"],
-                    ["markers used / left out", f"{sc.get('inlier_markers')} / {sc.get('outlier_markers')}"]]
-        ops = sc.get("one_pair_scale")
-        if ops:
-            summary.append(["the study's one-pair scale", f"{ops['scale']:.6g} (markers {ops['markers']}, "
-                            f"{ops['vs_sim3_pct']:+.3f} % vs Sim3)"])
-    summary += _attitude_rows(r)
-    cov = (r.get("terrain") or {}).get("coverage") or {}
-    if cov.get("footprint_cells"):
-        summary.append(["DEM cells measured / interpolated (photos' common footprint)",
-                        f"{100 * cov['measured_fraction']:.1f} % / {100 * cov['interpolated_fraction']:.1f} %"
-                        f" of {cov['footprint_cells']}"])
-    st = (r.get("terrain") or {}).get("slope_statistics") or {}
-    if st.get("cells"):
-        summary += [["slope mean / p95 / max [°]", f"{st['mean_deg']:.2f} / {st['p95_deg']:.2f} / {st['max_deg']:.2f}"],
-                    ["area over the climb limit", f"{100 * st['fraction_over_limit']:.1f} % (limit {st['climb_limit_deg']}°)"]]
-    return summary
-
-
-def _camera_rows(r: dict) -> list[list]:
-    """The focal length the photos or camera file gave, and the one bundle adjustment used."""
-    cam = (r.get("input") or {}).get("camera") or {}
-    if not cam:
-        return []
-    rows = [["focal length prior [px] (source)", f"{cam.get('params', [0])[0]:.1f} ({cam.get('source')})"]]
-    used = (r.get("sfm") or {}).get("camera") or {}
-    if isinstance(used.get("focal_px"), (int, float)):
-        how = "held fixed" if used.get("focal_fixed") else "refined"
-        rows.append(["focal length used after bundle adjustment [px]",
-                     f"{used['focal_px']:.1f} ({used.get('focal_change_pct', 0):+.1f} %, {how}: "
-                     f"{used.get('focal_fixed_reason', '')})"])
-    return rows
-
-
-def _attitude_rows(r: dict) -> list[list]:
-    """The machine's attitude, when the map was put in the machine's frame; else what frame the map is in."""
-    att = r.get("attitude") or {}
-    if (r.get("correction") or {}).get("method") == "gps":
-        used = "" if att.get("source") in (None, "none") else f" (the attitude given, {att.get('source')}, not used)"
-        return [["map frame", "north-up and level from the photos' GPS, no machine attitude" + used]]
-    if not att or att.get("source") == "none":
-        return []
-
-    def sd(v):
-        return "" if v is None else f" ± {v:.3f}"
-    x_axis = "north (compass)" if att.get("yaw_reference") == "north" else "the machine's heading"
-    return [["machine roll [°]", f"{att.get('roll_deg', 0):.3f}{sd(att.get('roll_std_deg'))}"],
-            ["machine pitch [°]", f"{att.get('pitch_deg', 0):.3f}{sd(att.get('pitch_std_deg'))}"],
-            ["machine yaw [°] / map x axis", f"{att.get('yaw_deg', 0):.2f} / {x_axis}"],
-            ["attitude source", att.get("source")]]
-
-
-def _html_evaluation(ev: dict | None) -> list[str]:
-    if not ev:
-        return []
-    rows = [[g["name"], g["true_m"], g["estimated_m"], g["error_pct"]] for g in ev.get("gauges", [])]
-    parts = ["<h2>Accuracy against the simulated truth</h2>"
-             + _table(rows, ["gauge", "true [m]", "estimated [m]", "error [%]"])]
-    rs = ev.get("region_slope")
-    if rs:
-        parts.append(_table([[rs["true_deg"], rs["estimated_deg"], rs["error_deg"]]],
-                            ["region slope true [°]", "estimated [°]", "error [°]"]))
-    if ev.get("point_rms_m") is not None:
-        parts.append(f"<p>Point RMS against the true terrain: {ev['point_rms_m']:.4f} m "
-                     f"({ev.get('points_compared')} points)</p>")
-    return parts
-
-
-def _html_details(r: dict) -> list[str]:
-    parts = []
-    sc = r.get("scale") or {}
-    if sc.get("pairs"):
-        rows = [[f"{p['a']}–{p['b']}", p["true_m"], p["map_m"], p["error_pct"], p["horizontal_error_m"],
-                 p["vertical_error_m"], p["one_pair_scale"]] for p in sc["pairs"]]
-        parts.append("<h2>Marker distances</h2>" + _table(
-            rows, ["pair", "layout [m]", "map [m]", "error [%]", "horizontal error [m]", "vertical error [m]",
-                   "one-pair scale"]))
-    if r.get("markers", {}).get("corners"):
-        rows = [[c["marker"], c["corner"], c["views"], c["inlier_views"], c["rms_px"], c["max_angle_deg"]]
-                for c in r["markers"]["corners"]]
-        parts.append("<h2>Marker corners</h2>" + _table(
-            rows, ["marker", "corner", "views", "used", "reprojection RMS [px]", "ray angle [°]"]))
-    if r.get("timings_s"):
-        parts.append("<h2>Timings</h2>" + _table([[k, v] for k, v in r["timings_s"].items()], ["stage", "seconds"]))
-    return parts
 
 
 # -- the products stage -----------------------------------------------------------------------------
@@ -487,18 +239,6 @@ def _dem_from_arrays(a: dict[str, np.ndarray], path: Path) -> tuple[T.Dem, np.nd
     if not (math.isfinite(x_max) and math.isfinite(y_max) and math.isfinite(cell) and cell > 0):
         raise InputError(f"{path}: not a slopemap DEM (x_max {x_max}, y_max {y_max}, cell_m {cell})", code="bad_dem")
     return T.Dem(h.astype(float), counts, x_max, y_max, cell), slope.astype(float)
-
-
-def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.ndarray]:
-    """The map (machine drawn on it), slope and traversability pictures, north up."""
-    mp, minfo = render_map_picture(terrain.xyz, terrain.rgb, max_px, terrain.bounds)
-    if len(marker_quads_w):
-        mp = draw_machine(mp, marker_quads_w[:, :, :2], minfo["x_max"], minfo["y_max"], minfo["metres_per_pixel"])
-    slope_img = upscale(colourise(terrain.slope.slope_deg, terrain.climb_limit_deg), max_px)
-    trav_img = np.zeros(terrain.traversability.shape + (3,), np.uint8)
-    for k, c in TRAV_COLOURS.items():
-        trav_img[terrain.traversability == k] = c
-    return {"map": mp, "slope": slope_img, "traversability": upscale(trav_img, max_px)}
 
 
 def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarray, out_dir: Path,

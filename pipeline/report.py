@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..core import atomic
-from .products import write_report_html
+from .report_html import write_report_html
 
 if TYPE_CHECKING:
     from .correction import CorrectionResult

@@ -16,7 +16,7 @@ import pytest
 from slopemap.core import atomic
 from slopemap.daemon.monitor import ClientSettings, Monitor, list_files
 from slopemap.daemon.publisher import KeySpace, Publisher, PublisherSettings
-from slopemap.pipeline import products
+from slopemap.pipeline import products, report_html
 from slopemap.pipeline import terrain as T
 
 from harness.net import free_tcp_port
@@ -83,7 +83,7 @@ def test_every_product_writer_leaves_only_finished_files(tmp_path):
     dem = T.Dem(heights, np.ones_like(heights), 1.0, 2.0, 0.5)
     products.write_ply(tmp_path / "cloud.ply", np.ones((5, 3)), np.zeros((5, 3)))
     info = products.write_raster(tmp_path / "dem.tif", heights, dem, geo=None, description="d")
-    products.write_report_html(tmp_path / "report.html", {}, {})
+    report_html.write_report_html(tmp_path / "report.html", {}, {})
     with atomic.atomic_path(tmp_path / "dem.npz") as tmp:
         np.savez_compressed(tmp, heights=heights)
     assert np.load(tmp_path / "dem.npz")["heights"].tolist() == heights.tolist()
