@@ -11,14 +11,17 @@ import numpy as np
 
 from . import terrain as T
 
-__all__ = ["SLOPE_STOPS", "TRAV_COLOURS", "colourise", "draw_machine", "pictures", "png_bytes", "render_map_picture",
+__all__ = ["MACHINE_RGB", "SLOPE_STOPS", "TRAV_COLOURS", "colourise", "draw_machine", "pictures", "png_bytes", "render_map_picture",
            "upscale"]
 
 
 SLOPE_STOPS = [(0.0, (46, 125, 50)), (0.5, (139, 195, 74)), (0.75, (255, 235, 59)), (1.0, (244, 67, 54)),
-                (1.5, (120, 20, 20))]
+               (1.5, (120, 20, 20))]
+"""Slope colours at fractions of the climb limit (`colourise`'s `vmax`); steeper than the last is its colour."""
 TRAV_COLOURS = {T.UNKNOWN: (200, 200, 200), T.TRAVERSABLE: (76, 175, 80), T.CAUTION: (255, 167, 38),
                 T.TOO_STEEP: (229, 57, 53)}
+MACHINE_RGB = (30, 30, 220)
+"""The colour `draw_machine` outlines the markers in (the report's key names it)."""
 
 
 def colourise(values: np.ndarray, vmax: float, stops=SLOPE_STOPS, nan_rgb=(220, 220, 220)) -> np.ndarray:
@@ -81,7 +84,7 @@ def draw_machine(img: np.ndarray, corners_w_xy: np.ndarray, x_max: float, y_max:
     out = img.copy()
     for quad in corners_w_xy:
         pts = np.column_stack([(y_max - quad[:, 1]) / px, (x_max - quad[:, 0]) / px]).astype(np.int32)
-        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (30, 30, 220), max(1, img.shape[0] // 300))
+        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, MACHINE_RGB, max(1, img.shape[0] // 300))
     return out
 
 

@@ -41,8 +41,8 @@ if TYPE_CHECKING:
     from .stages import StageRunner
     from .terrain_stage import TerrainResult
 
-__all__ = ["SCHEMA_VERSION", "PipelineReport", "Report", "operator_summary", "read_report", "versions",
-           "write_report"]
+__all__ = ["SCHEMA_VERSION", "PipelineReport", "Report", "flight_context", "operator_summary", "read_report",
+           "versions", "write_report"]
 
 SCHEMA_VERSION = 1
 
@@ -95,8 +95,8 @@ class PipelineReport:
         att = flight.attitude
         x = "north" if att.yaw_reference == "north" else "the machine's heading (yaw given/unknown)"
         rep = cls(flight_id=flight.flight_id, conf=conf.get("name", "custom"), versions=versions(),
-                  input=flight.summary(), warnings=list(flight.warnings), timings_s={}, skipped_stages=[],
-                  degraded=[],
+                  input={**flight.summary(), **flight_context(flight)}, warnings=list(flight.warnings),
+                  timings_s={}, skipped_stages=[], degraded=[],
                   attitude=att.to_json_dict(),
                   frames={"W": "z up against gravity; x " + x + "; origin at the machine frame's origin",
                           "R": "machine: x forward, y left, z up"})
@@ -191,6 +191,34 @@ class PipelineReport:
 
 Report = PipelineReport
 """What `process` returns (the name it has always had)."""
+
+
+def flight_context(flight: FlightInput) -> dict:
+    """``input.site`` ({name, description}: the daemon's ``[site]``, from the record's "site" metadata) and
+    ``input.time`` ({start_ns, end_ns, source}: the record's flight times, else the photos'), where known."""
+    meta = flight.metadata or {}
+    out: dict = {}
+    site = meta.get("site") or {}
+    if site.get("name"):
+        out["site"] = {"name": str(site["name"]), "description": str(site.get("description") or "")}
+    rec = meta.get("flight") or {}
+    start, end, source = _int(rec.get("start_ns")), _int(rec.get("end_ns")), "the flight record"
+    if start is None:
+        times = [im.time_ns for im in flight.images if isinstance(im.time_ns, int) and im.time_ns > 0]
+        start, end, source = (min(times), max(times), "the photos") if times else (None, None, "")
+    if start is not None:
+        out["time"] = {"start_ns": start, "end_ns": end if end is not None and end >= start else start,
+                       "source": source}
+    return out
+
+
+def _int(v) -> int | None:
+    """A metadata value (a string, as MCAP stores it) as a positive int; None when it is not one."""
+    try:
+        n = int(v)
+    except (TypeError, ValueError):
+        return None
+    return n if n > 0 else None
 
 
 def versions() -> dict:

@@ -610,7 +610,7 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     return FlightInput(flight.get("id", path.parent.name), images_dir, records, camera, attitude, layout,
                        climb_limit_deg, "flight_record", warnings, skipped,
                        {"flight": flight, "camera_information": cam_info, "imu": rec.metadata.get(fr.META_IMU, {}),
-                        "record": str(path)})
+                        "site": rec.metadata.get("site", {}), "record": str(path)})
 
 
 def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pixels: int = DEFAULT_MAX_PIXELS
