@@ -103,6 +103,7 @@ def _add_metadata(w: FlightRecordWriter, truth: dict, site_dir: Path, t_photos: 
     w.add_metadata(fr.META_FLIGHT, fr.FlightMetadata(id=f"sim-{truth['scenario']['name']}", start_ns=min(t_photos),
                                                      end_ns=max(t_photos), photos=photos))
     w.add_metadata(fr.META_CAMERA, fr.CameraMetadata(information=json.dumps(info)))
+    w.add_metadata("site", {"name": f"sim-{truth['scenario']['name']}", "description": "simulated site"})
     w.add_metadata(fr.META_IMU, fr.ImuMetadata(mounting_matrix=json.dumps(np.eye(3).tolist()), protocol="rt-usb"))
     if layout:
         w.add_metadata(fr.META_MACHINE, fr.MachineMetadata(
