@@ -22,12 +22,13 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
 from slopemap.core.errors import SlopemapError
+from slopemap.core.progress import CountProgress
 
 from .publisher import (DEFAULT_PIECE_BYTES, KIND_STATE, SCHEMA_COMMAND, KeySpace, PublisherError,
                         product_name_problem, zenoh_config)
@@ -525,8 +526,10 @@ def _get_piece(session, key: str, offset: int, piece_bytes: int, *, timeout: flo
     return meta, data
 
 
-def _download(session, key: str, part: Path, *, piece_bytes: int, timeout: float, retries: int) -> None:
-    """Every piece of `key` into `part`, checked against the first piece's size and sha256."""
+def _download(session, key: str, part: Path, *, piece_bytes: int, timeout: float, retries: int,
+              progress: Callable[[int, int], None] | None = None) -> None:
+    """Every piece of `key` into `part`, checked against the first piece's size and sha256; `progress`
+    (bytes so far, size) after each piece."""
     first: dict | None = None
     h = hashlib.sha256()
     offset = 0
@@ -540,6 +543,8 @@ def _download(session, key: str, part: Path, *, piece_bytes: int, timeout: float
             f.write(data)
             h.update(data)
             offset += len(data)
+            if progress is not None:
+                progress(offset, int(meta["size"]))
             if offset >= meta["size"]:
                 break
             if not data:
@@ -554,7 +559,7 @@ def _download(session, key: str, part: Path, *, piece_bytes: int, timeout: float
 
 def fetch_file(connect, key_prefix: str, flight_id: str, name: str, dest: Path, *,
                piece_bytes: int = DEFAULT_PIECE_BYTES, timeout: float = 10.0, session=None,
-               retries: int = 3) -> Path:
+               retries: int = 3, progress: Callable[[int, int], None] | None = None) -> Path:
     """Download the product `name` of `flight_id` into `dest` (a folder, or the file's path) in
     pieces of `piece_bytes`; verify size and sha256, then rename ``.part`` into place. Returns the
     path written; raises `FetchError` (also for names the daemon refuses)."""
@@ -569,7 +574,7 @@ def fetch_file(connect, key_prefix: str, flight_id: str, name: str, dest: Path, 
     session = session or ClientSettings.of(connect).open()
     try:
         _download(session, keys.flight_file(flight_id, name), part, piece_bytes=piece_bytes, timeout=timeout,
-                  retries=retries)
+                  retries=retries, progress=progress)
         os.replace(part, target)
         return target
     except BaseException:
@@ -686,7 +691,11 @@ def fetch_command(args: argparse.Namespace, *, out: TextIO | None = None) -> int
             return 0
         args.out.mkdir(parents=True, exist_ok=True)
         t0 = time.monotonic()
-        path = fetch_file(None, prefix, args.flight, args.file, args.out, session=session)
+        bar = CountProgress(f"fetch {args.file}", scale_bytes=True)
+        try:
+            path = fetch_file(None, prefix, args.flight, args.file, args.out, session=session, progress=bar.update)
+        finally:
+            bar.close()
         dt = time.monotonic() - t0
         size = path.stat().st_size
         print(f"{path}: {size:,d} bytes in {dt:.1f} s ({size / 2**20 / max(dt, 1e-6):.1f} MiB/s), size and sha256 "

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.progress import StageProgress
 from . import terrain
 from .confs import get_conf
 from .errors import PipelineError
@@ -75,11 +76,6 @@ def _triple(s: str, what: str) -> tuple[float, ...]:
     if len(v) not in (2, 3):
         raise ValueError(f"{what}: expected X,Y or X,Y,Z, got {s!r}")
     return v
-
-
-def _print_progress(stage: str, frac: float, msg: str) -> None:
-    if frac in (0.0, 1.0) or stage == "done":
-        print(f"[{stage}] {'start' if frac == 0.0 else 'done'} {msg}".rstrip(), file=sys.stderr, flush=True)
 
 
 def _process_parser() -> argparse.ArgumentParser:
@@ -177,8 +173,10 @@ def main_process(argv: list[str] | None = None) -> int:
         conf = get_conf(args.conf, _overrides(args.set))
         att = _attitude(args.attitude)
         if args.flight:
-            report = process_record(args.flight, out, conf, progress=_print_progress, markers_file=args.markers,
-                                    attitude_rpy_deg=att, camera_file=args.camera, climb_limit_deg=args.climb_limit)
+            with StageProgress() as progress:
+                report = process_record(args.flight, out, conf, progress=progress, markers_file=args.markers,
+                                        attitude_rpy_deg=att, camera_file=args.camera,
+                                        climb_limit_deg=args.climb_limit)
             print(summary_text(report.data))
             return 0 if report.status in ("ok", "degraded") else 1
         flight = _folder_input(args, att, conf)
@@ -187,7 +185,8 @@ def main_process(argv: list[str] | None = None) -> int:
         write_report(out, PipelineReport.failed_input(fail), {})
         print(f"failed: {fail['code']}: {fail['reason']}", file=sys.stderr)
         return 1
-    report = process(flight, out, conf, progress=_print_progress)
+    with StageProgress() as progress:
+        report = process(flight, out, conf, progress=progress)
     print(summary_text(report.data))
     return 0 if report.status in ("ok", "degraded") else 1
 

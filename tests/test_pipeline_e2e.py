@@ -74,6 +74,18 @@ def test_tiny_flight_record_processes_end_to_end(processed, tiny):
     assert r["products"]["dem"]["geotiff"] in (True, False)
 
 
+def test_tiny_report_page_in_chromium(processed, tmp_path):
+    """The real page of the tiny site, as a site engineer opens it (headless Chromium, no network)."""
+    from harness.chromium import render, site_page_problems
+
+    report, out, _, _ = processed
+    shown = render(out / "report.html", tmp_path)
+    print(f"screenshot: {shown.screenshot}")
+    assert site_page_problems(shown.dom, site="sim-tiny", files=("dem.tif", "slope.tif", "cloud.ply", "dem.npz")) == []
+    assert shown.hosts == set(), shown.hosts
+    assert report.data["input"]["time"]["source"] == "the flight record"
+
+
 def test_tiny_accuracy_against_truth(processed, tiny):
     from slopemap.pipeline.evaluate import evaluate, format_table
 

@@ -17,10 +17,10 @@ import logging
 import signal
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Sequence
 
+from ....core.progress import CountProgress
 from .scenario import ScenarioError, scenario_names
 
 
@@ -81,23 +81,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     site = Site(scenario, cache_dir=args.cache_dir, workers=max(1, args.workers))
     print(f"sim: {site.summary()}", flush=True)
 
-    t0 = time.perf_counter()
-
-    tty = sys.stdout.isatty()
-    end_line = "\n" if tty else ""  # finishes a \r progress line
+    bar = CountProgress("sim: rendering photos", "photos")
 
     def progress(done: int, total: int, name: str) -> None:
-        if not name:
-            return
-        msg = f"sim: rendering photos {done}/{total} ({time.perf_counter() - t0:.0f} s)"
-        if tty:
-            print(f"\r{msg}", end="", flush=True)
-        elif done == total or done % 10 == 0:
-            print(msg, flush=True)
+        if name:
+            bar.update(done, total)
 
-    report = site.render(progress)
+    try:
+        report = site.render(progress)
+    finally:
+        bar.close()
     if report.rendered:
-        print(f"{end_line}sim: rendered {report.rendered} photos in {report.seconds:.1f} s "
+        print(f"sim: rendered {report.rendered} photos in {report.seconds:.1f} s "
               f"({report.seconds_per_photo:.2f} s per photo per worker, {report.cpu_seconds_per_photo:.2f} s CPU; "
               f"textures {report.texture_seconds:.1f} s), "
               f"{report.reused} reused from {report.folder}", flush=True)
@@ -120,7 +115,6 @@ def _fly(site, args, out: Path) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     imu = None
-    end_line = "\n" if sys.stdout.isatty() else ""
     link = args.imu_link if args.imu_link is not None else out / "imu.pty"
     if str(link) != "none":
         settings = site.imu_settings()
@@ -133,22 +127,17 @@ def _fly(site, args, out: Path) -> int:
     print(f"sim: UAV {args.system_id} flying {len(mission.captures)} photos over {mission.end_t_s:.0f} s of mission "
           f"time (x{args.time_scale:g}) at {args.connect}", flush=True)
     uav.start()
+    taking = CountProgress("sim: photos taken", "photos")
     try:
-        last = -1
         while not stop.is_set() and not uav.wait_until_disarmed(0.5):
-            taken = uav.captures_taken
-            if taken != last:
-                msg = f"sim: mission time {uav.mission_time_s:6.1f} s, photos {taken}/{len(mission.captures)}"
-                if sys.stdout.isatty():
-                    print(f"\r{msg}", end="", flush=True)
-                elif taken % 10 == 0 or taken == len(mission.captures):
-                    print(msg, flush=True)
-                last = taken
+            taking.update(uav.captures_taken, len(mission.captures))
+        taking.close()
         if not stop.is_set():
-            print(f"{end_line}sim: UAV disarmed, {uav.captures_taken} photos taken; serving them over MAVLink FTP "
+            print(f"sim: UAV disarmed, {uav.captures_taken} photos taken; serving them over MAVLink FTP "
                   + ("until interrupted" if args.linger is None else f"for {args.linger:g} s"), flush=True)
             stop.wait(args.linger)
     finally:
+        taking.close()
         uav.stop()
         if imu is not None:
             imu.stop()
