@@ -20,7 +20,7 @@ def _cmd_run(args) -> int:
     from .logs import setup_logging
     from .service import Service
 
-    setup_logging(args.log_level)
+    setup_logging(args.log_level, args.syslog_prefix)
     try:
         cfg = load_config(args.config)
     except ConfigError as e:
@@ -94,9 +94,20 @@ def _cmd_demo(args) -> int:
     return run_demo(Path(args.data_dir), seconds=args.seconds, scenario=args.scenario, time_scale=args.time_scale)
 
 
+def version() -> str:
+    """The installed package's version (importlib.metadata), "unknown" when run from an uninstalled tree."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("slopemap")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slopemap", description=DESCRIPTION,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"slopemap {version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add in (_add_run, _add_check_config, _add_inspect, _add_sim_imu, _add_monitor, _add_passthrough,
                 _add_demo):
@@ -114,6 +125,9 @@ def _add_run(sub) -> None:
                    help="print a live status line (rate, attitude, file) every S seconds")
     r.add_argument("--duration", type=float, default=None, metavar="S", help="stop by itself after S seconds")
     r.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    r.add_argument("--syslog-prefix", default="auto", choices=["auto", "yes", "no"],
+                   help="start each log line with its syslog priority (<4> warning, <6> info…) for journald; "
+                        "auto: when stderr is the journal (JOURNAL_STREAM)")
     r.set_defaults(func=_cmd_run)
 
 

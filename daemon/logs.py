@@ -2,13 +2,40 @@
 
 journald keeps them as they are and ``grep event=imu.disconnected`` finds every unplug, so each
 event has a stable dotted name and its details as fields rather than prose.
+
+Under systemd each line starts with its syslog priority, ``<3>`` error, ``<4>`` warning, ``<6>`` info,
+``<7>`` debug (sd-daemon(3)): journald takes the prefix off and files the line at that priority, so
+``journalctl -u slopemap -p warning`` shows the warnings and errors only. The daemon knows it writes
+to the journal from ``JOURNAL_STREAM`` (``DEVICE:INODE`` of the journal's stream, systemd.exec(5)),
+checked against its own stderr so a child that inherits the variable but writes into a pipe or a file
+prints no prefixes; ``slopemap run --syslog-prefix yes|no`` decides it by hand.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
+
+SYSLOG_PRIORITY = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6, logging.DEBUG: 7}
+"""Python's levels as syslog priorities (sd-daemon(3)'s SD_CRIT … SD_DEBUG)."""
+
+
+def syslog_priority(levelno: int) -> int:
+    """The syslog priority of a Python level (a level between two takes the less severe one's)."""
+    return next((p for lvl, p in sorted(SYSLOG_PRIORITY.items(), reverse=True) if levelno >= lvl), 7)
+
+
+def writes_to_journal(stream=None, environ=None) -> bool:
+    """Whether `stream` (stderr) is the journal's stream that systemd named in ``JOURNAL_STREAM``."""
+    value = (os.environ if environ is None else environ).get("JOURNAL_STREAM", "")
+    try:
+        dev, ino = (int(x) for x in value.split(":"))
+        st = os.fstat((stream or sys.stderr).fileno())
+    except (ValueError, OSError, AttributeError):
+        return False
+    return (st.st_dev, st.st_ino) == (dev, ino)
 
 
 def _quote(v) -> str:
@@ -19,7 +46,20 @@ def _quote(v) -> str:
 
 
 class KeyValueFormatter(logging.Formatter):
+    """``time level=… event=… key=value …``; with `syslog_prefix`, every line of it starts ``<priority>``."""
+
+    def __init__(self, syslog_prefix: bool = False):
+        super().__init__()
+        self.syslog_prefix = syslog_prefix
+
     def format(self, record: logging.LogRecord) -> str:
+        line = self._format(record)
+        if not self.syslog_prefix:
+            return line
+        prefix = f"<{syslog_priority(record.levelno)}>"
+        return "\n".join(prefix + part for part in line.split("\n"))
+
+    def _format(self, record: logging.LogRecord) -> str:
         t = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z"
         fields = getattr(record, "fields", None)
         event = getattr(record, "event", None)
@@ -39,9 +79,11 @@ class KeyValueFormatter(logging.Formatter):
         return line
 
 
-def setup_logging(level: str = "info") -> None:
+def setup_logging(level: str = "info", syslog_prefix: str = "auto") -> None:
+    """Key=value lines on stderr; `syslog_prefix` "auto" (under the journal, `writes_to_journal`), "yes" or "no"."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(KeyValueFormatter())
+    prefix = writes_to_journal(sys.stderr) if syslog_prefix == "auto" else syslog_prefix == "yes"
+    handler.setFormatter(KeyValueFormatter(syslog_prefix=prefix))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper(), logging.INFO))

@@ -86,6 +86,26 @@ def test_tiny_report_page_in_chromium(processed, tmp_path):
     assert report.data["input"]["time"]["source"] == "the flight record"
 
 
+def test_process_cli_writes_plain_progress_lines_into_a_pipe(processed, tmp_path):
+    """`slopemap process` with stderr a pipe: whole lines per stage, no bar, no carriage return (SfM reused)."""
+    import subprocess
+    import sys
+
+    from harness.timing import deadline
+
+    _, good_out, rec, _ = processed
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", str(rec), "--out", str(out)],
+                       capture_output=True, text=True, timeout=deadline(300))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "\r" not in r.stderr and "\x1b" not in r.stderr and "|" not in r.stderr, r.stderr[-2000:]
+    lines = r.stderr.splitlines()
+    for stage in ("sfm", "features", "matching", "mapping", "markers", "terrain", "products"):
+        assert f"[{stage}] start" in lines and any(l.startswith(f"[{stage}] done") for l in lines), (stage, lines)
+    assert lines[-1] == "[done] ok" and r.stdout.startswith("ok:")
+
+
 def test_tiny_accuracy_against_truth(processed, tiny):
     from slopemap.pipeline.evaluate import evaluate, format_table
 

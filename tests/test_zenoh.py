@@ -307,12 +307,16 @@ def test_late_joiner_gets_the_last_result_by_query_and_by_history(daemon):
         session.close()
 
 
-def test_file_fetched_over_zenoh_in_pieces_is_byte_identical(daemon, monitor, tmp_path):
+def test_file_fetched_over_zenoh_in_pieces_is_byte_identical(daemon, monitor, tmp_path, capsys):
     expected = (daemon.data / "flights" / "F1" / "cloud.ply").read_bytes()
     names = {f["name"]: f["size"] for f in list_files(None, PREFIX, "F1", session=monitor.session)}
     assert names == {"cloud.ply": len(expected), "report.json": 18}
-    path = fetch_file(None, PREFIX, "F1", "cloud.ply", tmp_path, session=monitor.session, piece_bytes=512 * 1024)
+    seen = []
+    path = fetch_file(None, PREFIX, "F1", "cloud.ply", tmp_path, session=monitor.session, piece_bytes=512 * 1024,
+                      progress=lambda done, total: seen.append((done, total)))
     assert path == tmp_path / "cloud.ply" and path.read_bytes() == expected
+    # Progress after each piece, up to the whole file.
+    assert len(seen) == -(-len(expected) // (512 * 1024)) and seen[-1] == (len(expected), len(expected))
     assert not list(tmp_path.glob("*.part"))
     # One piece by hand: the protocol of the module docstring.
     import zenoh
@@ -327,6 +331,8 @@ def test_file_fetched_over_zenoh_in_pieces_is_byte_identical(daemon, monitor, tm
     assert main_fetch(["F1", "report.json", "--out", str(tmp_path / "cli"), "--connect", daemon.endpoint,
                        "--prefix", PREFIX], out=out) == 0, out.getvalue()
     assert (tmp_path / "cli" / "report.json").read_bytes() == b'{"rmse_m": 0.024}\n'
+    err = capsys.readouterr().err                 # stderr is no terminal here: plain lines, no bar
+    assert "fetch report.json 0.0 MiB/0.0 MiB" in err and "\r" not in err, err
 
 
 @pytest.mark.parametrize("name", ["../secret.txt", "photos/IMG_0001.jpg", "..", ".cloud.ply.part", "link.txt",

@@ -1,0 +1,110 @@
+"""The command line's progress and the daemon's log lines: what a terminal, a pipe and the journal get.
+
+`slopemap --version`; `core.progress` drawing bars only on a terminal and whole lines elsewhere; the
+daemon's log lines carrying syslog priorities (``<4>`` warning, ``<6>`` info) when its stderr is the
+journal stream systemd names in JOURNAL_STREAM, so ``journalctl -p warning`` filters them.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+
+from harness.config import write_config
+from harness.timing import deadline, wait_for
+
+from slopemap.core.progress import CountProgress, StageProgress
+
+SLOPEMAP = [sys.executable, "-m", "slopemap.daemon.cli"]
+
+
+def test_version_is_the_installed_package_version():
+    r = subprocess.run(SLOPEMAP + ["--version"], capture_output=True, text=True, timeout=deadline(30))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == f"slopemap {metadata.version('slopemap')}"
+
+
+def _feed(p: StageProgress) -> None:
+    p("sfm", 0.0, "")
+    p("features", 0.0, "")
+    for i in range(1, 17):
+        p("features", i / 16, f"{i}/16 photos")
+    p("features", 1.0, "6.8 s")
+    p("matching", 0.0, "")
+
+
+def test_stage_progress_writes_plain_lines_when_not_on_a_terminal():
+    out = io.StringIO()                                   # no terminal: isatty() is False
+    with StageProgress(out, interval_s=0.0, heartbeat_s=0.2) as p:
+        _feed(p)
+        wait_for(lambda: "[matching] still running" in out.getvalue(), 10, "a heartbeat line for a silent stage")
+        p("matching", 1.0, "3.7 s")
+        p("sfm", 1.0, "13.1 s")
+        p("done", 1.0, "ok")
+    text = out.getvalue()
+    assert "\r" not in text and "\x1b" not in text
+    lines = text.splitlines()
+    assert lines[:3] == ["[sfm] start", "[features] start", "[features] 6% 1/16 photos"]
+    assert "[features] done 6.8 s" in lines and "[matching] done 3.7 s" in lines and lines[-2:] == ["[sfm] done 13.1 s",
+                                                                                                    "[done] ok"]
+    assert all(line.startswith("[") for line in lines)
+
+
+def test_stage_progress_draws_bars_on_a_terminal():
+    out = io.StringIO()
+    with StageProgress(out, bars=True, heartbeat_s=0.2) as p:
+        _feed(p)
+        p("matching", 1.0, "3.7 s")
+        p("sfm", 1.0, "13.1 s")
+    text = out.getvalue()
+    assert "\r" in text and "100%" in text and "16/16 photos" in text and "[sfm] done 13.1 s" in text
+
+
+def test_count_progress_plain_lines_at_most_one_per_interval_and_the_last():
+    out = io.StringIO()
+    bar = CountProgress("sim: rendering photos", "photos", stream=out, interval_s=3600)
+    for i in range(1, 17):
+        bar.update(i, 16)
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sim: rendering photos 16/16 photos (")
+    assert "\r" not in out.getvalue()
+
+
+def _daemon_lines(tmp_path: Path, journal: str | None) -> list[str]:
+    """stderr of a real `slopemap run` (IMU port missing: a warning) that stops after 1 s."""
+    cfg = write_config(tmp_path, tmp_path / "no-such-imu")
+    err = tmp_path / "stderr.log"
+    err.touch()
+    env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
+    if journal == "this":
+        st = os.stat(err)
+        env["JOURNAL_STREAM"] = f"{st.st_dev}:{st.st_ino}"   # stderr is the journal's stream
+    elif journal:
+        env["JOURNAL_STREAM"] = journal
+    with open(err, "ab") as f:
+        r = subprocess.run(SLOPEMAP + ["run", "--config", str(cfg), "--duration", "1"], stderr=f, env=env,
+                           timeout=deadline(60))
+    assert r.returncode == 0, err.read_text()
+    return err.read_text().splitlines()
+
+
+def test_log_lines_carry_syslog_priorities_under_the_journal(tmp_path):
+    lines = _daemon_lines(tmp_path, "this")
+    warnings = [l for l in lines if "level=warning" in l]
+    infos = [l for l in lines if "level=info" in l]
+    assert warnings and infos, lines
+    assert all(l.startswith("<4>") for l in warnings), warnings
+    assert all(l.startswith("<6>") for l in infos), infos
+    assert any("event=imu.waiting" in l for l in warnings)
+
+
+def test_no_priorities_when_stderr_is_not_the_journal(tmp_path):
+    # Inherited from a service but writing into a file of its own: the variable names another stream.
+    lines = _daemon_lines(tmp_path, "1:2")
+    assert lines and not any(l.startswith("<") for l in lines), lines[:3]
+    assert any("level=warning" in l for l in lines)
