@@ -43,6 +43,9 @@ class _Open:
     t0: float
     last_line: float
     bar: object | None = None
+    finished: str | None = None
+    """The message of the stage's last report at 1 (its time, from the runner): written when the next
+    report comes, as a stage may itself report 1 ("16/16 photos") before the runner's own end."""
 
 
 @dataclass
@@ -72,10 +75,11 @@ class StageProgress:
 
     def __call__(self, stage: str, frac: float, msg: str = "") -> None:
         with self._lock:
+            self._flush_finished(keep=stage if frac >= 1.0 else None)
             if stage == "done":
                 self._close_all()
                 self._line(f"[done] {msg}".rstrip())
-            elif frac <= 0.0 and not any(o.name == stage for o in self._open):
+            elif frac <= 0.0 and self._find(stage) is None:
                 self._start(stage, msg)
             elif frac >= 1.0:
                 self._finish(stage, msg)
@@ -105,15 +109,15 @@ class StageProgress:
 
     def _start(self, stage: str, msg: str) -> None:
         now = time.monotonic()
-        if self.bars and self._open and self._open[-1].bar is not None:
-            parent = self._open[-1]
+        parent = self._running()
+        if self.bars and parent is not None and parent.bar is not None:
             parent.bar.leave = False
             parent.bar.close()
             parent.bar = None
             self._line(f"[{parent.name}] …")
         entry = _Open(stage, now, now)
         if self.bars:
-            entry.bar = _tqdm()(total=100, desc=f"{stage:>10}", file=self.stream, leave=True, dynamic_ncols=True,
+            entry.bar = _tqdm()(total=100, desc=f"{stage:>10}", file=self.stream, leave=True,
                                 bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed} {postfix}")
             if msg:
                 entry.bar.set_postfix_str(msg)
@@ -123,6 +127,9 @@ class StageProgress:
 
     def _find(self, stage: str) -> _Open | None:
         return next((o for o in reversed(self._open) if o.name == stage), None)
+
+    def _running(self) -> _Open | None:
+        return next((o for o in reversed(self._open) if o.finished is None), None)
 
     def _update(self, stage: str, frac: float, msg: str) -> None:
         entry = self._find(stage)
@@ -142,17 +149,25 @@ class StageProgress:
         if entry is None:
             self._line(f"[{stage}] done {msg}".rstrip())
             return
-        self._open.remove(entry)
+        entry.finished = msg
         if entry.bar is not None:
             entry.bar.n = 100
-            entry.bar.set_postfix_str(msg, refresh=False)
-            entry.bar.close()
-        else:
-            self._line(f"[{stage}] done {msg}".rstrip())
+            entry.bar.set_postfix_str(msg, refresh=True)
+
+    def _flush_finished(self, keep: str | None = None) -> None:
+        """Close the stages that reported 1 (all but `keep`, which may be reporting 1 again)."""
+        for entry in [o for o in self._open if o.finished is not None and o.name != keep]:
+            self._open.remove(entry)
+            if entry.bar is not None:
+                entry.bar.close()
+            else:
+                self._line(f"[{entry.name}] done {entry.finished}".rstrip())
 
     def _close_all(self) -> None:
+        self._flush_finished()
         for entry in self._open:
             if entry.bar is not None:
+                entry.bar.leave = False
                 entry.bar.close()
         self._open.clear()
 
@@ -160,9 +175,9 @@ class StageProgress:
         """The clock of a stage that says nothing: the bar redrawn each second, or a line now and then."""
         while not self._stop.wait(1.0):
             with self._lock:
-                if not self._open:
+                entry, now = self._running(), time.monotonic()
+                if entry is None:
                     continue
-                entry, now = self._open[-1], time.monotonic()
                 if entry.bar is not None:
                     entry.bar.refresh()
                 elif not self.bars and now - entry.last_line >= self.heartbeat_s:

@@ -102,7 +102,8 @@ def test_process_cli_writes_plain_progress_lines_into_a_pipe(processed, tmp_path
     assert "\r" not in r.stderr and "\x1b" not in r.stderr and "|" not in r.stderr, r.stderr[-2000:]
     lines = r.stderr.splitlines()
     for stage in ("sfm", "features", "matching", "mapping", "markers", "terrain", "products"):
-        assert f"[{stage}] start" in lines and any(l.startswith(f"[{stage}] done") for l in lines), (stage, lines)
+        assert any(l.startswith(f"[{stage}] start") for l in lines), (stage, lines)
+        assert any(l.startswith(f"[{stage}] done") for l in lines), (stage, lines)
     assert lines[-1] == "[done] ok" and r.stdout.startswith("ok:")
 
 

@@ -429,8 +429,11 @@ def test_cli_renders_writes_and_flies(tiny, cache_dir, tmp_path, capsys):
     rc = main(["--scenario", "tiny", "--out", str(out), "--cache-dir", str(cache_dir), "--connect",
                "udpout:127.0.0.1:9", "--imu-link", str(tmp_path / "imu"), "--time-scale", "40", "--linger", "0"])
     assert rc == 0
-    text = capsys.readouterr().out
+    got = capsys.readouterr()
+    text = got.out
     assert "all 16 photos from the cache" in text and "disarmed" in text and "16 photos taken" in text
+    # The flight's progress goes to stderr, as whole lines when it is not a terminal.
+    assert "sim: photos taken 16/16 photos" in got.err and "\r" not in got.err + text
     assert (out / "truth.json").is_file() and (out / "markers.toml").is_file()
     assert len(list((out / "photos").glob("*.JPG"))) == 16
     assert not (tmp_path / "imu").exists()  # the IMU's pty link is gone once it stops
