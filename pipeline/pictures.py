@@ -11,8 +11,8 @@ import numpy as np
 
 from . import terrain as T
 
-__all__ = ["MACHINE_RGB", "SLOPE_STOPS", "TRAV_COLOURS", "colourise", "draw_machine", "pictures", "png_bytes", "render_map_picture",
-           "upscale"]
+__all__ = ["MACHINE_RGB", "SLOPE_STOPS", "TRAV_COLOURS", "colourise", "draw_machine", "pictures", "png_bytes",
+           "render_map_picture", "upscale"]
 
 
 SLOPE_STOPS = [(0.0, (46, 125, 50)), (0.5, (139, 195, 74)), (0.75, (255, 235, 59)), (1.0, (244, 67, 54)),

@@ -141,7 +141,8 @@ def _arrow_svg(e: Extent, w: int, font: float) -> str:
             f"height='{s * 4.2:.1f}' fill='white' fill-opacity='.8'/>"
             f"<polygon points='{cx:.1f},{top:.1f} {cx + s * .7:.1f},{top + s * 2.2:.1f} {cx:.1f},{top + s * 1.7:.1f} "
             f"{cx - s * .7:.1f},{top + s * 2.2:.1f}' fill='#000'/>"
-            f"<text x='{cx:.1f}' y='{top + s * 3.6:.1f}' text-anchor='middle' font-size='{font * (1.2 if e.north_up else .8):.1f}' "
+            f"<text x='{cx:.1f}' y='{top + s * 3.6:.1f}' text-anchor='middle' "
+            f"font-size='{font * (1.2 if e.north_up else .8):.1f}' "
             f"font-weight='bold'>{label}</text></g>")
 
 
@@ -178,7 +179,7 @@ def slope_key(climb_limit_deg: float) -> str:
         label = f"{f * climb_limit_deg:.0f}°" + (" or more" if f == top else " (climb limit)" if f == 1.0 else "")
         ticks.append(f"<line x1='{x:.1f}' y1='26' x2='{x:.1f}' y2='32' stroke='#000'/>"
                      f"<text x='{x:.1f}' y='45' text-anchor='middle' font-size='11'>{label}</text>")
-    return ("<figure class='colour-key' data-key='slope'><svg viewBox='0 0 600 52' width='600' height='52' "
+    return ("<figure class='colour-key' data-key='slope'><svg viewBox='0 0 600 52' width='840' height='73' "
             "font-family='sans-serif'>"
             f"<defs><linearGradient id='slopegrad'>{stops}</linearGradient></defs>"
             "<text x='20' y='10' font-size='11'>slope, degrees from level</text>"

@@ -371,7 +371,7 @@ def _html_evaluation(ev: dict | None) -> list[str]:
 
 FILE_NOTES = {"report.html": "this page", "report.json": "every figure of this run, for programs",
               "dem.tif": "height map (GeoTIFF; opens in QGIS and other GIS tools)",
-              "slope.tif": "slope in degrees (GeoTIFF)", "dem.npz": "height and slope grids, for `slopemap measure`",
+              "slope.tif": "slope in degrees (GeoTIFF)", "dem.npz": "height and slope grids, for slopemap measure",
               "dem.json": "where the height map's grid lies", "slope.json": "where the slope grid lies",
               "cloud.ply": "coloured point cloud (PLY; opens in CloudCompare, MeshLab)",
               "cloud.laz": "coloured point cloud (LAZ; opens in CloudCompare, QGIS)",
