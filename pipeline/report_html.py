@@ -444,7 +444,8 @@ _TERMS = ("<p>Terms: the <i>marker fit</i> (a similarity transform, \"Sim3\") sc
 
 def _html_technical(r: dict) -> list[str]:
     """The precise figures, closed by default, with the terms explained."""
-    parts = ["<details class='technical'><summary>Technical details</summary>", _TERMS]
+    parts = ["<details class='technical'><summary>Technical details</summary>", _TERMS,
+             f"<p>report.json status: <b>{html.escape(str(r.get('status')))}</b></p>"]
     codes = [[d.get("code", ""), d.get("reason", "")] for d in r.get("degraded") or []]
     if r.get("failure"):
         codes.append([r["failure"].get("code", ""), r["failure"].get("reason", "")])
