@@ -117,6 +117,39 @@ def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_wor
     assert sum(e.startswith("frustum_") for e in entities) == 16
 
 
+def test_tiny_report_page_in_chromium(processed, tmp_path):
+    """The real page of the tiny site, as a site engineer opens it (headless Chromium, no network)."""
+    from harness.chromium import render, site_page_problems
+
+    report, out, _, _ = processed
+    shown = render(out / "report.html", tmp_path)
+    print(f"screenshot: {shown.screenshot}")
+    assert site_page_problems(shown.dom, site="sim-tiny", files=("dem.tif", "slope.tif", "cloud.ply", "dem.npz")) == []
+    assert shown.hosts == set(), shown.hosts
+    assert report.data["input"]["time"]["source"] == "the flight record"
+
+
+def test_process_cli_writes_plain_progress_lines_into_a_pipe(processed, tmp_path):
+    """`slopemap process` with stderr a pipe: whole lines per stage, no bar, no carriage return (SfM reused)."""
+    import subprocess
+    import sys
+
+    from harness.timing import deadline
+
+    _, good_out, rec, _ = processed
+    out = tmp_path / "out"
+    _reuse_sfm(good_out, out)
+    r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", str(rec), "--out", str(out)],
+                       capture_output=True, text=True, timeout=deadline(300))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "\r" not in r.stderr and "\x1b" not in r.stderr and "|" not in r.stderr, r.stderr[-2000:]
+    lines = r.stderr.splitlines()
+    for stage in ("sfm", "features", "matching", "mapping", "markers", "terrain", "products"):
+        assert any(l.startswith(f"[{stage}] start") for l in lines), (stage, lines)
+        assert any(l.startswith(f"[{stage}] done") for l in lines), (stage, lines)
+    assert lines[-1] == "[done] ok" and r.stdout.startswith("ok:")
+
+
 def test_tiny_accuracy_against_truth(processed, tiny):
     from slopemap.pipeline.evaluate import evaluate, format_table
 
