@@ -13,11 +13,15 @@ raw-message panels rely on that).
 from __future__ import annotations
 
 import base64
+import functools
 import dataclasses
 import json
 import math
+import re
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from google.protobuf import descriptor_pb2
@@ -44,6 +48,7 @@ __all__ = [
     "encode_json",
     "event_channel",
     "event_schema",
+    "mavlink_text_byte_fields",
     "foxglove_channel",
     "frame_transform_channel",
     "frame_transform_message",
@@ -434,9 +439,44 @@ _MAVLINK_JSON_TYPES = {
 
 
 _MAVLINK_TEXT_BYTES = {("CAMERA_INFORMATION", "vendor_name"), ("CAMERA_INFORMATION", "model_name")}
-"""Fields MAVLink's XML declares ``uint8_t[N]`` but documents as text (the camera's vendor and model
-names): pymavlink decodes them as lists of integers, so they are written as NUL-terminated UTF-8 strings
-instead. A ``char[N]`` field needs no entry: pymavlink already gives it as ``str`` (or ``bytes``)."""
+"""Used only when the dialect's XML is not beside pymavlink's generated module (`mavlink_text_byte_fields`)."""
+
+_TEXT_WORDS = re.compile(r"\b(name|names|uri|url|path|string|text)\b", re.IGNORECASE)
+"""What a ``uint8_t[N]`` field's XML description says when the bytes are text."""
+
+
+def mavlink_text_byte_fields(msg_class: Any) -> frozenset[tuple[str, str]]:
+    """(message, field) of every ``uint8_t[N]`` field of `msg_class`'s dialect that holds text.
+
+    MAVLink declares some text as ``uint8_t[N]`` rather than ``char[N]`` (CAMERA_INFORMATION's vendor and
+    model names, RESOURCE_REQUEST's uri and storage path): pymavlink decodes them as lists of integers.
+    Which ones is read from the dialect's own XML (pymavlink installs it beside the generated module,
+    includes followed): a field whose description calls it a name, URI, URL, path, string or text.
+    Opaque bytes (a UID, log or RTCM data, an OpenDroneID that may be a binary UUID) do not say so and
+    stay number lists. A ``char[N]`` field needs nothing: pymavlink already gives it as ``str``."""
+    module = sys.modules.get(getattr(msg_class, "__module__", ""))
+    path = Path(getattr(module, "__file__", "") or "").with_suffix(".xml")
+    return _text_byte_fields(str(path)) if path.is_file() else frozenset(_MAVLINK_TEXT_BYTES)
+
+
+@functools.lru_cache(maxsize=8)
+def _text_byte_fields(xml_path: str) -> frozenset[tuple[str, str]]:
+    import xml.etree.ElementTree as ET
+
+    out: set[tuple[str, str]] = set()
+    todo, seen = [Path(xml_path)], set()
+    while todo:
+        p = todo.pop()
+        if p in seen or not p.is_file():
+            continue
+        seen.add(p)
+        root = ET.parse(p).getroot()
+        todo += [p.parent / (inc.text or "").strip() for inc in root.iter("include")]
+        for m in root.iter("message"):
+            for f in m.iter("field"):
+                if (f.get("type") or "").startswith("uint8_t[") and _TEXT_WORDS.search(f.text or ""):
+                    out.add((m.get("name"), f.get("name")))
+    return frozenset(out)
 
 
 def _mavlink_fields(msg_class: Any) -> list[tuple[str, str, int]]:
@@ -449,7 +489,7 @@ def _mavlink_fields(msg_class: Any) -> list[tuple[str, str, int]]:
                        or [0] * len(msg_class.ordered_fieldnames)))
     out = []
     for name, ftype in zip(msg_class.fieldnames, msg_class.fieldtypes):
-        text = ftype == "char" or (msg_class.msgname, name) in _MAVLINK_TEXT_BYTES
+        text = ftype == "char" or (msg_class.msgname, name) in mavlink_text_byte_fields(msg_class)
         out.append((name, "string" if text else _MAVLINK_JSON_TYPES.get(ftype, "number"), lengths.get(name, 0)))
     return out
 

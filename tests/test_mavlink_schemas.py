@@ -86,6 +86,27 @@ def test_camera_information_names_are_strings_and_nan_fields_may_be_left_out():
     assert "focal_length" not in schema["required"] and "resolution_h" in schema["required"]
 
 
+def test_every_uint8_array_the_xml_calls_text_is_a_string():
+    """Not a hand list: each ``uint8_t[N]`` field whose XML description calls it a name, URI, path or
+    string is recorded as a string (RESOURCE_REQUEST's uri and storage, CAMERA_INFORMATION's names);
+    opaque bytes (a hardware UID, an OpenDroneID that may be a binary UUID, log data) stay numbers."""
+    msg = _decoded(mavlink.MAVLink_resource_request_message(
+        3, 0, b"mftp://camera.xml".ljust(120, b"\0"), 1, b"/APM/camera.xml".ljust(120, b"\0")))
+    assert _errors(msg) == []
+    data = json.loads(schemas.mavlink_message_json(msg))
+    assert data["uri"] == "mftp://camera.xml" and data["storage"] == "/APM/camera.xml"
+    props = schemas.mavlink_message_schema(type(msg))["properties"]
+    assert props["uri"] == {"type": "string", "maxLength": 120} and props["request_id"]["type"] == "integer"
+    text = {(m, f) for m, f in schemas.mavlink_text_byte_fields(type(msg))}
+    assert {("RESOURCE_REQUEST", "uri"), ("RESOURCE_REQUEST", "storage"), ("CAMERA_INFORMATION", "vendor_name"),
+            ("CAMERA_INFORMATION", "model_name")} <= text
+    for opaque in (("AUTOPILOT_VERSION", "uid2"), ("OPEN_DRONE_ID_BASIC_ID", "uas_id"), ("LOG_DATA", "data"),
+                   ("GPS_STATUS", "satellite_prn"), ("FILE_TRANSFER_PROTOCOL", "payload")):
+        assert opaque not in text, opaque
+    uid = schemas.mavlink_message_schema(mavlink.MAVLink_autopilot_version_message)["properties"]["uid2"]
+    assert uid["type"] == "array" and uid["maxItems"] == 18
+
+
 def _json_channel_errors(paths) -> tuple[int, dict[str, int], list[str]]:
     """(messages checked, per topic, failures) over every jsonschema channel of `paths`."""
     from mcap.reader import make_reader
