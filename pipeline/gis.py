@@ -20,6 +20,7 @@ the zone so that two rasters of one map share their grid, and written as a cloud
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -27,12 +28,20 @@ import numpy as np
 
 from ..core import atomic
 
-__all__ = ["local_crs", "utm_crs", "enu_to_map", "write_geotiff", "write_laz"]
+__all__ = ["AMSL_REFERENCE", "local_crs", "map_crs", "utm_crs", "enu_to_map", "write_geotiff", "write_laz"]
 
-LOCAL_WKT = ('ENGCRS["slopemap local frame W (east-north-up)",EDATUM["machine origin"],CS[Cartesian,2],'
+LOCAL_WKT = ('ENGCRS["slopemap local map grid (east-north-up)",EDATUM["map origin"],CS[Cartesian,2],'
              'AXIS["easting (E)",east,ORDER[1],LENGTHUNIT["metre",1]],'
              'AXIS["northing (N)",north,ORDER[2],LENGTHUNIT["metre",1]]]')
-"""The CRS of a map not tied to the Earth: metres east and north of {W}'s origin."""
+"""The CRS of a map not tied to the Earth: metres east and north of the map's origin."""
+
+AMSL_REFERENCE = "above mean sea level (GPS, EGM96 assumed)"
+"""The vertical reference of GPS altitudes: receivers (DJI EXIF, MAVLink's ``alt``) give height above
+mean sea level on their own geoid, EGM96 for most; heights in it get EGM96 height (EPSG:5773) as the
+vertical part of a compound CRS."""
+
+EGM96_HEIGHT = 5773
+_log = logging.getLogger(__name__)
 
 
 def _tied(geo: dict | None) -> bool:
@@ -49,7 +58,7 @@ def local_crs(geo: dict):
 
 def utm_crs(lat_deg: float, lon_deg: float):
     """The WGS 84 UTM zone holding this point, from PROJ's database (its areas of use are the plain 6° zones:
-    no Norway or Svalbard exceptions)."""
+    no Norway or Svalbard exceptions); ValueError beyond 84° N and 80° S, where no zone is defined."""
     from pyproj import CRS
     from pyproj.aoi import AreaOfInterest
     from pyproj.database import query_utm_crs_info
@@ -64,40 +73,86 @@ def utm_crs(lat_deg: float, lon_deg: float):
     return CRS.from_epsg(int(min(infos, key=off_centre).code))
 
 
+def map_crs(lat_deg: float, lon_deg: float):
+    """The projected CRS of a site: its UTM zone, or beyond the zones (north of 84° N, south of 80° S) the
+    Universal Polar Stereographic CRS, EPSG:5041 (north) / 5042 (south), with east/north axes."""
+    from pyproj import CRS
+
+    try:
+        return utm_crs(lat_deg, lon_deg)
+    except ValueError:
+        if abs(lat_deg) < 79.5:
+            raise
+        return CRS.from_epsg(5041 if lat_deg > 0 else 5042)
+
+
 def _vertical(geo: dict | None) -> dict:
     """What the heights are above, for tags and report.json."""
     if not _tied(geo):
-        return {"vertical_reference": (geo or {}).get("vertical_reference") or "relative to {W}'s origin",
+        return {"vertical_reference": (geo or {}).get("vertical_reference") or "relative to the map origin",
                 "origin_height_m": None}
-    h = geo.get("origin_height_m")
-    return {"vertical_reference": geo.get("vertical_reference") or "relative to {W}'s origin",
-            "origin_height_m": None if h is None else float(h)}
+    h, t = geo.get("origin_height_m"), geo.get("takeoff_height_m")
+    out = {"vertical_reference": geo.get("vertical_reference") or "relative to the map origin",
+           "origin_height_m": None if h is None else float(h)}
+    if t is not None:
+        out["takeoff_height_m"] = float(t)
+    return out
+
+
+def _with_vertical(crs, vert: dict):
+    """`crs` with EGM96 height as its vertical part where the heights are above mean sea level
+    (`AMSL_REFERENCE`) and the map's zero has a height in it; else `crs` alone (heights relative to the
+    take-off point or the map origin have no datum a CRS could name: the tags say what they are)."""
+    from pyproj import CRS
+    from pyproj.crs import CompoundCRS
+
+    if vert["vertical_reference"] != AMSL_REFERENCE or vert["origin_height_m"] is None:
+        return crs
+    v = CRS.from_epsg(EGM96_HEIGHT)
+    return CompoundCRS(name=f"{crs.name} + {v.name}", components=[crs, v])
+
+
+def _site_crs(geo: dict):
+    """(map CRS, None), or (None, warning) when PROJ cannot give one for the site: the products then stay
+    on the local grid rather than being lost."""
+    try:
+        return map_crs(float(geo["origin_lat_deg"]), float(geo["origin_lon_deg"])), None
+    except Exception as e:  # noqa: BLE001 - any PROJ failure: keep the map on its local grid
+        msg = (f"no projected CRS for the site at lat {geo['origin_lat_deg']}, lon {geo['origin_lon_deg']} ({e}); "
+               "the rasters and the cloud are written on the local map grid (metres east/north of the map origin)")
+        _log.warning(msg)
+        return None, msg
 
 
 def enu_to_map(xyz_w: np.ndarray, geo: dict | None) -> tuple[np.ndarray, object, dict]:
     """{W} points (x east, y north, z up) → (points in the map CRS, that CRS (pyproj), origin info).
 
-    Tied to the Earth: UTM easting/northing, and z + `origin_height_m` where that is known (heights in
-    `vertical_reference`); otherwise {W} itself in `LOCAL_WKT`."""
+    Tied to the Earth: easting/northing in the site's UTM zone (UPS near the poles, `map_crs`), and
+    z + `origin_height_m` where that is known (heights in `vertical_reference`; the CRS compound with
+    EGM96 height where that is mean sea level); otherwise, or when PROJ has no CRS for the site (with
+    a ``warning``), {W} itself in `LOCAL_WKT`."""
     from pyproj import CRS, Proj, Transformer
 
     xyz = np.asarray(xyz_w, dtype=np.float64).reshape(-1, 3)
     vert = _vertical(geo)
-    if not _tied(geo):
-        return xyz.copy(), CRS.from_wkt(LOCAL_WKT), {"crs": "local", **vert}
-    crs = utm_crs(geo["origin_lat_deg"], geo["origin_lon_deg"])
+    crs, warning = _site_crs(geo) if _tied(geo) else (None, None)
+    if crs is None:
+        local = {"crs": "local", **vert, **({"warning": warning} if warning else {})}
+        return xyz.copy(), CRS.from_wkt(LOCAL_WKT), local
     tr = Transformer.from_crs(local_crs(geo), crs, always_xy=True)
     e, n = tr.transform(xyz[:, 0], xyz[:, 1])
     e0, n0 = tr.transform(0.0, 0.0)
     dz = vert["origin_height_m"] or 0.0
     k = Proj(crs).get_factors(geo["origin_lon_deg"], geo["origin_lat_deg"]).meridional_scale
-    origin = {"crs": crs.to_string(), "utm_zone": crs.utm_zone, "epsg": crs.to_epsg(),
+    full = _with_vertical(crs, vert)
+    origin = {"crs": crs.to_string(), "crs_name": crs.name, "utm_zone": crs.utm_zone, "epsg": crs.to_epsg(),
+              "vertical_crs": f"EPSG:{EGM96_HEIGHT}" if full is not crs else None,
               "grid_scale_factor": round(k * 6_371_000.0 / (6_371_000.0 + dz), 7),
               "origin_lat_deg": float(geo["origin_lat_deg"]), "origin_lon_deg": float(geo["origin_lon_deg"]),
               "origin_easting_m": float(e0), "origin_northing_m": float(n0), **vert}
     if geo.get("north"):
         origin["north"] = geo["north"]
-    return np.column_stack([e, n, xyz[:, 2] + dz]), crs, origin
+    return np.column_stack([e, n, xyz[:, 2] + dz]), full, origin
 
 
 # -- rasters ----------------------------------------------------------------------------------------
@@ -147,11 +202,13 @@ def write_geotiff(path: Path, bands: np.ndarray, *, x_min: float, y_max: float, 
     resampling = resampling or ["bilinear"] * len(data)
     src_t = from_origin(x_min, y_max, cell_m, cell_m)
     _, crs, origin = enu_to_map(np.zeros((1, 3)), geo)
-    if _tied(geo):
+    if origin["crs"] != "local":
+        # Warped horizontally (2D to 2D: GDAL must not touch the heights), written with the full CRS.
         src_crs = RioCRS.from_wkt(local_crs(geo).to_wkt())
-        dst_crs = RioCRS.from_epsg(origin["epsg"])
-        dst_t, shape = _utm_grid(src_crs, dst_crs, data.shape[1:], x_min, y_max, cell_m)
-        data = _reproject(data, src_t, src_crs, dst_t, dst_crs, shape, resampling, nodata)
+        flat = RioCRS.from_wkt(crs.sub_crs_list[0].to_wkt()) if crs.is_compound else RioCRS.from_wkt(crs.to_wkt())
+        dst_t, shape = _utm_grid(src_crs, flat, data.shape[1:], x_min, y_max, cell_m)
+        data = _reproject(data, src_t, src_crs, dst_t, flat, shape, resampling, nodata)
+        dst_crs = RioCRS.from_wkt(crs.to_wkt())
     else:
         dst_crs, dst_t = RioCRS.from_wkt(LOCAL_WKT), src_t
     tags = _dataset_tags(description, origin)
@@ -168,17 +225,23 @@ def write_geotiff(path: Path, bands: np.ndarray, *, x_min: float, y_max: float, 
 
 
 def _dataset_tags(description: str, origin: dict) -> dict:
-    """GDAL metadata: the description (written once: TIFFTAG_IMAGEDESCRIPTION) and the vertical reference."""
+    """GDAL metadata: the description (written once: TIFFTAG_IMAGEDESCRIPTION), the vertical reference and
+    where the map's origin (the (0, 0, 0) of its local east-north-up coordinates) is: plain names for a
+    GIS user, e.g. ``MAP_ORIGIN_HEIGHT_M`` (its height in ``VERTICAL_REFERENCE``), ``TAKEOFF_HEIGHT_M``."""
     tags = {"TIFFTAG_IMAGEDESCRIPTION": description, "TIFFTAG_SOFTWARE": "slopemap",
-            "VERTICAL_REFERENCE": origin["vertical_reference"], "FRAME_W": "x east, y north, z up, metres"}
+            "VERTICAL_REFERENCE": origin["vertical_reference"],
+            "LOCAL_AXES": "x east, y north, z up, metres from the map origin"}
     if origin.get("origin_height_m") is not None:
-        tags["W_ORIGIN_HEIGHT_M"] = f"{origin['origin_height_m']:.4f}"
+        tags["MAP_ORIGIN_HEIGHT_M"] = f"{origin['origin_height_m']:.4f}"
+    if origin.get("takeoff_height_m") is not None:
+        tags["TAKEOFF_HEIGHT_M"] = f"{origin['takeoff_height_m']:.4f}"
     if origin["crs"] != "local":
-        tags.update(W_ORIGIN_LAT_DEG=f"{origin['origin_lat_deg']:.9f}", W_ORIGIN_LON_DEG=f"{origin['origin_lon_deg']:.9f}",
-                    W_ORIGIN_EASTING_M=f"{origin['origin_easting_m']:.4f}",
-                    W_ORIGIN_NORTHING_M=f"{origin['origin_northing_m']:.4f}")
+        tags.update(MAP_ORIGIN_LAT_DEG=f"{origin['origin_lat_deg']:.9f}",
+                    MAP_ORIGIN_LON_DEG=f"{origin['origin_lon_deg']:.9f}",
+                    MAP_ORIGIN_EASTING_M=f"{origin['origin_easting_m']:.4f}",
+                    MAP_ORIGIN_NORTHING_M=f"{origin['origin_northing_m']:.4f}")
     if origin.get("north"):
-        tags["W_NORTH"] = origin["north"]
+        tags["MAP_NORTH"] = origin["north"]
     return tags
 
 

@@ -93,7 +93,7 @@ def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, 
     x_min, y_max, cell = _enu_grid(dem)
     info = gis.write_geotiff(path, data, x_min=x_min, y_max=y_max, cell_m=cell, geo=geo, band_names=names,
                              units=units or ["m"] * n, description=description, resampling=resampling)
-    info.update(frame="W (east-north-up)", grid_w={"x_min": x_min, "y_max": y_max, "cell_m": cell,
+    info.update(frame="local east-north-up map grid", grid_w={"x_min": x_min, "y_max": y_max, "cell_m": cell,
                                                    "rows": int(data.shape[-2]), "cols": int(data.shape[-1])})
     atomic.write_text(path.with_suffix(".json"), json.dumps(info, indent=1))
     return info
@@ -102,17 +102,24 @@ def write_raster(path: Path, grid: np.ndarray, dem: T.Dem, *, geo: dict | None, 
 def dem_bands(dem: T.Dem, height: str = "height above the machine origin",
               geo: dict | None = None) -> tuple[np.ndarray, list[str], list[str], list[str]]:
     """dem.tif's bands, names, units and resampling: the heights (`height` says above what; shifted into
-    the georeference's vertical reference where `origin_height_m` is known) and, where computed, the
-    confidence band (`terrain.CONFIDENCE_LEGEND`, resampled nearest: it is a class)."""
+    the georeference's vertical reference where `origin_height_m` is known, the name saying the map
+    origin's height in it) and, where computed, the confidence band (`terrain.CONFIDENCE_LEGEND`,
+    resampled nearest: it is a class).
+
+    The confidence stays a float32 band of dem.tif rather than a uint8 ``confidence.tif``: it is read cell
+    by cell beside the height it qualifies (one file, one grid, GDAL allows one data type per file), and
+    every value 0–3 is a class ("0 empty" included), so a uint8 file would need a nodata value outside
+    the classes (255) for the cells the UTM grid adds around the map, where this band has NaN like the
+    heights; 4 bytes a cell of a deflated, mostly constant band cost little."""
     h0 = (geo or {}).get("origin_height_m")
     heights = dem.heights if h0 is None else dem.heights + h0
     if h0 is not None:
-        height = f"height {geo.get('vertical_reference') or ''} (z = 0 of W at {h0:.3f} m)".replace("  ", " ")
+        ref = (geo.get("vertical_reference") or "").strip()
+        height = f"height {ref}; the map origin at {h0:.3f} m" if ref else f"height; the map origin at {h0:.3f} m"
     names, units, how = [f"{height} [m] (NaN: no data)"], ["m"], ["bilinear"]
     if dem.confidence is None:
         return heights[None], names, units, how
-    return (np.stack([heights, dem.confidence.astype(np.float32)]), names + ["confidence: " + T.CONFIDENCE_LEGEND],
-            units + [""], how + ["nearest"])
+    return (np.stack([heights, dem.confidence.astype(np.float32)]), names + ["confidence: " + T.CONFIDENCE_LEGEND], units + [""], how + ["nearest"])
 
 
 def ply_comments(frame: dict, geo: dict | None) -> list[str]:
@@ -201,15 +208,35 @@ def _centres_with_gps(flight: FlightInput, rec) -> list[tuple[np.ndarray, np.nda
     return [(np.asarray(by_name[n].projection_center(), float), p) for n, p in zip(names, pos) if n in by_name]
 
 
+AMSL_REFERENCE = gis.AMSL_REFERENCE
+
+
 def _vertical(flight: FlightInput, cw: np.ndarray, pg: np.ndarray, height_datum: str | None) -> dict:
     """``origin_height_m`` and ``vertical_reference``: {W}'s z = 0 in the photos' own heights (the
-    median of GPS/baro height − map height), the reference those heights have."""
+    median of GPS/baro height − map height), and what those heights are above.
+
+    Relative altitudes (DJI XMP RelativeAltitude, MAVLink relative_alt) are above the take-off point;
+    where the photos carry GPS altitude too (DJI EXIF GPSAltitude, MAVLink alt: above mean sea level on
+    the receiver's geoid, EGM96 for most), the take-off point's height above mean sea level is the median
+    of (GPS altitude − relative altitude) over the photos (``takeoff_height_m``: the GPS's metres of wander
+    average out, its bias does not), and {W}'s z = 0 is given above mean sea level. Without relative
+    altitudes the heights are the GPS altitudes themselves, above mean sea level."""
     h = float(np.median(pg[:, 2] - cw[:, 2]))
-    if flight.heights_source == "relative_altitude":
-        ref = "relative to the take-off point"
-    else:
-        ref = "above mean sea level (GPS)"
-    return {"origin_height_m": h, "vertical_reference": ref}
+    if flight.heights_source != "relative_altitude":
+        return {"origin_height_m": h, "vertical_reference": AMSL_REFERENCE}
+    takeoff = _takeoff_height(flight)
+    if takeoff is None:
+        return {"origin_height_m": h, "vertical_reference": "relative to the take-off point"}
+    return {"origin_height_m": h + takeoff, "vertical_reference": AMSL_REFERENCE, "takeoff_height_m": takeoff,
+            "origin_height_above_takeoff_m": h}
+
+
+def _takeoff_height(flight: FlightInput) -> float | None:
+    """Median of (GPS altitude − relative altitude) over the GPS photos, or None where the GPS altitudes
+    are missing or all zero (receivers that report none)."""
+    d = [im.alt_amsl_m - im.rel_alt_m for im in flight.images if im.has_gps and im.rel_alt_m is not None
+         and math.isfinite(im.rel_alt_m) and im.alt_amsl_m != 0.0]
+    return float(np.median(d)) if len(d) >= 3 else None
 
 
 def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
@@ -288,7 +315,7 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
         dem, sm = terrain.dem, terrain.slope
         grid, bands, units, how = dem_bands(dem, frame["height"], origin)
         files = {"dem": write_raster(out / "dem.tif", grid, dem, geo=geo, bands=bands, units=units, resampling=how,
-                                     description=f"DEM: {bands[0]}, frame W"
+                                     description=f"DEM: {bands[0]}"
                                      + ("; band 2: confidence " + T.CONFIDENCE_LEGEND if len(bands) > 1 else "")),
                  "slope": write_raster(out / "slope.tif", sm.slope_deg, dem, geo=geo, units=["degree"],
                                        bands=[f"slope [deg], plane fits over {sm.window_m:.2f} m (NaN: no data)"],

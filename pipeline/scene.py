@@ -4,8 +4,14 @@ One MCAP file that Foxglove's 3D panel opens as it is (well-known ``foxglove.*``
 channel carrying its FileDescriptorSet): the corrected cloud (`/map/cloud`), the DEM and the slope as
 grids (`/map/dem`, `/map/slope`), the machine box, the markers and the cameras' frusta as scene entities
 (`/map/scene`), the transform tree (`/tf`: world → machine, world → camera_<photo>) and each registered
-photo's calibration (`/camera_<photo>/calibration`). Every message is stamped with one time (the first
-photo's, else 0): the map is one static picture of the site.
+photo as a small JPEG (`/camera_<photo>/image`, at most THUMBNAIL_PX on its long side) with its
+calibration scaled to that thumbnail (`/camera_<photo>/calibration`), so Foxglove's image panel shows
+the photo with the map projected into it. Every message is stamped with one time (the first photo's,
+else 0): the map is one static picture of the site.
+
+The machine box spans the markers' 3D extent in {R}, down to the ground: the layout's ``ground_z_m``
+where it gives one, else the ground the map itself shows around the machine (the median height in {R}
+of the cloud's points in a ring around the markers' footprint, `GROUND_RING_M`).
 
 Frames are taken as given — the corrected pycolmap model's poses in {W}, the correction's M ({R} → {W})
 — so nothing here depends on which way {W}'s x axis points; only `_grid_origin` knows the DEM's layout.
@@ -29,6 +35,11 @@ SCENE_TOPICS = {"cloud": "/map/cloud", "dem": "/map/dem", "slope": "/map/slope",
                 "tf": "/tf"}
 FRUSTUM_M = 1.0
 """Depth of the drawn camera frusta [m]: visible from a survey height, small beside the map."""
+THUMBNAIL_PX = 640
+"""Long side of the photos in products.mcap [px]: enough to see the site in the image panel, 30-60 kB each."""
+GROUND_RING_M = (0.4, 3.0)
+"""Inner and outer margin around the markers' footprint of the ground ring the box reaches down to
+(the correction's ground check uses the same, `confs` ``ground_ring_m``)."""
 
 
 @dataclass(frozen=True)
@@ -42,6 +53,8 @@ class _Camera:
     D: np.ndarray | None
     width: int
     height: int
+    params: tuple[str, tuple[float, ...]] = ("", ())
+    """COLMAP's camera model name and parameters (for the thumbnail's calibration)."""
 
 
 def camera_frame(image_name: str) -> str:
@@ -81,8 +94,38 @@ def _cameras(rec) -> list[_Camera]:
         cal = opencv_intrinsics(cam.model.name, cam.params, 1.0)
         K, D = (None, None) if cal is None else (cal[0], np.concatenate([cal[1], [0.0]]))
         out.append(_Camera(camera_frame(image.name), image.name, _quaternion(R_w_c),
-                           np.asarray(image.projection_center(), float), K, D, int(cam.width), int(cam.height)))
+                           np.asarray(image.projection_center(), float), K, D, int(cam.width), int(cam.height),
+                           (cam.model.name, tuple(float(v) for v in cam.params))))
     return out
+
+
+def thumbnail(path: Path, width: int, height: int, max_px: int = THUMBNAIL_PX) -> tuple[bytes, int, int] | None:
+    """(JPEG bytes, width, height) of the photo at `path` reduced to at most `max_px` on its long side, or
+    None when it cannot be read or is not the `width` × `height` the model knows. EXIF orientation is
+    ignored, as COLMAP ignores it: the pixels must be the ones the calibration describes."""
+    import cv2
+
+    s = min(1.0, max_px / max(width, height))
+    # Decode at 1/2, 1/4 or 1/8 where that still leaves max_px: a 4000-px JPEG decodes 10× faster.
+    reduced = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+    reduce, flag = next(((f, fl) for f, fl in reduced if max(width, height) / f >= max_px), (1, cv2.IMREAD_COLOR))
+    img = cv2.imread(str(path), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None or abs(img.shape[1] * reduce - width) > reduce or abs(img.shape[0] * reduce - height) > reduce:
+        return None
+    tw, th = max(1, round(width * s)), max(1, round(height * s))
+    img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA) if (tw, th) != img.shape[1::-1] else img
+    ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return (jpeg.tobytes(), tw, th) if ok else None
+
+
+def scaled_calibration(c: _Camera, tw: int, th: int) -> tuple[np.ndarray, np.ndarray]:
+    """(K, D) of camera `c` for its photo resized to `tw` × `th` (OpenCV's pixel centres at integers:
+    a COLMAP coordinate u scales as u·tw/width, so cx' = (cx + 0.5)·tw/width − 0.5)."""
+    sx, sy = tw / c.width, th / c.height
+    K = np.array(c.K, float)
+    K[0, 0], K[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 1], K[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return K, c.D
 
 
 def _transforms(M: np.ndarray | None, cameras: list[_Camera]) -> list:
@@ -116,16 +159,57 @@ def write_scene(path: Path, flight, rec, terrain, marker_quads_w: np.ndarray, me
         put(schemas.foxglove_channel(SCENE_TOPICS["cloud"], "PointCloud"),
             schemas.point_cloud_message(t, WORLD, terrain.xyz, terrain.rgb))
         _put_grids(put, t, terrain)
+        layout = flight.layout if M is not None else None
+        box_ground = _box_ground(layout, M, terrain.xyz)
         put(schemas.foxglove_channel(SCENE_TOPICS["scene"], "SceneUpdate"),
-            _scene_update(t, flight.layout if M is not None else None, marker_quads_w, cameras))
-        for c in cameras:
-            if c.K is not None:
-                put(schemas.foxglove_channel(f"/{c.frame}/calibration", "CameraCalibration"),
-                    schemas.camera_calibration_message(t, c.frame, c.width, c.height, c.K, c.D))
+            _scene_update(t, layout, box_ground, marker_quads_w, cameras))
+        images = _put_photos(put, t, cameras, Path(flight.images_dir or "."))
         w.finish()
     return {"file": Path(path).name, "topics": sorted(ids), "points": int(len(terrain.xyz)),
-            "cameras": len(cameras), "calibrations": sum(c.K is not None for c in cameras),
-            "machine": M is not None}
+            "cameras": len(cameras), "calibrations": sum(c.K is not None for c in cameras), "images": images,
+            "machine": M is not None, "machine_ground": box_ground}
+
+
+def _put_photos(put, t: int, cameras: list[_Camera], images_dir: Path) -> int:
+    """Each calibrated camera's thumbnail (`thumbnail`) on its frame and its calibration scaled to it; a
+    photo that cannot be read keeps its full-size calibration alone. Returns the images written."""
+    n = 0
+    for c in cameras:
+        if c.K is None:
+            continue
+        thumb = thumbnail(images_dir / c.name, c.width, c.height)
+        if thumb is None:
+            K, D, w, h = c.K, c.D, c.width, c.height
+        else:
+            jpeg, w, h = thumb
+            K, D = scaled_calibration(c, w, h)
+            put(schemas.foxglove_channel(f"/{c.frame}/image", "CompressedImage"),
+                schemas.compressed_image_message(t, jpeg, "jpeg", c.frame))
+            n += 1
+        put(schemas.foxglove_channel(f"/{c.frame}/calibration", "CameraCalibration"),
+            schemas.camera_calibration_message(t, c.frame, w, h, K, D))
+    return n
+
+
+def _box_ground(layout, M: np.ndarray | None, xyz_w: np.ndarray) -> dict | None:
+    """Where the machine box's bottom is, {"z_r": height in {R}, "source": "layout" | "map"}; None
+    without a machine, or when the map holds too few ground points around it (the box then spans the
+    markers alone)."""
+    if layout is None or M is None or not layout.markers:
+        return None
+    if layout.ground_z_m is not None:
+        return {"z_r": float(layout.ground_z_m), "source": "layout"}
+    pts = np.concatenate([m.corners for m in layout.markers])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    p_r = (np.asarray(xyz_w, float).reshape(-1, 3) - M[:3, 3]) @ M[:3, :3]  # {W} → {R}
+    centre, half = (lo[:2] + hi[:2]) / 2, (hi[:2] - lo[:2]) / 2
+    d = np.abs(p_r[:, :2] - centre)
+    outer = np.all(d <= half + GROUND_RING_M[1], axis=1)
+    ring = outer & ~np.all(d <= half + GROUND_RING_M[0], axis=1)
+    if ring.sum() < 50:
+        return None
+    z = float(np.median(p_r[ring, 2]))
+    return {"z_r": z, "source": "map", "points": int(ring.sum())} if z < lo[2] else None
 
 
 def _put_grids(put, t: int, terrain) -> None:
@@ -140,12 +224,12 @@ def _put_grids(put, t: int, terrain) -> None:
             schemas.grid_message(t, WORLD, np.flipud(np.asarray(values, float)), dem.cell_m, (x0, y0, z), q, field))
 
 
-def _scene_update(t: int, layout, marker_quads_w: np.ndarray, cameras: list[_Camera]) -> bytes:
+def _scene_update(t: int, layout, ground: dict | None, marker_quads_w: np.ndarray, cameras: list[_Camera]) -> bytes:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     update = SceneUpdate()
     if layout is not None and layout.markers:
-        _machine_box(update.entities.add(), t, layout)
+        _machine_box(update.entities.add(), t, layout, ground)
     for i, quad in enumerate(np.asarray(marker_quads_w, float).reshape(-1, 4, 3)):
         e = _entity(update.entities.add(), t, WORLD, f"marker_{i}")
         _line_loop(e, quad, (0.1, 0.4, 1.0, 1.0), 0.02)
@@ -161,12 +245,12 @@ def _entity(e, t: int, frame: str, eid: str):
     return e
 
 
-def _machine_box(e, t: int, layout) -> None:
-    """The machine as the box its markers span in {R} (down to the ground when the layout gives it)."""
+def _machine_box(e, t: int, layout, ground: dict | None) -> None:
+    """The machine as the box its markers span in {R}, down to the ground (`_box_ground`)."""
     pts = np.concatenate([m.corners for m in layout.markers])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    if layout.ground_z_m is not None:
-        lo[2] = min(lo[2], layout.ground_z_m)
+    if ground is not None:
+        lo[2] = min(lo[2], ground["z_r"])
     _entity(e, t, MACHINE, "machine")
     cube = e.cubes.add()
     schemas.set_pose(cube.pose, (lo + hi) / 2, (1.0, 0.0, 0.0, 0.0))

@@ -20,7 +20,7 @@ from slopemap.pipeline import gis, products
 GDAL = shutil.which("gdalinfo") is not None and shutil.which("gdaldem") is not None
 needs_gdal = pytest.mark.skipif(not GDAL, reason="gdalinfo/gdaldem not installed (apt-get install gdal-bin; .ci/run does)")
 GEO = {"origin_lat_deg": 50.8167, "origin_lon_deg": -0.1361, "origin_height_m": 12.5,
-       "vertical_reference": "above mean sea level (GPS/EGM96)", "north": "true north (GPS)", "north_sigma_deg": 0.2}
+       "vertical_reference": "above mean sea level (GPS, EGM96 assumed)", "north": "true north (GPS)", "north_sigma_deg": 0.2}
 SLOPE_DEG = 20.0
 
 
@@ -43,6 +43,21 @@ def enu_to_utm_reference(enu: np.ndarray, geo: dict) -> tuple[np.ndarray, int]:
     epsg = (32600 if geo["origin_lat_deg"] >= 0 else 32700) + zone
     e, n = Transformer.from_crs(4326, epsg, always_xy=True).transform(lon, lat)
     return np.column_stack([e, n, h]), epsg
+
+
+def horizontal_epsg(crs) -> int | None:
+    """The EPSG code of a (rasterio or pyproj) CRS's horizontal part: a compound CRS's first component."""
+    from pyproj import CRS
+
+    c = CRS.from_wkt(crs.to_wkt())
+    return (c.sub_crs_list[0] if c.is_compound else c).to_epsg()
+
+
+def vertical_epsg(crs) -> int | None:
+    from pyproj import CRS
+
+    c = CRS.from_wkt(crs.to_wkt())
+    return c.sub_crs_list[1].to_epsg() if c.is_compound else None
 
 
 def tilted_plane(rows=90, cols=120, cell=0.1, x_min=-6.0, y_max=4.5):
@@ -126,13 +141,14 @@ def test_a_georeferenced_geotiff_is_in_metres_of_the_site_utm_zone(tmp_path):
 
     h, grid, info, _ = write_plane(tmp_path, GEO)
     with rasterio.open(tmp_path / "dem.tif") as d:
-        assert d.crs.to_epsg() == 32630 == info["epsg"] and info["utm_zone"] == "30N"
+        assert horizontal_epsg(d.crs) == 32630 == info["epsg"] and info["utm_zone"] == "30N"
         assert d.crs.linear_units == "metre"
         assert d.transform.a == pytest.approx(0.1) and d.transform.e == pytest.approx(-0.1) and d.transform.b == 0
         assert d.descriptions == ("height [m]",) and d.units == ("m",) and math.isnan(d.nodata)
         tags = d.tags()
-        assert tags["VERTICAL_REFERENCE"] == GEO["vertical_reference"] and float(tags["W_ORIGIN_HEIGHT_M"]) == 12.5
-        assert tags["TIFFTAG_IMAGEDESCRIPTION"] == "test DEM" and tags["W_NORTH"] == "true north (GPS)"
+        assert tags["VERTICAL_REFERENCE"] == GEO["vertical_reference"] and float(tags["MAP_ORIGIN_HEIGHT_M"]) == 12.5
+        assert tags["TIFFTAG_IMAGEDESCRIPTION"] == "test DEM" and tags["MAP_NORTH"] == "true north (GPS)"
+        assert not [k for k in tags if k.startswith("W_") or k.endswith("_W")], tags  # no internal notation
         assert d.profile["tiled"] and d.profile["compress"] == "deflate"
         band = d.read(1)
         # A {W} point far from the hole lands where pyproj puts it, with the plane's height (bilinear).
@@ -161,13 +177,128 @@ def test_gdal_reads_the_georeferenced_geotiffs_without_a_warning_and_gdaldem_agr
     assert np.nanmedian(np.abs(s - ours)) < 0.5
 
 
+@pytest.mark.parametrize("lat, lon, epsg", [(85.0, 10.0, 5041), (-81.0, 20.0, 5042)])
+def test_a_polar_site_beyond_the_utm_zones_is_written_in_ups(tmp_path, lat, lon, epsg):
+    """Above 84° N and below 80° S no UTM zone exists: the rasters and the cloud go into the Universal
+    Polar Stereographic CRS (EPSG:5041/5042, metres), placed where PROJ puts each {W} point."""
+    import laspy
+    import rasterio
+    from pyproj import Transformer
+
+    geo = {**GEO, "origin_lat_deg": lat, "origin_lon_deg": lon}
+    h, grid, info, sinfo = write_plane(tmp_path, geo)
+    assert info["epsg"] == sinfo["epsg"] == epsg and info["crs_name"].startswith("WGS 84 / UPS")
+    lon_p, lat_p, _ = topocentric(geo).transform([2.0], [-1.0], [0.0], direction="INVERSE")
+    (e,), (n,) = Transformer.from_crs(4326, epsg, always_xy=True).transform(lon_p, lat_p)
+    with rasterio.open(tmp_path / "dem.tif") as d:
+        assert horizontal_epsg(d.crs) == epsg and d.crs.linear_units == "metre"
+        band = d.read(1)
+        r, c = d.index(e, n)
+        expect = math.tan(math.radians(SLOPE_DEG)) * (0.6 * 2.0 + 0.8 * -1.0)
+        assert band[r, c] == pytest.approx(expect, abs=0.1 * math.tan(math.radians(SLOPE_DEG)))
+        assert np.isfinite(band).sum() > 0.8 * h.size
+    laz = gis.write_laz(tmp_path / "cloud.laz", np.array([[2.0, -1.0, 0.0], [0.0, 0.0, 1.0]]), None, geo)
+    las = laspy.read(tmp_path / "cloud.laz")
+    assert horizontal_epsg(las.header.parse_crs()) == epsg == laz["epsg"]
+    assert abs(las.x[0] - e) < 1e-3 and abs(las.y[0] - n) < 1e-3
+    if GDAL:
+        out = gdalinfo_clean(tmp_path / "dem.tif")
+        assert "UPS" in out and "EGM96 height" in out
+        # gdaldem measures grid metres: UPS's point scale k (0.9959 at 85° N: 2·0.994/(1 + sin φ)) steepens
+        # the slope it sees by 1/k, which `grid_scale_factor` reports.
+        k = info["grid_scale_factor"]
+        seen = math.degrees(math.atan(math.tan(math.radians(SLOPE_DEG)) / k))
+        assert abs(np.nanmedian(gdaldem_slope(tmp_path / "dem.tif", tmp_path / "s.tif")) - seen) < 0.05, (k, seen)
+
+
+def test_the_local_grid_is_the_fallback_when_no_map_crs_can_be_built(tmp_path, monkeypatch, caplog):
+    """Whatever PROJ cannot do for a site, the products are written (on {W}'s own grid) with a warning."""
+    import rasterio
+
+    def broken(lat, lon):
+        raise ValueError("no projected CRS here")
+    monkeypatch.setattr(gis, "map_crs", broken)
+    h, grid, info, _ = write_plane(tmp_path, GEO)
+    assert info["crs"] == "local" and "no projected CRS here" in info["warning"]
+    with rasterio.open(tmp_path / "dem.tif") as d:
+        assert "slopemap local map grid" in d.crs.to_wkt()
+        np.testing.assert_array_equal(d.read(1), h.astype(np.float32))
+    assert "local map grid" in caplog.text
+
+
+@needs_gdal
+def test_heights_above_mean_sea_level_carry_a_compound_crs_with_egm96(tmp_path):
+    """UTM + EGM96 height (EPSG:5773) as one compound CRS: QGIS and gdalinfo show the vertical datum."""
+    import laspy
+    import rasterio
+
+    _, _, info, _ = write_plane(tmp_path, GEO)
+    assert info["vertical_crs"] == "EPSG:5773"
+    with rasterio.open(tmp_path / "dem.tif") as d:
+        assert horizontal_epsg(d.crs) == 32630 and vertical_epsg(d.crs) == 5773
+    out = gdalinfo_clean(tmp_path / "dem.tif")
+    assert "EGM96 height" in out and "UTM zone 30N" in out
+    gis.write_laz(tmp_path / "cloud.laz", np.zeros((2, 3)), None, GEO)
+    assert vertical_epsg(laspy.read(tmp_path / "cloud.laz").header.parse_crs()) == 5773
+    # Heights relative to the take-off point have no datum: no vertical CRS, the tags say what they are.
+    rel = {**GEO, "vertical_reference": "relative to the take-off point"}
+    _, _, info, _ = write_plane(tmp_path / "x" if (tmp_path / "x").mkdir() is None else tmp_path, rel)
+    assert info.get("vertical_crs") is None
+    with rasterio.open(tmp_path / "x" / "dem.tif") as d:
+        assert vertical_epsg(d.crs) is None and d.tags()["VERTICAL_REFERENCE"] == "relative to the take-off point"
+    gdalinfo_clean(tmp_path / "x" / "dem.tif")
+
+
+def _flight(images):
+    from slopemap.pipeline.source import AttitudeInput, FlightInput
+
+    return FlightInput("f", Path("."), images, None, AttitudeInput(0, 0, 0, None, None, None, "north", "none"), None)
+
+
+def test_heights_are_above_mean_sea_level_where_the_photos_carry_gps_and_relative_altitude():
+    """The take-off point's height above mean sea level is the median of (GPS altitude − relative
+    altitude) over the photos; {W}'s z = 0 is then given above mean sea level, not only above take-off."""
+    from slopemap.pipeline.source import ImageRecord
+
+    rng = np.random.default_rng(1)
+    rel = rng.uniform(18, 22, 12)
+    gps = 40.0 + rel + rng.normal(0, 1.5, 12)  # the receiver's AMSL wanders by metres
+    ims = [ImageRecord(f"{i}.jpg", i, None, 35.0, 139.0, float(a), float(r)) for i, (a, r) in enumerate(zip(gps, rel))]
+    cw = np.column_stack([np.zeros((12, 2)), rel - 1.6])  # the machine origin 1.6 m above the take-off point
+    pg = np.column_stack([np.zeros((12, 2)), rel])
+    v = products._vertical(_flight(ims), cw, pg, None)
+    assert v["vertical_reference"] == products.AMSL_REFERENCE == "above mean sea level (GPS, EGM96 assumed)"
+    assert v["takeoff_height_m"] == pytest.approx(float(np.median(gps - rel)))
+    assert v["origin_height_m"] == pytest.approx(1.6 + v["takeoff_height_m"])
+    assert v["origin_height_above_takeoff_m"] == pytest.approx(1.6)
+    # Relative altitude only (no usable GPS altitude): still relative to the take-off point.
+    ims2 = [ImageRecord(im.name, im.index, None, 35.0, 139.0, 0.0, im.rel_alt_m) for im in ims]
+    v2 = products._vertical(_flight(ims2), cw, pg, None)
+    assert v2["vertical_reference"] == "relative to the take-off point" and v2["origin_height_m"] == pytest.approx(1.6)
+    # GPS altitude only: the heights are the receiver's, above mean sea level.
+    ims3 = [ImageRecord(im.name, im.index, None, 35.0, 139.0, im.alt_amsl_m, None) for im in ims]
+    v3 = products._vertical(_flight(ims3), np.column_stack([np.zeros((12, 2)), gps - 41.6]),
+                            np.column_stack([np.zeros((12, 2)), gps]), None)
+    assert v3["vertical_reference"] == products.AMSL_REFERENCE and v3["origin_height_m"] == pytest.approx(41.6)
+
+
+def test_dem_band_names_state_the_reference_in_plain_words():
+    from slopemap.pipeline import terrain as T
+
+    dem = T.Dem(np.zeros((3, 4)), np.ones((3, 4), int), 0.0, 1.0, 0.25)
+    _, names, _, _ = products.dem_bands(dem, "height above the machine origin", {**GEO, "origin_height_m": 4.302})
+    assert names[0].startswith("height above mean sea level (GPS, EGM96 assumed)") and "4.302 m" in names[0]
+    assert " W " not in names[0] and "{W}" not in names[0] and "W at" not in names[0]
+
+
 def test_a_map_not_tied_to_the_earth_stays_on_its_metric_grid(tmp_path):
     import rasterio
     from pyproj import CRS
 
     h, grid, info, _ = write_plane(tmp_path, None)
     with rasterio.open(tmp_path / "dem.tif") as d:
-        assert d.crs is not None and d.crs.to_epsg() is None and "slopemap local frame" in d.crs.to_wkt()
+        assert d.crs is not None and d.crs.to_epsg() is None and "slopemap local map grid" in d.crs.to_wkt()
+        assert "frame W" not in d.crs.to_wkt() and "{W}" not in str(d.tags())
         assert [a.unit_name for a in CRS.from_wkt(d.crs.to_wkt()).axis_info] == ["metre", "metre"]
         assert (d.transform.c, d.transform.f, d.transform.a) == (grid["x_min"], grid["y_max"], grid["cell_m"])
         np.testing.assert_array_equal(d.read(1), h.astype(np.float32))
@@ -185,7 +316,7 @@ def test_the_laz_carries_its_crs_and_utm_points_to_the_millimetre(tmp_path):
     rgb = rng.integers(0, 256, (5000, 3), dtype=np.uint8)
     info = gis.write_laz(tmp_path / "cloud.laz", enu, rgb, GEO)
     las = laspy.read(tmp_path / "cloud.laz")
-    assert las.header.parse_crs().to_epsg() == 32630 == info["epsg"]
+    assert horizontal_epsg(las.header.parse_crs()) == 32630 == info["epsg"]
     ref, _ = enu_to_utm_reference(enu, GEO)
     got = np.column_stack([las.x, las.y, las.z])
     # Horizontal: the tangent plane; vertical: {W} height + the origin's, not bent (d²/2R ≤ 0.6 mm here).
@@ -202,7 +333,7 @@ def test_a_local_laz_keeps_w_coordinates_under_an_engineering_crs(tmp_path):
     gis.write_laz(tmp_path / "c.laz", enu, None, None)
     las = laspy.read(tmp_path / "c.laz")
     np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), enu, atol=1e-9)
-    assert "slopemap local frame" in las.header.parse_crs().to_wkt()
+    assert "slopemap local map grid" in las.header.parse_crs().to_wkt()
 
 
 def test_the_ply_says_its_frame_and_units_and_still_reads_back(tmp_path):
@@ -228,9 +359,11 @@ def check_pipeline_products(out: Path, report: dict) -> dict:
 
     georef = report.get("georeference") is not None
     with rasterio.open(out / "dem.tif") as d:
-        assert [a.unit_name for a in CRS.from_wkt(d.crs.to_wkt()).axis_info] == ["metre", "metre"]
+        assert {a.unit_name for a in CRS.from_wkt(d.crs.to_wkt()).axis_info} == {"metre"}  # E, N (and the height)
         assert d.nodata is not None and math.isnan(d.nodata)
-        assert (d.crs.to_epsg() or 0) // 100 in ((326, 327) if georef else (0,)), d.crs
+        assert (horizontal_epsg(d.crs) or 0) // 100 in ((326, 327) if georef else (0,)), d.crs
+        if georef and report["georeference"].get("vertical_reference") == GEO["vertical_reference"]:
+            assert vertical_epsg(d.crs) == 5773, d.crs  # EGM96 height, a real vertical CRS
         assert "height" in d.descriptions[0] and d.units[0] == "m" and d.tags()["VERTICAL_REFERENCE"]
     with rasterio.open(out / "slope.tif") as s:
         ours = s.read(1)
@@ -239,11 +372,12 @@ def check_pipeline_products(out: Path, report: dict) -> dict:
     las = laspy.read(out / "cloud.laz")
     assert len(las.points) == len(xyz) and las.header.parse_crs() is not None
     if georef:
-        assert las.header.parse_crs().to_epsg() == d.crs.to_epsg()
+        assert horizontal_epsg(las.header.parse_crs()) == horizontal_epsg(d.crs)
         geo = report["georeference"]
         ref, _ = enu_to_utm_reference(xyz, geo)
         assert np.abs(np.column_stack([las.x, las.y]) - ref[:, :2]).max() < 1e-3
-    figures = {"georeferenced": georef, "crs": str(d.crs.to_epsg() or "local")}
+    figures = {"georeferenced": georef, "crs": str(horizontal_epsg(d.crs) or "local"),
+               "vertical_crs": vertical_epsg(d.crs)}
     if not GDAL:
         pytest.skip("gdalinfo/gdaldem not installed (apt-get install gdal-bin; .ci/run does): rasterio and laspy checks passed")
     gdalinfo_clean(out / "dem.tif"), gdalinfo_clean(out / "slope.tif")

@@ -62,22 +62,26 @@ def test_tiny_products_open_in_gis_tools(processed):
 
 
 def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_world(processed):
-    """products.mcap read as Foxglove reads it (harness.foxglove: the mcap reader and the schemas embedded
-    in the file, not our classes): the PLY's points, the DEM's grid where the cloud is, every frame
-    reaching `world`, the machine at M and each photo's calibration and pose as in the COLMAP model."""
+    """products.mcap read as Foxglove reads it (harness.foxglove: an MCAP reader written from the spec,
+    cross-checked against the `mcap` package, and the schemas embedded in the file, not our classes): the
+    PLY's points, the DEM's grid where the cloud is, every frame reaching `world`, the machine at M as a
+    box down to the ground, each photo as a thumbnail on its frame with its calibration scaled to it, and
+    its pose as in the COLMAP model."""
+    import cv2
     import pycolmap
 
     from harness import foxglove as fx
-    from slopemap.pipeline.scene import camera_frame
+    from slopemap.pipeline.scene import THUMBNAIL_PX, camera_frame
 
     report, out, _, _ = processed
+    assert fx.cross_check(out / "products.mcap") == 5 + 2 * 16  # tf, cloud, 2 grids, scene; a photo and a calibration each
     decoded = fx.read_decoded(out / "products.mcap")
     by = {}
     for topic, messages in decoded.items():
         for name, m in messages:
             by.setdefault(name, []).append((topic, m))
     assert set(by) == {"foxglove.PointCloud", "foxglove.Grid", "foxglove.SceneUpdate", "foxglove.FrameTransforms",
-                       "foxglove.CameraCalibration"}
+                       "foxglove.CameraCalibration", "foxglove.CompressedImage"}
     tree = fx.parents(decoded)
     header = (out / "cloud.ply").read_bytes().split(b"end_header")[0].decode("ascii")
     n_ply = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element vertex")))
@@ -102,18 +106,34 @@ def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_wor
     assert np.allclose(R_m, M[:3, :3], atol=1e-9) and np.allclose(t_m, M[:3, 3])
     model = pycolmap.Reconstruction(str(out / "model"))
     calibrations = {m.frame_id: m for _, m in by["foxglove.CameraCalibration"]}
-    assert len(calibrations) == model.num_reg_images() == 16
+    photos = {m.frame_id: (topic, m) for topic, m in by["foxglove.CompressedImage"]}
+    assert len(calibrations) == len(photos) == model.num_reg_images() == 16
     for image in model.images.values():
         cam, cal = model.cameras[image.camera_id], calibrations[camera_frame(image.name)]
-        K = np.asarray(cal.K).reshape(3, 3)
-        # COLMAP puts pixel centres at +0.5, Foxglove (like OpenCV and ROS) at integers.
-        assert np.allclose(K, np.asarray(cam.calibration_matrix()) - [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
-        assert (cal.width, cal.height) == (cam.width, cam.height) and cal.distortion_model == "plumb_bob"
+        topic, photo = photos[cal.frame_id]
+        thumb = cv2.imdecode(np.frombuffer(photo.data, np.uint8), cv2.IMREAD_COLOR)
+        assert photo.format == "jpeg" and topic == f"/{cal.frame_id}/image"
+        # The calibration is the thumbnail's: its size, and a point of the model lands where the
+        # full-size camera puts it, scaled (COLMAP's pixel centres at +0.5, Foxglove's at integers).
+        assert (cal.width, cal.height) == (thumb.shape[1], thumb.shape[0]) and max(thumb.shape[:2]) <= THUMBNAIL_PX
+        assert cal.width == round(cam.width * THUMBNAIL_PX / max(cam.width, cam.height)) and cal.distortion_model == "plumb_bob"
+        K, (sx, sy) = np.asarray(cal.K).reshape(3, 3), (cal.width / cam.width, cal.height / cam.height)
+        full = np.asarray(cam.calibration_matrix())
+        for u, v in ((0.0, 0.0), (cam.width, cam.height), (123.4, 567.8)):
+            ray = np.linalg.solve(full, [u, v, 1.0])
+            uv = K @ ray
+            assert np.allclose(uv[:2] / uv[2], [u * sx - 0.5, v * sy - 0.5], atol=1e-6)
         R, t = fx.pose_in(cal.frame_id, tree)
         assert np.allclose(t, image.projection_center(), atol=1e-6)
         assert np.allclose(R, np.asarray(image.cam_from_world().rotation.matrix()).T, atol=1e-6)
-    entities = {e.id for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
+    entities = {e.id: e for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
     assert "machine" in entities and sum(e.startswith("marker_") for e in entities) == 4
+    # The machine box reaches from the markers' top down to the ground ({R}'s z = 0 in the simulator:
+    # the footprint's centre on the ground), measured from the map around it: no thin slab.
+    box, = entities["machine"].cubes
+    bottom = box.pose.position.z - box.size.z / 2
+    assert box.size.z > 0.5 and abs(bottom) < 0.2, (box.size, box.pose.position)
+    assert report.data["products"]["scene"]["machine_ground"]["source"] == "map"
     assert sum(e.startswith("frustum_") for e in entities) == 16
 
 
@@ -368,4 +388,10 @@ def test_the_map_north_is_true_north_from_the_gps_despite_the_compass(processed,
 
     east, north = enu_from_geodetic([geo["origin_lat_deg"]], [geo["origin_lon_deg"]], o["lat_deg"], o["lon_deg"])[0]
     assert math.hypot(east - (-m[1]), north - m[0]) < 3.0, (east, north, m)
-    assert geo["vertical_reference"] == "relative to the take-off point" and geo["origin_height_m"] is not None
+    # Heights above mean sea level: the MAVLink fixes carry AMSL and relative altitude; the map's zero
+    # (the machine origin, on the ground) lies at the site's AMSL height plus the machine's z.
+    assert geo["vertical_reference"] == "above mean sea level (GPS, EGM96 assumed)", geo
+    assert geo["origin_height_m"] == pytest.approx(geo["takeoff_height_m"] + geo["origin_height_above_takeoff_m"])
+    amsl = o["alt_amsl_m"] + truth["machine"]["position"][2]
+    print("map origin AMSL", geo["origin_height_m"], "truth", amsl, "take-off", geo["takeoff_height_m"])
+    assert abs(geo["origin_height_m"] - amsl) < 2.0, (geo["origin_height_m"], amsl)
