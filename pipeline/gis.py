@@ -1,5 +1,13 @@
 """Products a GIS opens as they are: GeoTIFF rasters in the site's UTM zone and a LAZ point cloud with its CRS.
 
+The map CRS (`map_crs`) is the site's WGS 84 UTM zone, or beyond the zones (north of 84° N, south of
+80° S) the Universal Polar Stereographic CRS (EPSG:5041/5042); should PROJ give none, the products are
+still written, on the local grid, with a warning (``warning`` in what is returned). Heights above mean
+sea level (`AMSL_REFERENCE`, from the photos' GPS) make the CRS a compound one, the map CRS + EGM96
+height (EPSG:5773): GDAL writes it as GeoTIFF vertical keys without a warning and QGIS shows the
+datum; heights relative to the take-off point or the map origin name no datum and are stated in the
+``VERTICAL_REFERENCE`` tag alone.
+
 {W} is east-north-up in metres. Where the map is tied to the Earth (a `geo` dict with `origin_lat_deg`,
 `origin_lon_deg`: the WGS 84 position of {W}'s origin), {W}'s horizontal plane is described to PROJ as an
 azimuthal-equidistant projection centred on that origin (`local_crs`). Over a site that is the tangent
@@ -15,7 +23,8 @@ Rasters are reprojected (GDAL's warper through rasterio, bilinear for continuous
 classes) onto a north-up grid of the site's UTM zone with the same cell size, snapped to whole cells of
 the zone so that two rasters of one map share their grid, and written as a cloud-optimised GeoTIFF
 (deflate, tiled). Without a georeference they stay on {W}'s own grid, in a local engineering CRS
-("slopemap local frame W", metres, east/north axes), so GIS tools still measure metres and slopes.
+("slopemap local map grid", metres, east/north axes), so GIS tools still measure metres and slopes.
+Tags and band names use plain words ("the map origin": {W}'s origin), not the pipeline's {W}.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ the west edge. `gis` writes them: reprojected into the site's UTM zone when the 
 Earth), otherwise on {W}'s own metric grid in a local engineering CRS. Heights are metres above {W}'s
 origin (the machine's reference point on a marker-corrected map; on a GPS-only map the take-off point or
 the GPS altitude datum, `map_frame`), or in the georeference's vertical reference where it gives {W}'s
-origin a height.
+origin a height: above mean sea level where the photos carry GPS altitude (`_vertical`), and the
+GeoTIFFs then carry EGM96 height as the vertical part of their CRS.
 
 The pictures are drawn by `pictures`, the page by `report_html`.
 """
@@ -124,10 +125,10 @@ def dem_bands(dem: T.Dem, height: str = "height above the machine origin",
 
 def ply_comments(frame: dict, geo: dict | None) -> list[str]:
     """The PLY header's comments: {W}'s axes and origin, the units, and where {W}'s origin is on the Earth."""
-    lines = [f"frame W: {frame['W']}", "units: metres (x, y, z); colour 8-bit sRGB",
+    lines = [f"frame: {frame['W']}", "units: metres (x, y, z); colour 8-bit sRGB",
              f"z: {frame['height']}"]
     if geo is not None:
-        lines.append(f"W origin: lat {geo['origin_lat_deg']:.9f} lon {geo['origin_lon_deg']:.9f} (WGS 84)")
+        lines.append(f"map origin: lat {geo['origin_lat_deg']:.9f} lon {geo['origin_lon_deg']:.9f} (WGS 84)")
     return lines
 
 

@@ -36,7 +36,8 @@ SCENE_TOPICS = {"cloud": "/map/cloud", "dem": "/map/dem", "slope": "/map/slope",
 FRUSTUM_M = 1.0
 """Depth of the drawn camera frusta [m]: visible from a survey height, small beside the map."""
 THUMBNAIL_PX = 640
-"""Long side of the photos in products.mcap [px]: enough to see the site in the image panel, 30-60 kB each."""
+"""Long side of the photos in products.mcap [px]: enough to see the site in the image panel (about 80 kB
+each at JPEG quality 85: 1.3 MB for the tiny site's 16 photos)."""
 GROUND_RING_M = (0.4, 3.0)
 """Inner and outer margin around the markers' footprint of the ground ring the box reaches down to
 (the correction's ground check uses the same, `confs` ``ground_ring_m``)."""

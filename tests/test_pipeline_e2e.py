@@ -67,11 +67,9 @@ def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_wor
     PLY's points, the DEM's grid where the cloud is, every frame reaching `world`, the machine at M as a
     box down to the ground, each photo as a thumbnail on its frame with its calibration scaled to it, and
     its pose as in the COLMAP model."""
-    import cv2
     import pycolmap
 
     from harness import foxglove as fx
-    from slopemap.pipeline.scene import THUMBNAIL_PX, camera_frame
 
     report, out, _, _ = processed
     assert fx.cross_check(out / "products.mcap") == 5 + 2 * 16  # tf, cloud, 2 grids, scene; a photo and a calibration each
@@ -104,7 +102,26 @@ def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_wor
     R_m, t_m = fx.pose_in("machine", tree)
     M = np.asarray(report.data["correction"]["M"])
     assert np.allclose(R_m, M[:3, :3], atol=1e-9) and np.allclose(t_m, M[:3, 3])
-    model = pycolmap.Reconstruction(str(out / "model"))
+    _check_photos_and_their_calibrations(by, tree, pycolmap.Reconstruction(str(out / "model")))
+    entities = {e.id: e for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
+    assert "machine" in entities and sum(e.startswith("marker_") for e in entities) == 4
+    # The machine box reaches from the markers' top down to the ground ({R}'s z = 0 in the simulator:
+    # the footprint's centre on the ground), measured from the map around it: no thin slab.
+    box, = entities["machine"].cubes
+    bottom = box.pose.position.z - box.size.z / 2
+    assert box.size.z > 0.5 and abs(bottom) < 0.2, (box.size, box.pose.position)
+    assert report.data["products"]["scene"]["machine_ground"]["source"] == "map"
+    assert sum(e.startswith("frustum_") for e in entities) == 16
+
+
+def _check_photos_and_their_calibrations(by: dict, tree: dict, model) -> None:
+    """Each registered photo as a thumbnail on its camera frame, its calibration the thumbnail's, and its
+    pose as in the COLMAP model."""
+    import cv2
+
+    from harness import foxglove as fx
+    from slopemap.pipeline.scene import THUMBNAIL_PX, camera_frame
+
     calibrations = {m.frame_id: m for _, m in by["foxglove.CameraCalibration"]}
     photos = {m.frame_id: (topic, m) for topic, m in by["foxglove.CompressedImage"]}
     assert len(calibrations) == len(photos) == model.num_reg_images() == 16
@@ -126,15 +143,6 @@ def test_products_mcap_decodes_from_its_own_schemas_and_places_everything_in_wor
         R, t = fx.pose_in(cal.frame_id, tree)
         assert np.allclose(t, image.projection_center(), atol=1e-6)
         assert np.allclose(R, np.asarray(image.cam_from_world().rotation.matrix()).T, atol=1e-6)
-    entities = {e.id: e for _, u in by["foxglove.SceneUpdate"] for e in u.entities}
-    assert "machine" in entities and sum(e.startswith("marker_") for e in entities) == 4
-    # The machine box reaches from the markers' top down to the ground ({R}'s z = 0 in the simulator:
-    # the footprint's centre on the ground), measured from the map around it: no thin slab.
-    box, = entities["machine"].cubes
-    bottom = box.pose.position.z - box.size.z / 2
-    assert box.size.z > 0.5 and abs(bottom) < 0.2, (box.size, box.pose.position)
-    assert report.data["products"]["scene"]["machine_ground"]["source"] == "map"
-    assert sum(e.startswith("frustum_") for e in entities) == 16
 
 
 def test_tiny_report_page_in_chromium(processed, tmp_path):
@@ -277,10 +285,14 @@ def test_no_layout_marker_seen_maps_from_gps_as_degraded(processed, tiny, tmp_pa
     assert report["terrain"]["points_on_machine"] == 0
     html = (out / "report.html").read_text()
     assert "degraded" in html and "no_markers" in html
-    # A GPS map is north-up from the GPS: georeferenced, heights above the take-off point.
-    assert report["georeference"] is not None and report["products"]["dem"]["geotiff"] is True
+    # A GPS map is north-up from the GPS: georeferenced, {W}'s zero at the take-off point, the DEM's
+    # heights above mean sea level (the take-off point's height from GPS − relative altitude).
+    geo = report["georeference"]
+    assert geo is not None and report["products"]["dem"]["geotiff"] is True
     assert "from the photos' GPS" in report["frames"]["W"] and "take-off" in report["frames"]["W"]
-    assert "take-off" in report["products"]["dem"]["bands"][0]
+    assert report["products"]["dem"]["bands"][0].startswith("height above mean sea level (GPS, EGM96 assumed)")
+    assert geo["origin_height_m"] == pytest.approx(geo["takeoff_height_m"] + geo["origin_height_above_takeoff_m"])
+    assert abs(geo["origin_height_above_takeoff_m"]) < 1.0  # {W}'s z = 0 is the take-off point
     assert any("attitude (imu) was not used" in w for w in report["warnings"])
     # The simulated camera's CAMERA_INFORMATION focal is a nominal lens value (2 % off): refined because a
     # layout was given, and with none of its markers seen nothing checked the vertical scale, so the
