@@ -54,8 +54,6 @@ class _Camera:
     D: np.ndarray | None
     width: int
     height: int
-    params: tuple[str, tuple[float, ...]] = ("", ())
-    """COLMAP's camera model name and parameters (for the thumbnail's calibration)."""
 
 
 def camera_frame(image_name: str) -> str:
@@ -95,8 +93,7 @@ def _cameras(rec) -> list[_Camera]:
         cal = opencv_intrinsics(cam.model.name, cam.params, 1.0)
         K, D = (None, None) if cal is None else (cal[0], np.concatenate([cal[1], [0.0]]))
         out.append(_Camera(camera_frame(image.name), image.name, _quaternion(R_w_c),
-                           np.asarray(image.projection_center(), float), K, D, int(cam.width), int(cam.height),
-                           (cam.model.name, tuple(float(v) for v in cam.params))))
+                           np.asarray(image.projection_center(), float), K, D, int(cam.width), int(cam.height)))
     return out
 
 
@@ -107,7 +104,8 @@ def thumbnail(path: Path, width: int, height: int, max_px: int = THUMBNAIL_PX) -
     import cv2
 
     s = min(1.0, max_px / max(width, height))
-    # Decode at 1/2, 1/4 or 1/8 where that still leaves max_px: a 4000-px JPEG decodes 10× faster.
+    # Decode at 1/2, 1/4 or 1/8 where that still leaves max_px (JPEG scales in the DCT): a 4000 × 2250
+    # DJI photo decodes at 1/4 in 140 ms against 420 ms in full.
     reduced = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
     reduce, flag = next(((f, fl) for f, fl in reduced if max(width, height) / f >= max_px), (1, cv2.IMREAD_COLOR))
     img = cv2.imread(str(path), flag | cv2.IMREAD_IGNORE_ORIENTATION)

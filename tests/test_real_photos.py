@@ -64,8 +64,13 @@ def test_brighton_maps_without_camera_file_or_markers(brighton):
     assert rep["sfm"]["camera"]["focal_fixed"] is True and rep["sfm"]["camera"]["focal_change_pct"] == 0.0
     deg = rep["degraded"][0]
     assert deg["focal_slope_error_deg"] > 0.3 and deg["expected_slope_error_deg"] > deg["expected_level_error_deg"]
-    # Heights above the take-off point (DJI RelativeAltitude), not the photos' mean height: the beach near 0.
-    assert "take-off" in rep["products"]["dem"]["bands"][0] and "take-off" in rep["frames"]["W"]
+    # {W}'s zero at the take-off point (DJI RelativeAltitude), not the photos' mean height: the beach near 0
+    # in dem.npz; the GeoTIFF's heights above mean sea level through the take-off point's GPS altitude
+    # (median of EXIF GPSAltitude − RelativeAltitude: 158.5 m, while Lake Superior lies at 183 m: the
+    # Phantom 3's GPS altitude is tens of metres off, which "(GPS, EGM96 assumed)" leaves to the reader).
+    assert "take-off" in rep["frames"]["W"]
+    assert rep["products"]["dem"]["bands"][0].startswith("height above mean sea level (GPS, EGM96 assumed)")
+    assert 100 < rep["georeference"]["takeoff_height_m"] < 300
     with np.load(out / "dem.npz") as z:
         assert abs(float(np.nanmedian(z["heights"]))) < 10.0
 
