@@ -46,3 +46,27 @@ def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def matrix_to_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of a rotation matrix, w ≥ 0 where the pivot allows (Shepperd's method: the largest
+    pivot, so no loss near 180°). Hand-written: the only library among the dependencies that has it is
+    pycolmap, too heavy for the daemon's per-fix transforms; tests/test_frame_tree.py checks it against
+    pycolmap's. The one conversion the transform trees (live /tf, products.mcap) use."""
+    m = np.asarray(r, float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = (s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1e-12, 1.0 + m[i, i] - m[j, j] - m[k, k]))
+        v = [0.0, 0.0, 0.0]
+        v[i], v[j], v[k] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s
+        q = ((m[k, j] - m[j, k]) / s, *v)
+    return tuple(float(c) for c in q)  # type: ignore[return-value]
+
+
+ENU_FROM_NWU = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+"""North-west-up vectors (the AHRS's convention) → east-north-up (REP-103, {W}): E = −W, N = N."""

@@ -46,6 +46,7 @@ from .recorder import EventRecorder, McapRecorder, recover_active_files
 from .retention import apply_retention
 from .sdnotify import SystemdNotifier
 from .store import Store
+from .uav_frames import machine_in_world
 from .store_recovery import open_store
 from .uav import UavService
 
@@ -406,7 +407,7 @@ class Service:
                 if self.publisher is not None:
                     self.publisher.publish_attitude(att_json)
                 rec.write(self.ch_tf, t_ns, schemas.frame_transform_message(t_ns, "world", "machine",
-                                                                             att.quaternion))
+                                                                             machine_in_world(att.quaternion)))
 
     # -- supervision (main thread) -------------------------------------------------------------
     def _reader_fields(self) -> dict:

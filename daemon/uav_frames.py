@@ -1,13 +1,17 @@
 """The UAV and its camera in the live recording's transform tree, so Foxglove shows them beside the machine.
 
-Tree (``/tf``, foxglove.FrameTransform): ``world → uav_home → uav → camera``.
+Tree (``/tf``, foxglove.FrameTransform): ``world → uav_home → uav → camera``, beside the service's
+``world → machine`` (`machine_in_world`). ``world`` is east-north-up (REP-103) in both, with magnetic north:
+the machine's attitude comes from its compass and the daemon knows no declination (products.mcap, from
+the processed map, uses true north).
 
 - ``uav_home`` is the UAV's first position fix of the run. The daemon does not know where the machine
   stands relative to it (only the processed map does: products.mcap places machine and cameras exactly),
   so world → uav_home is the identity: the UAV's track is drawn from the machine's origin, correct in
   shape and height change, offset by the unknown distance between take-off point and machine.
-- uav_home → uav: the fix's east/north/up offset from home (flat Earth: metres over a flight's few
-  hundred metres) and the autopilot's ATTITUDE, turned from MAVLink's north-east-down / forward-right-down
+- uav_home → uav: the fix's east/north/up offset from home (`core.geodesy`'s local plane on the
+  WGS 84 ellipsoid; GPS east/north are true, so the UAV's track is turned from the machine's by the
+  declination) and the autopilot's ATTITUDE, turned from MAVLink's north-east-down / forward-right-down
   into east-north-up / forward-left-up (REP-103, like {W}).
 - uav → camera: a nadir camera, image top towards the nose (x right, y down, z forward, the optical
   frame Foxglove and COLMAP use); a gimbal's own angles are not followed.
@@ -23,34 +27,30 @@ import math
 
 import numpy as np
 
-from ..core import rotations, schemas
+from ..core import geodesy, rotations, schemas
 
-__all__ = ["CAMERA_FRAME", "CALIBRATION_TOPIC", "UavFrames", "camera_calibration", "camera_mount", "enu_from_ned", "quaternion_of"]
+__all__ = ["CAMERA_FRAME", "CALIBRATION_TOPIC", "UavFrames", "camera_calibration", "camera_mount", "enu_from_ned",
+           "machine_in_world", "quaternion_of"]
 
 WORLD, HOME, UAV, CAMERA_FRAME = "world", "uav_home", "uav", "camera"
 CALIBRATION_TOPIC = "/uav/camera/calibration"
 """Under /uav/ so the flight record copies it with the rest of the UAV's telemetry."""
-EARTH_RADIUS_M = 6_371_000.0
 
 _ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _FRD_FROM_FLU = np.diag([1.0, -1.0, -1.0])
 
 
 def quaternion_of(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of a rotation matrix (Shepperd's method: the largest pivot, so no loss near 180°)."""
-    m = np.asarray(r, float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        q = (s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1e-12, 1.0 + m[i, i] - m[j, j] - m[k, k]))
-        v = [0.0, 0.0, 0.0]
-        v[i], v[j], v[k] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s
-        q = ((m[k, j] - m[j, k]) / s, *v)
-    return tuple(float(c) for c in q)  # type: ignore[return-value]
+    """(w, x, y, z) of a rotation matrix (`core.rotations.matrix_to_quaternion`)."""
+    return rotations.matrix_to_quaternion(r)
+
+
+def machine_in_world(q_nwu: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """world → machine for /tf: the AHRS's attitude (imufusion's north-west-up, yaw from magnetic north)
+    turned into the tree's east-north-up `world`, so the machine and the UAV share one set of axes.
+    Its north is magnetic (and carries the machine's own disturbance): the daemon knows no declination;
+    the processed map (products.mcap) places the machine against true north."""
+    return quaternion_of(rotations.ENU_FROM_NWU @ rotations.quaternion_to_matrix(*q_nwu))
 
 
 def enu_from_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
@@ -92,8 +92,7 @@ class UavFrames:
         if self.home is None:
             self.home = (lat_deg, lon_deg, alt_m)
         lat0, lon0, alt0 = self.home
-        east = math.radians(lon_deg - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
-        north = math.radians(lat_deg - lat0) * EARTH_RADIUS_M
+        east, north = (float(v) for v in geodesy.enu_from_geodetic([lat_deg], [lon_deg], lat0, lon0)[0])
         return [schemas.frame_transform_message(t_ns, WORLD, HOME, (1.0, 0.0, 0.0, 0.0)),
                 schemas.frame_transform_message(t_ns, HOME, UAV, quaternion_of(enu_from_ned(*self.attitude)),
                                                 (east, north, alt_m - alt0)),

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import atomic
+from ..core import atomic, geodesy
 
 __all__ = ["local_crs", "utm_crs", "enu_to_map", "write_geotiff", "write_laz"]
 
@@ -43,8 +43,7 @@ def local_crs(geo: dict):
     """{W}'s horizontal plane as a PROJ CRS: azimuthal equidistant on WGS 84 centred on {W}'s origin."""
     from pyproj import CRS
 
-    return CRS.from_proj4(f"+proj=aeqd +lat_0={geo['origin_lat_deg']!r} +lon_0={geo['origin_lon_deg']!r} "
-                          "+x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs +type=crs")
+    return CRS.from_proj4(geodesy.plane_proj(geo["origin_lat_deg"], geo["origin_lon_deg"]))
 
 
 def utm_crs(lat_deg: float, lon_deg: float):

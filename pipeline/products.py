@@ -27,7 +27,7 @@ from . import scene
 from . import terrain as T
 from .errors import InputError
 from .correct import North
-from .source import EARTH_RADIUS_M, FlightInput, geodetic_from_enu
+from .source import FlightInput, geodetic_from_enu
 from .pictures import pictures, png_bytes
 from .stages import StageRunner
 
@@ -186,7 +186,7 @@ def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | N
            "north": north.label if north is not None else "true north (GPS)",
            "north_sigma_deg": north.sigma_deg if north is not None else None,
            "lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
-           "earth_radius_m": EARTH_RADIUS_M, "heading_vs_gps_deg": ang, "frame": "W east-north-up",
+           "heading_vs_gps_deg": ang, "frame": "W east-north-up",
            "gps_residual_rms_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))}
     if height_datum:
         geo["height_datum"] = height_datum

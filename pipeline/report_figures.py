@@ -17,6 +17,7 @@ import math
 import struct
 from dataclasses import dataclass
 
+from ..core import geodesy
 from . import terrain as T
 from .pictures import MACHINE_RGB, SLOPE_STOPS, TRAV_COLOURS
 
@@ -216,8 +217,7 @@ def corner_coordinates(e: Extent, geo: dict | None) -> dict[str, tuple[float, fl
     lat0, lon0, de, dn, radius = origin
 
     def at(east: float, north: float) -> tuple[float, float]:
-        lat = lat0 + math.degrees((north + dn) / radius)
-        return lat, lon0 + math.degrees((east + de) / (radius * math.cos(math.radians(lat0))))
+        return geodesy.geodetic_from_enu(east + de, north + dn, lat0, lon0)  # the GeoTIFF's own plane
     return {"north-west": at(e.west, e.north), "north-east": at(e.east, e.north),
             "south-west": at(e.west, e.south), "south-east": at(e.east, e.south),
             "centre": at((e.west + e.east) / 2, (e.south + e.north) / 2)}

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import atomic, schemas
+from ..core import atomic, rotations, schemas
 from .dense import opencv_intrinsics
 
 __all__ = ["SCENE_TOPICS", "camera_frame", "write_scene"]
@@ -61,11 +61,8 @@ def _grid_origin(dem) -> tuple[tuple[float, float, float], tuple[float, float, f
 
 
 def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
-    """(w, x, y, z) of a rotation matrix, by pycolmap (which stores x, y, z, w)."""
-    import pycolmap
-
-    x, y, z, w = (float(v) for v in pycolmap.Rotation3d(np.ascontiguousarray(R, dtype=np.float64)).quat)
-    return w, x, y, z
+    """(w, x, y, z) of a rotation matrix: the one conversion the transform trees share (`core.rotations`)."""
+    return rotations.matrix_to_quaternion(R)
 
 
 def _cameras(rec) -> list[_Camera]:

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import flight_record as fr
+from ..core import geodesy
 from ..core.images import DEFAULT_MAX_PIXELS, ImageCheckError, image_problem, image_size
 from ..core.rotations import roll_pitch_from_gravity
 from ..core.stillness import StillnessCriteria, gravity_angles, still_samples, still_windows
@@ -56,27 +57,9 @@ __all__ = ["AttitudeInput", "CameraPrior", "FlightInput", "ImageRecord", "attitu
            "check_jpeg", "enu_from_geodetic", "from_image_folder", "geodetic_from_enu", "load_camera_file",
            "read_flight_record"]
 
-EARTH_RADIUS_M = 6_371_000.0
-"""The same sphere the simulated UAV and site use; for a few hundred metres any radius near it is exact enough."""
-
-
-def enu_from_geodetic(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float) -> np.ndarray:
-    """(N, 2) local east, north [m] of WGS 84 positions around (lat0, lon0): the tangent plane on a sphere.
-
-    Equirectangular on `EARTH_RADIUS_M`: within 1 km of the origin it is off by < 1e-4 of the distance
-    (the sphere against the ellipsoid's radii) — millimetres over a site, far below GNSS noise, so no
-    projection library is needed for the local frame (the rasters' CRS is another matter)."""
-    lat, lon = np.asarray(lat_deg, float), np.asarray(lon_deg, float)
-    e = np.radians(lon - lon0_deg) * EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))
-    n = np.radians(lat - lat0_deg) * EARTH_RADIUS_M
-    return np.column_stack([np.ravel(e), np.ravel(n)])
-
-
-def geodetic_from_enu(east_m: float, north_m: float, lat0_deg: float, lon0_deg: float) -> tuple[float, float]:
-    """(lat, lon) degrees of a local east/north offset from (lat0, lon0): the inverse of `enu_from_geodetic`."""
-    lat = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
-    lon = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
-    return lat, lon
+# GPS → {W} metres: the WGS 84 ellipsoid's local plane, the one the GIS products declare (`core.geodesy`).
+enu_from_geodetic = geodesy.enu_from_geodetic
+geodetic_from_enu = geodesy.geodetic_from_enu
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
 

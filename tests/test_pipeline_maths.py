@@ -541,15 +541,49 @@ def test_dem_npz_can_be_written_after_importing_the_sfm_stage_first(tmp_path):
 
 # -- {W} east-north-up and true north ---------------------------------------------------------------
 
-def test_enu_from_geodetic_is_east_then_north_and_inverts():
-    from slopemap.pipeline.source import EARTH_RADIUS_M, enu_from_geodetic, geodetic_from_enu
+@pytest.mark.parametrize("lat0, lon0", [(46.84, -91.99), (35.68, 139.77), (0.5, 10.0)])
+def test_gps_to_local_metres_is_ellipsoidal_to_a_millimetre_per_100_m(lat0, lon0):
+    """The photos' GPS → {W} metres agrees with the WGS 84 ellipsoid's geodesics (pyproj's Geod), not a sphere."""
+    from pyproj import Geod
 
-    lat0, lon0 = 35.0, 139.0
-    d = math.degrees(100.0 / EARTH_RADIUS_M)
-    en = enu_from_geodetic([lat0 + d, lat0], [lon0, lon0 + d / math.cos(math.radians(lat0))], lat0, lon0)
-    np.testing.assert_allclose(en, [[0.0, 100.0], [100.0, 0.0]], atol=1e-9)
-    lat, lon = geodetic_from_enu(30.0, -40.0, lat0, lon0)
-    np.testing.assert_allclose(enu_from_geodetic([lat], [lon], lat0, lon0), [[30.0, -40.0]], atol=1e-9)
+    from slopemap.pipeline.source import enu_from_geodetic, geodetic_from_enu
+
+    geod = Geod(ellps="WGS84")
+    az = np.array([0.0, 90.0, 45.0, 200.0])
+    dist = np.array([100.0, 100.0, 141.42, 300.0])
+    lon, lat, _ = geod.fwd(np.full(4, lon0), np.full(4, lat0), az, dist)
+    want = np.column_stack([dist * np.sin(np.radians(az)), dist * np.cos(np.radians(az))])
+    en = enu_from_geodetic(lat, lon, lat0, lon0)
+    assert np.all(np.hypot(*(en - want).T) < 1e-3 * dist / 100.0), en - want
+    la, lo = geodetic_from_enu(30.0, -40.0, lat0, lon0)
+    np.testing.assert_allclose(enu_from_geodetic([la], [lo], lat0, lon0), [[30.0, -40.0]], atol=1e-6)
+
+
+def test_the_local_plane_is_the_one_the_gis_products_declare():
+    """One definition: the fit's GPS metres and the GeoTIFF's CRS for {W} are the same plane."""
+    from pyproj import CRS
+
+    from slopemap.core.geodesy import plane_proj
+    from slopemap.pipeline import gis
+
+    geo = {"origin_lat_deg": 46.8426, "origin_lon_deg": -91.994}
+    assert gis.local_crs(geo) == CRS.from_proj4(plane_proj(46.8426, -91.994))
+
+
+def test_the_report_corner_coordinates_are_the_geotiff_crs_own():
+    """The report's corner lat/lon are where the GeoTIFF's CRS puts those {W} corners (to ~1 mm)."""
+    from pyproj import Transformer
+
+    from slopemap.pipeline import gis
+    from slopemap.pipeline.report_figures import Extent, corner_coordinates
+
+    geo = {"origin_lat_deg": 46.8426, "origin_lon_deg": -91.994}
+    e = Extent(west=-90.0, east=110.0, south=-80.0, north=95.0, north_up=True)
+    to_geo = Transformer.from_crs(gis.local_crs(geo), "EPSG:4326", always_xy=True)
+    corners = corner_coordinates(e, geo)
+    for name, (x, y) in {"north-west": (e.west, e.north), "south-east": (e.east, e.south)}.items():
+        lon, lat = to_geo.transform(x, y)
+        assert corners[name] == pytest.approx((lat, lon), abs=1e-8), name
 
 
 def test_fit_heading_finds_an_exact_turn_and_leaves_a_jumped_fix_out():

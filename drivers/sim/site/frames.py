@@ -1,13 +1,14 @@
 """Frames and rotations of the simulated site: pure functions, no state.
 
-World {W}: x north, y west, z up (metres), origin at the site centre at nominal ground level.
+The simulator's world frame: x north, y west, z up (metres; NWU), origin at the site centre at nominal ground
+level. It is not the pipeline's {W} (east-north-up): east = −y, north = x.
 Machine {R}: x forward, y left, z up, origin at the centre of its footprint on the ground;
 ``R_world_machine = Rz(yaw) Ry(pitch) Rx(roll)`` (`slopemap.core.rotations.euler_to_matrix`).
 Camera: OpenCV (x right, y down, z forward). MAVLink reports camera attitude in local NED as
 roll/pitch/yaw of a body whose x axis is the optical axis (pitch −90° looks straight down, yaw is the
 compass heading), see `slopemap.drivers.sim.uav.PlannedCapture`.
-Geodetic: a flat earth around the scenario's origin, the same sphere radius as the simulated UAV uses:
-``lat = lat0 + x / R``, ``lon = lon0 − y / (R cos lat0)``, ``alt = alt0 + z``.
+Geodetic: the WGS 84 ellipsoid's local plane around the scenario's origin (`slopemap.core.geodesy`, the
+same definition the pipeline uses for the photos' GPS): east = −y, north = x, ``alt = alt0 + z``.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ import math
 
 import numpy as np
 
+from slopemap.core import geodesy
 from slopemap.core.rotations import euler_to_matrix, matrix_to_euler
 
-from ..uav import EARTH_RADIUS_M
 from .scenario import GeoOrigin
 
 R_WORLD_NED = np.diag([1.0, -1.0, -1.0])
@@ -29,17 +30,15 @@ R_BODY_CV = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 def world_to_geodetic(x: float, y: float, z: float, origin: GeoOrigin) -> tuple[float, float, float]:
-    """(lat°, lon°, alt AMSL m) of a world point."""
-    lat = origin.lat_deg + math.degrees(x / EARTH_RADIUS_M)
-    lon = origin.lon_deg - math.degrees(y / (EARTH_RADIUS_M * math.cos(math.radians(origin.lat_deg))))
+    """(lat°, lon°, alt AMSL m) of a point of the simulator's world frame."""
+    lat, lon = geodesy.geodetic_from_enu(-y, x, origin.lat_deg, origin.lon_deg)
     return lat, lon, origin.alt_amsl_m + z
 
 
 def geodetic_to_world(lat_deg: float, lon_deg: float, alt_amsl_m: float, origin: GeoOrigin) -> tuple[float, float, float]:
     """Inverse of `world_to_geodetic`."""
-    x = math.radians(lat_deg - origin.lat_deg) * EARTH_RADIUS_M
-    y = -math.radians(lon_deg - origin.lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(origin.lat_deg))
-    return x, y, alt_amsl_m - origin.alt_amsl_m
+    east, north = geodesy.enu_from_geodetic([lat_deg], [lon_deg], origin.lat_deg, origin.lon_deg)[0]
+    return float(north), float(-east), alt_amsl_m - origin.alt_amsl_m
 
 
 def compass_to_world_xy(azimuth_deg: float) -> np.ndarray:

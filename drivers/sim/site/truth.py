@@ -35,7 +35,8 @@ DETECTABLE_MAX_VIEW_ANGLE_DEG = 60.0
 """... seen at most this far off its normal, counts as detectable (a detector must find it)."""
 
 FRAMES = {
-    "world": "x true north, y west, z up (NWU; the pipeline's {W} is east-north-up: E = -y, N = x); metres; "
+    "world": "the simulator's world frame: x true north, y west, z up (NWU; not the pipeline's east-north-up "
+             "map frame: E = -y, N = x); metres; "
              "origin at the site centre at nominal ground level",
     "machine": "x forward, y left, z up; metres; origin at the centre of the machine's footprint on the ground",
     "attitude": "R_world_machine = Rz(yaw) Ry(pitch) Rx(roll); angles in degrees; yaw about world z from north "
@@ -158,7 +159,8 @@ def build_truth(site: "Site") -> dict:
                           "compass reads a further mag_disturbance_deg; a yaw from the magnetometer is the true "
                           "yaw plus both"},
         "geodetic_origin": {"lat_deg": sc.origin.lat_deg, "lon_deg": sc.origin.lon_deg,
-                            "alt_amsl_m": sc.origin.alt_amsl_m, "earth_radius_m": 6371000.0},
+                            "alt_amsl_m": sc.origin.alt_amsl_m,
+                            "plane": "WGS 84 azimuthal equidistant centred here (slopemap.core.geodesy)"},
         "terrain": {
             "function": site.terrain.describe(),
             "grid": {"file": TERRAIN_GRID_FILE, "x0_m": -ex / 2, "y0_m": -ey / 2, "cell_m": TERRAIN_GRID_CELL_M,
