@@ -84,7 +84,10 @@ def _process_parser() -> argparse.ArgumentParser:
     ap.add_argument("--images", help="folder of photos (instead of a flight record)")
     ap.add_argument("--markers", help="marker layout TOML (overrides the record's); without one the map is "
                     "scaled and levelled from the photos' GPS and marked degraded")
-    ap.add_argument("--attitude", help="machine ROLL,PITCH,YAW in degrees, R = Rz(yaw) Ry(pitch) Rx(roll)")
+    ap.add_argument("--attitude", help="machine ROLL,PITCH,YAW in degrees: roll about its forward x, pitch about its "
+                    "left y, yaw counter-clockwise from the map's y axis; machine → map is Rz(90° + yaw) Ry(pitch) "
+                    "Rx(roll) in the east-north-up map. The yaw is not taken as a heading from north: the photos' "
+                    "GPS gives the map its north, else the map is drawn without one")
     ap.add_argument("--camera", help="camera file (TOML/JSON: width, height and one of opencv = {fx, fy, cx, cy, "
                     "k1, k2, p1, p2}, model + params, focal_px, or focal_length_mm + sensor_width_mm); else the "
                     "photos' EXIF/XMP focal length")

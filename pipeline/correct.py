@@ -758,8 +758,9 @@ class HeadingFit:
                 "photos": self.used, "spread_m": self.spread_m}
 
 
-def _rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray]:
-    """(angle rad, offset): the least-squares ``b ≈ R(angle) a + offset`` (2D Kabsch: one atan2)."""
+def rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray]:
+    """(angle rad, offset): the least-squares ``b ≈ R(angle) a + offset`` (2D Kabsch: one atan2). The one
+    2D rotation fit: `fit_heading` and the georeference's check (`products.georeference`) use it."""
     am, bm = a.mean(axis=0), b.mean(axis=0)
     p, q = a - am, b - bm
     ang = math.atan2(float(np.sum(p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0])), float(np.sum(p * q)))
@@ -789,13 +790,13 @@ def fit_heading(map_xy, gps_xy, *, threshold_m: float = 2.0, iterations: int = 3
         raise ValueError(f"only {len(a)} photos with both a map position and GPS (at least {min_points} needed)")
     keep = np.ones(len(a), dtype=bool)
     for _ in range(max(1, iterations)):
-        ang, off = _rigid_2d(a[keep], b[keep])
+        ang, off = rigid_2d(a[keep], b[keep])
         r = np.linalg.norm(b - _turn(a, ang) - off, axis=1)
         med = float(np.median(r[keep]))
         keep = r <= max(threshold_m, med + 3.0 * 1.4826 * float(np.median(np.abs(r[keep] - med))))
         if keep.sum() < min_points:
             raise ValueError(f"only {int(keep.sum())} photos agree with their GPS positions (at least {min_points})")
-    ang, off = _rigid_2d(a[keep], b[keep])
+    ang, off = rigid_2d(a[keep], b[keep])
     res = b[keep] - _turn(a[keep], ang) - off
     n = int(keep.sum())
     rho = float(np.sqrt(np.mean(np.sum((a[keep] - a[keep].mean(axis=0)) ** 2, axis=1))))
@@ -840,6 +841,9 @@ class North:
     declination_deg: float | None = None
     heading: HeadingFit | None = None
     note: str = ""
+    map_from_gps: bool = False
+    """True on a GPS-only map (`correction.run_gps`): {W} is the photos' own local east-north-up frame around
+    their mean fix, so its origin is that fix (no offset to estimate) and no machine yaw is in it."""
 
     @property
     def true(self) -> bool:
@@ -891,7 +895,7 @@ def decide_north(yaw_deg: float, yaw_reference: str, declination: float | None,
                      "magnetometer yaw corrected by the World Magnetic Model's declination; the machine's own "
                      "magnetic disturbance is unmeasured: several degrees")
     if mag is not None:
-        return North("magnetic north", "magnetometer", None, start, mag, None, None,
+        return North("magnetic north", "magnetometer", MACHINE_DISTURBANCE_SIGMA_DEG, start, mag, None, None,
                      "the site's position is unknown (no GPS), so no declination: north is magnetic")
     if yaw_reference == "given":
         return North("given (by hand)", "given", None, start)

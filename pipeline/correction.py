@@ -35,7 +35,7 @@ from .markers import MarkersResult
 from .source import FlightInput
 from .stages import StageRunner
 
-__all__ = ["CorrectionResult", "run", "run_gps"]
+__all__ = ["CorrectionResult", "north_warnings", "run", "run_gps"]
 
 GPS_SIGMA_FLOOR_M = {"relative_altitude": (0.5, 0.1), "gps_altitude": (0.5, 1.0)}
 """Least per-axis noise (horizontal, vertical) assumed between photos for the expected errors of a GPS
@@ -64,7 +64,8 @@ class CorrectionResult:
 
     @property
     def warnings(self) -> list[str]:
-        return list(getattr(self.fit, "warnings", ())) + self.focal_check.warnings
+        north = north_warnings(self.north) if self.north is not None else []
+        return list(getattr(self.fit, "warnings", ())) + self.focal_check.warnings + north
 
     def correction_json(self) -> dict:
         return {"method": self.method, "M": self.M.tolist(), "formula": "x_W = M (s R x_O + t)",
@@ -182,7 +183,24 @@ def _gps_north(fit: GpsFit, names: list[str], centres: np.ndarray, priors: np.nd
     except ValueError:
         h, sigma = None, None
     return North("true north (GPS)", "gps", sigma, float("nan"), None, None, h,
-                 "the map is fitted to the photos' GPS positions (no markers)")
+                 "the map is fitted to the photos' GPS positions (no markers)", map_from_gps=True)
+
+
+def north_warnings(north: North) -> list[str]:
+    """The warning the map's north needs, in words of what was used: only when it came from the compass.
+
+    Decided here, after the north is known, not where the IMU is read: a compass yaw the GPS then
+    replaced biases nothing."""
+    sigma = f"±{north.sigma_deg:.0f}°" if north.sigma_deg is not None else "degrees"
+    if north.source == "magnetometer":
+        return [f"the map's north is magnetic north from the machine's compass (no GPS position, so no "
+                f"declination), uncertain by {sigma}: steel and motors nearby bias a compass by degrees (slope "
+                "and scale do not depend on it)"]
+    if north.source == "magnetometer+declination":
+        return [f"the map's north is the machine's compass corrected by the declination, uncertain by {sigma}: "
+                "the machine's own magnetic disturbance is unmeasured (too few photos with GPS to fit the "
+                "heading; slope and scale do not depend on it)"]
+    return []
 
 
 def _centres_and_priors(flight: FlightInput, rec) -> tuple[list[str], np.ndarray, np.ndarray]:

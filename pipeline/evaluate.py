@@ -30,7 +30,7 @@ from .multiview import triangulate_robust
 from .products import load_dem, read_ply
 from .report import read_report, write_report
 
-__all__ = ["evaluate", "format_table", "truth_to_w"]
+__all__ = ["attitude_used", "evaluate", "format_table", "north_error", "truth_to_w"]
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -174,9 +174,9 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
     if truth.get("slope_region"):
         ev["region_slope"] = _region_slope(dem, truth, to_w)
     ev["attitude"] = {"true": {"roll_deg": m["roll_deg"], "pitch_deg": m["pitch_deg"], "yaw_deg": m["yaw_deg"]},
-                      "used": {k: att[k] for k in ("roll_deg", "pitch_deg", "yaw_deg")},
+                      "used": attitude_used(att),
                       "tilt_error_deg": _tilt_between(att["roll_deg"], att["pitch_deg"], m["roll_deg"], m["pitch_deg"])}
-    ev["north"] = _north_error(att, truth)
+    ev["north"] = north_error(att, truth)
     ev.update(_point_errors(out, truth_path, truth, to_world))
     ev["cameras"] = _camera_alignment(rec, truth, to_w)
     ev["scale"] = (report.scale or {}).get("scale")
@@ -187,17 +187,32 @@ def evaluate(out_dir, truth_path, *, write: bool = True) -> dict:
     return ev
 
 
-def _north_error(att: dict, truth: dict) -> dict:
-    """The map's north against true north: the yaw the map holds the machine at less its true yaw (both
-    counter-clockwise from north), where the map claims true north; the compass error it measured."""
+def attitude_used(att: dict) -> dict:
+    """The attitude the map was built with: roll, pitch, and the yaw from the map's north (``yaw_map_deg``,
+    what M holds; the IMU's own yaw from magnetic north beside it), and which north that is."""
+    yaw_map = att.get("yaw_map_deg")
+    return {"roll_deg": att["roll_deg"], "pitch_deg": att["pitch_deg"],
+            "yaw_deg": yaw_map if yaw_map is not None else att.get("yaw_deg"),
+            "yaw_imu_deg": att.get("yaw_deg"), "north": att.get("north_source")}
+
+
+def north_error(att: dict, truth: dict) -> dict:
+    """The map's north against true north: the yaw the map holds the machine at (from its own y axis,
+    ``yaw_map_deg``) less its true yaw from true north (both counter-clockwise), whatever north the map
+    claims (a magnetic-north map is off by the declination and the disturbance); with the north used,
+    its claimed 1σ, the GPS heading fit's figures where it gave the north, and the compass error it measured."""
     m, n = truth["machine"], truth.get("north") or {}
     true_dist = float(n.get("declination_deg", 0.0)) + float(n.get("mag_disturbance_deg", 0.0))
-    out = {"source": att.get("north_source"), "claimed_sigma_deg": att.get("north_sigma_deg"),
+    out = {"used": att.get("north_source"), "source": att.get("north_source"),
+           "claimed_sigma_deg": att.get("north_sigma_deg"), "gps_heading_fit": att.get("gps_heading_fit"),
            "true_declination_deg": n.get("declination_deg"), "true_mag_disturbance_deg": n.get("mag_disturbance_deg"),
            "map_north_error_deg": None, "measured_disturbance_deg": att.get("magnetic_disturbance_deg"),
            "true_compass_error_deg": true_dist}
-    if att.get("yaw_true_deg") is not None:
-        out["map_north_error_deg"] = (float(att["yaw_true_deg"]) - float(m["yaw_deg"]) + 180.0) % 360.0 - 180.0
+    yaw = att.get("yaw_map_deg")
+    if yaw is None:
+        yaw = att.get("yaw_true_deg")
+    if yaw is not None and math.isfinite(float(yaw)):
+        out["map_north_error_deg"] = (float(yaw) - float(m["yaw_deg"]) + 180.0) % 360.0 - 180.0
     return out
 
 
@@ -298,11 +313,7 @@ def format_table(ev: dict) -> str:
         hr = "" if c.get("height_ratio") is None else f", height ratio {c['height_ratio']:.4f}"
         lines.append(f"camera centres vs truth: RMSE {c['rmse_m']:.3f} m; the map's own scale error "
                      f"{c['scale_error_pct']:+.3f} %, tilt {c['tilt_error_deg']:.3f}°{hr}")
-    n = ev.get("north") or {}
-    if n.get("map_north_error_deg") is not None:
-        lines.append(f"map north vs true north: {n['map_north_error_deg']:+.3f}° ({n.get('source')}); compass "
-                     f"error measured {n.get('measured_disturbance_deg') or 0:+.2f}°, true disturbance "
-                     f"{n.get('true_mag_disturbance_deg') or 0:+.2f}°")
+    lines += _north_lines(ev.get("north") or {})
     a = ev.get("attitude")
     if a:
         lines.append(f"machine tilt error (IMU estimate vs truth): {a['tilt_error_deg']:.3f}°")
@@ -310,3 +321,19 @@ def format_table(ev: dict) -> str:
         lines.append(f"point RMS vs true terrain: {ev['point_rms_m']:.4f} m over {ev['points_compared']} points "
                      f"(median |dz| {ev['point_median_abs_m']:.4f} m, bias {ev['point_bias_m']:+.4f} m)")
     return "\n".join(lines)
+
+
+def _north_lines(n: dict) -> list[str]:
+    """The summary's north: what was used (with its claimed 1σ) and how far the map's north is off true north."""
+    if not n:
+        return []
+    sig = n.get("claimed_sigma_deg")
+    lines = [f"north used: {n.get('used') or n.get('source') or 'unknown'}"
+             + (f" (claimed ±{sig:.2f}°)" if isinstance(sig, (int, float)) else "")]
+    if n.get("map_north_error_deg") is not None:
+        measured = n.get("measured_disturbance_deg")
+        lines.append(f"map north vs true north: {n['map_north_error_deg']:+.3f}°; true compass error "
+                     f"{n.get('true_compass_error_deg') or 0:+.2f}° (declination {n.get('true_declination_deg') or 0:+.2f}°, "
+                     f"disturbance {n.get('true_mag_disturbance_deg') or 0:+.2f}°)"
+                     + ("" if measured is None else f", disturbance measured {measured:+.2f}°"))
+    return lines

@@ -26,6 +26,7 @@ from . import gis
 from . import scene
 from . import terrain as T
 from .errors import InputError
+from . import correct
 from .correct import North
 from .source import FlightInput, geodetic_from_enu
 from .pictures import pictures, png_bytes
@@ -140,9 +141,12 @@ def map_frame(method: str, flight: FlightInput, north: North | None = None) -> d
 
     {W} is east-north-up; `north` (`correction`'s `North`) says what its y axis is: true north from
     the photos' GPS, true north from the magnetometer and the declination, magnetic north, or the
-    machine's heading. Marker-corrected heights are above the machine origin; GPS-only
-    (`correction.run_gps`) ones above `FlightInput.height_datum` (the take-off point, or the GPS
-    altitude datum), the horizontal origin at the photos' mean fix.
+    machine's heading. A yaw given by hand (``--attitude``) is taken from the map's y axis, which is not
+    known to be north (nothing says the user measured it against north): such a map is not north-up
+    (no north arrow, no georeference) unless the photos' GPS gave it its north. Marker-corrected
+    heights are above the machine origin; GPS-only (`correction.run_gps`) ones above
+    `FlightInput.height_datum` (the take-off point, or the GPS altitude datum), the horizontal origin
+    at the photos' mean fix (`georeference` puts it there exactly).
     """
     if method == "gps":
         label = north.label if north is not None else "true north (GPS)"
@@ -153,8 +157,10 @@ def map_frame(method: str, flight: FlightInput, north: North | None = None) -> d
         label = "magnetic north" if flight.attitude.yaw_reference == "north" else "machine heading"
     else:
         label = north.label
-    return {"north_up": label != "machine heading", "north": label, "height": "height above the machine origin",
-            "W": f"x east, y north ({label}), z up against gravity; origin at the machine frame's origin"}
+    up = label not in ("machine heading", "given (by hand)")
+    axes = f"y north ({label})" if up else f"y along the {label} yaw's zero, not known to be north"
+    return {"north_up": up, "north": label, "height": "height above the machine origin",
+            "W": f"x east, {axes}, z up against gravity; origin at the machine frame's origin"}
 
 
 def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | None = None,
@@ -165,9 +171,13 @@ def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | N
     reads: ``origin_lat_deg``/``origin_lon_deg`` (WGS 84 position of {W}'s (0, 0)), ``origin_height_m``
     (height of {W}'s z = 0 in ``vertical_reference``), ``north`` and ``north_sigma_deg``; kept for older
     readers: ``lat_deg``/``lon_deg`` (the photos' mean fix), ``dx_m``/``dy_m`` (a {W} point (x, y) lies at
-    local east/north (x + dx, y + dy) around that mean fix).
-    ``heading_vs_gps_deg`` is the turn still left between the map and the GPS (≈ 0 once the map's
-    north comes from the GPS; the compass's error when it does not)."""
+    local east/north (x + dx, y + dy) around that mean fix, `core.geodesy`'s plane).
+    The origin: the median GPS − centre offset on a marker-corrected map; the mean fix itself on a GPS-only
+    one, whose {W} is by construction the photos' local frame around it (`North.map_from_gps`).
+    North's accuracy: where north comes from the GPS fit, that fit's own figures (``north_fit``: its 1σ,
+    residual RMS, photos, spread) and ``heading_vs_gps_deg`` None (the map was turned onto the GPS, so the
+    turn left is zero by construction); otherwise ``heading_vs_gps_deg`` is the turn still left between
+    the map and the GPS, the compass's error as the photos' GPS sees it."""
     if not north_up or not flight.has_gps:
         return None
     pairs = _centres_with_gps(flight, rec)
@@ -176,21 +186,29 @@ def georeference(flight: FlightInput, rec, north_up: bool, height_datum: str | N
     cw = np.array([a for a, _ in pairs])
     pg = np.array([b for _, b in pairs])
     d = pg[:, :2] - cw[:, :2]
-    off = np.median(d, axis=0)
+    off = np.zeros(2) if north is not None and north.map_from_gps else np.median(d, axis=0)
     lat0, lon0, _alt0 = flight.geo_origin()
     olat, olon = geodetic_from_enu(float(off[0]), float(off[1]), lat0, lon0)
-    a = cw[:, :2] - cw[:, :2].mean(axis=0)
-    b = pg[:, :2] - pg[:, :2].mean(axis=0)
-    ang = math.degrees(math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b))))
     geo = {"origin_lat_deg": olat, "origin_lon_deg": olon, **_vertical(flight, cw, pg, height_datum),
            "north": north.label if north is not None else "true north (GPS)",
            "north_sigma_deg": north.sigma_deg if north is not None else None,
            "lat_deg": lat0, "lon_deg": lon0, "dx_m": float(off[0]), "dy_m": float(off[1]),
-           "heading_vs_gps_deg": ang, "frame": "W east-north-up",
+           **_north_check(north, cw, pg), "frame": "W east-north-up",
            "gps_residual_rms_m": float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))}
     if height_datum:
         geo["height_datum"] = height_datum
     return geo
+
+
+def _north_check(north: North | None, cw: np.ndarray, pg: np.ndarray) -> dict:
+    """``north_fit`` (the GPS heading fit's figures) where north came from it, else ``heading_vs_gps_deg``:
+    the turn (`correct.rigid_2d`) still left between the map's camera centres and their GPS positions."""
+    if north is not None and north.source == "gps":
+        fit = north.heading.to_json_dict() if north.heading is not None else {}
+        return {"heading_vs_gps_deg": None,
+                "north_fit": {k: fit.get(k) for k in ("sigma_deg", "residual_rms_m", "photos", "inliers", "spread_m")}}
+    ang, _ = correct.rigid_2d(cw[:, :2], pg[:, :2])
+    return {"heading_vs_gps_deg": math.degrees(ang)}
 
 
 def _centres_with_gps(flight: FlightInput, rec) -> list[tuple[np.ndarray, np.ndarray]]:

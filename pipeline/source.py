@@ -48,6 +48,7 @@ from ..core.rotations import roll_pitch_from_gravity
 from ..core.stillness import StillnessCriteria, gravity_angles, still_samples, still_windows
 from ..drivers.imu.attitude import AttitudeEstimator
 from ..drivers.imu.sample import ImuSample
+from .correct import MACHINE_DISTURBANCE_SIGMA_DEG
 from .errors import AttitudeError, InputError
 from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layout
 
@@ -60,6 +61,8 @@ __all__ = ["AttitudeInput", "CameraPrior", "FlightInput", "ImageRecord", "attitu
 # GPS → {W} metres: the WGS 84 ellipsoid's local plane, the one the GIS products declare (`core.geodesy`).
 enu_from_geodetic = geodesy.enu_from_geodetic
 geodetic_from_enu = geodesy.geodetic_from_enu
+MAGNETIC_YAW_SIGMA_DEG = MACHINE_DISTURBANCE_SIGMA_DEG
+"""1σ of a compass yaw on the machine (steel and motors nearby): the correction's own figure."""
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
 
@@ -471,9 +474,7 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
     if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
         yaw = _magnetic_yaw(acc, gyr, mag, best["_a"], best["_b"], rate, criteria)
         yaw_ref = "north"
-        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
-        warnings.append("yaw from the magnetometer (AHRS), against magnetic north; steel and motors nearby bias "
-                        "it by degrees (slope and scale do not depend on it)")
+        yaw_std = MAGNETIC_YAW_SIGMA_DEG  # the map's north decides whether it matters (`correction.north_warnings`)
     for s in segments:
         s.pop("_a", None)
         s.pop("_b", None)
@@ -823,7 +824,7 @@ def attitude_from_recorded(recorded: list[tuple[int, dict]], photo_times) -> Att
     sem = lambda s: float(s) / math.sqrt(max(1.0, n / 10.0)) if s is not None else None  # noqa: E731
     yaws = [float(d["yaw_deg"]) for d in still]
     return AttitudeInput(float(g["roll_deg"]), float(g["pitch_deg"]), _circular_mean_deg(yaws),
-                         sem(g.get("roll_std_deg")), sem(g.get("pitch_std_deg")), 2.0, "north", "recorded",
+                         sem(g.get("roll_std_deg")), sem(g.get("pitch_std_deg")), MAGNETIC_YAW_SIGMA_DEG, "north", "recorded",
                          float(g.get("window_s", 0.0)), n, moved, tuple(warnings))
 
 
