@@ -360,7 +360,10 @@ def test_the_map_north_is_true_north_from_the_gps_despite_the_compass(processed,
     assert 0 < att["north_sigma_deg"] < 3.0 and geo["north_sigma_deg"] == att["north_sigma_deg"]
     assert att["declination_deg"] == pytest.approx(truth["north"]["declination_deg"], abs=0.1)
     assert att["magnetic_disturbance_deg"] == pytest.approx(5.0, abs=1.0)
-    assert abs(geo["heading_vs_gps_deg"]) < 0.5
+    # North from the GPS fit: its own figures are the north's accuracy (the turn left would be 0 by construction).
+    assert geo["heading_vs_gps_deg"] is None
+    assert geo["north_fit"]["sigma_deg"] == att["north_sigma_deg"] and geo["north_fit"]["photos"] >= 3
+    assert not [w for w in r["warnings"] if "magnet" in w], r["warnings"]
     # {W}'s origin (the machine's reference point) on the Earth: the truth's machine position.
     o = truth["geodetic_origin"]
     m = truth["machine"]["position"]

@@ -10,7 +10,6 @@ photos, no layout in the record.
 from __future__ import annotations
 
 import json
-import math
 import zlib
 from pathlib import Path
 
@@ -18,21 +17,9 @@ import numpy as np
 
 from slopemap.core import flight_record as fr
 from slopemap.core.flight_record import FlightRecordWriter
-from slopemap.core.rotations import euler_to_matrix
+from slopemap.core.rotations import euler_to_matrix, matrix_to_quaternion
 
 T0_NS = 1_800_000_000_000_000_000
-
-
-def matrix_to_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    r = np.asarray(r, float)
-    w = math.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
-    x = math.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
-    y = math.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
-    z = math.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
-    x = math.copysign(x, r[2, 1] - r[1, 2])
-    y = math.copysign(y, r[0, 2] - r[2, 0])
-    z = math.copysign(z, r[1, 0] - r[0, 1])
-    return w, x, y, z
 
 
 def write_sim_flight_record(site, site_dir: Path, path: Path, *, photos: list[str] | None = None,
