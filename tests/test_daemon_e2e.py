@@ -1,6 +1,7 @@
 """The real daemon (`slopemap run` in its own process) recording the simulated IMU on a real pty."""
 
 import base64
+import math
 import socket
 import subprocess
 import sys
@@ -53,6 +54,7 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     assert att and "gravity" in att[-1][1]
     g = att[-1][1]["gravity"]
     assert abs(g["roll_deg"] - 3) < 0.05 and abs(g["pitch_deg"] + 7) < 0.05, g
+    _assert_machine_tf_is_east_north_up(files, att[-1][1])
     with open(files[0], "rb") as f:
         reader = make_reader(f)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -61,6 +63,21 @@ def test_run_records_every_frame_and_finishes_on_sigterm(tmp_path):
     assert "mcap" in meta["versions"]
     assert schemas["foxglove.FrameTransform"] == "protobuf"
     assert all(enc in ("jsonschema", "protobuf") for enc in schemas.values())
+
+
+def _assert_machine_tf_is_east_north_up(files, attitude: dict) -> None:
+    """/tf world → machine is the AHRS attitude in the east-north-up `world` the UAV frames use: the machine's
+    forward axis 90° + the AHRS yaw (counter-clockwise from magnetic north) from world x, its up axis up."""
+    from harness import foxglove as fx
+
+    tree = {}
+    for f in files:
+        tree.update(fx.parents(fx.read_decoded(f, topics=["/tf"])))
+    R, _ = fx.pose_in("machine", tree)
+    heading = math.degrees(math.atan2(R[1, 0], R[0, 0]))
+    want = 90.0 + float(attitude["yaw_deg"])
+    assert abs((heading - want + 180.0) % 360.0 - 180.0) < 2.0, (heading, want)
+    assert R[2, 2] > 0.98
 
 
 def test_sigkill_loses_at_most_about_a_second(tmp_path):

@@ -38,7 +38,7 @@ def test_the_daemon_writes_world_to_machine_through_the_enu_conversion():
     from slopemap.daemon import service
 
     src = inspect.getsource(service)
-    assert "machine_in_world(att.quaternion)" in src
+    assert "machine_in_world(att.quaternion)" in src  # the recorded tree: tests/test_daemon_e2e.py
 
 
 @pytest.mark.parametrize("seed", range(6))
