@@ -158,7 +158,10 @@ def map_frame(method: str, flight: FlightInput, north: North | None = None) -> d
     else:
         label = north.label
     up = label not in ("machine heading", "given (by hand)")
-    axes = f"y north ({label})" if up else f"y along the {label} yaw's zero, not known to be north"
+    # The words say "heading" exactly when the map is not north-up: the report's pictures read them so.
+    axes = f"y north ({label})" if up else ("y along the machine's heading" if label == "machine heading" else
+                                            "y along the heading the yaw given by hand is counted from (not known "
+                                            "to be north)")
     return {"north_up": up, "north": label, "height": "height above the machine origin",
             "W": f"x east, {axes}, z up against gravity; origin at the machine frame's origin"}
 

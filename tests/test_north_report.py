@@ -84,6 +84,13 @@ def test_a_yaw_given_by_hand_without_gps_is_not_drawn_as_north():
     frame = products.map_frame("markers", flight, north)
     assert frame["north_up"] is False and frame["north"] == "given (by hand)"
     assert "not known to be north" in frame["W"]
+    from slopemap.pipeline.report_figures import north_up
+
+    assert north_up({"frames": {"W": frame["W"]}}) is False  # the report's pictures: no north arrow
+    for n in (correct.decide_north(40.0, "north", None, None), correct.decide_north(40.0, "north", -7.9, None)):
+        assert north_up({"frames": {"W": products.map_frame("markers", flight, n)["W"]}}) is True
+    assert north_up({"frames": {"W": products.map_frame("markers", flight, correct.decide_north(
+        0.0, "machine", None, None))["W"]}}) is False
     assert products.georeference(flight, None, frame["north_up"], "x", north) is None
 
 
