@@ -42,11 +42,13 @@ from pathlib import Path
 import numpy as np
 
 from ..core import flight_record as fr
+from ..core import geodesy
 from ..core.images import DEFAULT_MAX_PIXELS, ImageCheckError, image_problem, image_size
 from ..core.rotations import roll_pitch_from_gravity
 from ..core.stillness import StillnessCriteria, gravity_angles, still_samples, still_windows
 from ..drivers.imu.attitude import AttitudeEstimator
 from ..drivers.imu.sample import ImuSample
+from .correct import MACHINE_DISTURBANCE_SIGMA_DEG
 from .errors import AttitudeError, InputError
 from .markers_layout import MarkerLayout, load_marker_layout, parse_marker_layout
 
@@ -56,27 +58,11 @@ __all__ = ["AttitudeInput", "CameraPrior", "FlightInput", "ImageRecord", "attitu
            "check_jpeg", "enu_from_geodetic", "from_image_folder", "geodetic_from_enu", "load_camera_file",
            "read_flight_record"]
 
-EARTH_RADIUS_M = 6_371_000.0
-"""The same sphere the simulated UAV and site use; for a few hundred metres any radius near it is exact enough."""
-
-
-def enu_from_geodetic(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float) -> np.ndarray:
-    """(N, 2) local east, north [m] of WGS 84 positions around (lat0, lon0): the tangent plane on a sphere.
-
-    Equirectangular on `EARTH_RADIUS_M`: within 1 km of the origin it is off by < 1e-4 of the distance
-    (the sphere against the ellipsoid's radii) — millimetres over a site, far below GNSS noise, so no
-    projection library is needed for the local frame (the rasters' CRS is another matter)."""
-    lat, lon = np.asarray(lat_deg, float), np.asarray(lon_deg, float)
-    e = np.radians(lon - lon0_deg) * EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))
-    n = np.radians(lat - lat0_deg) * EARTH_RADIUS_M
-    return np.column_stack([np.ravel(e), np.ravel(n)])
-
-
-def geodetic_from_enu(east_m: float, north_m: float, lat0_deg: float, lon0_deg: float) -> tuple[float, float]:
-    """(lat, lon) degrees of a local east/north offset from (lat0, lon0): the inverse of `enu_from_geodetic`."""
-    lat = lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
-    lon = lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0_deg))))
-    return lat, lon
+# GPS → {W} metres: the WGS 84 ellipsoid's local plane, the one the GIS products declare (`core.geodesy`).
+enu_from_geodetic = geodesy.enu_from_geodetic
+geodetic_from_enu = geodesy.geodetic_from_enu
+MAGNETIC_YAW_SIGMA_DEG = MACHINE_DISTURBANCE_SIGMA_DEG
+"""1σ of a compass yaw on the machine (steel and motors nearby): the correction's own figure."""
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
 
@@ -488,9 +474,7 @@ def attitude_from_imu(t_ns: np.ndarray, accel_g: np.ndarray, gyro_dps: np.ndarra
     if mag is not None and np.isfinite(mag[best["_a"]:best["_b"]]).all():
         yaw = _magnetic_yaw(acc, gyr, mag, best["_a"], best["_b"], rate, criteria)
         yaw_ref = "north"
-        yaw_std = 2.0  # magnetic heading near steel machinery: a few degrees at best
-        warnings.append("yaw from the magnetometer (AHRS), against magnetic north; steel and motors nearby bias "
-                        "it by degrees (slope and scale do not depend on it)")
+        yaw_std = MAGNETIC_YAW_SIGMA_DEG  # the map's north decides whether it matters (`correction.north_warnings`)
     for s in segments:
         s.pop("_a", None)
         s.pop("_b", None)
@@ -840,7 +824,7 @@ def attitude_from_recorded(recorded: list[tuple[int, dict]], photo_times) -> Att
     sem = lambda s: float(s) / math.sqrt(max(1.0, n / 10.0)) if s is not None else None  # noqa: E731
     yaws = [float(d["yaw_deg"]) for d in still]
     return AttitudeInput(float(g["roll_deg"]), float(g["pitch_deg"]), _circular_mean_deg(yaws),
-                         sem(g.get("roll_std_deg")), sem(g.get("pitch_std_deg")), 2.0, "north", "recorded",
+                         sem(g.get("roll_std_deg")), sem(g.get("pitch_std_deg")), MAGNETIC_YAW_SIGMA_DEG, "north", "recorded",
                          float(g.get("window_s", 0.0)), n, moved, tuple(warnings))
 
 
