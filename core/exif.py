@@ -21,13 +21,15 @@ from __future__ import annotations
 import io
 import logging
 import math
+import re
 import struct
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta, timezone
 from fractions import Fraction
 from pathlib import Path
 
-__all__ = ["GpsTag", "PhotoMeta", "gps_exif_segment", "jpeg_size", "parse_jpeg_gps", "parse_photo_meta",
+__all__ = ["GpsTag", "PhotoMeta", "PhotoTime", "photo_time", "read_photo_time", "gps_exif_segment", "jpeg_size", "parse_jpeg_gps", "parse_photo_meta",
            "read_gps", "read_photo_meta", "with_gps_exif"]
 
 _GPS_IFD_POINTER = 0x8825
@@ -68,6 +70,8 @@ class PhotoMeta:
     gps: GpsTag | None = None
     xmp: dict[str, str] = field(default_factory=dict)
     """The ``drone-dji:`` XMP fields, by local name (``RelativeAltitude`` → ``"+39.80"``)."""
+    time: "PhotoTime | None" = None
+    """When the photo was taken (`photo_time`), None where the photo does not say."""
 
     def xmp_float(self, key: str) -> float | None:
         try:
@@ -169,6 +173,92 @@ def _focal_plane(tags: dict) -> float | None:
     return res / _UNIT_MM[int(unit)]
 
 
+@dataclass(frozen=True)
+class PhotoTime:
+    """When a photo was taken, and how far that can be trusted.
+
+    `ns`: nanoseconds since the Unix epoch in UTC when `zone_known`; otherwise the camera clock's
+    reading taken as if it were UTC (a camera clock without an offset is local time of a zone the
+    photo does not name: hours off UTC, right to the day for the magnetic model)."""
+
+    ns: int
+    zone_known: bool
+    source: str
+    """Where the time came from, in words ("the photos' GPS date and time (UTC)", …)."""
+
+
+_EXIF_TIME = "%Y:%m:%d %H:%M:%S"
+
+
+def _clock(text: str | None, subsec: str | None = None) -> datetime | None:
+    """An EXIF "YYYY:MM:DD HH:MM:SS" (plus SubSecTime digits) as a naive datetime; None when blank or invalid."""
+    try:
+        t = datetime.strptime((text or "").strip()[:19], _EXIF_TIME)
+    except ValueError:
+        return None  # "0000:00:00 00:00:00" and blanks: a camera whose clock was never set
+    digits = "".join(c for c in (subsec or "") if c.isdigit())[:6]
+    return t + timedelta(microseconds=int(digits.ljust(6, "0"))) if digits else t
+
+
+def _offset(text: str | None) -> timezone | None:
+    """An EXIF OffsetTime ("+02:00", "-05:00") as a timezone; None when absent or not one."""
+    m = re.fullmatch(r"([+-])(\d\d):(\d\d)", (text or "").strip())
+    if not m or int(m.group(2)) > 14 or int(m.group(3)) >= 60:
+        return None
+    sign = 1 if m.group(1) == "+" else -1
+    return timezone(sign * timedelta(hours=int(m.group(2)), minutes=int(m.group(3))))
+
+
+def _gps_time(tags: dict) -> datetime | None:
+    """GPSDateStamp + GPSTimeStamp (UTC, from the satellites) as an aware datetime; None when incomplete."""
+    date, hms = _text(tags, "GPS GPSDate"), tags.get("GPS GPSTimeStamp")
+    try:
+        h, m, s = (float(v.num) / float(v.den) for v in hms.values[:3])
+        day = datetime.strptime((date or "").strip()[:10], "%Y:%m:%d")
+    except (AttributeError, TypeError, ValueError, ZeroDivisionError):
+        return None
+    if not (0 <= h < 24 and 0 <= m < 60 and 0 <= s < 61):
+        return None
+    return day.replace(tzinfo=timezone.utc) + timedelta(hours=h, minutes=m, seconds=s)
+
+
+def _ns(t: datetime) -> int:
+    """An aware datetime as integer nanoseconds since the epoch (no float rounding)."""
+    d = t - datetime(1970, 1, 1, tzinfo=timezone.utc)
+    return (d.days * 86400 + d.seconds) * 1_000_000_000 + d.microseconds * 1000
+
+
+def photo_time(tags: dict) -> PhotoTime | None:
+    """The photo's time from its EXIF tags (as `exifread` names them), best source first.
+
+    1. GPSDateStamp + GPSTimeStamp: UTC from the satellites. 2. DateTimeOriginal with OffsetTimeOriginal
+    (EXIF 2.31): the camera clock and its offset from UTC. 3. DateTimeOriginal (or DateTime) alone: the
+    camera clock in a zone the photo does not name (DJI's FC300S writes only this), `zone_known` False."""
+    gps = _gps_time(tags)
+    if gps is not None:
+        return PhotoTime(_ns(gps), True, "the photos' GPS date and time (UTC)")
+    for key, sub in (("EXIF DateTimeOriginal", "EXIF SubSecTimeOriginal"), ("Image DateTime", "EXIF SubSecTime")):
+        local = _clock(_text(tags, key), _text(tags, sub))
+        if local is None:
+            continue
+        name = key.split()[-1]
+        zone = _offset(_text(tags, "EXIF OffsetTimeOriginal") or _text(tags, "EXIF OffsetTime"))
+        if zone is not None:
+            return PhotoTime(_ns(local.replace(tzinfo=zone)), True,
+                             f"the photos' camera clock (EXIF {name} with its OffsetTimeOriginal)")
+        return PhotoTime(_ns(local.replace(tzinfo=timezone.utc)), False,
+                         f"the photos' camera clock (EXIF {name}); the photos do not record its time zone")
+    return None
+
+
+def read_photo_time(path: str | Path) -> PhotoTime | None:
+    """`photo_time` of a photo file; None when it has none or cannot be read."""
+    try:
+        return read_photo_meta(path).time
+    except OSError:
+        return None
+
+
 def parse_photo_meta(data: bytes) -> PhotoMeta:
     """EXIF and DJI XMP of a photo's first bytes; an empty `PhotoMeta` for anything unreadable."""
     try:
@@ -188,7 +278,14 @@ def parse_photo_meta(data: bytes) -> PhotoMeta:
     width = _ratio(tags["EXIF ExifImageWidth"]) if "EXIF ExifImageWidth" in tags else None
     return PhotoMeta(_text(tags, "Image Make"), _text(tags, "Image Model"), fmm if fmm and fmm > 0 else None,
                      f35 if f35 and f35 > 0 else None, _focal_plane(tags), int(width) if width else None,
-                     _gps(tags, rel), xmp)
+                     _gps(tags, rel), xmp, _safe_time(tags))
+
+
+def _safe_time(tags: dict) -> PhotoTime | None:
+    try:
+        return photo_time(tags)
+    except Exception:  # noqa: BLE001 - odd metadata means no time, never a failure
+        return None
 
 
 def exifread_tags(data: bytes) -> dict:

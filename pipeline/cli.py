@@ -92,6 +92,9 @@ def _process_parser() -> argparse.ArgumentParser:
     ap.add_argument("--conf", default="fast", help="preset: fast or accurate")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override one conf value, e.g. terrain.cell_m=0.5")
+    ap.add_argument("--site", help="with --images: the site's name, shown at the top of the report (a flight "
+                    "record carries the daemon's [site] name)")
+    ap.add_argument("--site-description", default="", help="a line about the site (bench, area), with --site")
     ap.add_argument("--out", required=True, help="output folder")
     return ap
 
@@ -169,6 +172,10 @@ def main_process(argv: list[str] | None = None) -> int:
         return 1
     if not (args.flight or args.images):
         ap.error("give a flight record or --images DIR")
+    if args.flight and (args.site or args.site_description):
+        print("failed: bad_input: --site is for --images: a flight record carries the daemon's [site] name",
+              file=sys.stderr)
+        return 1
     try:
         conf = get_conf(args.conf, _overrides(args.set))
         att = _attitude(args.attitude)
@@ -196,8 +203,19 @@ def _folder_input(args, att, conf):
     if args.markers and att is None:
         raise PipelineError("--images with --markers needs --attitude ROLL,PITCH,YAW (the machine's); "
                             "without --markers the map is scaled from the photos' GPS", code="bad_input")
-    return from_image_folder(args.images, args.markers, att, args.camera, climb_limit_deg=args.climb_limit,
-                             camera_model=conf["camera"]["model"], max_pixels=conf["input"]["max_pixels"])
+    flight = from_image_folder(args.images, args.markers, att, args.camera, climb_limit_deg=args.climb_limit,
+                               camera_model=conf["camera"]["model"], max_pixels=conf["input"]["max_pixels"])
+    if (site := _site(args)) is not None:
+        flight.metadata["site"] = site
+    return flight
+
+
+def _site(args) -> dict | None:
+    """``--site NAME [--site-description TEXT]`` as the flight's "site" metadata (None when not given)."""
+    if args.site_description and not args.site:
+        raise PipelineError("--site-description needs --site NAME", code="bad_input")
+    name = (args.site or "").strip()
+    return {"name": name, "description": args.site_description.strip()} if name else None
 
 
 def summary_text(r: dict) -> str:

@@ -194,22 +194,37 @@ Report = PipelineReport
 
 
 def flight_context(flight: FlightInput) -> dict:
-    """``input.site`` ({name, description}: the daemon's ``[site]``, from the record's "site" metadata) and
-    ``input.time`` ({start_ns, end_ns, source}: the record's flight times, else the photos'), where known."""
+    """``input.site`` ({name, description}: the daemon's ``[site]``, from the record's "site" metadata, or
+    ``process --site``) and ``input.time`` ({start_ns, end_ns, source, zone_known}: the record's flight
+    times, else the photos'), where known. ``zone_known`` False: the times are a camera clock's reading
+    in a time zone the photos do not name (`core.exif.PhotoTime`)."""
     meta = flight.metadata or {}
     out: dict = {}
     site = meta.get("site") or {}
     if site.get("name"):
         out["site"] = {"name": str(site["name"]), "description": str(site.get("description") or "")}
     rec = meta.get("flight") or {}
-    start, end, source = _int(rec.get("start_ns")), _int(rec.get("end_ns")), "the flight record"
+    start, end, source, known = _int(rec.get("start_ns")), _int(rec.get("end_ns")), "the flight record", True
     if start is None:
         times = [im.time_ns for im in flight.images if isinstance(im.time_ns, int) and im.time_ns > 0]
-        start, end, source = (min(times), max(times), "the photos") if times else (None, None, "")
+        start, end = (min(times), max(times)) if times else (None, None)
+        source, known = _photo_time_source(flight) if times else ("", True)
     if start is not None:
         out["time"] = {"start_ns": start, "end_ns": end if end is not None and end >= start else start,
-                       "source": source}
+                       "source": source, "zone_known": known}
     return out
+
+
+def _photo_time_source(flight: FlightInput) -> tuple[str, bool]:
+    """(where the photos' times came from, whether they are UTC): a folder's photos say it in their EXIF."""
+    if flight.source != "images":
+        return "the photos", True
+    from ..core.exif import read_photo_time
+
+    for im in flight.images:
+        if im.time_ns is not None and (t := read_photo_time(Path(flight.images_dir) / im.name)) is not None:
+            return t.source, t.zone_known
+    return "the photos", True
 
 
 def _int(v) -> int | None:

@@ -98,20 +98,33 @@ def _slug(s: str) -> str:
 
 
 def flight_time(r: dict) -> str:
-    """"2026-12-16 10:03–10:12 UTC (19:03–19:12 local time, Asia/Tokyo)", from ``input.time``."""
+    """"2026-12-16 10:03–10:12 UTC (19:03–19:12 local time, Asia/Tokyo)", from ``input.time``.
+
+    A camera clock with no time zone (``zone_known`` false) is shown as the clock's reading and said to
+    be one; the site's zone, where known, is named as what the clock was probably set to."""
     t = (r.get("input") or {}).get("time") or {}
     start, end = t.get("start_ns"), t.get("end_ns")
     if not isinstance(start, int):
         return "unknown (the flight record and the photos carry no time)"
     end = end if isinstance(end, int) and end >= start else start
     a, b = (datetime.fromtimestamp(x / 1e9, timezone.utc) for x in (start, end))
-    text = f"{a:%Y-%m-%d %H:%M}–{b:%H:%M} UTC"
     zone = local_zone(r)
+    src = f"; from {t['source']}" if t.get("source") else ""
+    if t.get("zone_known") is False:
+        guess = (f"; probably local time at the site ({zone.key}), which would be "
+                 f"{_as_utc(a, zone):%H:%M}–{_as_utc(b, zone):%H:%M} UTC" if zone is not None else "")
+        return (f"{a:%Y-%m-%d %H:%M}–{b:%H:%M} by the camera's clock, time zone not recorded{guess}{src}")
+    text = f"{a:%Y-%m-%d %H:%M}–{b:%H:%M} UTC"
     if zone is not None:
         la, lb = a.astimezone(zone), b.astimezone(zone)
         day = "" if la.date() == a.date() else f"{la:%Y-%m-%d} "
         text += f" ({day}{la:%H:%M}–{lb:%H:%M} local time, {zone.key})"
-    return text + (f"; from {t['source']}" if t.get("source") else "")
+    return text + src
+
+
+def _as_utc(clock: datetime, zone) -> datetime:
+    """A clock reading (held as if UTC) read as local time in `zone`, in UTC."""
+    return clock.replace(tzinfo=zone).astimezone(timezone.utc)
 
 
 def local_zone(r: dict):

@@ -921,15 +921,18 @@ def _refused_text(skipped: list[dict], show: int = 3) -> str:
 
 
 def _exif_record(path: Path, index: int) -> ImageRecord:
-    """GPS from EXIF (and DJI's XMP relative altitude) when the photo has it; else no prior."""
+    """GPS from EXIF (and DJI's XMP relative altitude) and the time taken, when the photo has them; else no prior.
+
+    The time (`core.exif.photo_time`) is UTC where the photo says so, else the camera clock's reading."""
     try:
-        from ..core.exif import read_gps
-        gps = read_gps(path)
+        from ..core.exif import read_photo_meta
+        meta = read_photo_meta(path)
     except Exception:  # noqa: BLE001 - EXIF is a bonus, never a reason to fail
-        gps = None
-    if gps is None:
         return ImageRecord(path.name, index)
-    lat, lon, alt, rel_alt = gps
+    t = meta.time.ns if meta.time is not None else None
+    if meta.gps is None:
+        return ImageRecord(path.name, index, t)
+    lat, lon, alt, rel_alt = meta.gps
     if alt is None:
         alt = rel_alt if rel_alt is not None else 0.0
-    return ImageRecord(path.name, index, None, lat, lon, alt, rel_alt)
+    return ImageRecord(path.name, index, t, lat, lon, alt, rel_alt)

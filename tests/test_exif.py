@@ -55,3 +55,103 @@ def test_jpeg_size_from_the_header():
     assert jpeg_size(data) == (80, 60)
     ok, png = cv2.imencode(".png", np.zeros((5, 7), np.uint8))
     assert jpeg_size(png.tobytes()) is None and jpeg_size(b"") is None
+
+
+def _timed_jpeg(original: str | None = None, offset: str | None = None, gps: tuple | None = None,
+                subsec: str | None = None, position: tuple | None = None) -> bytes:
+    """A JPEG whose EXIF (written by Pillow, an independent writer) holds the times a camera writes."""
+    import io
+
+    from PIL import Image
+
+    ex = Image.Exif()
+    ex[0x010F] = "TestCam"
+    exif_ifd = ex.get_ifd(0x8769)
+    if original:
+        exif_ifd[0x9003] = original                   # DateTimeOriginal
+    if offset:
+        exif_ifd[0x9011] = offset                     # OffsetTimeOriginal
+    if subsec:
+        exif_ifd[0x9291] = subsec                     # SubSecTimeOriginal
+    if gps or position:
+        lat, lon = position or (47.1, 8.5)
+        g = ex.get_ifd(0x8825)
+        g[0x0001], g[0x0002] = ("N" if lat >= 0 else "S"), (float(int(abs(lat))), 0.0, (abs(lat) % 1) * 3600)
+        g[0x0003], g[0x0004] = ("E" if lon >= 0 else "W"), (float(int(abs(lon))), 0.0, (abs(lon) % 1) * 3600)
+        g[0x0005], g[0x0006] = b"\x00", 200.0
+    if gps:
+        date, (h, m, s) = gps
+        g[0x0007], g[0x001D] = (float(h), float(m), float(s)), date   # GPSTimeStamp (UTC), GPSDateStamp
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(buf, format="JPEG", exif=ex)
+    return buf.getvalue()
+
+
+def _utc_ns(*ymdhms) -> int:
+    from datetime import datetime, timezone
+
+    return int(datetime(*ymdhms, tzinfo=timezone.utc).timestamp()) * 1_000_000_000
+
+
+def test_photo_time_from_date_time_original_with_its_offset():
+    from slopemap.core.exif import parse_photo_meta
+
+    t = parse_photo_meta(_timed_jpeg("2016:06:23 16:31:59", "-05:00", subsec="25")).time
+    assert t is not None and t.zone_known
+    assert t.ns == _utc_ns(2016, 6, 23, 21, 31, 59) + 250_000_000
+    assert "OffsetTimeOriginal" in t.source
+
+
+def test_photo_time_from_gps_is_utc_and_preferred_over_the_camera_clock():
+    from slopemap.core.exif import parse_photo_meta
+
+    t = parse_photo_meta(_timed_jpeg("2016:06:23 16:31:59", gps=("2016:06:23", (21, 32, 1)))).time
+    assert t is not None and t.zone_known and t.ns == _utc_ns(2016, 6, 23, 21, 32, 1) and "GPS" in t.source
+
+
+def test_a_camera_clock_without_offset_is_local_time_of_unknown_zone():
+    from slopemap.core.exif import parse_photo_meta
+
+    t = parse_photo_meta(_timed_jpeg("2016:06:23 16:31:59")).time
+    assert t is not None and not t.zone_known
+    assert t.ns == _utc_ns(2016, 6, 23, 16, 31, 59)   # the clock's reading, kept as it is
+    assert "time zone" in t.source
+    for bad in ("0000:00:00 00:00:00", "    :  :     :  :  ", "2016:13:45 99:00:00"):
+        assert parse_photo_meta(_timed_jpeg(bad)).time is None
+    assert parse_photo_meta(_jpeg()).time is None
+
+
+def test_image_folder_photos_get_their_time(tmp_path):
+    from slopemap.pipeline.source import _exif_record
+
+    p = tmp_path / "DJI_0002.JPG"
+    p.write_bytes(_timed_jpeg("2016:06:23 16:31:59", "+02:00"))
+    assert _exif_record(p, 0).time_ns == _utc_ns(2016, 6, 23, 14, 31, 59)
+
+
+def test_a_folder_run_knows_when_and_where_and_says_how_sure(tmp_path):
+    """The folder's photos give the report its time (with where it came from) and `--site` its name."""
+    import argparse
+
+    from slopemap.pipeline.cli import _folder_input
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.report import flight_context
+
+    for k, clock in enumerate(("2016:06:23 16:31:59", "2016:06:23 16:40:10", "2016:06:23 16:35:00")):
+        lat, lon = 46.8423 + 1e-4 * k, -91.9945 + 1e-4 * k
+        (tmp_path / f"DJI_{k:04d}.JPG").write_bytes(_timed_jpeg(clock, position=(lat, lon)))
+    args = argparse.Namespace(images=str(tmp_path), markers=None, camera=None, climb_limit=None,
+                              site="Brighton beach", site_description="the shore path")
+    flight = _folder_input(args, None, get_conf("fast"))
+    assert [im.has_gps for im in flight.images] == [True] * 3
+    ctx = flight_context(flight)
+    assert ctx["site"] == {"name": "Brighton beach", "description": "the shore path"}
+    assert ctx["time"]["start_ns"] == _utc_ns(2016, 6, 23, 16, 31, 59)
+    assert ctx["time"]["end_ns"] == _utc_ns(2016, 6, 23, 16, 40, 10)
+    assert ctx["time"]["zone_known"] is False and "time zone" in ctx["time"]["source"]
+    # The declination is looked up for the photos' date, not today's.
+    from slopemap.pipeline import correction
+
+    year = 2016 + (31 + 29 + 31 + 30 + 31 + 22) / 366
+    assert correction._declination(flight) == pytest.approx(
+        correction.correct.declination_deg(46.8424, -91.9944, 200.0, year), abs=0.01)
