@@ -201,10 +201,11 @@ def traversability_key(climb_limit_deg: float, caution_fraction: float | None) -
     return f"<figure class='colour-key' data-key='traversability'><ul class='key'>{items}</ul></figure>"
 
 
-def map_key() -> str:
-    """The top view's key: what the outline drawn on it is."""
-    return (f"<figure class='colour-key' data-key='map'><ul class='key'><li><span class='swatch' "
-            f"style='background:{_rgb(MACHINE_RGB)}'></span>the machine's markers</li>"
+def map_key(machine: bool = True) -> str:
+    """The top view's key: what the outline drawn on it is (no machine entry on a map made without one)."""
+    mark = (f"<li><span class='swatch' style='background:{_rgb(MACHINE_RGB)}'></span>the machine's markers</li>"
+            if machine else "")
+    return (f"<figure class='colour-key' data-key='map'><ul class='key'>{mark}"
             "<li>colours: the ground as the photos saw it</li></ul></figure>")
 
 

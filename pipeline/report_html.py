@@ -32,7 +32,17 @@ PLAIN_WORDS = (("{W} x axis", "the map's up direction"), ("{W} x is", "the map's
                ("{W} x", "the map's up direction"), ("{W}", "the map grid"), ("Sim(3)", "marker fit"),
                ("Sim3", "marker fit"), ("CAMERA_INFORMATION", "the drone's camera description"),
                ("(AHRS)", "(compass)"), ("AHRS", "compass"), ("gps_footprints", "overlapping photos by GPS"),
-               ("the study's one-pair scale", "scale from two markers only"))
+               ("the study's one-pair scale", "scale from two markers only"),
+               (" (sfm.camera.focal_fixed says whether bundle adjustment refined it)",
+                " (the technical details below say whether the fit of the photos kept it or adjusted it)"),
+               ("camera from the photos (exif_sensor_table)", "camera from the photos (their EXIF focal length "
+                "and the camera model's sensor size)"), ("exif_sensor_table, ", ""), (" (exif_sensor_table)", ""),
+               ("exif_sensor_table", "the photos' EXIF and the camera model's sensor size"),
+               ("focal held at its nominal EXIF value", "focal length kept at the value the photos' EXIF gives"),
+               ("bundle adjustment", "the fit of the photos"), ("no marker layout (--markers)", "no marker layout "
+                "given"), ("(--markers)", ""), ("--markers", "a marker layout"),
+               ("not marker-corrected", "not checked against markers"), ("marker-corrected", "checked against markers"),
+               ("(1σ;", "(one standard deviation;"), ("(1σ)", "(one standard deviation)"), ("1σ", "one standard deviation"))
 """Words of the pipeline's messages that mean nothing on site, and what the page says instead."""
 
 
@@ -257,7 +267,7 @@ def _html_pictures(r: dict, pictures: dict[str, bytes]) -> list[str]:
 
 def _key_for(key: str, climb, r: dict) -> str:
     if key == "map":
-        return F.map_key()
+        return F.map_key(machine=_has_machine(r))
     if not isinstance(climb, (int, float)):
         return ""
     if key == "slope":
@@ -265,6 +275,14 @@ def _key_for(key: str, climb, r: dict) -> str:
     m = re.search(r"below ([\d.]+)°", str(r.get("traversability_legend") or ""))
     caution = float(m.group(1)) / climb if m and climb else None
     return F.traversability_key(float(climb), caution)
+
+
+def _has_machine(r: dict) -> bool:
+    """Whether the map was made with the machine's markers (a GPS-only survey has no machine drawn)."""
+    if (r.get("correction") or {}).get("method") == "gps":
+        return False
+    inp = r.get("input") or {}
+    return not ("markers" in inp and inp["markers"] is None)
 
 
 # -- accuracy ---------------------------------------------------------------------------------------
@@ -326,10 +344,37 @@ def _gps_rows(r: dict) -> list[list]:
         rows.append(["Drone GPS against the map", f"{geo['gps_residual_rms_m']:.2f} m (root mean square)",
                      "How far the drone's GPS positions are from the camera positions in the map. Drone GPS is good "
                      "to a few metres, so this mostly measures the GPS; metres more would mean the map is misplaced."])
-    if _num(geo, "heading_vs_gps_deg") is not None:
+    if _north_from_gps(r):
+        rows += _gps_north_rows(r)
+    elif _num(geo, "heading_vs_gps_deg") is not None:
         rows.append(["Map north against the GPS track", f"{geo['heading_vs_gps_deg']:+.2f}°",
                      "The turn between the map and the drone's GPS positions."])
     return rows
+
+
+def _north_from_gps(r: dict) -> bool:
+    """Whether the map was turned onto the photos' GPS positions (its turn against them is then 0 by construction)."""
+    geo, att = r.get("georeference") or {}, r.get("attitude") or {}
+    src = str(geo.get("north") or att.get("north_source") or "")
+    return "GPS" in src or (not src and (r.get("correction") or {}).get("method") == "gps")
+
+
+def _gps_north_rows(r: dict) -> list[list]:
+    """How well the drone's GPS fixes the map's north: the heading fit's σ, its residual and what it rests on."""
+    geo, att = r.get("georeference") or {}, r.get("attitude") or {}
+    fit = att.get("gps_heading_fit") or geo.get("gps_heading_fit") or {}
+    sigma = next((v for v in (_num(fit, "sigma_deg"), _num(att, "north_sigma_deg"), _num(geo, "north_sigma_deg"))
+                  if v is not None), None)
+    parts = [f"north good to ±{sigma:.2f}° (one standard deviation)" if sigma is not None else "north: uncertainty unknown"]
+    n, used, spread = _num(fit, "photos"), _num(fit, "inliers"), _num(fit, "spread_m")
+    if n is not None:
+        parts.append(f"fitted to {int(used if used is not None else n)} of {int(n)} photos' GPS positions"
+                     + (f" spread over {spread:.0f} m" if spread is not None else ""))
+    if _num(fit, "residual_rms_m") is not None:
+        parts.append(f"the photos lie {fit['residual_rms_m']:.2f} m from the fitted positions (root mean square)")
+    return [["North from the drone's GPS", "; ".join(parts),
+             "The map is turned so that its camera positions line up with the drone's GPS positions; the "
+             "figure is how far that turn can be wrong. Over a longer flight path it is better known."]]
 
 
 def _imu_rows(r: dict) -> list[list]:
@@ -339,13 +384,32 @@ def _imu_rows(r: dict) -> list[list]:
     if att.get("source") != "imu":
         return [["Machine tilt", f"roll {_num(att, 'roll_deg') or 0:.2f}°, pitch {_num(att, 'pitch_deg') or 0:.2f}°, "
                  "given by hand", "The map is levelled with these angles."]]
-    sd = "; ".join(f"{k} ±{att[k + '_std_deg']:.3f}°" for k in ("roll", "pitch") if _num(att, k + "_std_deg") is not None)
+    spread, sem = _tilt_spread(att), _pair(att, "_std_deg", 3)
     moved = " The machine moved during the flight: the stretch covering most photos was used." if att.get("moved") else ""
-    return [["Machine tilt sensor", f"still for {_num(att, 'stationary_s') or 0:.1f} s ({att.get('samples', 0)} "
-             f"readings): roll {_num(att, 'roll_deg') or 0:.2f}°, pitch {_num(att, 'pitch_deg') or 0:.2f}°; "
-             f"spread {sd or 'unknown'}",
-             "The spread (standard deviation) of the tilt while the machine stood still: how steady the level "
-             "the map is corrected with was." + moved]]
+    text = (f"still for {_num(att, 'stationary_s') or 0:.1f} s ({att.get('samples', 0)} readings): roll "
+            f"{_num(att, 'roll_deg') or 0:.2f}°, pitch {_num(att, 'pitch_deg') or 0:.2f}°")
+    if spread:
+        text += f"; readings scatter by {spread} (standard deviation)"
+    if sem:
+        text += f"; their average is good to {sem} (standard error)"
+    return [["Machine tilt sensor", text,
+             "How much single tilt readings scatter while the machine stood still (vibration and sensor noise), "
+             "and how well their average, which levels the map, is known. The average does not show a sensor "
+             "that is mounted crooked." + moved]]
+
+
+def _pair(d: dict, suffix: str, digits: int) -> str:
+    """"roll ±0.17°, pitch ±0.16°" from d["roll" + suffix], d["pitch" + suffix] ("" when neither is a number)."""
+    return ", ".join(f"{k} ±{d[k + suffix]:.{digits}f}°" for k in ("roll", "pitch") if _num(d, k + suffix) is not None)
+
+
+def _tilt_spread(att: dict) -> str:
+    """The readings' own spread: the stationary stretch covering most photos (as `source` picks it)."""
+    segs = [s for s in att.get("segments") or [] if isinstance(s, dict) and _num(s, "roll_std_deg") is not None]
+    if not segs:
+        return ""
+    best = max(segs, key=lambda s: (_num(s, "photos") or 0, _num(s, "duration_s") or 0))
+    return _pair(best, "_std_deg", 2)
 
 
 def _coverage_rows(r: dict) -> list[list]:
@@ -360,8 +424,15 @@ def _coverage_rows(r: dict) -> list[list]:
 def _html_warnings(r: dict) -> list[str]:
     if not r.get("warnings"):
         return []
+    gps = _north_from_gps(r)
+    note = " The map's north came from the drone's GPS, not from the compass."
     return ["<h2>Things to check</h2><ul class='warnings'>"
-            + "".join(f"<li>{plain(w)}</li>" for w in r["warnings"]) + "</ul>"]
+            + "".join(f"<li>{plain(w)}{note if gps and _about_compass(w) else ''}</li>" for w in r["warnings"])
+            + "</ul>"]
+
+
+def _about_compass(warning: str) -> bool:
+    return "magnetometer" in warning or "magnetic north" in warning
 
 
 def _html_evaluation(ev: dict | None) -> list[str]:

@@ -112,3 +112,93 @@ def test_the_connection_counter_sees_a_page_that_loads_from_outside(tmp_path):
     assert {"tiles.example.com", "fonts.example.org"} <= shown.hosts
     assert any("loads from outside: http://tiles.example.com/a.png" in p
                for p in site_page_problems(shown.dom, site="x"))
+
+
+def _page_text(tmp_path, r: dict, name: str = "out") -> str:
+    """The visible text of the page written for `r` (no browser: what `visible_text` keeps)."""
+    out = tmp_path / name
+    out.mkdir(parents=True, exist_ok=True)
+    write_report(out, PipelineReport.from_json_dict(r), {"map": _png((120, 100, 80))})
+    return visible_text((out / "report.html").read_text())
+
+
+def test_the_tilt_row_shows_the_readings_spread_and_the_mean_uncertainty_apart(tmp_path):
+    r = _report()
+    r["attitude"]["segments"] = [{"samples": 5475, "photos": 16, "duration_s": 54.75, "roll_std_deg": 0.1717,
+                                  "pitch_std_deg": 0.1627, "roll_deg": -5.2, "pitch_deg": -4.7}]
+    text = _page_text(tmp_path, r)
+    row = text.split("Machine tilt sensor", 1)[1].split("Ground measured", 1)[0]
+    assert "readings scatter by roll ±0.17°, pitch ±0.16° (standard deviation)" in row
+    assert "average is good to roll ±0.007°, pitch ±0.007° (standard error)" in row
+    assert "spread roll ±0.007" not in row
+
+
+def _gps_only_report() -> dict:
+    """The shape of a folder run without markers (brighton-beach): scaled, levelled and turned from GPS."""
+    r = _report()
+    fit = {"rotation_deg": 4e-15, "sigma_deg": 0.2848, "residual_rms_m": 0.594, "inliers": 18, "photos": 18,
+           "spread_m": 31.1}
+    r.update({
+        "status": "degraded", "flight_id": "brighton-beach",
+        "degraded": [{"code": "no_markers", "reason": "no marker layout was given: the map is scaled and levelled "
+                      "from the photos' GPS (relative altitude), not marker-corrected; expected scale error ~0.38 %, "
+                      "slope error ~0.52° at the 20° climb limit (1σ; level ~0.25° from the GPS fit, focal held at "
+                      "its nominal EXIF value (exif_sensor_table, assumed within ±2.5 %): heights ±2.5 %, ±0.46° at "
+                      "the 20° climb limit)"}],
+        "warnings": ["camera from the photos (exif_sensor_table): EXIF FocalLength 3.61 mm on a 6.17 mm wide sensor "
+                     "(DJI FC300S): 2340 px; a nominal value (sfm.camera.focal_fixed says whether bundle adjustment "
+                     "refined it)",
+                     "no marker layout (--markers): the map is scaled and levelled from the photos' GPS only"],
+        "input": {"site": {"name": "Brighton beach", "description": ""}, "skipped_images": [], "markers": None,
+                  "time": {"start_ns": 1466699519000000000, "end_ns": 1466700053000000000, "zone_known": False,
+                           "source": "the photos' camera clock (EXIF DateTimeOriginal); the photos do not record "
+                                     "its time zone"}},
+        "attitude": {"roll_deg": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0, "source": "none", "yaw_reference": "north",
+                     "north_source": "true north (GPS)", "north_sigma_deg": 0.2848, "gps_heading_fit": fit},
+        "scale": {"method": "gps", "scale": 8.62, "rms_m": 0.69, "rms_horizontal_m": 0.594, "rms_vertical_m": 0.359,
+                  "expected_scale_error_pct": 0.379, "expected_slope_error_deg": 0.523, "inlier_images": ["a"] * 18},
+        "correction": {"method": "gps"},
+        "georeference": {"origin_lat_deg": 46.84265, "origin_lon_deg": -91.99401, "origin_height_m": -0.157,
+                         "vertical_reference": "relative to the take-off point", "north": "true north (GPS)",
+                         "north_sigma_deg": 0.2848, "heading_vs_gps_deg": 1.76e-14, "gps_residual_rms_m": 0.64},
+    })
+    r["products"]["dem"]["crs"] = "EPSG:32615"
+    return r
+
+
+def test_a_gps_north_shows_the_fit_accuracy_not_a_zero_by_construction(tmp_path):
+    text = _page_text(tmp_path, _gps_only_report())
+    assert "Map north against the GPS track" not in text and "+0.00°" not in text
+    row = text.split("North from the drone's GPS", 1)[1][:400]
+    assert "±0.28°" in row and "18 photos" in row and "0.59 m" in row and "31 m" in row
+
+
+def test_the_real_flight_page_speaks_plain_words_and_draws_no_machine_key_without_a_machine(tmp_path):
+    text = _page_text(tmp_path, _gps_only_report())
+    assert [w for w in JARGON if w in text] == []
+    assert "machine's markers" not in text
+    # The camera clock without a zone is said to be one; the site's zone is named as a guess.
+    when = text.split("Flight date and time", 1)[1][:300]
+    assert "2016-06-23 16:31–16:40 by the camera's clock, time zone not recorded" in when
+    assert "America/Chicago" in when and "21:31–21:40 UTC" in when
+
+
+def test_the_compass_warning_says_the_map_did_not_use_it_when_north_came_from_gps(tmp_path):
+    r = _gps_only_report()
+    r["warnings"] = ["yaw from the magnetometer (AHRS), against magnetic north; steel and motors nearby bias it by "
+                     "degrees (slope and scale do not depend on it)"]
+    text = _page_text(tmp_path, r)
+    assert "The map's north came from the drone's GPS, not from the compass" in text
+
+
+def test_the_gps_only_page_in_chromium(tmp_path):
+    out = tmp_path / "out"
+    (out / "model").mkdir(parents=True)
+    (out / "dem.tif").write_bytes(b"\0" * 42_576)
+    (out / "cloud.ply").write_bytes(b"\0" * 293_510)
+    pics = {"slope": _png((139, 195, 74)), "traversability": _png((76, 175, 80)), "map": _png((120, 100, 80))}
+    write_report(out, PipelineReport.from_json_dict(_gps_only_report()), pics)
+    shown = render(out / "report.html", tmp_path)
+    print(f"screenshot: {shown.screenshot}")
+    assert site_page_problems(shown.dom, site="Brighton beach") == []
+    assert shown.hosts == set()

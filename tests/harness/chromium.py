@@ -179,7 +179,8 @@ def visible_text(dom: str) -> str:
 
 
 JARGON = ("Sim3", "Sim(3)", "{W}", "x axis", "one-pair", "gps_footprints", "no_markers", "few_registered",
-          "exif_sensor_table", "camera_information", "CAMERA_INFORMATION", "AHRS", "yaw_reference", "heading_vs_gps")
+          "exif_sensor_table", "camera_information", "CAMERA_INFORMATION", "AHRS", "yaw_reference", "heading_vs_gps",
+          "sfm.camera", "focal_fixed", "bundle adjustment", "1σ", "--markers", "marker-corrected", "nominal EXIF")
 """Terms of report.json that must not reach the visible page (the closed technical details may keep them)."""
 
 
