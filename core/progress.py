@@ -15,6 +15,7 @@ bar's clock ticks every second on a terminal, and a plain line says it is still 
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -35,6 +36,21 @@ def _tqdm():
     from tqdm import tqdm
 
     return tqdm
+
+
+DEFAULT_SHAPE = (80, 24)
+"""The (columns, rows) drawn in on a terminal that reports none: a pty without a window size reports 0 × 0,
+and tqdm then draws nothing (no width for the bar, and every bar counted as below a 0-row screen)."""
+
+
+def bar_shape(stream: TextIO) -> dict:
+    """tqdm's ``ncols``/``nrows`` for `stream`: the terminal's own size, `DEFAULT_SHAPE` where it says 0;
+    {} (tqdm's own choice) for a stream that is not a terminal's file."""
+    try:
+        size = os.get_terminal_size(stream.fileno())
+    except (AttributeError, OSError, ValueError):
+        return {}
+    return {"ncols": size.columns or DEFAULT_SHAPE[0], "nrows": size.lines or DEFAULT_SHAPE[1]}
 
 
 @dataclass
@@ -117,8 +133,10 @@ class StageProgress:
             self._line(f"[{parent.name}] …")
         entry = _Open(stage, now, now)
         if self.bars:
+            # tqdm gives {postfix} its own leading ", ".
             entry.bar = _tqdm()(total=100, desc=f"{stage:>10}", file=self.stream, leave=True,
-                                bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed} {postfix}")
+                                **bar_shape(self.stream),
+                                bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}{postfix}")
             if msg:
                 entry.bar.set_postfix_str(msg)
         else:
@@ -203,7 +221,8 @@ class CountProgress:
         if self.bars:
             if self._bar is None:
                 self._bar = _tqdm()(total=total, desc=self.label, unit=self.unit or "it", file=self.stream,
-                                    unit_scale=self.scale_bytes, unit_divisor=1024 if self.scale_bytes else 1000)
+                                    **bar_shape(self.stream), unit_scale=self.scale_bytes,
+                                    unit_divisor=1024 if self.scale_bytes else 1000)
             self._bar.total = total
             self._bar.update(done - self._bar.n)
             return

@@ -11,6 +11,7 @@ import io
 import os
 import subprocess
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 
@@ -62,6 +63,62 @@ def test_stage_progress_draws_bars_on_a_terminal():
         p("sfm", 1.0, "13.1 s")
     text = out.getvalue()
     assert "\r" in text and "100%" in text and "16/16 photos" in text and "[sfm] done 13.1 s" in text
+
+
+def test_bar_suffix_has_no_stray_comma():
+    out = io.StringIO()
+    with StageProgress(out, bars=True, heartbeat_s=0.2) as p:
+        _feed(p)
+    assert "16/16 photos" in out.getvalue() and " , " not in out.getvalue()
+
+
+_ON_A_PTY = """
+from slopemap.core.progress import CountProgress, StageProgress
+with StageProgress(heartbeat_s=0.2) as p:
+    p("sfm", 0.0, ""); p("features", 0.0, "")
+    for i in range(1, 17):
+        p("features", i / 16, f"{i}/16 photos")
+    p("features", 1.0, "6.8 s"); p("sfm", 1.0, "13.1 s")
+bar = CountProgress("fetch", "photos")
+for i in range(1, 5):
+    bar.update(i, 4)
+bar.close()
+"""
+
+
+def _pty_output(code: str) -> str:
+    """stderr of a real process on a pseudo-terminal with no window size (0 × 0, as a serial console, a
+    container's console or `script` without a size gives), with no COLUMNS/LINES to fall back on."""
+    import pty
+    import select
+
+    master, slave = pty.openpty()
+    env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
+    p = subprocess.Popen([sys.executable, "-c", code], stdin=slave, stdout=slave, stderr=slave, env=env)
+    os.close(slave)
+    out, end = b"", time.monotonic() + deadline(60)
+    try:
+        while True:
+            assert time.monotonic() < end, "the process on the pty did not finish"
+            if select.select([master], [], [], 0.5)[0]:
+                try:
+                    data = os.read(master, 65536)
+                except OSError:   # the pty closes when the process exits
+                    break
+                if not data:
+                    break
+                out += data
+            elif p.poll() is not None:
+                break
+    finally:
+        os.close(master)
+        p.wait(timeout=10)
+    return out.decode(errors="replace")
+
+
+def test_a_terminal_with_no_width_still_shows_the_bars():
+    text = _pty_output(_ON_A_PTY)
+    assert "16/16 photos" in text and "100%" in text and "fetch" in text and "4/4" in text, repr(text[-500:])
 
 
 def test_count_progress_plain_lines_at_most_one_per_interval_and_the_last():

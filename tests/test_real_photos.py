@@ -35,7 +35,7 @@ GPS_VERTICAL_M = 0.5
 def brighton(tmp_path_factory):
     out = tmp_path_factory.mktemp("brighton") / "out"
     r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", "--images", str(BRIGHTON),
-                        "--out", str(out)], capture_output=True, text=True, timeout=380)
+                        "--site", "Brighton beach", "--out", str(out)], capture_output=True, text=True, timeout=380)
     return r, out
 
 
@@ -129,3 +129,22 @@ def test_brighton_dem_is_measured_over_90_percent_of_the_common_footprint(bright
         conf = z["confidence"]
     assert ((conf >= 2).sum()) >= 0.90 * cov["footprint_cells"]
     assert (conf == 3).sum() > 10 * (conf == 2).sum()      # the dense step, not SfM points, fills the map
+
+
+@needs_brighton
+def test_brighton_page_names_site_and_camera_clock_time_in_plain_words(brighton):
+    """The real folder run's page: the site given, the photos' EXIF time (a camera clock of unknown zone,
+    said so), and none of the pipeline's terms in its visible part."""
+    from harness.chromium import JARGON, visible_text
+
+    r, out = brighton
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    t = rep["input"]["time"]
+    assert rep["input"]["site"]["name"] == "Brighton beach"
+    assert t["zone_known"] is False and "DateTimeOriginal" in t["source"]
+    assert (t["end_ns"] - t["start_ns"]) / 1e9 < 3600          # 18 photos of one flight
+    text = visible_text((out / "report.html").read_text())
+    assert "2016-06-23" in text and "by the camera's clock, time zone not recorded" in text
+    assert [w for w in JARGON if w in text] == [] and "machine's markers" not in text
+    assert "Map north against the GPS track" not in text and "North from the drone's GPS" in text
