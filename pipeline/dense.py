@@ -480,14 +480,18 @@ def _pair_disparities(im1, im2, p1: "_Photo", p2: "_Photo", in1, in2, r: Rectifi
 
 
 def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tuple[int, int]], images_dir: Path,
-                  dc: dict) -> tuple[list[PairPoints], list[dict]]:
-    """Every chosen pair measured; each photo decoded once (reduced), a photo that cannot be read skipped."""
+                  dc: dict, say=None) -> tuple[list[PairPoints], list[dict]]:
+    """Every chosen pair measured; each photo decoded once (reduced), a photo that cannot be read skipped.
+
+    `say(done, total)` after each pair (measured or not): the stage's progress."""
     import cv2
 
     ids = {k: iid for iid, k in index.items()}
     photos: dict[str, _Photo] = {}
     out, info = [], []
-    for a, b in pairs:
+    for k, (a, b) in enumerate(pairs):
+        if say is not None and k:
+            say(k, len(pairs))
         try:
             for k in (a, b):
                 if views[k].name not in photos:
@@ -504,6 +508,8 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
             continue
         out.append(pts)
         info.append(i)
+    if say is not None and pairs:
+        say(len(pairs), len(pairs))
     return out, info
 
 
@@ -565,7 +571,8 @@ def run(conf: dict, rec, images_dir: Path, stages: StageRunner) -> DenseResult:
         size = matching_size(max(cam.width, cam.height), cam.mean_focal_length(),
                              float(np.nanmedian([v.centre[2] - v.ground_z for v in views])),
                              conf["terrain"]["cell_m"], dc)
-        measured, per_pair = measure_pairs(rec, views, index, pairs, Path(images_dir), dict(dc, max_image_size=size))
+        measured, per_pair = measure_pairs(rec, views, index, pairs, Path(images_dir), dict(dc, max_image_size=size),
+                                           lambda k, n: stages.say("dense", 0.95 * k / n, f"{k}/{n} photo pairs"))
         xyz, rgb, agreeing, stats = fuse_cells(measured, conf["terrain"]["cell_m"], dc["agree_m"],
                                                dc["min_pairs"], dc["rough_sigma"])
     summary = {"enabled": True, "pairs": len(pairs), "image_size": size,

@@ -300,13 +300,9 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     opts.mapper.init_min_num_inliers = int(mc["init_min_num_inliers"])
     opts.mapper.abs_pose_refine_focal_length = refine
     n_images = len(flight.images)
-    count = [0]
-
-    def next_image():
-        count[0] += 1
-        say("mapping", min(1.0, count[0] / max(1, n_images)), f"{count[0]} images registered")
-
-    recs = pycolmap.incremental_mapping(db, flight.images_dir, out, options=opts, next_image_callback=next_image)
+    count = MappingCount(n_images, say)
+    recs = pycolmap.incremental_mapping(db, flight.images_dir, out, options=opts,
+                                        initial_image_pair_callback=count.new_model, next_image_callback=count.next_image)
     if not recs:
         raise ReconstructionError(
             f"SfM could not start a model from {n_images} photos: no pair of photos shares enough features "
@@ -316,6 +312,33 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     return best
 
 
+
+
+class MappingCount:
+    """Mapping's progress: the photos in the model being grown, out of all of them.
+
+    COLMAP calls `new_model` when it starts a model from a pair of photos and `next_image` for each photo
+    added to it; a model it discards (too small) is followed by a new pair, so counting every call would
+    pass the number of photos ("76 registered" of 18). The count restarts with each model."""
+
+    def __init__(self, n_images: int, say: Progress):
+        self.n, self.say = max(1, n_images), say
+        self.models = self.in_model = 0
+
+    def new_model(self) -> None:
+        self.models += 1
+        self.in_model = 2
+        self._report()
+
+    def next_image(self) -> None:
+        self.in_model = self.in_model + 1 if self.models else 3  # no pair callback seen: the pair plus this one
+        self.models = max(self.models, 1)
+        self._report()
+
+    def _report(self) -> None:
+        shown = min(self.in_model, self.n)
+        which = f" (model {self.models})" if self.models > 1 else ""
+        self.say("mapping", shown / self.n, f"{shown}/{self.n} photos in the model{which}")
 
 
 def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress) -> ModelSummary:

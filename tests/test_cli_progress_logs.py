@@ -165,3 +165,40 @@ def test_no_priorities_when_stderr_is_not_the_journal(tmp_path):
     lines = _daemon_lines(tmp_path, "1:2")
     assert lines and not any(l.startswith("<") for l in lines), lines[:3]
     assert any("level=warning" in l for l in lines)
+
+
+def test_mapping_counts_the_photos_of_the_model_being_grown_not_every_call():
+    """COLMAP discards a model that stays small and starts another from a new pair: the count restarts."""
+    from slopemap.pipeline.reconstruct import MappingCount
+
+    said: list[tuple[float, str]] = []
+    count = MappingCount(18, lambda stage, frac, msg: said.append((frac, msg)))
+    for _ in range(5):                      # five models started and discarded after 14 photos each
+        count.new_model()
+        for _ in range(12):
+            count.next_image()
+    count.new_model()
+    for _ in range(30):                     # more calls than photos: the count never passes 18
+        count.next_image()
+    assert all(0.0 < f <= 1.0 for f, _ in said)
+    assert said[-1] == (1.0, "18/18 photos in the model (model 6)")
+    assert said[12] == (14 / 18, "14/18 photos in the model") and said[13][1] == "2/18 photos in the model (model 2)"
+    assert max(int(m.split("/")[0]) for _, m in said) == 18
+
+
+def test_dense_reports_its_progress_per_photo_pair(tmp_path):
+    """Each pair (measured or not: here the photos cannot be read) moves the dense stage's count on."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from slopemap.pipeline.dense import View, measure_pairs
+
+    cams = {1: SimpleNamespace(width=400)}
+    rec = SimpleNamespace(cameras=cams, image=lambda iid: SimpleNamespace(camera_id=1))
+    views = [View(f"p{k}.jpg", np.eye(3), np.zeros(3), 0.0) for k in range(4)]
+    index = {10 + k: k for k in range(4)}
+    said: list[tuple[int, int]] = []
+    _, info = measure_pairs(rec, views, index, [(0, 1), (1, 2), (2, 3)], tmp_path, {"max_image_size": 200},
+                            lambda k, n: said.append((k, n)))
+    assert said == [(1, 3), (2, 3), (3, 3)] and all("cannot decode" in i["error"] for i in info)
