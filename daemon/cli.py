@@ -10,6 +10,7 @@ from pathlib import Path
 from slopemap.drivers.imu.protocols import DEVICES as IMU_DEVICES
 
 from .config import ConfigError, load_config
+from .logs import print_problem
 
 DESCRIPTION = """\
 slopemap: a field daemon that records a construction machine's IMU and a UAV's telemetry and photos
@@ -24,7 +25,7 @@ def _cmd_run(args) -> int:
     try:
         cfg = load_config(args.config)
     except ConfigError as e:
-        print(e, file=sys.stderr)
+        print_problem(e)
         return 2
     service = Service(cfg, status_interval_s=args.status_interval, duration_s=args.duration)
     service.install_signal_handlers()
@@ -35,7 +36,7 @@ def _cmd_check_config(args) -> int:
     try:
         cfg = load_config(args.config)
     except ConfigError as e:
-        print(e, file=sys.stderr)
+        print_problem(e)
         return 2
     print(f"{args.config}: OK (site {cfg.site.name!r}, data in {cfg.storage.data_dir}, "
           f"IMU {'on ' + cfg.imu.port if cfg.imu.enabled else 'off'}, digest {cfg.digest[:12]})")
@@ -50,7 +51,7 @@ def _cmd_inspect(args) -> int:
         try:
             print(format_report(inspect_file(Path(path))))
         except (OSError, ValueError) as e:
-            print(f"{path}: cannot inspect: {e}", file=sys.stderr)
+            print_problem(f"{path}: cannot inspect: {e}")
             status = 1
     return status
 
@@ -234,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _dispatch(argv)
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print_problem("interrupted", 4)
         return 130
     except Exception as e:  # noqa: BLE001 - see the docstring
         import logging
@@ -247,8 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             traceback.print_exc()
         name = " ".join(["slopemap", *argv[:1]])
         what = " ".join(str(e).split())[:300]
-        print(f"{name}: unexpected error: {type(e).__name__}: {what} (SLOPEMAP_DEBUG=1 shows the traceback)",
-              file=sys.stderr)
+        print_problem(f"{name}: unexpected error: {type(e).__name__}: {what} (SLOPEMAP_DEBUG=1 shows the traceback)")
         return EX_SOFTWARE
 
 

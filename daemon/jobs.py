@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.atomic import is_temporary
+from .logs import child_line_level
 from ..pipeline.report import operator_summary
 from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDegraded, FlightDone, FlightFailed,
                         FlightProcessing, FlightProgress, FlightRecorded, FlightRetry, FlightState,
@@ -283,7 +284,7 @@ class PipelineJobs:
         """Progress lines to events (at most twice a second) until the child exits: (rc, stderr tail)."""
         child = self._child
         stderr_tail: list[str] = []
-        err_thread = threading.Thread(target=self._drain, args=(child.stderr, stderr_tail), daemon=True)
+        err_thread = threading.Thread(target=self._drain, args=(child.stderr, stderr_tail, flight_id), daemon=True)
         err_thread.start()
         last = 0.0
         for line in child.stdout:
@@ -303,10 +304,14 @@ class PipelineJobs:
         return rc, stderr_tail
 
     @staticmethod
-    def _drain(stream, tail: list[str]) -> None:
+    def _drain(stream, tail: list[str], flight_id: str = "") -> None:
+        """The child's stderr (COLMAP's warnings, Python's): each line logged at its own level, the last 20 kept."""
         for line in stream:
-            tail.append(line.rstrip())
+            text = line.rstrip()
+            tail.append(text)
             del tail[:-20]
+            if text:
+                log.log(child_line_level(text), text, extra={"event": "pipeline.output", "fields": {"flight": flight_id}})
 
     @staticmethod
     def _read_report(out: Path) -> dict:

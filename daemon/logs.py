@@ -38,6 +38,34 @@ def writes_to_journal(stream=None, environ=None) -> bool:
     return (st.st_dev, st.st_ino) == (dev, ino)
 
 
+def print_problem(text, priority: int = 3, stream=None) -> None:
+    """A command's error (``<3>``) or warning (``<4>``) for a person, on stderr; under the journal each line
+    carries its priority, so ``journalctl -p err`` shows why ``check-config`` (the unit's ExecStartPre)
+    refused to start the service."""
+    stream = stream or sys.stderr
+    lines = str(text).split("\n")
+    if writes_to_journal(stream):
+        lines = [f"<{priority}>{line}" for line in lines]
+    print("\n".join(lines), file=stream, flush=True)
+
+
+_GLOG = {"I": logging.INFO, "W": logging.WARNING, "E": logging.ERROR, "F": logging.CRITICAL}
+
+
+def child_line_level(line: str) -> int:
+    """The level of a line a pipeline child wrote on stderr: COLMAP's glog letter (``W20261216 …``), a
+    Python traceback or error, a Python warning; info for anything else."""
+    s = line.lstrip()
+    if len(s) > 5 and s[0] in _GLOG and s[1:5].isdigit():
+        return _GLOG[s[0]]
+    head = s.split(":", 1)[0].split(" ", 1)[0]
+    if s.startswith("Traceback") or head.endswith(("Error", "Exception")) or head in ("ERROR", "CRITICAL", "FATAL"):
+        return logging.ERROR
+    if head.endswith("Warning") or head == "WARNING":
+        return logging.WARNING
+    return logging.INFO
+
+
 def _quote(v) -> str:
     s = f"{v:.4g}" if isinstance(v, float) else str(v)
     if not s or any(c in s for c in ' ="\n\t'):

@@ -202,3 +202,68 @@ def test_dense_reports_its_progress_per_photo_pair(tmp_path):
     _, info = measure_pairs(rec, views, index, [(0, 1), (1, 2), (2, 3)], tmp_path, {"max_image_size": 200},
                             lambda k, n: said.append((k, n)))
     assert said == [(1, 3), (2, 3), (3, 3)] and all("cannot decode" in i["error"] for i in info)
+
+
+def _stderr_of(tmp_path: Path, args: list[str], journal: bool) -> tuple[int, list[str]]:
+    """stderr lines of a real `slopemap ARGS`, its stderr a file named (or not) as the journal's stream."""
+    err = tmp_path / "stderr.log"
+    err.write_text("")
+    env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
+    if journal:
+        st = os.stat(err)
+        env["JOURNAL_STREAM"] = f"{st.st_dev}:{st.st_ino}"
+    with open(err, "ab") as f:
+        r = subprocess.run(SLOPEMAP + args, stderr=f, stdout=subprocess.DEVNULL, env=env, timeout=deadline(60))
+    return r.returncode, err.read_text().splitlines()
+
+
+def test_check_config_problems_are_errors_in_the_journal(tmp_path):
+    """systemd's ExecStartPre runs check-config: why the service will not start is filed as an error."""
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[imu]\nport = 5\n")
+    rc, lines = _stderr_of(tmp_path, ["check-config", str(cfg)], journal=True)
+    assert rc == 2 and lines and any("imu.port" in l for l in lines), lines
+    assert all(l.startswith("<3>") for l in lines), lines
+    rc, lines = _stderr_of(tmp_path, ["check-config", str(cfg)], journal=False)
+    assert rc == 2 and any("imu.port" in l for l in lines) and not any(l.startswith("<") for l in lines), lines
+
+
+def test_run_with_a_bad_config_and_inspect_of_a_missing_file_are_errors_in_the_journal(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[imu]\nport = 5\n")
+    rc, lines = _stderr_of(tmp_path, ["run", "--config", str(cfg)], journal=True)
+    assert rc == 2 and lines and all(l.startswith("<3>") for l in lines), lines
+    rc, lines = _stderr_of(tmp_path, ["inspect", str(tmp_path / "none.mcap")], journal=True)
+    assert rc != 0 and lines and all(l.startswith("<3>") for l in lines), lines
+
+
+def test_the_pipeline_childs_output_is_relayed_with_its_priority():
+    """COLMAP's glog lines (I/W/E/F…) and Python's warnings from the child reach the daemon's log at their level."""
+    import logging
+
+    from slopemap.daemon.jobs import PipelineJobs
+    from slopemap.daemon.logs import KeyValueFormatter
+
+    out = io.StringIO()
+    handler = logging.StreamHandler(out)
+    handler.setFormatter(KeyValueFormatter(syslog_prefix=True))
+    logger = logging.getLogger("slopemap.daemon.jobs")
+    logger.addHandler(handler)
+    old = logger.level
+    logger.setLevel(logging.DEBUG)
+    tail: list[str] = []
+    child_err = io.StringIO("W20261216 10:00:00.1 123 incremental_pipeline.cc:821] Discarding reconstruction\n"
+                            "E20261216 10:00:01.2 123 bundle_adjustment.cc:10] Solver failed\n"
+                            "I20261216 10:00:02.3 123 misc.cc:1] Elapsed time: 0.1 [minutes]\n"
+                            "Traceback (most recent call last):\n"
+                            "no marker seen in photo 3\n")
+    try:
+        PipelineJobs._drain(child_err, tail, "f-1")
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old)
+    lines = out.getvalue().splitlines()
+    assert len(tail) == 5 and len(lines) == 5, lines
+    assert [l[:3] for l in lines] == ["<4>", "<3>", "<6>", "<3>", "<6>"], lines
+    assert all("event=pipeline.output" in l and "flight=f-1" in l for l in lines)
+    assert "Discarding reconstruction" in lines[0]
