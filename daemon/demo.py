@@ -153,6 +153,24 @@ def run_demo(data_dir: Path, seconds: float = 900.0, scenario: str = "demo", tim
                           data_dir / "monitor.txt")
 
 
+_PRODUCTS = (("report.html", "the page for the site"), ("report.json", ""), ("dem.tif", "heights, GeoTIFF"),
+             ("slope.tif", "slope, GeoTIFF"), ("cloud.laz", "point cloud, LAZ"), ("cloud.ply", "point cloud, PLY"),
+             ("products.mcap", "the map for Foxglove"), ("dem.npz", "for slopemap measure"),
+             ("model", "COLMAP, in the map's frame"))
+"""The products the demo names, in this order, with a word on each: only those the run made are listed."""
+
+
+def product_list(out: Path) -> str:
+    """"report.html (the page for the site), report.json, dem.tif (heights, GeoTIFF), …" of the files in `out`."""
+    names = []
+    for name, what in _PRODUCTS:
+        p = Path(out) / name
+        if p.exists():
+            label = name + "/" if p.is_dir() else name
+            names.append(f"{label} ({what})" if what else label)
+    return ", ".join(names) or "none"
+
+
 def _print_results(service: Service, report: dict, out: Path, site: Path, monitor_log: Path) -> int:
     """The report, the landing-to-map figure, the accuracy table and the monitor's last view."""
     from slopemap.pipeline.cli import main_evaluate, summary_text
@@ -166,8 +184,7 @@ def _print_results(service: Service, report: dict, out: Path, site: Path, monito
         print(f"\ndemo: the corrected map was published {done['after_disarm_s']:.0f} s after the UAV disarmed "
               f"(pipeline {done.get('processing_s', float('nan')):.0f} s; {feats.get('from_cache', 0)} of "
               f"{feats.get('photos', 0)} photos described during the flight)")
-    print(f"\ndemo: products in {out}: report.html, report.json, model/ (COLMAP, in the world frame), "
-          f"cloud PLY, DEM and slope rasters")
+    print(f"\ndemo: products in {out}: {product_list(out)}")
     print("\ndemo: accuracy against the simulated site's truth:")
     main_evaluate([str(out), "--truth", str(site / "truth.json")])
     print(f"\ndemo: the remote monitor's last view (from {monitor_log}):\n")

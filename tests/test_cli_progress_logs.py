@@ -267,3 +267,17 @@ def test_the_pipeline_childs_output_is_relayed_with_its_priority():
     assert [l[:3] for l in lines] == ["<4>", "<3>", "<6>", "<3>", "<6>"], lines
     assert all("event=pipeline.output" in l and "flight=f-1" in l for l in lines)
     assert "Discarding reconstruction" in lines[0]
+
+
+def test_the_demo_lists_the_products_it_made(tmp_path):
+    from slopemap.daemon.demo import product_list
+
+    for name in ("report.html", "report.json", "dem.tif", "slope.tif", "cloud.ply", "cloud.laz", "products.mcap",
+                 "dem.npz", "map.png"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "model").mkdir()
+    text = product_list(tmp_path)
+    for name in ("cloud.laz", "products.mcap", "dem.tif", "slope.tif", "cloud.ply", "model/", "report.html"):
+        assert name in text, text
+    (tmp_path / "cloud.laz").unlink()
+    assert "cloud.laz" not in product_list(tmp_path)
