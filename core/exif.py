@@ -244,10 +244,8 @@ def photo_time(tags: dict) -> PhotoTime | None:
         name = key.split()[-1]
         zone = _offset(_text(tags, "EXIF OffsetTimeOriginal") or _text(tags, "EXIF OffsetTime"))
         if zone is not None:
-            return PhotoTime(_ns(local.replace(tzinfo=zone)), True,
-                             f"the photos' camera clock (EXIF {name} with its OffsetTimeOriginal)")
-        return PhotoTime(_ns(local.replace(tzinfo=timezone.utc)), False,
-                         f"the photos' camera clock (EXIF {name}); the photos do not record its time zone")
+            return PhotoTime(_ns(local.replace(tzinfo=zone)), True, f"the photos' EXIF {name} and OffsetTimeOriginal")
+        return PhotoTime(_ns(local.replace(tzinfo=timezone.utc)), False, f"the photos' EXIF {name} (no time zone)")
     return None
 
 

@@ -121,9 +121,9 @@ def flight_time(r: dict) -> str:
     zone = local_zone(r)
     src = f"; from {t['source']}" if t.get("source") else ""
     if t.get("zone_known") is False:
-        guess = (f"; probably local time at the site ({zone.key}), which would be "
-                 f"{_as_utc(a, zone):%H:%M}–{_as_utc(b, zone):%H:%M} UTC" if zone is not None else "")
-        return (f"{a:%Y-%m-%d %H:%M}–{b:%H:%M} by the camera's clock, time zone not recorded{guess}{src}")
+        guess = (f" (if it was set to the site's local time, {zone.key}: "
+                 f"{_as_utc(a, zone):%H:%M}–{_as_utc(b, zone):%H:%M} UTC)" if zone is not None else "")
+        return f"{a:%Y-%m-%d %H:%M}–{b:%H:%M} by the camera's clock, time zone not recorded{guess}{src}"
     text = f"{a:%Y-%m-%d %H:%M}–{b:%H:%M} UTC"
     if zone is not None:
         la, lb = a.astimezone(zone), b.astimezone(zone)

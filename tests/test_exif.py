@@ -115,7 +115,7 @@ def test_a_camera_clock_without_offset_is_local_time_of_unknown_zone():
     t = parse_photo_meta(_timed_jpeg("2016:06:23 16:31:59")).time
     assert t is not None and not t.zone_known
     assert t.ns == _utc_ns(2016, 6, 23, 16, 31, 59)   # the clock's reading, kept as it is
-    assert "time zone" in t.source
+    assert "DateTimeOriginal" in t.source and "no time zone" in t.source
     for bad in ("0000:00:00 00:00:00", "    :  :     :  :  ", "2016:13:45 99:00:00"):
         assert parse_photo_meta(_timed_jpeg(bad)).time is None
     assert parse_photo_meta(_jpeg()).time is None
@@ -148,7 +148,7 @@ def test_a_folder_run_knows_when_and_where_and_says_how_sure(tmp_path):
     assert ctx["site"] == {"name": "Brighton beach", "description": "the shore path"}
     assert ctx["time"]["start_ns"] == _utc_ns(2016, 6, 23, 16, 31, 59)
     assert ctx["time"]["end_ns"] == _utc_ns(2016, 6, 23, 16, 40, 10)
-    assert ctx["time"]["zone_known"] is False and "time zone" in ctx["time"]["source"]
+    assert ctx["time"]["zone_known"] is False and "DateTimeOriginal" in ctx["time"]["source"]
     # The declination is looked up for the photos' date, not today's.
     from slopemap.pipeline import correction
 

@@ -151,8 +151,7 @@ def _gps_only_report() -> dict:
                      "no marker layout (--markers): the map is scaled and levelled from the photos' GPS only"],
         "input": {"site": {"name": "Brighton beach", "description": ""}, "skipped_images": [], "markers": None,
                   "time": {"start_ns": 1466699519000000000, "end_ns": 1466700053000000000, "zone_known": False,
-                           "source": "the photos' camera clock (EXIF DateTimeOriginal); the photos do not record "
-                                     "its time zone"}},
+                           "source": "the photos' EXIF DateTimeOriginal (no time zone)"}},
         "attitude": {"roll_deg": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0, "source": "none", "yaw_reference": "north",
                      "north_source": "true north (GPS)", "north_sigma_deg": 0.2848, "gps_heading_fit": fit},
         "scale": {"method": "gps", "scale": 8.62, "rms_m": 0.69, "rms_horizontal_m": 0.594, "rms_vertical_m": 0.359,
@@ -180,7 +179,7 @@ def test_the_real_flight_page_speaks_plain_words_and_draws_no_machine_key_withou
     # The camera clock without a zone is said to be one; the site's zone is named as a guess.
     when = text.split("Flight date and time", 1)[1][:300]
     assert "2016-06-23 16:31–16:40 by the camera's clock, time zone not recorded" in when
-    assert "America/Chicago" in when and "21:31–21:40 UTC" in when
+    assert "set to the site's local time, America/Chicago: 21:31–21:40 UTC" in when
 
 
 def test_the_compass_warning_says_the_map_did_not_use_it_when_north_came_from_gps(tmp_path):
