@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.atomic import is_temporary
-from .logs import child_line_level
 from ..pipeline.report import operator_summary
 from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDegraded, FlightDone, FlightFailed,
                         FlightProcessing, FlightProgress, FlightRecorded, FlightRetry, FlightState,
                         IllegalTransition, degraded_reasons)
+from .logs import child_line_level
 from .store import Store
 
 log = logging.getLogger(__name__)

@@ -489,9 +489,9 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
     ids = {k: iid for iid, k in index.items()}
     photos: dict[str, _Photo] = {}
     out, info = [], []
-    for k, (a, b) in enumerate(pairs):
-        if say is not None and k:
-            say(k, len(pairs))
+    for done, (a, b) in enumerate(pairs):
+        if say is not None and done:
+            say(done, len(pairs))
         try:
             for k in (a, b):
                 if views[k].name not in photos:
