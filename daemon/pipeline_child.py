@@ -8,6 +8,7 @@ report), anything else (a signal) when it crashed.
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import sys
 
@@ -20,6 +21,8 @@ def main(argv: list[str] | None = None) -> int:
     record, out_dir, conf = argv
     # SIGTERM from the daemon stopping: exit at once; finished stages stay on disk and are skipped later.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    # "WARNING name: …" on stderr: the parent files each line at its level (`logs.child_line_level`).
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from slopemap.pipeline.process import process_record
 
     def progress(stage: str, frac: float, msg: str = "") -> None:

@@ -256,15 +256,16 @@ def test_the_pipeline_childs_output_is_relayed_with_its_priority():
                             "E20261216 10:00:01.2 123 bundle_adjustment.cc:10] Solver failed\n"
                             "I20261216 10:00:02.3 123 misc.cc:1] Elapsed time: 0.1 [minutes]\n"
                             "Traceback (most recent call last):\n"
-                            "no marker seen in photo 3\n")
+                            "no marker seen in photo 3\n"
+                            "WARNING slopemap.pipeline.correction: GPS outliers left out\n")
     try:
         PipelineJobs._drain(child_err, tail, "f-1")
     finally:
         logger.removeHandler(handler)
         logger.setLevel(old)
     lines = out.getvalue().splitlines()
-    assert len(tail) == 5 and len(lines) == 5, lines
-    assert [l[:3] for l in lines] == ["<4>", "<3>", "<6>", "<3>", "<6>"], lines
+    assert len(tail) == 6 and len(lines) == 6, lines
+    assert [l[:3] for l in lines] == ["<4>", "<3>", "<6>", "<3>", "<6>", "<4>"], lines
     assert all("event=pipeline.output" in l and "flight=f-1" in l for l in lines)
     assert "Discarding reconstruction" in lines[0]
 
