@@ -336,7 +336,11 @@ def _gps_rows(r: dict) -> list[list]:
                      f"{_num(sc, 'rms_vertical_m') or 0:.2f} m vertical (root mean square)",
                      "The map was scaled and levelled from the drone's GPS alone (no machine markers seen): this is "
                      "how far the photo positions are from the fitted map."])
-        err, lvl = _num(sc, "expected_scale_error_pct"), _num(sc, "expected_slope_error_deg")
+        # The degraded entry's slope error adds the focal length's share to the GPS fit's level error.
+        nm = next((d for d in r.get("degraded") or [] if d.get("code") == "no_markers"), {})
+        err = _num(sc, "expected_scale_error_pct")
+        lvl = next((v for v in (_num(nm, "expected_slope_error_deg"), _num(sc, "expected_slope_error_deg"))
+                    if v is not None), None)
         rows.append(["Expected error from GPS", (f"lengths ±{err:.2g} %" if err is not None else "lengths: unknown")
                      + (f", slopes ±{lvl:.2g}°" if lvl is not None else ", slopes: unknown"),
                      "One standard deviation, from the spread of the GPS fixes."])

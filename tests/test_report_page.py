@@ -144,7 +144,7 @@ def _gps_only_report() -> dict:
                       "from the photos' GPS (relative altitude), not marker-corrected; expected scale error ~0.38 %, "
                       "slope error ~0.52° at the 20° climb limit (1σ; level ~0.25° from the GPS fit, focal held at "
                       "its nominal EXIF value (exif_sensor_table, assumed within ±2.5 %): heights ±2.5 %, ±0.46° at "
-                      "the 20° climb limit)"}],
+                      "the 20° climb limit)", "expected_slope_error_deg": 0.523}],
         "warnings": ["camera from the photos (exif_sensor_table): EXIF FocalLength 3.61 mm on a 6.17 mm wide sensor "
                      "(DJI FC300S): 2340 px; a nominal value (sfm.camera.focal_fixed says whether bundle adjustment "
                      "refined it)",
@@ -155,7 +155,7 @@ def _gps_only_report() -> dict:
         "attitude": {"roll_deg": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0, "source": "none", "yaw_reference": "north",
                      "north_source": "true north (GPS)", "north_sigma_deg": 0.2848, "gps_heading_fit": fit},
         "scale": {"method": "gps", "scale": 8.62, "rms_m": 0.69, "rms_horizontal_m": 0.594, "rms_vertical_m": 0.359,
-                  "expected_scale_error_pct": 0.379, "expected_slope_error_deg": 0.523, "inlier_images": ["a"] * 18},
+                  "expected_scale_error_pct": 0.379, "expected_slope_error_deg": 0.251, "inlier_images": ["a"] * 18},
         "correction": {"method": "gps"},
         "georeference": {"origin_lat_deg": 46.84265, "origin_lon_deg": -91.99401, "origin_height_m": -0.157,
                          "vertical_reference": "relative to the take-off point", "north": "true north (GPS)",
@@ -170,6 +170,8 @@ def test_a_gps_north_shows_the_fit_accuracy_not_a_zero_by_construction(tmp_path)
     assert "Map north against the GPS track" not in text and "+0.00°" not in text
     row = text.split("North from the drone's GPS", 1)[1][:400]
     assert "±0.28°" in row and "18 photos" in row and "0.59 m" in row and "31 m" in row
+    # The expected slope error is the whole one (GPS level and the nominal focal length), as the status says.
+    assert "lengths ±0.38 %, slopes ±0.52°" in text
 
 
 def test_the_real_flight_page_speaks_plain_words_and_draws_no_machine_key_without_a_machine(tmp_path):
