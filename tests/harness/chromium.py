@@ -4,8 +4,10 @@ Chromium resolves every host name to one TCP listener on 127.0.0.1 (``--host-res
 reads the host each connection is for (the HTTP Host header, or the TLS ClientHello's server name) and
 answers nothing: a page that loads anything from elsewhere (an image, a font, a script, over http or
 https) shows up as its host, and nothing leaves the machine. Chromium also calls its own services on
-start (www.google.com, clients2.google.com, …) whatever the page; `render` takes those out by
-rendering a blank page the same way first.
+start (www.google.com, clients2.google.com, …) whatever the page, and which of them it calls varies
+from run to run (android.clients.google.com appeared once under load): `render` takes out the hosts
+of Chromium's own services (`CHROMIUM_SERVICE_DOMAINS`, and whatever a blank page reaches), which no
+report page references.
 """
 
 from __future__ import annotations
@@ -128,10 +130,18 @@ def render(page: Path, tmp: Path, width: int = 1300, height: int = 5000) -> Rend
                   [f"--screenshot={shot}", f"--window-size={width},{height}", page.resolve().as_uri()])
     finally:
         seen.close()
-    return Rendered(dom, shot, set(seen.hosts) - own - {"?"})
+    return Rendered(dom, shot, {h for h in set(seen.hosts) - own - {"?"} if not _chromiums_own(h)})
 
 
 _OWN: set[str] | None = None
+
+CHROMIUM_SERVICE_DOMAINS = ("google.com", "googleapis.com", "gstatic.com", "gvt1.com", "gvt2.com",
+                            "googleusercontent.com", "chromium.org", "googlezip.net")
+"""Domains of Chromium's own background services (updates, variations, safe browsing, sync)."""
+
+
+def _chromiums_own(host: str) -> bool:
+    return any(host == d or host.endswith("." + d) for d in CHROMIUM_SERVICE_DOMAINS)
 
 
 def _own_hosts(exe: str, tmp: Path) -> set[str]:
@@ -179,7 +189,8 @@ def visible_text(dom: str) -> str:
 
 
 JARGON = ("Sim3", "Sim(3)", "{W}", "x axis", "one-pair", "gps_footprints", "no_markers", "few_registered",
-          "exif_sensor_table", "camera_information", "CAMERA_INFORMATION", "AHRS", "yaw_reference", "heading_vs_gps")
+          "exif_sensor_table", "camera_information", "CAMERA_INFORMATION", "AHRS", "yaw_reference", "heading_vs_gps",
+          "sfm.camera", "focal_fixed", "bundle adjustment", "1σ", "--markers", "marker-corrected", "nominal EXIF")
 """Terms of report.json that must not reach the visible page (the closed technical details may keep them)."""
 
 
