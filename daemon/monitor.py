@@ -476,9 +476,9 @@ def _error_text(err) -> str:
         return "(unreadable error reply)"
 
 
-def _get_one(session, selector, *, timeout: float, payload=None):
+def _get_one(session, selector, *, timeout: float, payload=None, attachment=None):
     """The first reply to a query: ('ok', sample) or ('err', text), or None when nobody answered."""
-    for reply in session.get(selector, timeout=timeout, payload=payload):
+    for reply in session.get(selector, timeout=timeout, payload=payload, attachment=attachment):
         if reply.ok is not None:
             return "ok", reply.ok
         return "err", _error_text(reply.err)
@@ -592,8 +592,8 @@ def request_reprocess(connect, key_prefix: str, flight_id: str, token: str, *, s
     own = session is None
     session = session or ClientSettings.of(connect).open()
     try:
-        req = json.dumps({"schema": SCHEMA_COMMAND, "flight": flight_id, "token": token})
-        got = _get_one(session, keys.reprocess, timeout=timeout, payload=req)
+        req = json.dumps({"schema": SCHEMA_COMMAND, "flight": flight_id})  # the token goes as the attachment
+        got = _get_one(session, keys.reprocess, timeout=timeout, payload=req, attachment=token.encode() or None)
     finally:
         if own:
             session.close()

@@ -168,7 +168,12 @@ UAV_STATE_MIN_PERIOD_S = 0.5
 DEFAULT_PIECE_BYTES = 1 << 20
 MAX_PIECE_BYTES = 4 << 20
 DEFAULT_QUEUE_SIZE = 1024
-QUERY_QUEUE_SIZE = 64
+COMMAND_PAYLOAD_MAX = 64 << 10
+"""A command's payload (a small JSON object) at most; checked on the raw length before anything is read."""
+QUERY_PAYLOAD_MAX = 1 << 10
+"""Metadata and file-piece queries carry no payload; a bigger one is refused unread."""
+ATTACHMENT_MAX = 1 << 10
+"""The attachment (a command's credentials) at most."""
 RESULT_PUBLISHERS_KEPT = 16
 """Advanced publishers (each holds a cache and a liveliness token) kept for the most recent flights;
 older results are still answered by the queryable."""
@@ -176,6 +181,24 @@ WILDCARD_RESULTS_MAX = 50
 CLOSE_DRAIN_S = 1.0
 
 FLIGHT_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
+
+
+@dataclass(frozen=True)
+class LaneSpec:
+    """One query lane: its own bounded queue and worker threads, so one kind of query can never take
+    the others' places (a flood of file pieces fills only the pieces lane)."""
+
+    name: str
+    size: int
+    """Queries waiting at most; one more is answered "busy" at once."""
+    workers: int
+    per_peer: int
+    """Queries (waiting or being answered) per peer at most (see `Publisher._peer_of`)."""
+
+
+QUERY_LANES = (LaneSpec("meta", 64, 1, 64), LaneSpec("pieces", 16, 2, 8), LaneSpec("commands", 4, 1, 2))
+"""meta: flights, results, file listings (small, quick); pieces: file pieces (each worker holds at most
+one piece of ≤ MAX_PIECE_BYTES, so pieces hold ≤ workers × 4 MiB of file data at any time); commands."""
 
 
 
@@ -486,21 +509,87 @@ def product_name_problem(name: str) -> str | None:
     return None
 
 
+class ProductRefused(Exception):
+    """A product cannot be served; the message says why, in one line, for the querier."""
+
+
+_DIR_FLAGS = os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+
+
+def _open_dir(path: str, dir_fd: int | None = None) -> int:
+    """A folder opened without following a symlink (ELOOP/ENOTDIR for one), as an fd."""
+    return os.open(path, _DIR_FLAGS, dir_fd=dir_fd)
+
+
 def product_files(flight_dir: Path) -> list[dict]:
-    """The fetchable products of a flight: regular files directly in its folder, not hidden, no links."""
+    """The fetchable products of a flight: what `open_product` would serve (regular files directly in
+    a real, non-linked flight folder, one name each, not hidden or temporary)."""
     out = []
     try:
-        entries = sorted(os.scandir(flight_dir), key=lambda e: e.name)
+        dfd = _open_dir(str(flight_dir))
     except OSError:
         return out
-    for e in entries:
-        if product_name_problem(e.name) is None and e.is_file(follow_symlinks=False):
-            try:
-                st = e.stat(follow_symlinks=False)
-            except OSError:
-                continue
-            out.append({"name": e.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    try:
+        entries = sorted(os.scandir(dfd), key=lambda e: e.name)
+        for e in entries:
+            if product_name_problem(e.name) is None and e.is_file(follow_symlinks=False):
+                try:
+                    st = e.stat(follow_symlinks=False)
+                except OSError:
+                    continue
+                if st.st_nlink == 1:
+                    out.append({"name": e.name, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)
     return out
+
+
+def _confined(fd: int, flights_real: str) -> bool:
+    """Whether the open file's real path is inside `flights_real` (True where /proc cannot say)."""
+    try:
+        real = os.readlink(f"/proc/self/fd/{fd}")
+    except OSError:
+        return True
+    return real.startswith(flights_real.rstrip("/") + "/")
+
+
+def open_product(flights_real: str, flight_id: str, name: str) -> tuple[int, os.stat_result]:
+    """Open ``<flights_real>/<flight_id>/<name>`` for reading, refusing (`ProductRefused`) a symlinked
+    flight folder or file (each component is opened with O_NOFOLLOW relative to the one before, so no
+    link anywhere below the data dir is followed, and nothing can change between check and open), a
+    file that is not regular, a file with more than one name (a hard link may be a file of anyone's),
+    and a file whose real path is not inside the flights folder. `flight_id` and `name` are single,
+    already checked path components."""
+    try:
+        root = _open_dir(flights_real)
+    except OSError as e:
+        raise ProductRefused(f"no flights folder ({e.strerror or e})") from e
+    try:
+        try:
+            fdir = _open_dir(flight_id, root)
+        except OSError as e:
+            link = e.errno in (errno.ELOOP, errno.ENOTDIR)
+            raise ProductRefused(f"flight {flight_id}: {'its folder is a link' if link else 'no folder'}") from e
+        try:
+            fd = os.open(name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0)
+                         | getattr(os, "O_CLOEXEC", 0), dir_fd=fdir)
+        except OSError as e:
+            why = "a link" if e.errno == errno.ELOOP else (e.strerror or str(e))
+            raise ProductRefused(f"flight {flight_id}: no product named {name!r} ({why})") from e
+        finally:
+            os.close(fdir)
+    finally:
+        os.close(root)
+    st = os.fstat(fd)
+    why = None if stat.S_ISREG(st.st_mode) else "is not a regular file"
+    why = why or (f"is a hard link ({st.st_nlink} names)" if st.st_nlink > 1 else None)
+    why = why or (None if _confined(fd, flights_real) else "lies outside the data dir")
+    if why:
+        os.close(fd)
+        raise ProductRefused(f"refused: flight {flight_id}: {name!r} {why}")
+    return fd, st
 
 
 def flight_event_for(event: Event) -> tuple[str, str, dict] | None:
@@ -568,6 +657,55 @@ class _Item:
     with_stats: bool = False
 
 
+class _Lane:
+    """A bounded queue with its workers and per-peer counts (thread-safe; see `LaneSpec`)."""
+
+    def __init__(self, spec: LaneSpec):
+        self.spec = spec
+        self.queue: queue.Queue = queue.Queue(maxsize=spec.size)
+        self.lock = threading.Lock()
+        self.per_peer: dict[str, int] = {}
+        self.threads: list[threading.Thread] = []
+        self.answered = self.busy = 0
+        self.in_flight_bytes = self.max_in_flight_bytes = 0
+
+    def offer(self, item: tuple) -> str | None:
+        """Queue `item` (query, kind, peer); the reason it was refused, or None."""
+        peer = item[2]
+        with self.lock:
+            if self.per_peer.get(peer, 0) >= self.spec.per_peer:
+                self.busy += 1
+                return f"busy: {self.spec.per_peer} {self.spec.name} queries of this peer are waiting, try again"
+            try:
+                self.queue.put_nowait(item)
+            except queue.Full:
+                self.busy += 1
+                return f"busy: {self.spec.size} {self.spec.name} queries are waiting, try again"
+            self.per_peer[peer] = self.per_peer.get(peer, 0) + 1
+        return None
+
+    def done(self, peer: str) -> None:
+        with self.lock:
+            self.answered += 1
+            n = self.per_peer.get(peer, 1) - 1
+            if n > 0:
+                self.per_peer[peer] = n
+            else:
+                self.per_peer.pop(peer, None)
+
+    def hold_bytes(self, n: int) -> None:
+        """Count `n` bytes of file data held by a worker (negative: released)."""
+        with self.lock:
+            self.in_flight_bytes += n
+            self.max_in_flight_bytes = max(self.max_in_flight_bytes, self.in_flight_bytes)
+
+    def figures(self) -> dict:
+        with self.lock:
+            return {"size": self.spec.size, "workers": self.spec.workers, "per_peer": self.spec.per_peer,
+                    "queued": self.queue.qsize(), "answered": self.answered, "busy": self.busy,
+                    "in_flight_bytes": self.in_flight_bytes, "max_in_flight_bytes": self.max_in_flight_bytes}
+
+
 class Publisher:
     """One zenoh session publishing one daemon's key space; see the module docstring for keys.
 
@@ -587,6 +725,8 @@ class Publisher:
         self.settings = settings
         self.keys = KeySpace(settings.key_prefix)
         self.flights_dir = Path(data_dir) / "flights"
+        self._flights_real = os.path.join(os.path.realpath(data_dir), "flights")
+        """The data dir is the operator's choice (it may be a link); nothing below it may be."""
         self.list_flights = list_flights
         self.load_result = load_result
         self.on_reprocess = on_reprocess
@@ -608,9 +748,8 @@ class Publisher:
         self._queryables: list = []
         self._publishers: collections.OrderedDict[str, Any] = collections.OrderedDict()
         self._result_publishers: collections.OrderedDict[str, Any] = collections.OrderedDict()
-        self._query_queue: queue.Queue = queue.Queue(maxsize=QUERY_QUEUE_SIZE)
+        self._lanes = {spec.name: _Lane(spec) for spec in QUERY_LANES}
         self._thread: threading.Thread | None = None
-        self._query_thread: threading.Thread | None = None
         self._last_error_log = 0.0
 
     # -- lifecycle --------------------------------------------------------------------------------
@@ -641,9 +780,8 @@ class Publisher:
             self._session.close()
             raise PublisherError(f"cannot declare the key space under {k.prefix}: {e}") from e
         self._thread = threading.Thread(target=self._run_publisher, name="zenoh-publisher", daemon=True)
-        self._query_thread = threading.Thread(target=self._run_queries, name="zenoh-queries", daemon=True)
         self._thread.start()
-        self._query_thread.start()
+        self._start_query_workers()
         log_event(log, "info", "zenoh.started", prefix=k.prefix, mode=s.mode, listen=",".join(s.listen),
                   connect=",".join(s.connect), zid=str(self._session.zid()),
                   commands="on" if s.command_token else "off")
@@ -663,19 +801,7 @@ class Publisher:
         for q in self._queryables:
             self._undeclare(q)
         self._queryables = []
-        if self._query_thread is not None:
-            try:
-                self._query_queue.put(None, timeout=1.0)
-            except queue.Full:
-                pass
-            self._query_thread.join(5.0)
-        while True:  # whatever the query thread did not take
-            try:
-                q = self._query_queue.get_nowait()
-            except queue.Empty:
-                break
-            if q is not None:
-                self._reply_err(q[0], "the daemon is shutting down")
+        self._stop_query_workers()
         if self._token is not None:
             self._undeclare(self._token)
             self._token = None
@@ -865,15 +991,78 @@ class Publisher:
             self._result_publishers.move_to_end(flight_id)
         return pub
 
-    # -- queries (zenoh threads hand over, the query thread answers) -------------------------------
+    # -- queries (zenoh threads sort them into lanes, each lane's workers answer) -------------------
+    def _start_query_workers(self) -> None:
+        for lane in self._lanes.values():
+            for i in range(lane.spec.workers):
+                t = threading.Thread(target=self._run_lane, args=(lane,), name=f"zenoh-{lane.spec.name}-{i}",
+                                     daemon=True)
+                lane.threads.append(t)
+                t.start()
+
+    def _stop_query_workers(self) -> None:
+        """Stop every lane's workers (≤ 5 s) and refuse what they did not take."""
+        for lane in self._lanes.values():
+            for _ in lane.threads:
+                try:
+                    lane.queue.put(None, timeout=1.0)
+                except queue.Full:
+                    pass
+        for lane in self._lanes.values():
+            for t in lane.threads:
+                t.join(5.0)
+            while True:
+                try:
+                    item = lane.queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not None:
+                    self._reply_err(item[0], "the daemon is shutting down")
+
+    def query_lanes(self) -> dict[str, dict]:
+        """Each lane's figures (size, workers, per_peer, queued, answered, busy, in-flight bytes)."""
+        return {name: lane.figures() for name, lane in self._lanes.items()}
+
+    @staticmethod
+    def _peer_of(query) -> str:
+        """Who asked, for the per-peer limits. zenoh 1.x (the pip build) tells a queryable nothing about
+        the querier's transport: ``query.source_info`` is None unless the querier chose to send one,
+        and then it is the querier's own claim. So a claimed zenoh id counts as a peer of its own and
+        everyone else is "anonymous" (sharing one allowance); a verified identity (a certificate
+        name, a user name) would replace this once zenoh passes one to queryables."""
+        si = getattr(query, "source_info", None)
+        sid = getattr(si, "source_id", None) if si is not None else None
+        return f"zid:{sid.zid}" if sid is not None else "anonymous"
+
+    @staticmethod
+    def _lane_for(kind: str, key: str) -> str:
+        if kind == "reprocess":
+            return "commands"
+        if kind == "files" and not key.rstrip("/").endswith("/files"):
+            return "pieces"
+        return "meta"
+
+    @staticmethod
+    def _size_problem(query, lane: str) -> str | None:
+        """Why the query's raw payload or attachment is too big (lengths only: nothing read yet)."""
+        limit = COMMAND_PAYLOAD_MAX if lane == "commands" else QUERY_PAYLOAD_MAX
+        n = len(query.payload) if query.payload is not None else 0
+        if n > limit:
+            return f"refused: the payload is too large ({n} bytes; at most {limit} here)"
+        n = len(query.attachment) if query.attachment is not None else 0
+        if n > ATTACHMENT_MAX:
+            return f"refused: the attachment is too large ({n} bytes; at most {ATTACHMENT_MAX})"
+        return None
+
     def _enqueue_query(self, query, kind: str) -> None:
+        """On zenoh's thread: refuse at once what is too big or finds its lane full, queue the rest."""
         if self._closed:
             self._reply_err(query, "the daemon is shutting down")
             return
-        try:
-            self._query_queue.put_nowait((query, kind))
-        except queue.Full:
-            self._reply_err(query, "busy: too many queries waiting, try again")
+        lane = self._lane_for(kind, str(query.key_expr))
+        why = self._size_problem(query, lane) or self._lanes[lane].offer((query, kind, self._peer_of(query)))
+        if why is not None:
+            self._reply_err(query, why)
 
     def _reply_err(self, query, error: str) -> None:
         with self._cond:
@@ -892,23 +1081,24 @@ class Publisher:
         except Exception:
             pass
 
-    def _run_queries(self) -> None:
+    def _run_lane(self, lane: _Lane) -> None:
         while True:
-            query = self._query_queue.get()
-            if query is None:
+            item = lane.queue.get()
+            if item is None:
                 return
+            query, kind, peer = item
             with self._cond:
                 self._queries += 1
-            query, kind = query
             try:
-                self._answer(query, kind)
+                self._answer(query, kind, lane)
             except Exception as e:
                 log.exception("query %s failed", query.key_expr)
                 self._reply_err(query, f"internal error: {type(e).__name__}: {e}")
-                continue
-            self._drop(query)
+            finally:
+                self._drop(query)
+                lane.done(peer)
 
-    def _answer(self, query, kind: str) -> None:
+    def _answer(self, query, kind: str, lane: _Lane | None = None) -> None:
         key = str(query.key_expr)
         wild = is_wildcard(key)
         if kind == "flights":
@@ -927,13 +1117,15 @@ class Publisher:
             self._reply_err(query, f"{flight_id!r}: not a flight id")
         elif kind == "result":
             self._answer_result(query, flight_id, key)
+        elif kind == "files" and flight_id not in {r["id"] for r in self._flight_rows()}:
+            self._reply_err(query, f"refused: no flight {flight_id} (unknown to this daemon)")
         elif kind == "files":
             name = "/".join(rel[3:])
             if not name:
                 self._reply(query, key, {"schema": SCHEMA_FILES, "flight": flight_id,
-                                         "files": product_files(self.flights_dir / flight_id)})
+                                         "files": product_files(Path(self._flights_real) / flight_id)})
             else:
-                self._answer_file(query, flight_id, name, key)
+                self._answer_file(query, flight_id, name, key, lane or self._lanes["pieces"])
 
     @staticmethod
     def _intersects(a: str, b: str) -> bool:
@@ -994,75 +1186,93 @@ class Publisher:
             if res is not None:
                 self._reply(query, rkey, res)
 
-    def _sha256(self, path: Path, st: os.stat_result) -> str:
-        ck = (str(path), st.st_size, st.st_mtime_ns, st.st_ino)
+    def _sha256(self, f, st: os.stat_result) -> str:
+        """The whole file's sha256, read from the already opened (and checked) file `f`; cached by
+        device, inode, size and mtime, so each version of a product is read once."""
+        ck = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
         digest = self._sha_cache.get(ck)
         if digest is None:
             h = hashlib.sha256()
-            with open(path, "rb") as f:
-                while chunk := f.read(1 << 20):
-                    h.update(chunk)
+            f.seek(0)
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
             digest = h.hexdigest()
             self._sha_cache[ck] = digest
             while len(self._sha_cache) > 64:
                 self._sha_cache.popitem(last=False)
         return digest
 
-    def _answer_file(self, query, flight_id: str, name: str, key: str) -> None:
-        why = product_name_problem(name)
-        if why is not None:
-            self._reply_err(query, f"refused: {why}")
-            return
-        path = self.flights_dir / flight_id / name
+    @staticmethod
+    def _piece_range(query) -> tuple[int, int] | str:
+        """(offset, length ≤ MAX_PIECE_BYTES) from the selector's parameters, or what is wrong."""
+        params = query.parameters
         try:
-            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-        except OSError as e:
-            self._reply_err(query, f"flight {flight_id}: no product named {name!r} "
-                                   f"({'a link' if e.errno == errno.ELOOP else e.strerror or e})")
-            return
-        with os.fdopen(fd, "rb") as f:
-            st = os.fstat(f.fileno())
-            if not stat.S_ISREG(st.st_mode):
-                self._reply_err(query, f"flight {flight_id}: {name!r} is not a regular file")
-                return
-            params = query.parameters
-            try:
-                offset = int(params.get("offset") or 0)
-                length = int(params.get("length") or DEFAULT_PIECE_BYTES)
-            except ValueError:
-                self._reply_err(query, "offset and length must be integers (bytes)")
-                return
-            if offset < 0 or length < 0:
-                self._reply_err(query, "offset and length must not be negative")
-                return
-            length = min(length, MAX_PIECE_BYTES)
-            f.seek(offset)
-            data = f.read(length) if offset < st.st_size else b""
-        meta = {"schema": SCHEMA_FILE_PIECE, "flight": flight_id, "name": name, "size": st.st_size,
-                "mtime_ns": st.st_mtime_ns, "sha256": self._sha256(path, st), "offset": offset, "length": len(data)}
-        query.reply(key, data, encoding="application/octet-stream", attachment=encode_payload(meta))
+            offset = int(params.get("offset") or 0)
+            length = int(params.get("length") or DEFAULT_PIECE_BYTES)
+        except ValueError:
+            return "offset and length must be integers (bytes)"
+        if offset < 0 or length < 0:
+            return "offset and length must not be negative"
+        return offset, min(length, MAX_PIECE_BYTES)
 
-    def _answer_reprocess(self, query) -> None:
+    def _answer_file(self, query, flight_id: str, name: str, key: str, lane: _Lane) -> None:
+        why = product_name_problem(name)
+        rng = self._piece_range(query)
+        if why is not None or isinstance(rng, str):
+            self._reply_err(query, f"refused: {why}" if why is not None else rng)
+            return
+        offset, length = rng
+        try:
+            fd, st = open_product(self._flights_real, flight_id, name)
+        except ProductRefused as e:
+            self._reply_err(query, str(e))
+            return
+        lane.hold_bytes(length)
+        try:
+            with os.fdopen(fd, "rb") as f:
+                f.seek(offset)
+                data = f.read(length) if offset < st.st_size else b""
+                digest = self._sha256(f, st)
+            meta = {"schema": SCHEMA_FILE_PIECE, "flight": flight_id, "name": name, "size": st.st_size,
+                    "mtime_ns": st.st_mtime_ns, "sha256": digest, "offset": offset, "length": len(data)}
+            query.reply(key, data, encoding="application/octet-stream", attachment=encode_payload(meta))
+        finally:
+            lane.hold_bytes(-length)
+
+    def _command_authority(self, query) -> str | None:
+        """Why the caller may not command (None: it may), from the raw attachment alone: nothing of
+        the request is parsed before this holds. The credentials are the command token, sent as the
+        query's attachment (UTF-8); a caller identity checked by zenoh's access control (only
+        identities allowed to command reach ``commands/**`` at all) would be checked here too."""
         token = self.settings.command_token
         if not token:
-            self._reply_err(query, "refused: commands are disabled on this daemon (no access control "
-                                   "configured: set zenoh.command_token_file)")
-            return
+            return ("refused: commands are disabled on this daemon (no access control configured: set "
+                    "zenoh.command_token_file)")
+        given = query.attachment.to_bytes() if query.attachment is not None else b""
+        if not given:
+            return "refused: the request carries no credentials (token in the query's attachment)"
+        if not hmac.compare_digest(given, token.encode("utf-8")):
+            log_event(log, "warning", "zenoh.command_refused", command="reprocess", reason="wrong token")
+            return "refused: wrong credentials"
+        return None
+
+    @staticmethod
+    def _command_request(query) -> dict | str:
+        """The command's JSON object (already size-checked and authorised), or what is wrong with it."""
         try:
             raw = query.payload.to_bytes() if query.payload is not None else b""
             req = json.loads(raw.decode("utf-8")) if raw else {}
-            if not isinstance(req, dict):
-                raise ValueError("not a JSON object")
         except (ValueError, UnicodeDecodeError) as e:
-            self._reply_err(query, f"refused: the request must be a JSON object ({SCHEMA_COMMAND}): {e}")
-            return
-        given = req.get("token")
-        if not isinstance(given, str) or not given:
-            self._reply_err(query, "refused: the request carries no credentials (token)")
-            return
-        if not hmac.compare_digest(given.encode("utf-8"), token.encode("utf-8")):
-            log_event(log, "warning", "zenoh.command_refused", command="reprocess", reason="wrong token")
-            self._reply_err(query, "refused: wrong credentials")
+            return f"refused: the request must be a JSON object ({SCHEMA_COMMAND}): {e}"
+        if not isinstance(req, dict):
+            return f"refused: the request must be a JSON object ({SCHEMA_COMMAND})"
+        return req
+
+    def _answer_reprocess(self, query) -> None:
+        why = self._command_authority(query)
+        req = self._command_request(query) if why is None else why
+        if isinstance(req, str):
+            self._reply_err(query, req)
             return
         flight_id = req.get("flight")
         if not isinstance(flight_id, str) or not FLIGHT_ID_RE.fullmatch(flight_id):
