@@ -18,12 +18,22 @@ process; the subscriber is a plain zenoh peer session in a child process (this s
   with the publisher thread draining at the same time.
 
 Each case runs ``--runs`` times; the table shows medians of the runs.
+
+    python bench/zenoh.py --flood [--flood-n 400] [--piece-mib 4] [--runs 3]
+
+measures the query side instead: the real `Publisher` on a temporary data dir with one known flight
+and a 4 MiB product; one child process (``--role flood``) sends ``--flood-n`` parallel requests for a
+whole-file piece, another (``--role probe``) asks for metadata (the flight list, the flight's result,
+its file listing) one at a time, first on a quiet daemon, then during the flood. It reports the pieces
+answered and refused "busy", the metadata queries refused, their latency (median, p99, max), the
+largest file data the pieces lane held at once, and the daemon process's peak RSS growth.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import socket
 import statistics
 import subprocess
@@ -95,6 +105,156 @@ def run_subscriber(connect: str) -> int:
                      "max_us": lat[-1] / 1e3 if lat else None}
     print(json.dumps(out), flush=True)
     return 0
+
+
+# -- query flood: flooder and prober processes --------------------------------------------------------
+FLOOD_FLIGHT = "F0"
+
+
+def _open_connected(connect: str):
+    """A peer session that has seen the publisher answer the flight list."""
+    import zenoh
+
+    session = zenoh.open(zenoh_config(connect=[connect]))
+    deadline = time.monotonic() + 30
+    while not any(r.ok is not None for r in session.get(f"{PREFIX}/flights", timeout=1)):
+        if time.monotonic() > deadline:
+            raise RuntimeError("the publisher never answered")
+    return session
+
+
+def run_flood(connect: str, n: int, piece_bytes: int) -> int:
+    """`n` parallel requests for one piece of `piece_bytes`; prints {ok, busy, other, seconds}."""
+    import zenoh
+
+    session = _open_connected(connect)
+    counts = {"ok": 0, "busy": 0, "other": 0, "no_reply": 0}
+    lock, done, left = threading.Lock(), threading.Event(), [n]
+
+    def on_reply(reply) -> None:
+        err = reply.err.payload.to_bytes() if reply.err is not None else b""
+        with lock:
+            counts["ok" if reply.ok is not None else "busy" if b"busy" in err else "other"] += 1
+
+    def on_done() -> None:
+        with lock:
+            left[0] -= 1
+            if left[0] == 0:
+                done.set()
+
+    print("ready", flush=True)
+    t0, wall0 = time.perf_counter(), time.time()
+    sel = zenoh.Selector(f"{PREFIX}/flights/{FLOOD_FLIGHT}/files/cloud.ply", {"offset": "0", "length": str(piece_bytes)})
+    for _ in range(n):
+        session.get(sel, zenoh.handlers.Callback(on_reply, on_done), timeout=120)
+    done.wait(180)
+    counts["seconds"] = time.perf_counter() - t0
+    counts["wall"] = (wall0, time.time())
+    counts["no_reply"] = n - counts["ok"] - counts["busy"] - counts["other"]
+    session.close()
+    print(json.dumps(counts), flush=True)
+    return 0
+
+
+def _probe_once(session, key: str) -> tuple[float, bool, float]:
+    """(latency s, answered ok, wall clock at the start)."""
+    wall, t0 = time.time(), time.perf_counter()
+    replies = list(session.get(key, timeout=10))
+    return time.perf_counter() - t0, bool(replies) and replies[0].ok is not None, wall
+
+
+def run_probe(connect: str, quiet_n: int) -> int:
+    """Metadata queries one after another: `quiet_n` on a quiet daemon (then prints "quiet"), then
+    until stdin says stop; prints {phase: [(latency, ok, wall), ...]} (the caller keeps the probes
+    that started while the flood was on)."""
+    session = _open_connected(connect)
+    keys = [f"{PREFIX}/flights", f"{PREFIX}/flights/{FLOOD_FLIGHT}/result", f"{PREFIX}/flights/{FLOOD_FLIGHT}/files"]
+    stop = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
+    phases: dict[str, list[tuple[float, bool, float]]] = {"quiet": [], "flood": []}
+    for i in range(quiet_n):
+        phases["quiet"].append(_probe_once(session, keys[i % 3]))
+    print("quiet", flush=True)
+    i = 0
+    while not stop.is_set():
+        phases["flood"].append(_probe_once(session, keys[i % 3]))
+        i += 1
+    session.close()
+    print(json.dumps(phases), flush=True)
+    return 0
+
+
+def _latency_figures(got: list) -> dict:
+    lat = sorted(t for t, _, _ in got)
+    pick = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] * 1e3) if lat else (lambda q: None)
+    return {"n": len(got), "refused": sum(1 for _, ok, _ in got if not ok), "median_ms": pick(0.5),
+            "p99_ms": pick(0.99), "max_ms": lat[-1] * 1e3 if lat else None}
+
+
+def _child(role: str, endpoint: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, __file__, "--role", role, "--connect", endpoint, *extra],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
+def _expect(proc: subprocess.Popen, line: str, timeout: float = 60) -> None:
+    got = proc.stdout.readline().strip()  # the children print their marker lines promptly
+    if got != line:
+        proc.kill()
+        raise RuntimeError(f"expected {line!r} from a child, got {got!r}")
+
+
+def flood_run(args: argparse.Namespace) -> dict:
+    """One flood: a Publisher on a fresh data dir, the prober's quiet phase, the flood beside it."""
+    data = Path(tempfile.mkdtemp())
+    (data / "flights" / FLOOD_FLIGHT).mkdir(parents=True)
+    (data / "flights" / FLOOD_FLIGHT / "cloud.ply").write_bytes(bytes(args.piece_mib << 20))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    rows = [{"id": FLOOD_FLIGHT, "state": "done"}]
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=data, list_flights=lambda: rows).start()
+    pub.publish_result(FLOOD_FLIGHT, {"rmse_m": 0.02})
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    probe = flood = None
+    try:
+        probe = _child("probe", endpoint, "--quiet-n", "60")
+        _expect(probe, "quiet", 120)
+        flood = _child("flood", endpoint, "--flood-n", str(args.flood_n), "--piece-mib", str(args.piece_mib))
+        _expect(flood, "ready")
+        counts = json.loads(flood.stdout.readline())
+        probe.stdin.write("stop\n")
+        probe.stdin.flush()
+        got = json.loads(probe.stdout.readline())
+        w0, w1 = counts["wall"]
+        lat = {"quiet": _latency_figures(got["quiet"]),
+               "flood": _latency_figures([g for g in got["flood"] if w0 <= g[2] <= w1])}
+    finally:
+        for child in (probe, flood):
+            if child is not None:
+                child.kill()
+                child.wait(10)
+        lanes = pub.query_lanes() if hasattr(pub, "query_lanes") else {"pieces": {"max_in_flight_bytes": -1}}
+        pub.close()
+    return {"pieces": counts, "probe": lat, "max_piece_bytes_held": lanes["pieces"]["max_in_flight_bytes"],
+            "rss_growth_mib": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024}
+
+
+def flood_table(runs: list[dict], args: argparse.Namespace) -> str:
+    def med(f) -> float:
+        return statistics.median(f(r) for r in runs)
+
+    rows = [[f"{phase} ({'while the flood is on' if phase == 'flood' else 'no flood'})",
+             f"{med(lambda r: r['probe'][phase]['n']):.0f}", f"{med(lambda r: r['probe'][phase]['refused']):.0f}",
+             f"{med(lambda r: r['probe'][phase]['median_ms']):.1f}", f"{med(lambda r: r['probe'][phase]['p99_ms']):.1f}",
+             f"{med(lambda r: r['probe'][phase]['max_ms']):.1f}"] for phase in ("quiet", "flood")]
+    pieces = [[f"{args.flood_n} x {args.piece_mib} MiB", f"{med(lambda r: r['pieces']['ok']):.0f}",
+               f"{med(lambda r: r['pieces']['busy']):.0f}",
+               f"{med(lambda r: r['pieces']['other'] + r['pieces']['no_reply']):.0f}",
+               f"{med(lambda r: r['pieces']['seconds']):.2f}", f"{med(lambda r: r['max_piece_bytes_held']) / 2**20:.0f}",
+               f"{med(lambda r: r['rss_growth_mib']):.0f}"]]
+    return "\n\n".join([
+        format_table(f"Metadata queries (flights, result, files listing), one at a time (median of {len(runs)} runs)",
+                     ["phase", "queries", "refused", "median ms", "p99 ms", "max ms"], rows),
+        format_table("File-piece flood, parallel requests", ["flood", "answered", "busy", "other/none", "seconds",
+                                                            "MiB held (max)", "RSS growth MiB"], pieces)])
 
 
 # -- publisher side -----------------------------------------------------------------------------------
@@ -226,18 +386,29 @@ def format_table(title: str, headings: Sequence[str], rows: list[Sequence[str]])
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--role", choices=["bench", "sub"], default="bench", help=argparse.SUPPRESS)
+    ap.add_argument("--role", choices=["bench", "sub", "flood", "probe"], default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--connect", help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, default=3.0, help="duration of each rate case (default 3)")
     ap.add_argument("--latency-count", type=int, default=2000, help="messages per latency case (default 2000)")
     ap.add_argument("--latency-rate", type=float, default=200.0, help="messages/s in the latency cases (default 200)")
     ap.add_argument("--runs", type=int, default=3, help="runs; the median is shown (default 3)")
+    ap.add_argument("--flood", action="store_true", help="measure queries under a file-piece flood instead")
+    ap.add_argument("--flood-n", type=int, default=400, help="parallel piece requests in the flood (default 400)")
+    ap.add_argument("--piece-mib", type=int, default=4, help="size of each requested piece in MiB (default 4)")
+    ap.add_argument("--quiet-n", type=int, default=60, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.role == "sub":
         return run_subscriber(args.connect)
+    if args.role == "flood":
+        return run_flood(args.connect, args.flood_n, args.piece_mib << 20)
+    if args.role == "probe":
+        return run_probe(args.connect, args.quiet_n)
     import logging
 
     logging.getLogger("slopemap.daemon.publisher").setLevel(logging.WARNING)
+    if args.flood:
+        sys.stdout.write(flood_table([flood_run(args) for _ in range(args.runs)], args) + "\n")
+        return 0
     runs = [one_run(args) for _ in range(args.runs)]
 
     def med(f) -> float:

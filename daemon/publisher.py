@@ -4,8 +4,14 @@ One zenoh session per daemon. Publishing never blocks the caller: every ``publis
 call only appends to a bounded queue (a few microseconds) and one publisher thread does the zenoh
 work; when the queue is full the *oldest* item is dropped and counted, and the zenoh publishers use
 ``CongestionControl.DROP`` so a slow peer costs samples, never the recorder's time. Queries are
-answered by one query thread (zenoh's own threads only hand them over), so reading a big product file
-never stalls zenoh itself.
+answered by worker threads (zenoh's own threads only check their size and hand them over), in three
+lanes with their own bounded queues, workers and per-peer limits (`QUERY_LANES`): ``meta`` (flights,
+results, file listings), ``pieces`` (file pieces) and ``commands``; a full lane answers "busy" at
+once, so a flood of file pieces never delays a flight list, and file data held at any time is at most
+the pieces workers × 4 MiB. A query's payload over 1 KiB (a command's over 64 KiB) or an attachment
+over 1 KiB is refused by its raw length, before anything of it is read. zenoh tells a queryable
+nothing about who asked (``query.source_info`` is the querier's own, optional claim), so per-peer
+limits count a claimed zenoh id as one peer and everyone else as one "anonymous" peer.
 
 Key space, under ``<prefix>`` = ``slopemap/<site>`` (``zenoh.key_prefix`` overrides it)::
 
@@ -95,11 +101,14 @@ also published through a zenoh-ext ``AdvancedPublisher`` with a one-sample cache
 detection, so an ``AdvancedSubscriber`` with ``HistoryConfig(detect_late_publishers=True)`` gets it
 on declaration (this needs ``timestamping`` on, which this module sets).
 
-Files (products of a flight in ``<data_dir>/flights/<id>/``): names only, no paths. A name is
-refused (error reply) when it contains ``/``, is ``.``/``..``, starts with ``.``, names a write in
-progress (``*.tmp``, ``*.part``, ``*.part.json``, ``*.active``: `core.atomic.is_temporary`), holds a
-wildcard, is a symlink, or is not an existing regular file directly in that flight's folder; such
-names are left out of the listing too. Large files come in
+Files (products of a flight in ``<data_dir>/flights/<id>/``): names only, no paths, and only of a
+flight this daemon knows (``list_flights``, or one it published). A name is refused (error reply) when
+it contains ``/``, is ``.``/``..``, starts with ``.``, names a write in progress (``*.tmp``,
+``*.part``, ``*.part.json``, ``*.active``: `core.atomic.is_temporary`), holds a wildcard, or is not
+a regular file with one name (no hard link) directly in that flight's folder; ``flights``, the
+flight's folder and the file are each opened without following a link (`open_product`), so a link
+anywhere below the data dir (the data dir itself is resolved once) is refused. Such names are left
+out of the listing too. Large files come in
 pieces: ``get <prefix>/flights/<id>/files/<name>?offset=O;length=L`` replies with bytes
 ``[O, O+L)`` as the payload (``L`` defaults to 1 MiB and is capped at 4 MiB; a piece at or past the
 end is empty) and a ``slopemap.file_piece/1`` JSON attachment: ``flight``, ``name``, ``size``,
@@ -108,8 +117,9 @@ for pieces until ``offset + length == size`` and checks the size and the sha256 
 a change of ``size``/``mtime_ns``/``sha256`` between pieces means the file changed under it.
 
 Commands: ``get <prefix>/commands/reprocess`` with a JSON payload ``{"schema": "slopemap.command/1",
-"flight": "<id>", "token": "<secret>"}``. Refused (error reply, never a timeout) unless the daemon has
-a command token configured (``zenoh.command_token_file``) *and* the request carries the same token;
+"flight": "<id>"}`` (at most 64 KiB) and the token (UTF-8) as the query's attachment, so the
+credentials are checked before the payload is parsed. Refused (error reply, never a timeout) unless
+the daemon has a command token configured (``zenoh.command_token_file``) *and* the attachment is the same token;
 also refused for an unknown flight, when no reprocess handler is installed, or when the handler
 returns False (the flight cannot be reprocessed now, e.g. it is still processing). Accepted: a reply
 ``{"schema": "slopemap.command_reply/1", "ok": true, "command": "reprocess", "flight": id}`` after
@@ -947,7 +957,7 @@ class Publisher:
             payload["publisher"] = {"published": st.published, "dropped": st.dropped, "rate_limited": st.rate_limited,
                                     "queue_depth": st.queue_depth, "errors": st.errors, "queries": st.queries}
         if item.result_of is not None:
-            payload["files"] = product_files(self.flights_dir / item.result_of)
+            payload["files"] = product_files(Path(self._flights_real) / item.result_of)
             with self._cond:
                 self._results[item.result_of] = payload
             data = encode_payload(payload)
@@ -1162,7 +1172,7 @@ class Publisher:
             summary = self.load_result(flight_id)
             if summary is not None:
                 res = {"flight": flight_id, "summary": summary, "schema": SCHEMA_RESULT,
-                       "files": product_files(self.flights_dir / flight_id)}
+                       "files": product_files(Path(self._flights_real) / flight_id)}
                 with self._cond:
                     self._results.setdefault(flight_id, res)
         return res
