@@ -31,12 +31,12 @@ KEYS = KeySpace(PREFIX)
 class Pair:
     """A started Publisher and a querier session connected to it; `close()` closes both."""
 
-    def __init__(self, data: Path, flights: dict[str, dict], *, token: str = TOKEN, **settings):
+    def __init__(self, data: Path, flights: dict[str, dict], *, token: str = TOKEN, on_reprocess=None):
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.reprocessed: list[str] = []
-        self.pub = Publisher(PublisherSettings(PREFIX, listen=(self.endpoint,), command_token=token, **settings),
+        self.pub = Publisher(PublisherSettings(PREFIX, listen=(self.endpoint,), command_token=token),
                              data_dir=data, list_flights=lambda: list(flights.values()),
-                             on_reprocess=lambda fid: self.reprocessed.append(fid) or True).start()
+                             on_reprocess=on_reprocess or (lambda fid: self.reprocessed.append(fid) or True)).start()
         import zenoh
 
         self.session = zenoh.open(zenoh_config(connect=[self.endpoint]))
@@ -59,7 +59,11 @@ def row(fid: str, state: str = "done") -> dict:
 
 def err_text(reply) -> str:
     assert reply.err is not None, "expected an error reply"
-    return json.loads(reply.err.payload.to_bytes())["error"]
+    raw = reply.err.payload.to_bytes()
+    try:
+        return json.loads(raw)["error"]
+    except ValueError:  # zenoh's own error replies (a timeout) are not ours
+        return raw.decode(errors="replace")
 
 
 @pytest.fixture
@@ -164,6 +168,37 @@ def test_metadata_queries_are_answered_promptly_during_a_flood_of_file_pieces(tm
         assert lanes["pieces"]["max_in_flight_bytes"] <= lanes["pieces"]["workers"] * publisher_mod.MAX_PIECE_BYTES
         assert pair.flights_ok()
     finally:
+        pair.close()
+
+
+def test_a_slow_command_holds_only_the_commands_lane(tmp_path):
+    import zenoh
+
+    entered, release = threading.Event(), threading.Event()
+
+    def slow_reprocess(fid: str) -> bool:
+        entered.set()
+        release.wait(deadline(10))
+        return True
+
+    pair = Pair(tmp_path / "data", {"F0": row("F0")}, on_reprocess=slow_reprocess)
+    replies: list = []
+    try:
+        req = json.dumps({"schema": "slopemap.command/1", "flight": "F0"})
+        pair.session.get(KEYS.reprocess, replies.append, payload=req, attachment=TOKEN.encode(),
+                         timeout=deadline(20))
+        wait_for(entered, 5, "the command to reach the handler")
+        for _ in range(5):  # the flight list does not wait behind the command
+            t0 = time.monotonic()
+            assert pair.flights_ok(timeout=deadline(2)) and time.monotonic() - t0 < deadline(0.5)
+        # The commands lane (4 waiting, 2 per peer) refuses more at once instead of queueing them.
+        got = [pair.get(KEYS.reprocess, payload=req, attachment=TOKEN.encode(), timeout=deadline(1))
+               for _ in range(3)]
+        assert any(g and g[0].err is not None and "busy" in err_text(g[0]) for g in got), got
+        release.set()
+        wait_for(lambda: replies and replies[0].ok is not None, 10, "the slow command's reply")
+    finally:
+        release.set()
         pair.close()
 
 
