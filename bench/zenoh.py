@@ -196,8 +196,8 @@ def _child(role: str, endpoint: str, *extra: str) -> subprocess.Popen:
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
 
-def _expect(proc: subprocess.Popen, line: str, timeout: float = 60) -> None:
-    got = proc.stdout.readline().strip()  # the children print their marker lines promptly
+def _expect(proc: subprocess.Popen, line: str) -> None:
+    got = proc.stdout.readline().strip()  # blocks: each child prints its marker or exits (its sessions time out)
     if got != line:
         proc.kill()
         raise RuntimeError(f"expected {line!r} from a child, got {got!r}")
@@ -216,7 +216,7 @@ def flood_run(args: argparse.Namespace) -> dict:
     probe = flood = None
     try:
         probe = _child("probe", endpoint, "--quiet-n", "60")
-        _expect(probe, "quiet", 120)
+        _expect(probe, "quiet")
         flood = _child("flood", endpoint, "--flood-n", str(args.flood_n), "--piece-mib", str(args.piece_mib))
         _expect(flood, "ready")
         counts = json.loads(flood.stdout.readline())
