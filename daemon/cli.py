@@ -110,8 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"slopemap {version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_run, _add_check_config, _add_inspect, _add_sim_imu, _add_monitor, _add_passthrough,
-                _add_demo):
+    for add in (_add_run, _add_check_config, _add_inspect, _add_sim_imu, _add_monitor, _add_dashboard,
+                _add_passthrough, _add_demo):
         add(sub)
     return p
 
@@ -179,6 +179,16 @@ def _add_monitor(sub) -> None:
                                     "checked for size and SHA-256.")
     fetch_parser(fe)
     fe.set_defaults(func=fetch_command)
+
+
+def _add_dashboard(sub) -> None:
+    from .dashboard import dashboard_command, dashboard_parser
+
+    da = sub.add_parser("dashboard", help="the fleet view in a browser, live from zenoh (serves on 127.0.0.1)",
+                        description="Follow one or several sites over zenoh and serve one self-contained page "
+                                    "with each site's liveness, health, attitude, UAV, flights and last result.")
+    dashboard_parser(da)
+    da.set_defaults(func=dashboard_command)
 
 
 def _add_passthrough(sub) -> None:
