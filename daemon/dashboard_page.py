@@ -31,6 +31,7 @@ td, th { text-align: left; padding: 1px 6px 1px 0; vertical-align: top; }
 .pictures figure { margin: 0; } .pictures img { max-width: 190px; max-height: 190px; border: 1px solid #ccc; }
 .pictures figcaption { font-size: 12px; color: #555; }
 .warn { color: #b45309; } .bad { color: #b91c1c; }
+td.reason, .summary, .name { overflow-wrap: anywhere; }
 </style></head>
 <body><header><h1>slopemap fleet</h1><span id="status">connecting…</span></header>
 <main id="sites"></main>
@@ -103,6 +104,12 @@ function flightsTable(flights) {
   });
   return t;
 }
+const pictures = new Map();  // url -> <img>, kept across refreshes so a picture loads once
+function picture(p) {
+  let img = pictures.get(p.url);
+  if (!img) { img = el("img"); img.src = p.url; img.alt = p.name; pictures.set(p.url, img); }
+  return img;
+}
 function resultBlock(r) {
   const box = el("div", "result");
   box.appendChild(el("h3", "", "last result: " + r.flight));
@@ -110,7 +117,7 @@ function resultBlock(r) {
   const pics = el("div", "pictures");
   r.pictures.forEach(p => {
     const fig = el("figure");
-    if (p.url) { const img = el("img"); img.src = p.url; img.alt = p.name; fig.appendChild(img); }
+    if (p.url) fig.appendChild(picture(p));
     else fig.appendChild(el("span", "warn", p.problem || "fetching…"));
     fig.appendChild(el("figcaption", "", p.name));
     pics.appendChild(fig);

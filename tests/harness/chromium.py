@@ -110,24 +110,29 @@ def _host_of(data: bytes) -> str:
     return "?"
 
 
-def _chromium(exe: str, port: int, profile: Path, args: list[str]) -> subprocess.CompletedProcess:
+def _chromium(exe: str, port: int, profile: Path, args: list[str], exclude: str = "") -> subprocess.CompletedProcess:
+    rules = f"MAP * 127.0.0.1:{port}" + (f", EXCLUDE {exclude}" if exclude else "")
     base = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-extensions",
             "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-pings",
-            f"--host-resolver-rules=MAP * 127.0.0.1:{port}", f"--user-data-dir={profile}",
+            f"--host-resolver-rules={rules}", f"--user-data-dir={profile}",
             "--virtual-time-budget=5000"]
     return subprocess.run(base + args, capture_output=True, text=True, timeout=60 * scale(), check=True)
 
 
-def render(page: Path, tmp: Path, width: int = 1300, height: int = 5000) -> Rendered:
-    """The DOM and a screenshot of `page` (a file), with the hosts it tried to reach."""
+def render(page: Path | str, tmp: Path, width: int = 1300, height: int = 5000, name: str | None = None) -> Rendered:
+    """The DOM and a screenshot of `page` (a file, or an ``http://127.0.0.1:PORT/`` URL of a server the
+    test runs: 127.0.0.1 is then left out of the rules, so the page is reached while every host name
+    still goes to the counting listener), with the hosts it tried to reach. `name`: the screenshot's stem."""
     exe = chromium_or_skip()
-    shot = tmp / f"{page.stem}-screenshot.png"
+    url = page if isinstance(page, str) else page.resolve().as_uri()
+    loopback = "127.0.0.1" if url.startswith("http://127.0.0.1:") else ""
+    shot = tmp / f"{name or Path(str(page)).stem}-screenshot.png"
     seen = _Listener()
     try:
         own = _own_hosts(exe, tmp)
-        dom = _chromium(exe, seen.port, tmp / "chromium-page", ["--dump-dom", page.resolve().as_uri()]).stdout
+        dom = _chromium(exe, seen.port, tmp / "chromium-page", ["--dump-dom", url], loopback).stdout
         _chromium(exe, seen.port, tmp / "chromium-page",
-                  [f"--screenshot={shot}", f"--window-size={width},{height}", page.resolve().as_uri()])
+                  [f"--screenshot={shot}", f"--window-size={width},{height}", url], loopback)
     finally:
         seen.close()
     return Rendered(dom, shot, {h for h in set(seen.hosts) - own - {"?"} if not _chromiums_own(h)})
