@@ -452,6 +452,12 @@ class DashboardServer(ThreadingHTTPServer):
         name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
         return is_loopback(name)
 
+    def handle_error(self, request, client_address) -> None:
+        """One line, not socketserver's traceback: a browser without a client certificate, a dropped
+        connection."""
+        err = sys.exc_info()[1]
+        log.info("http %s: %s: %s", client_address[0], type(err).__name__, err)
+
     def process_request(self, request, client_address) -> None:
         if not self._slots.acquire(blocking=False):
             self.shutdown_request(request)

@@ -262,3 +262,43 @@ def http_checks(base: str, st: dict) -> None:
     with urllib.request.urlopen(base, timeout=deadline(5)) as r:
         csp = r.headers["Content-Security-Policy"]
         assert "default-src 'none'" in csp and "script-src 'nonce-" in csp
+
+
+def make_certificates(d: Path) -> None:
+    """A CA, the dashboard's certificate for 127.0.0.1 and an operator's browser certificate."""
+    def run(*cmd):
+        subprocess.run(cmd, cwd=d, check=True, capture_output=True, timeout=deadline(30))
+    run("openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+        "-days", "2", "-subj", "/CN=test-ca")
+    (d / "san.ext").write_text("subjectAltName=IP:127.0.0.1\n")
+    for name, ext in (("server", ["-extfile", "san.ext"]), ("operator", [])):
+        run("openssl", "req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+            "-subj", f"/CN={name}")
+        run("openssl", "x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", *ext)
+
+
+def test_https_with_client_certificates_refuses_a_browser_without_one(tmp_path):
+    import ssl
+
+    make_certificates(tmp_path)
+    dash = Dashboard(["--https-cert", str(tmp_path / "server.pem"), "--https-key", str(tmp_path / "server.key"),
+                      "--https-client-ca", str(tmp_path / "ca.pem"), "--connect", f"tcp/127.0.0.1:{free_tcp_port()}"],
+                     tmp_path / "dashboard.log")
+    try:
+        url = dash.url.replace("http://", "https://") + "state.json"
+        anonymous = ssl.create_default_context(cafile=tmp_path / "ca.pem")
+        operator = ssl.create_default_context(cafile=tmp_path / "ca.pem")
+        operator.load_cert_chain(tmp_path / "operator.pem", tmp_path / "operator.key")
+
+        def up():
+            assert dash.proc.poll() is None, dash.log()
+            return "dashboard at https://" in dash.log()
+        wait_for(up, 20, "the HTTPS dashboard to listen")
+        with urllib.request.urlopen(url, context=operator, timeout=deadline(5)) as r:
+            assert json.load(r)["sites"][0]["name"] == "site"
+        with pytest.raises((ssl.SSLError, urllib.error.URLError, ConnectionError)):
+            urllib.request.urlopen(url, context=anonymous, timeout=deadline(5)).read()
+        assert "Traceback" not in dash.log()
+    finally:
+        assert dash.stop() == 0, dash.log()
