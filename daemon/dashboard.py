@@ -54,6 +54,8 @@ PICTURE_MAX_BYTES = 8 * 2**20
 CACHE_MAX_BYTES = 64 * 2**20
 MAX_SITES = 64
 """Sites found through a wildcard beyond this are ignored (and logged): one session each."""
+WANTED_MAX = 4 * MAX_SITES * 3
+"""Pictures remembered (fetched or refused) at most: a few results' worth per site."""
 MAX_CONNECTIONS = 64
 FLIGHTS_SHOWN = 8
 TEXT_MAX = 300
@@ -200,7 +202,7 @@ class PictureCache:
         self._fetch = fetch  # (prefix, flight, name) -> bytes; raises FetchError
         self.max_bytes, self.total_bytes = max_bytes, total_bytes
         self._lock = threading.Lock()
-        self._wanted: dict[tuple, _Picture] = {}
+        self._wanted: collections.OrderedDict[tuple, _Picture] = collections.OrderedDict()
         self._data: collections.OrderedDict[str, bytes] = collections.OrderedDict()
         self._queue: collections.deque = collections.deque(maxlen=MAX_SITES * len(PICTURE_NAMES))
         self._work = threading.Condition(self._lock)
@@ -227,6 +229,9 @@ class PictureCache:
         return shown
 
     def _new(self, key: tuple, size) -> _Picture:
+        while len(self._wanted) >= WANTED_MAX:  # a site that rewrites its pictures forever costs nothing
+            _, old = self._wanted.popitem(last=False)
+            self._data.pop(old.pid, None)
         if not isinstance(size, int) or size > self.max_bytes:
             return _Picture("refused", f"too big for the dashboard ({size} bytes > {self.max_bytes})")
         self._queue.append(key)
