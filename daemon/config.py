@@ -25,6 +25,7 @@ from slopemap.drivers.imu.protocols import DEVICES as IMU_DEVICES
 from slopemap.drivers.imu.protocols import PROTOCOLS
 from slopemap.pipeline.confs import CONFS
 
+from . import zenoh_auth
 from .publisher import PublisherError, PublisherSettings, read_command_token
 
 IMU_PROTOCOLS = tuple(PROTOCOLS)
@@ -165,7 +166,21 @@ class ZenohConfig:
     command_token_file: Path | None = None
     """File holding the shared secret for commands (reprocess); without it every command is refused."""
     config_file: Path | None = None
-    """Optional zenoh JSON5 config applied first (zenoh's own access control); ours is written over it."""
+    """Optional zenoh JSON5 config applied first (zenoh's own settings); ours is written over it."""
+    access_control: bool = False
+    """Apply our zenoh ``access_control`` rules (daemon/zenoh_auth.py) on this session: only `identity`
+    publishes and declares queryables under the prefix, `operators` subscribe and query, `commanders`
+    may also query ``commands/**``; everyone else is refused by zenoh itself."""
+    identity: str = ""
+    """This daemon's identity: its certificate's common name (mTLS) or its usrpwd user name."""
+    operators: tuple[str, ...] = ()
+    commanders: tuple[str, ...] = ()
+    usrpwd_file: Path | None = None
+    """Our own ``user:password`` (one line, mode 600) for zenoh's user-password authentication."""
+    usrpwd_dictionary_file: Path | None = None
+    """Who may connect to us: one ``user:password`` per line (mode 600); without it no password is asked."""
+    allow_insecure: bool = False
+    """Listen beyond loopback without TLS, authentication or access control anyway (a warning at start)."""
 
 
 @dataclass(frozen=True)
@@ -501,17 +516,28 @@ def file_problems(cfg: Config) -> list[str]:
 
 
 def _zenoh_problems(cfg: Config) -> list[str]:
-    """The zenoh settings' problems and the command token file's, each on its own (an unreadable token
-    must not hide a missing certificate)."""
+    """The zenoh settings', files' and exposure's problems, each on its own (an unreadable token must
+    not hide a missing certificate): every missing or unsafe file is listed."""
+    z = cfg.zenoh
+    files = zenoh_auth.file_problems(z)
+    bad = {p.split(":", 1)[0] for p in files}
     out = PublisherSettings.config_problems(dataclasses.replace(cfg, zenoh=dataclasses.replace(
-        cfg.zenoh, command_token_file=None)))
-    out = [p for p in out if not p.startswith("zenoh.mode:")]  # `_validate` says it, zenoh on or off
-    if cfg.zenoh.command_token_file is not None:
+        z, command_token_file=None, usrpwd_file=None)))
+    # `_validate` says the mode, zenoh on or off; `file_problems` already said why a file is unusable
+    out = [p for p in out if p.split(":", 1)[0] not in bad | {"zenoh.mode"}]
+    out += files + zenoh_auth.exposure_problems(z)
+    if z.command_token_file is not None and "zenoh.command_token_file" not in bad:
         try:
-            read_command_token(cfg.zenoh.command_token_file)
+            read_command_token(z.command_token_file)
         except PublisherError as e:
             out.append(str(e))
+    if z.usrpwd_file is not None and "zenoh.usrpwd_file" not in bad:
+        try:
+            zenoh_auth.read_usrpwd(z.usrpwd_file)
+        except (OSError, ValueError) as e:
+            out.append(f"zenoh.usrpwd_file: {e}")
     return out
+
 
 
 def _layout_problems(layout: Path) -> list[str]:
@@ -562,5 +588,6 @@ def _resolve_paths(cfg: Config, base: Path) -> Config:
                                   marker_layout=fix(cfg.machine.marker_layout) or cfg.machine.marker_layout)
     z = cfg.zenoh
     zenoh = dataclasses.replace(z, **{k: fix(getattr(z, k)) or getattr(z, k) for k in (
-        "tls_root_ca_certificate", "tls_certificate", "tls_private_key", "command_token_file", "config_file")})
+        "tls_root_ca_certificate", "tls_certificate", "tls_private_key", "command_token_file", "config_file",
+        "usrpwd_file", "usrpwd_dictionary_file")})
     return dataclasses.replace(cfg, storage=storage, images=images, machine=machine, zenoh=zenoh)

@@ -30,6 +30,7 @@ from typing import TextIO
 from slopemap.core.errors import SlopemapError
 from slopemap.core.progress import CountProgress
 
+from . import zenoh_auth
 from .publisher import (DEFAULT_PIECE_BYTES, KIND_STATE, SCHEMA_COMMAND, KeySpace, PublisherError,
                         product_name_problem, zenoh_config)
 
@@ -56,20 +57,33 @@ class ClientSettings:
     tls_root_ca_certificate: Path | None = None
     tls_certificate: Path | None = None
     tls_private_key: Path | None = None
+    usrpwd_file: Path | None = None
+    """Our ``user:password`` (one line, mode 600) when the daemon or router asks for zenoh's usrpwd."""
 
     @classmethod
     def of(cls, connect: str | Iterable[str] | None, **kw) -> ClientSettings:
         eps = (connect,) if isinstance(connect, str) else tuple(connect or DEFAULT_CONNECT)
         return cls(connect=eps, **kw)
 
+    def command_problem(self) -> str | None:
+        """Why a command token must not be sent over these endpoints (it would travel in clear)."""
+        return zenoh_auth.command_link_problem(self.connect, "reprocess")
+
     def open(self):
         import zenoh
 
+        for key, path in (("--tls-key", self.tls_private_key), ("--usrpwd-file", self.usrpwd_file)):
+            if path is not None and (why := zenoh_auth.secret_file_problem(key.lstrip("-"), Path(path))):
+                raise PublisherError(why.replace("zenoh.", "", 1))
+        try:
+            usrpwd = zenoh_auth.usrpwd_auth(self.usrpwd_file, None)
+        except (OSError, ValueError) as e:
+            raise PublisherError(f"usrpwd-file: {e}") from e
         conf = zenoh_config(mode=self.mode, listen=(), connect=self.connect, multicast_scouting=False,
                             tls_root_ca_certificate=self.tls_root_ca_certificate,
                             tls_certificate=self.tls_certificate, tls_private_key=self.tls_private_key,
                             # zenoh's connecting side sends its certificate only with mTLS switched on
-                            tls_mtls=bool(self.tls_certificate and self.tls_private_key))
+                            tls_mtls=bool(self.tls_certificate and self.tls_private_key), usrpwd=usrpwd)
         try:
             return zenoh.open(conf)
         except zenoh.ZError as e:
@@ -590,7 +604,10 @@ def request_reprocess(connect, key_prefix: str, flight_id: str, token: str, *, s
     """Ask the daemon to reprocess a flight; return its reply or raise `CommandRefused`."""
     keys = KeySpace.for_site_or_prefix(key_prefix)
     own = session is None
-    session = session or ClientSettings.of(connect).open()
+    client = connect if isinstance(connect, ClientSettings) else ClientSettings.of(connect)
+    if own and (why := client.command_problem()):
+        raise CommandRefused(why)
+    session = session or client.open()
     try:
         req = json.dumps({"schema": SCHEMA_COMMAND, "flight": flight_id, "token": token})
         got = _get_one(session, keys.reprocess, timeout=timeout, payload=req)
@@ -616,12 +633,14 @@ def _add_session_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tls-ca", type=Path, help="CA certificate that signed the daemon's (for tls/ endpoints)")
     p.add_argument("--tls-cert", type=Path, help="our certificate, when the daemon requires mutual TLS")
     p.add_argument("--tls-key", type=Path, help="our private key, when the daemon requires mutual TLS")
+    p.add_argument("--usrpwd-file", type=Path, help="our user:password (one line, mode 600) for zenoh's "
+                   "user-password authentication")
 
 
 def _client(args) -> tuple[ClientSettings, str]:
     client = ClientSettings(connect=tuple(args.connect or DEFAULT_CONNECT), mode=args.mode,
                             tls_root_ca_certificate=args.tls_ca, tls_certificate=args.tls_cert,
-                            tls_private_key=args.tls_key)
+                            tls_private_key=args.tls_key, usrpwd_file=args.usrpwd_file)
     return client, args.prefix or args.site or "site"
 
 

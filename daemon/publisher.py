@@ -113,8 +113,11 @@ a command token configured (``zenoh.command_token_file``) *and* the request carr
 also refused for an unknown flight, when no reprocess handler is installed, or when the handler
 returns False (the flight cannot be reprocessed now, e.g. it is still processing). Accepted: a reply
 ``{"schema": "slopemap.command_reply/1", "ok": true, "command": "reprocess", "flight": id}`` after
-``on_reprocess(flight_id)`` returned. Over plain TCP the token travels in clear: with commands on,
-listen on loopback only or use ``tls/`` endpoints. Queries with wildcards never reach a command.
+``on_reprocess(flight_id)`` returned. The token would travel in clear over plain TCP, so a token
+with any endpoint beyond loopback that is not ``tls/`` is refused at config time (and the monitor
+refuses to send one so); zenoh's ``access_control`` (``zenoh.access_control``, daemon/zenoh_auth.py)
+lets only the daemon's identity declare these queryables and only commanders query ``commands/**``.
+Queries with wildcards never reach a command.
 """
 
 from __future__ import annotations
@@ -141,6 +144,7 @@ from typing import Any
 from slopemap.core.atomic import is_temporary
 from slopemap.core.errors import SlopemapError
 
+from . import zenoh_auth
 from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne,
                         FlightDegraded, FlightDone, FlightEvent, FlightFailed, FlightGroundOnly, FlightLanded,
                         FlightNoPhotos, PhotoNotTaken, FlightLinkLost, FlightLinkRegained, FlightProcessing,
@@ -324,6 +328,14 @@ class PublisherSettings:
     """Optional zenoh JSON5 config applied first (e.g. ``access_control``, ``transport/auth``); the
     settings above are written over it."""
     queue_size: int = DEFAULT_QUEUE_SIZE
+    access_control: bool = False
+    """Apply our generated zenoh ``access_control`` (daemon/zenoh_auth.py) for the roles below."""
+    identity: str = ""
+    operators: tuple[str, ...] = ()
+    commanders: tuple[str, ...] = ()
+    usrpwd_file: Path | None = None
+    usrpwd_dictionary_file: Path | None = None
+    allow_insecure: bool = False
 
     @classmethod
     def from_config(cls, cfg, *, command_token: str | None = None, **overrides) -> PublisherSettings:
@@ -340,7 +352,9 @@ class PublisherSettings:
             "connect": tuple(z.connect),
             "multicast_scouting": z.multicast_scouting,
         }
-        for name in ("tls_root_ca_certificate", "tls_certificate", "tls_private_key", "tls_mtls", "config_file"):
+        for name in ("tls_root_ca_certificate", "tls_certificate", "tls_private_key", "tls_mtls", "config_file",
+                     "access_control", "identity", "operators", "commanders", "usrpwd_file",
+                     "usrpwd_dictionary_file", "allow_insecure"):
             if hasattr(z, name):
                 kw[name] = getattr(z, name)
         if command_token is None:
@@ -388,7 +402,36 @@ class PublisherSettings:
                 out.append(f"zenoh.{name}: {p} is not a readable file")
         if self.queue_size < 1:
             out.append(f"zenoh.queue_size: must be at least 1, got {self.queue_size}")
+        if self.command_token and (why := zenoh_auth.command_link_problem((*self.listen, *self.connect),
+                                                                          "zenoh.command_token_file")):
+            out.append(why)
+        if self.access_control:
+            out += self.roles().problems()
         return out
+
+    def roles(self) -> zenoh_auth.SiteRoles:
+        return zenoh_auth.SiteRoles(self.key_prefix, daemon=(self.identity,) if self.identity else (),
+                                    operators=tuple(self.operators) + tuple(self.commanders),
+                                    commanders=tuple(self.commanders))
+
+    def session_config(self):
+        """The daemon's ``zenoh.Config``; says loudly (a warning event) when `allow_insecure` lets it
+        listen beyond loopback without TLS, authentication or access control."""
+        if exposed := zenoh_auth.insecure_exposure(self):
+            log_event(log, "warning", "zenoh.insecure", "allow_insecure: anyone who reaches "
+                      f"{', '.join(exposed)} may read, publish and answer under {self.key_prefix}",
+                      listen=",".join(exposed))
+        try:
+            usrpwd = zenoh_auth.usrpwd_auth(self.usrpwd_file, self.usrpwd_dictionary_file)
+        except (OSError, ValueError) as e:
+            raise PublisherError(f"zenoh.usrpwd_file: {e}") from e
+        return zenoh_config(mode=self.mode, listen=self.listen, connect=self.connect,
+                            multicast_scouting=self.multicast_scouting,
+                            tls_root_ca_certificate=self.tls_root_ca_certificate,
+                            tls_certificate=self.tls_certificate, tls_private_key=self.tls_private_key,
+                            tls_mtls=self.tls_mtls, config_file=self.config_file, timestamping=True,
+                            access_control=zenoh_auth.access_control([self.roles()]) if self.access_control
+                            else None, usrpwd=usrpwd)
 
 
 def read_command_token(path: Path | str) -> str:
@@ -405,8 +448,10 @@ def read_command_token(path: Path | str) -> str:
 def zenoh_config(*, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
                  multicast_scouting: bool = False, tls_root_ca_certificate: Path | None = None,
                  tls_certificate: Path | None = None, tls_private_key: Path | None = None,
-                 tls_mtls: bool = False, config_file: Path | None = None, timestamping: bool = False):
-    """A ``zenoh.Config`` from plain settings (used by the publisher, the monitor and the bench)."""
+                 tls_mtls: bool = False, config_file: Path | None = None, timestamping: bool = False,
+                 access_control: dict | None = None, usrpwd: dict | None = None):
+    """A ``zenoh.Config`` from plain settings (used by the publisher, the monitor and the bench);
+    `access_control` and `usrpwd` are zenoh's own sections (daemon/zenoh_auth.py builds them)."""
     import zenoh
 
     try:
@@ -425,6 +470,10 @@ def zenoh_config(*, mode: str = "peer", listen: Iterable[str] = (), connect: Ite
                 conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(value)))
         if tls_mtls:
             conf.insert_json5("transport/link/tls/enable_mtls", "true")
+        if usrpwd:
+            conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+        if access_control:
+            conf.insert_json5("access_control", json.dumps(access_control))
     except zenoh.ZError as e:
         raise PublisherError(f"zenoh configuration refused: {e}") from e
     return conf
@@ -619,10 +668,7 @@ class Publisher:
         import zenoh
 
         s = self.settings
-        conf = zenoh_config(mode=s.mode, listen=s.listen, connect=s.connect,
-                            multicast_scouting=s.multicast_scouting, tls_root_ca_certificate=s.tls_root_ca_certificate,
-                            tls_certificate=s.tls_certificate, tls_private_key=s.tls_private_key, tls_mtls=s.tls_mtls,
-                            config_file=s.config_file, timestamping=True)
+        conf = s.session_config()
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as e:

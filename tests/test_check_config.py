@@ -170,3 +170,96 @@ def test_missing_files_of_a_config_named_relatively_are_shown_resolved(tmp_path)
 def test_camera_component_zero_is_refused_as_the_readme_says(tmp_path):
     found = problems(config(tmp_path, mavlink='enabled = true\nurl = "udpin:127.0.0.1:14550"\ncamera_component = 0'))
     assert len(found) == 1 and found[0].startswith("mavlink.camera_component:") and "1..255" in found[0], found
+
+
+# -- zenoh exposure, secrets and certificates ------------------------------------------------------------
+def _secret(path: Path, text: str, mode: int = 0o600) -> Path:
+    path.write_text(text)
+    path.chmod(mode)
+    return path
+
+
+def _pki(tmp_path: Path):
+    from harness.certs import make_pki
+
+    return make_pki(tmp_path / "pki", ["slopemap-t"])
+
+
+def test_listening_beyond_loopback_in_clear_with_a_token_is_refused_for_each_reason(tmp_path):
+    _secret(tmp_path / "token", "0123456789abcdef0123\n")
+    found = problems(config(tmp_path, zenoh='enabled = true\nlisten = ["tcp/0.0.0.0:7447"]\n'
+                                            'command_token_file = "token"'))
+    text = "\n".join(found)
+    assert "zenoh.listen: tcp/0.0.0.0:7447 listens beyond loopback without TLS" in text, found
+    assert "with no authentication" in text and "zenoh.access_control:" in text, found
+    assert "zenoh.command_token_file: the command token would travel in clear over tcp/0.0.0.0:7447" in text, found
+
+
+def test_allow_insecure_lets_a_clear_listener_through_but_never_a_token_in_clear(tmp_path):
+    r = slopemap("check-config", config(tmp_path, zenoh='enabled = true\nlisten = ["tcp/0.0.0.0:7447"]\n'
+                                                        'allow_insecure = true'))
+    assert r.returncode == 0, r.stderr
+    _secret(tmp_path / "token", "0123456789abcdef0123\n")
+    found = problems(config(tmp_path, zenoh='enabled = true\nconnect = ["tcp/10.0.0.1:7447"]\nmode = "client"\n'
+                                            'listen = []\nallow_insecure = true\ncommand_token_file = "token"'))
+    assert len(found) == 1 and "travel in clear over tcp/10.0.0.1:7447" in found[0], found
+
+
+def test_allow_insecure_is_said_loudly_when_the_session_is_built(caplog):
+    from slopemap.daemon.publisher import PublisherSettings
+
+    s = PublisherSettings("slopemap/t", listen=("tcp/0.0.0.0:0",), allow_insecure=True)
+    with caplog.at_level("WARNING"):
+        s.session_config()
+    assert [r for r in caplog.records if r.levelname == "WARNING" and getattr(r, "event", "") == "zenoh.insecure"], \
+        caplog.text
+    caplog.clear()
+    PublisherSettings("slopemap/t", allow_insecure=True).session_config()  # loopback only: nothing to say
+    assert not [r for r in caplog.records if getattr(r, "event", "") == "zenoh.insecure"]
+
+
+def test_a_tls_listener_with_mtls_and_access_control_passes(tmp_path):
+    pki = _pki(tmp_path)
+    r = slopemap("check-config", config(tmp_path, zenoh=(
+        f'enabled = true\nlisten = ["tls/0.0.0.0:7447"]\ntls_root_ca_certificate = "{pki.ca}"\n'
+        f'tls_certificate = "{pki.cert("slopemap-t")}"\ntls_private_key = "{pki.key("slopemap-t")}"\n'
+        'tls_mtls = true\naccess_control = true\nidentity = "slopemap-t"\noperators = ["alice"]')))
+    assert r.returncode == 0, r.stderr
+
+
+def test_mtls_without_a_tls_listener_is_refused(tmp_path):
+    pki = _pki(tmp_path)
+    found = problems(config(tmp_path, zenoh=f'enabled = true\ntls_mtls = true\ntls_root_ca_certificate = "{pki.ca}"'))
+    assert len(found) == 1 and found[0].startswith("zenoh.tls_mtls: true without a tls/ listener"), found
+
+
+@pytest.mark.parametrize("content, words", [(b"", "is empty"), (b"not a certificate\n", "is not a PEM file")])
+def test_an_empty_or_non_pem_ca_is_refused(tmp_path, content, words):
+    (tmp_path / "ca.pem").write_bytes(content)
+    found = problems(config(tmp_path, zenoh='enabled = true\nmode = "client"\nlisten = []\n'
+                                            'connect = ["tls/127.0.0.1:7447"]\ntls_root_ca_certificate = "ca.pem"'))
+    assert len(found) == 1 and found[0].startswith("zenoh.tls_root_ca_certificate:") and words in found[0], found
+
+
+@pytest.mark.parametrize("key, mode", [("command_token_file", 0o644), ("tls_private_key", 0o640),
+                                       ("usrpwd_file", 0o604), ("usrpwd_dictionary_file", 0o660)])
+def test_secret_files_readable_by_group_or_others_are_refused(tmp_path, key, mode):
+    pki = _pki(tmp_path)
+    text = pki.key("slopemap-t").read_text() if key == "tls_private_key" else \
+        "0123456789abcdef0123\n" if key == "command_token_file" else "slopemap-t:secret-secret\n"
+    _secret(tmp_path / "secret", text, mode)
+    found = problems(config(tmp_path, zenoh=f'enabled = true\n{key} = "secret"'))
+    assert any(p.startswith(f"zenoh.{key}:") and "readable by group or others" in p and "chmod 600" in p
+               for p in found), found
+
+
+def test_every_missing_zenoh_file_is_listed(tmp_path):
+    found = problems(config(tmp_path, zenoh=(
+        'enabled = true\nlisten = ["tls/127.0.0.1:7447"]\ntls_root_ca_certificate = "no-ca.pem"\n'
+        'tls_certificate = "no-cert.pem"\ntls_private_key = "no-key.pem"\ncommand_token_file = "no-token"\n'
+        'usrpwd_file = "no-usrpwd"\nusrpwd_dictionary_file = "no-dict"\nconfig_file = "no-zenoh.json5"\n'
+        'tls_mtls = true')))
+    text = "\n".join(found)
+    for name in ("no-ca.pem", "no-cert.pem", "no-key.pem", "no-token", "no-usrpwd", "no-dict", "no-zenoh.json5"):
+        assert name in text, found
+    assert len(found) == 7, found  # each once, nothing hidden by the first
