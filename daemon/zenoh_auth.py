@@ -263,3 +263,33 @@ def insecure_exposure(z) -> list[str]:
     exposed = [ep for ep in z.listen if not is_loopback(endpoint_host(ep)[1])]
     return exposed if (clear_links(exposed) or not _authenticated(z) or not getattr(z, "access_control", False)) \
         else []
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m slopemap.daemon.zenoh_auth --site north=slopemap-north --operator alice --commander alice``:
+    the ``access_control`` of an office router for those sites, on stdout (merge it into zenohd's config)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m slopemap.daemon.zenoh_auth", description=main.__doc__)
+    ap.add_argument("--site", action="append", required=True, metavar="SITE=IDENTITY",
+                    help="a site's name (prefix slopemap/SITE, or a prefix with /) and its daemon's identity")
+    ap.add_argument("--operator", action="append", default=[], help="an identity that may subscribe and query")
+    ap.add_argument("--commander", action="append", default=[], help="an identity that may also command")
+    args = ap.parse_args(argv)
+    sites = []
+    for item in args.site:
+        site, sep, ident = item.partition("=")
+        if not sep or not site or not ident:
+            ap.error(f"--site {item!r}: expected SITE=IDENTITY")
+        prefix = site.strip("/") if "/" in site else f"slopemap/{site}"
+        sites.append(SiteRoles(prefix, daemon=(ident,), operators=tuple(args.operator) + tuple(args.commander),
+                               commanders=tuple(args.commander)))
+    problems = [p for s in sites for p in s.problems()]
+    if problems:
+        ap.error("; ".join(problems))
+    print(access_control_json5(sites), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -286,3 +286,67 @@ def test_the_operator_refuses_a_key_file_others_can_read(pki, tmp_path):
                             tls_certificate=pki.cert(ALICE), tls_private_key=key)
     with pytest.raises(PublisherError, match="readable by group or others"):
         client.open()
+
+
+
+def _direct(pki, tmp_path: Path, acl: bool) -> dict:
+    """Operators and a rogue connect (as clients) straight to a daemon listening on tls/ with mTLS."""
+    ep = f"tls/127.0.0.1:{free_tcp_port()}"
+    settings = PublisherSettings(PREFIX, mode="peer", listen=(ep,), command_token=TOKEN, access_control=acl,
+                                 identity=DAEMON, operators=(BOB,), commanders=(ALICE,),
+                                 tls_root_ca_certificate=pki.ca, tls_certificate=pki.cert(DAEMON),
+                                 tls_private_key=pki.key(DAEMON), tls_mtls=True)
+    reprocessed: list = []
+    flights = [{"id": "F1", "state": "done", "reason": "", "system_id": 1, "start_ns": 1, "end_ns": 2}]
+    pub = Publisher(settings, data_dir=tmp_path, list_flights=lambda: flights, load_result=lambda f: None,
+                    on_reprocess=lambda f: reprocessed.append(f) or True).start()
+    net = Net.__new__(Net)
+    net.auth, net.pki, net.endpoint, net.closers = "tls", pki, ep, [pub.close]
+    try:
+        alice = net.session(ALICE)
+        got: list[dict] = []
+        sub = alice.declare_subscriber(f"{PREFIX}/**", lambda smp: got.append(json.loads(smp.payload.to_bytes())))
+        net.closers.append(sub.undeclare)
+        rogue = Rogue(net.session(ROGUE))
+        wait_for(lambda: _replies(alice, KEYS.flights), 10, "alice's flight list")
+        pub.publish_health({"state": "ok"})
+        wait_for(lambda: any(g.get("schema") == "slopemap.health/1" and not g.get("fake") for g in got), 10,
+                 "the daemon's health at alice's")
+        answers: list[dict] = []
+        for _ in range(5):
+            rogue.spoof()
+            answers += _replies(alice, KEYS.flight_result("F1"))
+        reply = request_reprocess(None, PREFIX, "F1", TOKEN, session=alice)
+        seen = list(rogue.seen)
+        rogue_cmd = [a for a in _replies(rogue.session, KEYS.reprocess, json.dumps({"flight": "F1", "token": "x" * 20}))
+                     if not a.get("fake")]
+        return {"seen": seen, "got": list(got), "answers": answers, "reply": reply, "reprocessed": list(reprocessed),
+                "rogue_cmd": rogue_cmd}
+    finally:
+        net.close()
+
+
+def test_without_rules_a_daemon_listening_itself_lets_the_rogue_in(pki, tmp_path):
+    seen = _direct(pki, tmp_path, acl=False)
+    assert any(TOKEN.encode() in p for p in seen["seen"]) and any(a.get("fake") for a in seen["answers"]), seen
+    assert any(g.get("fake") for g in seen["got"]) and seen["rogue_cmd"], seen
+
+
+def test_a_daemon_listening_itself_enforces_the_rules_on_its_own_session(pki, tmp_path):
+    """No router: the daemon's own session (``zenoh.access_control = true``) refuses the rogue's puts,
+    queryables and commands; the operators connect to it as clients."""
+    seen = _direct(pki, tmp_path, acl=True)
+    assert seen["seen"] == [] and seen["rogue_cmd"] == [], seen
+    assert seen["answers"] and not any(a.get("fake") for a in seen["answers"]), seen
+    assert not any(g.get("fake") for g in seen["got"]), seen
+    assert seen["reply"].get("ok") is True and seen["reprocessed"] == ["F1"]
+
+
+def test_the_router_rules_come_from_the_command_line(capsys):
+    from slopemap.daemon.zenoh_auth import main
+
+    assert main(["--site", "north=slopemap-north", "--site", "south=slopemap-south", "--operator", BOB,
+                 "--commander", ALICE]) == 0
+    acl = json.loads(capsys.readouterr().out)["access_control"]
+    assert acl == access_control([ROLES, SiteRoles("slopemap/south", daemon=("slopemap-south",),
+                                                   operators=(BOB, ALICE), commanders=(ALICE,))])
