@@ -407,6 +407,10 @@ class PublisherSettings:
             out.append(why)
         if self.access_control:
             out += self.roles().problems()
+            if self.connect:
+                out.append("zenoh.access_control: the rules deny everyone else, the router connected to "
+                           "included; with connect endpoints put them on the router (python -m "
+                           "slopemap.daemon.zenoh_auth)")
         return out
 
     def roles(self) -> zenoh_auth.SiteRoles:

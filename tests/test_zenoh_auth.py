@@ -350,3 +350,10 @@ def test_the_router_rules_come_from_the_command_line(capsys):
     acl = json.loads(capsys.readouterr().out)["access_control"]
     assert acl == access_control([ROLES, SiteRoles("slopemap/south", daemon=("slopemap-south",),
                                                    operators=(BOB, ALICE), commanders=(ALICE,))])
+
+
+def test_rules_on_a_daemon_that_connects_out_are_refused_they_belong_on_the_router():
+    s = PublisherSettings(PREFIX, mode="client", listen=(), connect=("tls/127.0.0.1:7447",), access_control=True,
+                          identity=DAEMON, tls_root_ca_certificate=Path("/x"))
+    assert any(p.startswith("zenoh.access_control: the rules deny everyone else") for p in s.problems())
+    assert any("identity is missing" in p for p in PublisherSettings(PREFIX, access_control=True).problems())
