@@ -357,3 +357,15 @@ def test_rules_on_a_daemon_that_connects_out_are_refused_they_belong_on_the_rout
                           identity=DAEMON, tls_root_ca_certificate=Path("/x"))
     assert any(p.startswith("zenoh.access_control: the rules deny everyone else") for p in s.problems())
     assert any("identity is missing" in p for p in PublisherSettings(PREFIX, access_control=True).problems())
+
+
+def test_the_config_keys_reach_the_session_settings():
+    from slopemap.daemon.config import parse_config
+
+    cfg = parse_config({"site": {"name": "north"}, "imu": {"enabled": False},
+                        "zenoh": {"enabled": True, "access_control": True, "identity": DAEMON, "operators": [BOB],
+                                  "commanders": [ALICE], "allow_insecure": True}})
+    s = PublisherSettings.from_config(cfg)
+    assert (s.access_control, s.identity, s.operators, s.commanders, s.allow_insecure) == \
+        (True, DAEMON, (BOB,), (ALICE,), True)
+    assert s.roles() == SiteRoles(PREFIX, daemon=(DAEMON,), operators=(BOB, ALICE), commanders=(ALICE,))
