@@ -173,7 +173,9 @@ class Rogue:
         self.entities = [session.declare_queryable(k, self._answer) for k in (KEYS.reprocess, KEYS.flight_result("F1"))]
 
     def _answer(self, query) -> None:
-        self.seen.append(query.payload.to_bytes() if query.payload is not None else b"")
+        # Whatever the query carries: its payload and its attachment (where the command token travels).
+        self.seen.append((query.payload.to_bytes() if query.payload is not None else b"")
+                         + (query.attachment.to_bytes() if query.attachment is not None else b""))
         query.reply(query.key_expr, json.dumps({"schema": "slopemap.command_reply/1", "ok": True, "fake": True,
                                                 "flight": "F1", "rmse_m": 99.0}))
 
