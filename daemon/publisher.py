@@ -497,6 +497,11 @@ def zenoh_config(*, mode: str = "peer", listen: Iterable[str] = (), connect: Ite
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        # Gossip off: with zenoh's default, a peer that reaches the daemon and listens on its own
+        # endpoint is announced to every peer-mode operator, which links to it directly, past the
+        # daemon's access control (tests/test_zenoh_gossip.py). Our sessions talk only to the
+        # endpoints they are given; a router does the routing between sites and operators.
+        conf.insert_json5("scouting/gossip/enabled", "false")
         if timestamping:
             conf.insert_json5("timestamping/enabled", "true")
         tls = {"root_ca_certificate": tls_root_ca_certificate, "listen_certificate": tls_certificate,

@@ -107,6 +107,7 @@ def test_the_file_queryable_never_lists_or_serves_a_write_in_progress(tmp_path):
     pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=tmp_path / "data").start()
     mon = None
     try:
+        assert pub.publish_flight_event("F1", "done")  # files are served for flights the daemon knows
         mon = Monitor(KeySpace(PREFIX), ClientSettings((endpoint,))).open()
         assert [f["name"] for f in list_files(None, PREFIX, "F1", session=mon.session)] == ["report.json"]
         for name in TEMPORARY:
