@@ -110,8 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"slopemap {version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for add in (_add_run, _add_check_config, _add_inspect, _add_sim_imu, _add_monitor, _add_passthrough,
-                _add_demo):
+    for add in (_add_run, _add_check_config, _add_inspect, _add_sim_imu, _add_monitor, _add_router,
+                _add_passthrough, _add_demo):
         add(sub)
     return p
 
@@ -179,6 +179,16 @@ def _add_monitor(sub) -> None:
                                     "checked for size and SHA-256.")
     fetch_parser(fe)
     fe.set_defaults(func=fetch_command)
+
+
+def _add_router(sub) -> None:
+    from .router import router_command, router_parser
+
+    ro = sub.add_parser("router", help="run zenoh's router for many sites and operators (until SIGTERM)",
+                        description="Open a zenoh session in router mode on the given endpoints: site daemons "
+                                    "connect out to it, operators connect to it. Runs until SIGTERM/SIGINT.")
+    router_parser(ro)
+    ro.set_defaults(func=router_command)
 
 
 def _add_passthrough(sub) -> None:

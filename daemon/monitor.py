@@ -2,10 +2,13 @@
 
 It runs on the operator's machine, not the site computer: a zenoh session (peer by default, so it
 waits and reconnects by itself while the daemon is away; ``--mode client`` for a router) connects to
-the daemon's endpoint, watches the ``alive`` token, subscribes to the key space (publisher.py's module
-docstring has the keys and payloads), asks for the flight list and the latest results when the daemon
-appears, and redraws a plain-text view about once a second: in place (ANSI) on a terminal, as
-appended blocks otherwise so a log or a test can read it.
+the daemon's endpoint, or to an office router that many site daemons connect out to
+(``slopemap router``). `Fleet` follows one or many sites (``--site a --site b``, or ``--site '*'``
+for every site under ``slopemap/``) into one `MonitorState` per site: it watches each ``alive``
+token, subscribes to the key space (publisher.py's module docstring has the keys and payloads), asks
+a site for its flight list and latest results whenever its token (re)appears (a restarted daemon or
+router), and redraws a plain-text view, one section per site, about once a second: in place (ANSI)
+on a terminal, as appended blocks otherwise so a log or a test can read it.
 
 `fetch_file` downloads a product in pieces and checks its size and sha256 before it renames the
 ``.part`` file into place.
@@ -34,6 +37,8 @@ from .publisher import (DEFAULT_PIECE_BYTES, KIND_STATE, SCHEMA_COMMAND, KeySpac
                         product_name_problem, zenoh_config)
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
+SITES_ROOT = "slopemap"
+"""Where ``--site '*'`` looks for sites: every ``slopemap/<site>`` prefix."""
 EVENTS_KEPT_PER_FLIGHT = 500
 SETTLE_S = 1.0
 
@@ -125,7 +130,15 @@ class FlightView:
 
 
 class MonitorState:
-    """Everything the monitor knows, fed from zenoh callbacks (any thread) and read by the view."""
+    """Everything known about one site, fed from zenoh callbacks (any thread) and read by a view.
+
+    The reusable site-state model (the monitor's text view and the dashboard both read it): `keys`
+    (the site's `KeySpace`), `alive` (None before its token was seen, then True/False) with
+    `alive_changed_at` and `alive_history`, `health`/`attitude` (the latest payloads) with their
+    monotonic arrival times `health_at`/`attitude_at`, `uavs` (system id → (payload, arrival)),
+    `flights` (id → `FlightView`: state, photos, stage and percent, reason, recent events), `results`
+    (flight id → the latest ``slopemap.result/1``), and `missed`/`bad_payloads`. Writers are the
+    ``on_*`` methods; readers take `lock` (or use `render`, `wait_for`, `snapshot`)."""
 
     def __init__(self, keys: KeySpace):
         self.keys = keys
@@ -219,6 +232,23 @@ class MonitorState:
                 if isinstance(r.get("start_ns"), int):
                     fv.start_ns = r["start_ns"]
             self._notify()
+
+    def snapshot(self, now: float | None = None) -> dict:
+        """A plain, JSON-ready copy of what is known (ages in seconds instead of arrival times)."""
+        now = time.monotonic() if now is None else now
+        with self.lock:
+            flights = [{"id": f.id, "state": f.state, "reason": f.reason, "start_ns": f.start_ns,
+                        "photos_captured": f.photos_captured, "photos_downloaded": f.photos_downloaded,
+                        "photos_total": f.photos_total, "stage": f.stage, "percent": f.percent,
+                        "last_event": f.last_event} for f in self.flights.values()]
+            return {"prefix": self.keys.prefix, "alive": self.alive,
+                    "alive_for_s": now - self.alive_changed_at if self.alive is not None else None,
+                    "health": self.health, "health_age_s": now - self.health_at if self.health else None,
+                    "attitude": self.attitude,
+                    "attitude_age_s": now - self.attitude_at if self.attitude else None,
+                    "uavs": {sid: {**u, "age_s": now - at} for sid, (u, at) in self.uavs.items()},
+                    "flights": flights, "results": dict(self.results),
+                    "missed": self.missed, "bad_payloads": self.bad_payloads}
 
     def wait_for(self, predicate, timeout: float) -> bool:
         """Wait until `predicate(self)` holds (checked under the lock after every change)."""
@@ -360,59 +390,141 @@ def _summary_text(res: dict) -> str:
 
 
 # -- the session --------------------------------------------------------------------------------------
-class Monitor:
-    """A zenoh session following one daemon's key space into a `MonitorState`."""
+class Fleet:
+    """One zenoh session following one or many sites, each into its own `MonitorState`.
 
-    def __init__(self, keys: KeySpace, client: ClientSettings | None = None):
-        self.keys = keys
+    `sites` are site names (``north`` = ``slopemap/north``), key prefixes, or ``*`` for every site under
+    ``slopemap/`` (found by its ``alive`` token or its first message). The same session serves every
+    site, so through a router one connection follows the whole fleet. Per site it watches the ``alive``
+    token, subscribes to the key space, holds an advanced subscriber on the results (history from the
+    daemons' cached publishers) and, each time a site's token (re)appears (a daemon restarted, or a
+    router between us came back), asks that site for its flight list and its latest results again, so
+    nothing published while the path was down is lost.
+
+    Reading it (the monitor's view, the dashboard): `states` (prefix → `MonitorState`, the dict grows
+    under `lock` as sites appear), `site_states()` (a sorted snapshot), `wait_for(predicate, timeout)`
+    over the whole fleet, and `refresh_if_needed()` from the reader's own thread (never zenoh's).
+    """
+
+    def __init__(self, sites: Iterable[str], client: ClientSettings | None = None):
+        sites = tuple(sites) or ("site",)
+        self.wildcard = "*" in sites
         self.client = client or ClientSettings()
-        self.state = MonitorState(keys)
+        self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)
+        self.states: dict[str, MonitorState] = {}
+        for s in sites:
+            if s != "*":
+                keys = KeySpace.for_site_or_prefix(s)
+                self.states[keys.prefix] = MonitorState(keys)
         self.session = None
         self._entities: list = []
-        self._refresh = threading.Event()
+        self._stale: set[str] = set(self.states)
 
-    def open(self) -> Monitor:
+    def _patterns(self) -> list[str]:
+        return [f"{SITES_ROOT}/*"] if self.wildcard else list(self.states)
+
+    def open(self) -> Fleet:
         import zenoh.ext as zext
 
         self.session = self.client.open()
-        k = self.keys
-        live = self.session.liveliness().declare_subscriber(
-            k.alive, lambda s: self._on_alive(s), history=True)
-        sub = self.session.declare_subscriber(f"{k.prefix}/**", lambda s: self.state.on_message(
-            str(s.key_expr), _decode(s.payload)))
-        results = zext.declare_advanced_subscriber(
-            self.session, f"{k.prefix}/flights/*/result",
-            lambda s: self.state.on_message(str(s.key_expr), _decode(s.payload)),
-            history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1))
-        self._entities = [live, sub, results]
-        self._refresh.set()
+        try:
+            for pat in self._patterns():
+                self._entities.append(self.session.liveliness().declare_subscriber(
+                    f"{pat}/alive", self._on_alive, history=True))
+                self._entities.append(self.session.declare_subscriber(f"{pat}/**", self._on_sample))
+                self._entities.append(zext.declare_advanced_subscriber(
+                    self.session, f"{pat}/flights/*/result", self._on_sample,
+                    history=zext.HistoryConfig(detect_late_publishers=True, max_samples=1)))
+        except BaseException:
+            self.close()
+            raise
         return self
+
+    def site_for(self, key: str) -> MonitorState | None:
+        """The state of the site `key` belongs to; with ``*``, a new one for a site not seen before."""
+        with self.lock:
+            for prefix, st in self.states.items():
+                if key.startswith(prefix + "/"):
+                    return st
+            parts = key.split("/")
+            if not self.wildcard or len(parts) < 3 or parts[0] != SITES_ROOT:
+                return None
+            prefix = f"{SITES_ROOT}/{parts[1]}"
+            st = self.states[prefix] = MonitorState(KeySpace(prefix))
+            self._stale.add(prefix)
+            self.changed.notify_all()
+            return st
+
+    def _on_sample(self, sample) -> None:
+        st = self.site_for(str(sample.key_expr))
+        if st is not None:
+            st.on_message(str(sample.key_expr), _decode(sample.payload))
+            self._notify()
 
     def _on_alive(self, sample) -> None:
         import zenoh
 
+        st = self.site_for(str(sample.key_expr))
+        if st is None:
+            return
         up = sample.kind == zenoh.SampleKind.PUT
-        self.state.on_alive(up)
-        if up:
-            self._refresh.set()  # a (re)started daemon: ask for the flight list and results again
+        st.on_alive(up)
+        with self.lock:
+            if up:
+                self._stale.add(st.keys.prefix)  # a (re)started daemon or router: ask again
+            self.changed.notify_all()
 
-    def refresh_if_needed(self, timeout: float = 3.0) -> bool:
-        """Ask for the flight list and the latest results (from the caller's thread, never zenoh's)."""
-        if not self._refresh.is_set():
-            return False
-        self._refresh.clear()
-        self.refresh(timeout)
+    def _notify(self) -> None:
+        with self.lock:
+            self.changed.notify_all()
+
+    def site_states(self) -> list[MonitorState]:
+        """The sites known so far, sorted by prefix (a snapshot: safe to iterate while samples come)."""
+        with self.lock:
+            return [self.states[p] for p in sorted(self.states)]
+
+    def wait_for(self, predicate: Callable[[Fleet], bool], timeout: float) -> bool:
+        """Wait until `predicate(self)` holds, checked after every change (or every 0.2 s)."""
+        deadline = time.monotonic() + timeout
+        while not predicate(self):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            with self.lock:
+                self.changed.wait(min(left, 0.2))
         return True
 
-    def refresh(self, timeout: float = 3.0) -> None:
-        for reply in self.session.get(self.keys.flights, timeout=timeout):
+    def refresh_if_needed(self, timeout: float = 3.0) -> bool:
+        """Ask each site that (re)appeared for its flight list and latest results (the caller's thread)."""
+        with self.lock:
+            stale, self._stale = self._stale, set()
+        for prefix in sorted(stale):
+            self.refresh(prefix, timeout)
+        return bool(stale)
+
+    def refresh(self, prefix: str, timeout: float = 3.0) -> None:
+        st = self.states[prefix]
+        for reply in self.session.get(st.keys.flights, timeout=timeout):
             if reply.ok is not None:
                 obj = _decode(reply.ok.payload)
                 if obj and isinstance(obj.get("flights"), list):
-                    self.state.on_flight_list(obj["flights"])
-        for reply in self.session.get(f"{self.keys.prefix}/flights/*/result", timeout=timeout):
+                    st.on_flight_list(obj["flights"])
+        for reply in self.session.get(f"{prefix}/flights/*/result", timeout=timeout):
             if reply.ok is not None:
-                self.state.on_message(str(reply.ok.key_expr), _decode(reply.ok.payload))
+                st.on_message(str(reply.ok.key_expr), _decode(reply.ok.payload))
+        self._notify()
+
+    def render(self) -> str:
+        """One section per site, each as `MonitorState.render` draws it, under a one-line fleet summary."""
+        states = self.site_states()
+        if len(states) == 1 and not self.wildcard:
+            return states[0].render()
+        alive = sum(1 for s in states if s.alive)
+        head = f"== fleet: {len(states)} site(s), {alive} alive =="
+        if not states:
+            return head + "\nwaiting for sites (no alive token seen yet)"
+        return "\n\n".join([head] + [s.render() for s in states])
 
     def close(self) -> None:
         for e in self._entities:
@@ -425,44 +537,68 @@ class Monitor:
             self.session.close()
             self.session = None
 
-    def __enter__(self) -> Monitor:
+    def __enter__(self) -> Fleet:
         return self.open()
 
     def __exit__(self, *exc) -> None:
         self.close()
 
 
-def run_monitor(connect: list[str] | str | None, key_prefix_or_site: str, *, once: bool = False,
+class Monitor(Fleet):
+    """A `Fleet` of one site, with that site's `MonitorState` as `state`."""
+
+    def __init__(self, keys: KeySpace, client: ClientSettings | None = None):
+        super().__init__([keys.prefix], client)
+        self.keys = keys
+
+    @property
+    def state(self) -> MonitorState:
+        return self.states[self.keys.prefix]
+
+    def refresh(self, prefix: str | None = None, timeout: float = 3.0) -> None:
+        super().refresh(prefix or self.keys.prefix, timeout)
+
+
+def run_monitor(connect: list[str] | str | None, key_prefix_or_site: str | Iterable[str], *, once: bool = False,
                 out: TextIO | None = None, interval_s: float = 1.0, wait_s: float = 5.0,
                 duration_s: float | None = None, client: ClientSettings | None = None,
                 stop: threading.Event | None = None) -> int:
-    """The live view until interrupted (or `duration_s`); with `once`, wait up to `wait_s` for the
-    daemon and its health, print one view and return 0 when it is alive, 1 otherwise."""
+    """The live view until interrupted (or `duration_s`); with `once`, wait up to `wait_s` for every
+    site (with ``*``: at least one) to be alive with its health, print one view and return 0 when every
+    site is alive, 1 otherwise."""
     out = out or sys.stdout
-    keys = KeySpace.for_site_or_prefix(key_prefix_or_site)
+    sites = [key_prefix_or_site] if isinstance(key_prefix_or_site, str) else list(key_prefix_or_site)
     client = client or ClientSettings.of(connect)
-    tty = hasattr(out, "isatty") and out.isatty()
     stop = stop or threading.Event()
-    with Monitor(keys, client) as mon:
+    with Fleet(sites, client) as fleet:
         if once:
-            t0 = time.monotonic()
-            if mon.state.wait_for(lambda s: s.alive is True and s.health is not None, wait_s):
-                # Attitude comes at 5 Hz and UAV state at 2 Hz: give them a moment to show up too.
-                mon.state.wait_for(lambda s: False, min(SETTLE_S, max(0.0, wait_s - (time.monotonic() - t0))))
-            mon.refresh_if_needed()
-            print(mon.state.render(), file=out, flush=True)
-            return 0 if mon.state.alive else 1
+            return _once(fleet, out, wait_s)
+        tty = hasattr(out, "isatty") and out.isatty()
         deadline = time.monotonic() + duration_s if duration_s else None
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            mon.refresh_if_needed()
-            view = mon.state.render()
-            if tty:
-                out.write("\x1b[H\x1b[2J" + view + "\n")
-            else:
-                out.write(view + "\n\n")
+            fleet.refresh_if_needed()
+            view = fleet.render()
+            out.write(("\x1b[H\x1b[2J" + view + "\n") if tty else (view + "\n\n"))
             out.flush()
             stop.wait(interval_s)
     return 0
+
+
+def _all_up(fleet: Fleet) -> bool:
+    states = fleet.site_states()
+    return bool(states) and all(s.alive is True and s.health is not None for s in states)
+
+
+def _once(fleet: Fleet, out: TextIO, wait_s: float) -> int:
+    t0 = time.monotonic()
+    if fleet.wait_for(_all_up, wait_s):
+        # Attitude comes at 5 Hz and UAV state at 2 Hz: give them a moment to show up too.
+        fleet.wait_for(lambda f: False, min(SETTLE_S, max(0.0, wait_s - (time.monotonic() - t0))))
+    fleet.refresh_if_needed()
+    print(fleet.render(), file=out, flush=True)
+    states = fleet.site_states()
+    return 0 if states and all(s.alive for s in states) else 1
+
 
 
 # -- files and commands ------------------------------------------------------------------------------
@@ -605,12 +741,18 @@ def request_reprocess(connect, key_prefix: str, flight_id: str, token: str, *, s
 
 
 # -- entry points ------------------------------------------------------------------------------------
-def _add_session_args(p: argparse.ArgumentParser) -> None:
+def _add_session_args(p: argparse.ArgumentParser, *, many: bool = False) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"the daemon's (or a router's) zenoh endpoint; repeatable (default {DEFAULT_CONNECT[0]})")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--site", help="site name: the key prefix is slopemap/SITE (default: site)")
-    g.add_argument("--prefix", help="the daemon's zenoh.key_prefix, when it is not slopemap/SITE")
+    if many:
+        g.add_argument("--site", action="append", help="site name (key prefix slopemap/SITE); repeatable, "
+                                                       "or '*' for every site the router knows (default: site)")
+        g.add_argument("--prefix", action="append", help="a daemon's zenoh.key_prefix, when it is not "
+                                                         "slopemap/SITE; repeatable")
+    else:
+        g.add_argument("--site", help="site name: the key prefix is slopemap/SITE (default: site)")
+        g.add_argument("--prefix", help="the daemon's zenoh.key_prefix, when it is not slopemap/SITE")
     p.add_argument("--mode", choices=["peer", "client"], default="peer",
                    help="peer (default: waits and reconnects by itself) or client (through a router)")
     p.add_argument("--tls-ca", type=Path, help="CA certificate that signed the daemon's (for tls/ endpoints)")
@@ -625,13 +767,19 @@ def _client(args) -> tuple[ClientSettings, str]:
     return client, args.prefix or args.site or "site"
 
 
+def _sites(args) -> list[str]:
+    """Monitor's sites: every --site and --prefix given (one of the two), else the default site."""
+    return list(args.prefix or args.site or ["site"])
+
+
 def monitor_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="slopemap monitor")
-    p.description = ("The operator's live view of a daemon over zenoh: alive, health, machine attitude, UAV, "
-                     "flights and their progress, results. Redraws about once a second.")
-    _add_session_args(p)
-    p.add_argument("--once", action="store_true", help="print one view and exit (0 when the daemon is alive)")
-    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="with --once: wait up to S s for the daemon")
+    p.description = ("The operator's live view of one or many daemons over zenoh (directly, or through a "
+                     "router): per site alive, health, machine attitude, UAV, flights and their progress, "
+                     "results. Redraws about once a second.")
+    _add_session_args(p, many=True)
+    p.add_argument("--once", action="store_true", help="print one view and exit (0 when every site is alive)")
+    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="with --once: wait up to S s for the sites")
     p.add_argument("--interval", type=float, default=1.0, metavar="S", help="redraw every S s")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop by itself after S s")
     return p
@@ -658,7 +806,8 @@ def main_fetch(argv: list[str] | None = None, *, out: TextIO | None = None) -> i
 
 def monitor_command(args: argparse.Namespace, *, out: TextIO | None = None) -> int:
     """`slopemap monitor` from arguments parsed by a parser that `monitor_parser` filled."""
-    client, prefix = _client(args)
+    client, _ = _client(args)
+    prefix = _sites(args)
     stop = threading.Event()
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if in_main else None
