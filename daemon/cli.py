@@ -38,8 +38,16 @@ def _cmd_check_config(args) -> int:
     except ConfigError as e:
         print_problem(e)
         return 2
-    print(f"{args.config}: OK (site {cfg.site.name!r}, data in {cfg.storage.data_dir}, "
+    from .zenoh_auth import insecure_exposure
+
+    exposed = insecure_exposure(cfg.zenoh) if cfg.zenoh.enabled else []
+    verdict = "OK, INSECURE" if exposed else "OK"
+    print(f"{args.config}: {verdict} (site {cfg.site.name!r}, data in {cfg.storage.data_dir}, "
           f"IMU {'on ' + cfg.imu.port if cfg.imu.enabled else 'off'}, digest {cfg.digest[:12]})")
+    if exposed:  # valid, but say it as loudly as `run` will: a warning, with its journal priority
+        print_problem(f"warning: zenoh.allow_insecure: anyone who reaches {', '.join(exposed)} may read, publish "
+                      "and answer in this daemon's place (no TLS, authentication or access control there)",
+                      priority=4)
     return 0
 
 

@@ -537,6 +537,17 @@ def serve(settings: DashboardSettings, stop: threading.Event, duration_s: float 
     return 0
 
 
+def _port(text: str) -> int:
+    """argparse type: a TCP port, 0 (any) to 65535, refused in one line otherwise."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"port {port} is outside 0-65535")
+    return port
+
+
 def dashboard_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="slopemap dashboard")
     p.description = ("The fleet view in a browser: each site's liveness, health, machine attitude, UAV, flights "
@@ -551,7 +562,7 @@ def dashboard_parser(p: argparse.ArgumentParser | None = None) -> argparse.Argum
     p.add_argument("--tls-cert", type=Path, help="our zenoh certificate, for mutual TLS")
     p.add_argument("--tls-key", type=Path, help="our zenoh private key, for mutual TLS")
     p.add_argument("--listen", default=DEFAULT_HOST, metavar="HOST", help=f"address to serve on (default {DEFAULT_HOST})")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port to serve on (default {DEFAULT_PORT}; 0: any)")
+    p.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"port to serve on (default {DEFAULT_PORT}; 0: any)")
     p.add_argument("--https-cert", type=Path, help="serve HTTPS with this certificate (needed beyond loopback)")
     p.add_argument("--https-key", type=Path, help="the HTTPS certificate's private key")
     p.add_argument("--https-client-ca", type=Path, help="require browser certificates signed by this CA")

@@ -143,6 +143,20 @@ class FlightView:
             self.percent = 100.0
 
 
+MAX_FLIGHTS = 200
+"""Flights (and their results) one site's state keeps, the most recently seen: a hostile or broken
+site publishing endless flight ids must not grow an operator's memory (a site flies a few a day)."""
+MAX_UAVS = 16
+MAX_KEYS = 2 * MAX_FLIGHTS + MAX_UAVS + 16
+"""Sequence counters kept (one per key the site publishes on)."""
+
+
+def _trim(d: dict, n: int) -> None:
+    """Drop the oldest entries of an insertion-ordered dict down to `n`."""
+    while len(d) > n:
+        d.pop(next(iter(d)))
+
+
 class MonitorState:
     """Everything known about one site, fed from zenoh callbacks (any thread) and read by a view.
 
@@ -181,12 +195,20 @@ class MonitorState:
             if alive != self.alive:
                 self.alive, self.alive_changed_at = alive, time.monotonic()
                 self.alive_history.append((self.alive_changed_at, alive))
+                del self.alive_history[:-100]
             self._notify()
 
     def flight(self, flight_id: str) -> FlightView:
+        """The flight's view, made on first sight; at most `MAX_FLIGHTS` are kept (the latest seen), and a
+        flight dropped takes its result with it."""
         fv = self.flights.get(flight_id)
         if fv is None:
             fv = self.flights[flight_id] = FlightView(flight_id)
+            while len(self.flights) > MAX_FLIGHTS:
+                old, _ = self.flights.popitem(last=False)
+                self.results.pop(old, None)
+        else:
+            self.flights.move_to_end(flight_id)
         return fv
 
     def on_message(self, key: str, obj: dict | None) -> None:
@@ -204,7 +226,9 @@ class MonitorState:
                 self.attitude, self.attitude_at = obj, now
                 self.counts["attitude"] += 1
             elif len(rel) == 3 and rel[0] == "uav" and rel[2] == "state":
+                self.uavs.pop(rel[1], None)
                 self.uavs[rel[1]] = (obj, now)
+                _trim(self.uavs, MAX_UAVS)
                 self.counts["uav"] += 1
             elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "events":
                 fv = self.flight(rel[1])
@@ -223,11 +247,14 @@ class MonitorState:
         if last is not None and seq > last + 1:
             self.missed += seq - last - 1
         if last is None or seq > last or seq == 1:  # a restarted daemon counts from 1 again
+            self._last_seq.pop(key, None)
             self._last_seq[key] = seq
+            _trim(self._last_seq, MAX_KEYS)
 
     def _set_result(self, flight_id: str, obj: dict) -> None:
+        self.flight(flight_id)  # first: it may drop the oldest flight and its result
+        self.results.pop(flight_id, None)
         self.results[flight_id] = obj  # the same result may come by query, history and live: idempotent
-        self.flight(flight_id)
         self.counts["results"] += 1
 
     def on_flight_list(self, rows: list[dict]) -> None:
@@ -652,16 +679,29 @@ def list_files(connect, key_prefix: str, flight_id: str, *, session=None, timeou
     return (_decode(got[1].payload) or {}).get("files", [])
 
 
+BUSY_BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 4.0, 8.0)
+"""Waits before asking again for a piece the daemon answered "busy" (its pieces lane full: another
+operator's download, or a flood); about 16 s in all before giving up."""
+
+
 def _get_piece(session, key: str, offset: int, piece_bytes: int, *, timeout: float, retries: int):
-    """One piece of a product: (its metadata, its bytes); raises `FetchError`."""
+    """One piece of a product: (its metadata, its bytes); raises `FetchError`. A piece answered "busy"
+    is asked for again after `BUSY_BACKOFF_S`; a piece not answered at all, `retries` times."""
     import zenoh
 
     selector = zenoh.Selector(key, {"offset": str(offset), "length": str(piece_bytes)})
-    got = None
-    for _ in range(retries):
+    got, silent, busy = None, 0, iter(BUSY_BACKOFF_S)
+    while silent < retries:
         got = _get_one(session, selector, timeout=timeout)
-        if got is not None:
-            break
+        if got is None:
+            silent += 1
+            continue
+        if got[0] == "err" and str(got[1]).startswith("busy"):
+            wait = next(busy, None)
+            if wait is not None:
+                time.sleep(wait)  # the daemon asked us to come back later: a backoff, not a test wait
+                continue
+        break
     if got is None:
         raise FetchError(f"{key}: no answer for the piece at {offset} after {retries} tries: is the daemon alive?")
     if got[0] == "err":

@@ -199,6 +199,9 @@ def test_allow_insecure_lets_a_clear_listener_through_but_never_a_token_in_clear
     r = slopemap("check-config", config(tmp_path, zenoh='enabled = true\nlisten = ["tcp/0.0.0.0:7447"]\n'
                                                         'allow_insecure = true'))
     assert r.returncode == 0, r.stderr
+    # Valid, but said loudly: not a plain "OK".
+    assert ": OK, INSECURE (" in r.stdout and "warning: zenoh.allow_insecure: anyone who reaches tcp/0.0.0.0:7447" \
+        in r.stderr, (r.stdout, r.stderr)
     _secret(tmp_path / "token", "0123456789abcdef0123\n")
     found = problems(config(tmp_path, zenoh='enabled = true\nconnect = ["tcp/10.0.0.1:7447"]\nmode = "client"\n'
                                             'listen = []\nallow_insecure = true\ncommand_token_file = "token"'))

@@ -56,6 +56,9 @@ def test_the_command_refuses_to_listen_beyond_loopback_in_clear_and_says_why():
     assert proc.returncode == 2
     assert "beyond loopback" in proc.stderr and "--allow-insecure" in proc.stderr
     assert "Traceback" not in proc.stderr
+    bad = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "dashboard", "--port", "99999"],
+                         capture_output=True, text=True, timeout=deadline(30))
+    assert bad.returncode == 2 and "port 99999 is outside 0-65535" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_pictures_over_the_cap_or_not_png_are_refused_and_the_rest_are_served_once():

@@ -5,6 +5,7 @@ flight's result is published; once it is back, the operator has that result (not
 product is fetched through the router, byte-identical."""
 
 import io
+import shutil
 import signal
 import subprocess
 import sys
@@ -108,6 +109,7 @@ def test_two_sites_through_a_router_that_restarts_mid_flight(tmp_path):
                            "--site", "uavtest"], out=out) == 0, out.getvalue()
         assert (tmp_path / "cli" / "flight.mcap").read_bytes() == got.read_bytes()
         _check_views(fleet, ep, fid)
+        _check_dashboard(tmp_path, ep, fid)
     finally:
         fleet.close()
         uav.stop()
@@ -129,6 +131,30 @@ def _check_views(fleet: Fleet, ep: str, fid: str) -> None:
                        client=ClientSettings((ep,), mode="client")) == 0, out.getvalue()
     text = out.getvalue()
     assert text.count("ALIVE") == 2 and fid in text, text
+
+
+def _check_dashboard(tmp_path, ep: str, fid: str) -> None:
+    """`slopemap dashboard` through the same router: both sites live, the UAV site's result, in the
+    state the page polls and in the page as headless Chromium renders it (nothing loaded from outside)."""
+    from harness.chromium import render
+    from test_dashboard import Dashboard, get_state, site
+
+    dash = Dashboard(["--connect", ep, "--mode", "client", "--prefix", "slopemap/*"], tmp_path / "dashboard.log")
+    try:
+        def both(st=None):
+            try:
+                st = get_state(dash.url)
+            except OSError:
+                return None
+            a, b = site(st, UAV_SITE), site(st, IMU_SITE)
+            return st if a and b and a["alive"] and b["alive"] and (a.get("result") or {}).get("flight") == fid else None
+        wait_for(both, 30, "both sites alive and the UAV site's result in the dashboard's state.json")
+        if shutil.which("chromium"):  # CI installs it; without it the state above is what is checked
+            shown = render(dash.url, tmp_path, width=1400, height=1100, name="fleet-dashboard")
+            assert UAV_SITE in shown.dom and IMU_SITE in shown.dom and fid in shown.dom, dash.log()
+            assert not shown.hosts, shown.hosts
+    finally:
+        assert dash.stop() == 0, dash.log()
 
 
 def test_router_command_refuses_a_taken_port_in_one_line(tmp_path):
