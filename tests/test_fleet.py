@@ -146,12 +146,13 @@ def _check_dashboard(tmp_path, ep: str, fid: str) -> None:
                 st = get_state(dash.url)
             except OSError:
                 return None
-            a, b = site(st, UAV_SITE), site(st, IMU_SITE)
+            a, b = site(st, UAV_SITE.split("/", 1)[1]), site(st, IMU_SITE.split("/", 1)[1])
             return st if a and b and a["alive"] and b["alive"] and (a.get("result") or {}).get("flight") == fid else None
         wait_for(both, 30, "both sites alive and the UAV site's result in the dashboard's state.json")
         if shutil.which("chromium"):  # CI installs it; without it the state above is what is checked
             shown = render(dash.url, tmp_path, width=1400, height=1100, name="fleet-dashboard")
-            assert UAV_SITE in shown.dom and IMU_SITE in shown.dom and fid in shown.dom, dash.log()
+            names = [n.split("/", 1)[1] for n in (UAV_SITE, IMU_SITE)]
+            assert all(f">{n}<" in shown.dom for n in names) and fid in shown.dom, shown.dom[-3000:]
             assert not shown.hosts, shown.hosts
     finally:
         assert dash.stop() == 0, dash.log()
