@@ -41,7 +41,7 @@ from pathlib import Path
 from slopemap.core.errors import SlopemapError
 
 from .dashboard_page import page
-from .monitor import DEFAULT_CONNECT, ClientSettings, FetchError, Monitor, MonitorState, fetch_file
+from .monitor import DEFAULT_CONNECT, ClientSettings, FetchError, Monitor, MonitorState, fetch_file, format_duration
 from .publisher import KeySpace, PublisherError
 
 log = logging.getLogger("slopemap.dashboard")
@@ -162,7 +162,7 @@ def site_name(prefix: str) -> str:
 def site_snapshot(prefix: str, st: MonitorState, pictures: PictureCache, now: float) -> dict:
     """One site's card for the page, read under the monitor state's lock."""
     with st.lock:
-        alive_for = _duration(now - st.alive_changed_at) if st.alive is not None else ""
+        alive_for = format_duration(now - st.alive_changed_at) if st.alive is not None else ""
         out = {"name": clip(site_name(prefix)), "prefix": clip(prefix), "alive": st.alive, "alive_for": alive_for,
                "health": _aged(st.health, st.health_at, now), "attitude": _aged(st.attitude, st.attitude_at, now),
                "uavs": [{**_aged(u, at, now), "system_id": clip(sid)} for sid, (u, at) in sorted(st.uavs.items())],
@@ -175,15 +175,6 @@ def site_snapshot(prefix: str, st: MonitorState, pictures: PictureCache, now: fl
                          "files": [clip(f.get("name")) for f in files][:32],
                          "pictures": pictures.offer(prefix, fid, files)}
     return out
-
-
-def _duration(s: float) -> str:
-    s = max(0, int(s))
-    if s < 60:
-        return f"{s} s"
-    if s < 3600:
-        return f"{s // 60} min {s % 60:02d} s"
-    return f"{s // 3600} h {s % 3600 // 60:02d} min"
 
 
 # -- pictures -------------------------------------------------------------------------------------------

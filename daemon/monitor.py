@@ -313,9 +313,9 @@ class MonitorState:
         if self.alive is None:
             alive = "waiting for the daemon (no alive token seen yet)"
         elif self.alive:
-            alive = f"ALIVE for {_duration(now - self.alive_changed_at)}"
+            alive = f"ALIVE for {format_duration(now - self.alive_changed_at)}"
         else:
-            alive = f"GONE for {_duration(now - self.alive_changed_at)}"
+            alive = f"GONE for {format_duration(now - self.alive_changed_at)}"
         lines = [f"== {self.keys.prefix}  {alive}  ({stamp}) =="]
         lines.append("health   " + (self._health_text(now) if self.health else "-"))
         lines.append("machine  " + (self._attitude_text(now) if self.attitude else "-"))
@@ -340,7 +340,7 @@ class MonitorState:
         h = self.health
         parts = []
         if "uptime_s" in h:
-            parts.append(f"up {_duration(h['uptime_s'])}")
+            parts.append(f"up {format_duration(h['uptime_s'])}")
         if "disk_free_mib" in h:
             parts.append(f"disk {h['disk_free_mib']:.0f} MiB free")
         rec = h.get("recorder") or {}
@@ -409,7 +409,8 @@ def _num(v, fmt: str) -> str:
     return format(v, fmt) if isinstance(v, (int, float)) else "?"
 
 
-def _duration(s: float) -> str:
+def format_duration(s: float) -> str:
+    """Seconds as "12 s", "3 min 04 s" or "2 h 05 min" (the monitor's and the dashboard's ages)."""
     s = max(0, int(s))
     if s < 60:
         return f"{s} s"
