@@ -10,6 +10,7 @@ from slopemap.daemon.publisher import KeySpace
 from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
+from harness.config import zenoh_site_config
 from harness.daemon import Daemon
 from harness.net import free_tcp_port, free_udp_port
 
@@ -19,24 +20,7 @@ pytestmark = pytest.mark.slow
 def test_monitor_follows_a_whole_flight_from_another_process(tmp_path):
     udp, tcp = free_udp_port(), free_tcp_port()
     link = tmp_path / "imu"
-    cfg = tmp_path / "slopemap.toml"
-    cfg.write_text(f"""
-[site]
-name = "zsite"
-[storage]
-data_dir = "{tmp_path / 'data'}"
-min_free_mib = 1
-[imu]
-port = "{link}"
-[mavlink]
-enabled = true
-url = "udpin:127.0.0.1:{udp}"
-[pipeline]
-enabled = false
-[zenoh]
-enabled = true
-listen = ["tcp/127.0.0.1:{tcp}"]
-""")
+    cfg = zenoh_site_config(tmp_path, "zsite", udp, tcp, link)
     sim = SimulatedImu(link, SimImuSettings(pitch_deg=-7)).start()
     mission = survey_mission(6, seed=9)
     daemon = Daemon(cfg)

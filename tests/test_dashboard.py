@@ -25,6 +25,7 @@ from slopemap.drivers.sim.imu import SimImuSettings, SimulatedImu
 from slopemap.drivers.sim.uav import SimulatedUav, survey_mission
 
 from harness.chromium import render, visible_text
+from harness.config import zenoh_site_config
 from harness.daemon import Daemon
 from harness.net import free_tcp_port, free_udp_port
 from harness.timing import deadline, wait_for
@@ -93,29 +94,6 @@ def png(w: int, h: int, rgb=(200, 80, 40)) -> bytes:
     return buf.getvalue()
 
 
-def daemon_config(tmp: Path, udp: int, tcp: int, link: Path) -> Path:
-    tmp.mkdir(parents=True, exist_ok=True)
-    cfg = tmp / "slopemap.toml"
-    cfg.write_text(f"""
-[site]
-name = "north"
-[storage]
-data_dir = "{tmp / 'data'}"
-min_free_mib = 1
-[imu]
-port = "{link}"
-[mavlink]
-enabled = true
-url = "udpin:127.0.0.1:{udp}"
-[pipeline]
-enabled = false
-[zenoh]
-enabled = true
-listen = ["tcp/127.0.0.1:{tcp}"]
-""")
-    return cfg
-
-
 def hostile_site(tmp: Path, tcp: int) -> Publisher:
     """A second site whose names and messages are markup, with a finished flight and its pictures."""
     flight = tmp / "data" / "flights" / "F9"
@@ -171,7 +149,7 @@ def fleet(tmp_path):
     tmp = tmp_path
     udp, tcp_north, tcp_hostile = free_udp_port(), free_tcp_port(), free_tcp_port()
     sim = SimulatedImu(tmp / "imu", SimImuSettings(roll_deg=3.0, pitch_deg=-7.0)).start()
-    daemon = Daemon(daemon_config(tmp / "north", udp, tcp_north, tmp / "imu"))
+    daemon = Daemon(zenoh_site_config(tmp / "north", "north", udp, tcp_north, tmp / "imu"))
     pub = dash = None
     try:
         assert daemon.wait_for("event=zenoh.started"), daemon.log()

@@ -60,3 +60,28 @@ marker_layout = "{files.markers}"
 enabled = true
 """)
     return cfg
+
+
+def zenoh_site_config(tmp: Path, name: str, udp: int, tcp: int, link: Path) -> Path:
+    """A site `name` with its IMU on `link`, its UAV on UDP `udp`, the pipeline off, and zenoh listening
+    on 127.0.0.1:`tcp` (what a monitor or the dashboard connects to)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    cfg = tmp / "slopemap.toml"
+    cfg.write_text(f"""
+[site]
+name = "{name}"
+[storage]
+data_dir = "{tmp / 'data'}"
+min_free_mib = 1
+[imu]
+port = "{link}"
+[mavlink]
+enabled = true
+url = "udpin:127.0.0.1:{udp}"
+[pipeline]
+enabled = false
+[zenoh]
+enabled = true
+listen = ["tcp/127.0.0.1:{tcp}"]
+""")
+    return cfg
