@@ -28,7 +28,6 @@ import ipaddress
 import json
 import logging
 import secrets
-import signal
 import ssl
 import sys
 import tempfile
@@ -43,6 +42,7 @@ from slopemap.core.errors import SlopemapError
 from .dashboard_page import page
 from .monitor import DEFAULT_CONNECT, ClientSettings, FetchError, Monitor, MonitorState, fetch_file, format_duration
 from .publisher import KeySpace, PublisherError
+from .stopping import stop_on
 
 log = logging.getLogger("slopemap.dashboard")
 
@@ -582,19 +582,15 @@ def dashboard_command(args: argparse.Namespace) -> int:
         print_problem("slopemap dashboard: --https-cert and --https-key go together")
         return 2
     stop = threading.Event()
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if in_main else None
     try:
-        return serve(settings_from_args(args), stop, args.duration,
-                     ready=lambda url: print(f"dashboard at {url}", flush=True))
+        with stop_on(stop):
+            return serve(settings_from_args(args), stop, args.duration,
+                         ready=lambda url: print(f"dashboard at {url}", flush=True))
     except (DashboardError, PublisherError) as e:
         print_problem(f"slopemap dashboard: {e}")
         return 2
     except KeyboardInterrupt:
         return 0
-    finally:
-        if in_main:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def main(argv: list[str] | None = None) -> int:

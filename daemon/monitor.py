@@ -21,7 +21,6 @@ import collections
 import hashlib
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -34,6 +33,7 @@ from slopemap.core.errors import SlopemapError
 from slopemap.core.progress import CountProgress
 
 from . import zenoh_auth
+from .stopping import stop_on
 from .publisher import (DEFAULT_PIECE_BYTES, KIND_STATE, SCHEMA_COMMAND, KeySpace, PublisherError,
                         product_name_problem, zenoh_config)
 
@@ -869,19 +869,15 @@ def monitor_command(args: argparse.Namespace, *, out: TextIO | None = None) -> i
     client, _ = _client(args)
     prefix = _sites(args)
     stop = threading.Event()
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set()) if in_main else None
     try:
-        return run_monitor(None, prefix, once=args.once, out=out, interval_s=args.interval, wait_s=args.wait,
-                           duration_s=args.duration, client=client, stop=stop)
+        with stop_on(stop):
+            return run_monitor(None, prefix, once=args.once, out=out, interval_s=args.interval, wait_s=args.wait,
+                               duration_s=args.duration, client=client, stop=stop)
     except PublisherError as e:
         print(e, file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 0
-    finally:
-        if in_main:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def fetch_command(args: argparse.Namespace, *, out: TextIO | None = None) -> int:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 from slopemap.core.errors import SlopemapError
 
+from .stopping import stop_on
+
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 
 
@@ -93,19 +95,12 @@ def router_parser(p: argparse.ArgumentParser | None = None) -> argparse.Argument
 def router_command(args: argparse.Namespace) -> int:
     """`slopemap router` from arguments a `router_parser` parsed."""
     stop = threading.Event()
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = {}
-    if in_main:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        return run_router(args.listen or DEFAULT_LISTEN, config_file=args.config, connect=args.connect, stop=stop)
+        with stop_on(stop, signal.SIGTERM, signal.SIGINT):
+            return run_router(args.listen or DEFAULT_LISTEN, config_file=args.config, connect=args.connect, stop=stop)
     except RouterError as e:
         print(e, file=sys.stderr)
         return 2
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def main(argv: list[str] | None = None) -> int:
