@@ -447,6 +447,24 @@ class FeaturesPrepared(FlightEvent):
     cpu_seconds: float
 
 
+@dataclass(frozen=True, kw_only=True)
+class FlightPreview(FlightEvent):
+    """The in-flight map so far (`pipeline.inflight`): published every few photos while the UAV flies.
+
+    `preview` is the worker's preview dict, schema ``slopemap.preview/1`` (docs/architecture.md 5.4):
+    photos received/described/matched/registered, points, markers seen, scale and slope once the
+    markers are seen, and a subsampled cloud. The cloud stays off the log line."""
+
+    name = "flight.preview"
+    level = "info"
+    preview: dict[str, Any]
+
+    def fields(self) -> dict[str, Any]:
+        p = self.preview
+        return {"flight": self.flight, **{k: p.get(k) for k in ("photos_received", "registered", "points",
+                                                                "markers_seen") if k in p}}
+
+
 # Configuration a flight record wanted but could not read.
 @dataclass(frozen=True, kw_only=True)
 class CameraCalibrationUnreadable(Event):
