@@ -135,6 +135,15 @@ class PipelineConfig:
     prepare_features: bool = True
     """Describe each photo (SIFT) as it arrives during the flight, in a low-priority child process, so
     that after the landing the pipeline only matches and maps (daemon/feature_warmer.py)."""
+    inflight: bool = True
+    """With `prepare_features`: also match each photo against its footprint partners already seen and
+    register it into a growing model during the flight (`pipeline.inflight`), so that after the
+    landing only the last photos, a final bundle adjustment and the products remain. False: features
+    only (the after-landing path)."""
+    preview_every: int = 8
+    """In-flight: publish a preview of the map (`flights/<id>/preview`) every this many photos."""
+    preview_min_period_s: float = 10.0
+    """In-flight: and at most once per this many seconds."""
     # Restarts and hung children.
     max_attempts: int = 3
     """Processing attempts that crashed (the daemon or the child killed, or timed out) before the
@@ -432,6 +441,10 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
     if cfg.images.source == "directory" and cfg.images.directory is None:
         problems.append("images.directory: missing; required when images.source = \"directory\"")
     _validate_restart_keys(cfg, problems)
+    if cfg.pipeline.preview_every < 1:
+        problems.append(f"pipeline.preview_every: must be at least 1 photo, got {cfg.pipeline.preview_every}")
+    if not cfg.pipeline.preview_min_period_s >= 0:
+        problems.append(f"pipeline.preview_min_period_s: must be 0 or more seconds, got {cfg.pipeline.preview_min_period_s}")
     if cfg.pipeline.preset not in CONFS:
         problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {cfg.pipeline.preset!r}")
     if cfg.zenoh.mode not in ZENOH_MODES:
