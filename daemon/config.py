@@ -400,6 +400,15 @@ def _validate_durations(cfg: Config, problems: list[str]) -> None:
                 problems.append(f"{name}.{f.name}: at most {MAX_TIMEOUT_S:.0f} s (a year), got {val}")
 
 
+def _validate_pipeline(p: PipelineConfig, problems: list[str]) -> None:
+    if p.preset not in CONFS:
+        problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {p.preset!r}")
+    if p.preview_every < 1:
+        problems.append(f"pipeline.preview_every: must be at least 1 photo, got {p.preview_every}")
+    if not p.preview_min_period_s >= 0:
+        problems.append(f"pipeline.preview_min_period_s: must be 0 or more seconds, got {p.preview_min_period_s}")
+
+
 _TIMEOUT_KEYS = ("pipeline.timeout_base_s", "pipeline.timeout_per_photo_s", "mavlink.open_flight_timeout_s")
 """Durations `_validate_restart_keys` already bounds (with its own message)."""
 
@@ -441,12 +450,7 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
     if cfg.images.source == "directory" and cfg.images.directory is None:
         problems.append("images.directory: missing; required when images.source = \"directory\"")
     _validate_restart_keys(cfg, problems)
-    if cfg.pipeline.preview_every < 1:
-        problems.append(f"pipeline.preview_every: must be at least 1 photo, got {cfg.pipeline.preview_every}")
-    if not cfg.pipeline.preview_min_period_s >= 0:
-        problems.append(f"pipeline.preview_min_period_s: must be 0 or more seconds, got {cfg.pipeline.preview_min_period_s}")
-    if cfg.pipeline.preset not in CONFS:
-        problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {cfg.pipeline.preset!r}")
+    _validate_pipeline(cfg.pipeline, problems)
     if cfg.zenoh.mode not in ZENOH_MODES:
         problems.append(f"zenoh.mode: expected one of {', '.join(ZENOH_MODES)}, got {cfg.zenoh.mode!r}")
     _validate_mavlink(cfg.mavlink, problems)
