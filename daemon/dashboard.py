@@ -131,7 +131,8 @@ def _flight_rows(st: MonitorState) -> list[dict]:
                                                                                    "degraded") else None
         rows.append({"id": clip(fv.id), "state": clip(fv.state), "photos": _photos(fv), "percent": pct,
                      "stage": clip(fv.stage), "reason": clip(fv.reason),
-                     "last_event": clip((fv.last_event or {}).get("kind"))})
+                     "last_event": clip((fv.last_event or {}).get("kind")),
+                     "preview": clip(st.preview_line(fv) or "")})
     return list(reversed(rows))  # newest first
 
 

@@ -101,6 +101,10 @@ function flightsTable(flights) {
     tr.appendChild(td);
     tr.appendChild(el("td", "reason", f.reason || ""));
     t.appendChild(tr);
+    if (f.preview) {
+      const pr = el("tr", "preview"), td2 = el("td", "preview", f.preview);
+      td2.colSpan = 5; pr.dataset.flight = f.id; pr.appendChild(td2); t.appendChild(pr);
+    }
   });
   return t;
 }

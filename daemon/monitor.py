@@ -118,6 +118,21 @@ class FlightView:
     photos_total: int | None = None
     stage: str = ""
     percent: float | None = None
+    preview: dict | None = None
+    """The latest ``slopemap.preview/1`` (its cloud left out: the view shows only its size)."""
+    preview_at: float = 0.0
+
+    def set_preview(self, obj: dict, at: float) -> None:
+        """Keep the newer of the preview held and `obj` (a query's reply may come after a live put)."""
+        old = self.preview
+        if old is not None and isinstance(old.get("t_ns"), int) and isinstance(obj.get("t_ns"), int) \
+                and obj["t_ns"] < old["t_ns"]:
+            return
+        cloud = obj.get("cloud") if isinstance(obj.get("cloud"), dict) else {}
+        pts = cloud.get("points")
+        self.preview = {**{k: v for k, v in obj.items() if k != "cloud"},
+                        "cloud_points": len(pts) if isinstance(pts, list) else 0}
+        self.preview_at = at
 
     def apply(self, ev: dict, at: float) -> None:
         kind = ev.get("kind", "")
@@ -237,6 +252,9 @@ class MonitorState:
                 self.counts["events"] += 1
             elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "result":
                 self._set_result(rel[1], obj)
+            elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "preview":
+                self.flight(rel[1]).set_preview(obj, now)
+                self.counts["previews"] += 1
             self._notify()
 
     def _count_seq(self, key: str, obj: dict) -> None:
@@ -281,7 +299,8 @@ class MonitorState:
             flights = [{"id": f.id, "state": f.state, "reason": f.reason, "start_ns": f.start_ns,
                         "photos_captured": f.photos_captured, "photos_downloaded": f.photos_downloaded,
                         "photos_total": f.photos_total, "stage": f.stage, "percent": f.percent,
-                        "last_event": f.last_event} for f in self.flights.values()]
+                        "last_event": f.last_event, "preview": f.preview,
+                        "preview_text": self.preview_line(f)} for f in self.flights.values()]
             return {"prefix": self.keys.prefix, "alive": self.alive,
                     "alive_for_s": now - self.alive_changed_at if self.alive is not None else None,
                     "health": self.health, "health_age_s": now - self.health_at if self.health else None,
@@ -328,6 +347,8 @@ class MonitorState:
         order = sorted(self.flights.values(), key=lambda f: (f.start_ns is None, f.start_ns or 0))
         for fv in order[-10:]:
             lines.append("  " + self._flight_text(fv, now))
+            if (line := self.preview_line(fv)) is not None:
+                lines.append(f"    {line}   ({_ago(now - fv.preview_at)})")
         if self.results:
             lines.append("results")
             for fid, res in list(self.results.items())[-5:]:
@@ -389,6 +410,12 @@ class MonitorState:
             parts.append(f"flight {f.get('id')} {f.get('state')} photos {f.get('photos')}")
         return " · ".join(parts) + f"   ({_ago(age)})"
 
+    def preview_line(self, fv: FlightView) -> str | None:
+        """The flight's preview line while its map is not published yet (then the result replaces it)."""
+        if fv.preview is None or fv.id in self.results:
+            return None
+        return preview_text(fv.preview)
+
     @staticmethod
     def _flight_text(fv: FlightView, now: float) -> str:
         parts = [f"{fv.id}  {fv.state:<15}"]
@@ -403,6 +430,28 @@ class MonitorState:
         if fv.last_event is not None:
             parts.append(f"(last {fv.last_event.get('kind')}, {_ago(now - fv.last_event_at)})")
         return "  ".join(parts)
+
+
+def _int(v) -> str:
+    return f"{v:,d}" if isinstance(v, int) and not isinstance(v, bool) else "?"
+
+
+def preview_text(p: dict) -> str:
+    """One line for a ``slopemap.preview/1``, e.g. "preview: 34/52 photos in the model, 12,345 points,
+    markers seen 3, scale 1.02 m/unit ±0.004 m, ground slope 7.1°" (the monitor and the dashboard)."""
+    parts = [f"preview: {_int(p.get('registered'))}/{_int(p.get('photos_received'))} photos in the model",
+             f"{_int(p.get('points'))} points", f"markers seen {_int(p.get('markers_seen'))}"]
+    sc = p.get("scale")
+    if isinstance(sc, dict) and isinstance(sc.get("metres_per_unit"), (int, float)):
+        rms = sc.get("marker_rms_m")
+        parts.append(f"scale {sc['metres_per_unit']:.3g} m/unit" + (f" ±{rms:.3f} m" if isinstance(rms, (int, float))
+                                                                    else ""))
+    sl = p.get("slope")
+    if isinstance(sl, dict) and isinstance(sl.get("mean_deg"), (int, float)):
+        parts.append(f"ground slope {sl['mean_deg']:.1f}°")
+    if isinstance(p.get("behind"), int) and p["behind"] > 0:
+        parts.append(f"{p['behind']} behind")
+    return ", ".join(parts)
 
 
 def _num(v, fmt: str) -> str:
@@ -552,9 +601,10 @@ class Fleet:
                 obj = _decode(reply.ok.payload)
                 if obj and isinstance(obj.get("flights"), list):
                     st.on_flight_list(obj["flights"])
-        for reply in self.session.get(f"{prefix}/flights/*/result", timeout=timeout):
-            if reply.ok is not None:
-                st.on_message(str(reply.ok.key_expr), _decode(reply.ok.payload))
+        for sel in (f"{prefix}/flights/*/result", f"{prefix}/flights/*/preview"):
+            for reply in self.session.get(sel, timeout=timeout):
+                if reply.ok is not None:
+                    st.on_message(str(reply.ok.key_expr), _decode(reply.ok.payload))
         self._notify()
 
     def render(self) -> str:

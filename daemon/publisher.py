@@ -22,8 +22,10 @@ Key space, under ``<prefix>`` = ``slopemap/<site>`` (``zenoh.key_prefix`` overri
     uav/<sysid>/state           put         slopemap.uav_state/1           at most 2 Hz per system id
     flights/<id>/events         put         slopemap.flight_event/1        each lifecycle/progress step
     flights/<id>/result         put, cached slopemap.result/1              once per (re)processing
+    flights/<id>/preview        put         slopemap.preview/1             while flying, at most 1 per 2 s
     flights                     queryable   slopemap.flights/1             on request
     flights/<id>/result         queryable   slopemap.result/1              on request (<id> may be *)
+    flights/<id>/preview        queryable   slopemap.preview/1             on request (<id> may be *)
     flights/<id>/files          queryable   slopemap.files/1               on request
     flights/<id>/files/<name>   queryable   bytes + slopemap.file_piece/1  ?offset=O;length=L (see Files)
     commands/reprocess          queryable   slopemap.command/1 -> slopemap.command_reply/1
@@ -88,6 +90,15 @@ Per schema, beyond the envelope:
   `FlightFailed` of a pipeline job, also publishes the flight's result.
 - ``slopemap.result/1``: ``flight``, ``summary`` (the pipeline's summary dict, as given) and
   ``files`` [{name, size, mtime_ns}] (the products that can be fetched).
+- ``slopemap.preview/1``: the in-flight map so far, as the in-flight worker made it (a
+  `FlightPreview` event): ``flight``, ``photos_received``, ``photos_described``, ``photos_matched``,
+  ``registered``, ``points``, ``markers_seen``, ``scale`` (null or {metres_per_unit, marker_rms_m,
+  corners}), ``slope`` (null or {mean_deg, median_deg, frame, cells}), ``cloud`` {frame, points
+  [[x, y, z], ...]} (at most `PREVIEW_CLOUD_MAX` points; more are thinned here), ``cpu_s``,
+  ``behind``; the worker's own ``t_ns`` becomes ``made_t_ns`` (the envelope's ``t_ns`` is the
+  daemon's, as everywhere). Puts are limited to one per `PREVIEW_MIN_PERIOD_S` per flight; the latest
+  preview of each flight (limited or not) is kept and answered by the ``flights/<id>/preview``
+  queryable, so a monitor that joins mid-flight sees it at once.
 - ``slopemap.flights/1`` (reply): ``flights`` [{id, state, reason, system_id, start_ns, end_ns,
   link_losses, has_result, last_event}], oldest first; ``last_event`` is the flight's latest event
   payload, so a monitor that joins late sees the progress at once.
@@ -157,6 +168,7 @@ from slopemap.core.errors import SlopemapError
 from . import zenoh_auth
 from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne,
                         FlightDegraded, FlightDone, FlightEvent, FlightFailed, FlightGroundOnly, FlightLanded,
+                        FlightPreview,
                         FlightNoPhotos, PhotoNotTaken, FlightLinkLost, FlightLinkRegained, FlightProcessing,
                         FlightProgress, FlightRecorded, FlightRecordRetry, FlightResumed, FlightStarted, FlightState,
                         ImagesComplete, PhotoCaptured, PhotoDownloaded, PhotoFailed, PhotoWaitingForSpace, job_result)
@@ -175,9 +187,15 @@ SCHEMA_FILE_PIECE = "slopemap.file_piece/1"
 SCHEMA_COMMAND = "slopemap.command/1"
 SCHEMA_COMMAND_REPLY = "slopemap.command_reply/1"
 SCHEMA_ERROR = "slopemap.error/1"
+SCHEMA_PREVIEW = "slopemap.preview/1"
 
 ATTITUDE_MIN_PERIOD_S = 0.2
 UAV_STATE_MIN_PERIOD_S = 0.5
+PREVIEW_MIN_PERIOD_S = 2.0
+"""Previews of one flight go out at most this often (the worker makes one every few photos; this only
+guards the link against a worker gone wild). A limited preview is still kept for the queryable."""
+PREVIEW_CLOUD_MAX = 2000
+PREVIEWS_KEPT = 64
 
 DEFAULT_PIECE_BYTES = 1 << 20
 MAX_PIECE_BYTES = 4 << 20
@@ -315,6 +333,9 @@ class KeySpace:
 
     def flight_result(self, flight_id: str) -> str:
         return f"{self.prefix}/flights/{flight_id}/result"
+
+    def flight_preview(self, flight_id: str) -> str:
+        return f"{self.prefix}/flights/{flight_id}/preview"
 
     def flight_files(self, flight_id: str) -> str:
         return f"{self.prefix}/flights/{flight_id}/files"
@@ -660,6 +681,34 @@ def open_product(flights_real: str, flight_id: str, name: str) -> tuple[int, os.
     return fd, st
 
 
+def _trim_ordered(d: collections.OrderedDict, n: int) -> None:
+    while len(d) > n:
+        d.popitem(last=False)
+
+
+def thin_cloud(points, limit: int = PREVIEW_CLOUD_MAX) -> list:
+    """At most `limit` of `points`, evenly spaced (the worker already sends ≤ 2,000; a bigger cloud
+    from a future worker must not make one put of megabytes)."""
+    pts = list(points) if isinstance(points, (list, tuple)) else []
+    if len(pts) <= limit:
+        return pts
+    step = len(pts) / limit
+    return [pts[int(i * step)] for i in range(limit)]
+
+
+def preview_fields(flight_id: str, preview: dict) -> dict:
+    """The ``slopemap.preview/1`` fields from the worker's preview dict: its cloud thinned to
+    `PREVIEW_CLOUD_MAX`, its own ``t_ns`` kept as ``made_t_ns`` (the envelope's is the daemon's)."""
+    fields = {k: v for k, v in preview.items() if k not in ("schema", "t_ns", "seq", "cloud")}
+    if isinstance(preview.get("t_ns"), int):
+        fields["made_t_ns"] = preview["t_ns"]
+    cloud = preview.get("cloud")
+    if isinstance(cloud, dict):
+        fields["cloud"] = {**cloud, "points": thin_cloud(cloud.get("points"))}
+    fields["flight"] = flight_id
+    return fields
+
+
 def flight_event_for(event: Event) -> tuple[str, str, dict] | None:
     """``(flight_id, kind, fields)`` for ``flights/<id>/events`` from a lifecycle event (by
     `FLIGHT_EVENT_WIRE`), or None when the event is not published (not flight progress, or no flight)."""
@@ -809,6 +858,7 @@ class Publisher:
         self._offered = self._published = self._dropped = self._rate_limited = self._errors = 0
         self._queries = self._queries_refused = 0
         self._results: dict[str, dict] = {}
+        self._previews: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self._last_events: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self._sha_cache: collections.OrderedDict[tuple, str] = collections.OrderedDict()
         self._session = None
@@ -839,6 +889,7 @@ class Publisher:
             self._queryables = [
                 self._session.declare_queryable(ke, lambda q, kind=kind: self._enqueue_query(q, kind))
                 for kind, ke in (("flights", k.flights), ("result", f"{k.prefix}/flights/*/result"),
+                                 ("preview", f"{k.prefix}/flights/*/preview"),
                                  ("files", f"{k.prefix}/flights/*/files/**"), ("reprocess", k.reprocess))]
             self._token = self._session.liveliness().declare_token(k.alive)
         except zenoh.ZError as e:
@@ -966,6 +1017,9 @@ class Publisher:
     def on_event(self, event: Event) -> None:
         """The event-bus listener: flight progress onto ``flights/<id>/events`` (:func:`flight_event_for`),
         and a finished job's result onto ``flights/<id>/result``."""
+        if isinstance(event, FlightPreview):
+            self.publish_preview(event.flight, event.preview)
+            return
         mapped = flight_event_for(event)
         if mapped is not None:
             self.publish_flight_event(*mapped)
@@ -980,6 +1034,21 @@ class Publisher:
             return False
         payload = {"flight": flight_id, "summary": summary}
         return self._offer(self.keys.flight_result(flight_id), SCHEMA_RESULT, payload, result_of=flight_id) is not None
+
+    def publish_preview(self, flight_id: str, preview: dict) -> bool:
+        """The in-flight map so far (``slopemap.preview/1``); at most one put per `PREVIEW_MIN_PERIOD_S`
+        per flight goes out, and the latest is always kept for the ``flights/<id>/preview`` queryable."""
+        if not FLIGHT_ID_RE.fullmatch(flight_id or "") or not isinstance(preview, dict):
+            log.warning("preview for an unusable flight id %r not published", flight_id)
+            return False
+        fields = preview_fields(flight_id, preview)
+        payload = self._offer(self.keys.flight_preview(flight_id), SCHEMA_PREVIEW, fields,
+                              min_period_s=PREVIEW_MIN_PERIOD_S)
+        with self._cond:
+            self._previews[flight_id] = payload or {**fields, "schema": SCHEMA_PREVIEW, "t_ns": time.time_ns()}
+            self._previews.move_to_end(flight_id)
+            _trim_ordered(self._previews, PREVIEWS_KEPT)
+        return payload is not None
 
     # -- publisher thread -------------------------------------------------------------------------
     def _run_publisher(self) -> None:
@@ -1169,6 +1238,9 @@ class Publisher:
         if kind == "flights":
             self._answer_flights(query)
             return
+        if kind == "preview":
+            self._answer_previews(query, key)
+            return
         if wild:
             if kind == "result":
                 self._answer_results_wild(query, key)
@@ -1219,6 +1291,15 @@ class Publisher:
                 if ev is not None:
                     r["last_event"] = ev
         self._reply(query, self.keys.flights, {"schema": SCHEMA_FLIGHTS, "t_ns": time.time_ns(), "flights": rows})
+
+    def _answer_previews(self, query, key: str) -> None:
+        """The latest preview of each flight `key` names (``*``: all kept); none known: no reply."""
+        with self._cond:
+            kept = list(self._previews.items())
+        for fid, payload in kept:
+            pkey = self.keys.flight_preview(fid)
+            if self._intersects(key, pkey):
+                self._reply(query, pkey, payload)
 
     def _result_for(self, flight_id: str) -> dict | None:
         with self._cond:
