@@ -141,6 +141,8 @@ class PipelineJobs:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._child: subprocess.Popen | None = None
+        self._marks: dict[str, int] = {}
+        """Wall-clock times (ns) of the running job's steps (`TIMELINE_MARKS`)."""
         self._thread = threading.Thread(target=self._run, name="pipeline-jobs", daemon=True)
         self.current: str | None = None
 
@@ -222,6 +224,7 @@ class PipelineJobs:
         attempt = self.store.start_attempt(flight_id)
         self.bus.publish(FlightProcessing(flight=flight_id, conf=self.conf))
         t0 = time.monotonic()
+        self._marks = {"child_started": time.time_ns()}
         try:
             self._child = spawn_low_priority(child_command(out / "flight.mcap", out, self.conf),
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -256,6 +259,9 @@ class PipelineJobs:
             if end_ns:
                 # The figure a crew waits on: landing (disarm) to the corrected map.
                 extra["after_disarm_s"] = round((time.time_ns() - end_ns) / 1e9, 1)
+                extra["timeline"] = after_landing_timeline(end_ns, {
+                    "last_photo": self._last_photo_ns(flight_id), "record_written": _mtime_ns(
+                        self.flights_dir / flight_id / "flight.mcap"), **self._marks, "published": time.time_ns()})
             degraded = report.get("status") == "degraded"
             self._finish(flight_id, FlightState.DEGRADED if degraded else FlightState.DONE, "", {**report, **extra})
             return
@@ -292,6 +298,7 @@ class PipelineJobs:
                 p = json.loads(line)
             except ValueError:
                 continue
+            self._marks.setdefault("child_first_stage", time.time_ns())
             now = time.monotonic()
             if now - last >= 0.5 or p.get("frac", 0) >= 1.0:
                 last = now
@@ -299,9 +306,16 @@ class PipelineJobs:
                                                 percent=round(100 * float(p.get("frac", 0)), 1),
                                                 message=p.get("msg", "")))
         rc = child.wait()
+        self._marks["child_done"] = time.time_ns()
         err_thread.join(2)
         self._child = None
         return rc, stderr_tail
+
+    def _last_photo_ns(self, flight_id: str) -> int | None:
+        """When the flight's last photo was written (its file's mtime), or None without photos."""
+        times = [_mtime_ns(Path(c.local_path)) for c in self.store.captures(flight_id)
+                 if c.status == "done" and c.local_path]
+        return max((t for t in times if t is not None), default=None)
 
     @staticmethod
     def _drain(stream, tail: list[str], flight_id: str = "") -> None:
@@ -387,5 +401,28 @@ def degradation(report: dict) -> tuple[list[dict], list[str]]:
 
 
 def summarise(report: dict) -> dict:
-    """The few figures an operator wants first, from a pipeline report (missing ones left out)."""
-    return operator_summary(report)
+    """The few figures an operator wants first, from a pipeline report (missing ones left out), and
+    the daemon's after-landing `timeline` when the job measured one."""
+    out = operator_summary(report)
+    if isinstance(report.get("timeline"), dict):
+        out["timeline"] = report["timeline"]
+    return out
+
+
+TIMELINE_MARKS = ("last_photo", "record_written", "child_started", "child_first_stage", "child_done", "published")
+"""The after-landing steps a job times (`after_landing_timeline`), in the order they happen."""
+
+
+def after_landing_timeline(disarm_ns: int, marks: dict[str, int | None]) -> dict[str, float]:
+    """Seconds from the disarm to each step of `TIMELINE_MARKS` (``<mark>_s``; a step not measured is
+    left out): where the crew's wait for the map goes (the photos, the record, the child's start and
+    imports, the pipeline, the publish). A photo downloaded in the air gives a negative figure."""
+    return {f"{k}_s": round((marks[k] - disarm_ns) / 1e9, 2) for k in TIMELINE_MARKS
+            if isinstance(marks.get(k), int)}
+
+
+def _mtime_ns(path: Path) -> int | None:
+    try:
+        return path.stat().st_mtime_ns
+    except OSError:
+        return None

@@ -371,7 +371,8 @@ class MonitorState:
         imu = h.get("imu") or {}
         if imu:
             state = "connected" if imu.get("imu_connected") else "NOT CONNECTED"
-            parts.append(f"imu {state} {h.get('imu_rate_hz', 0):.1f} Hz, {imu.get('imu_dropped', 0)} drops")
+            parts.append(f"imu {state} {h.get('imu_rate_hz', 0):.1f} Hz, {imu.get('dropped', imu.get('imu_dropped', 0))} "
+                         f"drops" + (f", {imu['recorder_dropped']} unrecorded" if imu.get("recorder_dropped") else ""))
         uav = h.get("uav") or {}
         if uav:
             parts.append(f"mavlink {'up' if uav.get('link_up') else 'DOWN'} ({uav.get('flight_state', '-')})")

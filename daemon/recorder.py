@@ -22,8 +22,8 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -98,6 +98,9 @@ class RecorderStats:
     error: str | None
     queue_depth: int
     write_errors: int
+    dropped_by_topic: Mapping[str, int] = field(default_factory=dict)
+    """``dropped`` per topic (only topics that lost messages), so the health can say whether IMU
+    frames were among them (``/imu``, ``/imu/raw``)."""
 
 
 @dataclass(frozen=True)
@@ -280,6 +283,7 @@ class McapRecorder:
         self._bytes = 0
         self._dropped = 0
         self._dropped_unreported = 0
+        self._dropped_by_topic: dict[str, int] = {}
         self._last_drop_warning = -float("inf")
         self._files_finished = 0
         self._current_path: Path | None = None
@@ -336,7 +340,7 @@ class McapRecorder:
                 return True
             except queue.Full:
                 pass
-        self._count_dropped(1, "queue full" if self._accepting else "recorder stopped")
+        self._count_dropped(1, "queue full" if self._accepting else "recorder stopped", (channel_id,))
         return False
 
     def snapshot(self) -> RecorderStats:
@@ -353,6 +357,7 @@ class McapRecorder:
                 error=self._error,
                 queue_depth=self._queue.qsize(),
                 write_errors=self._write_errors,
+                dropped_by_topic=dict(self._dropped_by_topic),
             )
 
     @property
@@ -418,10 +423,15 @@ class McapRecorder:
 
     # ---------------------------------------------------------------- drop accounting
 
-    def _count_dropped(self, count: int, why: str) -> None:
+    def _count_dropped(self, count: int, why: str, channel_ids: Sequence[int] = ()) -> None:
+        """Count `count` lost messages; `channel_ids` (one per message, where known) per topic."""
         now = time.monotonic()
         with self._lock:
             self._dropped += count
+            for cid in channel_ids:
+                spec = self._channels.get(cid)
+                topic = spec.topic if spec is not None else "?"
+                self._dropped_by_topic[topic] = self._dropped_by_topic.get(topic, 0) + 1
             self._dropped_unreported += count
             if now - self._last_drop_warning < _DROP_WARNING_INTERVAL_S:
                 return
@@ -596,13 +606,14 @@ class McapRecorder:
         while position < len(batch):
             opened = self._file
             if opened is None:
-                self._count_dropped(len(batch) - position, "no file open after a write error")
+                self._count_dropped(len(batch) - position, "no file open after a write error",
+                                    [item[0] for item in batch[position:]])
                 return
             position, failure = self._add_messages(opened, batch, position)
             if failure is not None:
                 self._fail(failure)
                 position += 1  # the message being added when the disk failed
-                self._count_dropped(1, "write error")
+                self._count_dropped(1, "write error", (batch[position - 1][0],))
             elif opened.estimated_size() >= self.split_bytes:
                 self._guarded(self._rotate)
 

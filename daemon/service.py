@@ -75,6 +75,19 @@ def recordings_dir(cfg: Config) -> Path:
     return cfg.storage.data_dir / "recordings"
 
 
+IMU_TOPICS = ("/imu", "/imu/raw")
+"""The recorder's IMU topics: the samples and the raw bytes they came from."""
+
+
+def imu_recorder_dropped(snap) -> int:
+    """IMU messages the recorder refused (its queue full, stopped, or the disk failing): health's
+    ``imu.recorder_dropped``; ``imu.dropped`` (the sensor's counter gaps: frames lost on the line or
+    in the OS's serial buffer) and ``imu.bad_frames`` (corrupt frames resynchronised past) are the
+    parser's, ``recorder.dropped`` counts every topic."""
+    by_topic = getattr(snap, "dropped_by_topic", {}) or {}
+    return sum(by_topic.get(t, 0) for t in IMU_TOPICS)
+
+
 class StartupError(SlopemapError):
     """The daemon cannot start; the message says why and what to do."""
 
@@ -417,7 +430,10 @@ class Service:
         ps = rd.parser.stats
         return {"imu_connected": rd.stats.connected, "imu_bytes": rd.stats.bytes, "imu_samples": rd.stats.samples,
                 "imu_dropped": ps.dropped, "imu_bad_frames": ps.bad_frames,
-                "imu_discarded_bytes": ps.discarded_bytes, "imu_disconnects": rd.stats.disconnects}
+                "imu_discarded_bytes": ps.discarded_bytes, "imu_disconnects": rd.stats.disconnects,
+                # The loss counters under one name each (the bench and the monitor read these):
+                "dropped": ps.dropped, "bad_frames": ps.bad_frames,
+                "recorder_dropped": imu_recorder_dropped(self.recorder.snapshot())}
 
     def _uav_fields(self) -> dict:
         if self.uav is None:
@@ -496,6 +512,7 @@ class Service:
         snap = self.recorder.snapshot()
         health = {"uptime_s": round(now - self._started, 3), "imu_rate_hz": round(self.imu_rate_hz, 2),
                   "recorder": {"messages": snap.messages, "bytes": snap.bytes, "dropped": snap.dropped,
+                               "dropped_by_topic": dict(snap.dropped_by_topic),
                                "queue_depth": snap.queue_depth, "file": str(snap.current_path or ""),
                                "error": snap.error or ""},
                   "imu": self._reader_fields(),
@@ -525,7 +542,9 @@ class Service:
         if self.reader is not None:
             rd = self.reader
             state = "connected" if rd.stats.connected else "NOT CONNECTED"
-            parts.append(f"imu {state} {self.imu_rate_hz:6.1f} Hz drops {rd.parser.stats.dropped}")
+            ps = rd.parser.stats
+            parts.append(f"imu {state} {self.imu_rate_hz:6.1f} Hz dropped {ps.dropped} bad {ps.bad_frames} "
+                         f"unrecorded {imu_recorder_dropped(snap)}")
             att = self.attitude
             if att is not None:
                 parts.append(f"ahrs roll {att.roll_deg:+6.2f}° pitch {att.pitch_deg:+6.2f}° yaw {att.yaw_deg:+7.2f}°")
@@ -539,7 +558,7 @@ class Service:
                     parts.append("MOVING: no stationary gravity estimate")
         if self.uav is not None:
             parts.append(self.uav.status_line())
-        parts.append(f"rec {snap.messages} msgs → {snap.current_path}")
+        parts.append(f"rec {snap.messages} msgs dropped {snap.dropped} → {snap.current_path}")
         return " | ".join(parts)
 
     def _print_status(self) -> None:
