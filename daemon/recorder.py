@@ -191,6 +191,16 @@ _Item = tuple[int, int, bytes, int]
 _WAKE = object()
 
 
+class _FlushRequest:
+    """Queued behind everything written before it: when the writer takes it, all of that is in the
+    file; the writer flushes and sets `done`."""
+
+    __slots__ = ("done",)
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+
+
 def _check_settings(*, prefix: str, split_seconds: float, split_bytes: int, compression: str, chunk_size: int,
                     flush_interval_s: float, queue_size: int, retry_interval_s: float) -> None:
     """Raise `RecorderError` for the first setting a recorder cannot work with."""
@@ -343,6 +353,19 @@ class McapRecorder:
         self._count_dropped(1, "queue full" if self._accepting else "recorder stopped", (channel_id,))
         return False
 
+    def flush_now(self, timeout_s: float) -> bool:
+        """Flush everything written before this call to the file (readable by `iter_recorded`) now,
+        instead of at the next `flush_interval_s`; True once done, False when the queue is full or the
+        writer did not get there within `timeout_s` (the caller then waits the interval out)."""
+        if not self.alive:
+            return False
+        req = _FlushRequest()
+        try:
+            self._queue.put_nowait(req)
+        except queue.Full:
+            return False
+        return req.done.wait(timeout_s)
+
     def snapshot(self) -> RecorderStats:
         """A copy of the counters; safe to call from any thread."""
         with self._lock:
@@ -449,7 +472,9 @@ class McapRecorder:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return count
-            if item is not _WAKE:
+            if isinstance(item, _FlushRequest):
+                item.done.set()
+            elif item is not _WAKE:
                 count += 1
 
     # ---------------------------------------------------------------- writer thread
@@ -464,17 +489,24 @@ class McapRecorder:
             except queue.Empty:
                 item = None
             batch: list[_Item] = []
-            if item is not None and item is not _WAKE:
-                batch.append(item)  # type: ignore[arg-type]
-            while len(batch) < _BATCH:
+            flushes: list[_FlushRequest] = []
+            while item is not None:
+                if isinstance(item, _FlushRequest):
+                    flushes.append(item)
+                    break  # what follows it is not asked for: written at the next round
+                if item is not _WAKE:
+                    batch.append(item)  # type: ignore[arg-type]
+                if len(batch) >= _BATCH:
+                    break
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:
-                    break
-                if item is not _WAKE:
-                    batch.append(item)  # type: ignore[arg-type]
+                    item = None
             if batch:
                 self._guarded(self._write_batch, batch)
+            if flushes:
+                self._answer_flushes(flushes)
+            elif batch:
                 if len(batch) < _BATCH and not self._stopping.is_set():
                     # Let messages pile up briefly: waking per message costs far more CPU than the
                     # writing does at sensor rates (100s of small messages per second).
@@ -495,6 +527,12 @@ class McapRecorder:
                 self._guarded(self._finish_file)
             else:
                 self._guarded(self._discard_empty_file)
+
+    def _answer_flushes(self, flushes: list[_FlushRequest]) -> None:
+        if self._file is not None and self._file.dirty:
+            self._guarded(self._flush)
+        for req in flushes:
+            req.done.set()
 
     def _guarded(self, step: Callable[..., None], *args: object) -> None:
         """Run one writer step; any failure abandons the current file instead of the thread.

@@ -48,6 +48,12 @@ RECORD_MAX_FAILURES = 5
 """A flight record that could not be written is tried again after 5 s, 10 s, … at most every 5 min."""
 
 
+QUEUE_LATENCY_S = 0.3
+"""A message stamped at t is in the recorder's queue by t + this: the IMU reader stamps a read's
+samples at most at the read's own time and queues them at once, MAVLink messages are stamped on
+arrival (a margin for a reader not scheduled at once on a loaded machine)."""
+
+
 def wait_for_window(ready_at_ns: int, most_s: float) -> None:
     """Sleep until the wall clock reaches `ready_at_ns`, but never longer than `most_s` on the
     monotonic clock: a wall clock stepped back after the landing must not hold the record for hours."""
@@ -354,8 +360,7 @@ class UavService:
     def _write_record(self, row: FlightRow) -> None:
         """Wait until the recorder has flushed past the flight window, then assemble the flight record."""
         flight_id = row.id
-        window_s = POST_FLIGHT_S + self.cfg.storage.flush_interval_s + 0.5
-        wait_for_window((row.end_ns or row.start_ns) + int(window_s * 1e9), window_s)
+        self._wait_for_window_on_disk(row.end_ns or row.start_ns)
         captures = self.store.captures(flight_id)
         state, why = final_state(row, sum(1 for c in captures if c.status == "done"))
         try:
@@ -377,6 +382,16 @@ class UavService:
         else:
             self.bus.publish(FlightRecorded(flight=flight_id, path=summary.path, photos=summary.photos,
                                             messages=summary.messages))
+
+    def _wait_for_window_on_disk(self, end_ns: int) -> None:
+        """Until the recording holds the post-flight window: the window's end, plus the time the
+        readers take to queue what they stamped (`QUEUE_LATENCY_S`), then a flush forced now instead of
+        the next one of ``storage.flush_interval_s`` (waited out when the recorder cannot flush)."""
+        wait_s = POST_FLIGHT_S + QUEUE_LATENCY_S
+        wait_for_window(end_ns + int(wait_s * 1e9), wait_s)
+        interval_s = self.cfg.storage.flush_interval_s
+        if not self.recorder.flush_now(timeout_s=interval_s + 1.0):
+            wait_for_window(time.time_ns() + int((interval_s + 0.5) * 1e9), interval_s + 0.5)
 
     def _record_failed(self, flight_id: str, e: Exception) -> None:
         """Nothing is given up for a record that could not be written (a full disk, most likely): the
