@@ -22,8 +22,8 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -98,6 +98,9 @@ class RecorderStats:
     error: str | None
     queue_depth: int
     write_errors: int
+    dropped_by_topic: Mapping[str, int] = field(default_factory=dict)
+    """``dropped`` per topic (only topics that lost messages), so the health can say whether IMU
+    frames were among them (``/imu``, ``/imu/raw``)."""
 
 
 @dataclass(frozen=True)
@@ -186,6 +189,16 @@ class _OpenFile:
 
 _Item = tuple[int, int, bytes, int]
 _WAKE = object()
+
+
+class _FlushRequest:
+    """Queued behind everything written before it: when the writer takes it, all of that is in the
+    file; the writer flushes and sets `done`."""
+
+    __slots__ = ("done",)
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
 
 
 def _check_settings(*, prefix: str, split_seconds: float, split_bytes: int, compression: str, chunk_size: int,
@@ -280,6 +293,7 @@ class McapRecorder:
         self._bytes = 0
         self._dropped = 0
         self._dropped_unreported = 0
+        self._dropped_by_topic: dict[str, int] = {}
         self._last_drop_warning = -float("inf")
         self._files_finished = 0
         self._current_path: Path | None = None
@@ -336,8 +350,21 @@ class McapRecorder:
                 return True
             except queue.Full:
                 pass
-        self._count_dropped(1, "queue full" if self._accepting else "recorder stopped")
+        self._count_dropped(1, "queue full" if self._accepting else "recorder stopped", (channel_id,))
         return False
+
+    def flush_now(self, timeout_s: float) -> bool:
+        """Flush everything written before this call to the file (readable by `iter_recorded`) now,
+        instead of at the next `flush_interval_s`; True once done, False when the queue is full or the
+        writer did not get there within `timeout_s` (the caller then waits the interval out)."""
+        if not self.alive:
+            return False
+        req = _FlushRequest()
+        try:
+            self._queue.put_nowait(req)
+        except queue.Full:
+            return False
+        return req.done.wait(timeout_s)
 
     def snapshot(self) -> RecorderStats:
         """A copy of the counters; safe to call from any thread."""
@@ -353,6 +380,7 @@ class McapRecorder:
                 error=self._error,
                 queue_depth=self._queue.qsize(),
                 write_errors=self._write_errors,
+                dropped_by_topic=dict(self._dropped_by_topic),
             )
 
     @property
@@ -418,10 +446,15 @@ class McapRecorder:
 
     # ---------------------------------------------------------------- drop accounting
 
-    def _count_dropped(self, count: int, why: str) -> None:
+    def _count_dropped(self, count: int, why: str, channel_ids: Sequence[int] = ()) -> None:
+        """Count `count` lost messages; `channel_ids` (one per message, where known) per topic."""
         now = time.monotonic()
         with self._lock:
             self._dropped += count
+            for cid in channel_ids:
+                spec = self._channels.get(cid)
+                topic = spec.topic if spec is not None else "?"
+                self._dropped_by_topic[topic] = self._dropped_by_topic.get(topic, 0) + 1
             self._dropped_unreported += count
             if now - self._last_drop_warning < _DROP_WARNING_INTERVAL_S:
                 return
@@ -439,7 +472,9 @@ class McapRecorder:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return count
-            if item is not _WAKE:
+            if isinstance(item, _FlushRequest):
+                item.done.set()
+            elif item is not _WAKE:
                 count += 1
 
     # ---------------------------------------------------------------- writer thread
@@ -454,17 +489,24 @@ class McapRecorder:
             except queue.Empty:
                 item = None
             batch: list[_Item] = []
-            if item is not None and item is not _WAKE:
-                batch.append(item)  # type: ignore[arg-type]
-            while len(batch) < _BATCH:
+            flushes: list[_FlushRequest] = []
+            while item is not None:
+                if isinstance(item, _FlushRequest):
+                    flushes.append(item)
+                    break  # what follows it is not asked for: written at the next round
+                if item is not _WAKE:
+                    batch.append(item)  # type: ignore[arg-type]
+                if len(batch) >= _BATCH:
+                    break
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:
-                    break
-                if item is not _WAKE:
-                    batch.append(item)  # type: ignore[arg-type]
+                    item = None
             if batch:
                 self._guarded(self._write_batch, batch)
+            if flushes:
+                self._answer_flushes(flushes)
+            elif batch:
                 if len(batch) < _BATCH and not self._stopping.is_set():
                     # Let messages pile up briefly: waking per message costs far more CPU than the
                     # writing does at sensor rates (100s of small messages per second).
@@ -485,6 +527,12 @@ class McapRecorder:
                 self._guarded(self._finish_file)
             else:
                 self._guarded(self._discard_empty_file)
+
+    def _answer_flushes(self, flushes: list[_FlushRequest]) -> None:
+        if self._file is not None and self._file.dirty:
+            self._guarded(self._flush)
+        for req in flushes:
+            req.done.set()
 
     def _guarded(self, step: Callable[..., None], *args: object) -> None:
         """Run one writer step; any failure abandons the current file instead of the thread.
@@ -596,13 +644,14 @@ class McapRecorder:
         while position < len(batch):
             opened = self._file
             if opened is None:
-                self._count_dropped(len(batch) - position, "no file open after a write error")
+                self._count_dropped(len(batch) - position, "no file open after a write error",
+                                    [item[0] for item in batch[position:]])
                 return
             position, failure = self._add_messages(opened, batch, position)
             if failure is not None:
                 self._fail(failure)
                 position += 1  # the message being added when the disk failed
-                self._count_dropped(1, "write error")
+                self._count_dropped(1, "write error", (batch[position - 1][0],))
             elif opened.estimated_size() >= self.split_bytes:
                 self._guarded(self._rotate)
 
