@@ -123,14 +123,15 @@ class GcsEnd:
     it FTP payloads. ``fast=True`` takes FTP frames apart with `parse_ftp_frame` and leaves the rest
     to pymavlink; ``fast=False`` decodes everything with pymavlink's ``recv_match``."""
 
-    def __init__(self, port: int, faults: LinkFaults | None = None, *, fast: bool = True, **client_kw) -> None:
+    def __init__(self, port: int, faults: LinkFaults | None = None, *, fast: bool = True,
+                 make_client=None, **client_kw) -> None:
         self.faults = faults or LinkFaults()
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS_SYS,
                                                source_component=GCS_COMP)
         # Room for a burst while the reader waits for the GIL (the kernel caps it at rmem_max).
         self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
         client_kw.setdefault("stall_timeout_s", 8.0)
-        self.client = FtpClient(self._send, **client_kw)
+        self.client = make_client(self._send) if make_client else FtpClient(self._send, **client_kw)
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
         self._heard = threading.Event()
@@ -184,11 +185,11 @@ class GcsEnd:
 
 class Link:
     def __init__(self, server: FtpServer, *, up: LinkFaults | None = None, down: LinkFaults | None = None,
-                 rate_pps: float = 0.0, fast: bool = True, **client_kw) -> None:
+                 rate_pps: float = 0.0, fast: bool = True, make_client=None, **client_kw) -> None:
         self.port = free_udp_port()
         self.up = up or LinkFaults()
         self.down = down or LinkFaults()
-        self.gcs = GcsEnd(self.port, self.up, fast=fast, **client_kw)
+        self.gcs = GcsEnd(self.port, self.up, fast=fast, make_client=make_client, **client_kw)
         self.uav = UavEnd(server, self.port, self.down, rate_pps=rate_pps)
         self.gcs.wait_for_uav()
         self.client = self.gcs.client

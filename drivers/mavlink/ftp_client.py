@@ -92,6 +92,11 @@ class FtpFileNotFoundError(FtpNakError):
     """The remote path does not exist (NAK FileNotFound, or FailErrno with ENOENT)."""
 
 
+class FtpNoSessionError(FtpNakError):
+    """OpenFileRO refused for want of a free session (NoSessionsAvailable, or Fail from a server with
+    one file open at a time) where resetting the server's sessions is not ours to do."""
+
+
 class FtpSizeMismatchError(FtpError):
     """The file's length is not what it should be (caller's expectation, open size, or EOF position)."""
 
@@ -263,6 +268,64 @@ class _Download:
     reopens: int = 0
     beyond_eof: int = 0
     need_reopen: bool = False
+    use_burst: bool = True
+    """BurstReadFile for the tail (else pipelined ReadFile only): `ServerProfile.choose`."""
+
+
+READ_MODES = ("burst", "read", "auto")
+"""How a download asks for data: ``burst`` (BurstReadFile for the tail, ReadFile for holes),
+``read`` (only pipelined ReadFile, ``read_window`` in flight), ``auto`` (measure both on the
+server's first files and keep the faster: a server that paces its burst, as MAVSDK's camera server
+does, answers pipelined reads many times faster; ArduPilot-like servers stream bursts fastest)."""
+
+_MIN_SAMPLE_BYTES = 32 * MAX_DATA
+"""A download shorter than this says too little about a mode's rate to count."""
+
+
+class ServerProfile:
+    """What is learnt about one FTP server, shared by the clients that talk to it at once
+    (`FtpSessionPool`): the next request seq (one space for all, so that no two requests in flight
+    share a seq and a reply cannot be taken by the wrong client), whether it knows BurstReadFile,
+    and each read mode's measured rate."""
+
+    def __init__(self) -> None:
+        self.seq = 0
+        self._lock = threading.Lock()
+        self.burst_supported = True
+        self.rates: dict[str, float] = {}
+        """mode -> bytes/s of the last download long enough to measure it."""
+
+    def take_seq(self) -> int:
+        with self._lock:
+            seq = self.seq
+            self.seq = (seq + 1) & 0xFFFF
+            return seq
+
+    def jump_seq(self, n: int) -> None:
+        with self._lock:
+            self.seq = (self.seq + n) & 0xFFFF
+
+    def choose(self, mode: str) -> bool:
+        """True to burst. ``auto``: burst until measured, then reads until measured, then the faster."""
+        if mode == "read" or not self.burst_supported:
+            return False
+        if mode == "burst":
+            return True
+        rates = self.rates
+        if "burst" not in rates:
+            return True
+        if "read" not in rates:
+            return False
+        return rates["burst"] >= rates["read"]
+
+    def record(self, burst: bool, received: int, seconds: float) -> None:
+        if received < _MIN_SAMPLE_BYTES or seconds <= 0:
+            return
+        mode = "burst" if burst else "read"
+        first = mode not in self.rates
+        self.rates[mode] = received / seconds
+        if first:
+            log.info("FTP server: %s reads %.2f MB/s", mode, received / seconds / 1e6)
 
 
 class FtpClient:
@@ -273,14 +336,26 @@ class FtpClient:
     ``retries``: re-sends of a stand-alone command (list, size, CRC) before `FtpTimeoutError`.
     ``burst_size``: data bytes per burst/read packet (239, the most a packet holds, is the fastest).
     ``stall_timeout_s``: inside a download, how long without any progress before giving up.
-    ``read_window``: ReadFile requests in flight at once when filling holes.
+    ``read_window``: ReadFile requests in flight at once when filling holes (and in ``read`` mode).
+    ``read_mode``: one of `READ_MODES`. ``server``: the `ServerProfile` shared with other clients of
+    the same server (a `FtpSessionPool`); a client alone gets its own.
+    ``reset_on_busy``: on NoSessionsAvailable, reset the server's sessions and open again (ours, left
+    open by a crash); a pool member must not, the other sessions are its siblings' downloads.
     """
 
     def __init__(self, send: Callable[[bytes], None], *, timeout_s: float = 0.3, retries: int = 8,
                  burst_size: int = MAX_DATA, stall_timeout_s: float = 15.0, read_window: int = 32,
-                 persist_interval_s: float = 0.5) -> None:
+                 persist_interval_s: float = 0.5, read_mode: str = "burst",
+                 server: ServerProfile | None = None) -> None:
         if not 1 <= burst_size <= MAX_DATA:
             raise ValueError(f"burst_size must be in 1..{MAX_DATA}, got {burst_size}")
+        if read_mode not in READ_MODES:
+            raise ValueError(f"read_mode {read_mode!r}: expected one of {', '.join(READ_MODES)}")
+        self.read_mode = read_mode
+        self.server = server or ServerProfile()
+        self.reset_on_busy = True
+        self.current_session: int | None = None
+        """The session of the download running now (a pool routes data packets by it)."""
         if timeout_s <= 0 or stall_timeout_s <= 0:
             raise ValueError("timeout_s and stall_timeout_s must be > 0")
         self._send = send
@@ -293,12 +368,9 @@ class FtpClient:
         self._rx: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._active = False
-        self._seq = 0
         self._session_hint = 0
         self._srtt: float | None = None
         """Smoothed round trip (s) of reads and commands, learnt across downloads."""
-        self._burst_supported = True
-        """False once the server NAKed BurstReadFile as unknown: then everything is ReadFile."""
 
     # -- transport ------------------------------------------------------------------------------
 
@@ -327,9 +399,11 @@ class FtpClient:
             pass
 
     def _next_seq(self) -> int:
-        seq = self._seq
-        self._seq = (seq + 1) & 0xFFFF
-        return seq
+        return self.server.take_seq()
+
+    @property
+    def _burst_supported(self) -> bool:
+        return self.server.burst_supported
 
     def _transact(self, opcode: Opcode, *, session: int = 0, size: int | None = None, offset: int = 0,
                   data: bytes = b"", patient: bool = False, attempts: int | None = None,
@@ -434,7 +508,7 @@ class FtpClient:
             self._session_hint = (self._session_hint + 1) & 0xFF
             # Jump our seq (and so the new session's seq floor) past packets still in flight from
             # the last file's burst, which may carry the same session id on some servers.
-            self._seq = (self._seq + 0x1000) & 0xFFFF
+            self.server.jump_seq(0x1000)
             reply = self._transact(Opcode.OPEN_FILE_RO, session=self._session_hint, data=raw_path,
                                    patient=patient, cancel=cancel)
             if reply.opcode == Opcode.ACK:
@@ -442,6 +516,9 @@ class FtpClient:
                     raise ProtocolError(f"OpenFileRO ACK for {path!r} carries {len(reply.data)} bytes, expected 4")
                 return reply.session, _U32.unpack_from(reply.data)[0], reply.seq
             error = reply.nak_error
+            if error in (NakError.NO_SESSIONS_AVAILABLE, NakError.FAIL) and not self.reset_on_busy:
+                raise FtpNoSessionError(f"FTP open of {path!r} refused: {_nak_name(error)}",
+                                        opcode=reply.req_opcode, error=int(error or 0))
             if error in (NakError.NO_SESSIONS_AVAILABLE, NakError.FAIL) and attempt < 2:
                 log.info("FTP open of %s refused (%s); resetting sessions", path, _nak_name(error))
                 self._reset_sessions(patient=patient)
@@ -481,14 +558,20 @@ class FtpClient:
                 if expected_size is not None and size != expected_size:
                     raise FtpSizeMismatchError(
                         f"{remote_path}: server opened {size} bytes, expected {expected_size}")
+                self.current_session = session
                 dl = self._start(remote_path, size, session, open_seq, part, sidecar)
+                dl.use_burst = self.server.choose(self.read_mode)
+                t_rx = time.monotonic()
                 self._receive(dl, progress, cancel)
+                self.server.record(dl.use_burst, dl.received_bytes, time.monotonic() - t_rx)
             except BaseException as exc:
+                self.current_session = None
                 # One quick try only: the link may be what failed.
                 self._terminate(dl.session if dl else session, attempts=1)
                 self._abandon(dl, part, sidecar, discard=isinstance(exc, FtpSizeMismatchError))
                 raise
             self._terminate(dl.session, attempts=self.retries + 1)
+            self.current_session = None
             try:
                 crc = self._verify(dl)
                 os.fsync(dl.fd)
@@ -614,6 +697,7 @@ class FtpClient:
         """`p` and up to 63 more queued packets (the hot path: one struct call, a few comparisons, one
         pwrite per packet, with everything it touches in locals)."""
         size, ranges, reads, fd = dl.size, dl.ranges, dl.reads, dl.fd
+        server = self.server
         get_nowait = self._rx.get_nowait
         unpack = HEADER.unpack_from
         pwrite = os.pwrite
@@ -627,9 +711,9 @@ class FtpClient:
                 if session == dl.session and ((seq - dl.seq_floor) & 0xFFFF) < 0x8000:
                     if (seq - dl.seq_floor) & 0xFFFF > 0x4000:
                         dl.seq_floor = (seq - 0x2000) & 0xFFFF
-                    if ((seq + 16 - self._seq) & 0xFFFF) < 0x8000:
+                    if ((seq + 16 - server.seq) & 0xFFFF) < 0x8000:
                         # Keep our next seq ahead of the server's: see _transact.
-                        self._seq = (seq + 16) & 0xFFFF
+                        server.seq = (seq + 16) & 0xFFFF
                     if op == ACK and (req == BURST or req == READ):
                         end = offset + n
                         if end > size:
@@ -694,7 +778,7 @@ class FtpClient:
             return
         chunk = self.burst_size
         tail_start, tail_end = gaps[-1]
-        if self._burst_supported and tail_end == dl.size and tail_end - tail_start > 2 * chunk:
+        if dl.use_burst and self._burst_supported and tail_end == dl.size and tail_end - tail_start > 2 * chunk:
             interior = gaps[:-1]
         else:
             interior, tail_start = gaps, -1
@@ -771,7 +855,8 @@ class FtpClient:
             return
         if req == Opcode.BURST_READ_FILE and error == NakError.UNKNOWN_COMMAND:
             log.warning("FTP server does not support BurstReadFile; reading packet by packet")
-            self._burst_supported = False
+            self.server.burst_supported = False
+            dl.use_burst = False
             return
         if error in (NakError.INVALID_SESSION, NakError.FILE_NOT_FOUND):
             # ArduPilot answers a read on a closed session with FileNotFound: reopen, and let the
@@ -789,11 +874,142 @@ class FtpClient:
             self._terminate(session, attempts=1)
             raise FtpSizeMismatchError(f"{dl.remote_path}: reopened with {size} bytes, was {dl.size}")
         dl.session, dl.seq_floor = session, open_seq
+        self.current_session = session
         dl.reads.clear()
         dl.read_seqs.clear()
         dl.pending.clear()
         dl.burst_active = False
         dl.last_progress = time.monotonic()
+
+
+# -- several sessions at once ------------------------------------------------------------------------
+
+
+class FtpSessionPool:
+    """Up to ``sessions`` `FtpClient`s on one server, one session each, so that several files
+    download at once: on a server that paces each session (or each burst) the rates add up, and
+    everywhere the per-file round trips (open, CRC, terminate) overlap the other files' data.
+
+    The server's limit is learnt before the first parallel download (`probe`): the file is opened
+    by one member after another until the server refuses (NoSessionsAvailable, or Fail from a
+    one-file server such as older ArduPilot) or answers with a session id already in use (MAVSDK's
+    server has one session and gives id 0 to every open, closing the previous file). All sessions
+    are closed again; ``limit`` is what worked. A refusal later (another client took a slot) lowers
+    the limit to the sessions in use. With a limit of 1 the pool is one client, as before, and
+    resets a busy server's sessions as a lone client does. Data packets are routed to the member
+    whose session they carry; command replies go to every member busy with an operation (each takes
+    only the seqs it sent: `ServerProfile` keeps one seq space). Same interface as `FtpClient`.
+    """
+
+    def __init__(self, send: Callable[[bytes], None], *, sessions: int = 4, **client_kw) -> None:
+        if sessions < 1:
+            raise ValueError(f"sessions must be >= 1, got {sessions}")
+        self.server = ServerProfile()
+        self.members = [FtpClient(send, server=self.server, **client_kw) for _ in range(sessions)]
+        self.limit = sessions
+        self.probed = sessions == 1
+        self.peak_in_use = 0
+        self._free = list(self.members)
+        self._in_use = 0
+        self._cond = threading.Condition()
+
+    def on_payload(self, payload: bytes | bytearray | Sequence[int]) -> None:
+        p = payload if type(payload) is bytes else bytes(payload)
+        if len(p) >= HEADER_LEN and p[5] in (Opcode.BURST_READ_FILE, Opcode.READ_FILE):
+            sid = p[2]
+            for m in self.members:
+                if m.current_session == sid:
+                    m.on_payload(p)
+                    return
+        for m in self.members:
+            m.on_payload(p)
+
+    @contextmanager
+    def _member(self) -> Iterator[FtpClient]:
+        with self._cond:
+            while not self._free or self._in_use >= self.limit:
+                self._cond.wait()
+            m = self._free.pop(0)
+            self._in_use += 1
+            self.peak_in_use = max(self.peak_in_use, self._in_use)
+        try:
+            yield m
+        finally:
+            with self._cond:
+                self._free.insert(0, m)
+                self._in_use -= 1
+                self._cond.notify_all()
+
+    def probe(self, remote_path: str) -> int:
+        """Learn how many sessions the server gives at once by opening ``remote_path`` that often."""
+        with self._cond:
+            if self.probed:
+                return self.limit
+            while self._in_use:
+                self._cond.wait()
+            found = _probe_sessions(self.members, remote_path)
+            if not found:
+                return self.limit  # the file could not be opened at all: ask again with the next one
+            self.probed = True
+            self.limit = found
+            for m in self.members:
+                m.reset_on_busy = self.limit == 1
+            log.info("FTP server gives %d session(s) at once; downloading %d file(s) in parallel",
+                     self.limit, self.limit)
+            self._cond.notify_all()
+            return self.limit
+
+    def download(self, remote_path: str, dest: Path, **kw) -> DownloadResult:
+        if not self.probed:
+            self.probe(remote_path)
+        while True:
+            with self._member() as m:
+                try:
+                    return m.download(remote_path, dest, **kw)
+                except FtpNoSessionError:
+                    with self._cond:
+                        self.limit = max(1, self._in_use - 1)
+                        log.warning("FTP server refused a session; %d file(s) at once from now on", self.limit)
+                        if self.limit == 1:
+                            for other in self.members:
+                                other.reset_on_busy = True
+
+    def list_directory(self, path: str) -> list[FtpEntry]:
+        with self._member() as m:
+            return m.list_directory(path)
+
+    def file_size(self, path: str) -> int:
+        with self._member() as m:
+            return m.file_size(path)
+
+    def crc32(self, path: str) -> int:
+        with self._member() as m:
+            return m.crc32(path)
+
+
+def _probe_sessions(members: list[FtpClient], remote_path: str) -> int:
+    """Open ``remote_path`` with one member after another (none busy); close them all; how many at
+    once the server allowed. A lost reply or a missing file ends the probe at what worked."""
+    opened: list[tuple[FtpClient, int]] = []
+    try:
+        with members[0]._operation():
+            members[0]._reset_sessions()
+        for m in members:
+            m.reset_on_busy = False
+            try:
+                with m._operation():
+                    session, _size, _ = m._open_ro(remote_path, patient=False)
+            except FtpError as exc:
+                log.debug("FTP session probe: open %d refused: %s", len(opened) + 1, exc)
+                break
+            if any(s == session for _, s in opened):
+                break  # the server reused a session id: it closed the earlier one (one session)
+            opened.append((m, session))
+    finally:
+        for m, session in opened:
+            with m._operation():
+                m._terminate(session, attempts=2)
+    return len(opened)
 
 
 # -- helpers ---------------------------------------------------------------------------------------

@@ -14,6 +14,32 @@ against them:
 - ``quirk_foreign_session_after_read``: once a file has been read, replies to session-less commands
   (ListDirectory, CalcFileCRC32, ResetSessions) carry another session id than the request's.
 
+``flavour="mavsdk"`` serves like MAVSDK's ``MavlinkFtpServer`` (src/mavsdk/core/mavlink_ftp_server.cpp,
+used by its camera server plugin), the third-party camera server that gave 0.11 MB/s:
+
+- one session: its state is a single ``_session_info`` (one ifstream); OpenFileRO closes whatever
+  was open (``_reset()``) and ACKs with session 0, so a second open silently ends the first download;
+  a read or burst naming another session than 0 resets too (here: NAK Fail);
+- a burst is the whole rest of the file (``burst_complete`` only on the packet that reaches the
+  end, no EOF NAK after it), sent by a burst thread, one ``_send_burst_packet`` per loop turn;
+- pacing: up to March 2024 the burst was a ``call_every`` work item sending one packet per 10 ms
+  (100 packets/s, ~24 kB/s: MAVSDK PR #2250, which replaced it with the unpaced thread); MAVSDK
+  PR #3067 ("core: slow down FTP burst") then put a delay back between packets. The figure measured
+  with such a camera, 0.11 MB/s, is one 239-byte packet every ~2.2 ms, so ``burst_interval_s``
+  defaults to 239 / 0.11e6 s here; the delay's exact value in #3067 was not found in the sources
+  searched, only its effect;
+- ReadFile is answered at once on the receiving thread and honours the requested size (up to 239):
+  pipelined reads are not paced by the burst delay. (In MAVSDK reads and the burst share the file
+  position, so a read while a burst runs corrupts the burst; not modelled: our client never mixes.)
+
+For comparison (same searches): ArduPilot's GCS_FTP.cpp keeps a few session slots but one worker
+thread runs every request, so a burst (up to 2000 packets, of the requested size, paced only on
+UARTs without flow control at 3x the packet's air time) blocks the other sessions; a new session
+while the oldest slot was active in the last 3 s gets NoSessionsAvailable, and older ArduPilot
+(one fd) NAKs a second OpenFileRO with Fail. PX4's mavlink_ftp.cpp has one session (multiple
+sessions were removed in 2015, PX4 PR #2026), streams bursts of ~35 KB as the MAVLink buffer allows,
+and always sends 239-byte packets whatever size is asked (PX4 issue #28727).
+
 Transport is not here: `FtpServer.handle` takes one request payload and returns the reply payloads;
 for a burst it is a lazy generator so the caller paces (or drops) the packets and keeps taking
 requests while it streams. A new request on the burst's session, closing it, or a reset stops it.
@@ -25,6 +51,7 @@ import logging
 import random
 import struct
 import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -50,6 +77,10 @@ FilesSource = Mapping[str, bytes] | Callable[[], Mapping[str, bytes]]
 _U32 = struct.Struct("<I")
 _PADDING = bytes(MAX_DATA)
 
+FLAVOURS = ("ardupilot", "mavsdk")
+MAVSDK_BURST_INTERVAL_S = MAX_DATA / 0.11e6
+"""One 239-byte packet every ~2.2 ms: the 0.11 MB/s measured from a MAVSDK camera server."""
+
 
 @dataclass(slots=True)
 class _Session:
@@ -70,6 +101,10 @@ class ServerStats:
     resent_replies: int = 0
     burst_packets: int = 0
     naks: int = 0
+    max_open_sessions: int = 0
+    """The most sessions open at once (a client that downloads several files in parallel)."""
+    displaced_sessions: int = 0
+    """Sessions closed by another OpenFileRO (the MAVSDK flavour has one session)."""
 
 
 class FtpServer:
@@ -81,16 +116,32 @@ class FtpServer:
     ``max_sessions``: open files at once; a client that vanished mid-file (a crash) leaves its session
     open, so the next open gets NoSessionsAvailable until it resets sessions, as on PX4.
     ``rng_seed``: session ids are drawn at random so that no client may assume 0.
+    ``burst_interval_s``: the burst generator waits this long between packets (its caller blocks in
+    ``next``), as a server that paces its burst thread; reads are not paced.
+    ``flavour``: ``"ardupilot"`` (the default behaviour above) or ``"mavsdk"`` (see the module
+    docstring: one session displaced by the next open, session id 0, paced whole-file bursts).
     `handle` is thread-safe.
     """
 
     def __init__(self, files: FilesSource, *, quirk_eof_offset_zero: bool = False,
                  quirk_foreign_session_after_read: bool = False, burst_packets: int = 0,
-                 rng_seed: int = 0, max_sessions: int = 1) -> None:
+                 rng_seed: int = 0, max_sessions: int = 1, burst_interval_s: float | None = None,
+                 flavour: str = "ardupilot") -> None:
         if burst_packets < 0:
             raise ValueError(f"burst_packets must be >= 0, got {burst_packets}")
         if max_sessions < 1:
             raise ValueError(f"max_sessions must be >= 1, got {max_sessions}")
+        if flavour not in FLAVOURS:
+            raise ValueError(f"flavour {flavour!r}: expected one of {', '.join(FLAVOURS)}")
+        self.flavour = flavour
+        self.mavsdk = flavour == "mavsdk"
+        if burst_interval_s is None:
+            burst_interval_s = MAVSDK_BURST_INTERVAL_S if self.mavsdk else 0.0
+        if burst_interval_s < 0:
+            raise ValueError(f"burst_interval_s must be >= 0, got {burst_interval_s}")
+        self.burst_interval_s = burst_interval_s
+        if self.mavsdk:
+            burst_packets, max_sessions = 0, 1
         self._files = files
         self.quirk_eof_offset_zero = quirk_eof_offset_zero
         self.quirk_foreign_session_after_read = quirk_foreign_session_after_read
@@ -199,16 +250,23 @@ class FtpServer:
         data = self._snapshot().get(path)
         if data is None:
             return nak(req, NakError.FILE_NOT_FOUND)
+        if self.mavsdk:
+            # MAVSDK: one ifstream; a new open closes the old file (whoever was reading it).
+            self.stats.displaced_sessions += len(self._sessions)
+            for s in self._sessions.values():
+                s.open = False
+            self._sessions.clear()
         if len(self._sessions) >= self.max_sessions:
             return nak(req, NakError.NO_SESSIONS_AVAILABLE)
         free = [i for i in range(256) if i not in self._sessions]
-        sid = self._rng.choice(free)
+        sid = 0 if self.mavsdk else self._rng.choice(free)
         self._sessions[sid] = _Session(sid, path, bytes(data))
+        self.stats.max_open_sessions = max(self.stats.max_open_sessions, len(self._sessions))
         return ack(req, data=_U32.pack(len(data)), offset=0, session=sid)
 
     def _read(self, req: FtpPayload, session: _Session | None) -> bytes:
         if session is None:
-            return nak(req, NakError.INVALID_SESSION)
+            return nak(req, NakError.FAIL if self.mavsdk else NakError.INVALID_SESSION)
         self._last_read_session = session.session_id
         data = session.data
         if req.offset >= len(data):
@@ -220,7 +278,7 @@ class FtpServer:
         end was reached. Built lazily; stops when the session sees another request or closes."""
         if session is None:
             self.stats.naks += 1
-            return iter([nak(req, NakError.INVALID_SESSION)])
+            return iter([nak(req, NakError.FAIL if self.mavsdk else NakError.INVALID_SESSION)])
         self._last_read_session = session.session_id
         return self._burst_packets(req, session, session.burst_epoch)
 
@@ -234,7 +292,17 @@ class FtpServer:
         sent = 0
         total = len(data)
         sid = session.session_id
+        interval = self.burst_interval_s
+        due = time.monotonic()
         while offset < total:
+            if interval:
+                # The server's own pace (a burst thread's delay), not the link's: the pump waits.
+                due += interval
+                pause = due - time.monotonic()
+                if pause > 0:
+                    time.sleep(pause)
+                else:
+                    due = time.monotonic()
             if session.burst_epoch != epoch or not session.open:
                 return
             piece = data[offset:offset + chunk]
@@ -242,6 +310,8 @@ class FtpServer:
             # As ArduPilot: burst_complete on a short packet or the burst's last; a file that ends on
             # a full packet gets it only on the NAK EOF that follows.
             last = len(piece) < chunk or (limit and sent >= limit)
+            if self.mavsdk:
+                last = offset + len(piece) >= total
             # Hand-packed (not FtpPayload.pack): this is the simulated UAV's hot loop.
             yield header(seq & 0xFFFF, sid, Opcode.ACK, len(piece), Opcode.BURST_READ_FILE,
                          1 if last else 0, offset) + piece + _PADDING[len(piece):]
@@ -250,8 +320,8 @@ class FtpServer:
             offset += len(piece)
             if limit and sent >= limit and offset < total:
                 return
-        if session.burst_epoch != epoch or not session.open:
-            return
+        if session.burst_epoch != epoch or not session.open or self.mavsdk:
+            return  # MAVSDK ends a burst with burst_complete on its last data packet, no EOF NAK
         self.stats.naks += 1
         yield nak(req, NakError.EOF, seq=seq, burst_complete=1,
                   offset=0 if self.quirk_eof_offset_zero else offset)
