@@ -118,6 +118,18 @@ class ImagesConfig:
     camera_calibration: Path | None = None
     """A camera file (JSON: width, height and OpenCV fx, fy, cx, cy, k1, k2, p1, p2) embedded in every
     flight record. Known intrinsics keep slopes exact: nadir photos constrain the focal length weakly."""
+    ftp_sessions: int = 4
+    """MAVLink FTP: photos downloaded at once, one FTP session each, where the camera gives that many
+    (learnt at the first download: a one-session server such as MAVSDK's or ArduPilot's gets one)."""
+    ftp_read_mode: str = "auto"
+    """MAVLink FTP: ``burst`` (BurstReadFile), ``read`` (pipelined ReadFile) or ``auto`` (measure both
+    on the first photos, keep the faster: a camera that paces its bursts answers reads far faster)."""
+    downloads: int = 4
+    """Photos fetched at once by the retriever (FTP sessions, HTTP requests or directory copies)."""
+    slow_link_fallback_s: float = 0.0
+    """After the landing, when the photos still to fetch would take longer than this over the link (at
+    the rate measured so far) and `directory` is set, take them from `directory` (the card copied off
+    or a mounted share) instead. 0: never."""
 
 
 @dataclass(frozen=True)
@@ -404,6 +416,29 @@ _TIMEOUT_KEYS = ("pipeline.timeout_base_s", "pipeline.timeout_per_photo_s", "mav
 """Durations `_validate_restart_keys` already bounds (with its own message)."""
 
 
+FTP_READ_MODES = ("auto", "burst", "read")
+
+
+def _images_problems(im: ImagesConfig) -> list[str]:
+    problems = []
+    if im.source not in IMAGE_SOURCES:
+        problems.append(f"images.source: expected one of {', '.join(IMAGE_SOURCES)}, got {im.source!r}")
+    if im.source == "directory" and im.directory is None:
+        problems.append("images.directory: missing; required when images.source = \"directory\"")
+    if not 1 <= im.ftp_sessions <= 16:
+        problems.append(f"images.ftp_sessions: must be within 1..16, got {im.ftp_sessions}")
+    if im.ftp_read_mode not in FTP_READ_MODES:
+        problems.append(f"images.ftp_read_mode: expected one of {', '.join(FTP_READ_MODES)}, got {im.ftp_read_mode!r}")
+    if not 1 <= im.downloads <= 16:
+        problems.append(f"images.downloads: must be within 1..16, got {im.downloads}")
+    if not 0 <= im.slow_link_fallback_s <= MAX_TIMEOUT_S:
+        problems.append(f"images.slow_link_fallback_s: must be 0 (never) or a positive number of seconds, "
+                        f"got {im.slow_link_fallback_s}")
+    elif im.slow_link_fallback_s and im.directory is None:
+        problems.append("images.slow_link_fallback_s: needs images.directory (where the photos are taken from instead)")
+    return problems
+
+
 def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
     if not re.fullmatch(r"[A-Za-z0-9_-]+", cfg.site.name):
         problems.append(f"site.name: expected letters, digits, '-' or '_', got {cfg.site.name!r}")
@@ -436,10 +471,7 @@ def _validate(cfg: Config, present: dict, problems: list[str]) -> None:
     for k in ("reconnect_interval_s", "stationary_window_s", "stationary_gyro_dps", "stationary_accel_g"):
         if getattr(imu, k) <= 0:
             problems.append(f"imu.{k}: must be positive, got {getattr(imu, k)}")
-    if cfg.images.source not in IMAGE_SOURCES:
-        problems.append(f"images.source: expected one of {', '.join(IMAGE_SOURCES)}, got {cfg.images.source!r}")
-    if cfg.images.source == "directory" and cfg.images.directory is None:
-        problems.append("images.directory: missing; required when images.source = \"directory\"")
+    problems.extend(_images_problems(cfg.images))
     _validate_restart_keys(cfg, problems)
     if cfg.pipeline.preview_every < 1:
         problems.append(f"pipeline.preview_every: must be at least 1 photo, got {cfg.pipeline.preview_every}")

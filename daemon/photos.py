@@ -26,6 +26,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 import zlib
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -372,13 +373,49 @@ class DirectoryPhotoSource:
         fsync_dir(dest.parent)
 
 
+class LinkRate:
+    """How fast the primary source has delivered photos: bytes over the wall time it was busy (parallel
+    downloads overlap, so their seconds are not added up), for the slow-link estimate."""
+
+    def __init__(self) -> None:
+        self.bytes = 0
+        self.busy_s = 0.0
+        self.photos = 0
+
+    def add(self, size: int, wall_s: float, photos: int) -> None:
+        self.bytes += size
+        self.busy_s += wall_s
+        self.photos += photos
+
+    def seconds_for(self, photos: int) -> float | None:
+        """Estimated seconds to fetch ``photos`` more of the mean size so far; None before any."""
+        if not self.photos or self.busy_s <= 0:
+            return None
+        return photos * (self.bytes / self.photos) / (self.bytes / self.busy_s) if self.bytes else None
+
+
 class PhotoRetriever:
-    """The worker. `wake()` after anything that may create work (a capture, a landing, link up)."""
+    """The worker. `wake()` after anything that may create work (a capture, a landing, link up).
+
+    ``downloads`` photos are fetched at once (each `_fetch` on a thread of a small pool; a source such
+    as `FtpPhotoSource` over a `FtpSessionPool` runs them on separate FTP sessions). The store and
+    the events stay per photo: photo.downloaded with the done count at the moment it was stored.
+    ``fallback`` (a `DirectoryPhotoSource`) with ``slow_link_fallback_s``: after the landing, when the
+    photos left would take longer than that at the rate measured so far, they are taken from the
+    fallback (a photo it lacks still comes over the link)."""
 
     def __init__(self, store: Store, flights_dir: Path, source, *, bus: EventBus,
                  on_images_complete: Callable[[str], None], request_missing: Callable[[int, int], None] | None = None,
                  max_attempts: int = 6, missing_request_interval_s: float = 2.0, max_missing_requests: int = 8,
-                 retry_backoff_s: float = 2.0, space_backoff_s: float = 1.0, space_backoff_max_s: float = 30.0):
+                 retry_backoff_s: float = 2.0, space_backoff_s: float = 1.0, space_backoff_max_s: float = 30.0,
+                 downloads: int = 1, fallback=None, slow_link_fallback_s: float = 0.0):
+        self.downloads = max(1, downloads)
+        self._pool = ThreadPoolExecutor(self.downloads, thread_name_prefix="photo-fetch") if self.downloads > 1 else None
+        self._book = threading.Lock()
+        self.fallback = fallback
+        self.slow_link_fallback_s = slow_link_fallback_s
+        self.link_rate = LinkRate()
+        self._fallback_flights: set[str] = set()
         self.store = store
         self.flights_dir = flights_dir
         self.source = source
@@ -406,6 +443,8 @@ class PhotoRetriever:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
     @property
     def alive(self) -> bool:
@@ -432,13 +471,13 @@ class PhotoRetriever:
         for flight in self.store.flights(COLLECTING_STATES):
             rows = self._skip_failed_shots(flight.id, self.store.captures(flight.id))
             self._request_missing_captures(flight, rows)
-            for row in rows:
-                if self._stop.is_set():
-                    return did
-                if row.status == "pending" and row.capture is not None and self.source.available:
-                    if time.monotonic() >= self._retry_at.get((flight.id, row.image_index), 0.0):
-                        self._fetch(flight.id, row, len(rows))
-                        did = True
+            due = [row for row in rows if row.status == "pending" and row.capture is not None
+                   and time.monotonic() >= self._retry_at.get((flight.id, row.image_index), 0.0)]
+            if due and self.source.available:
+                self._fetch_all(flight, due, len(rows))
+                did = True
+            if self._stop.is_set():
+                return did
             if flight.state == FlightState.LANDED:
                 self._maybe_complete(flight.id)
         return did
@@ -473,30 +512,78 @@ class PhotoRetriever:
                 self.bus.publish(PhotoCaptureRequested(flight=flight.id, image_index=row.image_index,
                                                        request=count + 1))
 
-    def _fetch(self, flight_id: str, row: CaptureRow, total: int) -> None:
+    def _fetch_all(self, flight, rows: list[CaptureRow], total: int) -> None:
+        """Fetch ``rows``, ``downloads`` at a time; stop between photos when asked to."""
+        step, flight_id = self.downloads, flight.id
+        for i in range(0, len(rows), step):
+            if self._stop.is_set():
+                return
+            self._maybe_fall_back(flight, len(rows) - i)
+            batch = rows[i:i + step]
+            t0 = time.monotonic()
+            if self._pool is None or len(batch) == 1:
+                sizes = [self._fetch(flight_id, row, total) for row in batch]
+            else:
+                futures = [self._pool.submit(self._fetch, flight_id, row, total) for row in batch]
+                wait(futures)
+                sizes = [f.result() for f in futures]
+            got = [n for n in sizes if n]
+            if got and flight_id not in self._fallback_flights:
+                self.link_rate.add(sum(got), time.monotonic() - t0, len(got))
+
+    def _maybe_fall_back(self, flight, left: int) -> None:
+        """After the landing, switch this flight to the fallback source when the link is too slow."""
+        if (self.fallback is None or not self.slow_link_fallback_s or flight.id in self._fallback_flights
+                or flight.state != FlightState.LANDED or not self.fallback.available):
+            return
+        eta = self.link_rate.seconds_for(left)
+        if eta is None or eta <= self.slow_link_fallback_s:
+            return
+        self._fallback_flights.add(flight.id)
+        rate = self.link_rate.bytes / self.link_rate.busy_s / 1e6
+        log.warning("flight %s: %d photo(s) left would take ~%.0f s over the link (%.2f MB/s), more than "
+                    "images.slow_link_fallback_s = %g s; taking them from %s instead", flight.id, left, eta, rate,
+                    self.slow_link_fallback_s, getattr(self.fallback, "directory", self.fallback))
+
+    def _fetch_from_source(self, flight_id: str, cap: CameraImageCaptured, dest: Path) -> None:
+        if flight_id in self._fallback_flights:
+            try:
+                self.fallback.fetch(cap, dest, self._stop)
+                return
+            except PhotoSourceError as e:
+                log.info("flight %s: photo %d not in the fallback (%s); fetching it over the link",
+                         flight_id, cap.image_index, e)
+        self.source.fetch(cap, dest, self._stop)
+
+    def _fetch(self, flight_id: str, row: CaptureRow, total: int) -> int:
+        """Fetch one photo and record it; its size when done now (0: failed, or it was already here)."""
         cap = row.capture
         photos = self.flights_dir / flight_id / "photos"
         dest = photos / local_photo_name(cap)
         key = (flight_id, row.image_index)
         t0 = time.monotonic()
+        fetched = False
         try:
             photos.mkdir(parents=True, exist_ok=True)
             if not dest.exists():
-                self.source.fetch(cap, dest, self._stop)
+                self._fetch_from_source(flight_id, cap, dest)
+                fetched = True
             size, crc = file_crc32(dest)
         except Exception as e:  # every failure is retried, then reported; never marked done
             if is_disk_full(e):
                 self._wait_for_space(flight_id, row.image_index, photos, e)
             else:
                 self._attempt_failed(flight_id, row, dest, e)
-            return
+            return 0
         self._space_waits.pop(key, None)
-        self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
-        discard_partial(dest)
-        done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
         dt = time.monotonic() - t0
-        self.bus.publish(PhotoDownloaded(flight=flight_id, image_index=row.image_index, size=size,
-                                         seconds=round(dt, 3), done=done, total=total, path=dest))
+        with self._book:  # the done count and its event in the order photos were stored
+            self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
+            discard_partial(dest)
+            done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
+            self.bus.publish(PhotoDownloaded(flight=flight_id, image_index=row.image_index, size=size,
+                                             seconds=round(dt, 3), done=done, total=total, path=dest))
+        return size if fetched else 0
 
     def _attempt_failed(self, flight_id: str, row: CaptureRow, dest: Path, e: Exception) -> None:
         key = (flight_id, row.image_index)

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from slopemap.drivers.mavlink.connection import MavlinkLink
-from slopemap.drivers.mavlink.ftp_client import FtpClient
+from slopemap.drivers.mavlink.ftp_client import FtpSessionPool
 from slopemap.drivers.mavlink.mav import mavlink
 from slopemap.drivers.mavlink.telemetry import (CameraCaptureStatus, CameraImageCaptured, CameraInformation,
                                                 ExtendedSysState, GlobalPosition, GpsRaw, Heartbeat, decode)
@@ -102,14 +102,19 @@ class UavService:
         self.link = MavlinkLink(m.url, system_id=m.system_id, component_id=m.component_id,
                                 on_message=self._on_message, on_raw=self.raw.add, on_event=self._on_link_event,
                                 on_ftp=self._on_ftp)
-        if cfg.images.source == "directory":
-            source = DirectoryPhotoSource(cfg.images.directory)
+        im = cfg.images
+        fallback = None
+        if im.source == "directory":
+            source = DirectoryPhotoSource(im.directory)
         else:
-            source = FtpPhotoSource(self.link, lambda send: FtpClient(send), m.camera_component)
+            source = FtpPhotoSource(self.link, lambda send: FtpSessionPool(
+                send, sessions=min(im.ftp_sessions, im.downloads), read_mode=im.ftp_read_mode), m.camera_component)
+            fallback = DirectoryPhotoSource(im.directory) if im.directory is not None else None
         self.photo_source = source
         self.retriever = PhotoRetriever(store, self.flights_dir, source, bus=bus,
                                         on_images_complete=self._on_images_complete,
-                                        request_missing=self._request_capture)
+                                        request_missing=self._request_capture, downloads=im.downloads,
+                                        fallback=fallback, slow_link_fallback_s=im.slow_link_fallback_s)
         self._resume_open_flight()
 
     # -- lifecycle ------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ asserted: the assertions are about behaviour (which requests were used, how many
 from __future__ import annotations
 
 import threading
+import time
 
 from slopemap.drivers.mavlink.ftp_client import FtpSessionPool
 from slopemap.drivers.mavlink.ftp_protocol import Opcode
@@ -105,3 +106,86 @@ class _PoolLink:
     def __exit__(self, *exc) -> None:
         self.link.close()
 
+
+
+# -- the retriever: several photos at once, and the card when the link is too slow ------------------
+
+
+def _capture(i: int, url: str | None = None):
+    from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
+    return CameraImageCaptured(1, 100, 1000 * i, int(time.time() * 1e6), 0, 35.0, 139.0, 40.0, 20.0,
+                               (1.0, 0.0, 0.0, 0.0), i, 1, url or f"/DCIM/IMG_{i:04d}.JPG")
+
+
+class _PoolSource:
+    """A photo source on a real FTP session pool (the daemon's FtpPhotoSource needs a MAVLink link)."""
+
+    def __init__(self, pool: FtpSessionPool, slow_s: float = 0.0) -> None:
+        self.pool, self.slow_s, self.calls = pool, slow_s, 0
+
+    available = True
+
+    def fetch(self, cap, dest, cancel, progress=None) -> None:
+        self.calls += 1
+        self.pool.download(cap.file_url, dest)
+
+
+def _retriever_run(tmp_path, source, n: int, **kw):
+    from slopemap.daemon.lifecycle import EventBus, FlightState, ImagesComplete
+    from slopemap.daemon.photos import PhotoRetriever
+    from slopemap.daemon.store import Store
+
+    store = Store(tmp_path / "slopemap.db")
+    store.upsert_flight(id="F1", system_id=1, start_ns=time.time_ns(), state=FlightState.LANDED,
+                        end_ns=time.time_ns())
+    for i in range(n):
+        store.add_capture("F1", _capture(i))
+    events, complete = [], threading.Event()
+    bus = EventBus([lambda e: (events.append(e), isinstance(e, ImagesComplete) and complete.set())])
+    retriever = PhotoRetriever(store, tmp_path / "flights", source, bus=bus, on_images_complete=lambda f: None,
+                               max_attempts=2, retry_backoff_s=0.05, **kw)
+    retriever.start()
+    try:
+        assert complete.wait(60), events[-5:]
+    finally:
+        retriever.stop()
+        store.close()
+    return events, retriever
+
+
+def test_retriever_downloads_photos_in_parallel_on_several_sessions(tmp_path):
+    from slopemap.daemon.lifecycle import ImagesComplete, PhotoDownloaded
+    files = _files(6)
+    server = FtpServer(files, max_sessions=3, burst_interval_s=0.0005)
+    with _PoolLink(server, sessions=3) as pool:
+        events, _ = _retriever_run(tmp_path, _PoolSource(pool), 6, downloads=3)
+    assert server.stats.max_open_sessions == 3 and pool.peak_in_use == 3
+    got = [e for e in events if isinstance(e, PhotoDownloaded)]
+    assert sorted(e.image_index for e in got) == list(range(6))
+    assert [e.done for e in got] == list(range(1, 7))  # one photo.downloaded each, counts in order
+    assert [(e.photos, e.failed) for e in events if isinstance(e, ImagesComplete)] == [(6, 0)]
+    photos = tmp_path / "flights" / "F1" / "photos"
+    for i, (path, data) in enumerate(files.items()):
+        assert (photos / f"{i:04d}_{path.rsplit('/', 1)[1]}").read_bytes() == data
+
+
+def test_slow_link_after_landing_takes_the_photos_from_the_card(tmp_path, caplog):
+    import logging
+
+    from slopemap.daemon.photos import DirectoryPhotoSource
+    files = _files(8, size=60_000)
+    card = tmp_path / "card"
+    card.mkdir()
+    for path, data in files.items():
+        (card / path.rsplit("/", 1)[1]).write_bytes(data)
+    server = FtpServer(files, flavour="mavsdk")  # ~0.11 MB/s by burst
+    with _PoolLink(server, sessions=1, read_mode="burst") as pool, caplog.at_level(logging.WARNING):
+        source = _PoolSource(pool)
+        events, retriever = _retriever_run(tmp_path, source, 8, fallback=DirectoryPhotoSource(card),
+                                           slow_link_fallback_s=1.0)
+    assert source.calls == 1  # the first photo measured the link; ~4 s for the rest is over 1 s
+    assert "F1" in retriever._fallback_flights
+    assert any("images.slow_link_fallback_s" in r.getMessage() for r in caplog.records)
+    photos = tmp_path / "flights" / "F1" / "photos"
+    for i, (path, data) in enumerate(files.items()):
+        assert (photos / f"{i:04d}_{path.rsplit('/', 1)[1]}").read_bytes() == data

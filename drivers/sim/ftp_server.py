@@ -38,7 +38,7 @@ UARTs without flow control at 3x the packet's air time) blocks the other session
 while the oldest slot was active in the last 3 s gets NoSessionsAvailable, and older ArduPilot
 (one fd) NAKs a second OpenFileRO with Fail. PX4's mavlink_ftp.cpp has one session (multiple
 sessions were removed in 2015, PX4 PR #2026), streams bursts of ~35 KB as the MAVLink buffer allows,
-and always sends 239-byte packets whatever size is asked (PX4 issue #28727).
+and always sends 239-byte packets whatever size is asked (PX4-Autopilot #28727, "BurstReadFile ignores requested chunk size").
 
 Transport is not here: `FtpServer.handle` takes one request payload and returns the reply payloads;
 for a burst it is a lazy generator so the caller paces (or drops) the packets and keeps taking
