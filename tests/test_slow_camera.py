@@ -36,22 +36,36 @@ def test_mavsdk_flavour_has_one_session_displaced_by_the_next_open():
 
 
 def test_burst_from_a_mavsdk_paced_server_is_slow_and_auto_switches_to_reads(links, tmp_path):
-    files = _files(3)
+    files = _files(3, size=200_000)
     server = FtpServer(files, flavour="mavsdk")
-    link = links(server, read_mode="auto")
+    burst = links(server, read_mode="burst").client.download("/DCIM/IMG_0000.JPG", tmp_path / "burst.jpg")
+    assert (tmp_path / "burst.jpg").read_bytes() == files["/DCIM/IMG_0000.JPG"] and burst.gap_reads == 0
+    link = links(FtpServer(files, flavour="mavsdk"), read_mode="auto")
     results = []
     for path, data in files.items():
         dest = tmp_path / path.rsplit("/", 1)[1]
         results.append(link.client.download(path, dest))
         assert dest.read_bytes() == data
-    burst, read, best = results
-    print(f"\nMAVSDK-paced server, {PHOTO} B photos: burst {burst.mb_per_s:.3f} MB/s, "
-          f"pipelined reads {read.mb_per_s:.3f} MB/s, then {best.mb_per_s:.3f} MB/s")
-    assert burst.bursts >= 1 and read.bursts == 0 and read.gap_reads >= PHOTO // 239
+    probe, *rest = results
+    print(f"\nMAVSDK-paced server, 200 KB photos: burst {burst.mb_per_s:.3f} MB/s; auto: first (probing) "
+          f"{probe.mb_per_s:.3f} MB/s, then " + ", ".join(f"{r.mb_per_s:.3f}" for r in rest) + " MB/s")
+    # The first file: reads, a burst long enough to measure, the session closed to stop it, reads.
+    assert probe.bursts == 1 and probe.reopens == 1 and probe.gap_reads >= 128
     rates = link.client.server.rates
-    assert set(rates) == {"burst", "read"}
-    assert best.bursts == (0 if rates["read"] > rates["burst"] else best.bursts)
     assert rates["read"] > rates["burst"]  # the paced burst loses to reads answered at once
+    assert all(r.bursts == 0 and r.reopens == 0 for r in rest)
+
+
+def test_auto_keeps_bursting_where_bursts_are_fastest(links, tmp_path):
+    files = _files(2, size=400_000)
+    link = links(FtpServer(files), read_mode="auto")  # ArduPilot-like: bursts as fast as the pump goes
+    for path, data in files.items():
+        dest = tmp_path / path.rsplit("/", 1)[1]
+        link.client.download(path, dest)
+        assert dest.read_bytes() == data
+    rates = link.client.server.rates
+    print(f"\nunpaced server: reads {rates['read'] / 1e6:.2f} MB/s, burst {rates['burst'] / 1e6:.2f} MB/s")
+    assert set(rates) == {"burst", "read"}
 
 
 def test_pool_uses_several_sessions_where_the_server_gives_them(tmp_path):

@@ -270,6 +270,16 @@ class _Download:
     need_reopen: bool = False
     use_burst: bool = True
     """BurstReadFile for the tail (else pipelined ReadFile only): `ServerProfile.choose`."""
+    plan_end: int = -1
+    """Plan requests only below this offset (-1: the whole file): the read probe's span."""
+    probe: str = ""
+    """``auto``'s measurement in progress: "read" (the first bytes by reads), "burst", or none."""
+    probe_t0: float = 0.0
+    probe_total0: int = 0
+    need_restart: bool = False
+    reopen_why: str = "server lost session"
+    """Stop a burst the slower way: close the session (MAVSDK's server streams on regardless of
+    other requests) and reopen it."""
 
 
 READ_MODES = ("burst", "read", "auto")
@@ -280,6 +290,10 @@ does, answers pipelined reads many times faster; ArduPilot-like servers stream b
 
 _MIN_SAMPLE_BYTES = 32 * MAX_DATA
 """A download shorter than this says too little about a mode's rate to count."""
+_PROBE_BYTES = 128 * MAX_DATA
+"""``auto`` on a server not measured yet: the first this many bytes of a file by pipelined reads,
+then a burst for at least `_PROBE_BURST_S`; the faster reads the rest of the file and the next ones."""
+_PROBE_BURST_S = 0.25
 
 
 class ServerProfile:
@@ -312,11 +326,13 @@ class ServerProfile:
         if mode == "burst":
             return True
         rates = self.rates
-        if "burst" not in rates:
-            return True
-        if "read" not in rates:
-            return False
+        if "burst" not in rates or "read" not in rates:
+            return False  # every server answers reads at once; some pace their bursts
         return rates["burst"] >= rates["read"]
+
+    @property
+    def measured(self) -> bool:
+        return "burst" in self.rates and "read" in self.rates
 
     def record(self, burst: bool, received: int, seconds: float) -> None:
         if received < _MIN_SAMPLE_BYTES or seconds <= 0:
@@ -560,10 +576,15 @@ class FtpClient:
                         f"{remote_path}: server opened {size} bytes, expected {expected_size}")
                 self.current_session = session
                 dl = self._start(remote_path, size, session, open_seq, part, sidecar)
-                dl.use_burst = self.server.choose(self.read_mode)
+                probing = self._maybe_probe(dl)
+                if not probing:
+                    dl.use_burst = self.server.choose(self.read_mode)
                 t_rx = time.monotonic()
                 self._receive(dl, progress, cancel)
-                self.server.record(dl.use_burst, dl.received_bytes, time.monotonic() - t_rx)
+                if not probing:
+                    self.server.record(dl.use_burst, dl.received_bytes, time.monotonic() - t_rx)
+                elif dl.probe == "burst":  # the burst finished the file before it was measured
+                    self.server.record(True, dl.ranges.total - dl.probe_total0, time.monotonic() - dl.probe_t0)
             except BaseException as exc:
                 self.current_session = None
                 # One quick try only: the link may be what failed.
@@ -673,6 +694,29 @@ class FtpClient:
                 # waiting here is what would make the client, not the link, set the pace.
                 self._refill(dl, monotonic())
 
+    def _maybe_probe(self, dl: _Download) -> bool:
+        """``auto`` and the server not measured: read the first `_PROBE_BYTES` by ReadFile, then burst."""
+        if (self.read_mode != "auto" or self.server.measured or not self._burst_supported
+                or dl.size - dl.ranges.total < 4 * _PROBE_BYTES or dl.ranges.total):
+            return False
+        dl.use_burst, dl.plan_end, dl.probe = False, _PROBE_BYTES, "read"
+        dl.probe_t0 = time.monotonic()
+        return True
+
+    def _probe_step(self, dl: _Download, now: float) -> None:
+        """Move the probe on: reads done -> burst; burst measured -> keep it or go back to reads."""
+        if dl.probe == "read" and dl.ranges.covers(0, dl.plan_end):
+            self.server.record(False, dl.plan_end, now - dl.probe_t0)
+            dl.probe, dl.plan_end, dl.use_burst = "burst", -1, True
+            dl.probe_t0, dl.probe_total0 = now, dl.ranges.total
+        elif dl.probe == "burst" and dl.burst_got_data and now - dl.probe_t0 >= max(_PROBE_BURST_S, 8 * (self._srtt or 0)):
+            self.server.record(True, max(_MIN_SAMPLE_BYTES, dl.ranges.total - dl.probe_total0), now - dl.probe_t0)
+            dl.probe = ""
+            if not self.server.choose("auto"):
+                log.info("FTP %s: bursts are slower than pipelined reads here; reading", dl.remote_path)
+                dl.use_burst = False
+                dl.need_restart = dl.burst_active
+
     def _every_tick(self, dl: _Download, timers: _LoopTimers, now: float,
                     progress: Callable[[int, int], None] | None, cancel: threading.Event | None) -> None:
         """Cancellation, stall, reopening, re-sends, the resume file and the progress callback."""
@@ -682,6 +726,12 @@ class FtpClient:
         if now - dl.last_progress > self.stall_timeout_s:
             raise FtpTimeoutError(
                 f"{dl.remote_path}: no data for {self.stall_timeout_s:.0f} s at {ranges.total} of {size} bytes")
+        if dl.probe:
+            self._probe_step(dl, now)
+        if dl.need_restart:
+            dl.need_restart = False
+            self._terminate(dl.session, attempts=2)
+            dl.need_reopen, dl.reopen_why = True, "stopping the burst"
         if dl.need_reopen:
             self._reopen(dl, cancel)
             now = time.monotonic()
@@ -773,7 +823,9 @@ class FtpClient:
     def _plan(self, dl: _Download, now: float) -> None:
         """Holes inside the file are filled with ReadFile requests (a burst would re-send all that
         follows them); a missing tail of more than a few packets gets a burst."""
-        gaps = dl.ranges.gaps(0, dl.size)
+        if dl.probe == "read":
+            self._probe_step(dl, now)
+        gaps = dl.ranges.gaps(0, dl.size if dl.plan_end < 0 else dl.plan_end)
         if not gaps:
             return
         chunk = self.burst_size
@@ -866,7 +918,8 @@ class FtpClient:
         _raise_nak(FtpPayload.unpack(p), Opcode(req).name, dl.remote_path)
 
     def _reopen(self, dl: _Download, cancel: threading.Event | None) -> None:
-        log.info("FTP %s: server lost session %d; reopening", dl.remote_path, dl.session)
+        log.info("FTP %s: %s %d; reopening", dl.remote_path, dl.reopen_why, dl.session)
+        dl.reopen_why = "server lost session"
         session, size, open_seq = self._open_ro(dl.remote_path, patient=True, cancel=cancel)
         dl.reopens += 1
         dl.need_reopen = False
