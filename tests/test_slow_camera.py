@@ -203,3 +203,24 @@ def test_slow_link_after_landing_takes_the_photos_from_the_card(tmp_path, caplog
     photos = tmp_path / "flights" / "F1" / "photos"
     for i, (path, data) in enumerate(files.items()):
         assert (photos / f"{i:04d}_{path.rsplit('/', 1)[1]}").read_bytes() == data
+
+
+# -- through the daemon -----------------------------------------------------------------------------
+
+
+def test_daemon_gets_every_photo_from_a_mavsdk_camera_reading_not_bursting(tmp_path):
+    """The simulated UAV's camera serves FTP like MAVSDK's; the daemon (images.ftp_read_mode = auto,
+    4 downloads and sessions by default) learns one session and that reads beat the paced burst."""
+    from slopemap.drivers.sim.faults import CameraQuirks
+
+    from test_camera_quirks import flight_rows, fly_quirky_camera, trouble
+    mission, uav, daemon = fly_quirky_camera(tmp_path, CameraQuirks(ftp_server="mavsdk"), n=6)
+    _, caps = flight_rows(tmp_path)
+    assert [s for _, s, _, _ in caps] == ["done"] * 6, caps
+    for c in mission.captures:
+        [local] = [p for _, _, p, _ in caps if p.endswith(c.name)]
+        assert open(local, "rb").read() == c.data
+    stats = uav._ftp.stats
+    assert stats.max_open_sessions == 1
+    assert stats.by_opcode.get(Opcode.READ_FILE, 0) > stats.by_opcode.get(Opcode.BURST_READ_FILE, 0)
+    assert trouble(daemon.log()) == []

@@ -143,6 +143,9 @@ class CameraQuirks:
     - `pad_every`: every n-th photo (the n-th, 2n-th, …) carries bytes after its JPEG end marker,
       alternately random and zeros, `pad_bytes` of them (MAVSDK's camera pads like this).
     - `camera`: False for a vehicle without a camera (no camera heartbeat, status, captures or FTP).
+    - `ftp_server`: the camera's FTP server, one of `ftp_server.FLAVOURS`: ``ardupilot`` (fast
+      bursts) or ``mavsdk`` (MAVSDK's camera server: one session, bursts paced to ~0.11 MB/s).
+    - `ftp_sessions`: sessions the ``ardupilot`` flavour gives at once (a camera that allows several).
     """
 
     index_base: int = 0
@@ -151,10 +154,16 @@ class CameraQuirks:
     pad_every: int = 0
     pad_bytes: int = 4096
     camera: bool = True
+    ftp_server: str = "ardupilot"
+    ftp_sessions: int = 1
 
     def __post_init__(self) -> None:
         if self.file_url_form not in FILE_URL_FORMS:
             raise ValueError(f"file_url_form {self.file_url_form!r}: expected one of {', '.join(FILE_URL_FORMS)}")
+        if self.ftp_server not in ("ardupilot", "mavsdk"):
+            raise ValueError(f"ftp_server {self.ftp_server!r}: expected ardupilot or mavsdk")
+        if self.ftp_sessions < 1:
+            raise ValueError(f"CameraQuirks: ftp_sessions must be >= 1, got {self.ftp_sessions}")
         if self.index_base < 0 or self.count_failed_shots < 0 or self.pad_every < 0 or self.pad_bytes < 0:
             raise ValueError("CameraQuirks: index_base, count_failed_shots, pad_every and pad_bytes must be >= 0")
 

@@ -430,7 +430,8 @@ class SimulatedUav:
         self._link_drops: list[tuple[float, float]] = []
         self._ftp = FtpServer(self._served_files, quirk_eof_offset_zero=ftp_quirk_eof_offset_zero,
                               quirk_foreign_session_after_read=ftp_quirk_foreign_session_after_read,
-                              burst_packets=ftp_burst_packets, rng_seed=seed)
+                              burst_packets=ftp_burst_packets, rng_seed=seed,
+                              flavour=self.quirks.ftp_server, max_sessions=self.quirks.ftp_sessions)
 
         ap_rates = {"HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "SYSTEM_TIME": 1.0, "BATTERY_STATUS": 1.0,
                     "GLOBAL_POSITION_INT": telemetry_rate_hz, "GPS_RAW_INT": telemetry_rate_hz,
@@ -968,6 +969,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="image index whose CAMERA_IMAGE_CAPTURED is not broadcast (repeatable)")
     ap.add_argument("--ftp-quirk-eof-offset-zero", action="store_true")
     ap.add_argument("--ftp-quirk-foreign-session", action="store_true")
+    ap.add_argument("--ftp-server", choices=("ardupilot", "mavsdk"), default="ardupilot",
+                    help="the camera's FTP server: mavsdk = one session, bursts paced to ~0.11 MB/s")
+    ap.add_argument("--ftp-sessions", type=int, default=1, help="FTP sessions at once (ardupilot flavour)")
     ap.add_argument("--linger", type=float, default=None,
                     help="seconds to keep serving after disarm, then exit (default: until interrupted)")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -987,7 +991,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        stream_extended_sys_state=not args.no_extended_sys_state,
                        miss_capture_messages=args.miss_capture,
                        ftp_quirk_eof_offset_zero=args.ftp_quirk_eof_offset_zero,
-                       ftp_quirk_foreign_session_after_read=args.ftp_quirk_foreign_session, seed=args.seed)
+                       ftp_quirk_foreign_session_after_read=args.ftp_quirk_foreign_session, seed=args.seed,
+                       camera_quirks=CameraQuirks(ftp_server=args.ftp_server, ftp_sessions=args.ftp_sessions))
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
