@@ -576,15 +576,7 @@ class FtpClient:
                         f"{remote_path}: server opened {size} bytes, expected {expected_size}")
                 self.current_session = session
                 dl = self._start(remote_path, size, session, open_seq, part, sidecar)
-                probing = self._maybe_probe(dl)
-                if not probing:
-                    dl.use_burst = self.server.choose(self.read_mode)
-                t_rx = time.monotonic()
-                self._receive(dl, progress, cancel)
-                if not probing:
-                    self.server.record(dl.use_burst, dl.received_bytes, time.monotonic() - t_rx)
-                elif dl.probe == "burst":  # the burst finished the file before it was measured
-                    self.server.record(True, dl.ranges.total - dl.probe_total0, time.monotonic() - dl.probe_t0)
+                self._receive_measured(dl, progress, cancel)
             except BaseException as exc:
                 self.current_session = None
                 # One quick try only: the link may be what failed.
@@ -693,6 +685,19 @@ class FtpClient:
                 # Keep the read window full and start the next burst at once, not at the next tick:
                 # waiting here is what would make the client, not the link, set the pace.
                 self._refill(dl, monotonic())
+
+    def _receive_measured(self, dl: _Download, progress: Callable[[int, int], None] | None,
+                          cancel: threading.Event | None) -> None:
+        """`_receive` in the read mode `ServerProfile` chooses (or probing both), and note its rate."""
+        probing = self._maybe_probe(dl)
+        if not probing:
+            dl.use_burst = self.server.choose(self.read_mode)
+        t_rx = time.monotonic()
+        self._receive(dl, progress, cancel)
+        if not probing:
+            self.server.record(dl.use_burst, dl.received_bytes, time.monotonic() - t_rx)
+        elif dl.probe == "burst":  # the burst finished the file before it was measured
+            self.server.record(True, dl.ranges.total - dl.probe_total0, time.monotonic() - dl.probe_t0)
 
     def _maybe_probe(self, dl: _Download) -> bool:
         """``auto`` and the server not measured: read the first `_PROBE_BYTES` by ReadFile, then burst."""
