@@ -47,6 +47,8 @@ _NUMBERED = re.compile(r"^(.*?)(\d+)(\.[A-Za-z0-9]+)$")
 PHOTO_FOLDER_HINTS = ("dcim", "photo", "image", "media", "camera", "sd")
 """Folder names (any case, as a prefix or whole) searched below the storage root for a bare name."""
 HTTP_TRIES = 3
+HTTP_PARALLEL = 4
+"""Photos fetched at once from a camera's web server (with images.downloads above it)."""
 HTTP_TIMEOUT_S = 10.0
 HTTP_MAX_BYTES = 512 * 2**20
 """No photo is larger: a server that sends more is not sending a photo."""
@@ -221,6 +223,7 @@ class FtpPhotoSource:
         self._lock = threading.Lock()
         self._roots: dict[tuple[int, int], str] = {}
         self._naming: dict[tuple[int, int], CameraNaming] = {}
+        self._last_kind = ""
 
     def client_for(self, system_id: int, component: int):
         with self._lock:
@@ -240,9 +243,21 @@ class FtpPhotoSource:
     def available(self) -> bool:
         return bool(self.link.link_up)
 
+    @property
+    def concurrency(self) -> int:
+        """Photos worth fetching at once: 1 until an FTP pool has learnt its server's session limit
+        (then that limit, so that a one-session camera still gets its photos in order), a few for a
+        camera that gave http URLs."""
+        if self._last_kind == "http":
+            return HTTP_PARALLEL
+        with self._lock:
+            limits = [c.limit for c in self._clients.values() if getattr(c, "probed", False)]
+        return min(limits) if limits else 1
+
     def fetch(self, cap: CameraImageCaptured, dest: Path, cancel: threading.Event,
               progress: Callable[[int, int], None] | None = None) -> None:
         where = parse_file_url(cap.file_url, self.default_component)
+        self._last_kind = where.kind
         if where.kind == "http":
             http_download(where.path, dest, cancel)
             return
@@ -514,12 +529,16 @@ class PhotoRetriever:
 
     def _fetch_all(self, flight, rows: list[CaptureRow], total: int) -> None:
         """Fetch ``rows``, ``downloads`` at a time; stop between photos when asked to."""
-        step, flight_id = self.downloads, flight.id
-        for i in range(0, len(rows), step):
+        flight_id, i = flight.id, 0
+        while i < len(rows):
             if self._stop.is_set():
                 return
             self._maybe_fall_back(flight, len(rows) - i)
+            step = self.downloads
+            if flight_id not in self._fallback_flights:  # learnt by the source as it goes
+                step = max(1, min(step, getattr(self.source, "concurrency", step)))
             batch = rows[i:i + step]
+            i += len(batch)
             t0 = time.monotonic()
             if self._pool is None or len(batch) == 1:
                 sizes = [self._fetch(flight_id, row, total) for row in batch]
