@@ -25,6 +25,12 @@ download on a fast link); a download gives up only after
 to ``dest.part`` with a sidecar ``dest.part.json`` of the received ranges, saved about twice a
 second after an fsync of the data, so a download cut by a crash or restart resumes where it
 stopped. Only a file whose length and CRC32 match the server's is renamed to ``dest``.
+
+Slow servers: a server may pace its bursts (MAVSDK's camera server: one 239-byte packet every few
+ms, ~0.11 MB/s) while answering each ReadFile at once; ``read_mode="auto"`` measures both on the
+first file large enough (`FtpClient._maybe_probe`) and keeps the faster, and `FtpSessionPool`
+downloads several files at once on servers that give several sessions (the limit is probed).
+Sources for what each server does: drivers/sim/ftp_server.py.
 """
 
 from __future__ import annotations
