@@ -741,7 +741,7 @@ class FtpClient:
             self._probe_step(dl, now)
         if dl.need_restart:
             dl.need_restart = False
-            self._terminate(dl.session, attempts=2)
+            self._terminate(dl.session, attempts=self.retries + 1)  # a session left open is a slot lost
             dl.need_reopen, dl.reopen_why = True, "stopping the burst"
         if dl.need_reopen:
             self._reopen(dl, cancel)
