@@ -25,6 +25,12 @@ download on a fast link); a download gives up only after
 to ``dest.part`` with a sidecar ``dest.part.json`` of the received ranges, saved about twice a
 second after an fsync of the data, so a download cut by a crash or restart resumes where it
 stopped. Only a file whose length and CRC32 match the server's is renamed to ``dest``.
+
+Slow servers: a server may pace its bursts (MAVSDK's camera server: one 239-byte packet every few
+ms, ~0.11 MB/s) while answering each ReadFile at once; ``read_mode="auto"`` measures both on the
+first file large enough (`FtpClient._maybe_probe`) and keeps the faster, and `FtpSessionPool`
+downloads several files at once on servers that give several sessions (the limit is probed).
+Sources for what each server does: drivers/sim/ftp_server.py.
 """
 
 from __future__ import annotations
@@ -90,6 +96,11 @@ class FtpNakError(FtpError):
 
 class FtpFileNotFoundError(FtpNakError):
     """The remote path does not exist (NAK FileNotFound, or FailErrno with ENOENT)."""
+
+
+class FtpNoSessionError(FtpNakError):
+    """OpenFileRO refused for want of a free session (NoSessionsAvailable, or Fail from a server with
+    one file open at a time) where resetting the server's sessions is not ours to do."""
 
 
 class FtpSizeMismatchError(FtpError):
@@ -263,6 +274,80 @@ class _Download:
     reopens: int = 0
     beyond_eof: int = 0
     need_reopen: bool = False
+    use_burst: bool = True
+    """BurstReadFile for the tail (else pipelined ReadFile only): `ServerProfile.choose`."""
+    plan_end: int = -1
+    """Plan requests only below this offset (-1: the whole file): the read probe's span."""
+    probe: str = ""
+    """``auto``'s measurement in progress: "read" (the first bytes by reads), "burst", or none."""
+    probe_t0: float = 0.0
+    probe_total0: int = 0
+    need_restart: bool = False
+    reopen_why: str = "server lost session"
+    """Stop a burst the slower way: close the session (MAVSDK's server streams on regardless of
+    other requests) and reopen it."""
+
+
+READ_MODES = ("burst", "read", "auto")
+"""How a download asks for data: ``burst`` (BurstReadFile for the tail, ReadFile for holes),
+``read`` (only pipelined ReadFile, ``read_window`` in flight), ``auto`` (measure both on the
+server's first files and keep the faster: a server that paces its burst, as MAVSDK's camera server
+does, answers pipelined reads many times faster; ArduPilot-like servers stream bursts fastest)."""
+
+_MIN_SAMPLE_BYTES = 32 * MAX_DATA
+"""A download shorter than this says too little about a mode's rate to count."""
+_PROBE_BYTES = 128 * MAX_DATA
+"""``auto`` on a server not measured yet: the first this many bytes of a file by pipelined reads,
+then a burst for at least `_PROBE_BURST_S`; the faster reads the rest of the file and the next ones."""
+_PROBE_BURST_S = 0.25
+
+
+class ServerProfile:
+    """What is learnt about one FTP server, shared by the clients that talk to it at once
+    (`FtpSessionPool`): the next request seq (one space for all, so that no two requests in flight
+    share a seq and a reply cannot be taken by the wrong client), whether it knows BurstReadFile,
+    and each read mode's measured rate."""
+
+    def __init__(self) -> None:
+        self.seq = 0
+        self._lock = threading.Lock()
+        self.burst_supported = True
+        self.rates: dict[str, float] = {}
+        """mode -> bytes/s of the last download long enough to measure it."""
+
+    def take_seq(self) -> int:
+        with self._lock:
+            seq = self.seq
+            self.seq = (seq + 1) & 0xFFFF
+            return seq
+
+    def jump_seq(self, n: int) -> None:
+        with self._lock:
+            self.seq = (self.seq + n) & 0xFFFF
+
+    def choose(self, mode: str) -> bool:
+        """True to burst. ``auto``: burst until measured, then reads until measured, then the faster."""
+        if mode == "read" or not self.burst_supported:
+            return False
+        if mode == "burst":
+            return True
+        rates = self.rates
+        if "burst" not in rates or "read" not in rates:
+            return False  # every server answers reads at once; some pace their bursts
+        return rates["burst"] >= rates["read"]
+
+    @property
+    def measured(self) -> bool:
+        return "burst" in self.rates and "read" in self.rates
+
+    def record(self, burst: bool, received: int, seconds: float) -> None:
+        if received < _MIN_SAMPLE_BYTES or seconds <= 0:
+            return
+        mode = "burst" if burst else "read"
+        first = mode not in self.rates
+        self.rates[mode] = received / seconds
+        if first:
+            log.info("FTP server: %s reads %.2f MB/s", mode, received / seconds / 1e6)
 
 
 class FtpClient:
@@ -273,14 +358,26 @@ class FtpClient:
     ``retries``: re-sends of a stand-alone command (list, size, CRC) before `FtpTimeoutError`.
     ``burst_size``: data bytes per burst/read packet (239, the most a packet holds, is the fastest).
     ``stall_timeout_s``: inside a download, how long without any progress before giving up.
-    ``read_window``: ReadFile requests in flight at once when filling holes.
+    ``read_window``: ReadFile requests in flight at once when filling holes (and in ``read`` mode).
+    ``read_mode``: one of `READ_MODES`. ``server``: the `ServerProfile` shared with other clients of
+    the same server (a `FtpSessionPool`); a client alone gets its own.
+    ``reset_on_busy``: on NoSessionsAvailable, reset the server's sessions and open again (ours, left
+    open by a crash); a pool member must not, the other sessions are its siblings' downloads.
     """
 
     def __init__(self, send: Callable[[bytes], None], *, timeout_s: float = 0.3, retries: int = 8,
                  burst_size: int = MAX_DATA, stall_timeout_s: float = 15.0, read_window: int = 32,
-                 persist_interval_s: float = 0.5) -> None:
+                 persist_interval_s: float = 0.5, read_mode: str = "burst",
+                 server: ServerProfile | None = None) -> None:
         if not 1 <= burst_size <= MAX_DATA:
             raise ValueError(f"burst_size must be in 1..{MAX_DATA}, got {burst_size}")
+        if read_mode not in READ_MODES:
+            raise ValueError(f"read_mode {read_mode!r}: expected one of {', '.join(READ_MODES)}")
+        self.read_mode = read_mode
+        self.server = server or ServerProfile()
+        self.reset_on_busy = True
+        self.current_session: int | None = None
+        """The session of the download running now (a pool routes data packets by it)."""
         if timeout_s <= 0 or stall_timeout_s <= 0:
             raise ValueError("timeout_s and stall_timeout_s must be > 0")
         self._send = send
@@ -293,12 +390,9 @@ class FtpClient:
         self._rx: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._active = False
-        self._seq = 0
         self._session_hint = 0
         self._srtt: float | None = None
         """Smoothed round trip (s) of reads and commands, learnt across downloads."""
-        self._burst_supported = True
-        """False once the server NAKed BurstReadFile as unknown: then everything is ReadFile."""
 
     # -- transport ------------------------------------------------------------------------------
 
@@ -327,9 +421,11 @@ class FtpClient:
             pass
 
     def _next_seq(self) -> int:
-        seq = self._seq
-        self._seq = (seq + 1) & 0xFFFF
-        return seq
+        return self.server.take_seq()
+
+    @property
+    def _burst_supported(self) -> bool:
+        return self.server.burst_supported
 
     def _transact(self, opcode: Opcode, *, session: int = 0, size: int | None = None, offset: int = 0,
                   data: bytes = b"", patient: bool = False, attempts: int | None = None,
@@ -434,7 +530,7 @@ class FtpClient:
             self._session_hint = (self._session_hint + 1) & 0xFF
             # Jump our seq (and so the new session's seq floor) past packets still in flight from
             # the last file's burst, which may carry the same session id on some servers.
-            self._seq = (self._seq + 0x1000) & 0xFFFF
+            self.server.jump_seq(0x1000)
             reply = self._transact(Opcode.OPEN_FILE_RO, session=self._session_hint, data=raw_path,
                                    patient=patient, cancel=cancel)
             if reply.opcode == Opcode.ACK:
@@ -442,6 +538,9 @@ class FtpClient:
                     raise ProtocolError(f"OpenFileRO ACK for {path!r} carries {len(reply.data)} bytes, expected 4")
                 return reply.session, _U32.unpack_from(reply.data)[0], reply.seq
             error = reply.nak_error
+            if error in (NakError.NO_SESSIONS_AVAILABLE, NakError.FAIL) and not self.reset_on_busy:
+                raise FtpNoSessionError(f"FTP open of {path!r} refused: {_nak_name(error)}",
+                                        opcode=reply.req_opcode, error=int(error or 0))
             if error in (NakError.NO_SESSIONS_AVAILABLE, NakError.FAIL) and attempt < 2:
                 log.info("FTP open of %s refused (%s); resetting sessions", path, _nak_name(error))
                 self._reset_sessions(patient=patient)
@@ -481,14 +580,17 @@ class FtpClient:
                 if expected_size is not None and size != expected_size:
                     raise FtpSizeMismatchError(
                         f"{remote_path}: server opened {size} bytes, expected {expected_size}")
+                self.current_session = session
                 dl = self._start(remote_path, size, session, open_seq, part, sidecar)
-                self._receive(dl, progress, cancel)
+                self._receive_measured(dl, progress, cancel)
             except BaseException as exc:
+                self.current_session = None
                 # One quick try only: the link may be what failed.
                 self._terminate(dl.session if dl else session, attempts=1)
                 self._abandon(dl, part, sidecar, discard=isinstance(exc, FtpSizeMismatchError))
                 raise
             self._terminate(dl.session, attempts=self.retries + 1)
+            self.current_session = None
             try:
                 crc = self._verify(dl)
                 os.fsync(dl.fd)
@@ -590,6 +692,42 @@ class FtpClient:
                 # waiting here is what would make the client, not the link, set the pace.
                 self._refill(dl, monotonic())
 
+    def _receive_measured(self, dl: _Download, progress: Callable[[int, int], None] | None,
+                          cancel: threading.Event | None) -> None:
+        """`_receive` in the read mode `ServerProfile` chooses (or probing both), and note its rate."""
+        probing = self._maybe_probe(dl)
+        if not probing:
+            dl.use_burst = self.server.choose(self.read_mode)
+        t_rx = time.monotonic()
+        self._receive(dl, progress, cancel)
+        if not probing:
+            self.server.record(dl.use_burst, dl.received_bytes, time.monotonic() - t_rx)
+        elif dl.probe == "burst":  # the burst finished the file before it was measured
+            self.server.record(True, dl.ranges.total - dl.probe_total0, time.monotonic() - dl.probe_t0)
+
+    def _maybe_probe(self, dl: _Download) -> bool:
+        """``auto`` and the server not measured: read the first `_PROBE_BYTES` by ReadFile, then burst."""
+        if (self.read_mode != "auto" or self.server.measured or not self._burst_supported
+                or dl.size - dl.ranges.total < 4 * _PROBE_BYTES or dl.ranges.total):
+            return False
+        dl.use_burst, dl.plan_end, dl.probe = False, _PROBE_BYTES, "read"
+        dl.probe_t0 = time.monotonic()
+        return True
+
+    def _probe_step(self, dl: _Download, now: float) -> None:
+        """Move the probe on: reads done -> burst; burst measured -> keep it or go back to reads."""
+        if dl.probe == "read" and dl.ranges.covers(0, dl.plan_end):
+            self.server.record(False, dl.plan_end, now - dl.probe_t0)
+            dl.probe, dl.plan_end, dl.use_burst = "burst", -1, True
+            dl.probe_t0, dl.probe_total0 = now, dl.ranges.total
+        elif dl.probe == "burst" and dl.burst_got_data and now - dl.probe_t0 >= max(_PROBE_BURST_S, 8 * (self._srtt or 0)):
+            self.server.record(True, max(_MIN_SAMPLE_BYTES, dl.ranges.total - dl.probe_total0), now - dl.probe_t0)
+            dl.probe = ""
+            if not self.server.choose("auto"):
+                log.info("FTP %s: bursts are slower than pipelined reads here; reading", dl.remote_path)
+                dl.use_burst = False
+                dl.need_restart = dl.burst_active
+
     def _every_tick(self, dl: _Download, timers: _LoopTimers, now: float,
                     progress: Callable[[int, int], None] | None, cancel: threading.Event | None) -> None:
         """Cancellation, stall, reopening, re-sends, the resume file and the progress callback."""
@@ -599,6 +737,12 @@ class FtpClient:
         if now - dl.last_progress > self.stall_timeout_s:
             raise FtpTimeoutError(
                 f"{dl.remote_path}: no data for {self.stall_timeout_s:.0f} s at {ranges.total} of {size} bytes")
+        if dl.probe:
+            self._probe_step(dl, now)
+        if dl.need_restart:
+            dl.need_restart = False
+            self._terminate(dl.session, attempts=self.retries + 1)  # a session left open is a slot lost
+            dl.need_reopen, dl.reopen_why = True, "stopping the burst"
         if dl.need_reopen:
             self._reopen(dl, cancel)
             now = time.monotonic()
@@ -614,6 +758,7 @@ class FtpClient:
         """`p` and up to 63 more queued packets (the hot path: one struct call, a few comparisons, one
         pwrite per packet, with everything it touches in locals)."""
         size, ranges, reads, fd = dl.size, dl.ranges, dl.reads, dl.fd
+        server = self.server
         get_nowait = self._rx.get_nowait
         unpack = HEADER.unpack_from
         pwrite = os.pwrite
@@ -627,9 +772,9 @@ class FtpClient:
                 if session == dl.session and ((seq - dl.seq_floor) & 0xFFFF) < 0x8000:
                     if (seq - dl.seq_floor) & 0xFFFF > 0x4000:
                         dl.seq_floor = (seq - 0x2000) & 0xFFFF
-                    if ((seq + 16 - self._seq) & 0xFFFF) < 0x8000:
+                    if ((seq + 16 - server.seq) & 0xFFFF) < 0x8000:
                         # Keep our next seq ahead of the server's: see _transact.
-                        self._seq = (seq + 16) & 0xFFFF
+                        server.seq = (seq + 16) & 0xFFFF
                     if op == ACK and (req == BURST or req == READ):
                         end = offset + n
                         if end > size:
@@ -689,12 +834,14 @@ class FtpClient:
     def _plan(self, dl: _Download, now: float) -> None:
         """Holes inside the file are filled with ReadFile requests (a burst would re-send all that
         follows them); a missing tail of more than a few packets gets a burst."""
-        gaps = dl.ranges.gaps(0, dl.size)
+        if dl.probe == "read":
+            self._probe_step(dl, now)
+        gaps = dl.ranges.gaps(0, dl.size if dl.plan_end < 0 else dl.plan_end)
         if not gaps:
             return
         chunk = self.burst_size
         tail_start, tail_end = gaps[-1]
-        if self._burst_supported and tail_end == dl.size and tail_end - tail_start > 2 * chunk:
+        if dl.use_burst and self._burst_supported and tail_end == dl.size and tail_end - tail_start > 2 * chunk:
             interior = gaps[:-1]
         else:
             interior, tail_start = gaps, -1
@@ -771,7 +918,8 @@ class FtpClient:
             return
         if req == Opcode.BURST_READ_FILE and error == NakError.UNKNOWN_COMMAND:
             log.warning("FTP server does not support BurstReadFile; reading packet by packet")
-            self._burst_supported = False
+            self.server.burst_supported = False
+            dl.use_burst = False
             return
         if error in (NakError.INVALID_SESSION, NakError.FILE_NOT_FOUND):
             # ArduPilot answers a read on a closed session with FileNotFound: reopen, and let the
@@ -781,7 +929,8 @@ class FtpClient:
         _raise_nak(FtpPayload.unpack(p), Opcode(req).name, dl.remote_path)
 
     def _reopen(self, dl: _Download, cancel: threading.Event | None) -> None:
-        log.info("FTP %s: server lost session %d; reopening", dl.remote_path, dl.session)
+        log.info("FTP %s: %s %d; reopening", dl.remote_path, dl.reopen_why, dl.session)
+        dl.reopen_why = "server lost session"
         session, size, open_seq = self._open_ro(dl.remote_path, patient=True, cancel=cancel)
         dl.reopens += 1
         dl.need_reopen = False
@@ -789,11 +938,142 @@ class FtpClient:
             self._terminate(session, attempts=1)
             raise FtpSizeMismatchError(f"{dl.remote_path}: reopened with {size} bytes, was {dl.size}")
         dl.session, dl.seq_floor = session, open_seq
+        self.current_session = session
         dl.reads.clear()
         dl.read_seqs.clear()
         dl.pending.clear()
         dl.burst_active = False
         dl.last_progress = time.monotonic()
+
+
+# -- several sessions at once ------------------------------------------------------------------------
+
+
+class FtpSessionPool:
+    """Up to ``sessions`` `FtpClient`s on one server, one session each, so that several files
+    download at once: on a server that paces each session (or each burst) the rates add up, and
+    everywhere the per-file round trips (open, CRC, terminate) overlap the other files' data.
+
+    The server's limit is learnt before the first parallel download (`probe`): the file is opened
+    by one member after another until the server refuses (NoSessionsAvailable, or Fail from a
+    one-file server such as older ArduPilot) or answers with a session id already in use (MAVSDK's
+    server has one session and gives id 0 to every open, closing the previous file). All sessions
+    are closed again; ``limit`` is what worked. A refusal later (another client took a slot) lowers
+    the limit to the sessions in use. With a limit of 1 the pool is one client, as before, and
+    resets a busy server's sessions as a lone client does. Data packets are routed to the member
+    whose session they carry; command replies go to every member busy with an operation (each takes
+    only the seqs it sent: `ServerProfile` keeps one seq space). Same interface as `FtpClient`.
+    """
+
+    def __init__(self, send: Callable[[bytes], None], *, sessions: int = 4, **client_kw) -> None:
+        if sessions < 1:
+            raise ValueError(f"sessions must be >= 1, got {sessions}")
+        self.server = ServerProfile()
+        self.members = [FtpClient(send, server=self.server, **client_kw) for _ in range(sessions)]
+        self.limit = sessions
+        self.probed = sessions == 1
+        self.peak_in_use = 0
+        self._free = list(self.members)
+        self._in_use = 0
+        self._cond = threading.Condition()
+
+    def on_payload(self, payload: bytes | bytearray | Sequence[int]) -> None:
+        p = payload if type(payload) is bytes else bytes(payload)
+        if len(p) >= HEADER_LEN and p[5] in (Opcode.BURST_READ_FILE, Opcode.READ_FILE):
+            sid = p[2]
+            for m in self.members:
+                if m.current_session == sid:
+                    m.on_payload(p)
+                    return
+        for m in self.members:
+            m.on_payload(p)
+
+    @contextmanager
+    def _member(self) -> Iterator[FtpClient]:
+        with self._cond:
+            while not self._free or self._in_use >= self.limit:
+                self._cond.wait()
+            m = self._free.pop(0)
+            self._in_use += 1
+            self.peak_in_use = max(self.peak_in_use, self._in_use)
+        try:
+            yield m
+        finally:
+            with self._cond:
+                self._free.insert(0, m)
+                self._in_use -= 1
+                self._cond.notify_all()
+
+    def probe(self, remote_path: str) -> int:
+        """Learn how many sessions the server gives at once by opening ``remote_path`` that often."""
+        with self._cond:
+            if self.probed:
+                return self.limit
+            while self._in_use:
+                self._cond.wait()
+            found = _probe_sessions(self.members, remote_path)
+            if not found:
+                return self.limit  # the file could not be opened at all: ask again with the next one
+            self.probed = True
+            self.limit = found
+            for m in self.members:
+                m.reset_on_busy = self.limit == 1
+            log.info("FTP server gives %d session(s) at once; downloading %d file(s) in parallel",
+                     self.limit, self.limit)
+            self._cond.notify_all()
+            return self.limit
+
+    def download(self, remote_path: str, dest: Path, **kw) -> DownloadResult:
+        if not self.probed:
+            self.probe(remote_path)
+        while True:
+            with self._member() as m:
+                try:
+                    return m.download(remote_path, dest, **kw)
+                except FtpNoSessionError:
+                    with self._cond:
+                        self.limit = max(1, self._in_use - 1)
+                        log.warning("FTP server refused a session; %d file(s) at once from now on", self.limit)
+                        if self.limit == 1:
+                            for other in self.members:
+                                other.reset_on_busy = True
+
+    def list_directory(self, path: str) -> list[FtpEntry]:
+        with self._member() as m:
+            return m.list_directory(path)
+
+    def file_size(self, path: str) -> int:
+        with self._member() as m:
+            return m.file_size(path)
+
+    def crc32(self, path: str) -> int:
+        with self._member() as m:
+            return m.crc32(path)
+
+
+def _probe_sessions(members: list[FtpClient], remote_path: str) -> int:
+    """Open ``remote_path`` with one member after another (none busy); close them all; how many at
+    once the server allowed. A lost reply or a missing file ends the probe at what worked."""
+    opened: list[tuple[FtpClient, int]] = []
+    try:
+        with members[0]._operation():
+            members[0]._reset_sessions()
+        for m in members:
+            m.reset_on_busy = False
+            try:
+                with m._operation():
+                    session, _size, _ = m._open_ro(remote_path, patient=False)
+            except FtpError as exc:
+                log.debug("FTP session probe: open %d refused: %s", len(opened) + 1, exc)
+                break
+            if any(s == session for _, s in opened):
+                break  # the server reused a session id: it closed the earlier one (one session)
+            opened.append((m, session))
+    finally:
+        for m, session in opened:
+            with m._operation():
+                m._terminate(session, attempts=2)
+    return len(opened)
 
 
 # -- helpers ---------------------------------------------------------------------------------------

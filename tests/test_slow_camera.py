@@ -1,0 +1,226 @@
+"""Photos from a slow camera: the simulated server throttled like MAVSDK's camera server (one session,
+whole-file bursts of 239-byte packets paced by its burst thread), and the client's answers to it:
+pipelined reads chosen by measurement, and several sessions where a server gives them. Real UDP on
+127.0.0.1 through the harness of test_mavlink_ftp. Speeds are printed as bench figures, never
+asserted: the assertions are about behaviour (which requests were used, how many sessions at once)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from slopemap.drivers.mavlink.ftp_client import FtpSessionPool
+from slopemap.drivers.mavlink.ftp_protocol import Opcode
+from slopemap.drivers.sim.ftp_server import FtpServer
+
+from test_mavlink_ftp import Link, links, photo  # noqa: F401  (links is a fixture)
+
+PHOTO = 40_000
+
+
+def _files(n: int, size: int = PHOTO) -> dict[str, bytes]:
+    return {f"/DCIM/IMG_{i:04d}.JPG": photo(size, 100 + i) for i in range(n)}
+
+
+def test_mavsdk_flavour_has_one_session_displaced_by_the_next_open():
+    server = FtpServer(_files(2), flavour="mavsdk", burst_interval_s=0.0)
+    from slopemap.drivers.mavlink.ftp_protocol import FtpPayload, encode_path, request
+    a = FtpPayload.unpack(list(server.handle(request(1, Opcode.OPEN_FILE_RO, data=encode_path("/DCIM/IMG_0000.JPG"))))[0])
+    b = FtpPayload.unpack(list(server.handle(request(3, Opcode.OPEN_FILE_RO, data=encode_path("/DCIM/IMG_0001.JPG"))))[0])
+    assert a.opcode == b.opcode == Opcode.ACK and a.session == b.session == 0
+    assert server.stats.displaced_sessions == 1 and server.stats.max_open_sessions == 1
+    burst = [FtpPayload.unpack(p) for p in server.handle(request(5, Opcode.BURST_READ_FILE, session=0, size=239))]
+    assert all(p.opcode == Opcode.ACK for p in burst)  # no EOF NAK: burst_complete on the last packet
+    assert burst[-1].burst_complete and not any(p.burst_complete for p in burst[:-1])
+    assert sum(len(p.data) for p in burst) == PHOTO
+
+
+def test_burst_from_a_mavsdk_paced_server_is_slow_and_auto_switches_to_reads(links, tmp_path):
+    files = _files(3, size=200_000)
+    server = FtpServer(files, flavour="mavsdk")
+    burst = links(server, read_mode="burst").client.download("/DCIM/IMG_0000.JPG", tmp_path / "burst.jpg")
+    assert (tmp_path / "burst.jpg").read_bytes() == files["/DCIM/IMG_0000.JPG"] and burst.gap_reads == 0
+    link = links(FtpServer(files, flavour="mavsdk"), read_mode="auto")
+    results = []
+    for path, data in files.items():
+        dest = tmp_path / path.rsplit("/", 1)[1]
+        results.append(link.client.download(path, dest))
+        assert dest.read_bytes() == data
+    probe, *rest = results
+    print(f"\nMAVSDK-paced server, 200 KB photos: burst {burst.mb_per_s:.3f} MB/s; auto: first (probing) "
+          f"{probe.mb_per_s:.3f} MB/s, then " + ", ".join(f"{r.mb_per_s:.3f}" for r in rest) + " MB/s")
+    # The first file: reads, a burst long enough to measure, the session closed to stop it, reads.
+    assert probe.bursts == 1 and probe.reopens == 1 and probe.gap_reads >= 128
+    rates = link.client.server.rates
+    assert rates["read"] > rates["burst"]  # the paced burst loses to reads answered at once
+    assert all(r.bursts == 0 and r.reopens == 0 for r in rest)
+
+
+def test_auto_keeps_bursting_where_bursts_are_fastest(links, tmp_path):
+    files = _files(2, size=400_000)
+    link = links(FtpServer(files), read_mode="auto")  # ArduPilot-like: bursts as fast as the pump goes
+    for path, data in files.items():
+        dest = tmp_path / path.rsplit("/", 1)[1]
+        link.client.download(path, dest)
+        assert dest.read_bytes() == data
+    rates = link.client.server.rates
+    print(f"\nunpaced server: reads {rates['read'] / 1e6:.2f} MB/s, burst {rates['burst'] / 1e6:.2f} MB/s")
+    assert set(rates) == {"burst", "read"}
+
+
+def test_pool_uses_several_sessions_where_the_server_gives_them(tmp_path):
+    files = _files(8)
+    server = FtpServer(files, max_sessions=3, burst_interval_s=0.0005)
+    with _PoolLink(server, sessions=4) as pool:
+        _download_all(pool, files, tmp_path)
+        assert pool.limit == 3
+        assert pool.peak_in_use == 3 and server.stats.max_open_sessions == 3
+        assert server.stats.displaced_sessions == 0
+
+
+def test_pool_against_a_one_session_mavsdk_server_downloads_one_at_a_time(tmp_path):
+    files = _files(4)
+    server = FtpServer(files, flavour="mavsdk", burst_interval_s=0.0)
+    with _PoolLink(server, sessions=4) as pool:
+        _download_all(pool, files, tmp_path)
+        assert pool.limit == 1 and pool.peak_in_use == 1
+        # Only the probe's second open displaced a session; no download lost its file to another.
+        assert server.stats.displaced_sessions == 1
+
+
+def _download_all(pool: FtpSessionPool, files: dict[str, bytes], tmp_path) -> None:
+    errors: list[BaseException] = []
+
+    def one(path: str) -> None:
+        try:
+            pool.download(path, tmp_path / path.rsplit("/", 1)[1])
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=one, args=(p,)) for p in files]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors, errors
+    for path, data in files.items():
+        assert (tmp_path / path.rsplit("/", 1)[1]).read_bytes() == data
+
+
+class _PoolLink:
+    """A `Link` whose client is swapped for a pool fed by the same reader thread."""
+
+    def __init__(self, server: FtpServer, **pool_kw) -> None:
+        self.link = Link(server, make_client=lambda send: FtpSessionPool(send, stall_timeout_s=8.0, **pool_kw))
+        self.pool = self.link.client
+
+    def __enter__(self) -> FtpSessionPool:
+        return self.pool
+
+    def __exit__(self, *exc) -> None:
+        self.link.close()
+
+
+
+# -- the retriever: several photos at once, and the card when the link is too slow ------------------
+
+
+def _capture(i: int, url: str | None = None):
+    from slopemap.drivers.mavlink.telemetry import CameraImageCaptured
+    return CameraImageCaptured(1, 100, 1000 * i, int(time.time() * 1e6), 0, 35.0, 139.0, 40.0, 20.0,
+                               (1.0, 0.0, 0.0, 0.0), i, 1, url or f"/DCIM/IMG_{i:04d}.JPG")
+
+
+class _PoolSource:
+    """A photo source on a real FTP session pool (the daemon's FtpPhotoSource needs a MAVLink link)."""
+
+    def __init__(self, pool: FtpSessionPool, slow_s: float = 0.0) -> None:
+        self.pool, self.slow_s, self.calls = pool, slow_s, 0
+
+    available = True
+
+    def fetch(self, cap, dest, cancel, progress=None) -> None:
+        self.calls += 1
+        self.pool.download(cap.file_url, dest)
+
+
+def _retriever_run(tmp_path, source, n: int, **kw):
+    from slopemap.daemon.lifecycle import EventBus, FlightState, ImagesComplete
+    from slopemap.daemon.photos import PhotoRetriever
+    from slopemap.daemon.store import Store
+
+    store = Store(tmp_path / "slopemap.db")
+    store.upsert_flight(id="F1", system_id=1, start_ns=time.time_ns(), state=FlightState.LANDED,
+                        end_ns=time.time_ns())
+    for i in range(n):
+        store.add_capture("F1", _capture(i))
+    events, complete = [], threading.Event()
+    bus = EventBus([lambda e: (events.append(e), isinstance(e, ImagesComplete) and complete.set())])
+    retriever = PhotoRetriever(store, tmp_path / "flights", source, bus=bus, on_images_complete=lambda f: None,
+                               max_attempts=2, retry_backoff_s=0.05, **kw)
+    retriever.start()
+    try:
+        assert complete.wait(60), events[-5:]
+    finally:
+        retriever.stop()
+        store.close()
+    return events, retriever
+
+
+def test_retriever_downloads_photos_in_parallel_on_several_sessions(tmp_path):
+    from slopemap.daemon.lifecycle import ImagesComplete, PhotoDownloaded
+    files = _files(6)
+    server = FtpServer(files, max_sessions=3, burst_interval_s=0.0005)
+    with _PoolLink(server, sessions=3) as pool:
+        events, _ = _retriever_run(tmp_path, _PoolSource(pool), 6, downloads=3)
+    assert server.stats.max_open_sessions == 3 and pool.peak_in_use == 3
+    got = [e for e in events if isinstance(e, PhotoDownloaded)]
+    assert sorted(e.image_index for e in got) == list(range(6))
+    assert [e.done for e in got] == list(range(1, 7))  # one photo.downloaded each, counts in order
+    assert [(e.photos, e.failed) for e in events if isinstance(e, ImagesComplete)] == [(6, 0)]
+    photos = tmp_path / "flights" / "F1" / "photos"
+    for i, (path, data) in enumerate(files.items()):
+        assert (photos / f"{i:04d}_{path.rsplit('/', 1)[1]}").read_bytes() == data
+
+
+def test_slow_link_after_landing_takes_the_photos_from_the_card(tmp_path, caplog):
+    import logging
+
+    from slopemap.daemon.photos import DirectoryPhotoSource
+    files = _files(8, size=60_000)
+    card = tmp_path / "card"
+    card.mkdir()
+    for path, data in files.items():
+        (card / path.rsplit("/", 1)[1]).write_bytes(data)
+    server = FtpServer(files, flavour="mavsdk")  # ~0.11 MB/s by burst
+    with _PoolLink(server, sessions=1, read_mode="burst") as pool, caplog.at_level(logging.WARNING):
+        source = _PoolSource(pool)
+        events, retriever = _retriever_run(tmp_path, source, 8, fallback=DirectoryPhotoSource(card),
+                                           slow_link_fallback_s=1.0)
+    assert source.calls == 1  # the first photo measured the link; ~4 s for the rest is over 1 s
+    assert "F1" in retriever._fallback_flights
+    assert any("images.slow_link_fallback_s" in r.getMessage() for r in caplog.records)
+    photos = tmp_path / "flights" / "F1" / "photos"
+    for i, (path, data) in enumerate(files.items()):
+        assert (photos / f"{i:04d}_{path.rsplit('/', 1)[1]}").read_bytes() == data
+
+
+# -- through the daemon -----------------------------------------------------------------------------
+
+
+def test_daemon_gets_every_photo_from_a_mavsdk_camera_reading_not_bursting(tmp_path):
+    """The simulated UAV's camera serves FTP like MAVSDK's; the daemon (images.ftp_read_mode = auto,
+    4 downloads and sessions by default) learns one session and that reads beat the paced burst."""
+    from slopemap.drivers.sim.faults import CameraQuirks
+
+    from test_camera_quirks import flight_rows, fly_quirky_camera, trouble
+    mission, uav, daemon = fly_quirky_camera(tmp_path, CameraQuirks(ftp_server="mavsdk"), n=6)
+    _, caps = flight_rows(tmp_path)
+    assert [s for _, s, _, _ in caps] == ["done"] * 6, caps
+    for c in mission.captures:
+        [local] = [p for _, _, p, _ in caps if p.endswith(c.name)]
+        assert open(local, "rb").read() == c.data
+    stats = uav._ftp.stats
+    assert stats.max_open_sessions == 1
+    assert stats.by_opcode.get(Opcode.READ_FILE, 0) > stats.by_opcode.get(Opcode.BURST_READ_FILE, 0)
+    assert trouble(daemon.log()) == []
