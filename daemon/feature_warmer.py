@@ -8,6 +8,13 @@ feature cache, ``flights/<id>/features/``; the pipeline later loads them from th
 keyed by the photo's bytes and the preset's settings, so nothing here can make the map wrong: a photo
 the worker missed, or described with other settings, is simply described again by the pipeline.
 
+With ``pipeline.inflight`` the child is the in-flight SfM worker instead (`python -m
+slopemap.pipeline.inflight FLIGHT_DIR PRESET`): it is told the flight's camera and marker metadata
+first (what the record will carry, so its camera prior is the pipeline's), then each photo with its
+capture message and the machine's latest still attitude; it matches and maps as the photos arrive and
+its ``{"preview": ...}`` lines become `FlightPreview` events. The pipeline resumes its model only when
+its settings and camera prior agree, so here too nothing can make the map wrong.
+
 One child per flight, started at its first photo (with the photos already on disk, for a daemon
 restarted mid-flight). When the flight's processing starts the child is
 stopped (the pipeline, with every core, describes whatever is left); a child that dies is reported once
@@ -22,22 +29,55 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from .jobs import spawn_low_priority
-from .lifecycle import Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, PhotoDownloaded
+from .lifecycle import (Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightPreview,
+                        PhotoDownloaded)
 
 log = logging.getLogger(__name__)
 
 
-def worker_command(cache_dir: Path, preset: str) -> list[str]:
+def worker_command(cache_dir: Path, preset: str, inflight: bool = False) -> list[str]:
+    """The features-only worker (the flight's cache folder), or the in-flight SfM worker (its folder)."""
+    if inflight:
+        return [sys.executable, "-m", "slopemap.pipeline.inflight", str(cache_dir.parent), preset]
     return [sys.executable, "-m", "slopemap.pipeline.features", str(cache_dir), preset]
 
 
+def inflight_metadata(calibration: Path | None, marker_layout: Path | None, camera_json: str) -> dict:
+    """The record's "camera" and "machine" metadata as the daemon will write them (`UavService`):
+    the in-flight worker derives its camera prior and marker layout from these. A file it cannot read
+    is left out here; the record then lacks it too, or has it and the pipeline's key check decides."""
+    def text(p: Path | None) -> str | None:
+        try:
+            return p.read_text() if p is not None else None
+        except OSError:
+            return None
+
+    return {"camera": {"information": camera_json or None, "calibration": text(calibration)},
+            "machine": {"marker_layout_toml": text(marker_layout)}}
+
+
+def capture_lookup(store) -> Callable[[str, Path], dict | None]:
+    """`capture_of` for the warmer from the daemon's store: the capture message of a downloaded photo."""
+    def capture_of(flight_id: str, path: Path) -> dict | None:
+        for row in store.captures(flight_id):
+            if row.capture is not None and row.local_path and Path(row.local_path) == Path(path):
+                return {**row.capture.to_json_dict(), "file": Path(path).name}
+        return None
+
+    return capture_of
+
+
 class _Worker:
-    def __init__(self, flight_id: str, proc: subprocess.Popen):
+    def __init__(self, flight_id: str, proc: subprocess.Popen, bus: EventBus | None = None):
         self.flight_id = flight_id
         self.proc = proc
+        self.bus = bus
+        self.attitude: dict | None = None
+        self.previews = 0
         self.sent = 0
         self.described = 0
         self.failed = 0
@@ -51,6 +91,13 @@ class _Worker:
                 msg = json.loads(line)
             except ValueError:
                 continue
+            if not isinstance(msg, dict):
+                continue
+            if isinstance(msg.get("preview"), dict):
+                self.previews += 1
+                if self.bus is not None:
+                    self.bus.publish(FlightPreview(flight=self.flight_id, preview=msg["preview"]))
+                continue
             if "error" in msg:
                 self.failed += 1
                 log.warning("features of %s: %s", msg.get("photo"), msg["error"])
@@ -62,10 +109,20 @@ class _Worker:
 class FeatureWarmer:
     """A bus listener: every `PhotoDownloaded` photo is handed to its flight's worker."""
 
-    def __init__(self, flights_dir: Path, preset: str, *, bus: EventBus):
+    def __init__(self, flights_dir: Path, preset: str, *, bus: EventBus, inflight: bool = False,
+                 context_of: Callable[[str], dict] | None = None,
+                 capture_of: Callable[[str, Path], dict | None] | None = None,
+                 attitude: Callable[[], dict | None] | None = None,
+                 preview_every: int = 8, preview_min_period_s: float = 10.0):
+        """`inflight`: run the in-flight SfM worker; then `context_of(flight)` gives the record's
+        camera/machine metadata (`inflight_metadata`), `capture_of(flight, photo path)` each photo's
+        capture message, `attitude()` the machine's latest still attitude (roll/pitch/yaw) or None."""
         self.flights_dir = flights_dir
         self.preset = preset
         self.bus = bus
+        self.inflight = inflight
+        self.context_of, self.capture_of, self.attitude = context_of, capture_of, attitude
+        self.preview_every, self.preview_min_period_s = preview_every, preview_min_period_s
         self._lock = threading.Lock()
         self._workers: dict[str, _Worker] = {}
         self._closed: set[str] = set()  # flights handed over to the pipeline, or whose worker died
@@ -90,22 +147,43 @@ class FeatureWarmer:
                 self._report_dead(w)
                 return
             try:
-                w.proc.stdin.write("".join(f"{p}\n" for p in todo))
+                w.proc.stdin.write(self._lines(w, flight_id, todo))
                 w.proc.stdin.flush()
                 w.sent += len(todo)
             except (BrokenPipeError, OSError):
                 self._report_dead(w)
 
+    def _lines(self, w: _Worker, flight_id: str, photos: list[Path]) -> str:
+        """Photo paths (features-only), or JSON photo lines with captures and attitude (in-flight)."""
+        if not self.inflight:
+            return "".join(f"{p}\n" for p in photos)
+        out = []
+        att = self.attitude() if self.attitude is not None else None
+        if att is not None and att != w.attitude:
+            w.attitude = att
+            out.append(json.dumps({"attitude": {k: float(att[k]) for k in ("roll_deg", "pitch_deg", "yaw_deg")}}))
+        for p in photos:
+            cap = self.capture_of(flight_id, p) if self.capture_of is not None else None
+            out.append(json.dumps({"photo": str(p), "capture": cap or {}}))
+        return "".join(line + "\n" for line in out)
+
+    def _context_line(self, flight_id: str) -> str:
+        meta = self.context_of(flight_id) if self.context_of is not None else {}
+        return json.dumps({"context": {"flight": flight_id, "metadata": meta, "preview_every": self.preview_every,
+                                       "preview_min_period_s": self.preview_min_period_s}}) + "\n"
+
     def _start(self, flight_id: str) -> _Worker | None:
         cache = self.flights_dir / flight_id / "features"
         try:
-            proc = spawn_low_priority(worker_command(cache, self.preset), stdin=subprocess.PIPE,
+            proc = spawn_low_priority(worker_command(cache, self.preset, self.inflight), stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            if self.inflight:
+                proc.stdin.write(self._context_line(flight_id))
         except (OSError, subprocess.SubprocessError) as e:
             self._closed.add(flight_id)
             self.bus.publish(FeaturesUnavailable(flight=flight_id, reason=str(e)))
             return None
-        w = _Worker(flight_id, proc)
+        w = _Worker(flight_id, proc, self.bus)
         self._workers[flight_id] = w
         log.info("describing the photos of flight %s as they arrive (pid %d)", flight_id, proc.pid)
         return w

@@ -34,7 +34,7 @@ from slopemap.drivers.imu.serial_reader import SerialImuReader, sample_times
 from ..core import schemas
 from .config import Config
 from .datalock import DataDirLock, DataDirLocked
-from .feature_warmer import FeatureWarmer
+from .feature_warmer import FeatureWarmer, capture_lookup, inflight_metadata
 from .jobs import PipelineJobs, summarise
 from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightGroundOnly,
                         FlightNoPhotos, FlightRecorded, FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace,
@@ -236,10 +236,21 @@ class Service:
         self.bus.add_listener(EventRecorder(r, self.ch_events))
         return r
 
+    def _still_attitude(self) -> dict | None:
+        """The machine's latest attitude while it stands still (the in-flight preview's slope)."""
+        att = self.attitude
+        return att.to_json_dict() if att is not None and att.stationary and not att.warming_up else None
+
     def _open_uav(self, rec_dir: Path) -> None:
         cfg = self.cfg
         if cfg.pipeline.enabled and cfg.pipeline.prepare_features:
-            self.warmer = FeatureWarmer(cfg.storage.data_dir / "flights", cfg.pipeline.preset, bus=self.bus)
+            pc = cfg.pipeline
+            self.warmer = FeatureWarmer(
+                cfg.storage.data_dir / "flights", pc.preset, bus=self.bus, inflight=pc.inflight,
+                context_of=lambda fid: inflight_metadata(cfg.images.camera_calibration, cfg.machine.marker_layout,
+                                                         getattr(self.store.flight(fid), "camera_json", "")),
+                capture_of=capture_lookup(self.store), attitude=self._still_attitude,
+                preview_every=pc.preview_every, preview_min_period_s=pc.preview_min_period_s)
         try:
             self.uav = UavService(cfg, self.recorder, self.store, bus=self.bus, recordings_dir=rec_dir)
             self.uav.link.open()

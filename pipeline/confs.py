@@ -62,6 +62,22 @@ _BASE: dict[str, Any] = {
         "min_registered_images": 3,
         "min_registered_fraction": 0.5,
     },
+    "inflight": {
+        # The daemon's in-flight worker (`pipeline/inflight.py`) and the pipeline resuming its model.
+        # Grow the model every this many new photos: each growth reloads the database and runs local
+        # BA over the new photos; fewer growths cost less CPU, more keep the preview fresh and leave
+        # fewer photos to register after the landing.
+        "map_every": 6,
+        # The first model needs a pair with enough inliers and a third view; fewer photos rarely start one.
+        "min_photos_to_map": 6,
+        # Threads of the worker's matcher and mapper: it runs at nice 10 beside the recorder, never
+        # more than the two cores of the edge computer.
+        "num_threads": 2,
+        # After the landing, start from the in-flight model (same key) instead of the batch path.
+        "resume": True,
+        # An in-flight model with fewer registered photos is not worth resuming: batch is as fast.
+        "min_registered_to_resume": 6,
+    },
     "camera": {
         # Model used when intrinsics are estimated; OPENCV when a calibration gives k1,k2,p1,p2.
         "model": "OPENCV",
@@ -89,7 +105,9 @@ _BASE: dict[str, Any] = {
         "min_marker_stretch": 0.005,
     },
     "markers": {
-        "detect_max_image_size": 0,     # 0: detect on full-size photos (sub-pixel corners)
+        # Long side markers are searched on; the corners are then refined on the full-size photo
+        # (cornerSubPix). 0: search at full size. The quad search grows with the pixels.
+        "detect_max_image_size": 0,
         "min_views": 2,
         "preferred_views": 3,
         "max_reproj_px": 2.0,

@@ -9,6 +9,9 @@ coordinates and COLMAP at +0.5, hence the half-pixel shift below.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,29 +62,103 @@ def _detector(dictionary: str):
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
 
 
-def detect_markers(images_dir: Path, names: list[str], layout: MarkerLayout) -> MarkerDetections:
+def detect_photo(path: Path, layout: MarkerLayout, max_size: int = 0, detector=None
+                 ) -> tuple[dict[int, np.ndarray], dict[int, int]] | None:
+    """({marker id → (4, 2) corners, COLMAP convention}, {unknown id → 1}) of one photo; None: unreadable.
+
+    `max_size` > 0 and a larger photo: the markers are found on a copy resized to that long side
+    (the quad search dominates the time and grows with the pixels), then each corner is refined with
+    `cv2.cornerSubPix` on the full-size photo, the same refinement OpenCV applies at full size."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        return None
+    det = detector or _detector(layout.dictionary)
+    scale = max_size / max(img.shape) if max_size and max(img.shape) > max_size else 1.0
+    if scale < 1.0:
+        small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        corners, ids, _ = det.detectMarkers(small)
+        corners = [_refine_full_size(img, c, scale) for c in corners] if ids is not None else corners
+    else:
+        corners, ids, _ = det.detectMarkers(img)
+    return _wanted(corners, ids, set(layout.ids))
+
+
+def _refine_full_size(img: np.ndarray, corners: np.ndarray, scale: float) -> np.ndarray:
+    # Corners of a resized copy, in full-size pixels: (x + 0.5) / s - 0.5 (pixel centres at integers).
+    pts = ((np.asarray(corners, np.float32).reshape(-1, 2) + 0.5) / scale - 0.5).astype(np.float32)
+    win = max(5, int(round(2.0 / scale)))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.01)
+    cv2.cornerSubPix(img, pts.reshape(-1, 1, 2), (win, win), (-1, -1), crit)
+    return pts.reshape(1, 4, 2)
+
+
+def _wanted(corners, ids, wanted: set[int]) -> tuple[dict[int, np.ndarray], dict[int, int]]:
+    found: dict[int, np.ndarray | None] = {}
+    unknown: dict[int, int] = {}
+    if ids is not None:
+        for c, i in zip(corners, ids.reshape(-1)):
+            i = int(i)
+            if i not in wanted:
+                unknown[i] = 1
+                continue
+            if i in found:  # the same id twice in one photo: ambiguous, keep neither
+                found[i] = None
+                continue
+            found[i] = np.asarray(c, float).reshape(4, 2) + 0.5
+    return {k: v for k, v in found.items() if v is not None}, unknown
+
+
+class MarkerCache:
+    """``root/<settings key>/<photo sha1>.json``: one photo's detections, like `features.FeatureCache`
+    keyed by the photo's bytes and everything that decides them (dictionary, ids, detection size),
+    written to a temporary name and renamed, so the daemon's in-flight worker and the pipeline share it."""
+
+    VERSION = 1
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def key(self, layout: MarkerLayout, max_size: int) -> str:
+        doc = {"dictionary": layout.dictionary, "ids": sorted(layout.ids), "max_size": int(max_size),
+               "version": self.VERSION, "opencv": cv2.__version__}
+        return hashlib.sha1(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
+
+    def detect(self, path: Path, layout: MarkerLayout, max_size: int = 0, detector=None):
+        """`detect_photo`, from the cache when this photo was searched with these settings."""
+        from .features import file_digest
+
+        entry = self.root / self.key(layout, max_size) / f"{file_digest(path)}.json"
+        try:
+            d = json.loads(entry.read_text())
+            return ({int(k): np.asarray(v, float).reshape(4, 2) for k, v in d["found"].items()},
+                    {int(k): 1 for k in d["unknown"]})
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # missing or damaged: search again
+        res = detect_photo(path, layout, max_size, detector)
+        if res is not None:
+            entry.parent.mkdir(parents=True, exist_ok=True)
+            tmp = entry.with_name(f".{entry.stem}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"found": {str(k): v.tolist() for k, v in res[0].items()},
+                                       "unknown": sorted(res[1])}))
+            os.replace(tmp, entry)
+        return res
+
+
+def detect_markers(images_dir: Path, names: list[str], layout: MarkerLayout, *, max_size: int = 0,
+                   cache: MarkerCache | None = None) -> MarkerDetections:
     det = _detector(layout.dictionary)
-    wanted = set(layout.ids)
     out: dict[str, dict[int, np.ndarray]] = {}
     unknown: dict[int, int] = {}
     t0 = time.perf_counter()
     for name in names:
-        img = cv2.imread(str(Path(images_dir) / name), cv2.IMREAD_GRAYSCALE)
-        if img is None:
+        path = Path(images_dir) / name
+        res = cache.detect(path, layout, max_size, det) if cache is not None else detect_photo(path, layout,
+                                                                                                 max_size, det)
+        if res is None:
             continue
-        corners, ids, _ = det.detectMarkers(img)
-        found: dict[int, np.ndarray] = {}
-        if ids is not None:
-            for c, i in zip(corners, ids.reshape(-1)):
-                i = int(i)
-                if i not in wanted:
-                    unknown[i] = unknown.get(i, 0) + 1
-                    continue
-                if i in found:  # the same id twice in one photo: ambiguous, keep neither
-                    found[i] = None  # type: ignore[assignment]
-                    continue
-                found[i] = np.asarray(c, float).reshape(4, 2) + 0.5
-        out[name] = {k: v for k, v in found.items() if v is not None}
+        out[name] = res[0]
+        for i in res[1]:
+            unknown[i] = unknown.get(i, 0) + 1
     return MarkerDetections(out, unknown, len(names), time.perf_counter() - t0)
 
 
@@ -215,17 +292,20 @@ class MarkersResult:
 
 
 def run(conf: dict, rec, layout: MarkerLayout, images_dir: Path, workdir: Path, stages: StageRunner,
-        model_stamp: str) -> MarkersResult:
+        model_stamp: str, cache_dir: Path | None = None) -> MarkersResult:
     """Detect the layout's markers in the registered photos of `rec` (in {O}) and triangulate their corners.
 
     Both steps are cached under ``workdir/markers``, keyed by the model they ran on (`model_stamp`), the
-    layout and the markers conf."""
+    layout and the markers conf. `cache_dir`: the flight's per-photo `MarkerCache` (the daemon's
+    in-flight worker fills it)."""
     mk = conf["markers"]
     mdir = Path(workdir) / "markers"
     names = [rec.image(i).name for i in rec.reg_image_ids()]
     key = {"model": model_stamp, "layout": layout.to_json_dict(), "markers": mk}
     with stages.timed("markers", "detecting"):
-        det = stages.run("markers.detect", lambda: detect_markers(images_dir, names, layout), key=key,
+        det = stages.run("markers.detect", lambda: detect_markers(
+            images_dir, names, layout, max_size=int(mk["detect_max_image_size"]),
+            cache=MarkerCache(cache_dir) if cache_dir is not None else None), key=key,
                          cache=Cached(mdir / "detections.json", MarkerDetections.to_json_dict,
                                       MarkerDetections.from_json_dict))
         tri = stages.run("markers.triangulate",

@@ -18,7 +18,8 @@ Output folder::
     DIR/dem.tif, DIR/slope.tif (+ .json)  rasters, GeoTIFF when georeferenced
     DIR/dem.npz                           the DEM for `slopemap measure`
     DIR/map.png, DIR/slope.png, DIR/traversability.png
-    DIR/features/                         the flight's feature cache (the daemon fills it during the flight)
+    DIR/features/, DIR/markers/           the flight's feature and marker caches (the daemon fills them in flight)
+    DIR/inflight/                         the in-flight SfM state (`inflight_sfm`), resumed when it fits
     DIR/work/                             cached stage outputs and their records (SfM, marker detections)
 """
 
@@ -77,13 +78,14 @@ def _run_stages(conf: dict, flight: FlightInput, out: Path, stages: StageRunner,
                 ) -> dict[str, bytes]:
     """The stages in order, each result added to `report` as soon as it exists; the pictures made."""
     # The daemon fills out/features while the UAV is still flying (pipeline/features.py).
-    sfm = reconstruct.run(conf, flight, out / "work", stages, feature_cache=out / "features")
+    sfm = reconstruct.run(conf, flight, out / "work", stages, feature_cache=out / "features",
+                          inflight_dir=out / "inflight")
     report.add_sfm(sfm, flight.skipped_images)
     rec = sfm.load()
     mk = None
     if flight.layout is not None:
         mk = markers.run(conf, rec, flight.layout, flight.images_dir, out / "work", stages,
-                         stages.stamp("sfm.mapping"))
+                         stages.stamp("sfm.mapping"), cache_dir=out / "markers")
         report.add_markers(mk)
     climb = flight.climb_limit_deg if flight.climb_limit_deg is not None else conf["terrain"]["climb_limit_deg"]
     cor = _correct(conf, flight, rec, mk, out, stages, report, sfm.camera, climb)

@@ -30,6 +30,7 @@ from ..core.rotations import quaternion_to_matrix
 from .errors import ReconstructionError
 from .focal import FocalPolicy, focal_policy
 from .features import FeatureCache, extract_all, write_database
+from .inflight_sfm import InflightDb, Resume, find_resume, state_key
 from .source import FlightInput
 from .stages import Cached, Progress, StageRunner
 
@@ -68,6 +69,8 @@ class SfmResult:
     unregistered: list = field(default_factory=list)
     features: dict = field(default_factory=dict)
     """Where the features came from: photos, from_cache, extracted, keypoints_mean."""
+    inflight: dict = field(default_factory=dict)
+    """Whether the in-flight model was resumed: used, reason, registered_in_flight, added_after_landing..."""
 
     def to_json_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -246,15 +249,28 @@ def make_pairs(flight: FlightInput, path: Path, conf: dict) -> dict:
     return {"method": method, "pairs": len(pairs)}
 
 
-def match(db: Path, pairs_path: Path, conf: dict) -> dict:
+def matching_options(conf: dict, num_threads: int = -1):
+    """(matching, two-view verification) options of the `matching` conf, shared by the batch and in-flight paths."""
     mo = pycolmap.FeatureMatchingOptions()
     mo.use_gpu = False
+    mo.num_threads = int(num_threads)
     mo.max_num_matches = int(conf["matching"]["max_num_matches"])
     mo.sift.max_ratio = float(conf["matching"]["max_ratio"])
     vo = pycolmap.TwoViewGeometryOptions()
     vo.min_num_inliers = int(conf["matching"]["min_num_inliers"])
+    return mo, vo
+
+
+def match_listed(db: Path, pairs_path: Path, conf: dict, num_threads: int = -1) -> None:
+    """Match the pairs listed in `pairs_path` (one call: COLMAP batches them over its threads)."""
+    mo, vo = matching_options(conf, num_threads)
     po = pycolmap.ImportedPairingOptions()
     po.match_list_path = str(pairs_path)
+    pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=vo,
+                               device=pycolmap.Device.cpu)
+
+
+def match(db: Path, pairs_path: Path, conf: dict) -> dict:
     database = pycolmap.Database.open(db)
     try:
         # Matching again on the same features (a changed matching conf) starts from no matches.
@@ -262,8 +278,7 @@ def match(db: Path, pairs_path: Path, conf: dict) -> dict:
         database.clear_two_view_geometries()
     finally:
         database.close()
-    pycolmap.match_image_pairs(db, matching_options=mo, pairing_options=po, verification_options=vo,
-                               device=pycolmap.Device.cpu)
+    match_listed(db, pairs_path, conf)
     return {"pairs_matched": True}
 
 
@@ -274,21 +289,17 @@ def flight_focal_policy(flight: FlightInput, conf: dict) -> FocalPolicy:
     return focal_policy(flight.camera.source, flight.camera.known, flight.layout is not None, heights, conf)
 
 
-def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress):
+def mapper_options(conf: dict, refine_focal: bool, num_threads: int | None = None):
+    """COLMAP's incremental mapper options of the `mapper` conf (batch and in-flight alike)."""
     mc = conf["mapper"]
-    out = sfm_dir / "mapper"
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.min_num_matches = int(mc["min_num_matches"])
-    opts.num_threads = int(mc["num_threads"])
+    opts.num_threads = int(mc["num_threads"] if num_threads is None else num_threads)
     opts.random_seed = int(mc["random_seed"])
     opts.multiple_models = True
     opts.max_num_models = 5
     opts.extract_colors = True
-    refine = not flight_focal_policy(flight, conf).fixed
-    opts.ba_refine_focal_length = refine
+    opts.ba_refine_focal_length = refine_focal
     opts.ba_refine_principal_point = bool(mc["ba_refine_principal_point"])
     opts.ba_refine_extra_params = bool(mc["ba_refine_extra_params"])
     opts.ba_global_max_num_iterations = int(mc["ba_global_max_num_iterations"])
@@ -298,10 +309,23 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     opts.ba_local_max_refinements = int(mc["ba_local_max_refinements"])
     opts.ba_global_max_refinements = int(mc["ba_global_max_refinements"])
     opts.mapper.init_min_num_inliers = int(mc["init_min_num_inliers"])
-    opts.mapper.abs_pose_refine_focal_length = refine
+    opts.mapper.abs_pose_refine_focal_length = refine_focal
+    return opts
+
+
+def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
+               input_model: Path | None = None):
+    """The best model COLMAP grows from the database; `input_model`: continue that model (the in-flight
+    one) instead of starting from a pair."""
+    out = sfm_dir / "mapper"
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    opts = mapper_options(conf, not flight_focal_policy(flight, conf).fixed)
     n_images = len(flight.images)
     count = MappingCount(n_images, say)
     recs = pycolmap.incremental_mapping(db, flight.images_dir, out, options=opts,
+                                        input_path=str(input_model) if input_model is not None else "",
                                         initial_image_pair_callback=count.new_model, next_image_callback=count.next_image)
     if not recs:
         raise ReconstructionError(
@@ -341,9 +365,10 @@ class MappingCount:
         self.say("mapping", shown / self.n, f"{shown}/{self.n} photos in the model{which}")
 
 
-def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress) -> ModelSummary:
+def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
+                input_model: Path | None = None) -> ModelSummary:
     """Map the photos, check that enough registered, and write the best model to ``sfm/model``."""
-    rec = map_images(db, flight, sfm_dir, conf, say)
+    rec = map_images(db, flight, sfm_dir, conf, say, input_model)
     n = len(flight.images)
     min_reg = _min_registered(conf)
     reg = rec.num_reg_images()
@@ -387,43 +412,112 @@ def _file_cache(record: Path, needs: Path) -> Cached[dict]:
     return Cached(record, dict, lambda d: d if needs.exists() else None)
 
 
+# -- resuming the in-flight model ---------------------------------------------------------------------
+
+def find_inflight(conf: dict, flight: FlightInput, inflight_dir: Path | None) -> Resume | str:
+    """The in-flight state this run may start from, or why not (then the batch path runs)."""
+    if inflight_dir is None or not conf["inflight"]["resume"]:
+        return "not asked for (no in-flight folder, or inflight.resume is false)"
+    key = state_key(conf, flight.camera, flight_focal_policy(flight, conf).fixed)
+    return find_resume(inflight_dir, key, [im.name for im in flight.images], flight.camera,
+                       int(conf["inflight"]["min_registered_to_resume"]))
+
+
+def extract_resumed(flight: FlightInput, db: Path, conf: dict, cache: FeatureCache, say: Progress,
+                    resume: Resume) -> dict:
+    """`extract`, starting from a copy of the in-flight database: only the photos it lacks are added
+    (their ids follow the in-flight ones, which the in-flight model refers to)."""
+    resume.db.copy_to(db)
+    have = set(resume.in_db)
+    missing = [im.name for im in flight.images if im.name not in have]
+    feats, hits = extract_all([flight.images_dir / n for n in missing], conf["features"], cache,
+                              workers=int(conf["features"]["num_threads"])) if missing else ({}, 0)
+    InflightDb(db, flight.images_dir, flight.camera).add(missing, feats)
+    _write_pose_priors(db, flight)
+    say("features", 1.0, f"{len(have)} photos from the in-flight database, {len(missing)} added")
+    return {"photos": len(flight.images), "from_cache": hits, "extracted": len(missing) - hits,
+            "from_inflight": len(have),
+            "keypoints_mean": round(sum(len(f) for f in feats.values()) / max(1, len(feats)), 1) if feats else None}
+
+
+def match_resumed(db: Path, pairs_path: Path, conf: dict, flight: FlightInput) -> dict:
+    """`match` on the resumed database: the batch path's pairs exactly — those matched in flight are
+    kept, those outside the list dropped, the rest matched now in one call."""
+    idb = InflightDb(db, flight.images_dir, flight.camera)
+    wanted = {tuple(sorted(line.split())) for line in pairs_path.read_text().splitlines() if line.strip()}
+    verified, raw = idb.pairs()
+    extra = (verified | raw) - wanted
+    idb.drop(extra)
+    n = idb.match(sorted(wanted), conf, int(conf["mapper"]["num_threads"]))
+    return {"pairs_matched": True, "matched_in_flight": len(verified & wanted), "matched_after_landing": n,
+            "dropped_not_in_list": len(extra)}
+
+
+def _sfm_stages(conf, flight, sfm_dir, stages, cache, resume) -> tuple[dict, dict, dict, ModelSummary]:
+    db, pairs_path = sfm_dir / "database.db", sfm_dir / "pairs.txt"
+    images = [im.name for im in flight.images]
+    used = isinstance(resume, Resume)
+    origin = {"key": resume.state["key"], "in_db": list(resume.in_db), "registered": list(resume.registered)} \
+        if used else None
+    feats = stages.run("sfm.features", (lambda: extract_resumed(flight, db, conf, cache, stages.say, resume)) if used
+                       else (lambda: extract(flight, db, conf, cache, stages.say)),
+                       key={"features": conf["features"], "camera": conf["camera"],
+                            "cam": flight.camera.to_json_dict(), "images": images, "inflight": origin},
+                       cache=_file_cache(sfm_dir / "features.json", db))
+    pairs = stages.run("sfm.pairs", lambda: make_pairs(flight, pairs_path, conf),
+                       key={"pairs": conf["pairs"], "images": images},
+                       cache=_file_cache(sfm_dir / "pairs.json", pairs_path))
+    if pairs["pairs"] == 0:
+        raise ReconstructionError("no image pairs to match (photos' footprints do not overlap)",
+                                  code="too_few_images")
+    matching = stages.run("sfm.matching", (lambda: match_resumed(db, pairs_path, conf, flight)) if used
+                          else (lambda: match(db, pairs_path, conf)),
+                          key={"features": stages.stamp("sfm.features"), "pairs": stages.stamp("sfm.pairs"),
+                               "matching": conf["matching"]},
+                          cache=_file_cache(sfm_dir / "matching.json", db))
+    model = stages.run("sfm.mapping", lambda: build_model(db, flight, sfm_dir, conf, stages.say,
+                                                          resume.model if used else None),
+                       key={"matching": stages.stamp("sfm.matching"), "mapper": conf["mapper"],
+                            "camera": conf["camera"], "cam": flight.camera.to_json_dict(),
+                            "focal": flight_focal_policy(flight, conf).to_json_dict()},
+                       cache=_model_cache(sfm_dir))
+    return feats, pairs, matching, model
+
+
+def _inflight_report(resume: Resume | str, feats: dict, matching: dict, timings: dict) -> dict:
+    if not isinstance(resume, Resume):
+        return {"used": False, "reason": resume}
+    return {"used": True, "reason": "in-flight state matches this run's settings and camera prior",
+            "photos_in_flight_db": len(resume.in_db), "registered_in_flight": len(resume.registered),
+            "added_after_landing": feats.get("photos", 0) - feats.get("from_inflight", 0),
+            "pairs_matched_in_flight": matching.get("matched_in_flight"),
+            "pairs_matched_after_landing": matching.get("matched_after_landing"),
+            "seconds": round(sum(timings.values()), 2)}
+
+
 def run(conf: dict, flight: FlightInput, workdir: Path, stages: StageRunner,
-        feature_cache: Path | None = None) -> SfmResult:
+        feature_cache: Path | None = None, inflight_dir: Path | None = None) -> SfmResult:
     """SfM as four cached stages (features → pairs → matching → mapping) under ``workdir/sfm``.
 
     Raises `ReconstructionError` when too few photos register. `feature_cache`: the
-    `features.FeatureCache` folder to take (and leave) each photo's features in."""
+    `features.FeatureCache` folder to take (and leave) each photo's features in. `inflight_dir`: the
+    daemon's in-flight state (`inflight_sfm`); when its key is this run's, the stages start from its
+    database and model, and the set of matched pairs is still the batch path's."""
     sfm_dir = Path(workdir) / "sfm"
     sfm_dir.mkdir(parents=True, exist_ok=True)
     n = len(flight.images)
     if n < _min_registered(conf):
         raise ReconstructionError(f"{n} usable photo(s): SfM needs at least {_min_registered(conf)}",
                                   code="too_few_images", details={"images": n})
-    db, pairs_path = sfm_dir / "database.db", sfm_dir / "pairs.txt"
     cache = FeatureCache(feature_cache if feature_cache is not None else sfm_dir / "features")
-    images = [im.name for im in flight.images]
+    resume = find_inflight(conf, flight, inflight_dir)
+    if not isinstance(resume, Resume):
+        log.info("in-flight model not used: %s", resume)
     with stages.timed("sfm"):
-        feats = stages.run("sfm.features", lambda: extract(flight, db, conf, cache, stages.say),
-                           key={"features": conf["features"], "camera": conf["camera"],
-                                "cam": flight.camera.to_json_dict(), "images": images},
-                           cache=_file_cache(sfm_dir / "features.json", db))
-        pairs = stages.run("sfm.pairs", lambda: make_pairs(flight, pairs_path, conf),
-                           key={"pairs": conf["pairs"], "images": images},
-                           cache=_file_cache(sfm_dir / "pairs.json", pairs_path))
-        if pairs["pairs"] == 0:
-            raise ReconstructionError("no image pairs to match (photos' footprints do not overlap)",
-                                      code="too_few_images")
-        stages.run("sfm.matching", lambda: match(db, pairs_path, conf),
-                   key={"features": stages.stamp("sfm.features"), "pairs": stages.stamp("sfm.pairs"),
-                        "matching": conf["matching"]},
-                   cache=_file_cache(sfm_dir / "matching.json", db))
-        model = stages.run("sfm.mapping", lambda: build_model(db, flight, sfm_dir, conf, stages.say),
-                           key={"matching": stages.stamp("sfm.matching"), "mapper": conf["mapper"],
-                                "camera": conf["camera"], "cam": flight.camera.to_json_dict(),
-                                "focal": flight_focal_policy(flight, conf).to_json_dict()},
-                           cache=_model_cache(sfm_dir))
+        feats, pairs, matching, model = _sfm_stages(conf, flight, sfm_dir, stages, cache, resume)
     steps = ("features", "pairs", "matching", "mapping")
-    return SfmResult(sfm_dir / "model", db, model.registered, model.images, model.points, model.mean_reproj_px,
-                     model.mean_track_length, pairs["pairs"], pairs["method"], model.camera,
-                     {s: stages.timings_s[f"sfm.{s}"] for s in steps},
-                     [s for s in steps if f"sfm.{s}" in stages.skipped_stages], list(model.unregistered), feats)
+    timings = {s: stages.timings_s[f"sfm.{s}"] for s in steps}
+    return SfmResult(sfm_dir / "model", sfm_dir / "database.db", model.registered, model.images, model.points,
+                     model.mean_reproj_px, model.mean_track_length, pairs["pairs"], pairs["method"], model.camera,
+                     timings, [s for s in steps if f"sfm.{s}" in stages.skipped_stages], list(model.unregistered),
+                     feats, _inflight_report(resume, feats, matching, timings))
