@@ -1,0 +1,63 @@
+"""The daemon's feature warmer running the in-flight SfM worker (`pipeline.inflight` true).
+
+A real worker process is fed eight photos of the `tiny` flight through `FeatureWarmer.add`, as the
+retriever's `PhotoDownloaded` events would; its preview lines must come back as `FlightPreview`
+events on the bus, with the captures and attitude the warmer looked up sent along.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+
+from harness.timing import wait_for
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_path):
+    from slopemap.core import flight_record as fr
+    from slopemap.daemon.feature_warmer import FeatureWarmer, worker_command
+    from slopemap.daemon.lifecycle import EventBus, FlightPreview
+    from slopemap.pipeline.inflight import context_from_record
+
+    _, _, rec, _ = processed
+    photos = tmp_path / "flights" / "F1" / "photos"
+    photos.mkdir(parents=True)
+    captures: dict[Path, dict] = {}
+    for p in fr.photo_order(fr.read_flight_record(rec).photos)[:8]:
+        dest = photos / p.capture["file"]
+        dest.write_bytes(p.data)
+        captures[dest] = p.capture
+    previews: list[dict] = []
+    lock = threading.Lock()
+
+    def on(e):
+        if isinstance(e, FlightPreview):
+            with lock:
+                previews.append(e.preview)
+
+    meta = context_from_record(rec)["metadata"]
+    asked: list[str] = []
+    warmer = FeatureWarmer(tmp_path / "flights", "fast", bus=EventBus([on]), inflight=True,
+                           context_of=lambda fid: asked.append(fid) or meta,
+                           capture_of=lambda fid, path: captures.get(path),
+                           attitude=lambda: {"roll_deg": 2.0, "pitch_deg": -1.0, "yaw_deg": 30.0},
+                           preview_every=4, preview_min_period_s=0.0)
+    assert worker_command(photos.parent / "features", "fast", True)[2] == "slopemap.pipeline.inflight"
+    for path in captures:
+        warmer.add("F1", path)
+    try:
+        wait_for(lambda: any(p["registered"] >= 6 for p in previews), 400,
+                 "a preview with the first model from the in-flight worker")
+        wait_for(lambda: warmer.status().get("F1", {}).get("described", 0) == 8, 120, "all eight photos described")
+    finally:
+        summary = warmer.stop_flight("F1")
+    assert asked == ["F1"]
+    assert summary["photos_sent"] == 8 and summary["described"] == 8 and summary["failed"] == 0
+    last = max(previews, key=lambda p: p["registered"])
+    assert last["schema"] == "slopemap.preview/1" and last["flight"] == "F1" and last["photos_received"] >= 6
+    assert (tmp_path / "flights" / "F1" / "inflight" / "model" / "state.json").exists()
+    assert len(list((tmp_path / "flights" / "F1" / "features").glob("*/*.npz"))) == 8
