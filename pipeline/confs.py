@@ -106,8 +106,10 @@ _BASE: dict[str, Any] = {
     },
     "markers": {
         # Long side markers are searched on; the corners are then refined on the full-size photo
-        # (cornerSubPix). 0: search at full size. The quad search grows with the pixels.
-        "detect_max_image_size": 0,
+        # (cornerSubPix). 0: search at full size. On rendered 4000 × 3000 paper photos 2000 finds the
+        # same markers with corners within 0.005 px of the full-size search, 0.37 s instead of 0.51 s
+        # per photo with the decode (bench/markers.py); photos up to 2000 px are searched as they are.
+        "detect_max_image_size": 2000,
         "min_views": 2,
         "preferred_views": 3,
         "max_reproj_px": 2.0,

@@ -97,8 +97,8 @@ class Worker:
         self.described += 1
         self.emit({"photo": path.name, "features": len(feats), "cached": hit,
                    "seconds": round(time.perf_counter() - t0, 3)})
-        if name != path.name:  # the record names the photo by its file: anything else is not ours to map
-            return
+        if name != path.name or any(im.name == name for im in self.images):
+            return  # the record names the photo by its file; a photo sent twice (a restart) is mapped once
         if self.camera is None:
             self._start(path)
         if self.layout is not None:

@@ -111,14 +111,17 @@ class InflightDb:
             db.close()
 
     def pairs(self) -> tuple[set[tuple[str, str]], set[tuple[str, str]]]:
-        """(pairs with a two-view geometry, pairs with raw matches), as sorted name pairs."""
-        db = self._open()
+        """(pairs with a two-view geometry, pairs with raw matches), as sorted name pairs.
+
+        Only the pair ids are read (COLMAP's own tables, read-only): pycolmap's readers would load every
+        match array, once per new photo."""
+        by_id = {i: n for n, i in self.names().items()}
+        con = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True)
         try:
-            by_id = {im.image_id: im.name for im in db.read_all_images()}
-            verified = {_pair_names(pid, by_id) for pid in db.read_two_view_geometries()[0]}
-            raw = {_pair_names(pid, by_id) for pid in db.read_all_matches()[0]}
+            verified = {_pair_names(r[0], by_id) for r in con.execute("SELECT pair_id FROM two_view_geometries")}
+            raw = {_pair_names(r[0], by_id) for r in con.execute("SELECT pair_id FROM matches")}
         finally:
-            db.close()
+            con.close()
         return verified, raw
 
     def drop(self, pairs: set[tuple[str, str]]) -> None:

@@ -26,11 +26,7 @@ def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_p
     _, _, rec, _ = processed
     photos = tmp_path / "flights" / "F1" / "photos"
     photos.mkdir(parents=True)
-    captures: dict[Path, dict] = {}
-    for p in fr.photo_order(fr.read_flight_record(rec).photos)[:8]:
-        dest = photos / p.capture["file"]
-        dest.write_bytes(p.data)
-        captures[dest] = p.capture
+    captures = {photos / p.capture["file"]: p for p in fr.photo_order(fr.read_flight_record(rec).photos)[:8]}
     previews: list[dict] = []
     lock = threading.Lock()
 
@@ -43,11 +39,12 @@ def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_p
     asked: list[str] = []
     warmer = FeatureWarmer(tmp_path / "flights", "fast", bus=EventBus([on]), inflight=True,
                            context_of=lambda fid: asked.append(fid) or meta,
-                           capture_of=lambda fid, path: captures.get(path),
+                           capture_of=lambda fid, path: captures[path].capture,
                            attitude=lambda: {"roll_deg": 2.0, "pitch_deg": -1.0, "yaw_deg": 30.0},
                            preview_every=4, preview_min_period_s=0.0)
     assert worker_command(photos.parent / "features", "fast", True)[2] == "slopemap.pipeline.inflight"
-    for path in captures:
+    for path, photo in captures.items():  # each photo as the retriever finishes it
+        path.write_bytes(photo.data)
         warmer.add("F1", path)
     try:
         wait_for(lambda: any(p["registered"] >= 6 for p in previews), 400,
