@@ -105,11 +105,13 @@ _BASE: dict[str, Any] = {
         "min_marker_stretch": 0.005,
     },
     "markers": {
-        # Long side markers are searched on; the corners are then refined on the full-size photo
-        # (cornerSubPix). 0: search at full size. On rendered 4000 × 3000 paper photos 2000 finds the
-        # same markers with corners within 0.005 px of the full-size search, 0.37 s instead of 0.51 s
-        # per photo with the decode (bench/markers.py); photos up to 2000 px are searched as they are.
-        "detect_max_image_size": 2000,
+        # Long side markers are searched on, the corners then refined on the full-size photo
+        # (cornerSubPix). 0: search at full size. On rendered 4000 × 3000 paper photos 2000 found the
+        # same markers, corners within 0.005 px, 0.37 s instead of 0.51 s per photo with the decode
+        # (bench/markers.py); on the tiny photos a smaller search loses the smallest tags (152 corners
+        # of 188) at the same accuracy against the truth. Full size costs half a second a photo during
+        # the flight (the in-flight worker's marker cache), nothing after it: kept.
+        "detect_max_image_size": 0,
         "min_views": 2,
         "preferred_views": 3,
         "max_reproj_px": 2.0,

@@ -77,18 +77,24 @@ def detect_photo(path: Path, layout: MarkerLayout, max_size: int = 0, detector=N
     if scale < 1.0:
         small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         corners, ids, _ = det.detectMarkers(small)
-        corners = [_refine_full_size(img, c, scale) for c in corners] if ids is not None else corners
+        modules = det.getDictionary().markerSize + 2  # the tag's cells and its black border
+        corners = [_refine_full_size(img, c, scale, modules) for c in corners] if ids is not None else corners
     else:
         corners, ids, _ = det.detectMarkers(img)
     return _wanted(corners, ids, set(layout.ids))
 
 
-def _refine_full_size(img: np.ndarray, corners: np.ndarray, scale: float) -> np.ndarray:
-    # Corners of a resized copy, in full-size pixels: (x + 0.5) / s - 0.5 (pixel centres at integers).
+def _refine_full_size(img: np.ndarray, corners: np.ndarray, scale: float, modules: int) -> np.ndarray:
+    """Corners found on a copy resized by `scale`, refined on the full-size photo. The window follows
+    OpenCV's own rule (0.3 of a marker module, at most `_detector`'s 5 px): a larger one on a small
+    tag reaches its inner cells and pulls the corner off."""
+    # Corners of the resized copy in full-size pixels: (x + 0.5) / s - 0.5 (pixel centres at integers).
     pts = ((np.asarray(corners, np.float32).reshape(-1, 2) + 0.5) / scale - 0.5).astype(np.float32)
-    win = max(5, int(round(2.0 / scale)))
+    side = float(np.mean(np.linalg.norm(pts - np.roll(pts, 1, axis=0), axis=1)))
+    win = int(max(1, min(5, round(0.3 * side / modules))))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.01)
-    cv2.cornerSubPix(img, pts.reshape(-1, 1, 2), (win, win), (-1, -1), crit)
+    for w in (max(win, int(round(1.0 / scale)) + 1), win):  # first pull in from the coarse search's error
+        cv2.cornerSubPix(img, pts.reshape(-1, 1, 2), (w, w), (-1, -1), crit)
     return pts.reshape(1, 4, 2)
 
 
