@@ -435,9 +435,14 @@ def extract_resumed(flight: FlightInput, db: Path, conf: dict, cache: FeatureCac
     InflightDb(db, flight.images_dir, flight.camera).add(missing, feats)
     _write_pose_priors(db, flight)
     say("features", 1.0, f"{len(have)} photos from the in-flight database, {len(missing)} added")
-    return {"photos": len(flight.images), "from_cache": hits, "extracted": len(missing) - hits,
-            "from_inflight": len(have),
-            "keypoints_mean": round(sum(len(f) for f in feats.values()) / max(1, len(feats)), 1) if feats else None}
+    handle = pycolmap.Database.open(db)
+    try:
+        kps = [handle.num_keypoints_for_image(im.image_id) for im in handle.read_all_images()]
+    finally:
+        handle.close()
+    # The in-flight photos' features were described during the flight too: they count as from the cache.
+    return {"photos": len(flight.images), "from_cache": hits + len(have), "extracted": len(missing) - hits,
+            "from_inflight": len(have), "keypoints_mean": round(sum(kps) / max(1, len(kps)), 1)}
 
 
 def match_resumed(db: Path, pairs_path: Path, conf: dict, flight: FlightInput) -> dict:
