@@ -31,15 +31,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-def run_worker(record: Path, flight_dir: Path, camera: Path | None) -> dict:
+def run_worker(record: Path, flight_dir: Path, camera: Path | None, truth: Path) -> dict:
     """Feed the whole flight to the worker; its wall time, per-photo times and CPU seconds."""
     from slopemap.core import flight_record as fr
     from slopemap.pipeline.inflight import context_from_record
 
     photos = flight_dir / "photos"
     photos.mkdir(parents=True)
+    m = json.loads(truth.read_text())["machine"]  # the daemon sends the machine's still attitude
     lines = [json.dumps({"context": context_from_record(record, camera_file=str(camera) if camera else None,
-                                                        preview_every=8, preview_min_period_s=10.0)})]
+                                                        preview_every=8, preview_min_period_s=10.0)}),
+             json.dumps({"attitude": {k: m[k] for k in ("roll_deg", "pitch_deg", "yaw_deg")}})]
     for p in fr.photo_order(fr.read_flight_record(record).photos):
         (photos / p.capture["file"]).write_bytes(p.data)
         lines.append(json.dumps({"photo": str(photos / p.capture["file"]), "capture": p.capture}))
@@ -54,7 +56,7 @@ def run_worker(record: Path, flight_dir: Path, camera: Path | None) -> dict:
     msgs = [json.loads(line) for line in proc.stdout.splitlines() if line.strip()]
     previews = [m["preview"] for m in msgs if "preview" in m]
     state = json.loads((flight_dir / "inflight" / "state.json").read_text())
-    n = len(lines) - 1
+    n = len(lines) - 2
     return {"photos": n, "wall_s": round(wall, 1), "per_photo_s": round(wall / n, 2),
             "cpu_s": round(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime, 1),
             "registered": len(state["registered"]), "previews": len(previews),
@@ -103,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         camera = files.camera if args.calibrated else None
         print(f"scenario {args.scenario}, load average {os.getloadavg()}", flush=True)
         fl = work / "flight"
-        worker = run_worker(record, fl, camera)
+        worker = run_worker(record, fl, camera, files.truth)
         print(f"in-flight worker: {json.dumps(worker)}", flush=True)
         batch_dir = work / "batch"
         batch_dir.mkdir()
