@@ -193,3 +193,35 @@ def test_matching_skips_pairs_already_matched(tiny, tmp_path):
         assert handle.num_images() == 3 and handle.num_cameras() == 1 and handle.num_verified_image_pairs() == 3
     finally:
         handle.close()
+
+
+def test_worker_stopped_part_way_the_pipeline_adds_the_rest(inflight_run, processed, tiny, tmp_path):
+    """The daemon stops the worker when processing starts, often before it caught up: the pipeline adds
+    the photos the in-flight database lacks, matches only the missing pairs and registers the rest."""
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.evaluate import evaluate
+    from slopemap.pipeline.inflight import Worker, context_from_record
+    from slopemap.pipeline.process import process_record
+
+    fd, _ = inflight_run
+    site, d = tiny
+    _, batch_out, rec, _ = processed
+    out = tmp_path / "flight"
+    shutil.copytree(fd / "features", out / "features")  # described in flight already: only mapping here
+    (out / "photos").mkdir()
+    worker = Worker(out, get_conf("fast"), context_from_record(rec), emit=lambda msg: None)
+    for line in _photo_lines(rec, out / "photos")[:10]:
+        msg = json.loads(line)
+        worker.photo(Path(msg["photo"]), msg["capture"])
+    worker.finish()
+    assert len(json.loads((out / "inflight" / "state.json").read_text())["registered"]) >= 6
+    report = process_record(rec, out, "fast")
+    assert report.ok, report.failure
+    sfm = report.data["sfm"]
+    assert sfm["inflight"]["used"] is True and sfm["inflight"]["added_after_landing"] == 6, sfm["inflight"]
+    assert sfm["inflight"]["pairs_matched_after_landing"] > 0
+    assert sfm["registered"] == 16 and sfm["features"]["from_cache"] == 16
+    ev, ev_b = evaluate(out, d / "truth.json", write=False), evaluate(batch_out, d / "truth.json", write=False)
+    for g, gb in zip(ev["gauges"], ev_b["gauges"]):
+        assert abs(g["error_pct"] - gb["error_pct"]) < 0.5, (g, gb)
+    assert abs(ev["region_slope"]["estimated_deg"] - ev_b["region_slope"]["estimated_deg"]) < 0.15
