@@ -105,14 +105,17 @@ class Worker:
             res = self.mcache.detect(path, self.layout, int(self.conf["markers"]["detect_max_image_size"]),
                                      self.detector)
             self.markers[name] = res[0] if res else {}
-        self.db.add([name], {name: feats})
-        self.images.append(capture_image(name, self.received - 1, capture))
-        self._match_new()
-        self.since_map += 1
-        self.since_preview += 1
-        if self.since_map >= int(self.ic["map_every"]) and len(self.images) >= int(self.ic["min_photos_to_map"]):
-            self.grow()
-        self._maybe_preview()
+        try:
+            self.db.add([name], {name: feats})
+            self.images.append(capture_image(name, self.received - 1, capture))
+            self._match_new()
+            self.since_map += 1
+            self.since_preview += 1
+            if self.since_map >= int(self.ic["map_every"]) and len(self.images) >= int(self.ic["min_photos_to_map"]):
+                self.grow()
+            self._maybe_preview()
+        except Exception as e:  # noqa: BLE001 - the features are cached; the pipeline does the rest after landing
+            print(f"inflight: {path.name}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
 
     def _start(self, first: Path) -> None:
         """Camera prior and layout from the context's metadata, as `read_flight_record` builds them."""
