@@ -588,7 +588,7 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
     except fr.FlightRecordError as e:
         raise InputError(str(e), code=e.code) from e
     warnings: list[str] = []
-    records, skipped = _photos_from_record(rec.photos, images_dir, max_pixels)
+    records, skipped = _photos_from_record(rec.photos, images_dir, max_pixels, twins=path.parent / "photos")
     warnings.extend(f"photo {s['name']} skipped: {s['reason']}" for s in skipped)
     warnings.extend(_bad_message_warnings(rec.bad_messages))
     if not records:
@@ -617,9 +617,12 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
                         "site": rec.metadata.get("site", {}), "record": str(path)})
 
 
-def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pixels: int = DEFAULT_MAX_PIXELS
-                        ) -> tuple[list[ImageRecord], list[dict]]:
-    """The record's usable photos, written to `images_dir`, and those left out (why)."""
+def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pixels: int = DEFAULT_MAX_PIXELS,
+                        twins: Path | None = None) -> tuple[list[ImageRecord], list[dict]]:
+    """The record's usable photos, written to `images_dir`, and those left out (why).
+
+    `twins`: a folder that may hold the same photos (the daemon downloads a flight's photos to
+    ``photos/`` beside its record); a file there with the record's very bytes is linked, not copied."""
     records: list[ImageRecord] = []
     skipped: list[dict] = []
     for k, photo in enumerate(fr.photo_order(photos)):
@@ -628,7 +631,7 @@ def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pi
         if why:
             skipped.append({"name": name, "reason": why})
             continue
-        _write_once(images_dir / name, photo.data)
+        _write_once(images_dir / name, photo.data, twins / name if twins is not None else None)
         records.append(_capture_record(name, k, photo))
     return records, skipped
 
@@ -664,12 +667,31 @@ def _bad_message_warnings(bad: list[str], show: int = 3) -> list[str]:
     return out
 
 
-def _write_once(dest: Path, data: bytes) -> None:
-    """Write a photo unless it is already there (a rerun), atomically."""
-    if not dest.exists() or dest.stat().st_size != len(data):
-        tmp = dest.with_suffix(dest.suffix + ".tmp")
+def _write_once(dest: Path, data: bytes, twin: Path | None = None) -> None:
+    """Put a photo at `dest` unless it is already there (a rerun), atomically: a hard link to `twin`
+    when that file holds the same bytes (no second copy of a 12 MP flight on the disk), else written.
+
+    What is there or linked is compared byte for byte: the record is the truth, a file changed since
+    (or one of the same size from another flight) is replaced by the record's bytes."""
+    if _same_bytes(dest, data):
+        return
+    tmp = dest.with_suffix(dest.suffix + ".tmp")
+    tmp.unlink(missing_ok=True)
+    if twin is not None and _same_bytes(twin, data):
+        try:
+            os.link(twin, tmp)
+        except OSError:  # another file system, or links not allowed: copy
+            tmp.write_bytes(data)
+    else:
         tmp.write_bytes(data)
-        os.replace(tmp, dest)
+    os.replace(tmp, dest)
+
+
+def _same_bytes(path: Path, data: bytes) -> bool:
+    try:
+        return path.stat().st_size == len(data) and path.read_bytes() == data
+    except OSError:
+        return False
 
 
 def _number(info: dict, key: str) -> float | None:

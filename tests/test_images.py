@@ -203,3 +203,36 @@ def test_a_truncated_dji_photo_is_called_a_truncated_jpeg(tmp_path):
     r = subprocess.run([sys.executable, "-m", "slopemap.daemon.cli", "process", "--images", d, "--out", tmp_path / "o"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "DJI_CUT.JPG: truncated JPEG" in r.stderr and "MPO" not in r.stderr, r.stderr
+
+
+def test_photos_the_daemon_downloaded_are_linked_not_written_again(tmp_path):
+    """Beside the daemon's flight record lies its photos/ folder with the same bytes: the pipeline's
+    images/ links those files (a 12 MP flight is hundreds of MB) and writes only what differs."""
+    photos = {f"IMG_000{i}.JPG": _jpeg(seed=i) for i in range(1, 5)}
+    flight_dir = tmp_path / "flights" / "f1"
+    (flight_dir / "photos").mkdir(parents=True)
+    path = flight_dir / "flight.mcap"
+    with open(path, "wb") as f:
+        w = fr.FlightRecordWriter(f)
+        for i, (name, data) in enumerate(photos.items()):
+            w.add_photo(1_000_000_000 * (i + 1), data, {"image_index": i, "file": name, "bytes": len(data),
+                                                        "crc32": zlib.crc32(data)})
+        w.finish()
+    for name in ("IMG_0001.JPG", "IMG_0002.JPG"):
+        (flight_dir / "photos" / name).write_bytes(photos[name])
+    same_size = bytearray(photos["IMG_0003.JPG"])
+    same_size[-10] ^= 0xFF  # changed on disk after the record was written: the record's bytes win
+    (flight_dir / "photos" / "IMG_0003.JPG").write_bytes(bytes(same_size))
+    (tmp_path / "markers.toml").write_text(LAYOUT)
+    flight = read_flight_record(path, flight_dir / "work", markers_file=tmp_path / "markers.toml",
+                                attitude_rpy_deg=(0.0, 0.0, 0.0))
+    images = Path(flight.images_dir)
+    for name, data in photos.items():
+        assert (images / name).read_bytes() == data
+    linked = {n for n in photos if (flight_dir / "photos" / n).exists()
+              and (images / n).stat().st_ino == (flight_dir / "photos" / n).stat().st_ino}
+    assert linked == {"IMG_0001.JPG", "IMG_0002.JPG"}
+    again = read_flight_record(path, flight_dir / "work", markers_file=tmp_path / "markers.toml",
+                               attitude_rpy_deg=(0.0, 0.0, 0.0))  # a rerun finds them in place
+    assert [im.name for im in again.images] == list(photos)
+    assert (images / "IMG_0003.JPG").read_bytes() == photos["IMG_0003.JPG"]
