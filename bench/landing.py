@@ -48,6 +48,7 @@ def _bench_pipeline():
     """bench/pipeline.py as a module (its `run_baseline` and `camera_centre_rmse`)."""
     spec = importlib.util.spec_from_file_location("bench_pipeline", ROOT / "bench" / "pipeline.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_pipeline"] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 

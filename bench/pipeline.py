@@ -152,6 +152,9 @@ def _print_ours(title: str, res: dict) -> None:
     print(f"\n{title}: status {rep.get('status')}, wall {res['wall_s']:.1f} s")
     for stage, secs in rep.get("timings_s", {}).items():
         print(f"  {stage:<14} {secs:8.1f} s")
+    if "total" in rep.get("timings_s", {}):
+        print(f"  {'outside':<14} {_outside_stages_s(res):8.1f} s  (reading the record into images/, writing "
+              "the report and pictures)")
     sfm = rep.get("sfm") or {}
     if sfm:
         f = sfm.get("features") or {}
@@ -262,11 +265,18 @@ def _print_ratios(base_total: float, ours_sfm: float | None, ours_after_disarm: 
               f"({base_total:.1f} s vs {ours_after_disarm:.1f} s)")
 
 
+def _outside_stages_s(res: dict) -> float | None:
+    """What the stages' clock does not see: the photos out of the record, report.json/.html and pictures."""
+    total = (res["report"].get("timings_s") or {}).get("total")
+    return None if total is None else res["wall_s"] - total
+
+
 def _strip(res: dict | None) -> dict | None:
     if res is None:
         return None
     rep = res["report"]
     return {"wall_s": res["wall_s"], "timings_s": rep.get("timings_s"), "status": rep.get("status"),
+            "outside_stages_s": _outside_stages_s(res),
             "sfm": {k: (rep.get("sfm") or {}).get(k) for k in ("registered", "images", "points", "pairs",
                                                                 "mean_reproj_px", "features")},
             "evaluation": res.get("evaluation")}

@@ -1,0 +1,55 @@
+"""bench/landing.py's measurements: the process-tree sampler reads a real child's CPU time and peak
+memory from /proc, and the table prints every column (its flights are the lead's benchmark runs)."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _landing():
+    spec = importlib.util.spec_from_file_location("bench_landing", ROOT / "bench" / "landing.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["bench_landing"] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_sampler_sees_a_childs_cpu_seconds_and_peak_memory():
+    landing = _landing()
+    # Named like the feature worker, so it is counted as one: 80 MB held, then ~0.6 s of CPU burnt.
+    code = ("import time; b = bytearray(80 * 2**20); b[::4096] = b'x' * len(b[::4096]); t = time.process_time()\n"
+            "while time.process_time() - t < 0.6: pass\ntime.sleep(0.6)")
+    sampler = landing.TreeSampler(period_s=0.1)
+    sampler.mark("start")
+    sampler.start()
+    child = subprocess.Popen([sys.executable, "-c", code, "pipeline.features"])
+    deadline = time.monotonic() + 20
+    while child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    sampler.mark("landed")
+    sampler.stop()
+    assert child.wait(5) == 0
+    assert sampler.cpu_by_role()["worker"] >= 0.4
+    assert sampler.peak_mib_by_role()["worker"] >= 80
+    assert landing._in_flight_cpu(sampler)["worker"] >= 0.4
+    assert landing.role_of("python -m slopemap.daemon.pipeline_child rec out fast") == "pipeline"
+    assert landing.role_of("python -m slopemap.daemon.cli sim --scenario tiny") == "sim"
+
+
+def test_the_table_has_a_column_per_path_and_the_ratio(capsys):
+    landing = _landing()
+    col = {"mode": "in-flight", "after_disarm_s": 20.0, "processing_s": 14.0, "images": 16, "registered": 16,
+           "timings_s": {"sfm": 10.0, "dense": 1.0, "products": 1.0}, "cpu_in_flight_s": {"worker": 9.0},
+           "imu": {"parser_dropped": 0, "bad_frames": 0, "recorder_dropped": 0}, "peak_rss_mib": {"daemon": 170},
+           "evaluation": {"gauges": [{"error_pct": -0.1}, {"error_pct": 0.05}], "region_slope": {"error_deg": 0.02}}}
+    base = {"timings_s": {"total": 600.0}, "registered": 16, "cameras": {"rmse_after_sim3_m": 0.5}}
+    landing.print_table([col, {**col, "mode": "after landing", "after_disarm_s": 30.0}], base)
+    out = capsys.readouterr().out
+    assert "in-flight" in out and "after landing" in out and "pycolmap defaults" in out
+    assert "30.0x" in out and "20.0x" in out and "gauges ≤0.100 %, slope +0.020°" in out
