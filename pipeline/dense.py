@@ -26,6 +26,7 @@ Pixel coordinates follow COLMAP (pixel centres at +0.5) wherever they meet the m
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -487,18 +488,15 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
     import cv2
 
     ids = {k: iid for iid, k in index.items()}
-    photos: dict[str, _Photo] = {}
+    photos, bad = load_photos(rec, views, ids, sorted({k for pair in pairs for k in pair}), images_dir,
+                              dc["max_image_size"])
     out, info = [], []
     for done, (a, b) in enumerate(pairs):
         if say is not None and done:
             say(done, len(pairs))
-        try:
-            for k in (a, b):
-                if views[k].name not in photos:
-                    cam = rec.cameras[rec.image(ids[k]).camera_id]
-                    photos[views[k].name] = _load_photo(images_dir / views[k].name, cam.width, dc["max_image_size"])
-        except OSError as e:
-            info.append({"a": views[a].name, "b": views[b].name, "error": str(e)})
+        unread = next((bad[views[k].name] for k in (a, b) if views[k].name in bad), None)
+        if unread is not None:
+            info.append({"a": views[a].name, "b": views[b].name, "error": unread})
             continue
         try:
             pts, i = measure_pair(rec, views[a], views[b], ids[a], ids[b], photos, dc)
@@ -511,6 +509,29 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
     if say is not None and pairs:
         say(len(pairs), len(pairs))
     return out, info
+
+
+DECODE_THREADS = max(1, min(4, os.cpu_count() or 1))
+"""Photos decoded at once: libjpeg and OpenCV's resize release the GIL, so threads share the cores
+(a 12 MP JPEG takes ~35 ms at quarter scale: 40 of them 1.4 s on one core)."""
+
+
+def load_photos(rec, views: list[View], ids: dict[int, int], need: list[int], images_dir: Path, max_size: int
+                ) -> tuple[dict[str, _Photo], dict[str, str]]:
+    """({name: photo}, {name: why unreadable}) for the views `need`, decoded on `DECODE_THREADS` threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    widths = {k: rec.cameras[rec.image(ids[k]).camera_id].width for k in need}  # pycolmap on this thread
+
+    def load(k: int) -> tuple[str, _Photo | str]:
+        try:
+            return views[k].name, _load_photo(images_dir / views[k].name, widths[k], max_size)
+        except OSError as e:
+            return views[k].name, str(e)
+
+    with ThreadPoolExecutor(DECODE_THREADS) as pool:
+        loaded = list(pool.map(load, need))
+    return ({n: p for n, p in loaded if isinstance(p, _Photo)}, {n: p for n, p in loaded if isinstance(p, str)})
 
 
 # -- the stage --------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ Frames are taken as given — the corrected pycolmap model's poses in {W}, the c
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ SCENE_TOPICS = {"cloud": "/map/cloud", "dem": "/map/dem", "slope": "/map/slope",
 FRUSTUM_M = 1.0
 """Depth of the drawn camera frusta [m]: visible from a survey height, small beside the map."""
 THUMBNAIL_PX = 640
+THUMBNAIL_THREADS = max(1, min(4, os.cpu_count() or 1))
 """Long side of the photos in products.mcap [px]: enough to see the site in the image panel (about 80 kB
 each at JPEG quality 85: 1.3 MB for the tiny site's 16 photos)."""
 GROUND_RING_M = (0.4, 3.0)
@@ -169,11 +171,14 @@ def write_scene(path: Path, flight, rec, terrain, marker_quads_w: np.ndarray, me
 def _put_photos(put, t: int, cameras: list[_Camera], images_dir: Path) -> int:
     """Each calibrated camera's thumbnail (`thumbnail`) on its frame and its calibration scaled to it; a
     photo that cannot be read keeps its full-size calibration alone. Returns the images written."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    calibrated = [c for c in cameras if c.K is not None]
+    # Decoding is most of it (a 12 MP photo: ~35 ms at quarter scale) and releases the GIL: all cores.
+    with ThreadPoolExecutor(THUMBNAIL_THREADS) as pool:
+        thumbs = list(pool.map(lambda c: thumbnail(images_dir / c.name, c.width, c.height), calibrated))
     n = 0
-    for c in cameras:
-        if c.K is None:
-            continue
-        thumb = thumbnail(images_dir / c.name, c.width, c.height)
+    for c, thumb in zip(calibrated, thumbs):
         if thumb is None:
             K, D, w, h = c.K, c.D, c.width, c.height
         else:

@@ -617,17 +617,25 @@ def read_flight_record(path: str | Path, workdir: str | Path, *, markers_file: s
                         "site": rec.metadata.get("site", {}), "record": str(path)})
 
 
+CHECK_THREADS = max(1, min(4, os.cpu_count() or 1))
+"""Photos checked at once (a 12 MP JPEG's full entropy decode at 1/8 scale: ~20 ms)."""
+
+
 def _photos_from_record(photos: list[fr.RecordedPhoto], images_dir: Path, max_pixels: int = DEFAULT_MAX_PIXELS,
                         twins: Path | None = None) -> tuple[list[ImageRecord], list[dict]]:
     """The record's usable photos, written to `images_dir`, and those left out (why).
 
     `twins`: a folder that may hold the same photos (the daemon downloads a flight's photos to
     ``photos/`` beside its record); a file there with the record's very bytes is linked, not copied."""
+    from concurrent.futures import ThreadPoolExecutor
+
     records: list[ImageRecord] = []
     skipped: list[dict] = []
-    for k, photo in enumerate(fr.photo_order(photos)):
+    ordered = fr.photo_order(photos)
+    with ThreadPoolExecutor(CHECK_THREADS) as pool:  # the CRC and the decode release the GIL
+        problems = list(pool.map(lambda p: _photo_problem(p, max_pixels), ordered))
+    for k, (photo, why) in enumerate(zip(ordered, problems)):
         name = _photo_name(photo.capture, k)
-        why = _photo_problem(photo, max_pixels)
         if why:
             skipped.append({"name": name, "reason": why})
             continue
