@@ -469,6 +469,14 @@ def render_to_file(renderer: Renderer, job: RenderJob, shot: Shot) -> tuple[floa
     return time.perf_counter() - t0, time.process_time() - c0, len(data)
 
 
+RENDER_MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40), "MALLOC_TOP_PAD_": str(2**29)}
+"""glibc for the render workers: every array from the heap, freed memory kept for the next one.
+
+A photo's ray caster allocates and frees hundreds of pixel-sized temporaries (48 MB each at 12 MP);
+by default each is a fresh mmap whose pages the kernel zeroes on first touch and unmaps again:
+a 4000 x 3000 photo took 21 s, 9 s of it in the kernel, and 11 s with this (the same pixels)."""
+
+
 def _run_workers(job: RenderJob, workers: int, on_done: Callable[[str, float, float], None]) -> None:
     """Render `job.shots` in `workers` child processes (``python -m …site._worker``), interleaved.
 
@@ -484,7 +492,7 @@ def _run_workers(job: RenderJob, workers: int, on_done: Callable[[str, float, fl
     folder = Path(job.out_dir)
     jobfile = folder / f".job-{os.getpid()}-{threading.get_ident()}.pkl"
     _atomic_write(jobfile, pickle.dumps(job))
-    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1", **RENDER_MALLOC_ENV)
     logs = [tempfile.TemporaryFile(mode="w+") for _ in range(workers)]
     procs = [subprocess.Popen([sys.executable, "-m", "slopemap.drivers.sim.site._worker", str(jobfile), str(k),
                                str(workers)], stdout=subprocess.PIPE, stderr=log_, text=True, env=env)
