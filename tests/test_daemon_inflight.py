@@ -29,9 +29,6 @@ from harness.net import free_tcp_port, free_udp_port
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 PREFIX = "slopemap/tinysite"
-NEEDS_INFLIGHT = pytest.mark.skip(
-    reason="needs the in-flight worker (pipeline/inflight.py and the FeatureWarmer's previews, another branch "
-           "of the same work): remove this skip once it is merged")
 
 
 class Wire:
@@ -108,7 +105,6 @@ def test_the_final_map_arrives_over_zenoh_with_the_after_landing_timeline(flown)
     assert 0 < tl["published_s"] <= res["summary"]["after_disarm_s"] + 0.5, (tl, res["summary"])
 
 
-@NEEDS_INFLIGHT
 def test_a_preview_arrives_while_the_uav_is_in_the_air(flown):
     data, wire, log = flown
     previews = wire.of("/preview")
@@ -121,7 +117,6 @@ def test_a_preview_arrives_while_the_uav_is_in_the_air(flown):
     assert len(in_air[-1]["cloud"]["points"]) <= 2000
 
 
-@NEEDS_INFLIGHT
 def test_the_report_says_the_in_flight_state_was_used(flown):
     data, wire, log = flown
     [report_path] = list((data / "flights").glob("*/report.json"))
