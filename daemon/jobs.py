@@ -115,8 +115,10 @@ def signal_group(child: subprocess.Popen, sig: int) -> None:
         pass
 
 
-def child_command(record: Path, out_dir: Path, conf: str) -> list[str]:
-    return [sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf]
+def child_command(record: Path, out_dir: Path, conf: str, batch: bool = False) -> list[str]:
+    """The pipeline child; `batch` (a reprocess): the in-flight model is not resumed."""
+    return [sys.executable, "-m", "slopemap.daemon.pipeline_child", str(record), str(out_dir), conf] + \
+        (["batch"] if batch else [])
 
 
 class PipelineJobs:
@@ -226,7 +228,7 @@ class PipelineJobs:
         t0 = time.monotonic()
         self._marks = {"child_started": time.time_ns()}
         try:
-            self._child = spawn_low_priority(child_command(out / "flight.mcap", out, self.conf),
+            self._child = spawn_low_priority(child_command(out / "flight.mcap", out, self.conf, batch=reprocess),
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         except (OSError, subprocess.SubprocessError) as e:
             self._finish(flight_id, FlightState.FAILED, f"cannot start the pipeline: {e}", {})

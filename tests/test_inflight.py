@@ -225,3 +225,22 @@ def test_worker_stopped_part_way_the_pipeline_adds_the_rest(inflight_run, proces
     for g, gb in zip(ev["gauges"], ev_b["gauges"]):
         assert abs(g["error_pct"] - gb["error_pct"]) < 0.5, (g, gb)
     assert abs(ev["region_slope"]["estimated_deg"] - ev_b["region_slope"]["estimated_deg"]) < 0.15
+
+
+def test_reprocess_child_runs_the_batch_path(inflight_run, processed, tmp_path):
+    """A reprocess (the child's ``batch`` argument) ignores the in-flight state: the batch path is the reference."""
+    from slopemap.daemon.jobs import child_command
+
+    fd, _ = inflight_run
+    out = tmp_path / "out"
+    (out / "photos").mkdir(parents=True)
+    shutil.copytree(fd / "inflight", out / "inflight")
+    shutil.copytree(fd / "features", out / "features")
+    cmd = child_command(fd / "flight.mcap", out, "fast", batch=True)
+    assert cmd[-1] == "batch"
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    sfm = json.loads((out / "report.json").read_text())["sfm"]
+    assert sfm["inflight"]["used"] is False and "not asked" in sfm["inflight"]["reason"], sfm["inflight"]
+    assert sfm["registered"] == 16
+    assert child_command(fd / "flight.mcap", out, "fast")[-1] == "fast"
