@@ -153,6 +153,12 @@ _BASE: dict[str, Any] = {
         # so a pit's or mound's shallow skirt counts in its volume instead of being cut off at 10 cm.
         "grow_k_sigma": 2.0,
         "min_region_m2": 0.5,           # smaller changed blobs are noise or stray points, not earthworks
+        # A region's volume sums the DoD (signed) over the region and the unchanged cells this close to
+        # it: the skirt under the threshold holds earth too, and its noise cancels in the sum.
+        "volume_skirt_m": 0.5,
+        # A slope crossing the climb limit counts when it also steepened by this much: ground already near
+        # the limit flips across it with either map's noise.
+        "min_slope_change_deg": 3.0,
         # Height sigma of a cell by the DEM's confidence band where the map gives no per-cell sigma (or
         # as its floor): dense stereo points, SfM points only, interpolated from neighbours.
         "sigma_dense_m": 0.02,
