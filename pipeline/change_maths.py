@@ -8,6 +8,7 @@ known answer. `align` and `change` compose them. Grids follow `terrain.Dem`: row
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,7 +157,8 @@ def coarse_search(pts: np.ndarray, surf: tuple, T0: np.ndarray, half_m: float, s
         h = np.where(ok, heights[np.where(ok, r, 0), np.where(ok, c, 0)], np.nan)
         res = q[None, :, 2] - h
         frac = np.isfinite(res).mean(axis=1)
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # all-NaN rows: candidates off the map
             med = np.nanmedian(np.where(frac[:, None] >= min_overlap, res, np.nan), axis=1)
             score = np.nanmedian(np.abs(res - med[:, None]), axis=1)
         score = np.where(frac >= min_overlap, score, np.inf)
