@@ -281,12 +281,16 @@ class Scenario:
     render: RenderSpec = RenderSpec()
     gauges: tuple[GaugeSpec, ...] = ()
     slope_region: SlopeRegionSpec | None = None
+    before: str | None = None
+    """An "after" scenario's "before" (the same site flown earlier); None for a plain scenario."""
     source: str = ""
     """Where it was read from (not part of the digest)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d.pop("source")
+        if d["before"] is None:
+            d.pop("before")  # a plain scenario's digest (hence its truth) stays what it was
         return d
 
     def digest(self, *, exclude: Iterable[str] = ("name", "description")) -> str:
@@ -748,6 +752,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
     if name and not name.replace("-", "").replace("_", "").isalnum():
         top.problem("name", f"letters, digits, - and _ only, got {name!r}")
     description = _or(top.string("description", ""), "")
+    before = top.string("before", None)
     seed = _or(top.integer("seed", 0, lo=0, hi=2**31 - 1), 0)
     origin = _parse_site(top.table("site"))
     terrain = _parse_terrain(top.table("terrain"))
@@ -812,7 +817,7 @@ def parse_scenario(data: dict[str, Any], source: str = "<scenario>") -> Scenario
         raise ScenarioError(source, problems)
     return Scenario(name=name, description=description, seed=seed, origin=origin, terrain=terrain,
                     texture=texture, machine=machine, imu=imu, camera=camera, flight=flight, render=render,
-                    gauges=gauges, slope_region=region, source=source)
+                    gauges=gauges, slope_region=region, before=before, source=source)
 
 
 def _polygon_area(poly: Sequence[Vec2]) -> float:
@@ -860,6 +865,7 @@ def load_scenario(name_or_path: str | os.PathLike, overrides: dict[str, str] | N
         raise ScenarioError(str(path), [f"not valid TOML: {e}"]) from None
     except OSError as e:
         raise ScenarioError(str(path), [f"cannot read: {e.strerror}"]) from None
+    data = resolve_before(data, str(path))
     if overrides:
         problems = [p for k, v in overrides.items() if (p := _override(data, k, v))]
         if problems:
@@ -902,4 +908,58 @@ def loads_scenario(text: str, source: str = "<string>") -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(source, [f"not valid TOML: {e}"]) from None
-    return parse_scenario(data, source)
+    return parse_scenario(resolve_before(data, source), source)
+
+
+# -- "after" scenarios: the same site flown again ---------------------------------------------------
+
+def _merged(base: dict, top: dict) -> dict:
+    """`top` over `base`: tables merge key by key, anything else (arrays of tables included) replaces."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merged(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
+def resolve_before(data: dict[str, Any], source: str, depth: int = 0) -> dict[str, Any]:
+    """An "after" document (top-level ``before = "<name>"``) as the whole scenario it describes.
+
+    The after file says only what differs from its before, so a reader sees the change at a glance:
+    tables merge key by key and arrays replace (``[[terrain.pits]]`` lists every pit after the change).
+    What the scenario derives from the machine's position but that must not move with the machine
+    (the flight's layer and oblique centres, the ground texture's detail patch) is pinned to the
+    before's machine position unless the after file gives it, so the second flight covers the same
+    ground and stable ground looks the same in both.
+    """
+    name = data.get("before")
+    if name is None:
+        return data
+    if not isinstance(name, str) or depth > 3:
+        raise ScenarioError(source, [f"before: expected the name of a scenario (at most 4 deep), got {name!r}"])
+    path = find_scenario(name)
+    try:
+        base = resolve_before(tomllib.loads(path.read_text(encoding="utf-8")), str(path), depth + 1)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(str(path), [f"not valid TOML: {e}"]) from None
+    base = {k: v for k, v in base.items() if k not in ("before", "name", "description")}
+    return _merged(_pinned_to_before(base, data), data)
+
+
+def _pinned_to_before(base: dict, after: dict) -> dict:
+    """The before document with the machine-derived centres written out (see `resolve_before`)."""
+    machine = base.get("machine") if isinstance(base.get("machine"), dict) else {}
+    where = list(machine.get("position_m", MachineSpec.position_m))
+    moved = list((after.get("machine") or {}).get("position_m", where)) != where
+    out = _merged(base, {})
+    flight = dict(out.get("flight") or {})
+    if isinstance(flight.get("layers"), list):
+        flight["layers"] = [{"centre_m": where, **layer} if isinstance(layer, dict) else layer
+                            for layer in flight["layers"]]
+    if moved and isinstance(flight.get("obliques"), dict):
+        flight["obliques"] = {"centre_m": where, **flight["obliques"]}
+    out["flight"] = flight
+    texture = dict(out.get("texture") or {})
+    if moved:
+        texture.setdefault("detail_centre_m", where)
+    out["texture"] = texture
+    return out

@@ -73,6 +73,7 @@ class Site:
         self.flight: FlightPlan = plan_flight(scenario, self.terrain, self.machine_pose, self.intrinsics)
         self.gauges: tuple[Gauge, ...] = tuple(self._gauge(g) for g in scenario.gauges)
         self._render_report: RenderReport | None = None
+        self._before: Site | None = None
 
     @classmethod
     def load(cls, name_or_path: str | Path, **kwargs) -> "Site":
@@ -133,8 +134,38 @@ class Site:
                 TrackPath(tuple(map(tuple, old.tolist())), gauge, 0.5, 0.5))
 
     def ground_inputs(self) -> GroundInputs:
-        return GroundInputs(self.scenario.texture, self.detail_centre(), tuple(self.paint_marks()),
-                            self.track_paths(), self.scenario.render.sun_azimuth_deg, self.scenario.seed)
+        before = self.before_site()
+        if before is None:
+            return GroundInputs(self.scenario.texture, self.detail_centre(), tuple(self.paint_marks()),
+                                self.track_paths(), self.scenario.render.sun_azimuth_deg, self.scenario.seed)
+        # The same ground flown again: what was painted and driven stays, the drive here is added.
+        old = before.ground_inputs()
+        marks = old.marks + tuple(m for m in self.paint_marks() if m not in old.marks)
+        return GroundInputs(self.scenario.texture, self.detail_centre(), marks,
+                            old.tracks + self.drive_track(before), self.scenario.render.sun_azimuth_deg,
+                            self.scenario.seed)
+
+    def before_site(self) -> "Site | None":
+        """The site as flown before (an "after" scenario's `before`), geometry only; None for a plain one."""
+        if self.scenario.before is None:
+            return None
+        if self._before is None:
+            self._before = Site(load_scenario(self.scenario.before), cache_dir=self.cache_dir, workers=self.workers)
+        return self._before
+
+    def drive_track(self, before: "Site") -> tuple[TrackPath, ...]:
+        """Fresh tracks from where the machine stood before to where it stands now (none if it stayed)."""
+        p0 = np.asarray(before.machine_pose.position[:2])
+        p1 = np.asarray(self.machine_pose.position[:2])
+        d = float(np.linalg.norm(p1 - p0))
+        if d < 0.05:
+            return ()
+        g = math.radians(before.machine_pose.yaw_deg)
+        ctrl = p0 + np.array([math.cos(g), math.sin(g)]) * d / 2 * np.sign((p1 - p0) @ [math.cos(g), math.sin(g)])
+        u = np.linspace(0, 1, 24)[:, None]
+        pts = (1 - u) ** 2 * p0 + 2 * u * (1 - u) * ctrl + u * u * p1
+        gauge = max(0.5, self.scenario.machine.width_m - 0.5)
+        return (TrackPath(tuple(map(tuple, pts.tolist())), gauge, 0.5, 1.0),)
 
     def detail_centre(self) -> tuple[float, float]:
         c = self.scenario.texture.detail_centre_m

@@ -208,6 +208,9 @@ def write_truth(site: "Site", out_dir: Path) -> tuple[Path, Path]:
     """``truth.json`` and the height grid; returns both paths."""
     out_dir = Path(out_dir)
     truth = build_truth(site)
+    change = write_change_truth(site, out_dir)
+    if change is not None:
+        truth["change"] = change
     _, _, grid = site.terrain.height_grid(TERRAIN_GRID_CELL_M)
     assert list(grid.shape) == truth["terrain"]["grid"]["shape"]
     gpath = out_dir / TERRAIN_GRID_FILE
@@ -215,3 +218,162 @@ def write_truth(site: "Site", out_dir: Path) -> tuple[Path, Path]:
     tpath = out_dir / "truth.json"
     tpath.write_text(json.dumps(truth, indent=1, allow_nan=False))
     return tpath, gpath
+
+
+# -- the change between two flights of the same site ------------------------------------------------
+
+CHANGE_GRID_FILE = "change_dod.npy"
+CHANGE_CELL_M = 0.05
+CHANGED_MIN_M = 0.10
+"""A cell has changed when the true |Δh| is at least this (the smallest change the maps must detect)."""
+MACHINE_MARGIN_M = 0.3
+"""Footprint margin of the machine's box excluded from the compared area (its edges, shadows, rubble)."""
+MIN_VIEWS = 2
+"""A cell is covered by a flight when at least this many of its photos see it (stereo)."""
+
+CHANGE_FRAME = ("the BEFORE flight's map frame {W} with true north: x east, y north, z up, metres, origin at the "
+                "before machine's {R} origin (footprint centre on the ground); from the simulator's world: "
+                "E = -(y - y_R), N = x - x_R, U = z - z_R. A map whose north is off true north differs by a "
+                "turn about z through {R}'s origin (evaluate_change corrects for the before map's yaw_map_deg)")
+
+
+def _w_grid(before: "Site", cell_m: float) -> dict:
+    """The truth raster in the before {W}: x_min (west edge), y_max (north edge), row 0 north, like `Dem`."""
+    ex, ey = before.scenario.terrain.extent_m
+    px, py, _ = before.machine_pose.position
+    rows, cols = int(round(ex / cell_m)), int(round(ey / cell_m))
+    x_min, y_max = py - ey / 2, ex / 2 - px
+    e = x_min + (np.arange(cols) + 0.5) * cell_m
+    n = y_max - (np.arange(rows) + 0.5) * cell_m
+    gn, ge = np.meshgrid(n, e, indexing="ij")
+    return {"x_min": x_min, "y_max": y_max, "cell_m": cell_m, "shape": [rows, cols],
+            "world_x": gn + px, "world_y": py - ge, "e": ge, "n": gn}
+
+
+def _views(site: "Site", x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """How many of the site's photos see each ground point (in front, inside the image; no occlusion test)."""
+    pts = np.stack([x.ravel(), y.ravel(), site.terrain.height(x.ravel(), y.ravel())], axis=1)
+    count = np.zeros(pts.shape[0], np.int32)
+    for s in site.shots:
+        px, depth = site.intrinsics.project(s.rotation, s.centre, pts)
+        count += (depth > 0.1) & site.intrinsics.in_image(px)
+    return count.reshape(x.shape)
+
+
+def _footprint(site: "Site", x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Ground points under the machine's box (plus `MACHINE_MARGIN_M`): not terrain in either map."""
+    ms = site.scenario.machine
+    p = np.stack([x, y, site.terrain.height(x, y)], axis=-1)
+    q = site.machine_pose.to_machine(p.reshape(-1, 3)).reshape(p.shape)
+    return ((np.abs(q[..., 0]) <= ms.length_m / 2 + MACHINE_MARGIN_M)
+            & (np.abs(q[..., 1]) <= ms.width_m / 2 + MACHINE_MARGIN_M))
+
+
+def _changed_features(before: "Site", after: "Site") -> list[tuple[str, object]]:
+    """Pits and mounds in one terrain and not the other: ("pit dug" | "mound added" | ... , feature)."""
+    b, a = before.scenario.terrain, after.scenario.terrain
+    out = []
+    for kind, old, new in (("pit", b.pits, a.pits), ("mound", b.mounds, a.mounds)):
+        out += [(f"{kind} added" if kind == "mound" else "pit dug", f) for f in new if f not in old]
+        out += [(f"{kind} removed" if kind == "mound" else "pit filled", f) for f in old if f not in new]
+    return out
+
+
+def feature_volume_m3(feature) -> float:
+    """Exact volume of a pit's hollow or a mound's heap (the terrain's own profiles, integrated in r)."""
+    if hasattr(feature, "height_m"):
+        return math.pi * feature.radius_m ** 2 * feature.height_m / 3.0  # ∫ H (1 − r²/R²)² 2πr dr
+    r = np.linspace(0.0, feature.radius_m, 20001)
+    u = np.clip((feature.radius_m - r) / feature.wall_m, 0.0, 1.0)
+    f = feature.depth_m * u * u * (3 - 2 * u) * 2 * math.pi * r
+    return float(np.sum((f[1:] + f[:-1]) / 2 * np.diff(r)))
+
+
+def _region(what: str, feature, dh: np.ndarray, grid: dict, compared: np.ndarray) -> dict:
+    """One changed feature's truth, integrated over its disc on the grid (features do not overlap)."""
+    cx, cy = feature.centre_m
+    disc = (grid["world_x"] - cx) ** 2 + (grid["world_y"] - cy) ** 2 <= (feature.radius_m + grid["cell_m"]) ** 2
+    a = grid["cell_m"] ** 2
+    v = float(dh[disc].sum() * a)
+    w = np.abs(dh) * disc
+    sw = float(w.sum())
+    centre = [float((w * grid["e"]).sum() / sw), float((w * grid["n"]).sum() / sw)] if sw > 0 else None
+    signed = feature_volume_m3(feature) * (-1.0 if what in ("pit dug", "mound removed") else 1.0)
+    return {"kind": "cut" if v < 0 else "fill", "feature": what, "volume_m3": abs(v), "net_m3": v,
+            "analytic_volume_m3": signed, "area_m2": float((disc & (np.abs(dh) >= CHANGED_MIN_M)).sum() * a),
+            "centre_m": centre, "radius_m": feature.radius_m,
+            "covered_fraction": float((disc & compared).sum() / max(1, disc.sum()))}
+
+
+def _machine_motion(before: "Site", after: "Site") -> dict:
+    """The machine's shift (in the before {W}) and turn about the vertical between the flights."""
+    to_enu = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # world NWU → ENU
+    p0, p1 = np.asarray(before.machine_pose.position), np.asarray(after.machine_pose.position)
+    r0, r1 = before.machine_pose.rotation, after.machine_pose.rotation
+    f0, f1 = r0[:, 0], r1[:, 0]
+    turn = math.degrees(math.atan2(f1[1], f1[0]) - math.atan2(f0[1], f0[0]))
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(r0[:, 2] @ r1[:, 2])))))
+    m_after = np.eye(4)
+    m_after[:3, :3] = to_enu @ r1
+    m_after[:3, 3] = to_enu @ (p1 - p0)
+    shift = to_enu @ (p1 - p0)
+    return {"machine_shift_m": _l(shift), "machine_shift_horizontal_m": float(np.hypot(shift[0], shift[1])),
+            "machine_turn_deg": (turn + 180.0) % 360.0 - 180.0, "machine_tilt_change_deg": tilt,
+            "machine_moved": bool(np.linalg.norm(shift) > 0.05 or abs(turn) > 0.5),
+            "after_machine_in_before_w": _l(m_after),
+            "note": "turn: counter-clockwise seen from above, of the machine's forward axis projected on the level"}
+
+
+def change_truth_grid(before: "Site", after: "Site", cell_m: float = CHANGE_CELL_M) -> tuple[dict, np.ndarray]:
+    """(`change_truth`'s dict, the true DoD raster in the before {W}: NaN outside the compared area)."""
+    grid = _w_grid(before, cell_m)
+    x, y = grid["world_x"], grid["world_y"]
+    dh = after.terrain.height(x, y) - before.terrain.height(x, y)
+    machine = _footprint(before, x, y) | _footprint(after, x, y)
+    covered = (_views(before, x, y) >= MIN_VIEWS) & (_views(after, x, y) >= MIN_VIEWS)
+    compared = covered & ~machine
+    a = cell_m ** 2
+    d = np.where(compared, dh, 0.0)
+    changed = compared & (np.abs(dh) >= CHANGED_MIN_M)
+    out = {
+        "before": before.scenario.name, "before_digest": before.scenario.digest(), "after": after.scenario.name,
+        "frame": CHANGE_FRAME, "cell_m": cell_m,
+        "grid": {"file": CHANGE_GRID_FILE, "x_min": grid["x_min"], "y_max": grid["y_max"], "cell_m": cell_m,
+                 "shape": grid["shape"], "dtype": "float32",
+                 "indexing": "dod[i, j] is after - before height at x = x_min + (j + 0.5) cell, y = y_max - "
+                             "(i + 0.5) cell in {W}; NaN outside the compared area"},
+        "compared_area": f"ground seen by at least {MIN_VIEWS} photos of each flight (true cameras, no occlusion "
+                         f"test), less the machine's footprint in either flight (its box plus {MACHINE_MARGIN_M} m: "
+                         "the box is not terrain, so neither its appearance nor its removal is change)",
+        "compared_area_m2": float(compared.sum() * a), "machine_excluded_m2": float(machine.sum() * a),
+        "cut_m3": float(-np.minimum(d, 0.0).sum() * a) + 0.0, "fill_m3": float(np.maximum(d, 0.0).sum() * a),
+        "net_m3": float(d.sum() * a),
+        "volumes": "cut and fill are positive; net = fill - cut; exact heights integrated on the grid over the "
+                   "compared area (all of dh, the part under the detection threshold included)",
+        "changed_mask_rule": f"|dh| >= {CHANGED_MIN_M:.2f} m", "changed_min_m": CHANGED_MIN_M,
+        "changed_area_m2": float(changed.sum() * a),
+        "unchanged_area_m2": float((compared & (np.abs(dh) < CHANGED_MIN_M)).sum() * a),
+        "regions": [_region(w, f, dh, grid, compared) for w, f in _changed_features(before, after)],
+        **_machine_motion(before, after),
+    }
+    return out, np.where(compared, dh, np.nan).astype(np.float32)
+
+
+def change_truth(before: "Site", after: "Site", cell_m: float = CHANGE_CELL_M) -> dict:
+    """The true change from `before` to `after` (two flights of one site), in the before flight's {W}.
+
+    Cut, fill and net volumes, each changed pit or mound (volume integrated on the grid and its exact
+    analytic volume, area over the detection threshold, |dh|-weighted centre), the changed-area rule
+    and its area, the compared area, and the machine's shift and turn. See `CHANGE_FRAME`.
+    """
+    return change_truth_grid(before, after, cell_m)[0]
+
+
+def write_change_truth(site: "Site", out_dir: Path) -> dict | None:
+    """An "after" site's change block for truth.json, and its DoD raster beside it; None for a plain site."""
+    before = site.before_site()
+    if before is None:
+        return None
+    block, dod = change_truth_grid(before, site)
+    np.save(Path(out_dir) / CHANGE_GRID_FILE, dod)
+    return block
