@@ -21,7 +21,7 @@ from ..core.progress import StageProgress
 from . import terrain
 from .confs import get_conf
 from .errors import PipelineError
-from .evaluate import evaluate, format_table
+from .evaluate import evaluate, evaluate_change, format_change_table, format_table
 from .process import process, process_record
 from .products import load_dem
 from .report import PipelineReport, write_report
@@ -365,13 +365,18 @@ def _with_height(p, dem: terrain.Dem) -> tuple[float, float, float]:
 
 
 def main_evaluate(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="slopemap evaluate", description="Compare a processed map with the simulated truth.")
+    ap = argparse.ArgumentParser(prog="slopemap evaluate", description="Compare a processed map (or a change "
+                                 "dir holding change.json) with the simulated truth.")
     ap.add_argument("dir")
     ap.add_argument("--truth", required=True, help="truth.json of the simulated site")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     try:
         _check_truth(Path(args.truth))
+        if (Path(args.dir) / "change.json").is_file():  # a change between two flights, not a map
+            ev = evaluate_change(args.dir, args.truth)
+            print(json.dumps(ev, indent=1) if args.json else format_change_table(ev))
+            return 0
         ev = evaluate(args.dir, args.truth)
     except (OSError, ValueError, PipelineError) as e:
         print(f"evaluate: {e}", file=sys.stderr)

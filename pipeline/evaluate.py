@@ -30,7 +30,8 @@ from .multiview import triangulate_robust
 from .products import load_dem, read_ply
 from .report import read_report, write_report
 
-__all__ = ["attitude_used", "evaluate", "format_table", "north_error", "truth_to_w"]
+__all__ = ["attitude_used", "evaluate", "evaluate_change", "format_change_table", "format_table", "north_error",
+           "truth_to_w"]
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -337,3 +338,209 @@ def _north_lines(n: dict) -> list[str]:
                      f"disturbance {n.get('true_mag_disturbance_deg') or 0:+.2f}°)"
                      + ("" if measured is None else f", disturbance measured {measured:+.2f}°"))
     return lines
+
+
+# -- change between two flights against the simulated pair's truth ---------------------------------
+
+VOLUME_TARGET_PCT = 3.0
+VOLUME_TARGET_MIN_M3 = 5.0
+FALSE_ALARM_TARGET_PCT = 1.0
+ALIGN_TARGET_M = 0.05
+
+
+def _change_inputs(change) -> tuple[dict, dict | None, np.ndarray | None, np.ndarray | None, Path | None]:
+    """(summary, grid {x_min, y_max, cell_m}, dod, changed, dir) from a ChangeResult, a change dir or change.json.
+
+    The rasters must be on the old map's {W} grid: ``change.npz`` (dod, changed) beside change.json, or
+    ``dod.tif`` when written in the local {W} frame; a GeoTIFF warped to UTM is not read back (None)."""
+    if hasattr(change, "to_json_dict"):
+        g = change.grid
+        return (change.to_json_dict(), {"x_min": g.x_min, "y_max": g.y_max, "cell_m": g.cell_m},
+                np.asarray(change.dod, float), np.asarray(change.changed, bool), None)
+    p = Path(change)
+    d = p if p.is_dir() else p.parent
+    jp = d / "change.json" if p.is_dir() else p
+    if not jp.is_file():
+        raise ValueError(f"{p}: no change.json (run `slopemap change OLD_DIR NEW_DIR --out DIR` first)")
+    summary = json.loads(jp.read_text())
+    grid = summary.get("grid")
+    dod = changed = None
+    if (d / "change.npz").is_file():
+        with np.load(d / "change.npz") as z:
+            dod, changed = np.asarray(z["dod"], float), np.asarray(z["changed"], bool)
+    elif (d / "dod.tif").is_file() and grid:
+        dod, changed = _dod_tif(d / "dod.tif", summary)
+    return summary, grid, dod, changed, d
+
+
+def _dod_tif(path: Path, summary: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """dod.tif's DoD and changed mask when it is on the {W} grid (local CRS); (None, None) otherwise."""
+    import rasterio
+
+    with rasterio.open(path) as src:
+        if src.crs is not None and (src.crs.is_projected or src.crs.is_geographic):
+            return None, None
+        bands = src.read().astype(float)
+        names = [n or "" for n in src.descriptions]
+    dod = bands[0]
+    idx = next((i for i, n in enumerate(names) if "changed" in n.lower()), None)
+    if idx is not None:
+        return dod, bands[idx] > 0.5
+    thr = float(summary.get("threshold_m") or summary.get("min_detectable_m") or 0.10)
+    return dod, np.abs(dod) >= thr
+
+
+def _truth_on_grid(truth_path: Path, tc: dict, grid: dict, shape, north_deg: float) -> np.ndarray:
+    """The true DoD at the centres of the change's grid (its {W} turned `north_deg` from true north)."""
+    tg = tc["grid"]
+    true = np.load(truth_path.parent / tg["file"])
+    rows, cols = shape
+    c = float(grid["cell_m"])
+    x = float(grid["x_min"]) + (np.arange(cols) + 0.5) * c
+    y = float(grid["y_max"]) - (np.arange(rows) + 0.5) * c
+    X, Y = np.meshgrid(x, y, indexing="xy")
+    r = _rz(-north_deg)
+    xe, yn = r[0, 0] * X + r[0, 1] * Y, r[1, 0] * X + r[1, 1] * Y
+    tc_m = float(tg["cell_m"])
+    j = np.floor((xe - float(tg["x_min"])) / tc_m).astype(int)
+    i = np.floor((float(tg["y_max"]) - yn) / tc_m).astype(int)
+    ok = (i >= 0) & (j >= 0) & (i < true.shape[0]) & (j < true.shape[1])
+    out = np.full(shape, np.nan)
+    out[ok] = true[i[ok], j[ok]]
+    return out
+
+
+def _north_offset(summary: dict, old_dir, tc: dict) -> float:
+    """How far the old map's {W} north is turned from true north (its yaw_map_deg less the true yaw), degrees."""
+    d = old_dir or summary.get("old_dir") or (summary.get("old") or {}).get("dir")
+    if not d or not (Path(d) / "report.json").is_file():
+        return 0.0
+    yaw = read_report(Path(d)).attitude.get("yaw_map_deg")
+    before_yaw = tc.get("before_machine_yaw_deg")
+    if yaw is None or before_yaw is None:
+        return 0.0
+    return (float(yaw) - float(before_yaw) + 180.0) % 360.0 - 180.0
+
+
+def _cells(dod, changed, true, cell_m: float) -> dict:
+    """Detection by area: true changes found, unchanged ground flagged, DoD on stable ground."""
+    both = np.isfinite(dod) & np.isfinite(true)
+    a = cell_m ** 2
+    t_ch = both & (np.abs(true) >= 0.10)
+    t_un = both & (np.abs(true) < 0.10)
+    clear = both & (np.abs(true) < 0.01)
+    stable = dod[clear]
+    out = {"compared_cells": int(both.sum()), "true_changed_m2": float(t_ch.sum() * a),
+           "true_unchanged_m2": float(t_un.sum() * a), "detected_m2": float((t_ch & changed).sum() * a),
+           "recall_pct": 100.0 * float((t_ch & changed).sum()) / max(1, int(t_ch.sum())),
+           "flagged_unchanged_m2": float((t_un & changed).sum() * a),
+           "flagged_unchanged_pct": 100.0 * float((t_un & changed).sum()) / max(1, int(t_un.sum())),
+           "flagged_clear_pct": 100.0 * float((clear & changed).sum()) / max(1, int(clear.sum())),
+           "stable_dod_rms_m": float(np.sqrt(np.mean(stable ** 2))) if stable.size else None,
+           "stable_dod_median_m": float(np.median(stable)) if stable.size else None,
+           "stable_dod_p95_abs_m": float(np.percentile(np.abs(stable), 95)) if stable.size else None}
+    return out
+
+
+def _volumes(summary: dict, tc: dict) -> dict:
+    """Totals and per-region volumes against truth; a region matches the nearest same-kind estimate."""
+    out = {}
+    for k in ("cut_m3", "fill_m3", "net_m3"):
+        est, tru = summary.get(k), tc[k]
+        out[k] = {"true": tru, "estimated": est,
+                  "error_pct": None if est is None or abs(tru) < 1e-9 else 100.0 * (est - tru) / abs(tru)}
+    regions = []
+    for r in tc["regions"]:
+        cands = [e for e in summary.get("regions") or [] if e.get("kind") == r["kind"] and e.get("centroid_w")]
+        best = min(cands, key=lambda e: math.dist(e["centroid_w"][:2], r["centre_m"]), default=None)
+        if best is not None and math.dist(best["centroid_w"][:2], r["centre_m"]) > r["radius_m"]:
+            best = None
+        est = None if best is None else float(best["volume_m3"])
+        regions.append({"feature": r["feature"], "kind": r["kind"], "true_m3": r["volume_m3"], "estimated_m3": est,
+                        "error_pct": None if est is None else 100.0 * (est - r["volume_m3"]) / r["volume_m3"],
+                        "target": r["volume_m3"] >= VOLUME_TARGET_MIN_M3, "centre_m": r["centre_m"],
+                        "true_area_m2": r["area_m2"],
+                        "estimated_area_m2": None if best is None else best.get("area_m2")})
+    out["regions"] = regions
+    return out
+
+
+def _machine(summary: dict, tc: dict, north_deg: float) -> dict:
+    al = summary.get("alignment") or {}
+    true_shift = _rz(north_deg) @ np.asarray(tc["machine_shift_m"], float)
+    est = al.get("machine_shift_m")
+    out = {"true_shift_m": true_shift.tolist(), "estimated_shift_m": est,
+           "true_turn_deg": tc["machine_turn_deg"], "estimated_turn_deg": al.get("machine_turn_deg"),
+           "true_moved": tc["machine_moved"], "estimated_moved": al.get("machine_moved")}
+    out["shift_error_m"] = None if est is None else float(np.linalg.norm(np.asarray(est, float) - true_shift))
+    t = al.get("machine_turn_deg")
+    out["turn_error_deg"] = None if t is None else (float(t) - tc["machine_turn_deg"] + 180.0) % 360.0 - 180.0
+    return out
+
+
+def evaluate_change(change, truth_path, *, old_dir=None) -> dict:
+    """A change result (a dir with change.json, change.json itself, or a `ChangeResult`) against the
+    simulated pair's truth (the after flight's truth.json, whose ``change`` block holds the true change
+    in the before flight's {W}); `old_dir`, the old map, turns the truth by that map's north error."""
+    truth_path = Path(truth_path)
+    truth = json.loads(truth_path.read_text())
+    tc = truth.get("change")
+    if truth.get("schema") != "slopemap.sim.truth" or not tc:
+        raise ValueError(f"{truth_path}: not the truth of an after scenario (no change block)")
+    summary, grid, dod, changed, _ = _change_inputs(change)
+    north = _north_offset(summary, old_dir, tc)
+    al = summary.get("alignment") or {}
+    ev: dict = {"truth": str(truth_path), "pair": f"{tc['before']} -> {tc['after']}", "north_offset_deg": north,
+                "volumes": _volumes(summary, tc),
+                "alignment": {"method": al.get("method"), "rms_m": al.get("rms_m"),
+                              "trustworthy": al.get("trustworthy"), "target_m": ALIGN_TARGET_M},
+                "machine": _machine(summary, tc, north), "seconds": summary.get("seconds"),
+                "true_changed_area_m2": tc["changed_area_m2"], "changed_area_m2": summary.get("changed_area_m2")}
+    if dod is not None and grid is not None:
+        true = _truth_on_grid(truth_path, tc, grid, dod.shape, north)
+        ev["cells"] = _cells(dod, changed, true, float(grid["cell_m"]))
+    else:
+        ev["cells"] = None
+        ev["note"] = "no DoD raster on the {W} grid (change.npz, or dod.tif in the local frame): cells not compared"
+    return ev
+
+
+def _pct(v, fmt: str = "+.2f") -> str:
+    return "—" if v is None else f"{v:{fmt}}"
+
+
+def format_change_table(ev: dict) -> str:
+    """The change's figures against the targets: volumes, detection, alignment, machine motion, time."""
+    v = ev["volumes"]
+    lines = [f"change evaluation {ev['pair']} (truth {ev['truth']})", "",
+             f"{'volume':<30} {'true [m³]':>10} {'estimated [m³]':>15} {'error [%]':>10}"]
+    for k in ("cut_m3", "fill_m3", "net_m3"):
+        e = v[k]
+        lines.append(f"{k[:-3]:<30} {e['true']:>10.3f} {_pct(e['estimated'], '.3f'):>15} {_pct(e['error_pct']):>10}")
+    for r in v["regions"]:
+        tag = f" (target ±{VOLUME_TARGET_PCT:g} %)" if r["target"] else ""
+        lines.append(f"{(r['feature'] + tag)[:30]:<30} {r['true_m3']:>10.3f} {_pct(r['estimated_m3'], '.3f'):>15} "
+                     f"{_pct(r['error_pct']):>10}")
+    c = ev.get("cells")
+    lines.append("")
+    if c:
+        lines.append(f"changes >= 10 cm detected: {c['recall_pct']:.1f} % of {c['true_changed_m2']:.2f} m²; unchanged "
+                     f"area flagged: {c['flagged_unchanged_pct']:.2f} % of {c['true_unchanged_m2']:.1f} m² (target < "
+                     f"{FALSE_ALARM_TARGET_PCT:g} %; {c['flagged_clear_pct']:.2f} % where |dh| < 1 cm)")
+        if c["stable_dod_rms_m"] is not None:
+            lines.append(f"DoD on stable ground: RMS {c['stable_dod_rms_m']:.4f} m, "
+                         f"median {c['stable_dod_median_m']:+.4f} m, p95 |dh| {c['stable_dod_p95_abs_m']:.4f} m "
+                         f"(target {ALIGN_TARGET_M:g} m RMS)")
+    else:
+        lines.append(f"cells not compared: {ev.get('note')}")
+    a = ev["alignment"]
+    lines.append(f"alignment: {a['method']}, rms {_pct(a['rms_m'], '.4f')} m (target {a['target_m']:g} m), "
+                 f"trustworthy {a['trustworthy']}")
+    m = ev["machine"]
+    ts = m["true_shift_m"]
+    lines.append(f"machine: true shift ({ts[0]:+.3f}, {ts[1]:+.3f}, {ts[2]:+.3f}) m, turn {m['true_turn_deg']:+.2f}°; "
+                 f"error {_pct(m['shift_error_m'], '.3f')} m, turn {_pct(m['turn_error_deg'], '+.2f')}°"
+                 f" (moved: true {m['true_moved']}, estimated {m['estimated_moved']})")
+    if ev.get("seconds") is not None:
+        lines.append(f"change computed in {ev['seconds']:.1f} s")
+    return "\n".join(lines)

@@ -320,7 +320,7 @@ def _machine_motion(before: "Site", after: "Site") -> dict:
     return {"machine_shift_m": _l(shift), "machine_shift_horizontal_m": float(np.hypot(shift[0], shift[1])),
             "machine_turn_deg": (turn + 180.0) % 360.0 - 180.0, "machine_tilt_change_deg": tilt,
             "machine_moved": bool(np.linalg.norm(shift) > 0.05 or abs(turn) > 0.5),
-            "after_machine_in_before_w": _l(m_after),
+            "after_machine_in_before_w": _l(m_after), "before_machine_yaw_deg": before.machine_pose.yaw_deg,
             "note": "turn: counter-clockwise seen from above, of the machine's forward axis projected on the level"}
 
 
