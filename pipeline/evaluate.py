@@ -429,7 +429,7 @@ def _cells(dod, changed, true, cell_m: float) -> dict:
     t_ch = both & (np.abs(true) >= 0.10)
     t_un = both & (np.abs(true) < 0.10)
     clear = both & (np.abs(true) < 0.01)
-    stable = dod[clear]
+    stable = dod[both & (np.abs(true) < 0.001)]  # ground that did not change at all: the alignment's residual
     out = {"compared_cells": int(both.sum()), "true_changed_m2": float(t_ch.sum() * a),
            "true_unchanged_m2": float(t_un.sum() * a), "detected_m2": float((t_ch & changed).sum() * a),
            "recall_pct": 100.0 * float((t_ch & changed).sum()) / max(1, int(t_ch.sum())),
