@@ -1,6 +1,6 @@
 """Change between two flights of a simulated site against its truth: the issue's targets, in one run.
 
-    python bench/change.py [--pair dig|move|both] [--site demo|tiny] [--keep DIR]
+    python bench/change.py [--pair dig|move|both] [--site demo|tiny] [--keep DIR [--reuse]] [--json FILE]
 
 For each pair (`<site>-after-dig`: the machine left in place, a pit dug, the mound moved, debris;
 `<site>-after-move`: the machine driven 3 m and turned 20°, debris), both flights are rendered (or
@@ -33,6 +33,8 @@ sys.path.insert(0, str(ROOT / "tests"))  # the flight-record writer the pipeline
 
 
 _BUILT: dict[str, Path] = {}
+REUSE = False
+"""--reuse: take maps already built in the --keep dir (iterating on the change, not on the maps)."""
 
 
 def build_map(site, work: Path, tag: str) -> Path:
@@ -48,6 +50,11 @@ def build_map(site, work: Path, tag: str) -> Path:
     site.write(site_dir)
     record = write_sim_flight_record(site, site_dir, work / f"{tag}.mcap")
     out = work / f"{tag}-map"
+    report_file = out / "report.json"
+    if REUSE and report_file.is_file() and json.loads(report_file.read_text()).get("status") == "ok":
+        print(f"change bench: {tag}: map reused from {out}", flush=True)
+        _BUILT[tag] = out
+        return out
     if out.exists():
         shutil.rmtree(out)
     t0 = time.perf_counter()
@@ -121,8 +128,11 @@ def main(argv=None) -> int:
     ap.add_argument("--site", default="demo", help="the before scenario of the pairs (demo or tiny)")
     ap.add_argument("--conf", default="fast")
     ap.add_argument("--keep", type=Path, default=None, help="keep the maps and change products in DIR")
+    ap.add_argument("--reuse", action="store_true", help="with --keep: reuse the maps already built there")
     ap.add_argument("--json", type=Path, default=None, help="write the evaluations here")
     args = ap.parse_args(argv)
+    global REUSE
+    REUSE = bool(args.reuse and args.keep)
     pairs = ["dig", "move"] if args.pair == "both" else [args.pair]
     work = args.keep or Path(tempfile.mkdtemp(prefix="slopemap-change-bench-"))
     work.mkdir(parents=True, exist_ok=True)
