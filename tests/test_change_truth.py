@@ -17,7 +17,7 @@ import pytest
 from slopemap.drivers.sim.site.render import flight_key, texture_key
 from slopemap.drivers.sim.site.scenario import load_scenario, loads_scenario
 from slopemap.drivers.sim.site.site import Site
-from slopemap.drivers.sim.site.truth import CHANGE_GRID_FILE, change_truth, change_truth_grid
+from slopemap.drivers.sim.site.truth import CHANGE_GRID_FILE, change_truth, change_truth_grid, slope_region_truth
 from slopemap.pipeline.evaluate import evaluate_change, format_change_table
 
 PAIRS = ("tiny-after-dig", "tiny-after-move", "demo-after-dig", "demo-after-move")
@@ -47,6 +47,8 @@ def test_after_scenarios_name_their_before_and_keep_its_flight(name):
     gb, ga = before.ground_inputs(), after.ground_inputs()
     assert ga.detail_centre == gb.detail_centre
     assert set(gb.marks) <= set(ga.marks) and ga.tracks[:len(gb.tracks)] == gb.tracks
+    # The changes keep off the slope region, so its gauge measures the same slope in both flights.
+    assert slope_region_truth(after)["slope_deg"] == pytest.approx(slope_region_truth(before)["slope_deg"], abs=1e-9)
 
 
 def test_a_pit_dug_has_its_closed_form_volume():
