@@ -13,6 +13,7 @@ them after landing) for ``--linger`` seconds, or until interrupted.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -102,6 +103,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"sim: wrote {files.photos_dir}/, {files.truth}, {files.markers}, {files.camera}", flush=True)
     for g in site.gauges:
         print(f"sim:   gauge {g.name!r} ({g.kind}): {g.distance_m:.4f} m", flush=True)
+    change = json.loads(files.truth.read_text()).get("change")
+    if change:
+        print(f"sim:   change since {change['before']!r}: cut {change['cut_m3']:.3f} m³, "
+              f"fill {change['fill_m3']:.3f} m³, changed {change['changed_area_m2']:.2f} m² of "
+              f"{change['compared_area_m2']:.1f} m² compared; machine moved "
+              f"{change['machine_shift_horizontal_m']:.3f} m, turned {change['machine_turn_deg']:+.2f}°", flush=True)
     if args.render_only:
         return 0
     return _fly(site, args, out)
