@@ -40,7 +40,8 @@ from pathlib import Path
 from slopemap.core.errors import SlopemapError
 
 from .dashboard_page import page
-from .monitor import DEFAULT_CONNECT, ClientSettings, FetchError, Monitor, MonitorState, fetch_file, format_duration
+from .monitor import (DEFAULT_CONNECT, ClientSettings, FetchError, Monitor, MonitorState, change_text, fetch_file,
+                      format_duration)
 from .publisher import KeySpace, PublisherError
 from .stopping import stop_on
 
@@ -132,7 +133,8 @@ def _flight_rows(st: MonitorState) -> list[dict]:
         rows.append({"id": clip(fv.id), "state": clip(fv.state), "photos": _photos(fv), "percent": pct,
                      "stage": clip(fv.stage), "reason": clip(fv.reason),
                      "last_event": clip((fv.last_event or {}).get("kind")),
-                     "preview": clip(st.preview_line(fv) or "")})
+                     "preview": clip(st.preview_line(fv) or ""),
+                     "change": clip(change_text(fv.change) if fv.change else "")})
     return list(reversed(rows))  # newest first
 
 

@@ -105,6 +105,10 @@ function flightsTable(flights) {
       const pr = el("tr", "preview"), td2 = el("td", "preview", f.preview);
       td2.colSpan = 5; pr.dataset.flight = f.id; pr.appendChild(td2); t.appendChild(pr);
     }
+    if (f.change) {
+      const cr = el("tr", "change"), td3 = el("td", "change", f.change);
+      td3.colSpan = 5; cr.dataset.flight = f.id; cr.appendChild(td3); t.appendChild(cr);
+    }
   });
   return t;
 }

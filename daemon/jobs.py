@@ -145,6 +145,9 @@ class PipelineJobs:
         """Wall-clock times (ns) of the running job's steps (`TIMELINE_MARKS`)."""
         self._thread = threading.Thread(target=self._run, name="pipeline-jobs", daemon=True)
         self.current: str | None = None
+        self.after_finish: Callable[[str, FlightState, int | None], object] | None = None
+        """Told of each flight whose processing ended (id, state, start time), after its result is
+        published: the site memory and the change step (`change_jobs.ChangeJobs.attach`)."""
 
     def start(self) -> None:
         self._thread.start()
@@ -335,6 +338,15 @@ class PipelineJobs:
             return {}
 
     def _finish(self, flight_id: str, state: FlightState, reason: str, report: dict) -> None:
+        self._publish_end(flight_id, state, reason, report)
+        if self.after_finish is not None:  # after the publish: the map never waits on what follows it
+            row = self.store.flight(flight_id)
+            try:
+                self.after_finish(flight_id, state, row.start_ns if row is not None else None)
+            except Exception:  # noqa: BLE001 - the site memory's disk full: the map is out regardless
+                log.exception("after-finish hook failed for %s", flight_id)
+
+    def _publish_end(self, flight_id: str, state: FlightState, reason: str, report: dict) -> None:
         if state == FlightState.DEGRADED:
             degraded, missing = degradation(report)
             self.store.set_flight_state(flight_id, state, "; ".join(degraded_reasons(degraded)))

@@ -465,6 +465,48 @@ class FlightPreview(FlightEvent):
                                                                 "markers_seen") if k in p}}
 
 
+# The change between a flight and the site's accepted flight before it (daemon/change_jobs.py).
+@dataclass(frozen=True, kw_only=True)
+class FlightChangeStarted(FlightEvent):
+    """The change of `flight` against `previous_flight` (the site's accepted map before it) started,
+    after `flight`'s own map was published."""
+
+    name = "flight.change_started"
+    previous_flight: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightChangeDone(FlightEvent):
+    """The change is written (``flights/<id>/change/``): its headline figures (`change_headline`) as
+    fields; `change` is the whole ``change.json`` (regions and alignment), for the publisher only.
+    `change_after_map_s`: seconds from the flight's map being published to this."""
+
+    name = "flight.change_done"
+    previous_flight: str
+    cut_m3: float | None
+    fill_m3: float | None
+    net_m3: float | None
+    regions: int
+    machine_shift_m: float | None
+    machine_turn_deg: float | None
+    alignment: str
+    alignment_rms_m: float | None
+    change_after_map_s: float
+    change: dict[str, Any] | None = _local()
+
+
+@dataclass(frozen=True, kw_only=True)
+class FlightChangeFailed(FlightEvent):
+    """No change for `flight`: `code` "not_comparable" (the pipeline refused: not aligned, no
+    overlap, not a map; `reason` says which) or "failed" (the step itself crashed or timed out)."""
+
+    name = "flight.change_failed"
+    level = "warning"
+    previous_flight: str
+    code: str
+    reason: str
+
+
 # Configuration a flight record wanted but could not read.
 @dataclass(frozen=True, kw_only=True)
 class CameraCalibrationUnreadable(Event):

@@ -35,7 +35,7 @@ from slopemap.core.progress import CountProgress
 from . import zenoh_auth
 from .stopping import stop_on
 from .publisher import (DEFAULT_PIECE_BYTES, KIND_STATE, SCHEMA_COMMAND, KeySpace, PublisherError,
-                        product_name_problem, zenoh_config)
+                        change_headline, split_product_name, zenoh_config)
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 SITES_ROOT = "slopemap"
@@ -121,6 +121,17 @@ class FlightView:
     preview: dict | None = None
     """The latest ``slopemap.preview/1`` (its cloud left out: the view shows only its size)."""
     preview_at: float = 0.0
+    change: dict | None = None
+    """The latest ``slopemap.change/1`` (done, refused or failed), or ``{"status": "running", ...}``
+    while the change step runs."""
+
+    def set_change(self, obj: dict) -> None:
+        """Keep the newer of the change held and `obj` (a query's reply may come after a live put)."""
+        old = self.change
+        if old is not None and isinstance(old.get("t_ns"), int) and isinstance(obj.get("t_ns"), int) \
+                and obj["t_ns"] < old["t_ns"]:
+            return
+        self.change = obj
 
     def set_preview(self, obj: dict, at: float) -> None:
         """Keep the newer of the preview held and `obj` (a query's reply may come after a live put)."""
@@ -156,6 +167,8 @@ class FlightView:
             self.percent = 100.0
         elif kind == "done":
             self.percent = 100.0
+        elif kind == "change_started":
+            self.set_change({"status": "running", "previous_flight": ev.get("previous_flight"), "t_ns": ev.get("t_ns")})
 
 
 MAX_FLIGHTS = 200
@@ -252,6 +265,9 @@ class MonitorState:
                 self.counts["events"] += 1
             elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "result":
                 self._set_result(rel[1], obj)
+            elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "change":
+                self.flight(rel[1]).set_change(obj)
+                self.counts["changes"] += 1
             elif len(rel) == 3 and rel[0] == "flights" and rel[2] == "preview":
                 self.flight(rel[1]).set_preview(obj, now)
                 self.counts["previews"] += 1
@@ -300,7 +316,8 @@ class MonitorState:
                         "photos_captured": f.photos_captured, "photos_downloaded": f.photos_downloaded,
                         "photos_total": f.photos_total, "stage": f.stage, "percent": f.percent,
                         "last_event": f.last_event, "preview": f.preview,
-                        "preview_text": self.preview_line(f)} for f in self.flights.values()]
+                        "preview_text": self.preview_line(f), "change": f.change,
+                        "change_text": change_text(f.change) if f.change else None} for f in self.flights.values()]
             return {"prefix": self.keys.prefix, "alive": self.alive,
                     "alive_for_s": now - self.alive_changed_at if self.alive is not None else None,
                     "health": self.health, "health_age_s": now - self.health_at if self.health else None,
@@ -349,6 +366,8 @@ class MonitorState:
             lines.append("  " + self._flight_text(fv, now))
             if (line := self.preview_line(fv)) is not None:
                 lines.append(f"    {line}   ({_ago(now - fv.preview_at)})")
+            if fv.change is not None:
+                lines.append(f"    {change_text(fv.change)}")
         if self.results:
             lines.append("results")
             for fid, res in list(self.results.items())[-5:]:
@@ -453,6 +472,26 @@ def preview_text(p: dict) -> str:
     if isinstance(p.get("behind"), int) and p["behind"] > 0:
         parts.append(f"{p['behind']} behind")
     return ", ".join(parts)
+
+
+def change_text(c: dict) -> str:
+    """One line for a ``slopemap.change/1`` (the monitor and the dashboard), e.g. "since
+    20261216T101500Z-s1: cut 12.3 m³, fill 4.1 m³, 3 regions, machine moved 3.02 m / turned 19.8°,
+    aligned on terrain ±2.1 cm", or the refusal ("since …: not compared: <reason>")."""
+    since = f"since {c.get('previous_flight') or '?'}: "
+    status = c.get("status")
+    if status == "running":
+        return since + "comparing the maps…"
+    if status in ("refused", "failed"):
+        return since + ("not compared: " if status == "refused" else "change failed: ") + str(c.get("reason") or "?")
+    h = change_headline(c)
+    al = c.get("alignment") if isinstance(c.get("alignment"), dict) else {}
+    machine = (f"machine moved {_num(h['machine_shift_m'], '.2f')} m / turned {_num(h['machine_turn_deg'], '.1f')}°"
+               if al.get("machine_moved") else "machine still")
+    rms = h["alignment_rms_m"]
+    aligned = f"aligned on {h['alignment']}" + (f" ±{rms * 100:.1f} cm" if isinstance(rms, (int, float)) else "")
+    return since + ", ".join([f"cut {_num(h['cut_m3'], '.1f')} m³", f"fill {_num(h['fill_m3'], '.1f')} m³",
+                              f"{h['regions']} region{'s' if h['regions'] != 1 else ''}", machine, aligned])
 
 
 def _num(v, fmt: str) -> str:
@@ -602,7 +641,7 @@ class Fleet:
                 obj = _decode(reply.ok.payload)
                 if obj and isinstance(obj.get("flights"), list):
                     st.on_flight_list(obj["flights"])
-        for sel in (f"{prefix}/flights/*/result", f"{prefix}/flights/*/preview"):
+        for sel in (f"{prefix}/flights/*/result", f"{prefix}/flights/*/preview", f"{prefix}/flights/*/change"):
             for reply in self.session.get(sel, timeout=timeout):
                 if reply.ok is not None:
                     st.on_message(str(reply.ok.key_expr), _decode(reply.ok.payload))
@@ -805,12 +844,12 @@ def fetch_file(connect, key_prefix: str, flight_id: str, name: str, dest: Path, 
     """Download the product `name` of `flight_id` into `dest` (a folder, or the file's path) in
     pieces of `piece_bytes`; verify size and sha256, then rename ``.part`` into place. Returns the
     path written; raises `FetchError` (also for names the daemon refuses)."""
-    why = product_name_problem(name)
-    if why is not None:
-        raise FetchError(f"refused: {why}")
+    parts = split_product_name(name)  # "dod.tif" or "change/dod.tif"
+    if isinstance(parts, str):
+        raise FetchError(f"refused: {parts}")
     keys = KeySpace.for_site_or_prefix(key_prefix)
     dest = Path(dest)
-    target = dest / name if dest.is_dir() else dest
+    target = dest / parts[1] if dest.is_dir() else dest
     part = target.with_name(target.name + ".part")
     own = session is None
     session = session or ClientSettings.of(connect).open()

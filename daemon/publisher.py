@@ -166,7 +166,7 @@ from slopemap.core.atomic import is_temporary
 from slopemap.core.errors import SlopemapError
 
 from . import zenoh_auth
-from .lifecycle import (Event, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne,
+from .lifecycle import (Event, FeaturesPrepared, FlightChangeDone, FlightChangeFailed, FlightChangeStarted, FeaturesUnavailable, FeaturesWorkerDied, FlightAirborne,
                         FlightDegraded, FlightDone, FlightEvent, FlightFailed, FlightGroundOnly, FlightLanded,
                         FlightPreview,
                         FlightNoPhotos, PhotoNotTaken, FlightLinkLost, FlightLinkRegained, FlightProcessing,
@@ -188,6 +188,7 @@ SCHEMA_COMMAND = "slopemap.command/1"
 SCHEMA_COMMAND_REPLY = "slopemap.command_reply/1"
 SCHEMA_ERROR = "slopemap.error/1"
 SCHEMA_PREVIEW = "slopemap.preview/1"
+SCHEMA_CHANGE = "slopemap.change/1"
 
 ATTITUDE_MIN_PERIOD_S = 0.2
 UAV_STATE_MIN_PERIOD_S = 0.5
@@ -196,6 +197,9 @@ PREVIEW_MIN_PERIOD_S = 2.0
 guards the link against a worker gone wild). A limited preview is still kept for the queryable."""
 PREVIEW_CLOUD_MAX = 2000
 PREVIEWS_KEPT = 64
+CHANGES_KEPT = 64
+PRODUCT_SUBDIRS = ("change",)
+"""Folders of a flight whose files are products too (``change/dod.tif``): one level, these names only."""
 
 DEFAULT_PIECE_BYTES = 1 << 20
 MAX_PIECE_BYTES = 4 << 20
@@ -276,6 +280,9 @@ FLIGHT_EVENT_WIRE: dict[type[FlightEvent], WireKind] = {
     FeaturesUnavailable: WireKind("unavailable"),
     FeaturesWorkerDied: WireKind("worker_died"),
     FeaturesPrepared: WireKind("prepared"),
+    FlightChangeStarted: WireKind("change_started"),
+    FlightChangeDone: WireKind("change_done"),
+    FlightChangeFailed: WireKind("change_failed"),
 }
 """Every lifecycle event that goes out on ``flights/<id>/events``, and how (the module docstring's table)."""
 
@@ -336,6 +343,9 @@ class KeySpace:
 
     def flight_preview(self, flight_id: str) -> str:
         return f"{self.prefix}/flights/{flight_id}/preview"
+
+    def flight_change(self, flight_id: str) -> str:
+        return f"{self.prefix}/flights/{flight_id}/change"
 
     def flight_files(self, flight_id: str) -> str:
         return f"{self.prefix}/flights/{flight_id}/files"
@@ -581,6 +591,17 @@ def error_payload(error: str, key: str = "") -> bytes:
     return encode_payload({"schema": SCHEMA_ERROR, "error": error, "key": key})
 
 
+def split_product_name(name: str) -> tuple[str | None, str] | str:
+    """``(subfolder or None, file name)`` of a product name (``dod.tif``, ``change/dod.tif``: one of
+    `PRODUCT_SUBDIRS` at most), or why it cannot be one."""
+    head, sep, leaf = name.partition("/")
+    if not sep:
+        return product_name_problem(name) or (None, name)
+    if head not in PRODUCT_SUBDIRS:
+        return f"{name!r}: file names only, no paths (besides {', '.join(d + '/' for d in PRODUCT_SUBDIRS)})"
+    return product_name_problem(leaf) or (head, leaf)
+
+
 def product_name_problem(name: str) -> str | None:
     """Why `name` cannot be a product file name (names only, no paths), or None when it can."""
     if not name:
@@ -612,7 +633,16 @@ def _open_dir(path: str, dir_fd: int | None = None) -> int:
 
 def product_files(flight_dir: Path) -> list[dict]:
     """The fetchable products of a flight: what `open_product` would serve (regular files directly in
-    a real, non-linked flight folder, one name each, not hidden or temporary)."""
+    a real, non-linked flight folder or in one of its `PRODUCT_SUBDIRS`, named ``change/<name>``, one
+    name each, not hidden or temporary)."""
+    out = _folder_files(flight_dir)
+    for sub in PRODUCT_SUBDIRS:
+        if (flight_dir / sub).is_dir() and not (flight_dir / sub).is_symlink():
+            out += [{**f, "name": f"{sub}/{f['name']}"} for f in _folder_files(flight_dir / sub)]
+    return out
+
+
+def _folder_files(flight_dir: Path) -> list[dict]:
     out = []
     try:
         dfd = _open_dir(str(flight_dir))
@@ -644,13 +674,13 @@ def _confined(fd: int, flights_real: str) -> bool:
     return real.startswith(flights_real.rstrip("/") + "/")
 
 
-def open_product(flights_real: str, flight_id: str, name: str) -> tuple[int, os.stat_result]:
+def open_product(flights_real: str, flight_id: str, name: str, subdir: str | None = None) -> tuple[int, os.stat_result]:
     """Open ``<flights_real>/<flight_id>/<name>`` for reading, refusing (`ProductRefused`) a symlinked
     flight folder or file (each component is opened with O_NOFOLLOW relative to the one before, so no
     link anywhere below the data dir is followed, and nothing can change between check and open), a
     file that is not regular, a file with more than one name (a hard link may be a file of anyone's),
-    and a file whose real path is not inside the flights folder. `flight_id` and `name` are single,
-    already checked path components."""
+    and a file whose real path is not inside the flights folder. `flight_id`, `subdir` (one of
+    `PRODUCT_SUBDIRS`, opened the same way) and `name` are single, already checked path components."""
     try:
         root = _open_dir(flights_real)
     except OSError as e:
@@ -661,6 +691,8 @@ def open_product(flights_real: str, flight_id: str, name: str) -> tuple[int, os.
         except OSError as e:
             link = e.errno in (errno.ELOOP, errno.ENOTDIR)
             raise ProductRefused(f"flight {flight_id}: {'its folder is a link' if link else 'no folder'}") from e
+        if subdir is not None:
+            fdir = _open_subdir(fdir, flight_id, subdir)
         try:
             fd = os.open(name, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0)
                          | getattr(os, "O_CLOEXEC", 0), dir_fd=fdir)
@@ -679,6 +711,17 @@ def open_product(flights_real: str, flight_id: str, name: str) -> tuple[int, os.
         os.close(fd)
         raise ProductRefused(f"refused: flight {flight_id}: {name!r} {why}")
     return fd, st
+
+
+def _open_subdir(fdir: int, flight_id: str, subdir: str) -> int:
+    """`subdir` of the open flight folder `fdir`, opened without following a link; `fdir` is closed."""
+    try:
+        return _open_dir(subdir, fdir)
+    except OSError as e:
+        link = e.errno in (errno.ELOOP, errno.ENOTDIR)
+        raise ProductRefused(f"flight {flight_id}: {subdir}/ {'is a link' if link else 'is not there'}") from e
+    finally:
+        os.close(fdir)
 
 
 def _trim_ordered(d: collections.OrderedDict, n: int) -> None:
@@ -707,6 +750,42 @@ def preview_fields(flight_id: str, preview: dict) -> dict:
         fields["cloud"] = {**cloud, "points": thin_cloud(cloud.get("points"))}
     fields["flight"] = flight_id
     return fields
+
+
+def change_headline(change: dict) -> dict:
+    """The figures a crew reads first from a ``change.json`` or a ``slopemap.change/1``: volumes,
+    regions, the machine's move (the length of its shift, m), the alignment (what is missing is None)."""
+    al = change.get("alignment") if isinstance(change.get("alignment"), dict) else {}
+    shift = al.get("machine_shift_m")
+    try:
+        moved = round(math.sqrt(sum(float(v) ** 2 for v in shift)), 3) if shift is not None else None
+    except (TypeError, ValueError):
+        moved = None
+    regions = change.get("regions")
+    return {"cut_m3": _num(change.get("cut_m3")), "fill_m3": _num(change.get("fill_m3")),
+            "net_m3": _num(change.get("net_m3")), "regions": len(regions) if isinstance(regions, list) else 0,
+            "machine_shift_m": moved, "machine_turn_deg": _num(al.get("machine_turn_deg")),
+            "alignment": str(al.get("method") or "?"), "alignment_rms_m": _num(al.get("rms_m"))}
+
+
+def _num(v) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return round(f, 4) if math.isfinite(f) else None
+
+
+def change_fields(event: Event) -> dict | None:
+    """The ``slopemap.change/1`` fields a change event publishes on ``flights/<id>/change`` (the
+    whole change when done, the refusal or failure otherwise), or None for any other event."""
+    if isinstance(event, FlightChangeDone):
+        return {**(event.change or {}), "previous_flight": event.previous_flight, "status": "done",
+                "change_after_map_s": event.change_after_map_s}
+    if isinstance(event, FlightChangeFailed):
+        return {"previous_flight": event.previous_flight, "status": "refused" if event.code == "not_comparable"
+                else "failed", "code": event.code, "reason": event.reason}
+    return None
 
 
 def flight_event_for(event: Event) -> tuple[str, str, dict] | None:
@@ -835,6 +914,7 @@ class Publisher:
     def __init__(self, settings: PublisherSettings, *, data_dir: Path,
                  list_flights: Callable[[], Iterable[Any]] | None = None,
                  load_result: Callable[[str], dict | None] | None = None,
+                 load_change: Callable[[str], dict | None] | None = None,
                  on_reprocess: Callable[[str], bool | None] | None = None):
         problems = settings.problems()
         if problems:
@@ -846,6 +926,7 @@ class Publisher:
         """The data dir is the operator's choice (it may be a link); nothing below it may be."""
         self.list_flights = list_flights
         self.load_result = load_result
+        self.load_change = load_change
         self.on_reprocess = on_reprocess
         self._cond = threading.Condition(threading.Lock())
         self._queue: collections.deque[_Item] = collections.deque()
@@ -859,6 +940,7 @@ class Publisher:
         self._queries = self._queries_refused = 0
         self._results: dict[str, dict] = {}
         self._previews: collections.OrderedDict[str, dict] = collections.OrderedDict()
+        self._changes: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self._last_events: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self._sha_cache: collections.OrderedDict[tuple, str] = collections.OrderedDict()
         self._session = None
@@ -890,6 +972,7 @@ class Publisher:
                 self._session.declare_queryable(ke, lambda q, kind=kind: self._enqueue_query(q, kind))
                 for kind, ke in (("flights", k.flights), ("result", f"{k.prefix}/flights/*/result"),
                                  ("preview", f"{k.prefix}/flights/*/preview"),
+                                 ("change", f"{k.prefix}/flights/*/change"),
                                  ("files", f"{k.prefix}/flights/*/files/**"), ("reprocess", k.reprocess))]
             self._token = self._session.liveliness().declare_token(k.alive)
         except zenoh.ZError as e:
@@ -1023,6 +1106,9 @@ class Publisher:
         mapped = flight_event_for(event)
         if mapped is not None:
             self.publish_flight_event(*mapped)
+        change = change_fields(event)
+        if change is not None:
+            self.publish_change(event.flight, change)
         result = job_result(event)
         if result is not None:
             self.publish_result(event.flight, result)
@@ -1048,6 +1134,22 @@ class Publisher:
             self._previews[flight_id] = payload or {**fields, "schema": SCHEMA_PREVIEW, "t_ns": time.time_ns()}
             self._previews.move_to_end(flight_id)
             _trim_ordered(self._previews, PREVIEWS_KEPT)
+        return payload is not None
+
+    def publish_change(self, flight_id: str, fields: dict) -> bool:
+        """A flight's change against the site's map before it (``slopemap.change/1``), or its refusal;
+        the latest of each flight is kept for the ``flights/<id>/change`` queryable."""
+        if not FLIGHT_ID_RE.fullmatch(flight_id or ""):
+            log.warning("change for an unusable flight id %r not published", flight_id)
+            return False
+        fields = {**fields, "flight": flight_id,
+                  "files": [f for f in product_files(Path(self._flights_real) / flight_id)
+                            if f["name"].startswith("change/")]}
+        payload = self._offer(self.keys.flight_change(flight_id), SCHEMA_CHANGE, fields)
+        with self._cond:
+            self._changes[flight_id] = payload or {**fields, "schema": SCHEMA_CHANGE, "t_ns": time.time_ns()}
+            self._changes.move_to_end(flight_id)
+            _trim_ordered(self._changes, CHANGES_KEPT)
         return payload is not None
 
     # -- publisher thread -------------------------------------------------------------------------
@@ -1241,6 +1343,9 @@ class Publisher:
         if kind == "preview":
             self._answer_previews(query, key)
             return
+        if kind == "change":
+            self._answer_changes(query, key)
+            return
         if wild:
             if kind == "result":
                 self._answer_results_wild(query, key)
@@ -1300,6 +1405,28 @@ class Publisher:
             pkey = self.keys.flight_preview(fid)
             if self._intersects(key, pkey):
                 self._reply(query, pkey, payload)
+
+    def _answer_changes(self, query, key: str) -> None:
+        """The change of each flight `key` names: kept ones (``*``: all), else, for one flight, the
+        one on disk (`load_change`, after a restart); none known: an error reply for one flight."""
+        with self._cond:
+            kept = list(self._changes.items())
+        hit = False
+        for fid, payload in kept:
+            ckey = self.keys.flight_change(fid)
+            if self._intersects(key, ckey):
+                self._reply(query, ckey, payload)
+                hit = True
+        rel = self.keys.relative(key) or []
+        fid = rel[1] if len(rel) == 3 else ""
+        if hit or is_wildcard(key) or not FLIGHT_ID_RE.fullmatch(fid):
+            return
+        loaded = self.load_change(fid) if self.load_change is not None else None
+        if loaded is None:
+            self._reply_err(query, f"flight {fid}: no change (yet)")
+            return
+        self._reply(query, key, {**loaded, "flight": fid, "schema": SCHEMA_CHANGE, "files": [
+            f for f in product_files(Path(self._flights_real) / fid) if f["name"].startswith("change/")]})
 
     def _result_for(self, flight_id: str) -> dict | None:
         with self._cond:
@@ -1362,14 +1489,15 @@ class Publisher:
         return offset, min(length, MAX_PIECE_BYTES)
 
     def _answer_file(self, query, flight_id: str, name: str, key: str, lane: _Lane) -> None:
-        why = product_name_problem(name)
+        parts = split_product_name(name)
         rng = self._piece_range(query)
-        if why is not None or isinstance(rng, str):
-            self._reply_err(query, f"refused: {why}" if why is not None else rng)
+        if isinstance(parts, str) or isinstance(rng, str):
+            self._reply_err(query, f"refused: {parts}" if isinstance(parts, str) else rng)
             return
+        subdir, leaf = parts
         offset, length = rng
         try:
-            fd, st = open_product(self._flights_real, flight_id, name)
+            fd, st = open_product(self._flights_real, flight_id, leaf, subdir)
         except ProductRefused as e:
             self._reply_err(query, str(e))
             return

@@ -35,6 +35,7 @@ from ..core import schemas
 from .config import Config
 from .datalock import DataDirLock, DataDirLocked
 from .feature_warmer import FeatureWarmer, capture_lookup, inflight_metadata
+from .change_jobs import ChangeJobs, change_on_disk
 from .jobs import PipelineJobs, summarise
 from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightGroundOnly,
                         FlightNoPhotos, FlightRecorded, FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace,
@@ -47,6 +48,7 @@ from .retention import apply_retention
 from .sdnotify import SystemdNotifier
 from .store import Store
 from .uav_frames import machine_in_world
+from .site_memory import SiteMemory
 from .store_recovery import open_store
 from .uav import UavService
 
@@ -113,6 +115,7 @@ class Service:
         self.sim = None
         self.uav: UavService | None = None
         self.jobs: PipelineJobs | None = None
+        self.changes: ChangeJobs | None = None
         self.warmer: FeatureWarmer | None = None
         self.publisher: Publisher | None = None
         self.store: Store | None = None
@@ -279,6 +282,11 @@ class Service:
                                  before_process=self.warmer.stop_flight if self.warmer else None,
                                  max_attempts=self.cfg.pipeline.max_attempts, timeout_s=self.cfg.pipeline.timeout_s)
         self.bus.add_listener(self.jobs)
+        memory = SiteMemory(self.cfg.storage.data_dir, self.cfg.site.name)
+        memory.ensure()  # rebuilt from flights/ when missing, before any flight can end
+        self.changes = ChangeJobs(memory, bus=self.bus, preset=self.cfg.pipeline.preset)
+        self.changes.attach(self.jobs)
+        self.changes.start()
         self.jobs.start()
 
     def _start_imu_reader(self) -> None:
@@ -296,10 +304,18 @@ class Service:
         except (OSError, ValueError):
             return None
 
+    def _load_change(self, flight_id: str) -> dict | None:
+        """A flight's change or refusal as written (the publisher's late joiners after a restart)."""
+        if self.changes is None:
+            return None
+        prev = self.changes.memory.previous(flight_id)
+        return change_on_disk(self.cfg.storage.data_dir / "flights", flight_id, prev.id if prev else "")
+
     def _start_publisher(self) -> None:
         try:
             self.publisher = Publisher(PublisherSettings.from_config(self.cfg), data_dir=self.cfg.storage.data_dir,
                                        list_flights=self.store.flights, load_result=self._load_result,
+                                       load_change=self._load_change,
                                        on_reprocess=self.jobs.requeue if self.jobs else None).start()
         except Exception as e:  # remote monitoring is not worth losing the recording for
             self.publisher = None
@@ -379,6 +395,8 @@ class Service:
             self.sim.stop()
         if self.jobs is not None:
             self.jobs.stop()
+        if self.changes is not None:
+            self.changes.stop()
         if self.uav is not None:
             self.uav.stop()
         if self.warmer is not None:
