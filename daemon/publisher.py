@@ -23,9 +23,11 @@ Key space, under ``<prefix>`` = ``slopemap/<site>`` (``zenoh.key_prefix`` overri
     flights/<id>/events         put         slopemap.flight_event/1        each lifecycle/progress step
     flights/<id>/result         put, cached slopemap.result/1              once per (re)processing
     flights/<id>/preview        put         slopemap.preview/1             while flying, at most 1 per 2 s
+    flights/<id>/change         put         slopemap.change/1              once per change, after the result
     flights                     queryable   slopemap.flights/1             on request
     flights/<id>/result         queryable   slopemap.result/1              on request (<id> may be *)
     flights/<id>/preview        queryable   slopemap.preview/1             on request (<id> may be *)
+    flights/<id>/change         queryable   slopemap.change/1              on request (<id> may be *)
     flights/<id>/files          queryable   slopemap.files/1               on request
     flights/<id>/files/<name>   queryable   bytes + slopemap.file_piece/1  ?offset=O;length=L (see Files)
     commands/reprocess          queryable   slopemap.command/1 -> slopemap.command_reply/1
@@ -78,6 +80,11 @@ Per schema, beyond the envelope:
     FlightNoPhotos           no_photos            path, reason                             no_photos
     FlightGroundOnly         ground_only          path, photos, reason                     ground_only
     PhotoNotTaken            photo_not_taken      image_index, requests, reason            -
+    FlightChangeStarted      change_started       previous_flight                          -
+    FlightChangeDone         change_done          previous_flight, cut_m3, fill_m3, net_m3, -
+                                                  regions, machine_shift_m, machine_turn_deg,
+                                                  alignment, alignment_rms_m, change_after_map_s
+    FlightChangeFailed       change_failed        previous_flight, code, reason            -
     FeaturesUnavailable      unavailable          reason                                   -
     FeaturesWorkerDied       worker_died          returncode, described, note              -
     FeaturesPrepared         prepared             photos_sent, described, failed,          -
@@ -99,6 +106,13 @@ Per schema, beyond the envelope:
   daemon's, as everywhere). Puts are limited to one per `PREVIEW_MIN_PERIOD_S` per flight; the latest
   preview of each flight (limited or not) is kept and answered by the ``flights/<id>/preview``
   queryable, so a monitor that joins mid-flight sees it at once.
+- ``slopemap.change/1``: a flight's change against the site's accepted map before it
+  (daemon/change_jobs.py): ``flight``, ``previous_flight``, ``status`` ("done", "refused": the maps
+  cannot be compared, "failed"), when done the change's ``change.json`` (cut_m3, fill_m3, net_m3,
+  regions, alignment {...}, ...) and ``change_after_map_s``, else ``code`` and ``reason``; ``files``
+  [{name, size, mtime_ns}] of the flight's ``change/`` folder. The latest change of each flight is
+  kept and answered by the ``flights/<id>/change`` queryable (after a restart, read back through the
+  ``load_change`` callback).
 - ``slopemap.flights/1`` (reply): ``flights`` [{id, state, reason, system_id, start_ns, end_ns,
   link_losses, has_result, last_event}], oldest first; ``last_event`` is the flight's latest event
   payload, so a monitor that joins late sees the progress at once.
@@ -116,8 +130,9 @@ Files (products of a flight in ``<data_dir>/flights/<id>/``): names only, no pat
 flight this daemon knows (``list_flights``, or one it published). A name is refused (error reply) when
 it contains ``/``, is ``.``/``..``, starts with ``.``, names a write in progress (``*.tmp``,
 ``*.part``, ``*.part.json``, ``*.active``: `core.atomic.is_temporary`), holds a wildcard, or is not
-a regular file with one name (no hard link) directly in that flight's folder; ``flights``, the
-flight's folder and the file are each opened without following a link (`open_product`), so a link
+a regular file with one name (no hard link) directly in that flight's folder or in one of its
+`PRODUCT_SUBDIRS` (``change/dod.tif``: the one ``/`` allowed); ``flights``, the flight's folder, the
+subfolder and the file are each opened without following a link (`open_product`), so a link
 anywhere below the data dir (the data dir itself is resolved once) is refused. Such names are left
 out of the listing too. Large files come in
 pieces: ``get <prefix>/flights/<id>/files/<name>?offset=O;length=L`` replies with bytes
