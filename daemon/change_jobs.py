@@ -17,6 +17,7 @@ import collections
 import json
 import logging
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -98,12 +99,13 @@ class ChangeJobs:
             self._cond.notify_all()
         child = self._child
         if child is not None and child.poll() is None:
-            signal_group(child, 15)
+            signal_group(child, signal.SIGTERM)
             try:
                 child.wait(min(timeout, self.kill_grace_s))
             except subprocess.TimeoutExpired:
-                signal_group(child, 9)
-        self._thread.join(timeout)
+                signal_group(child, signal.SIGKILL)
+        if self._thread.ident is not None:  # never started when the daemon failed to start
+            self._thread.join(timeout)
 
     @property
     def alive(self) -> bool:
@@ -172,7 +174,7 @@ class ChangeJobs:
             return -1, None, [f"cannot start: {e}"], False
         self._child = child
         if self._stop.is_set():
-            signal_group(child, 15)
+            signal_group(child, signal.SIGTERM)
         watchdog = ChildWatchdog(child, self.timeout_s, self.kill_grace_s)
         tail: list[str] = []
         err = threading.Thread(target=_drain, args=(child.stderr, tail, new_dir.name), daemon=True)

@@ -1432,16 +1432,30 @@ class Publisher:
             if self._intersects(key, ckey):
                 self._reply(query, ckey, payload)
                 hit = True
+        if is_wildcard(key):  # after a restart: the recent flights' changes from disk
+            done = {fid for fid, _ in kept}
+            for fid in [r["id"] for r in self._flight_rows()][-WILDCARD_RESULTS_MAX:]:
+                ckey = self.keys.flight_change(fid)
+                if fid not in done and self._intersects(key, ckey) and (loaded := self._change_on_disk(fid)):
+                    self._reply(query, ckey, loaded)
+            return
         rel = self.keys.relative(key) or []
         fid = rel[1] if len(rel) == 3 else ""
-        if hit or is_wildcard(key) or not FLIGHT_ID_RE.fullmatch(fid):
+        if hit or not FLIGHT_ID_RE.fullmatch(fid):
             return
-        loaded = self.load_change(fid) if self.load_change is not None else None
+        loaded = self._change_on_disk(fid)
         if loaded is None:
             self._reply_err(query, f"flight {fid}: no change (yet)")
-            return
-        self._reply(query, key, {**loaded, "flight": fid, "schema": SCHEMA_CHANGE, "files": [
-            f for f in product_files(Path(self._flights_real) / fid) if f["name"].startswith("change/")]})
+        else:
+            self._reply(query, key, loaded)
+
+    def _change_on_disk(self, flight_id: str) -> dict | None:
+        """A flight's change as `load_change` reads it back, with its envelope and files; or None."""
+        loaded = self.load_change(flight_id) if self.load_change is not None else None
+        if loaded is None:
+            return None
+        return {**loaded, "flight": flight_id, "schema": SCHEMA_CHANGE, "files": [
+            f for f in product_files(Path(self._flights_real) / flight_id) if f["name"].startswith("change/")]}
 
     def _result_for(self, flight_id: str) -> dict | None:
         with self._cond:

@@ -32,10 +32,10 @@ from slopemap.drivers.imu.protocols import SAMPLE_RATES_HZ, make_parser
 from slopemap.drivers.imu.serial_reader import SerialImuReader, sample_times
 
 from ..core import schemas
+from .change_jobs import ChangeJobs, change_on_disk
 from .config import Config
 from .datalock import DataDirLock, DataDirLocked
 from .feature_warmer import FeatureWarmer, capture_lookup, inflight_metadata
-from .change_jobs import ChangeJobs, change_on_disk
 from .jobs import PipelineJobs, summarise
 from .lifecycle import (DaemonStopping, DeviceEvent, DiskLow, DiskOk, Event, EventBus, FlightGroundOnly,
                         FlightNoPhotos, FlightRecorded, FlightRecordRetry, ImuProtocol, PhotoWaitingForSpace,
@@ -47,8 +47,8 @@ from .recorder import EventRecorder, McapRecorder, recover_active_files
 from .retention import apply_retention
 from .sdnotify import SystemdNotifier
 from .store import Store
-from .uav_frames import machine_in_world
 from .site_memory import SiteMemory
+from .uav_frames import machine_in_world
 from .store_recovery import open_store
 from .uav import UavService
 
@@ -184,6 +184,8 @@ class Service:
             self.uav.start()
         if cfg.zenoh.enabled:
             self._start_publisher()
+        if self.changes is not None:  # a change left pending by the last run goes out on zenoh too
+            self.changes.start()
         if cfg.imu.enabled:
             self._start_imu_reader()
 
@@ -285,8 +287,7 @@ class Service:
         memory = SiteMemory(self.cfg.storage.data_dir, self.cfg.site.name)
         memory.ensure()  # rebuilt from flights/ when missing, before any flight can end
         self.changes = ChangeJobs(memory, bus=self.bus, preset=self.cfg.pipeline.preset)
-        self.changes.attach(self.jobs)
-        self.changes.start()
+        self.changes.attach(self.jobs)  # started with the publisher listening (`_start`)
         self.jobs.start()
 
     def _start_imu_reader(self) -> None:

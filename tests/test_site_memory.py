@@ -187,6 +187,10 @@ def test_the_change_on_the_wire_live_late_and_its_files(tmp_path):
     try:
         mon = Monitor(KeySpace(PREFIX), ClientSettings((endpoint,))).open()
         wait_for(lambda: mon.state.alive, 10, "the monitor to see the daemon")
+        # The alive token can reach the monitor before its subscription reaches the publisher: a put
+        # seen proves the route (one put of the change alone could be lost to that race under load).
+        wait_for(lambda: pub.publish_health({}) and mon.state.health, 20, "a health put at the monitor",
+                 interval=0.2)
         bus.publish(FlightChangeDone(flight=B, previous_flight=A, cut_m3=12.34, fill_m3=4.12, net_m3=-8.22, regions=3,
                                      machine_shift_m=3.02, machine_turn_deg=19.8, alignment="terrain",
                                      alignment_rms_m=0.021, change_after_map_s=4.2, change=CHANGE))
@@ -211,3 +215,31 @@ def test_the_change_on_the_wire_live_late_and_its_files(tmp_path):
             if m is not None:
                 m.close()
         pub.close()
+
+
+def test_after_a_restart_the_change_is_read_back_from_disk(tmp_path):
+    """A monitor joining a restarted daemon asks ``flights/*/change``: the changes on disk answer."""
+    from slopemap.daemon.change_jobs import change_on_disk
+    from slopemap.daemon.store import Store
+
+    flight_dir = _flight(tmp_path, B)
+    (flight_dir / "change").mkdir()
+    (flight_dir / "change" / "change.json").write_text(json.dumps(CHANGE))
+    store = Store(None)
+    store.upsert_flight(id=B, system_id=1, start_ns=flight_time_ns(B), state=FlightState.DONE)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=tmp_path, list_flights=store.flights,
+                    load_change=lambda fid: change_on_disk(tmp_path / "flights", fid, A)).start()
+    mon = None
+    try:
+        mon = Monitor(KeySpace(PREFIX), ClientSettings((endpoint,))).open()
+        wait_for(lambda: mon.state.alive, 10, "the monitor to see the daemon")
+        mon.refresh(PREFIX)
+        ch = mon.state.flights[B].change
+        assert ch["status"] == "done" and ch["previous_flight"] == A and ch["cut_m3"] == 12.34, ch
+        assert [f["name"] for f in ch["files"]] == ["change/change.json"]
+    finally:
+        if mon is not None:
+            mon.close()
+        pub.close()
+        store.close()
