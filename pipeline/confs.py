@@ -165,6 +165,50 @@ _BASE: dict[str, Any] = {
         "rough_sigma": 3.0,             # or within this many robust sigmas of the local spread
         "min_pairs": 1,
     },
+    "change": {
+        # A new flight against the site's previous map (pipeline/align.py, pipeline/change.py).
+        # A cell changed where |new - old| >= max(min_detectable_m, k_sigma * sqrt(s_old² + s_new² + s_align²)):
+        # 3 sigma keeps noise-only pairs under 1 % of cells flagged; 10 cm is the change a crew asks about.
+        "k_sigma": 3.0,
+        "min_detectable_m": 0.10,
+        # A region found at the threshold grows into its same-signed neighbours above this many sigmas,
+        # so a pit's or mound's shallow skirt counts in its volume instead of being cut off at 10 cm.
+        "grow_k_sigma": 2.0,
+        "min_region_m2": 0.5,           # smaller changed blobs are noise or stray points, not earthworks
+        # Height sigma of a cell by the DEM's confidence band where the map gives no per-cell sigma (or
+        # as its floor): dense stereo points, SfM points only, interpolated from neighbours.
+        "sigma_dense_m": 0.02,
+        "sigma_sparse_m": 0.04,
+        "sigma_interpolated_m": 0.08,
+        # Alignment is refused beyond these: the 5 cm RMS target on stable ground; a map half changed,
+        # or overlapping the old one by less than a third, has too little common ground to trust.
+        "max_rms_m": 0.05,
+        "min_stable_fraction": 0.5,
+        "min_overlap_fraction": 0.3,
+        # Machine still (the frames coincide, markers align): the IMU's roll/pitch agree within
+        # 3 sigma of their own means' sigmas (at least still_tilt_deg), the yaw within still_yaw_deg
+        # (a compass: degrees of noise), the marker corners within still_marker_m, the GPS origins
+        # within still_gps_m (GPS-placed origins wander by a metre or two).
+        "still_tilt_deg": 0.2,
+        "still_yaw_deg": 3.0,
+        "still_marker_m": 0.05,
+        "still_gps_m": 2.0,
+        # Terrain ICP (new cloud, point-to-plane, against the old DEM): points used, iterations,
+        # trimmed fractions kept per stage (coarse to fine), the step that counts as converged, and the
+        # weakest direction's share of the strongest (below it the ground is too flat to fix x, y, yaw).
+        "icp_max_points": 20000,
+        "icp_max_iterations": 60,
+        "icp_trim": [0.9, 0.8, 0.7],
+        "icp_converged_m": 0.0001,
+        "icp_min_conditioning": 0.0005,
+        # No GPS and the machine moved: a grid search over translation (± coarse_search_m) and yaw
+        # (± coarse_yaw_deg) seeds the ICP; the compass keeps both maps' yaw within a few degrees.
+        "coarse_search_m": 5.0,
+        "coarse_step_m": 0.5,
+        "coarse_yaw_deg": 12.0,
+        "coarse_yaw_step_deg": 3.0,
+        "coarse_points": 800,
+    },
     "products": {"picture_max_px": 1200},
     # Photos whose header claims more pixels are refused before decoding (core/images.py says why 160 MP).
     "input": {"max_pixels": DEFAULT_MAX_PIXELS},
@@ -215,7 +259,8 @@ def _checked(default, v, key: str):
 
 
 _FRACTIONS = {"pairs.min_footprint_overlap", "matching.max_ratio", "mapper.min_registered_fraction",
-              "terrain.caution_fraction", "dense.min_gain_fraction"}
+              "terrain.caution_fraction", "dense.min_gain_fraction", "change.min_stable_fraction",
+              "change.min_overlap_fraction"}
 """Keys that are fractions: within 0..1."""
 _ZERO_ALLOWED = {"markers.detect_max_image_size", "mapper.random_seed", "terrain.machine_margin_m",
                  "terrain.fill_holes_m", "dense.speckle_window_px", "dense.disparity_margin_px",

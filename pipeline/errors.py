@@ -53,3 +53,9 @@ class MarkerError(PipelineError):
     """Markers not seen, not triangulated, or inconsistent with the layout."""
 
     code = "markers_failed"
+
+
+class ChangeError(PipelineError):
+    """Two flights' maps cannot be compared: not a map, no overlap, or an untrustworthy alignment."""
+
+    code = "change_failed"
