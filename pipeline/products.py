@@ -33,7 +33,7 @@ from .source import FlightInput, geodetic_from_enu
 from .pictures import pictures, png_bytes
 from .stages import StageRunner
 
-__all__ = ["ProductsResult", "georeference", "load_dem", "map_frame", "read_ply", "run", "write_ply", "write_raster"]
+__all__ = ["ProductsResult", "cell_sigma", "georeference", "load_dem", "map_frame", "read_ply", "run", "write_ply", "write_raster"]
 
 
 # -- point clouds -----------------------------------------------------------------------------------
@@ -261,15 +261,51 @@ def _takeoff_height(flight: FlightInput) -> float | None:
     return float(np.median(d)) if len(d) >= 3 else None
 
 
-def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap) -> None:
+def write_dem(path: Path, dem: T.Dem, sm: T.SlopeMap, sigma: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """DIR/dem.npz: the DEM and its slope, what `slopemap measure` reads back (`load_dem`); with the
-    per-cell ``confidence`` band (uint8, `terrain.CONFIDENCE_LEGEND`) where it was computed. ``frame``
-    "ENU" marks the east-north-up grid (``x_min`` west edge, ``y_max`` north edge)."""
+    per-cell ``confidence`` band (uint8, `terrain.CONFIDENCE_LEGEND`) where it was computed, and
+    `sigma` = (``spread_m``, ``sigma_m``) from `cell_sigma` where given (a change between two flights
+    weighs each cell by them; a file without them still loads). ``frame`` "ENU" marks the east-north-up
+    grid (``x_min`` west edge, ``y_max`` north edge)."""
     extra = {} if dem.confidence is None else {"confidence": dem.confidence}
+    if sigma is not None:
+        extra.update(spread_m=sigma[0].astype(np.float32), sigma_m=sigma[1].astype(np.float32))
     with atomic.atomic_path(path) as tmp:
         np.savez_compressed(tmp, heights=dem.heights, counts=dem.counts, x_min=dem.x_min,
                             y_max=dem.y_max, cell_m=dem.cell_m, slope_deg=sm.slope_deg, aspect_deg=sm.aspect_deg,
                             frame=np.array("ENU"), **extra)
+
+
+SIGMA_MIN_POINTS = 3
+"""Fewer points in a cell than this give it no spread (NaN): a floor by the confidence band stands in."""
+
+
+def cell_sigma(dem: T.Dem, sm: T.SlopeMap, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(spread, sigma) per cell [m]: the robust spread (1.4826 × median absolute residual) of the cloud's
+    points about the cell's own plane (its height and the slope map's gradient, so a steep cell's relief
+    is not counted as noise), and the standard uncertainty of its median height, 1.2533 × spread / √n.
+
+    The sigma is optimistic where the points are not independent (one stereo pair's points share its
+    error): a reader should floor it (the change's per-band sigmas do). Points on the machine or strays
+    that fall on a measured cell count, which only makes that cell's spread larger, never smaller; cells
+    with fewer than `SIGMA_MIN_POINTS` points, interpolated or empty, get NaN."""
+    p = np.asarray(xyz, float).reshape(-1, 3)
+    r, c = dem.index(p[:, 0], p[:, 1])
+    rows, cols = dem.shape
+    ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    p, r, c = p[ok], r[ok], c[ok]
+    X, Y = dem.centres()
+    grad = np.nan_to_num(sm.gradient, nan=0.0)
+    res = p[:, 2] - dem.heights[r, c] - grad[r, c, 0] * (p[:, 0] - X[r, c]) - grad[r, c, 1] * (p[:, 1] - Y[r, c])
+    fin = np.isfinite(res)
+    nan = np.full(dem.shape, np.nan)
+    if not fin.any():
+        return nan, nan.copy()
+    med = T.build_dem(np.column_stack([p[fin, :2], np.abs(res[fin])]), dem.cell_m, 1, bounds=dem.bounds)
+    enough = med.counts >= SIGMA_MIN_POINTS
+    measured = dem.confidence >= T.SPARSE if dem.confidence is not None else np.isfinite(dem.heights)
+    spread = np.where(enough & measured, 1.4826 * med.heights, np.nan)
+    return spread, 1.2533 * spread / np.sqrt(np.maximum(med.counts, 1))
 
 
 DEM_KEYS = ("heights", "counts", "cell_m", "slope_deg")
@@ -344,7 +380,7 @@ def run(conf: dict, flight: FlightInput, rec, terrain, marker_quads_w: np.ndarra
                                        description=f"slope [deg], plane fits over {sm.window_m:.2f} m"),
                  "cloud": "cloud.ply", "model": "model/",
                  "laz": gis.write_laz(out / "cloud.laz", terrain.xyz, terrain.rgb, origin)}
-        write_dem(out / "dem.npz", dem, sm)
+        write_dem(out / "dem.npz", dem, sm, cell_sigma(dem, sm, terrain.xyz))
         pngs = {}
         for name, img in pictures(terrain, marker_quads_w, conf["products"]["picture_max_px"]).items():
             pngs[name] = png_bytes(img)
