@@ -238,6 +238,8 @@ PASSTHROUGH = {
                 "distance between two points, or mean slope of a region, of a processed map"),
     "evaluate": ("slopemap.pipeline.cli", "main_evaluate",
                  "compare a processed map with the simulated site's truth (gauges like the study's Table I)"),
+    "change": ("slopemap.pipeline.cli", "main_change",
+               "what changed between two processed flights of a site (DoD, volumes, the machine's move)"),
 }
 """Subcommands that parse their own options (`slopemap NAME --help` shows them)."""
 

@@ -1,4 +1,4 @@
-"""The pipeline's commands: ``slopemap process``, ``slopemap measure`` and ``slopemap evaluate``.
+"""The pipeline's commands: ``slopemap process``, ``slopemap measure``, ``slopemap evaluate`` and ``slopemap change``.
 
 Argument parsing and printing only; the work is `process.process` / `process.process_record`,
 `terrain` (measurements on the DEM) and `evaluate`.
@@ -27,7 +27,7 @@ from .products import load_dem
 from .report import PipelineReport, write_report
 from .source import from_image_folder
 
-__all__ = ["main_evaluate", "main_measure", "main_process", "summary_text"]
+__all__ = ["change_summary", "main_change", "main_evaluate", "main_measure", "main_process", "summary_text"]
 
 
 NUMERIC_OPTIONS = ("--attitude", "--from", "--to", "--slope-region")
@@ -393,3 +393,72 @@ def _check_truth(path: Path) -> None:
         raise ValueError(f"{path}: not JSON ({e})") from None
     if not isinstance(truth, dict) or truth.get("schema") != "slopemap.sim.truth":
         raise ValueError(f"{path}: not a slopemap simulated-site truth file (no \"schema\": \"slopemap.sim.truth\")")
+
+
+# -- slopemap change ----------------------------------------------------------------------------------
+
+def main_change(argv: list[str] | None = None) -> int:
+    """``slopemap change OLD_DIR NEW_DIR --out DIR``: what changed between two processed flights of a site.
+    Exit 0: compared; 1: bad input (not a map, different sites, bad --out); 2: refused (not aligned,
+    too little common ground); every refusal one line on stderr."""
+    ap = argparse.ArgumentParser(prog="slopemap change", description="What changed between two processed "
+                                 "flights of one site: DEM of difference, cut and fill volumes, changed regions, "
+                                 "the machine's move, slopes now over the climb limit.")
+    ap.add_argument("old", help="the previous flight's output folder (of `slopemap process`)")
+    ap.add_argument("new", help="the new flight's output folder")
+    ap.add_argument("--out", required=True, help="folder for change.json, dod.tif, dod.png, change.html, site_dem.*")
+    ap.add_argument("--conf", default="fast", help="preset: fast or accurate")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override one conf value, e.g. change.k_sigma=4")
+    ap.add_argument("--json", action="store_true", help="print change.json's summary as JSON")
+    args = ap.parse_args(argv)
+    _setup_logging()
+    from .change_run import run_change
+    from .errors import ChangeError
+
+    if (why := _out_problem(Path(args.out))) is not None:
+        print(f"change: bad_out: {why}", file=sys.stderr)
+        return 1
+    try:
+        conf = get_conf(args.conf, _overrides(args.set))
+        with StageProgress() as progress:
+            run_change(Path(args.old), Path(args.new), Path(args.out), conf, progress=progress)
+    except ChangeError as e:
+        print(f"change: {e.code}: {e.reason}", file=sys.stderr)
+        return 1 if e.code in CHANGE_INPUT_CODES else 2
+    except (PipelineError, ValueError) as e:
+        print(f"change: bad_input: {getattr(e, 'reason', e)}", file=sys.stderr)
+        return 1
+    doc = json.loads((Path(args.out) / "change.json").read_text(encoding="utf-8"))
+    print(json.dumps({k: doc.get(k) for k in CHANGE_SUMMARY_KEYS}, indent=1) if args.json else change_summary(doc))
+    return 0
+
+
+CHANGE_INPUT_CODES = ("not_a_map", "different_sites")
+"""Refusals that are the user's input (exit 1), against the maps not being comparable (exit 2)."""
+CHANGE_SUMMARY_KEYS = ("cut_m3", "fill_m3", "net_m3", "volume_sigma_m3", "changed_area_m2", "regions", "machine",
+                       "alignment", "site_map", "slope_now_over_limit")
+
+
+def change_summary(ch: dict) -> str:
+    """The terminal's summary of change.json: volumes, regions, the machine's move, the alignment."""
+    a, m = ch.get("alignment") or {}, ch.get("machine") or {}
+    sig = ch.get("volume_sigma_m3") or 0.0
+    lines = [f"cut {ch['cut_m3']:.2f} m³, fill {ch['fill_m3']:.2f} m³, net {ch['net_m3']:+.2f} m³ (± {sig:.2f}); "
+             f"{len(ch.get('regions') or [])} changed regions over {ch.get('changed_area_m2', 0):.1f} m² of "
+             f"{ch.get('compared_area_m2', 0):.1f} m² compared"]
+    for r in ch.get("regions") or []:
+        x, y = (r.get("centroid_w") or [0, 0])[:2]
+        lines.append(f"  region {r.get('id')}: {r.get('kind')} {r.get('volume_m3', 0):.2f} m³, "
+                     f"{r.get('area_m2', 0):.1f} m², at {x:.1f} m E {y:.1f} m N")
+    lines.append(f"machine moved {m.get('horizontal_shift_m', 0):.2f} m, turned {m.get('turn_deg', 0):.1f}°"
+                 if m.get("moved") else "machine not moved")
+    lines.append(f"aligned by {a.get('method')}: RMS {1000 * (a.get('rms_m') or 0):.1f} mm on "
+                 f"{a.get('stable_cells')} stable cells")
+    seam = (ch.get("site_map") or {}).get("seam") or {}
+    if seam.get("edges"):
+        lines.append(f"site map seam {seam['length_m']:.1f} m, median step {1000 * seam['median_step_m']:.0f} mm")
+    over = ch.get("slope_now_over_limit") or {}
+    if over.get("cells"):
+        lines.append(f"now over the climb limit: {over['area_m2']:.1f} m²")
+    return "\n".join(lines)

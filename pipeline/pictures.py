@@ -11,7 +11,7 @@ import numpy as np
 
 from . import terrain as T
 
-__all__ = ["MACHINE_RGB", "SLOPE_STOPS", "TRAV_COLOURS", "colourise", "draw_machine", "pictures", "png_bytes",
+__all__ = ["DOD_STOPS", "MACHINE_RGB", "SLOPE_STOPS", "TRAV_COLOURS", "colourise", "dod_picture", "dod_scale_m", "draw_machine", "pictures", "png_bytes",
            "render_map_picture", "upscale"]
 
 
@@ -110,3 +110,33 @@ def pictures(terrain, marker_quads_w: np.ndarray, max_px: int) -> dict[str, np.n
     return {"map": mp, "slope": slope_img, "traversability": upscale(trav_img, max_px)}
 
 
+DOD_STOPS = [(-1.0, (178, 24, 43)), (-0.5, (239, 138, 98)), (0.0, (247, 247, 247)), (0.5, (103, 169, 207)),
+             (1.0, (33, 102, 172))]
+"""The change picture's diverging colours at fractions of its scale (`dod_scale_m`): red where the ground
+went down (cut, dug, eroded), blue where it went up (fill, dumped, deposited), white unchanged: the
+usual convention of DEM-of-difference maps in geomorphology (erosion red, deposition blue)."""
+DOD_NO_DATA_RGB = (200, 200, 200)
+DOD_BELOW_THRESHOLD_FADE = 0.75
+"""Cells whose change is under their detection threshold are drawn this much closer to white: the
+picture shows the measured difference everywhere, and the changes that count stand out."""
+
+
+def dod_scale_m(dod: np.ndarray) -> float:
+    """The picture's full scale [m]: the 99th percentile of |Δh| rounded up to 1, 2 or 5 × 10^k, 0.2 m at least."""
+    v = np.abs(dod[np.isfinite(dod)])
+    top = max(float(np.percentile(v, 99)) if v.size else 0.0, 0.2)
+    k = 10 ** math.floor(math.log10(top))
+    return float(next(m * k for m in (1, 2, 5, 10) if m * k >= top - 1e-12))
+
+
+def dod_picture(dod: np.ndarray, changed: np.ndarray, scale_m: float, max_px: int) -> np.ndarray:
+    """The DEM of difference as a north-up picture (`DOD_STOPS` over ±`scale_m`), grey where not compared."""
+    xs = np.array([f for f, _ in DOD_STOPS])
+    cs = np.array([c for _, c in DOD_STOPS], float)
+    v = np.clip(np.nan_to_num(dod / scale_m), -1, 1)
+    img = np.stack([np.interp(v, xs, cs[:, k]) for k in range(3)], axis=-1)
+    fade = ~np.asarray(changed, bool) & np.isfinite(dod)
+    img[fade] = img[fade] + DOD_BELOW_THRESHOLD_FADE * (255 - img[fade])
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    img[~np.isfinite(dod)] = DOD_NO_DATA_RGB
+    return upscale(img, max_px)

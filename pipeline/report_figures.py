@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 from ..core import geodesy
 from . import terrain as T
-from .pictures import MACHINE_RGB, SLOPE_STOPS, TRAV_COLOURS
+from .pictures import DOD_BELOW_THRESHOLD_FADE, DOD_NO_DATA_RGB, DOD_STOPS, MACHINE_RGB, SLOPE_STOPS, TRAV_COLOURS
 
-__all__ = ["Extent", "figure_svg", "grid_extent", "nice_step", "slope_key", "traversability_key"]
+__all__ = ["Extent", "dod_key", "figure_svg", "grid_extent", "nice_step", "slope_key", "traversability_key"]
 
 EARTH_RADIUS_M = 6371000.0
 
@@ -237,3 +237,27 @@ def geo_origin(geo: dict | None) -> tuple[float, float, float, float, float] | N
         return (float(geo["lat_deg"]), float(geo["lon_deg"]), -float(geo.get("dy_m", 0.0)),
                 float(geo.get("dx_m", 0.0)), radius)
     return None
+
+
+def dod_key(scale_m: float) -> str:
+    """The change picture's colour key: height change in metres (`pictures.DOD_STOPS` over ±`scale_m`)."""
+    stops = "".join(f"<stop offset='{(f + 1) / 2:.3f}' stop-color='{_rgb(c)}'/>" for f, c in DOD_STOPS)
+    ticks = []
+    for f, _ in DOD_STOPS:
+        x = 20 + 460 * (f + 1) / 2
+        v = f * scale_m
+        label = ("0 m" if f == 0 else f"{v:+.2f} m") + (" or more" if f == 1 else " or less" if f == -1 else "")
+        ticks.append(f"<line x1='{x:.1f}' y1='26' x2='{x:.1f}' y2='32' stroke='#000'/>"
+                     f"<text x='{x:.1f}' y='45' text-anchor='middle' font-size='11'>{label}</text>")
+    faded = tuple(int(c + DOD_BELOW_THRESHOLD_FADE * (255 - c)) for c in DOD_STOPS[0][1])
+    return ("<figure class='colour-key' data-key='dod'><svg viewBox='0 0 640 66' width='896' height='92' "
+            "font-family='sans-serif'>"
+            f"<defs><linearGradient id='dodgrad'>{stops}</linearGradient></defs>"
+            "<text x='20' y='10' font-size='11'>height change since the previous flight: red lower (cut), "
+            "blue higher (fill)</text>"
+            "<rect x='20' y='14' width='460' height='12' fill='url(#dodgrad)' stroke='#888'/>" + "".join(ticks)
+            + f"<rect x='500' y='14' width='14' height='12' fill='{_rgb(DOD_NO_DATA_RGB)}' stroke='#888'/>"
+            "<text x='519' y='24' font-size='11'>not compared</text>"
+            f"<rect x='20' y='50' width='14' height='12' fill='{_rgb(faded)}' stroke='#888'/>"
+            "<text x='39' y='60' font-size='11'>pale: under the detection threshold (not counted)</text>"
+            "</svg></figure>")

@@ -18,7 +18,7 @@ from pathlib import Path
 from ..core import atomic
 from . import report_figures as F
 
-__all__ = ["PLAIN_WORDS", "plain", "words", "write_report_html"]
+__all__ = ["PLAIN_WORDS", "change_section", "plain", "words", "write_change_html", "write_report_html"]
 
 _CSS = ("body{font-family:sans-serif;max-width:1250px;margin:1em auto;padding:0 1em;color:#222}"
         "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;text-align:left;"
@@ -78,7 +78,9 @@ def write_report_html(path: Path, report: dict, pictures: dict[str, bytes]) -> N
     r = report
     path = Path(path)
     parts = _html_head(r) + _html_status(r) + _html_pictures(r, pictures) + _html_accuracy(r)
-    parts += _html_warnings(r) + _html_evaluation(r.get("evaluation")) + _html_files(path.parent, path.name)
+    parts += _html_warnings(r) + _html_evaluation(r.get("evaluation"))
+    parts += change_section(r["change"], None) if isinstance(r.get("change"), dict) else []
+    parts += _html_files(path.parent, path.name)
     parts += _html_technical(r)
     site = (r.get("input") or {}).get("site") or {}
     title = f"Slope map — {site.get('name') or r.get('flight_id') or 'no flight'}"
@@ -647,3 +649,106 @@ def _html_details(r: dict) -> list[str]:
     if r.get("timings_s"):
         parts.append("<h3>Timings</h3>" + _table([[k, v] for k, v in r["timings_s"].items()], ["stage", "seconds"]))
     return parts
+
+
+# -- what changed since the previous flight -------------------------------------------------------------
+
+def write_change_html(path: Path, change: dict, dod_png: bytes | None) -> None:
+    """change.html: the change between two flights (`change_section`), self-contained like report.html."""
+    new = (change.get("new_flight") or {}).get("id") or "the new flight"
+    title = f"What changed — {new}"
+    page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"
+            + "\n".join(change_section(change, dod_png)) + "</body></html>")
+    atomic.write_text(Path(path), page)
+
+
+def _when(f: dict) -> str:
+    t = f.get("time_ns")
+    if not isinstance(t, (int, float)):
+        return "time unknown"
+    return datetime.fromtimestamp(t / 1e9, tz=timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+
+
+def change_section(ch: dict, dod_png: bytes | None) -> list[str]:
+    """"What changed since <previous flight>": volumes with their ±, the changed regions, the machine's
+    move, the slopes now over the climb limit, the alignment in plain words; or why it was refused."""
+    old = ch.get("old_flight") or {}
+    parts = [f"<section class='change'><h2>What changed since {html.escape(str(old.get('id') or 'the previous flight'))}"
+             f" ({html.escape(_when(old))})</h2>"]
+    if ch.get("status") != "ok":
+        parts.append(f"<p class='fail refused'>Not compared: {plain(ch.get('reason') or 'unknown reason')}</p>")
+        parts += _alignment_words(ch.get("alignment"))
+        return parts + ["</section>"]
+    sig = ch.get("volume_sigma_m3")
+    pm = f" ± {sig:.2f}" if isinstance(sig, (int, float)) else ""
+    parts.append(_table([["dug out (cut)", f"{ch.get('cut_m3', 0):.2f}{pm} m³"],
+                         ["added (fill)", f"{ch.get('fill_m3', 0):.2f}{pm} m³"],
+                         ["net (fill − cut)", f"{ch.get('net_m3', 0):+.2f}{pm} m³"],
+                         ["area compared", f"{ch.get('compared_area_m2', 0):.1f} m²"],
+                         ["area changed", f"{ch.get('changed_area_m2', 0):.1f} m²"]], ["", ""], cls="volumes"))
+    parts += _region_rows(ch.get("regions") or [])
+    parts += _machine_words(ch.get("machine")) + _over_limit_words(ch.get("slope_now_over_limit"))
+    if dod_png is not None:
+        parts.append("<h3>Height change</h3>" + F.figure_svg(dod_png, _change_extent(ch), "height change"))
+        parts.append(F.dod_key(float((ch.get("picture") or {}).get("scale_m") or 0.5)))
+    parts += _seam_words(ch.get("site_map")) + _alignment_words(ch.get("alignment"))
+    return parts + ["</section>"]
+
+
+def _change_extent(ch: dict):
+    g = ch.get("dod_grid_w") or {}
+    if not all(isinstance(g.get(k), (int, float)) for k in ("x_min", "y_max", "cell_m", "rows", "cols")):
+        return None
+    return F.Extent(g["x_min"], g["x_min"] + g["cols"] * g["cell_m"], g["y_max"] - g["rows"] * g["cell_m"],
+                    g["y_max"], bool(ch.get("georeference")))
+
+
+def _region_rows(regions: list[dict]) -> list[str]:
+    if not regions:
+        return ["<p class='regions'>No region changed by more than its detection threshold.</p>"]
+    rows = [[r.get("id"), "cut (lower)" if r.get("kind") == "cut" else "fill (higher)",
+             f"{r.get('volume_m3', 0):.2f} ± {r.get('volume_sigma_m3', 0):.2f}", f"{r.get('area_m2', 0):.1f}",
+             f"{r.get('max_abs_m', 0):.2f}", "%.1f, %.1f" % tuple((r.get("centroid_w") or [0, 0])[:2])]
+            for r in regions]
+    return ["<h3>Changed regions</h3>" + _table(rows, ["region", "kind", "volume [m³]", "area [m²]",
+                                                     "deepest or highest [m]", "centre, m east, m north"],
+                                              cls="regions")]
+
+
+def _machine_words(m: dict | None) -> list[str]:
+    if not m:
+        return []
+    if not m.get("moved"):
+        return ["<p class='machine'>The machine has not moved between the flights.</p>"]
+    return [f"<p class='machine'>The machine moved by {m.get('horizontal_shift_m', 0):.2f} m and turned by "
+            f"{m.get('turn_deg', 0):.1f}° (tilt changed by {m.get('tilt_change_deg', 0):.1f}°).</p>"]
+
+
+def _over_limit_words(s: dict | None) -> list[str]:
+    if not s or not s.get("cells"):
+        return ["<p class='slope-limit'>No ground became steeper than the climb limit.</p>"]
+    x, y = s.get("centre_w", [0, 0])
+    return [f"<p class='slope-limit note'>{s['area_m2']:.1f} m² of ground is now steeper than the climb limit "
+            f"{s.get('climb_limit_deg', 0):.0f}° (around {x:.1f} m east, {y:.1f} m north of the map origin).</p>"]
+
+
+def _seam_words(site: dict | None) -> list[str]:
+    seam = (site or {}).get("seam") or {}
+    if not seam.get("edges"):
+        return []
+    step = seam.get("median_step_m")
+    return [f"<p class='seam'>Site map: the new flight covers {100 * site.get('new_covers_fraction', 0):.0f} % of "
+            f"the previous map; the seam between them is {seam['length_m']:.1f} m long, with a median height step "
+            f"of {1000 * step:.0f} mm across it.</p>"]
+
+
+def _alignment_words(a: dict | None) -> list[str]:
+    if not a:
+        return []
+    how = ("through the machine's markers (it had not moved)" if a.get("method") == "markers"
+           else "on the ground that did not change (the machine had moved)")
+    rms = a.get("rms_m")
+    fit = f"; they agree to {1000 * rms:.0f} mm (root mean square)" if isinstance(rms, (int, float)) else ""
+    trust = "" if a.get("trustworthy") else f" Not trusted: {plain(a.get('reason') or '')}."
+    return [f"<p class='alignment'>The two flights were lined up {how}{fit}.{trust}</p>"]
