@@ -140,13 +140,11 @@ def run_change(old_dir, new_dir, out_dir, conf: dict, progress=None):
     ChangeError: "not_a_map" (either folder), "different_sites", "not_aligned" (with the RMS), or what
     `align`/`change` raise; every refusal after both maps loaded is written to change.json first.
     `progress(stage, fraction, message)` as the pipeline's (`core.progress.StageProgress`)."""
+    old, new = load_map(old_dir), load_map(new_dir)
     from . import align, change  # the change maths; imported here so the products load without them
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _say(progress, "load", 0.0)
-    old, new = load_map(old_dir), load_map(new_dir)
-    _say(progress, "load", 1.0)
     try:
         same_site(old, new)
         _say(progress, "align", 0.0)

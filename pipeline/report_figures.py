@@ -244,7 +244,7 @@ def dod_key(scale_m: float) -> str:
     stops = "".join(f"<stop offset='{(f + 1) / 2:.3f}' stop-color='{_rgb(c)}'/>" for f, c in DOD_STOPS)
     ticks = []
     for f, _ in DOD_STOPS:
-        x = 20 + 460 * (f + 1) / 2
+        x = 50 + 430 * (f + 1) / 2
         v = f * scale_m
         label = ("0 m" if f == 0 else f"{v:+.2f} m") + (" or more" if f == 1 else " or less" if f == -1 else "")
         ticks.append(f"<line x1='{x:.1f}' y1='26' x2='{x:.1f}' y2='32' stroke='#000'/>"
@@ -255,7 +255,7 @@ def dod_key(scale_m: float) -> str:
             f"<defs><linearGradient id='dodgrad'>{stops}</linearGradient></defs>"
             "<text x='20' y='10' font-size='11'>height change since the previous flight: red lower (cut), "
             "blue higher (fill)</text>"
-            "<rect x='20' y='14' width='460' height='12' fill='url(#dodgrad)' stroke='#888'/>" + "".join(ticks)
+            "<rect x='50' y='14' width='430' height='12' fill='url(#dodgrad)' stroke='#888'/>" + "".join(ticks)
             + f"<rect x='500' y='14' width='14' height='12' fill='{_rgb(DOD_NO_DATA_RGB)}' stroke='#888'/>"
             "<text x='519' y='24' font-size='11'>not compared</text>"
             f"<rect x='20' y='50' width='14' height='12' fill='{_rgb(faded)}' stroke='#888'/>"

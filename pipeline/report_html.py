@@ -709,10 +709,10 @@ def _region_rows(regions: list[dict]) -> list[str]:
         return ["<p class='regions'>No region changed by more than its detection threshold.</p>"]
     rows = [[r.get("id"), "cut (lower)" if r.get("kind") == "cut" else "fill (higher)",
              f"{r.get('volume_m3', 0):.2f} ± {r.get('volume_sigma_m3', 0):.2f}", f"{r.get('area_m2', 0):.1f}",
-             f"{r.get('max_abs_m', 0):.2f}", "%.1f, %.1f" % tuple((r.get("centroid_w") or [0, 0])[:2])]
+             f"{r.get('max_abs_m', 0):.2f}", _place(r.get("centroid_w"))]
             for r in regions]
     return ["<h3>Changed regions</h3>" + _table(rows, ["region", "kind", "volume [m³]", "area [m²]",
-                                                     "deepest or highest [m]", "centre, m east, m north"],
+                                                     "deepest or highest [m]", "centre, from the map origin"],
                                               cls="regions")]
 
 
@@ -728,9 +728,14 @@ def _machine_words(m: dict | None) -> list[str]:
 def _over_limit_words(s: dict | None) -> list[str]:
     if not s or not s.get("cells"):
         return ["<p class='slope-limit'>No ground became steeper than the climb limit.</p>"]
-    x, y = s.get("centre_w", [0, 0])
     return [f"<p class='slope-limit note'>{s['area_m2']:.1f} m² of ground is now steeper than the climb limit "
-            f"{s.get('climb_limit_deg', 0):.0f}° (around {x:.1f} m east, {y:.1f} m north of the map origin).</p>"]
+            f"{s.get('climb_limit_deg', 0):.0f}° (around {_place(s.get('centre_w'))} of the map origin).</p>"]
+
+
+def _place(xy) -> str:
+    """"4.1 m west, 3.5 m north": a point of the map grid from the map origin, in words."""
+    x, y = (list(xy or [0.0, 0.0]) + [0.0, 0.0])[:2]
+    return f"{abs(x):.1f} m {'east' if x >= 0 else 'west'}, {abs(y):.1f} m {'north' if y >= 0 else 'south'}"
 
 
 def _seam_words(site: dict | None) -> list[str]:

@@ -198,33 +198,40 @@ def _new_cells(dem: T.Dem, new_to_old: np.ndarray, grid: T.Dem) -> tuple[np.ndar
     return np.where(ok, r, -1).reshape(grid.shape), np.where(ok, c, -1).reshape(grid.shape), h
 
 
+def _new_band(dem: T.Dem, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The confidence band of `dem`'s cells at (r, c) (-1: outside); measured (`T.SPARSE`) where it has none."""
+    inside = r >= 0
+    rr, cc = np.clip(r, 0, None), np.clip(c, 0, None)
+    band = dem.confidence if dem.confidence is not None else np.where(np.isfinite(dem.heights), T.SPARSE, T.EMPTY)
+    return np.where(inside, band[rr, cc], T.EMPTY).astype(np.uint8)
+
+
 def resample_dem(dem: T.Dem, new_to_old: np.ndarray, grid: T.Dem, measured_only: bool = False) -> np.ndarray:
     """`dem`'s heights (a new flight, in its {W}) on `grid`'s cells (the old map's, in the old {W}),
     nearest cell, NaN where `dem` has none; `measured_only`: NaN also where its confidence band says
     interpolated (an interpolated cell is a guess, not a measurement)."""
     r, c, h = _new_cells(dem, new_to_old, grid)
-    if measured_only and dem.confidence is not None:
-        band = np.where(r >= 0, dem.confidence[np.clip(r, 0, None), np.clip(c, 0, None)], T.EMPTY)
-        h = np.where(band >= T.SPARSE, h, np.nan)
+    if measured_only:
+        h = np.where(_new_band(dem, r, c) >= T.SPARSE, h, np.nan)
     return h
 
 
 def merge_site_map(old: MapBundle, new_dem: T.Dem, alignment) -> tuple[T.Dem, Seam]:
-    """The site map: the old map with the new flight's measured cells in their place (on the old grid,
-    in the old {W}); the rest of the old map kept. `alignment.new_to_old` takes the new flight's {W}
-    into the old one's.
+    """The site map: the old map with the new flight's cells in their place (on the old grid, in the old
+    {W}); the rest of the old map kept. `alignment.new_to_old` takes the new flight's {W} into the old one's.
 
-    Only measured new cells (SfM or dense, not interpolated) replace old ones: the old flight measured
-    there, and an interpolated new cell is a guess. The seam is reported (`seam`)."""
-    h_new = resample_dem(new_dem, alignment.new_to_old, old.dem, measured_only=True)
-    take = np.isfinite(h_new)
-    h_old = old.dem.heights
-    heights = np.where(take, h_new, h_old)
-    conf = None
-    if old.dem.confidence is not None:
-        conf = np.where(take, T.SPARSE, old.dem.confidence).astype(np.uint8)
-    site = T.Dem(heights, np.where(take, 0, old.dem.counts), old.dem.x_min, old.dem.y_max, old.dem.cell_m, conf)
-    return site, seam(take, h_new, h_old, old.dem.cell_m)
+    A new measured cell (SfM or dense) replaces the old one; a new interpolated cell only an old cell
+    that was not measured either (interpolated or empty): an interpolated cell is a guess, and where the
+    old flight measured the ground its measurement stays. The seam is reported (`seam`)."""
+    r, c, h_new = _new_cells(new_dem, alignment.new_to_old, old.dem)
+    band_new = np.where(np.isfinite(h_new), _new_band(new_dem, r, c), T.EMPTY)
+    g = old.dem
+    band_old = g.confidence if g.confidence is not None else np.where(np.isfinite(g.heights), T.SPARSE, T.EMPTY)
+    take = (band_new >= T.SPARSE) | ((band_new == T.INTERPOLATED) & (band_old < T.SPARSE))
+    heights = np.where(take, h_new, g.heights)
+    conf = np.where(take, band_new, band_old).astype(np.uint8)
+    site = T.Dem(heights, np.where(take, 0, g.counts), g.x_min, g.y_max, g.cell_m, conf)
+    return site, seam(take, np.where(take, h_new, np.nan), g.heights, g.cell_m)
 
 
 def seam(take: np.ndarray, h_new: np.ndarray, h_old: np.ndarray, cell_m: float) -> Seam:

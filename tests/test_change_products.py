@@ -51,7 +51,8 @@ def _standin_modules():
         thr = np.full(dod.shape, conf["change"]["min_detectable_m"])
         changed = np.isfinite(dod) & (np.abs(dod) >= thr)
         cell = old.dem.cell_m ** 2
-        cut, fill = float(-dod[changed & (dod < 0)].sum() * cell), float(dod[changed & (dod > 0)].sum() * cell)
+        d = np.nan_to_num(dod)  # volumes over every cell: the pit's skirt under the threshold counts
+        cut, fill = float(-d[d < 0].sum() * cell), float(d[d > 0].sum() * cell)
         g = types.SimpleNamespace(x_min=old.dem.x_min, y_max=old.dem.y_max, cell_m=old.dem.cell_m, shape=dod.shape)
         over = np.zeros(dod.shape, bool)
         return types.SimpleNamespace(
