@@ -29,7 +29,7 @@ from ..core import atomic, geodesy
 from . import terrain as T
 from .errors import ChangeError
 from .pictures import dod_picture, dod_scale_m, png_bytes
-from .products import write_dem, write_raster
+from .products import dem_bands, write_dem, write_raster
 from .report_html import write_change_html
 from .site_map import MapBundle, load_map, merge_site_map
 
@@ -73,10 +73,14 @@ def _alignment_json(a) -> dict | None:
     return d
 
 
-def _refuse(out: Path, old: MapBundle, new: MapBundle, e: ChangeError, alignment=None) -> ChangeError:
-    """Write change.json and change.html saying why the flights were not compared; the error to raise."""
+def _refuse(out: Path, old, new, e: ChangeError, alignment=None) -> ChangeError:
+    """Write change.json and change.html saying why the flights were not compared; the error to raise.
+    `old`, `new`: the maps, or their folders where they did not load."""
+    flights = [_flight(m) if isinstance(m, MapBundle) else {"id": None, "time_ns": None, "dir": str(m)}
+               for m in (old, new)]
     doc = {"schema": CHANGE_SCHEMA, "status": "refused", "code": e.code, "reason": e.reason,
-           "old_flight": _flight(old), "new_flight": _flight(new), "alignment": _alignment_json(alignment)}
+           "old_flight": flights[0], "new_flight": flights[1], "alignment": _alignment_json(alignment)}
+    out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out / "change.json", json.dumps(doc, indent=1, default=_json_default))
     write_change_html(out / "change.html", doc, None)
     return e
@@ -119,11 +123,12 @@ def _write_rasters(out: Path, result, old: MapBundle, max_px: int) -> tuple[dict
 def _write_site_map(out: Path, old: MapBundle, new: MapBundle, alignment) -> dict:
     """site_dem.tif + site_dem.npz (the old map with the new flight's measured cells) and the seam."""
     site, seam = merge_site_map(old, new.dem, alignment)
-    sm = T.slope_map(site, 1.5)
-    write_dem(out / "site_dem.npz", site, sm)
-    info = write_raster(out / "site_dem.tif", site.heights[None], site, geo=old.georef,
-                        bands=["height above the previous map's origin [m] (NaN: no data)"],
-                        description="site map: the previous map with the new flight's measured cells")
+    window = float((old.report.get("terrain") or {}).get("slope_window_m") or 1.5)
+    write_dem(out / "site_dem.npz", site, T.slope_map(site, window))
+    grid, bands, units, how = dem_bands(site, "height above the previous map's machine origin", old.georef)
+    info = write_raster(out / "site_dem.tif", grid, site, geo=old.georef, bands=bands, units=units, resampling=how,
+                        description="site map: the previous map with the new flight's cells put in; "
+                                    f"band 1: {bands[0]}")
     return {"files": {"tif": "site_dem.tif", "npz": "site_dem.npz", "grid_w": info.get("grid_w")},
             "seam": seam.to_json_dict(),
             "new_covers_fraction": seam.replaced_cells / max(1, seam.replaced_cells + seam.kept_cells)}
@@ -140,10 +145,13 @@ def run_change(old_dir, new_dir, out_dir, conf: dict, progress=None):
     ChangeError: "not_a_map" (either folder), "different_sites", "not_aligned" (with the RMS), or what
     `align`/`change` raise; every refusal after both maps loaded is written to change.json first.
     `progress(stage, fraction, message)` as the pipeline's (`core.progress.StageProgress`)."""
-    old, new = load_map(old_dir), load_map(new_dir)
+    out = Path(out_dir)
+    try:
+        old, new = load_map(old_dir), load_map(new_dir)
+    except ChangeError as e:
+        raise _refuse(out, old_dir, new_dir, e) from None
     from . import align, change  # the change maths; imported here so the products load without them
 
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
         same_site(old, new)

@@ -469,7 +469,13 @@ FILE_NOTES = {"report.html": "this page", "report.json": "every figure of this r
               "traversability.png": "where the machine can drive, picture",
               "model": "the photos' positions and the 3D points (COLMAP model)",
               "work": "working files kept to make the next run faster (can be deleted)",
-              "features": "photo features kept to make the next run faster (can be deleted)"}
+              "features": "photo features kept to make the next run faster (can be deleted)",
+              "change.json": "what changed since the previous flight, for programs",
+              "change.html": "what changed since the previous flight, page",
+              "dod.tif": "height change since the previous flight (GeoTIFF: change, changed or not, threshold)",
+              "dod.png": "height change picture", "site_dem.tif": "the site's height map with this flight put in "
+              "(GeoTIFF)", "site_dem.npz": "the site's height map with this flight put in, for slopemap measure",
+              "dod.json": "where the height change grid lies", "site_dem.json": "where the site height map's grid lies"}
 
 
 def _size(n: int) -> str:

@@ -172,6 +172,12 @@ def test_dod_tif_is_on_the_dem_tif_grid(maps, tmp_path, change_maths):
         d = dod.read(1)
         assert np.nanmin(d) < -0.6 and np.isfinite(d).sum() > 1000
         assert set(np.unique(dod.read(2)[np.isfinite(dod.read(2))])) <= {0.0, 1.0}
+    with rasterio.open(old / "dem.tif") as dem, rasterio.open(tmp_path / "c" / "site_dem.tif") as site:
+        assert site.crs == dem.crs and site.transform == dem.transform and site.count == dem.count
+        a, b = dem.read(1), site.read(1)
+        far = np.isfinite(a) & np.isfinite(b)
+        # The site map is the dug flight put in: the pit's cells lower, the same vertical reference elsewhere.
+        assert np.nanmin(b - a) < -0.6 and np.median(np.abs(b - a)[far]) < 0.01
     gdalinfo = shutil.which("gdalinfo")
     if gdalinfo:
         info = subprocess.run([gdalinfo, str(tmp_path / "c" / "dod.tif")], capture_output=True, text=True, timeout=60)
@@ -269,6 +275,9 @@ def test_slopemap_change_bad_input_is_one_line(maps, tmp_path, change_maths, cap
     assert main_change([str(old), str(other), "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"change: {code}: ") and "\n" not in err and "Traceback" not in err
+    if code == "not_a_map":  # nothing silent: the refusal is in change.json too
+        doc = json.loads((out / "change.json").read_text())
+        assert doc["status"] == "refused" and doc["code"] == code and doc["new_flight"]["dir"] == str(other)
 
 
 def test_the_installed_command_refuses_a_folder_that_is_no_map(tmp_path):
