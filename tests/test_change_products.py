@@ -287,3 +287,35 @@ def test_the_installed_command_refuses_a_folder_that_is_no_map(tmp_path):
     assert p.returncode == 1, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("change: not_a_map: ") and "no report.json" in lines[0]
+
+
+def test_a_flight_over_half_the_site_updates_that_half_of_the_site_map(maps, tmp_path, change_maths):
+    """The new flight saw only the ground west of x = 0 (cloud and DEM cut there): the site map is the old
+    map with the west half from the new flight, and the seam runs along x = 0 with no height step."""
+    from slopemap.pipeline.change_run import run_change
+
+    old, _, _, _ = maps
+    half = _copy(old, tmp_path / "half", "sim-tiny-west", 600)
+    xyz, rgb = read_ply(half / "cloud.ply")
+    west = xyz[:, 0] < 0
+    write_ply(half / "cloud.ply", xyz[west], rgb[west])
+    with np.load(half / "dem.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    cell, x_min = float(arrays["cell_m"]), float(arrays["x_min"])
+    east = x_min + (np.arange(arrays["heights"].shape[1]) + 0.5) * cell >= 0
+    arrays["heights"][:, east] = np.nan
+    arrays["confidence"][:, east] = T.EMPTY
+    np.savez_compressed(half / "dem.npz", **arrays)
+    run_change(old, half, tmp_path / "c", _conf())
+    doc = json.loads((tmp_path / "c" / "change.json").read_text())
+    seam = doc["site_map"]["seam"]
+    with np.load(old / "dem.npz") as z:
+        rows_measured = int((np.isfinite(z["heights"][:, ~east][:, -1]) & np.isfinite(z["heights"][:, east][:, 0])).sum())
+    print(f"half flight: seam {seam['length_m']:.2f} m ({seam['edges']} edges; {rows_measured} rows measured "
+          f"on both sides of x = 0), median step {seam['median_step_m']}")
+    assert 0.3 < doc["site_map"]["new_covers_fraction"] < 0.7
+    assert seam["edges"] >= 0.9 * rows_measured and seam["length_m"] < 1.6 * rows_measured * cell
+    assert abs(seam["median_step_m"]) < 0.01
+    with np.load(tmp_path / "c" / "site_dem.npz") as s, np.load(old / "dem.npz") as o:
+        np.testing.assert_array_equal(s["heights"][:, east], o["heights"][:, east])
+    assert doc["regions"] == []
