@@ -132,3 +132,21 @@ def test_the_new_flight_is_put_on_the_old_grid_through_the_alignment():
     inside = np.isfinite(h)
     assert inside.mean() > 0.7
     np.testing.assert_allclose(h[inside], old.heights[inside], atol=1e-9)
+
+
+def test_cell_sigma_is_the_points_noise_not_the_slope():
+    """On a 30° plane with 2 cm of noise, each cell's spread reads the noise (the plane's own relief across
+    a cell, 14 cm, is taken out), and its sigma the median's uncertainty, spread / √n."""
+    from slopemap.pipeline.products import cell_sigma
+
+    rng = np.random.default_rng(4)
+    n = 200_000
+    xy = rng.uniform(0, 10, (n, 2))
+    z = np.tan(np.radians(30)) * xy[:, 0] + rng.normal(0, 0.02, n)
+    xyz = np.column_stack([xy, z])
+    dem = T.build_dem(xyz, 0.25)
+    spread, sigma = cell_sigma(dem, T.slope_map(dem, 1.5), xyz)
+    inner = (slice(3, -3), slice(3, -3))
+    assert np.nanmedian(spread[inner]) == pytest.approx(0.02, rel=0.15)
+    expected = 1.2533 * 0.02 / np.sqrt(np.median(dem.counts[inner]))
+    assert np.nanmedian(sigma[inner]) == pytest.approx(expected, rel=0.2)
