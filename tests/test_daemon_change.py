@@ -17,7 +17,6 @@ One pair of flights serves every test of the module (two flights and their proce
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import threading
 import time
@@ -37,16 +36,6 @@ SCENARIOS = Path(__file__).resolve().parents[1] / "fixtures" / "scenarios"
 AFTER = "tiny-after-dig"
 
 
-def _missing() -> str | None:
-    """What of the other branches of this work is not here yet (None: everything is)."""
-    if not (SCENARIOS / f"{AFTER}.toml").is_file():
-        return f"needs the {AFTER} scenario (fixtures/scenarios, the simulator's branch)"
-    if importlib.util.find_spec("slopemap.pipeline.change_run") is None:
-        return "needs pipeline/change_run.py (run_change, the change products' branch)"
-    return None
-
-
-pytestmark.append(pytest.mark.skipif(_missing() is not None, reason=f"{_missing()}: remove this skip once merged"))
 
 
 class Wire:
