@@ -32,7 +32,6 @@ from harness.timing import deadline, wait_for
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 PREFIX = "slopemap/tinysite"
-SCENARIOS = Path(__file__).resolve().parents[1] / "fixtures" / "scenarios"
 AFTER = "tiny-after-dig"
 
 
