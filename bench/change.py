@@ -5,7 +5,7 @@
 For each pair (`<site>-after-dig`: the machine left in place, a pit dug, the mound moved, debris;
 `<site>-after-move`: the machine driven 3 m and turned 20°, debris), both flights are rendered (or
 taken from the render cache), written as the daemon writes a flight record, processed with the `fast`
-preset by `process_record`, then compared by `pipeline.change.run_change` and evaluated against the
+preset by `process_record`, then compared by `pipeline.change_run.run_change` and evaluated against the
 after scenario's truth (its ``change`` block: true volumes, changed cells, machine motion, all in the
 before flight's {W}). Printed per pair: the change table (`evaluate_change`) and the targets:
 
@@ -14,7 +14,7 @@ before flight's {W}). Printed per pair: the change table (`evaluate_change`) and
   * alignment without markers (the machine moved) within 5 cm RMS on stable ground;
   * the change's own seconds after the second map (the daemon's 30 s budget covers this).
 
-Without `pipeline.change.run_change` (not merged yet) the maps are still built and the bench says so
+A pair the change refuses to compare (alignment not trustworthy) is reported with the reason
 and stops before the comparison, with status 3.
 """
 
@@ -99,15 +99,16 @@ def run_pair(name: str, work: Path, conf_name: str) -> dict | None:
     before = after.before_site()
     old = build_map(before, work, f"{before.scenario.name}")
     new = build_map(after, work, name)
-    try:
-        from slopemap.pipeline.change import run_change
-    except ImportError:
-        print("change bench: slopemap.pipeline.change.run_change is not there yet (the change products are not "
-              "merged): maps built, nothing compared", file=sys.stderr)
-        return None
+    from slopemap.pipeline.change_run import run_change
+    from slopemap.pipeline.errors import ChangeError
+
     out = work / f"{name}-change"
     t0 = time.perf_counter()
-    result = run_change(old, new, out, get_conf(conf_name))
+    try:
+        result = run_change(old, new, out, get_conf(conf_name))
+    except ChangeError as e:
+        print(f"change bench: {name}: not compared: {e}", flush=True)
+        return {"pair": name, "refused": str(e), "seconds": time.perf_counter() - t0}
     seconds = time.perf_counter() - t0
     ev = evaluate_change(out if (out / "change.json").is_file() else result, work / f"{name}-site" / "truth.json",
                          old_dir=old)

@@ -117,7 +117,14 @@ def _write_rasters(out: Path, result, old: MapBundle, max_px: int) -> tuple[dict
                         description="DEM of difference (new minus old) on the previous map's grid")
     scale = dod_scale_m(dod)
     atomic.write_bytes(out / "dod.png", png_bytes(dod_picture(dod, result.changed, scale, max_px)))
-    return {"dod": info, "picture": "dod.png"}, scale
+    # The same rasters on the previous map's own {W} grid (dod.tif may be warped to UTM): what
+    # `slopemap evaluate` and scripts in {W} read back without resampling.
+    with atomic.atomic_path(out / "change.npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, dod=dod.astype(np.float32), changed=np.asarray(result.changed, bool),
+                                threshold_m=np.asarray(result.threshold_m, np.float32),
+                                x_min=grid.x_min, y_max=grid.y_max, cell_m=grid.cell_m)
+    return {"dod": info, "picture": "dod.png", "npz": "change.npz"}, scale
 
 
 def _write_site_map(out: Path, old: MapBundle, new: MapBundle, alignment) -> dict:
@@ -183,7 +190,7 @@ def _write_products(out: Path, result, old: MapBundle, new: MapBundle, alignment
     doc = {"schema": CHANGE_SCHEMA, "status": "ok", **result.to_json_dict(), "old_flight": _flight(old),
            "new_flight": _flight(new), "alignment": _alignment_json(alignment),
            "machine": _machine(alignment), "slope_now_over_limit": _over_limit(result, old),
-           "site_map": site, "files": {"dod_tif": "dod.tif", "dod_png": "dod.png", "page": "change.html",
+           "site_map": site, "files": {"dod_tif": "dod.tif", "dod_png": "dod.png", "dod_npz": "change.npz", "page": "change.html",
                                        **site["files"]},
            "picture": {"scale_m": scale, "colours": "red lower (cut), blue higher (fill), pale under the "
                        "detection threshold, grey not compared"},
