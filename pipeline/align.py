@@ -154,7 +154,10 @@ def _old_surface(old, polys) -> tuple:
 
 def stable_ground(old, new, T: np.ndarray, conf: dict) -> dict:
     """The new cloud moved by T, re-gridded on the old DEM (both footprints out): the cells compared,
-    those within min_detectable_m of the old height (stable), their share and their RMS difference."""
+    those within min_detectable_m of the old height (stable) and their share, and the RMS difference
+    over every compared cell but gross changes (|dh| >= gross_change_m). The RMS is not taken on the
+    stable cells alone: a slid alignment or a distorted map leaves 10-25 cm misfits that the 10 cm
+    cut would hide (4 cm "on the inliers" where the truly unchanged ground showed 10 cm)."""
     polys = footprints(old, new, T, conf["terrain"]["machine_margin_m"])
     p = cm.transform(T, new.cloud)
     p = p[_outside(p[:, :2], polys)]
@@ -165,10 +168,12 @@ def stable_ground(old, new, T: np.ndarray, conf: dict) -> dict:
         return {"compared": 0, "stable_cells": 0, "stable_fraction": 0.0, "rms_m": math.inf}
     dod = d.heights - surf[0]
     comp = np.isfinite(dod)
-    stable = comp & (np.abs(dod) < conf["change"]["min_detectable_m"])
+    cc = conf["change"]
+    stable = comp & (np.abs(dod) < cc["min_detectable_m"])
+    ground = comp & (np.abs(dod) < cc["gross_change_m"])
     n = int(comp.sum())
     return {"compared": n, "stable_cells": int(stable.sum()), "stable_fraction": float(stable.sum()) / max(1, n),
-            "rms_m": float(np.sqrt(np.mean(dod[stable] ** 2))) if stable.any() else math.inf}
+            "rms_m": float(np.sqrt(np.mean(dod[ground] ** 2))) if ground.any() else math.inf}
 
 
 def _new_points(old, new, conf: dict, n_max: int) -> np.ndarray:
@@ -180,15 +185,46 @@ def _new_points(old, new, conf: dict, n_max: int) -> np.ndarray:
     return p
 
 
-def _seed(old, new, pts, surf, cc: dict) -> tuple[np.ndarray | None, str]:
+def _relief_points(new, conf: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The new DEM's measured cells off its machine (x, y, h in new {W}) and their relief."""
+    cc = conf["change"]
+    d = new.dem
+    rel = cm.relief(d.heights, d.cell_m, cc["relief_window_m"])
+    X, Y = d.centres()
+    p = np.column_stack([X.ravel(), Y.ravel(), d.heights.ravel()])
+    r = rel.ravel()
+    polys = footprints(new, new, np.eye(4), conf["terrain"]["machine_margin_m"])[:1] if new.markers_w else []
+    keep = np.isfinite(r) & np.isfinite(p[:, 2]) & _outside(p[:, :2], polys)
+    return p[keep], r[keep]
+
+
+def _seed(old, new, surf, conf: dict) -> tuple[np.ndarray | None, str, float]:
+    """(T, seed, relief score): the GPS seed (or identity), placed in x, y and yaw by the relief of both
+    DEMs, then lifted to the old heights by the median height difference."""
+    cc = conf["change"]
     gps = _gps_shift(old.georef, new.georef)
     T0 = np.eye(4)
     if gps is not None:
         T0[:3, 3] = gps
-    few = pts[:: max(1, len(pts) // int(cc["coarse_points"]))]
-    T, _ = cm.coarse_search(few, surf, T0, cc["coarse_search_m"], cc["coarse_step_m"], cc["coarse_yaw_deg"],
-                            cc["coarse_yaw_step_deg"], cc["min_overlap_fraction"])
-    return T, "gps" if gps is not None else "identity"
+    p, r = _relief_points(new, conf)
+    rel_old = (cm.relief(surf[0], surf[3], cc["relief_window_m"]),) + surf[1:]
+    few = np.random.default_rng(0).choice(len(p), min(len(p), int(cc["coarse_points"])), replace=False)
+    T, score = cm.relief_search(p[few], r[few], rel_old, T0, cc["coarse_search_m"], cc["coarse_step_m"],
+                                cc["coarse_yaw_deg"], cc["coarse_yaw_step_deg"], cc["relief_cap_m"],
+                                cc["min_overlap_fraction"], levels=1)
+    if T is not None:
+        many = np.random.default_rng(1).choice(len(p), min(len(p), 8 * int(cc["coarse_points"])), replace=False)
+        T, score = cm.relief_search(p[many], r[many], rel_old, T, cc["coarse_step_m"], cc["coarse_step_m"] / 5.0,
+                                    cc["coarse_yaw_step_deg"], cc["coarse_yaw_step_deg"] / 5.0, cc["relief_cap_m"],
+                                    cc["min_overlap_fraction"], levels=2)
+    if T is None:
+        return None, "gps" if gps is not None else "identity", math.inf
+    q = cm.transform(T, p)
+    dz = q[:, 2] - cm.sample_surface(*surf, q[:, 0], q[:, 1])[0]
+    if np.isfinite(dz).any():
+        T = T.copy()
+        T[2, 3] -= float(np.nanmedian(dz))
+    return T, "gps" if gps is not None else "identity", score
 
 
 def _by_terrain(old, new, conf: dict, why_moved: str) -> Alignment:
@@ -196,7 +232,7 @@ def _by_terrain(old, new, conf: dict, why_moved: str) -> Alignment:
     polys = footprints(old, old, np.eye(4), conf["terrain"]["machine_margin_m"])
     surf = _old_surface(old, polys)
     pts = _new_points(old, new, conf, int(cc["icp_max_points"]))
-    T, seed = _seed(old, new, pts, surf, cc)
+    T, seed, _score = _seed(old, new, surf, conf)
     none = {"compared": 0, "stable_cells": 0, "stable_fraction": 0.0, "rms_m": math.inf}
     if T is None:
         return _result(old, new, "terrain", np.eye(4), math.inf, none, True, False,
@@ -223,7 +259,8 @@ def _terrain_problem(icp: cm.IcpResult, st: dict, cc: dict) -> str:
         return (f"only {st['stable_fraction']:.0%} of the compared ground is stable "
                 f"(at least {cc['min_stable_fraction']:.0%})")
     if st["rms_m"] > cc["max_rms_m"]:
-        return f"the residual on stable ground is {st['rms_m']:.3f} m RMS (at most {cc['max_rms_m']} m)"
+        return (f"the maps differ by {st['rms_m']:.3f} m RMS over the ground that did not grossly change (at most "
+                f"{cc['max_rms_m']} m): a slid alignment, or one map distorted")
     return ""
 
 

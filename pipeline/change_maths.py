@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["IcpResult", "cell_spread", "coarse_search", "footprint_polygon", "grow_regions", "icp_point_to_plane",
+           "relief", "relief_score", "relief_search",
            "rigid_fit", "rot_z", "sample_surface", "transform"]
 
 
@@ -238,3 +239,71 @@ def grow_regions(dod: np.ndarray, sigma: np.ndarray, threshold: np.ndarray, comp
             regions.append((kind, m))
     return changed, regions
 
+
+
+def relief(heights: np.ndarray, cell_m: float, window_m: float) -> np.ndarray:
+    """The ground's relief: each cell's height less the mean of its `window_m` neighbourhood (NaN-aware).
+
+    The mean of a plane over a centred window is the plane's own height, so a uniform slope drops out
+    and what is left are the pits, mounds, ruts and edges: the only things that fix a horizontal
+    position on a sloped site (point-to-plane ICP slides freely along a plane's contours)."""
+    from scipy import ndimage
+
+    k = max(3, 2 * int(round(window_m / (2.0 * cell_m))) + 1)
+    ok = np.isfinite(heights)
+    w = ndimage.uniform_filter(ok.astype(float), k, mode="constant")
+    s = ndimage.uniform_filter(np.where(ok, heights, 0.0), k, mode="constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = s / w
+    return np.where(ok & (w > 0.5), heights - mean, np.nan)
+
+
+def _grid_sample(grid: np.ndarray, x_min: float, y_max: float, cell: float, x: np.ndarray, y: np.ndarray):
+    r = np.floor((y_max - y) / cell).astype(np.int64)
+    c = np.floor((x - x_min) / cell).astype(np.int64)
+    ok = (r >= 0) & (r < grid.shape[0]) & (c >= 0) & (c < grid.shape[1])
+    return np.where(ok, grid[np.where(ok, r, 0), np.where(ok, c, 0)], np.nan)
+
+
+def relief_score(xy: np.ndarray, r_new: np.ndarray, rel_old: tuple, cap_m: float, min_overlap: float) -> np.ndarray:
+    """(K,) truncated mean squared relief mismatch of K candidate placements `xy` (K, N, 2) of N points
+    whose relief is `r_new`, on the old relief grid `rel_old` = (relief, x_min, y_max, cell_m); the cap
+    keeps changed ground from dominating; inf where fewer than `min_overlap` of the points land."""
+    g, x_min, y_max, cell = rel_old
+    ro = _grid_sample(g, x_min, y_max, cell, xy[..., 0], xy[..., 1])
+    d2 = np.minimum((ro - r_new[None, :]) ** 2, cap_m * cap_m)
+    ok = np.isfinite(d2)
+    frac = ok.mean(axis=1)
+    score = np.where(ok, d2, 0.0).sum(axis=1) / np.maximum(1, ok.sum(axis=1))
+    return np.where(frac >= min_overlap, score, np.inf)
+
+
+def relief_search(pts: np.ndarray, r_new: np.ndarray, rel_old: tuple, T0: np.ndarray, half_m: float, step_m: float,
+                  yaw_half_deg: float, yaw_step_deg: float, cap_m: float, min_overlap: float,
+                  levels: int = 3) -> tuple[np.ndarray | None, float]:
+    """(T, score): the horizontal placement (x, y, yaw about the points' centre) of `pts` (new {W}, with
+    relief `r_new`) that best matches the old relief, from `T0`; a grid search refined `levels` times
+    around its best, each level a fifth of the step (the relief of a pit holds it to a few cm where
+    heights alone leave a sloped plane free). (None, inf) when no candidate overlaps enough."""
+    T, best = np.asarray(T0, float), math.inf
+    for level in range(levels):
+        p0 = transform(T, pts)
+        ctr = p0[:, :2].mean(axis=0)
+        shifts = np.arange(-half_m, half_m + 1e-9, step_m)
+        yaws = np.arange(-yaw_half_deg, yaw_half_deg + 1e-9, yaw_step_deg) if yaw_step_deg > 0 else np.zeros(1)
+        dx, dy = (a.ravel() for a in np.meshgrid(shifts, shifts, indexing="xy"))
+        found = None
+        for yaw in yaws:
+            q = transform(rot_z(float(yaw), ctr), p0)[:, :2]
+            s = relief_score(q[None] + np.column_stack([dx, dy])[:, None, :], r_new, rel_old, cap_m, min_overlap)
+            k = int(np.argmin(s))
+            if s[k] < best or (found is None and np.isfinite(s[k]) and level > 0 and s[k] <= best):
+                S = np.eye(4)
+                S[:2, 3] = [dx[k], dy[k]]
+                best, found = float(s[k]), S @ rot_z(float(yaw), ctr) @ T
+        if found is None and level == 0:
+            return None, math.inf
+        T = found if found is not None else T
+        half_m, step_m = step_m, step_m / 5.0
+        yaw_half_deg, yaw_step_deg = yaw_step_deg, yaw_step_deg / 5.0
+    return T, best

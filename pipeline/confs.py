@@ -191,6 +191,9 @@ _BASE: dict[str, Any] = {
         "max_rms_m": 0.05,
         "min_stable_fraction": 0.5,
         "min_overlap_fraction": 0.3,
+        # The terrain alignment's RMS is taken over every compared cell but gross changes (|dh| at
+        # least gross_change_m): the cells within min_detectable_m alone hide a slide's 10-25 cm misfits.
+        "gross_change_m": 0.25,
         # Machine still (the frames coincide, markers align): the IMU's roll/pitch agree within
         # 3 sigma of their own means' sigmas (at least still_tilt_deg), the yaw within still_yaw_deg
         # (a compass: degrees of noise), the marker corners within still_marker_m, the GPS origins
@@ -214,6 +217,11 @@ _BASE: dict[str, Any] = {
         "coarse_yaw_deg": 12.0,
         "coarse_yaw_step_deg": 3.0,
         "coarse_points": 800,
+        # The seed is placed on the ground's relief (height less its mean over relief_window_m): on a
+        # sloped site the heights alone fix only z and the tilt, the pits, mounds and ruts fix x, y and
+        # yaw. A cell's relief mismatch counts at most relief_cap_m (changed ground does not pull).
+        "relief_window_m": 2.0,
+        "relief_cap_m": 0.1,
     },
     "products": {"picture_max_px": 1200},
     # Photos whose header claims more pixels are refused before decoding (core/images.py says why 160 MP).

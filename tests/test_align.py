@@ -68,3 +68,33 @@ def test_flat_featureless_ground_is_refused():
     new = ms.make_map(ms.flat, MOVE, machine_yaw_deg=20.0, seed=6, gps_error_m=(0.8, -0.6))
     a = align_maps(old, new, CONF)
     assert not a.trustworthy and "flat" in a.reason
+
+
+def _sloped(x, y):
+    """A 7° slope with sparse relief: two mounds, a small pit, 3 cm ripples (most of it a plane)."""
+    return (0.123 * (0.6 * x + 0.8 * y) + ms.frustum(-6, 5, 0.5, 1.5, 0.3)(x, y) + ms.frustum(7, -6, 0.3, 1.2, 0.25)(x, y)
+            + ms.pit(2, 3.5, 8, 9, 0.3)(x, y) + 0.03 * np.sin(x / 1.7 + 0.3 * y))
+
+
+@pytest.mark.parametrize("gps_error_m", [(0.8, -0.6), (1.5, 1.0)])
+def test_a_sloped_site_with_sparse_relief_does_not_slide_along_its_contours(gps_error_m):
+    """Heights alone fix only z and the tilt on a plane: point-to-plane ICP slid 4-6 m along the slope here
+    and passed on its inliers' 1 cm; the relief (pits, mounds, ripples) holds the horizontal position."""
+    old = ms.make_map(_sloped, seed=1)
+    new = ms.make_map(_sloped, MOVE, machine_yaw_deg=20.0, seed=2, gps_error_m=gps_error_m)
+    a = align_maps(old, new, CONF)
+    assert a.trustworthy, a.reason
+    dt, dyaw = _errors(a, MOVE)
+    assert dt < 0.05 and dyaw < 0.2, (dt, dyaw)
+
+
+def test_a_distorted_map_is_refused_not_passed_on_its_inliers(old):
+    """Patches of the new map 12 cm off (a map bent by a bad correction): the best rigid fit leaves them,
+    and the cells within 10 cm alone showed a 4 cm RMS; over the ground it compares it is refused."""
+    def bent(x, y):
+        tile = (np.floor(x / 5.0) + 2 * np.floor(y / 5.0)) % 3
+        return ms.ground(x, y) + np.where(tile == 0, 0.12, np.where(tile == 1, -0.12, 0.0))
+    new = ms.make_map(bent, MOVE, machine_yaw_deg=20.0, seed=2, gps_error_m=(0.8, -0.6))
+    a = align_maps(old, new, CONF)
+    assert not a.trustworthy, a.reason
+    assert a.rms_m > CONF["change"]["max_rms_m"]
