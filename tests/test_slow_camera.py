@@ -224,3 +224,68 @@ def test_daemon_gets_every_photo_from_a_mavsdk_camera_reading_not_bursting(tmp_p
     assert stats.max_open_sessions == 1
     assert stats.by_opcode.get(Opcode.READ_FILE, 0) > stats.by_opcode.get(Opcode.BURST_READ_FILE, 0)
     assert trouble(daemon.log()) == []
+
+
+# -- one seq space shared by the pool's members -------------------------------------------------------
+
+
+def _hammer_seqs(server, takers: int = 4, takes: int = 2000) -> list[int]:
+    """Threads taking seqs while another keeps bumping the space just ahead of it, as the packet loop
+    does on every data packet; every seq handed out."""
+    import sys
+
+    from slopemap.drivers.mavlink.ftp_client import ServerProfile
+    assert isinstance(server, ServerProfile)
+    taken: list[list[int]] = [[] for _ in range(takers)]
+    done = threading.Event()
+
+    def take(out: list[int]) -> None:
+        for _ in range(takes):
+            out.append(server.take_seq())
+
+    def bump() -> None:
+        for _ in range(10_000):
+            if done.is_set():
+                return
+            server.bump_to((server.seq - 15) & 0xFFFF)  # one ahead of the next seq: a bump is due
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    try:
+        threads = [threading.Thread(target=take, args=(out,)) for out in taken]
+        bumper = threading.Thread(target=bump)
+        for t in (*threads, bumper):
+            t.start()
+        for t in threads:
+            t.join(60)
+        done.set()
+        bumper.join(60)
+    finally:
+        sys.setswitchinterval(old)
+    return [s for out in taken for s in out]
+
+
+def _yielding_profile():
+    """A `ServerProfile` whose every read and write of ``seq`` lets another thread run: what a free-threaded
+    interpreter may do at any point, and the GIL only where a call comes between the check and the write."""
+    from slopemap.drivers.mavlink.ftp_client import ServerProfile
+
+    class Yielding(ServerProfile):
+        @property
+        def seq(self) -> int:
+            time.sleep(0)
+            return self._seq
+
+        @seq.setter
+        def seq(self, value: int) -> None:
+            time.sleep(0)
+            self._seq = value
+
+    return Yielding()
+
+
+def test_no_two_requests_get_the_same_seq_while_replies_bump_the_space():
+    seqs = _hammer_seqs(_yielding_profile())
+    assert len(seqs) == 8_000
+    dupes = len(seqs) - len(set(seqs))
+    assert dupes == 0, f"{dupes} seq(s) handed out twice"

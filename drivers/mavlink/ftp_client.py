@@ -325,6 +325,15 @@ class ServerProfile:
         with self._lock:
             self.seq = (self.seq + n) & 0xFFFF
 
+    def bump_to(self, seen: int) -> None:
+        """Keep the next seq ahead of ``seen`` (a seq the server sent): see `_transact`. The check
+        and the write are one step under the lock, else a `take_seq` between them on another pool
+        member is undone and two requests in flight share a seq."""
+        ahead = (seen + 16) & 0xFFFF
+        with self._lock:
+            if ((ahead - self.seq) & 0xFFFF) < 0x8000:
+                self.seq = ahead
+
     def choose(self, mode: str) -> bool:
         """True to burst. ``auto``: burst until measured, then reads until measured, then the faster."""
         if mode == "read" or not self.burst_supported:
@@ -773,8 +782,9 @@ class FtpClient:
                     if (seq - dl.seq_floor) & 0xFFFF > 0x4000:
                         dl.seq_floor = (seq - 0x2000) & 0xFFFF
                     if ((seq + 16 - server.seq) & 0xFFFF) < 0x8000:
-                        # Keep our next seq ahead of the server's: see _transact.
-                        server.seq = (seq + 16) & 0xFFFF
+                        # Keep our next seq ahead of the server's (the unlocked read only skips
+                        # the lock when no bump is due; bump_to checks again under it).
+                        server.bump_to(seq)
                     if op == ACK and (req == BURST or req == READ):
                         end = offset + n
                         if end > size:
