@@ -289,3 +289,46 @@ def test_no_two_requests_get_the_same_seq_while_replies_bump_the_space():
     assert len(seqs) == 8_000
     dupes = len(seqs) - len(set(seqs))
     assert dupes == 0, f"{dupes} seq(s) handed out twice"
+
+
+# -- the session probe: another client's session on the camera is left alone ---------------------------
+
+
+def test_probe_leaves_a_ground_station_session_open_and_counts_around_it(tmp_path):
+    from slopemap.drivers.mavlink.ftp_protocol import FtpPayload, encode_path, request
+    files = _files(6)
+    server = FtpServer({**files, "/gcs/params.txt": b"x" * 5000}, max_sessions=3, burst_interval_s=0.0005)
+    [ack] = [FtpPayload.unpack(p) for p in server.handle(request(7, Opcode.OPEN_FILE_RO,
+                                                                  data=encode_path("/gcs/params.txt")))]
+    assert ack.opcode == Opcode.ACK  # a ground station reading a file: one of the camera's 3 sessions
+    with _PoolLink(server, sessions=4) as pool:
+        _download_all(pool, files, tmp_path)
+        assert pool.limit == 2 and pool.peak_in_use == 2  # the two sessions left
+    assert server.stats.by_opcode.get(Opcode.RESET_SESSIONS, 0) == 0
+    assert ack.session in server._sessions and server._sessions[ack.session].open
+    assert len(server._sessions) == 1  # the probe's and the downloads' sessions were all closed
+
+
+def test_probe_does_its_network_io_outside_the_pool_lock(tmp_path):
+    files = _files(2)
+    server = FtpServer(files, max_sessions=2, burst_interval_s=0.0005)
+    lock_free_during_io: list[bool] = []
+    box: dict[str, FtpSessionPool] = {}
+
+    def make(send):
+        def checked_send(payload: bytes) -> None:
+            if payload[3] == Opcode.OPEN_FILE_RO and "pool" in box:
+                probe_thread = threading.Thread(target=lambda: lock_free_during_io.append(
+                    box["pool"]._cond.acquire(timeout=1.0) and (box["pool"]._cond.release() or True)))
+                probe_thread.start()
+                probe_thread.join(5)
+            send(payload)
+        box["pool"] = FtpSessionPool(checked_send, stall_timeout_s=8.0, sessions=2)
+        return box["pool"]
+
+    link = Link(server, make_client=make)
+    try:
+        assert link.client.probe("/DCIM/IMG_0000.JPG") == 2
+    finally:
+        link.close()
+    assert lock_free_during_io and all(lock_free_during_io), lock_free_during_io

@@ -967,8 +967,9 @@ class FtpSessionPool:
     The server's limit is learnt before the first parallel download (`probe`): the file is opened
     by one member after another until the server refuses (NoSessionsAvailable, or Fail from a
     one-file server such as older ArduPilot) or answers with a session id already in use (MAVSDK's
-    server has one session and gives id 0 to every open, closing the previous file). All sessions
-    are closed again; ``limit`` is what worked. A refusal later (another client took a slot) lowers
+    server has one session and gives id 0 to every open, closing the previous file). The sessions it
+    opened are closed again (no reset: another client's session is not ours to end); ``limit`` is
+    what worked. A refusal later (another client took a slot) lowers
     the limit to the sessions in use. With a limit of 1 the pool is one client, as before, and
     resets a busy server's sessions as a lone client does. Data packets are routed to the member
     whose session they carry; command replies go to every member busy with an operation (each takes
@@ -985,6 +986,7 @@ class FtpSessionPool:
         self.peak_in_use = 0
         self._free = list(self.members)
         self._in_use = 0
+        self._probing = False
         self._cond = threading.Condition()
 
     def on_payload(self, payload: bytes | bytearray | Sequence[int]) -> None:
@@ -1001,7 +1003,7 @@ class FtpSessionPool:
     @contextmanager
     def _member(self) -> Iterator[FtpClient]:
         with self._cond:
-            while not self._free or self._in_use >= self.limit:
+            while not self._free or self._in_use >= self.limit or self._probing:
                 self._cond.wait()
             m = self._free.pop(0)
             self._in_use += 1
@@ -1015,23 +1017,29 @@ class FtpSessionPool:
                 self._cond.notify_all()
 
     def probe(self, remote_path: str) -> int:
-        """Learn how many sessions the server gives at once by opening ``remote_path`` that often."""
+        """Learn how many sessions the server gives at once by opening ``remote_path`` that often.
+        The opens run outside the condition's lock (a round trip may take seconds on a slow link);
+        `_member` callers wait meanwhile, as they do for a busy pool."""
         with self._cond:
+            while self._probing or (not self.probed and self._in_use):
+                self._cond.wait()
             if self.probed:
                 return self.limit
-            while self._in_use:
-                self._cond.wait()
+            self._probing = True
+        found = 0
+        try:
             found = _probe_sessions(self.members, remote_path)
-            if not found:
-                return self.limit  # the file could not be opened at all: ask again with the next one
-            self.probed = True
-            self.limit = found
-            for m in self.members:
-                m.reset_on_busy = self.limit == 1
-            log.info("FTP server gives %d session(s) at once; downloading %d file(s) in parallel",
-                     self.limit, self.limit)
-            self._cond.notify_all()
-            return self.limit
+        finally:
+            with self._cond:
+                self._probing = False
+                if found:  # else the file could not be opened at all: ask again with the next one
+                    self.probed, self.limit = True, found
+                    for m in self.members:
+                        m.reset_on_busy = found == 1
+                    log.info("FTP server gives %d session(s) at once; downloading %d file(s) in parallel",
+                             found, found)
+                self._cond.notify_all()
+        return self.limit
 
     def download(self, remote_path: str, dest: Path, **kw) -> DownloadResult:
         if not self.probed:
@@ -1062,20 +1070,24 @@ class FtpSessionPool:
 
 
 def _probe_sessions(members: list[FtpClient], remote_path: str) -> int:
-    """Open ``remote_path`` with one member after another (none busy); close them all; how many at
-    once the server allowed. A lost reply or a missing file ends the probe at what worked."""
+    """Open ``remote_path`` with one member after another (none busy); close the sessions it opened;
+    how many at once the server allowed. A lost reply or a missing file ends the probe at what worked.
+
+    The server's sessions are not reset: another client (a ground station) may hold one. Only the
+    first open may reset them, where a lone client would (refused at once: the sessions may be ours,
+    left open by a crash); the later opens count the free sessions around whoever holds the rest."""
     opened: list[tuple[FtpClient, int]] = []
     try:
-        with members[0]._operation():
-            members[0]._reset_sessions()
-        for m in members:
-            m.reset_on_busy = False
+        for i, m in enumerate(members):
+            m.reset_on_busy = i == 0
             try:
                 with m._operation():
                     session, _size, _ = m._open_ro(remote_path, patient=False)
             except FtpError as exc:
                 log.debug("FTP session probe: open %d refused: %s", len(opened) + 1, exc)
                 break
+            finally:
+                m.reset_on_busy = False
             if any(s == session for _, s in opened):
                 break  # the server reused a session id: it closed the earlier one (one session)
             opened.append((m, session))
