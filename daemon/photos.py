@@ -427,6 +427,8 @@ class PhotoRetriever:
         self.downloads = max(1, downloads)
         self._pool = ThreadPoolExecutor(self.downloads, thread_name_prefix="photo-fetch") if self.downloads > 1 else None
         self._book = threading.Lock()
+        self._closed = False
+        """Set by `stop()` (under ``_book``): no more store writes from a fetch."""
         self.fallback = fallback
         self.slow_link_fallback_s = slow_link_fallback_s
         self.link_rate = LinkRate()
@@ -455,11 +457,17 @@ class PhotoRetriever:
         self._thread.start()
 
     def stop(self, timeout: float = 5.0) -> None:
+        """Cancel the fetches in flight (`_stop` is their cancel event) and wait up to `timeout` for
+        them: the worker waits for its batch. A fetch still running after that (a source deaf to the
+        cancel) writes nothing to the store (`_closed`); its file, if it completes, is recorded by the
+        next start, which finds it in place."""
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout)
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
+        with self._book:  # after a store write in progress, before any later one
+            self._closed = True
 
     @property
     def alive(self) -> bool:
@@ -589,7 +597,11 @@ class PhotoRetriever:
                 fetched = True
             size, crc = file_crc32(dest)
         except Exception as e:  # every failure is retried, then reported; never marked done
-            if is_disk_full(e):
+            if self._stop.is_set():
+                # Cancelled by stop(): not the photo's failure, so no attempt counted; the partial
+                # file is kept for the next start to resume.
+                log.debug("flight %s: photo %d not fetched: stopping (%s)", flight_id, row.image_index, e)
+            elif is_disk_full(e):
                 self._wait_for_space(flight_id, row.image_index, photos, e)
             else:
                 self._attempt_failed(flight_id, row, dest, e)
@@ -597,6 +609,8 @@ class PhotoRetriever:
         self._space_waits.pop(key, None)
         dt = time.monotonic() - t0
         with self._book:  # the done count and its event in the order photos were stored
+            if self._closed:
+                return 0
             self.store.photo_done(flight_id, row.image_index, str(dest), size, crc)
             discard_partial(dest)
             done = sum(1 for r in self.store.captures(flight_id) if r.status == "done")
@@ -607,7 +621,10 @@ class PhotoRetriever:
     def _attempt_failed(self, flight_id: str, row: CaptureRow, dest: Path, e: Exception) -> None:
         key = (flight_id, row.image_index)
         give_up = row.attempts + 1 >= self.max_attempts
-        self.store.photo_attempt_failed(flight_id, row.image_index, f"{type(e).__name__}: {e}", give_up)
+        with self._book:
+            if self._closed:
+                return
+            self.store.photo_attempt_failed(flight_id, row.image_index, f"{type(e).__name__}: {e}", give_up)
         self._retry_at[key] = time.monotonic() + self.retry_backoff_s * (row.attempts + 1)
         if give_up:
             discard_partial(dest)

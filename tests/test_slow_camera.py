@@ -332,3 +332,124 @@ def test_probe_does_its_network_io_outside_the_pool_lock(tmp_path):
     finally:
         link.close()
     assert lock_free_during_io and all(lock_free_during_io), lock_free_during_io
+
+
+# -- stopping the retriever mid-download -------------------------------------------------------------
+
+
+class _StoreWrites:
+    """Every photo write the retriever makes to `store`, with whether `stop()` had returned by then."""
+
+    def __init__(self, store) -> None:
+        self.stopped = False
+        self.after_stop: list[str] = []
+        for name in ("photo_done", "photo_attempt_failed"):
+            setattr(store, name, self._wrap(name, getattr(store, name)))
+
+    def _wrap(self, name: str, real):
+        def write(*a, **kw):
+            if self.stopped:
+                self.after_stop.append(name)
+            return real(*a, **kw)
+        return write
+
+
+def _stoppable_retriever(tmp_path, source, n: int):
+    from slopemap.daemon.lifecycle import EventBus, FlightState
+    from slopemap.daemon.photos import PhotoRetriever
+    from slopemap.daemon.store import Store
+
+    store = Store(tmp_path / "slopemap.db")
+    store.upsert_flight(id="F1", system_id=1, start_ns=time.time_ns(), state=FlightState.LANDED,
+                        end_ns=time.time_ns())
+    for i in range(n):
+        store.add_capture("F1", _capture(i))
+    retriever = PhotoRetriever(store, tmp_path / "flights", source, bus=EventBus([]),
+                               on_images_complete=lambda f: None, max_attempts=3, retry_backoff_s=0.05,
+                               downloads=3)
+    return store, retriever, _StoreWrites(store)
+
+
+def _fetch_threads_done(seconds: float) -> None:
+    from harness.timing import wait_for
+    wait_for(lambda: not [t for t in threading.enumerate() if t.name.startswith("photo-fetch") and _busy(t)],
+             seconds, "the fetch threads to leave their fetches")
+
+
+def _busy(thread: threading.Thread) -> bool:
+    """The pool thread is inside `PhotoRetriever._fetch` (an idle executor thread waits for work)."""
+    import sys
+    import traceback
+    frame = sys._current_frames().get(thread.ident)
+    return frame is not None and any(f.name == "_fetch" for f in traceback.extract_stack(frame))
+
+
+def test_stop_during_parallel_downloads_waits_and_counts_no_failed_attempt(tmp_path):
+    from harness.timing import wait_for
+    files = _files(6, size=200_000)
+    server = FtpServer(files, max_sessions=3, burst_interval_s=0.004)  # ~60 KB/s a session: seconds a photo
+    with _PoolLink(server, sessions=3) as pool:
+        source = _CancellablePoolSource(pool)
+        store, retriever, writes = _stoppable_retriever(tmp_path, source, 6)
+        retriever.start()
+        try:
+            wait_for(lambda: source.receiving >= 2, 20, "two photos downloading at once")
+            retriever.stop()
+            writes.stopped = True
+            rows = store.captures("F1")
+            _fetch_threads_done(10)
+            assert writes.after_stop == []
+            assert [r.attempts for r in store.captures("F1")] == [r.attempts for r in rows] == [0] * 6
+            assert all(r.status == "pending" for r in rows)
+        finally:
+            store.close()
+
+
+def test_a_fetch_that_outlives_stop_writes_nothing_to_the_store(tmp_path):
+    release = threading.Event()
+
+    class Deaf:
+        """A source that does not look at the cancel event (as a long HTTP read does not)."""
+        available = True
+        started = threading.Event()
+
+        def fetch(self, cap, dest, cancel, progress=None) -> None:
+            self.started.set()
+            release.wait(30)
+            dest.write_bytes(b"jpeg" * 100)
+
+    source = Deaf()
+    store, retriever, writes = _stoppable_retriever(tmp_path, source, 3)
+    retriever.start()
+    try:
+        assert source.started.wait(20)
+        retriever.stop(timeout=0.2)
+        writes.stopped = True
+        release.set()
+        _fetch_threads_done(10)
+        assert writes.after_stop == []
+        assert [(r.status, r.attempts) for r in store.captures("F1")] == [("pending", 0)] * 3
+    finally:
+        release.set()
+        store.close()
+
+
+class _CancellablePoolSource:
+    """`_PoolSource` that hands the retriever's cancel event on, and counts photos whose bytes flow."""
+
+    available = True
+
+    def __init__(self, pool: FtpSessionPool) -> None:
+        self.pool, self.receiving = pool, 0
+        self._lock = threading.Lock()
+
+    def fetch(self, cap, dest, cancel, progress=None) -> None:
+        flowing = []
+
+        def on_progress(done: int, size: int) -> None:
+            if done and not flowing:
+                flowing.append(True)
+                with self._lock:
+                    self.receiving += 1
+
+        self.pool.download(cap.file_url, dest, cancel=cancel, progress=on_progress)
