@@ -138,6 +138,10 @@ class MachineConfig:
     climb_limit_deg: float = 20.0
 
 
+PREVIEW_MIN_PERIOD_MAX_S = 3600.0
+"""A preview less often than hourly is none during a flight: a larger value is a typo (or inf)."""
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     enabled: bool = True
@@ -155,7 +159,7 @@ class PipelineConfig:
     preview_every: int = 8
     """In-flight: publish a preview of the map (`flights/<id>/preview`) every this many photos."""
     preview_min_period_s: float = 10.0
-    """In-flight: and at most once per this many seconds."""
+    """In-flight: and at most once per this many seconds (0 to `PREVIEW_MIN_PERIOD_MAX_S`)."""
     # Restarts and hung children.
     max_attempts: int = 3
     """Processing attempts that crashed (the daemon or the child killed, or timed out) before the
@@ -417,8 +421,9 @@ def _validate_pipeline(p: PipelineConfig, problems: list[str]) -> None:
         problems.append(f"pipeline.preset: expected one of {', '.join(sorted(CONFS))}, got {p.preset!r}")
     if p.preview_every < 1:
         problems.append(f"pipeline.preview_every: must be at least 1 photo, got {p.preview_every}")
-    if not p.preview_min_period_s >= 0:
-        problems.append(f"pipeline.preview_min_period_s: must be 0 or more seconds, got {p.preview_min_period_s}")
+    if not 0 <= p.preview_min_period_s <= PREVIEW_MIN_PERIOD_MAX_S:  # NaN and inf fail too
+        problems.append(f"pipeline.preview_min_period_s: must be 0 to {PREVIEW_MIN_PERIOD_MAX_S:g} seconds, "
+                        f"got {p.preview_min_period_s}")
 
 
 _TIMEOUT_KEYS = ("pipeline.timeout_base_s", "pipeline.timeout_per_photo_s", "mavlink.open_flight_timeout_s")

@@ -696,15 +696,64 @@ def thin_cloud(points, limit: int = PREVIEW_CLOUD_MAX) -> list:
     return [pts[int(i * step)] for i in range(limit)]
 
 
+PREVIEW_COUNTS = ("photos_received", "photos_described", "photos_matched", "registered", "points", "markers_seen",
+                  "behind")
+PREVIEW_PARTS = {"scale": {"metres_per_unit": float, "marker_rms_m": float, "corners": int},
+                 "slope": {"mean_deg": float, "median_deg": float, "frame": str, "cells": int}}
+PREVIEW_TEXT_MAX = 32
+"""A preview's strings (frame names) are clipped to this many characters."""
+
+
+def _finite(v, kind: type = float):
+    """`v` as a finite number of `kind` (int: whole numbers only), else None: a NaN or an infinity
+    would go out as JSON no standard parser reads, a bool or a string is not a measurement."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return None
+    if kind is int:
+        return int(v) if float(v).is_integer() else None
+    return float(v)
+
+
+def _preview_part(v, schema: dict) -> dict | None:
+    """One of the preview's objects (``scale``, ``slope``) with only its schema's fields, sanitised."""
+    if not isinstance(v, dict):
+        return None
+    out = {}
+    for k, kind in schema.items():
+        if kind is str:
+            out[k] = v[k][:PREVIEW_TEXT_MAX] if isinstance(v.get(k), str) else None
+        else:
+            out[k] = _finite(v.get(k), kind)
+    return out
+
+
+def _preview_cloud(cloud) -> dict:
+    """The cloud's frame (clipped) and its finite [x, y, z] points, thinned to `PREVIEW_CLOUD_MAX`."""
+    cloud = cloud if isinstance(cloud, dict) else {}
+    frame = cloud.get("frame") if isinstance(cloud.get("frame"), str) else "model"
+    raw = cloud.get("points")
+    pts = []
+    for pt in raw if isinstance(raw, (list, tuple)) else ():
+        xyz = [_finite(c) for c in pt] if isinstance(pt, (list, tuple)) and len(pt) == 3 else [None]
+        if None not in xyz:
+            pts.append(xyz)
+    return {"frame": frame[:PREVIEW_TEXT_MAX], "points": thin_cloud(pts)}
+
+
 def preview_fields(flight_id: str, preview: dict) -> dict:
-    """The ``slopemap.preview/1`` fields from the worker's preview dict: its cloud thinned to
-    `PREVIEW_CLOUD_MAX`, its own ``t_ns`` kept as ``made_t_ns`` (the envelope's is the daemon's)."""
-    fields = {k: v for k, v in preview.items() if k not in ("schema", "t_ns", "seq", "cloud")}
-    if isinstance(preview.get("t_ns"), int):
-        fields["made_t_ns"] = preview["t_ns"]
-    cloud = preview.get("cloud")
-    if isinstance(cloud, dict):
-        fields["cloud"] = {**cloud, "points": thin_cloud(cloud.get("points"))}
+    """The ``slopemap.preview/1`` fields from the worker's preview dict, sanitised: only the schema's
+    fields, numbers finite (else null), strings clipped, the cloud's points finite and thinned to
+    `PREVIEW_CLOUD_MAX`; its own ``t_ns`` kept as ``made_t_ns`` (the envelope's is the daemon's).
+    The worker is ours, but what goes on the wire must be standard JSON of a bounded size whatever
+    it sent."""
+    fields: dict[str, Any] = {k: _finite(preview.get(k), int) for k in PREVIEW_COUNTS}
+    fields["cpu_s"] = _finite(preview.get("cpu_s"))
+    for name, schema in PREVIEW_PARTS.items():
+        fields[name] = _preview_part(preview.get(name), schema)
+    made = _finite(preview.get("t_ns"), int)
+    if made is not None:
+        fields["made_t_ns"] = made
+    fields["cloud"] = _preview_cloud(preview.get("cloud"))
     fields["flight"] = flight_id
     return fields
 

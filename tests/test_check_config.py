@@ -111,6 +111,10 @@ def test_the_mavlink_urls_the_connection_opens_pass(tmp_path, url):
     ("imu", 'port = "/dev/null"\nreconnect_interval_s = 1e12', "imu.reconnect_interval_s"),
     ("imu", 'port = "/dev/null"\nreconnect_interval_s = 0', "imu.reconnect_interval_s"),
     ("storage", 'split_seconds = 1e300', "storage.split_seconds"),
+    ("pipeline", "preview_min_period_s = inf", "pipeline.preview_min_period_s"),
+    ("pipeline", "preview_min_period_s = nan", "pipeline.preview_min_period_s"),
+    ("pipeline", "preview_min_period_s = 3601", "pipeline.preview_min_period_s"),
+    ("pipeline", "preview_min_period_s = -1", "pipeline.preview_min_period_s"),
     ("zenoh", 'listen = ["tcp/127.0.0.1:70000"]', "zenoh.listen"),
     ("zenoh", 'connect = ["tcp/127.0.0.1:0"]', "zenoh.connect"),
 ])

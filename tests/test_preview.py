@@ -10,6 +10,7 @@ closed, pass or fail.
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -69,6 +70,29 @@ def test_preview_fields_thin_a_big_cloud_and_keep_the_workers_time():
     f = preview_fields(FLIGHT, p)
     assert len(f["cloud"]["points"]) == 2000 and f["cloud"]["frame"] == "world"
     assert f["made_t_ns"] == p["t_ns"] and "t_ns" not in f and f["flight"] == FLIGHT
+
+
+def test_a_hostile_preview_goes_out_as_standard_json_of_the_schema_only():
+    inf, nan = float("inf"), float("nan")
+    hostile = {**preview(10), "registered": nan, "points": inf, "behind": True, "photos_matched": "7",
+               "cpu_s": -inf, "t_ns": nan, "junk": {"deep": [[[1]] * 10]}, "schema": "x" * 10_000,
+               "scale": {"metres_per_unit": inf, "marker_rms_m": 0.01, "corners": 3.5, "extra": "y" * 10_000},
+               "slope": {"mean_deg": 7.0, "median_deg": nan, "frame": "w" * 10_000, "cells": [1, 2]},
+               "cloud": {"frame": "z" * 10_000, "points": [[nan, 0, 0], [1, 2, inf], [1, 2], "abc", [1, 2, 3],
+                                                           [1, 2, [3]]] + [[0.5, 0.5, 0.5]] * 5000}}
+    f = preview_fields(FLIGHT, hostile)
+    text = json.dumps(f, allow_nan=False)  # raises on a NaN or an infinity left anywhere
+    assert len(text) < 100_000
+    assert set(f) == {"photos_received", "photos_described", "photos_matched", "registered", "points",
+                      "markers_seen", "behind", "cpu_s", "scale", "slope", "cloud", "flight"}
+    assert f["registered"] is f["points"] is f["behind"] is f["photos_matched"] is f["cpu_s"] is None
+    assert f["photos_received"] == 52 and "made_t_ns" not in f
+    assert f["scale"] == {"metres_per_unit": None, "marker_rms_m": 0.01, "corners": None}
+    assert f["slope"] == {"mean_deg": 7.0, "median_deg": None, "frame": "w" * 32, "cells": None}
+    pts = f["cloud"]["points"]
+    assert len(pts) <= 2000 and [1.0, 2.0, 3.0] in pts and f["cloud"]["frame"] == "z" * 32
+    assert all(len(p) == 3 and all(isinstance(c, float) for c in p) for p in pts)
+    assert preview_fields(FLIGHT, {"cloud": None, "scale": "big"})["scale"] is None  # junk in place of parts
 
 
 def test_bus_preview_reaches_a_live_monitor_rate_limited_and_a_late_joiner_gets_the_latest(site, monkeypatch):
