@@ -884,7 +884,10 @@ class Publisher:
     def __init__(self, settings: PublisherSettings, *, data_dir: Path,
                  list_flights: Callable[[], Iterable[Any]] | None = None,
                  load_result: Callable[[str], dict | None] | None = None,
-                 on_reprocess: Callable[[str], bool | None] | None = None):
+                 on_reprocess: Callable[[str], bool | None] | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        """``clock``: the monotonic clock the rate limits read (a test steps its own past a limit)."""
+        self._clock = clock
         problems = settings.problems()
         if problems:
             raise PublisherError("zenoh settings: " + "; ".join(problems))
@@ -1007,7 +1010,7 @@ class Publisher:
     def _offer(self, key: str, schema: str, fields: dict, *, min_period_s: float = 0.0,
                result_of: str | None = None, with_stats: bool = False) -> dict | None:
         """Queue one message; return its payload (envelope included), or None when refused."""
-        now = time.monotonic()
+        now = self._clock()
         t_ns = time.time_ns()
         with self._cond:
             if self._closed:

@@ -122,19 +122,27 @@ def test_bus_preview_reaches_a_live_monitor_rate_limited_and_a_late_joiner_gets_
         mon.close()
 
 
-def test_after_the_rate_limit_the_next_preview_goes_out_live(site, monkeypatch):
-    monkeypatch.setattr(publisher_mod, "PREVIEW_MIN_PERIOD_S", 0.2)
-    endpoint, pub, bus = site
-    mon = _monitor(endpoint)
+def test_after_the_rate_limit_the_next_preview_goes_out_live(tmp_path):
+    now = [1000.0]  # the publisher's clock, stepped past the limit instead of waiting it out
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=tmp_path, clock=lambda: now[0]).start()
+    bus = EventBus([pub])
     try:
-        bus.publish(FlightPreview(flight=FLIGHT, preview=preview(3)))
-        wait_for(lambda: (mon.state.flights.get(FLIGHT) or None) and mon.state.flights[FLIGHT].preview, 10,
-                 "the first preview")
-        time.sleep(0.25)  # past the limit on purpose: the next preview must not be limited
-        bus.publish(FlightPreview(flight=FLIGHT, preview=preview(9)))
-        wait_for(lambda: mon.state.flights[FLIGHT].preview["registered"] == 9, 10, "the second preview, live")
+        mon = _monitor(endpoint)
+        try:
+            bus.publish(FlightPreview(flight=FLIGHT, preview=preview(3)))
+            wait_for(lambda: (mon.state.flights.get(FLIGHT) or None) and mon.state.flights[FLIGHT].preview, 10,
+                     "the first preview")
+            bus.publish(FlightPreview(flight=FLIGHT, preview=preview(5)))
+            assert pub.stats().rate_limited == 1  # inside the limit: kept, not put
+            now[0] += publisher_mod.PREVIEW_MIN_PERIOD_S
+            bus.publish(FlightPreview(flight=FLIGHT, preview=preview(9)))
+            wait_for(lambda: mon.state.flights[FLIGHT].preview["registered"] == 9, 10, "the second preview, live")
+            assert pub.stats().rate_limited == 1
+        finally:
+            mon.close()
     finally:
-        mon.close()
+        pub.close()
 
 
 def test_the_result_replaces_the_preview_line_in_the_monitor_and_the_dashboard(site):
