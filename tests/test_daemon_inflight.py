@@ -25,14 +25,17 @@ from slopemap.drivers.sim.uav import SimulatedUav
 from harness.config import tiny_site_config
 from harness.daemon import Daemon
 from harness.net import free_tcp_port, free_udp_port
+from harness.timing import wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 PREFIX = "slopemap/tinysite"
+STILL_BEFORE_ARM_S = 3.0
 
 
 class Wire:
-    """Every sample under the site's flights/ key space, in arrival order: (monotonic time, key, payload)."""
+    """Every sample under the site's flights/ key space and its machine attitude, in arrival order:
+    (monotonic time, key, payload)."""
 
     def __init__(self, endpoint: str):
         from slopemap.daemon.monitor import ClientSettings
@@ -41,6 +44,7 @@ class Wire:
         self.lock = threading.Lock()
         self.session = ClientSettings((endpoint,)).open()
         self.sub = self.session.declare_subscriber(f"{PREFIX}/flights/**", self._on)
+        self.sub_attitude = self.session.declare_subscriber(f"{PREFIX}/machine/attitude", self._on)
 
     def _on(self, sample) -> None:
         try:
@@ -50,12 +54,20 @@ class Wire:
         with self.lock:
             self.samples.append((time.monotonic(), str(sample.key_expr), obj))
 
+    def still_for(self) -> float:
+        """Seconds of stillness behind the latest attitude (0 when it says the machine moves)."""
+        att = self.of("/machine/attitude")
+        if not att or not att[-1][2].get("stationary"):
+            return 0.0
+        return float((att[-1][2].get("gravity") or {}).get("window_s") or 0.0)
+
     def of(self, suffix: str) -> list[tuple[float, str, dict]]:
         with self.lock:
             return [s for s in self.samples if s[1].endswith(suffix)]
 
     def close(self) -> None:
         self.sub.undeclare()
+        self.sub_attitude.undeclare()
         self.session.close()
 
 
@@ -76,7 +88,9 @@ def flown(tmp_path_factory):
     try:
         assert daemon.wait_for("event=daemon.ready"), daemon.log()
         wire = Wire(f"tcp/127.0.0.1:{tcp}")
-        time.sleep(3.0)  # the machine stands still before the UAV arms: the slope data
+        # The machine stands still before the UAV arms (the slope data): until the daemon's attitude
+        # says it has seen STILL_BEFORE_ARM_S of stillness, however long the IMU took to start.
+        wait_for(lambda: wire.still_for() >= STILL_BEFORE_ARM_S, 30, "the daemon to see the machine stand still")
         uav.start()
         assert daemon.wait_for("event=flight.done", timeout=400), daemon.log()[-6000:]
         deadline = time.monotonic() + 10
