@@ -48,10 +48,14 @@ RECORD_MAX_FAILURES = 5
 """A flight record that could not be written is tried again after 5 s, 10 s, … at most every 5 min."""
 
 
-QUEUE_LATENCY_S = 0.3
+QUEUE_LATENCY_S = 1.0
 """A message stamped at t is in the recorder's queue by t + this: the IMU reader stamps a read's
 samples at most at the read's own time and queues them at once, MAVLink messages are stamped on
-arrival (a margin for a reader not scheduled at once on a loaded machine)."""
+arrival; the margin is for a reader descheduled between stamping and queueing. 1 s, not less: on a
+machine at load 10 (the pipeline's workers, a busy companion computer) a reader waits well over
+0.3 s for a core now and then, and what it queues late would be missing from the end of the
+post-flight window in flight.mcap; the record must be complete. The cost is these seconds once
+after each landing, before the flight record (the jobs after it are what take minutes)."""
 
 
 def wait_for_window(ready_at_ns: int, most_s: float) -> None:
