@@ -887,7 +887,9 @@ def monitor_parser(p: argparse.ArgumentParser | None = None) -> argparse.Argumen
     p = p or argparse.ArgumentParser(prog="slopemap monitor")
     p.description = ("The operator's live view of one or many daemons over zenoh (directly, or through a "
                      "router): per site alive, health, machine attitude, UAV, flights and their progress, "
-                     "results. Redraws about once a second.")
+                     "results. Redraws about once a second. While a UAV flies, each flight shows its in-flight "
+                     "preview (photos in the model, points, markers seen, scale, ground slope) until its result "
+                     "replaces it.")
     _add_session_args(p, many=True)
     p.add_argument("--once", action="store_true", help="print one view and exit (0 when every site is alive)")
     p.add_argument("--wait", type=float, default=5.0, metavar="S", help="with --once: wait up to S s for the sites")

@@ -176,3 +176,14 @@ def test_an_older_preview_reply_does_not_replace_a_newer_live_one():
     st.on_message(KEYS.flight_preview(FLIGHT), new)
     st.on_message(KEYS.flight_preview(FLIGHT), old)
     assert st.flights[FLIGHT].preview["registered"] == 20
+
+
+def test_monitor_help_tells_of_the_in_flight_preview():
+    import os
+    import subprocess
+    import sys
+    slopemap = Path(sys.executable).with_name("slopemap")
+    out = subprocess.run([str(slopemap), "monitor", "--help"], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "COLUMNS": "200"})
+    assert out.returncode == 0, out.stderr
+    assert "in-flight preview" in " ".join(out.stdout.split())
