@@ -32,7 +32,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from .jobs import spawn_low_priority
+from .jobs import signal_group, spawn_low_priority
 from .lifecycle import (Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightPreview,
                         PhotoDownloaded)
 
@@ -98,6 +98,8 @@ class _Worker:
                 if self.bus is not None:
                     self.bus.publish(FlightPreview(flight=self.flight_id, preview=msg["preview"]))
                 continue
+            if not msg.get("photo"):
+                continue  # the in-flight worker's "done" and "profile" lines
             if "error" in msg:
                 self.failed += 1
                 log.warning("features of %s: %s", msg.get("photo"), msg["error"])
@@ -201,7 +203,7 @@ class FeatureWarmer:
         if w is None:
             return None
         if w.proc.poll() is None:
-            w.proc.send_signal(signal.SIGTERM)
+            signal_group(w.proc, signal.SIGTERM)  # the in-flight worker and its features child
         try:
             w.proc.wait(timeout)
         except subprocess.TimeoutExpired:

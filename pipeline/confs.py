@@ -68,6 +68,16 @@ _BASE: dict[str, Any] = {
         # BA over the new photos; fewer growths cost less CPU, more keep the preview fresh and leave
         # fewer photos to register after the landing.
         "map_every": 6,
+        # Which footprint pairs to match during the flight. Early in a flight a photo's partners include
+        # weak ones that later photos push out of the final list (paper: 886 matched in flight, 622 in
+        # the list): match at once only the pairs among the first `match_rank` partners of either photo,
+        # and the others once they are still wanted `match_after` photos later; the rest after the
+        # landing, if the final list has them. 0: every pair at once.
+        "match_rank": 4,
+        "match_after": 15,
+        # While no photo waits, the worker matches this many of the waiting pairs at a time (oldest
+        # first): idle CPU in flight instead of matching after the landing. 0: never.
+        "idle_batch": 8,
         # The first model needs a pair with enough inliers and a third view; fewer photos rarely start one.
         "min_photos_to_map": 6,
         # Threads of the worker's matcher and mapper: it runs at nice 10 beside the recorder, never

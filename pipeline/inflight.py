@@ -8,16 +8,21 @@ writes one JSON line per event on its stdin::
     {"photo": "/…/photos/IMG_0003.JPG", "capture": {...CAMERA_IMAGE_CAPTURED...}}   each photo on disk
     {"attitude": {"roll_deg": …, "pitch_deg": …, "yaw_deg": …}}          the machine's latest still attitude
 
-End of stdin: the flight is over (one last growth of the model). For each photo: its features into
-the flight's feature cache (`features.FeatureCache`, as the features-only worker does), its markers
-into the marker cache (`markers.MarkerCache`), the photo into ``inflight/database.db`` with the
-matches of its footprint pairs among the photos seen so far (one `pycolmap.match_image_pairs` call),
-and every `inflight.map_every` photos the model grown by COLMAP's incremental mapper from the previous
-one (``inflight/model``, `inflight_sfm`). The camera prior, marker layout and photo records are built
+End of stdin: the flight is over (one last growth of the model). Each photo's path goes at once to
+a features child (`inflight_steps.Describer`: the features-only worker, on the second core), so its
+features are usually in the flight's feature cache (`features.FeatureCache`) when this loop gets to
+the photo; without the child this loop describes it itself. Then its markers into the marker cache
+(`markers.MarkerCache`), the photo into ``inflight/database.db`` with the matches of those of its
+footprint pairs among the photos seen so far that later photos are unlikely to push out of the final
+list (`settled_pairs`; one `pycolmap.match_image_pairs` call), and every `inflight.map_every`
+photos the model grown by COLMAP's incremental mapper from the previous one (``inflight/model``,
+`inflight_sfm`). The camera prior, marker layout and photo records are built
 by the same functions `source.read_flight_record` uses, from the same metadata the record will carry;
 the pipeline resumes the model only when its own key agrees.
 
 Stdout: ``{"photo": name, "features": n, "cached": bool, "seconds": s}`` per photo (or ``"error"``),
+``{"done": name, "seconds": s}`` once the photo is matched (and the model grown), one
+``{"profile": {"steps": {step: {"wall_s", "cpu_s", "calls"}}, ...}}`` at the end (`inflight_steps.Clock`),
 and ``{"preview": {...}}`` (`inflight_preview`) every `preview_every` photos, at most every
 `preview_min_period_s`. SIGTERM ends it at once: everything on disk is transactional or atomic.
 """
@@ -28,9 +33,11 @@ import itertools
 import json
 import logging
 import math
+import queue
 import shutil
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -43,6 +50,7 @@ from .errors import PipelineError
 from .features import FeatureCache
 from .focal import focal_policy
 from .inflight_sfm import InflightDb, capture_image, state_key, write_model, STATE_SCHEMA
+from .inflight_steps import Clock, Describer
 from .markers import MarkerCache, _detector
 from .source import (FlightInput, _camera_from_record, _image_size, _layout_from_record, _photo_name,
                      manual_attitude)
@@ -65,7 +73,14 @@ class Worker:
     """One flight's in-flight SfM; `photo`, `attitude` and `finish` are called in arrival order."""
 
     def __init__(self, flight_dir: Path, conf: dict, context: dict, emit=None):
-        self.conf, self.ic, self.ctx = conf, conf["inflight"], context
+        self.conf, self.ctx = conf, context
+        # Benchmarks may override the growth cadence (not part of the state key: it cannot change the map).
+        self.ic = {**conf["inflight"], **{k: v for k, v in (context.get("inflight") or {}).items()
+                                          if k in ("map_every", "min_photos_to_map", "match_rank", "match_after", "idle_batch")}}
+        self.clock = Clock()
+        self.pair_seen: dict[tuple[str, str], int] = {}
+        self.pending: list[tuple[str, str]] = []
+        self.describer: Describer | None = None
         self.dir = Path(flight_dir) / "inflight"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.cache = FeatureCache(Path(flight_dir) / "features")
@@ -90,7 +105,10 @@ class Worker:
         name = _photo_name({"file": path.name, **{k: v for k, v in (capture or {}).items() if k != "file"}},
                            self.received - 1)
         try:
-            feats, hit = self.cache.features_for(path, self.conf["features"])
+            with self.clock("features"):
+                if self.describer is not None:
+                    self.describer.wait(path.name)
+                feats, hit = self.cache.features_for(path, self.conf["features"])
         except (OSError, PipelineError) as e:
             self.emit({"photo": path.name, "error": str(e)})
             return
@@ -102,20 +120,28 @@ class Worker:
         if self.camera is None:
             self._start(path)
         if self.layout is not None:
-            res = self.mcache.detect(path, self.layout, int(self.conf["markers"]["detect_max_image_size"]),
-                                     self.detector)
+            with self.clock("markers"):
+                res = self.mcache.detect(path, self.layout, int(self.conf["markers"]["detect_max_image_size"]),
+                                         self.detector)
             self.markers[name] = res[0] if res else {}
         try:
-            self.db.add([name], {name: feats})
-            self.images.append(capture_image(name, self.received - 1, capture))
-            self._match_new()
-            self.since_map += 1
-            self.since_preview += 1
-            if self.since_map >= int(self.ic["map_every"]) and len(self.images) >= int(self.ic["min_photos_to_map"]):
-                self.grow()
-            self._maybe_preview()
+            self._register(name, feats, capture)
         except Exception as e:  # noqa: BLE001 - the features are cached; the pipeline does the rest after landing
             print(f"inflight: {path.name}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        self.emit({"done": path.name, "seconds": round(time.perf_counter() - t0, 3)})
+
+    def _register(self, name: str, feats, capture: dict) -> None:
+        with self.clock("db_add"):
+            self.db.add([name], {name: feats})
+        self.images.append(capture_image(name, self.received - 1, capture))
+        self._match_new()
+        self.since_map += 1
+        self.since_preview += 1
+        if self.since_map >= int(self.ic["map_every"]) and len(self.images) >= int(self.ic["min_photos_to_map"]):
+            with self.clock("grow"):
+                self.grow()
+        with self.clock("preview"):
+            self._maybe_preview()
 
     def _start(self, first: Path) -> None:
         """Camera prior and layout from the context's metadata, as `read_flight_record` builds them."""
@@ -142,12 +168,44 @@ class Worker:
                            manual_attitude((0.0, 0.0, 0.0)), self.layout)
 
     def _match_new(self) -> None:
-        from .reconstruct import choose_pairs
-
         if len(self.images) < 2:
             return
-        pairs, _ = choose_pairs(self._flight(), self.conf["pairs"])
-        self.matched_pairs += self.db.match(pairs, self.conf, int(self.ic["num_threads"]))
+        with self.clock("pairs"):
+            pairs = self._settled_pairs()
+        with self.clock("matching"):
+            self.matched_pairs += self.db.match(pairs, self.conf, int(self.ic["num_threads"]))
+
+    def _settled_pairs(self) -> list[tuple[str, str]]:
+        """The footprint pairs of the photos so far worth matching now (`settled_pairs`): the others
+        are likely displaced by later photos from the final list, and are left to after the landing."""
+        from .reconstruct import choose_pairs, footprint_overlaps
+
+        flight = self._flight()
+        pairs, method = choose_pairs(flight, self.conf["pairs"])
+        rank, after = int(self.ic.get("match_rank", 0)), int(self.ic.get("match_after", 0))
+        if method != "gps_footprints" or rank <= 0:
+            return pairs
+        cam = self.camera
+        imgs, overlap = footprint_overlaps(flight, cam.focal_px, cam.width, cam.height,
+                                           ground_depth_m=self.conf["pairs"]["ground_depth_fallback_m"])
+        now = settled_pairs(pairs, [im.name for im in imgs], overlap, self.pair_seen, len(self.images), rank, after)
+        self.pending = sorted(set(pairs) - set(now), key=lambda p: self.pair_seen[p])
+        return now
+
+    def idle(self) -> bool:
+        """No photo waiting: match a few of the pairs still waiting (wanted longest first), so fewer
+        are left to after the landing; False when none is left (then the caller waits for stdin)."""
+        n = int(self.ic.get("idle_batch", 8))
+        todo, self.pending = self.pending[:n], self.pending[n:]
+        if not todo or self.db is None:
+            return False
+        try:
+            with self.clock("matching_idle"):
+                self.matched_pairs += self.db.match(todo, self.conf, int(self.ic["num_threads"]))
+        except Exception as e:  # noqa: BLE001 - the pipeline matches them after landing
+            print(f"inflight: idle matching: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+            self.pending = []
+        return True
 
     # -- the model --------------------------------------------------------------------------------
 
@@ -187,8 +245,12 @@ class Worker:
     def finish(self) -> None:
         """The flight is over: register what is left, and a last preview."""
         if self.db is not None and self.since_map and len(self.images) >= int(self.ic["min_photos_to_map"]):
-            self.grow()
-        self._maybe_preview(force=True)
+            with self.clock("grow"):
+                self.grow()
+        with self.clock("preview"):
+            self._maybe_preview(force=True)
+        self.emit({"profile": {"steps": self.clock.report(), "cpu_s": round(time.process_time(), 2),
+                               "pairs_matched": self.matched_pairs, "photos": len(self.images)}})
 
     # -- preview ----------------------------------------------------------------------------------
 
@@ -207,16 +269,65 @@ class Worker:
         self.emit({"preview": p})
 
 
-def _serve(worker: Worker, lines) -> None:
+def settled_pairs(pairs, names: list[str], overlap, seen: dict, count: int, rank: int, after: int) -> list:
+    """The `pairs` to match now: those among the first `rank` partners (by footprint overlap) of
+    either photo, whom later photos can hardly push out of the final list, and those still wanted
+    `after` photos after they were first wanted. `seen` (pair -> photo count when first wanted) is
+    updated; the pairs still waiting are matched after the landing if the final list has them."""
+    idx = {n: i for i, n in enumerate(names)}
+    out = []
+    for a, b in pairs:
+        first = seen.setdefault((a, b), count)
+        i, j = idx.get(a), idx.get(b)
+        if i is None or j is None or count - first >= after > 0:
+            out.append((a, b))
+            continue
+        o = overlap[i, j]
+        if min(int((overlap[i] > o).sum()), int((overlap[j] > o).sum())) < rank:
+            out.append((a, b))
+    return out
+
+
+def _parse(line: str) -> dict:
+    try:
+        msg = json.loads(line)
+    except ValueError:
+        msg = {"photo": line.strip()} if line.strip() else {}  # a bare path, as the features worker takes
+    return msg if isinstance(msg, dict) else {}
+
+
+def _read_ahead(lines, describer: Describer | None, q: queue.Queue) -> None:
+    """Stdin as it comes: each photo goes to the features child at once, every message to the worker."""
     for line in lines:
+        msg = _parse(line)
+        if msg.get("photo") and describer is not None:
+            describer.send(Path(msg["photo"]))
+        q.put(msg)
+    q.put(None)
+
+
+def _next(q: queue.Queue, worker: Worker):
+    """The next stdin message; while none is there, the worker's idle work, then a blocking wait."""
+    while True:
         try:
-            msg = json.loads(line)
-        except ValueError:
-            msg = {"photo": line.strip()} if line.strip() else {}  # a bare path, as the features worker takes
+            return q.get_nowait()
+        except queue.Empty:
+            if not worker.idle():
+                return q.get()
+
+
+def _serve(worker: Worker, lines, describer: Describer | None = None) -> None:
+    """The worker's loop; with a `describer` the photos' features are made ahead by the child."""
+    worker.describer = describer
+    q: queue.Queue = queue.Queue()
+    threading.Thread(target=_read_ahead, args=(lines, describer, q), name="stdin", daemon=True).start()
+    while (msg := _next(q, worker)) is not None:
         if "attitude" in msg and isinstance(msg["attitude"], dict):
             worker.attitude = msg["attitude"]
         elif msg.get("photo"):
             worker.photo(Path(msg["photo"]), msg.get("capture") or {})
+    if describer is not None:
+        describer.close()
     worker.finish()
 
 
@@ -237,7 +348,10 @@ def main(argv: list[str] | None = None) -> int:
         head = {}
     context = head.get("context") if isinstance(head, dict) and isinstance(head.get("context"), dict) else None
     lines = sys.stdin if context is not None else itertools.chain([first], sys.stdin)
-    _serve(Worker(Path(argv[0]), conf, context or {}), lines)
+    context = context or {}
+    # The features child is the second core; a context may turn it off (the benchmark's old worker).
+    describer = Describer(Path(argv[0]) / "features", argv[1]) if context.get("features_child", True) else None
+    _serve(Worker(Path(argv[0]), conf, context), lines, describer)
     return 0
 
 

@@ -110,13 +110,14 @@ def _optical_axes(images, fallback_down: bool = True) -> np.ndarray:
     return np.asarray(out, dtype=float)
 
 
-def footprint_pairs(flight: FlightInput, focal_px: float, width: int, height: int, *,
-                    min_overlap: float = 0.15, max_neighbors: int = 20, ground_depth_m: float = 20.0
-                    ) -> list[tuple[str, str]]:
+def footprint_overlaps(flight: FlightInput, focal_px: float, width: int, height: int, *,
+                       ground_depth_m: float = 20.0) -> tuple[list, np.ndarray]:
+    """(photos with a fix, their footprint overlap matrix, -inf on the diagonal): the overlap proxy
+    `footprint_pairs` ranks partners by."""
     ok, pos = flight.local_positions()
     imgs = [im for im, g in zip(flight.images, ok) if g]
     if len(imgs) < 2:
-        return []
+        return imgs, np.zeros((len(imgs), len(imgs)))
     axes = _optical_axes(imgs)
     rel = np.array([im.rel_alt_m if im.rel_alt_m is not None and math.isfinite(im.rel_alt_m) else np.nan
                     for im in imgs])
@@ -137,6 +138,15 @@ def footprint_pairs(flight: FlightInput, focal_px: float, width: int, height: in
     # Overlap proxy: how far the circles interpenetrate, relative to the smaller one's diameter.
     overlap = (rsum - d) / (2.0 * rmin)
     np.fill_diagonal(overlap, -np.inf)
+    return imgs, overlap
+
+
+def footprint_pairs(flight: FlightInput, focal_px: float, width: int, height: int, *,
+                    min_overlap: float = 0.15, max_neighbors: int = 20, ground_depth_m: float = 20.0
+                    ) -> list[tuple[str, str]]:
+    imgs, overlap = footprint_overlaps(flight, focal_px, width, height, ground_depth_m=ground_depth_m)
+    if len(imgs) < 2:
+        return []
     pairs = set()
     for i in range(len(imgs)):
         order = np.argsort(-overlap[i])
