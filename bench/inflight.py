@@ -124,18 +124,20 @@ def run_pipeline(record: Path, out: Path, camera: Path | None, truth: Path) -> d
 
 VARIANTS = {
     # The worker as it was: one serial loop, every footprint pair of the photos seen so far, growth every 6.
-    "old": {"features_child": False, "inflight": {"map_every": 6, "match_rank": 0}},
+    "old": {"features_child": False, "inflight": {"map_every": 6, "map_every_busy": 6, "match_rank": 0}},
     # Today's: the features child beside it, and the conf's pair and growth policy.
     "new": {},
+    # Today's, matching every footprint pair at once (no pairs left waiting for the final list).
+    "allpairs": {"inflight": {"match_rank": 0}},
 }
 
 
 def _variant(spec: str) -> dict:
-    """"new", "old", or either with "@N": growth every N photos."""
+    """A `VARIANTS` name, optionally with "@N": growth every N photos."""
     name, _, every = spec.partition("@")
     v = json.loads(json.dumps(VARIANTS[name]))
     if every:
-        v.setdefault("inflight", {})["map_every"] = int(every)
+        v.setdefault("inflight", {}).update(map_every=int(every), map_every_busy=max(int(every), 18))
     return v
 
 
@@ -145,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calibrated", action="store_true", help="give the pipeline (and the worker) the camera file")
     ap.add_argument("--cadence-s", type=float, default=0.0,
                     help="one photo per this many seconds, as the UAV takes them (0: back to back)")
-    ap.add_argument("--variants", default="new", help="comma-separated workers: old, new, new@10 (growth every 10)")
+    ap.add_argument("--variants", default="new", help="comma-separated workers: old, new, allpairs, new@10 (growth every 10)")
     ap.add_argument("--no-batch", action="store_true", help="skip the batch reference run")
     ap.add_argument("--no-pipeline", action="store_true", help="only the workers, no process_record after them")
     ap.add_argument("--keep", type=Path, default=None)

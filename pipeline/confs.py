@@ -68,6 +68,9 @@ _BASE: dict[str, Any] = {
         # BA over the new photos; fewer growths cost less CPU, more keep the preview fresh and leave
         # fewer photos to register after the landing.
         "map_every": 6,
+        # While photos wait (the worker fell behind), grow only every this many: a growth costs ~7 CPU s
+        # at the end of the paper flight, two photo intervals' worth of matching.
+        "map_every_busy": 18,
         # Which footprint pairs to match during the flight. Early in a flight a photo's partners include
         # weak ones that later photos push out of the final list (paper: 886 matched in flight, 622 in
         # the list): match at once only the pairs among the first `match_rank` partners of either photo,

@@ -76,10 +76,12 @@ class Worker:
         self.conf, self.ctx = conf, context
         # Benchmarks may override the growth cadence (not part of the state key: it cannot change the map).
         self.ic = {**conf["inflight"], **{k: v for k, v in (context.get("inflight") or {}).items()
-                                          if k in ("map_every", "min_photos_to_map", "match_rank", "match_after", "idle_batch")}}
+                                          if k in ("map_every", "min_photos_to_map", "match_rank", "match_after", "idle_batch", "map_every_busy")}}
         self.clock = Clock()
         self.pair_seen: dict[tuple[str, str], int] = {}
         self.pending: list[tuple[str, str]] = []
+        self.backlog = lambda: 0
+        """How many photos wait on stdin (`_serve` sets it)."""
         self.describer: Describer | None = None
         self.dir = Path(flight_dir) / "inflight"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -137,11 +139,19 @@ class Worker:
         self._match_new()
         self.since_map += 1
         self.since_preview += 1
-        if self.since_map >= int(self.ic["map_every"]) and len(self.images) >= int(self.ic["min_photos_to_map"]):
+        if self._grow_now():
             with self.clock("grow"):
                 self.grow()
         with self.clock("preview"):
             self._maybe_preview()
+
+    def _grow_now(self) -> bool:
+        """Every `map_every` photos; while photos wait (the worker is behind), only every
+        `map_every_busy`: each growth reloads the database and adjusts the whole model, so growing less
+        often is how a worker that fell behind catches up."""
+        if len(self.images) < int(self.ic["min_photos_to_map"]) or self.since_map < int(self.ic["map_every"]):
+            return False
+        return self.backlog() == 0 or self.since_map >= int(self.ic.get("map_every_busy", self.ic["map_every"]))
 
     def _start(self, first: Path) -> None:
         """Camera prior and layout from the context's metadata, as `read_flight_record` builds them."""
@@ -222,6 +232,9 @@ class Worker:
         self.since_map = 0
         fixed = self.focal_fixed()
         opts = mapper_options(self.conf, not fixed, int(self.ic["num_threads"]))
+        # Colours mean decoding every registered photo at each growth; the preview has none, and the
+        # pipeline's final mapping after the landing extracts them (geometry does not depend on them).
+        opts.extract_colors = False
         out = self.dir / "mapper"
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir()
@@ -320,6 +333,7 @@ def _serve(worker: Worker, lines, describer: Describer | None = None) -> None:
     """The worker's loop; with a `describer` the photos' features are made ahead by the child."""
     worker.describer = describer
     q: queue.Queue = queue.Queue()
+    worker.backlog = q.qsize
     threading.Thread(target=_read_ahead, args=(lines, describer, q), name="stdin", daemon=True).start()
     while (msg := _next(q, worker)) is not None:
         if "attitude" in msg and isinstance(msg["attitude"], dict):
