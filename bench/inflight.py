@@ -1,13 +1,16 @@
 """In-flight SfM against today's after-disarm path, side by side, in one run.
 
     python bench/inflight.py [--scenario paper|tiny|FILE] [--cadence-s 1.5] [--variants old,new,new@10]
-                             [--calibrated] [--no-batch] [--no-pipeline] [--keep DIR] [--json FILE]
+                             [--stop-at-landing S] [--calibrated] [--no-batch] [--no-pipeline]
+                             [--keep DIR] [--json FILE]
 
 The simulated site's flight record is written as the daemon writes it. Then:
   * the in-flight worker (`python -m slopemap.pipeline.inflight`, nice 10, as the daemon runs it) is
     fed every photo with its capture, back to back or one per `--cadence-s` (the paper flight: 1.5 s):
     how many photos it was behind when the last one came (the landing), how long it ran after that,
-    its CPU seconds (children included) and its wall/CPU seconds per step;
+    its CPU seconds (children included) and its wall/CPU seconds per step. Variants (`VARIANTS`): the
+    old serial worker, today's, today's matching every pair at once; "@N" grows every N photos.
+    `--stop-at-landing S` stops it S seconds after the last photo, as the daemon does;
   * ``process_record`` on a flight folder holding that worker's state (``inflight/``, features,
     markers): what runs after the landing with in-flight work;
   * ``process_record`` with only the features cache (today's after-disarm path, features described
@@ -23,6 +26,7 @@ import json
 import os
 import resource
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -45,6 +49,9 @@ def _feed(proc, head: list[str], photos: list[str], cadence_s: float, t: dict) -
         proc.stdin.flush()
     t["landing"] = time.perf_counter()
     t["done_at_landing"] = t["done"]
+    if t.get("stop_after_s") is not None:  # as the daemon does when the flight's processing starts
+        time.sleep(t["stop_after_s"])
+        os.killpg(proc.pid, signal.SIGTERM)
     proc.stdin.close()
 
 
@@ -58,7 +65,7 @@ def _read(proc, msgs: list, t: dict) -> None:
 
 
 def run_worker(record: Path, flight_dir: Path, camera: Path | None, truth: Path, cadence_s: float = 0.0,
-               extra: dict | None = None) -> dict:
+               extra: dict | None = None, stop_after_s: float | None = None) -> dict:
     """Feed the whole flight to the worker; photos behind at the landing, its tail after it, CPU seconds, steps."""
     import threading
 
@@ -77,10 +84,11 @@ def run_worker(record: Path, flight_dir: Path, camera: Path | None, truth: Path,
         lines.append(json.dumps({"photo": str(photos / p.capture["file"]), "capture": p.capture}))
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     msgs: list = []
-    t = {"done": 0}
+    t = {"done": 0, "stop_after_s": stop_after_s}
     t0 = time.perf_counter()
     proc = subprocess.Popen(["nice", "-n", "10", sys.executable, "-m", "slopemap.pipeline.inflight", str(flight_dir),
-                             "fast"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "fast"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     reader = threading.Thread(target=_read, args=(proc, msgs, t), daemon=True)
     reader.start()
     _feed(proc, head, lines, cadence_s, t)
@@ -89,11 +97,12 @@ def run_worker(record: Path, flight_dir: Path, camera: Path | None, truth: Path,
     reader.join()
     end = time.perf_counter()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if proc.returncode != 0:
+    if proc.returncode != 0 and not (stop_after_s is not None and proc.returncode == -signal.SIGTERM):
         raise SystemExit(f"in-flight worker failed: {err[-2000:]}")
     previews = [m["preview"] for m in msgs if "preview" in m]
     prof = next((m["profile"] for m in msgs if "profile" in m), {})
-    state = json.loads((flight_dir / "inflight" / "state.json").read_text())
+    sp = flight_dir / "inflight" / "state.json"
+    state = json.loads(sp.read_text()) if sp.exists() else {"registered": [], "photos_in_db": []}
     n = len(lines)
     return {"photos": n, "cadence_s": cadence_s, "wall_s": round(end - t0, 1), "per_photo_s": round((end - t0) / n, 2),
             "behind_at_landing": n - t["done_at_landing"], "tail_after_landing_s": round(end - t["landing"], 1),
@@ -148,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cadence-s", type=float, default=0.0,
                     help="one photo per this many seconds, as the UAV takes them (0: back to back)")
     ap.add_argument("--variants", default="new", help="comma-separated workers: old, new, allpairs, new@10 (growth every 10)")
+    ap.add_argument("--stop-at-landing", type=float, default=None, metavar="S",
+                    help="SIGTERM the worker S seconds after the last photo, as the daemon does when processing "
+                         "starts (default: let it finish its backlog)")
     ap.add_argument("--no-batch", action="store_true", help="skip the batch reference run")
     ap.add_argument("--no-pipeline", action="store_true", help="only the workers, no process_record after them")
     ap.add_argument("--keep", type=Path, default=None)
@@ -171,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scenario {args.scenario}, cadence {args.cadence_s} s, load average {os.getloadavg()}", flush=True)
         for spec in args.variants.split(","):
             fl = work / f"flight-{spec}"
-            w = run_worker(record, fl, camera, files.truth, args.cadence_s, _variant(spec))
+            w = run_worker(record, fl, camera, files.truth, args.cadence_s, _variant(spec), args.stop_at_landing)
             print(f"worker {spec}: {json.dumps(w)}  load {os.getloadavg()}", flush=True)
             out[spec] = {"worker": w}
             if not args.no_pipeline:
@@ -200,7 +212,7 @@ def _summary(out: dict) -> None:
             continue
         w, p = v["worker"], v.get("pipeline") or {}
         print(f"{spec:10} {w['behind_at_landing']:6} {w['tail_after_landing_s']:6} {w['cpu_s']:6} "
-              f"{w['pairs_matched']:5} {w['registered']:4} {p.get('wall_s', '-'):>7}")
+              f"{str(w['pairs_matched']):>5} {w['registered']:4} {str(p.get('wall_s', '-')):>7}")
     if "batch" in out:
         print(f"batch after disarm: {out['batch']['wall_s']} s")
     print(f"load average {os.getloadavg()}")
