@@ -147,10 +147,12 @@ class Worker:
 
     def _grow_now(self) -> bool:
         """Every `map_every` photos; while photos wait (the worker is behind), only every
-        `map_every_busy`: each growth reloads the database and adjusts the whole model, so growing less
-        often is how a worker that fell behind catches up."""
+        `map_every_busy` once a model exists: each growth reloads the database and adjusts the whole
+        model, so growing less often is how a worker that fell behind catches up."""
         if len(self.images) < int(self.ic["min_photos_to_map"]) or self.since_map < int(self.ic["map_every"]):
             return False
+        if self.rec is None:
+            return True  # the first model (and the preview's) is never put off
         return self.backlog() == 0 or self.since_map >= int(self.ic.get("map_every_busy", self.ic["map_every"]))
 
     def _start(self, first: Path) -> None:

@@ -63,3 +63,22 @@ def test_clock_sums_steps():
             sum(range(10000))
     r = c.report()
     assert r["grow"]["calls"] == 3 and r["grow"]["wall_s"] >= 0 and set(r) == {"grow"}
+
+
+def test_growth_is_put_off_while_photos_wait_but_never_the_first_model(tmp_path):
+    """Behind (photos waiting on stdin) the worker grows every `map_every_busy` photos, not
+    `map_every`; the first model is made at `map_every` regardless, or a worker that is behind from
+    the start would have no model (and no preview) during the whole flight."""
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.inflight import Worker
+
+    w = Worker(tmp_path, get_conf("fast"), {"inflight": {"map_every": 6, "map_every_busy": 18}})
+    w.images = [object()] * 8
+    w.since_map, w.backlog = 6, (lambda: 3)
+    assert w._grow_now(), "the first model was put off because photos were waiting"
+    w.rec = object()
+    assert not w._grow_now()
+    w.backlog = lambda: 0
+    assert w._grow_now()
+    w.backlog, w.since_map = (lambda: 3), 18
+    assert w._grow_now()
