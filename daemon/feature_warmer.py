@@ -12,7 +12,9 @@ With ``pipeline.inflight`` the child is the in-flight SfM worker instead (`pytho
 slopemap.pipeline.inflight FLIGHT_DIR PRESET`): it is told the flight's camera and marker metadata
 first (what the record will carry, so its camera prior is the pipeline's), then each photo with its
 capture message and the machine's latest still attitude; it matches and maps as the photos arrive and
-its ``{"preview": ...}`` lines become `FlightPreview` events. The pipeline resumes its model only when
+its ``{"preview": ...}`` lines become `FlightPreview` events. That worker runs the features-only
+worker as its own child (the second core: features ahead while it matches and maps); stopping a
+flight signals the worker's process group, so both end. The pipeline resumes its model only when
 its settings and camera prior agree, so here too nothing can make the map wrong.
 
 One child per flight, started at its first photo (with the photos already on disk, for a daemon
