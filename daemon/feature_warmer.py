@@ -12,7 +12,9 @@ With ``pipeline.inflight`` the child is the in-flight SfM worker instead (`pytho
 slopemap.pipeline.inflight FLIGHT_DIR PRESET`): it is told the flight's camera and marker metadata
 first (what the record will carry, so its camera prior is the pipeline's), then each photo with its
 capture message and the machine's latest still attitude; it matches and maps as the photos arrive and
-its ``{"preview": ...}`` lines become `FlightPreview` events. The pipeline resumes its model only when
+its ``{"preview": ...}`` lines become `FlightPreview` events. That worker runs the features-only
+worker as its own child (the second core: features ahead while it matches and maps); stopping a
+flight signals the worker's process group, so both end. The pipeline resumes its model only when
 its settings and camera prior agree, so here too nothing can make the map wrong.
 
 One child per flight, started at its first photo (with the photos already on disk, for a daemon
@@ -32,7 +34,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from .jobs import spawn_low_priority
+from .jobs import signal_group, spawn_low_priority
 from .lifecycle import (Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightPreview,
                         PhotoDownloaded)
 
@@ -98,6 +100,8 @@ class _Worker:
                 if self.bus is not None:
                     self.bus.publish(FlightPreview(flight=self.flight_id, preview=msg["preview"]))
                 continue
+            if not msg.get("photo"):
+                continue  # the in-flight worker's "done" and "profile" lines
             if "error" in msg:
                 self.failed += 1
                 log.warning("features of %s: %s", msg.get("photo"), msg["error"])
@@ -201,7 +205,7 @@ class FeatureWarmer:
         if w is None:
             return None
         if w.proc.poll() is None:
-            w.proc.send_signal(signal.SIGTERM)
+            signal_group(w.proc, signal.SIGTERM)  # the in-flight worker and its features child
         try:
             w.proc.wait(timeout)
         except subprocess.TimeoutExpired:
