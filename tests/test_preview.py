@@ -10,6 +10,7 @@ closed, pass or fail.
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -71,6 +72,29 @@ def test_preview_fields_thin_a_big_cloud_and_keep_the_workers_time():
     assert f["made_t_ns"] == p["t_ns"] and "t_ns" not in f and f["flight"] == FLIGHT
 
 
+def test_a_hostile_preview_goes_out_as_standard_json_of_the_schema_only():
+    inf, nan = float("inf"), float("nan")
+    hostile = {**preview(10), "registered": nan, "points": inf, "behind": True, "photos_matched": "7",
+               "cpu_s": -inf, "t_ns": nan, "junk": {"deep": [[[1]] * 10]}, "schema": "x" * 10_000,
+               "scale": {"metres_per_unit": inf, "marker_rms_m": 0.01, "corners": 3.5, "extra": "y" * 10_000},
+               "slope": {"mean_deg": 7.0, "median_deg": nan, "frame": "w" * 10_000, "cells": [1, 2]},
+               "cloud": {"frame": "z" * 10_000, "points": [[nan, 0, 0], [1, 2, inf], [1, 2], "abc", [1, 2, 3],
+                                                           [1, 2, [3]]] + [[0.5, 0.5, 0.5]] * 5000}}
+    f = preview_fields(FLIGHT, hostile)
+    text = json.dumps(f, allow_nan=False)  # raises on a NaN or an infinity left anywhere
+    assert len(text) < 100_000
+    assert set(f) == {"photos_received", "photos_described", "photos_matched", "registered", "points",
+                      "markers_seen", "behind", "cpu_s", "scale", "slope", "cloud", "flight"}
+    assert f["registered"] is f["points"] is f["behind"] is f["photos_matched"] is f["cpu_s"] is None
+    assert f["photos_received"] == 52 and "made_t_ns" not in f
+    assert f["scale"] == {"metres_per_unit": None, "marker_rms_m": 0.01, "corners": None}
+    assert f["slope"] == {"mean_deg": 7.0, "median_deg": None, "frame": "w" * 32, "cells": None}
+    pts = f["cloud"]["points"]
+    assert len(pts) <= 2000 and [1.0, 2.0, 3.0] in pts and f["cloud"]["frame"] == "z" * 32
+    assert all(len(p) == 3 and all(isinstance(c, float) for c in p) for p in pts)
+    assert preview_fields(FLIGHT, {"cloud": None, "scale": "big"})["scale"] is None  # junk in place of parts
+
+
 def test_bus_preview_reaches_a_live_monitor_rate_limited_and_a_late_joiner_gets_the_latest(site, monkeypatch):
     endpoint, pub, bus = site
     mon = _monitor(endpoint)
@@ -98,19 +122,27 @@ def test_bus_preview_reaches_a_live_monitor_rate_limited_and_a_late_joiner_gets_
         mon.close()
 
 
-def test_after_the_rate_limit_the_next_preview_goes_out_live(site, monkeypatch):
-    monkeypatch.setattr(publisher_mod, "PREVIEW_MIN_PERIOD_S", 0.2)
-    endpoint, pub, bus = site
-    mon = _monitor(endpoint)
+def test_after_the_rate_limit_the_next_preview_goes_out_live(tmp_path):
+    now = [1000.0]  # the publisher's clock, stepped past the limit instead of waiting it out
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=tmp_path, clock=lambda: now[0]).start()
+    bus = EventBus([pub])
     try:
-        bus.publish(FlightPreview(flight=FLIGHT, preview=preview(3)))
-        wait_for(lambda: (mon.state.flights.get(FLIGHT) or None) and mon.state.flights[FLIGHT].preview, 10,
-                 "the first preview")
-        time.sleep(0.25)  # past the limit on purpose: the next preview must not be limited
-        bus.publish(FlightPreview(flight=FLIGHT, preview=preview(9)))
-        wait_for(lambda: mon.state.flights[FLIGHT].preview["registered"] == 9, 10, "the second preview, live")
+        mon = _monitor(endpoint)
+        try:
+            bus.publish(FlightPreview(flight=FLIGHT, preview=preview(3)))
+            wait_for(lambda: (mon.state.flights.get(FLIGHT) or None) and mon.state.flights[FLIGHT].preview, 10,
+                     "the first preview")
+            bus.publish(FlightPreview(flight=FLIGHT, preview=preview(5)))
+            assert pub.stats().rate_limited == 1  # inside the limit: kept, not put
+            now[0] += publisher_mod.PREVIEW_MIN_PERIOD_S
+            bus.publish(FlightPreview(flight=FLIGHT, preview=preview(9)))
+            wait_for(lambda: mon.state.flights[FLIGHT].preview["registered"] == 9, 10, "the second preview, live")
+            assert pub.stats().rate_limited == 1
+        finally:
+            mon.close()
     finally:
-        mon.close()
+        pub.close()
 
 
 def test_the_result_replaces_the_preview_line_in_the_monitor_and_the_dashboard(site):
@@ -144,3 +176,14 @@ def test_an_older_preview_reply_does_not_replace_a_newer_live_one():
     st.on_message(KEYS.flight_preview(FLIGHT), new)
     st.on_message(KEYS.flight_preview(FLIGHT), old)
     assert st.flights[FLIGHT].preview["registered"] == 20
+
+
+def test_monitor_help_tells_of_the_in_flight_preview():
+    import os
+    import subprocess
+    import sys
+    slopemap = Path(sys.executable).with_name("slopemap")
+    out = subprocess.run([str(slopemap), "monitor", "--help"], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "COLUMNS": "200"})
+    assert out.returncode == 0, out.stderr
+    assert "in-flight preview" in " ".join(out.stdout.split())

@@ -224,3 +224,232 @@ def test_daemon_gets_every_photo_from_a_mavsdk_camera_reading_not_bursting(tmp_p
     assert stats.max_open_sessions == 1
     assert stats.by_opcode.get(Opcode.READ_FILE, 0) > stats.by_opcode.get(Opcode.BURST_READ_FILE, 0)
     assert trouble(daemon.log()) == []
+
+
+# -- one seq space shared by the pool's members -------------------------------------------------------
+
+
+def _hammer_seqs(server, takers: int = 4, takes: int = 2000) -> list[int]:
+    """Threads taking seqs while another keeps bumping the space just ahead of it, as the packet loop
+    does on every data packet; every seq handed out."""
+    import sys
+
+    from slopemap.drivers.mavlink.ftp_client import ServerProfile
+    assert isinstance(server, ServerProfile)
+    taken: list[list[int]] = [[] for _ in range(takers)]
+    done = threading.Event()
+
+    def take(out: list[int]) -> None:
+        for _ in range(takes):
+            out.append(server.take_seq())
+
+    def bump() -> None:
+        for _ in range(10_000):
+            if done.is_set():
+                return
+            server.bump_to((server.seq - 15) & 0xFFFF)  # one ahead of the next seq: a bump is due
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    try:
+        threads = [threading.Thread(target=take, args=(out,)) for out in taken]
+        bumper = threading.Thread(target=bump)
+        for t in (*threads, bumper):
+            t.start()
+        for t in threads:
+            t.join(60)
+        done.set()
+        bumper.join(60)
+    finally:
+        sys.setswitchinterval(old)
+    return [s for out in taken for s in out]
+
+
+def _yielding_profile():
+    """A `ServerProfile` whose every read and write of ``seq`` lets another thread run: what a free-threaded
+    interpreter may do at any point, and the GIL only where a call comes between the check and the write."""
+    from slopemap.drivers.mavlink.ftp_client import ServerProfile
+
+    class Yielding(ServerProfile):
+        @property
+        def seq(self) -> int:
+            time.sleep(0)
+            return self._seq
+
+        @seq.setter
+        def seq(self, value: int) -> None:
+            time.sleep(0)
+            self._seq = value
+
+    return Yielding()
+
+
+def test_no_two_requests_get_the_same_seq_while_replies_bump_the_space():
+    seqs = _hammer_seqs(_yielding_profile())
+    assert len(seqs) == 8_000
+    dupes = len(seqs) - len(set(seqs))
+    assert dupes == 0, f"{dupes} seq(s) handed out twice"
+
+
+# -- the session probe: another client's session on the camera is left alone ---------------------------
+
+
+def test_probe_leaves_a_ground_station_session_open_and_counts_around_it(tmp_path):
+    from slopemap.drivers.mavlink.ftp_protocol import FtpPayload, encode_path, request
+    files = _files(6)
+    server = FtpServer({**files, "/gcs/params.txt": b"x" * 5000}, max_sessions=3, burst_interval_s=0.0005)
+    [ack] = [FtpPayload.unpack(p) for p in server.handle(request(7, Opcode.OPEN_FILE_RO,
+                                                                  data=encode_path("/gcs/params.txt")))]
+    assert ack.opcode == Opcode.ACK  # a ground station reading a file: one of the camera's 3 sessions
+    with _PoolLink(server, sessions=4) as pool:
+        _download_all(pool, files, tmp_path)
+        assert pool.limit == 2 and pool.peak_in_use == 2  # the two sessions left
+    assert server.stats.by_opcode.get(Opcode.RESET_SESSIONS, 0) == 0
+    assert ack.session in server._sessions and server._sessions[ack.session].open
+    assert len(server._sessions) == 1  # the probe's and the downloads' sessions were all closed
+
+
+def test_probe_does_its_network_io_outside_the_pool_lock(tmp_path):
+    files = _files(2)
+    server = FtpServer(files, max_sessions=2, burst_interval_s=0.0005)
+    lock_free_during_io: list[bool] = []
+    box: dict[str, FtpSessionPool] = {}
+
+    def make(send):
+        def checked_send(payload: bytes) -> None:
+            if payload[3] == Opcode.OPEN_FILE_RO and "pool" in box:
+                probe_thread = threading.Thread(target=lambda: lock_free_during_io.append(
+                    box["pool"]._cond.acquire(timeout=1.0) and (box["pool"]._cond.release() or True)))
+                probe_thread.start()
+                probe_thread.join(5)
+            send(payload)
+        box["pool"] = FtpSessionPool(checked_send, stall_timeout_s=8.0, sessions=2)
+        return box["pool"]
+
+    link = Link(server, make_client=make)
+    try:
+        assert link.client.probe("/DCIM/IMG_0000.JPG") == 2
+    finally:
+        link.close()
+    assert lock_free_during_io and all(lock_free_during_io), lock_free_during_io
+
+
+# -- stopping the retriever mid-download -------------------------------------------------------------
+
+
+class _StoreWrites:
+    """Every photo write the retriever makes to `store`, with whether `stop()` had returned by then."""
+
+    def __init__(self, store) -> None:
+        self.stopped = False
+        self.after_stop: list[str] = []
+        for name in ("photo_done", "photo_attempt_failed"):
+            setattr(store, name, self._wrap(name, getattr(store, name)))
+
+    def _wrap(self, name: str, real):
+        def write(*a, **kw):
+            if self.stopped:
+                self.after_stop.append(name)
+            return real(*a, **kw)
+        return write
+
+
+def _stoppable_retriever(tmp_path, source, n: int):
+    from slopemap.daemon.lifecycle import EventBus, FlightState
+    from slopemap.daemon.photos import PhotoRetriever
+    from slopemap.daemon.store import Store
+
+    store = Store(tmp_path / "slopemap.db")
+    store.upsert_flight(id="F1", system_id=1, start_ns=time.time_ns(), state=FlightState.LANDED,
+                        end_ns=time.time_ns())
+    for i in range(n):
+        store.add_capture("F1", _capture(i))
+    retriever = PhotoRetriever(store, tmp_path / "flights", source, bus=EventBus([]),
+                               on_images_complete=lambda f: None, max_attempts=3, retry_backoff_s=0.05,
+                               downloads=3)
+    return store, retriever, _StoreWrites(store)
+
+
+def _fetch_threads_done(seconds: float) -> None:
+    from harness.timing import wait_for
+    wait_for(lambda: not [t for t in threading.enumerate() if t.name.startswith("photo-fetch") and _busy(t)],
+             seconds, "the fetch threads to leave their fetches")
+
+
+def _busy(thread: threading.Thread) -> bool:
+    """The pool thread is inside `PhotoRetriever._fetch` (an idle executor thread waits for work)."""
+    import sys
+    import traceback
+    frame = sys._current_frames().get(thread.ident)
+    return frame is not None and any(f.name == "_fetch" for f in traceback.extract_stack(frame))
+
+
+def test_stop_during_parallel_downloads_waits_and_counts_no_failed_attempt(tmp_path):
+    from harness.timing import wait_for
+    files = _files(6, size=200_000)
+    server = FtpServer(files, max_sessions=3, burst_interval_s=0.004)  # ~60 KB/s a session: seconds a photo
+    with _PoolLink(server, sessions=3) as pool:
+        source = _CancellablePoolSource(pool)
+        store, retriever, writes = _stoppable_retriever(tmp_path, source, 6)
+        retriever.start()
+        try:
+            wait_for(lambda: source.receiving >= 2, 20, "two photos downloading at once")
+            retriever.stop()
+            writes.stopped = True
+            rows = store.captures("F1")
+            _fetch_threads_done(10)
+            assert writes.after_stop == []
+            assert [r.attempts for r in store.captures("F1")] == [r.attempts for r in rows] == [0] * 6
+            assert all(r.status == "pending" for r in rows)
+        finally:
+            store.close()
+
+
+def test_a_fetch_that_outlives_stop_writes_nothing_to_the_store(tmp_path):
+    release = threading.Event()
+
+    class Deaf:
+        """A source that does not look at the cancel event (as a long HTTP read does not)."""
+        available = True
+        started = threading.Event()
+
+        def fetch(self, cap, dest, cancel, progress=None) -> None:
+            self.started.set()
+            release.wait(30)
+            dest.write_bytes(b"jpeg" * 100)
+
+    source = Deaf()
+    store, retriever, writes = _stoppable_retriever(tmp_path, source, 3)
+    retriever.start()
+    try:
+        assert source.started.wait(20)
+        retriever.stop(timeout=0.2)
+        writes.stopped = True
+        release.set()
+        _fetch_threads_done(10)
+        assert writes.after_stop == []
+        assert [(r.status, r.attempts) for r in store.captures("F1")] == [("pending", 0)] * 3
+    finally:
+        release.set()
+        store.close()
+
+
+class _CancellablePoolSource:
+    """`_PoolSource` that hands the retriever's cancel event on, and counts photos whose bytes flow."""
+
+    available = True
+
+    def __init__(self, pool: FtpSessionPool) -> None:
+        self.pool, self.receiving = pool, 0
+        self._lock = threading.Lock()
+
+    def fetch(self, cap, dest, cancel, progress=None) -> None:
+        flowing = []
+
+        def on_progress(done: int, size: int) -> None:
+            if done and not flowing:
+                flowing.append(True)
+                with self._lock:
+                    self.receiving += 1
+
+        self.pool.download(cap.file_url, dest, cancel=cancel, progress=on_progress)
