@@ -155,10 +155,11 @@ def _new_on_old_grid(old, new, T: np.ndarray, off: np.ndarray, cc: dict, fill_m:
     with np.errstate(invalid="ignore", divide="ignore"):
         se = 1.2533 * 1.4826 * mad / np.sqrt(np.maximum(d.counts, 1))
     band = _new_band(new, T, g)
-    # Small holes close as the terrain stage closes them (`terrain.fill_holes`), where the old map has ground.
-    h, filled = terrain.fill_holes(d.heights, np.isfinite(g.heights) & ~off, max(0, int(round(fill_m / g.cell_m))))
+    # Small holes close as the terrain stage closes them (`terrain.fill_holes`), where the old map has
+    # ground; the footprints are blanked first, so a gap beside the machine never takes its roof's heights.
+    allowed = np.isfinite(g.heights) & ~off
+    h, filled = terrain.fill_holes(np.where(off, np.nan, d.heights), allowed, max(0, int(round(fill_m / g.cell_m))))
     band[filled] = terrain.INTERPOLATED
-    h = np.where(off, np.nan, h)
     return h, np.fmax(np.where(filled, 0.0, np.nan_to_num(se, nan=0.0)), _band_sigma(band, cc))
 
 

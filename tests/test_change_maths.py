@@ -100,3 +100,23 @@ def test_surface_sampling_is_bilinear_with_its_gradient():
     z, gx, gy = cm.sample_surface(h, 0.0, 5.0, 1.0, np.array([2.2, 10.0]), np.array([3.1, 3.0]))
     assert gx[0] == pytest.approx(3.0) and gy[0] == pytest.approx(2.0)
     assert z[0] == pytest.approx(3 * (2.2 - 0.5) - 2 * (5.0 - 3.1 - 0.5)) and np.isnan(z[1])
+
+
+def test_a_gap_beside_the_machine_is_not_filled_from_its_roof():
+    """A gap in the new cloud right beside the machine closes from the ground around it, never from the
+    roof's 2.5 m heights inside the footprint (the footprint is blanked before the holes are filled)."""
+    conf = {**CONF, "terrain": {**CONF["terrain"], "machine_margin_m": 0.0}}
+    old = ms.make_map(ms.flat, seed=26, per_cell=12)             # flat: any slope or height beside it is the roof's
+    new = ms.make_map(ms.flat, seed=25, per_cell=12)
+    x, y = new.cloud[:, 0], new.cloud[:, 1]
+    gap = (x > 1.0) & (x < 1.5) & (np.abs(y) < 1.0)           # 2 cells wide along the roof's east edge
+    new = dataclasses.replace(new, cloud=new.cloud[~gap])
+    a = align_maps(old, new, conf)
+    assert a.trustworthy, a.reason
+    r = compute_change(old, new, a, conf)
+    X, Y = old.dem.centres()
+    beside = (X > 1.0) & (X < 1.5) & (np.abs(Y) < 1.0)
+    assert np.isfinite(r.dod[beside]).any()                   # the gap was filled (from the ground)
+    assert np.nanmax(np.abs(r.dod[beside])) < 0.05
+    assert not r.changed.any() and r.fill_m3 == 0.0
+    assert not r.slope_now_over_limit.any()
