@@ -30,7 +30,7 @@ from .jobs import ChildWatchdog, PipelineJobs, signal_group, spawn_low_priority
 from .lifecycle import EventBus, FlightChangeDone, FlightChangeFailed, FlightChangeStarted, FlightState
 from .logs import child_line_level
 from .publisher import change_headline
-from .site_memory import SiteFlight, SiteMemory
+from .site_memory import SiteFlight, SiteMemory, read_change_dir
 
 log = logging.getLogger(__name__)
 
@@ -48,17 +48,12 @@ def change_command(old_dir: Path, new_dir: Path, out_dir: Path, preset: str) -> 
 
 def change_on_disk(flights_dir: Path, flight_id: str, previous: str) -> dict | None:
     """``slopemap.change/1`` fields of a flight's written change or refusal (late joiners after a
-    restart), or None when it has neither."""
-    folder = Path(flights_dir) / flight_id / CHANGE_DIR
-    for name, status in (("change.json", "done"), (REFUSED_FILE, "refused")):
-        try:
-            data = json.loads((folder / name).read_text())
-        except (OSError, ValueError):
-            continue
-        if isinstance(data, dict):
-            return {**data, "flight": flight_id, "previous_flight": data.get("previous_flight", previous),
-                    "status": status}
-    return None
+    restart), with ``status`` "done" or "refused" as the files say (`site_memory.read_change_dir`:
+    change.json's own status first), or None when it has neither."""
+    state, data = read_change_dir(Path(flights_dir) / flight_id / CHANGE_DIR)
+    if state is None or data is None:
+        return None
+    return {**data, "flight": flight_id, "previous_flight": data.get("previous_flight", previous), "status": state}
 
 
 class ChangeJobs:

@@ -184,9 +184,22 @@ def rebuild_history(flights_dir: Path) -> list[SiteFlight]:
 
 
 def change_state_on_disk(change_dir: Path) -> str | None:
-    """"done" when ``change/change.json`` is there, "refused" when ``change/refused.json`` is, else None."""
-    if (change_dir / "change.json").is_file():
-        return "done"
-    if (change_dir / "refused.json").is_file():
-        return "refused"
-    return None
+    """"done" or "refused" as the ``change/`` folder's files say (`read_change_dir`), else None."""
+    state, _ = read_change_dir(change_dir)
+    return state
+
+
+def read_change_dir(change_dir: Path) -> tuple[str | None, dict | None]:
+    """(state, document) of a written change: ``change.json`` with its own ``status`` ("refused" when
+    the change step refused, written with the code and reason), else ``refused.json`` (the daemon's
+    record of a refusal): "done" or "refused" and the file's fields; (None, None) when neither reads."""
+    for name in ("change.json", "refused.json"):
+        try:
+            data = json.loads((Path(change_dir) / name).read_text())
+        except (OSError, ValueError):
+            continue
+        if not isinstance(data, dict):
+            continue
+        refused = name == "refused.json" or str(data.get("status") or "ok") == "refused"
+        return ("refused" if refused else "done"), data
+    return None, None

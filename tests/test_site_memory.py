@@ -243,3 +243,30 @@ def test_after_a_restart_the_change_is_read_back_from_disk(tmp_path):
             mon.close()
         pub.close()
         store.close()
+
+
+def test_a_refusal_by_the_real_change_step_reads_back_as_refused_after_a_restart(tmp_path):
+    """The real `pipeline.change_child` on two folders that are no maps: it refuses, writing change.json
+    with status "refused"; the site memory rebuilt from disk and a late joiner both read "refused"."""
+    from slopemap.daemon.change_jobs import change_on_disk
+
+    _flight(tmp_path, A)
+    _flight(tmp_path, B)
+    events = _Events()
+    jobs = ChangeJobs(SiteMemory(tmp_path, "s"), bus=EventBus([events]), kill_grace_s=2)
+    jobs.start()
+    try:
+        jobs.after_map(A, FlightState.DONE)
+        jobs.after_map(B, FlightState.DONE)
+        failed = events.wait(FlightChangeFailed, timeout=60)
+    finally:
+        jobs.stop()
+    assert failed.code == "not_comparable", failed
+    written = json.loads((tmp_path / "flights" / B / "change" / "change.json").read_text())
+    assert written["status"] == "refused" and written["code"] == "not_a_map"
+    (tmp_path / "sites" / "s" / "current.json").unlink()       # a restart that rebuilds the site memory
+    mem = SiteMemory(tmp_path, "s")
+    assert mem.ensure() == 2
+    assert [(f.id, f.change) for f in mem.history()] == [(A, "none"), (B, "refused")]
+    late = change_on_disk(tmp_path / "flights", B, A)
+    assert late["status"] == "refused" and late["code"] == "not_a_map" and late["reason"], late
