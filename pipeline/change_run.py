@@ -33,13 +33,51 @@ from .products import dem_bands, write_dem, write_raster
 from .report_html import write_change_html
 from .site_map import MapBundle, load_map, merge_site_map
 
-__all__ = ["CHANGE_SCHEMA", "MAX_SITE_DISTANCE_M", "run_change", "same_site"]
+__all__ = ["CHANGE_PRODUCTS", "CHANGE_SCHEMA", "MAX_SITE_DISTANCE_M", "clear_products", "out_in_a_map",
+           "run_change", "same_site"]
 
 CHANGE_SCHEMA = "slopemap.change/1"
 
 MAX_SITE_DISTANCE_M = 1000.0
 """Two georeferenced maps whose origins lie farther apart than this are of different sites: a site a
 machine works from one spot is tens of metres across, and GPS places a map within metres."""
+
+
+CHANGE_PRODUCTS = ("change.json", "change.html", "change.npz", "dod.tif", "dod.json", "dod.png", "site_dem.tif",
+                   "site_dem.json", "site_dem.npz", "refused.json")
+"""The files a change writes into its folder (``refused.json``: the daemon's record of a refusal); the
+only ones `clear_products` removes."""
+
+
+def clear_products(out: Path) -> None:
+    """Remove a previous run's products from `out` (only `CHANGE_PRODUCTS`, nothing else there), so a
+    run that is refused never leaves the last run's DoD beside its "refused" change.json."""
+    for name in CHANGE_PRODUCTS:
+        f = Path(out) / name
+        if f.is_file() or f.is_symlink():
+            f.unlink()
+
+
+def out_in_a_map(out: Path, old_dir: Path, new_dir: Path) -> str | None:
+    """Why `out` cannot hold a change of these two maps (None: it can): it is one of the map folders
+    or inside one, where the change's files would mix with a map's."""
+    o = Path(out).resolve()
+    for label, d in (("OLD", old_dir), ("NEW", new_dir)):
+        m = Path(d).resolve()
+        if o == m or m in o.parents:
+            where = "is" if o == m else "is inside"
+            return f"--out {str(out)!r} {where} the {label} map folder {str(d)!r}: give a folder outside both maps"
+    return None
+
+
+def same_flight(old: MapBundle, new: MapBundle) -> None:
+    """ChangeError "same_flight" when both maps are one flight (one folder, or one flight id)."""
+    if Path(old.dir).resolve() == Path(new.dir).resolve():
+        raise ChangeError(f"{old.dir} and {new.dir} are the same folder: give the previous flight's map and "
+                          "a later flight's", code="same_flight")
+    if old.flight_id == new.flight_id:
+        raise ChangeError(f"{old.dir} and {new.dir} are maps of the same flight {old.flight_id!r}: give the "
+                          "previous flight's map and a later flight's", code="same_flight")
 
 
 def same_site(old: MapBundle, new: MapBundle, max_m: float = MAX_SITE_DISTANCE_M) -> float | None:
@@ -149,10 +187,13 @@ def _say(progress, stage: str, fraction: float, message: str = "") -> None:
 def run_change(old_dir, new_dir, out_dir, conf: dict, progress=None):
     """Compare the flight in `new_dir` with the previous map in `old_dir`; write the products into `out_dir`.
 
-    ChangeError: "not_a_map" (either folder), "different_sites", "not_aligned" (with the RMS), or what
-    `align`/`change` raise; every refusal after both maps loaded is written to change.json first.
+    ChangeError: "not_a_map" (either folder), "same_flight", "different_sites", "not_aligned" (with the
+    RMS), or what `align`/`change` raise; every refusal is written to change.json first. A previous run's
+    products in `out_dir` are removed first (`clear_products`); other files there are left alone.
     `progress(stage, fraction, message)` as the pipeline's (`core.progress.StageProgress`)."""
     out = Path(out_dir)
+    if out.is_dir():
+        clear_products(out)
     try:
         old, new = load_map(old_dir), load_map(new_dir)
     except ChangeError as e:
@@ -161,6 +202,7 @@ def run_change(old_dir, new_dir, out_dir, conf: dict, progress=None):
 
     out.mkdir(parents=True, exist_ok=True)
     try:
+        same_flight(old, new)
         same_site(old, new)
         _say(progress, "align", 0.0)
         alignment = align.align_maps(old, new, conf)

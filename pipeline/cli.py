@@ -404,8 +404,8 @@ def _check_truth(path: Path) -> None:
 
 def main_change(argv: list[str] | None = None) -> int:
     """``slopemap change OLD_DIR NEW_DIR --out DIR``: what changed between two processed flights of a site.
-    Exit 0: compared; 1: bad input (not a map, different sites, bad --out); 2: refused (not aligned,
-    too little common ground); every refusal one line on stderr."""
+    Exit 0: compared; 1: bad input (not a map, one flight twice, different sites, bad --out, an --out in
+    either map folder); 2: refused (not aligned, too little common ground); every refusal one line on stderr."""
     ap = argparse.ArgumentParser(prog="slopemap change", description="What changed between two processed "
                                  "flights of one site: DEM of difference, cut and fill volumes, changed regions, "
                                  "the machine's move, slopes now over the climb limit.")
@@ -418,10 +418,11 @@ def main_change(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print change.json's summary as JSON")
     args = ap.parse_args(argv)
     _setup_logging()
-    from .change_run import run_change
+    from .change_run import out_in_a_map, run_change
     from .errors import ChangeError
 
-    if (why := _out_problem(Path(args.out))) is not None:
+    out = Path(args.out)
+    if (why := out_in_a_map(out, Path(args.old), Path(args.new)) or _out_problem(out)) is not None:
         print(f"change: bad_out: {why}", file=sys.stderr)
         return 1
     try:
@@ -439,7 +440,7 @@ def main_change(argv: list[str] | None = None) -> int:
     return 0
 
 
-CHANGE_INPUT_CODES = ("not_a_map", "different_sites")
+CHANGE_INPUT_CODES = ("not_a_map", "same_flight", "different_sites")
 """Refusals that are the user's input (exit 1), against the maps not being comparable (exit 2)."""
 CHANGE_SUMMARY_KEYS = ("cut_m3", "fill_m3", "net_m3", "volume_sigma_m3", "changed_area_m2", "regions", "machine",
                        "alignment", "site_map", "slope_now_over_limit")

@@ -319,3 +319,52 @@ def test_a_flight_over_half_the_site_updates_that_half_of_the_site_map(maps, tmp
     with np.load(tmp_path / "c" / "site_dem.npz") as s, np.load(old / "dem.npz") as o:
         np.testing.assert_array_equal(s["heights"][:, east], o["heights"][:, east])
     assert doc["regions"] == []
+
+
+@pytest.mark.parametrize("case", ["out_is_old", "out_is_new", "out_inside_old", "same_folder", "same_flight"])
+def test_slopemap_change_refuses_an_out_in_a_map_or_one_flight_twice(maps, tmp_path, change_maths, capsys, case):
+    """--out in either map folder would mix the change's files into a map's; one flight against itself
+    is no change between flights: each is one line, exit 1, and the map folders are left as they were."""
+    from slopemap.pipeline.cli import main_change
+
+    old, _, dug, _ = maps
+    new, out = dug, tmp_path / "c"
+    if case == "out_is_old":
+        out = old
+    elif case == "out_is_new":
+        out = Path(str(dug) + "/")
+    elif case == "out_inside_old":
+        out = old / "sub" / "c"
+    elif case == "same_folder":
+        new = Path(str(old) + "/.")
+    elif case == "same_flight":
+        new = tmp_path / "copy"
+        shutil.copytree(old, new, ignore=shutil.ignore_patterns("work", "features", "products.mcap"))
+    before = sorted(p.name for p in old.iterdir()), sorted(p.name for p in dug.iterdir())
+    assert main_change([str(old), str(new), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    if case.startswith("out_"):
+        assert err.startswith("change: bad_out: ") and "map" in err, err
+        assert not (old / "sub").exists()
+    else:
+        assert err.startswith("change: same_flight: "), err
+        assert json.loads((out / "change.json").read_text())["status"] == "refused"
+    assert (sorted(p.name for p in old.iterdir()), sorted(p.name for p in dug.iterdir())) == before
+
+
+def test_a_refused_rerun_leaves_no_rasters_of_the_last_run(maps, tmp_path, change_maths):
+    """A rerun into the same --out that is refused removes the last run's products (never leaving its DoD
+    beside a "refused" change.json) and nothing else there."""
+    from slopemap.pipeline.cli import main_change
+
+    old, _, dug, _ = maps
+    out, empty = tmp_path / "c", tmp_path / "empty"
+    empty.mkdir()
+    assert main_change([str(old), str(dug), "--out", str(out)]) == 0
+    assert (out / "dod.tif").is_file() and (out / "site_dem.npz").is_file()
+    (out / "notes.txt").write_text("the crew's own file")
+    (out / "dod.png.keep").write_text("not ours either")
+    assert main_change([str(old), str(empty), "--out", str(out)]) == 1
+    assert json.loads((out / "change.json").read_text())["status"] == "refused"
+    assert sorted(p.name for p in out.iterdir()) == ["change.html", "change.json", "dod.png.keep", "notes.txt"]
