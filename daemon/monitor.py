@@ -24,6 +24,7 @@ import os
 import sys
 import threading
 import time
+import unicodedata
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -446,7 +447,7 @@ class MonitorState:
         if fv.stage and fv.state == "processing":
             parts.append(f"stage {fv.stage}" + (f" {fv.percent:.0f}%" if isinstance(fv.percent, (int, float)) else ""))
         if fv.state in ("failed", "degraded", "no_photos", "ground_only") and fv.reason:
-            parts.append(f"reason: {fv.reason}")
+            parts.append(f"reason: {wire_text(fv.reason)}")
         if fv.last_event is not None:
             parts.append(f"(last {fv.last_event.get('kind')}, {_ago(now - fv.last_event_at)})")
         return "  ".join(parts)
@@ -474,22 +475,35 @@ def preview_text(p: dict) -> str:
     return ", ".join(parts)
 
 
+WIRE_TEXT_MAX = 300
+
+
+def wire_text(value, max_len: int = WIRE_TEXT_MAX) -> str:
+    """A string off the wire made safe to print on a terminal: line breaks and tabs become spaces, other
+    control characters (an escape sequence's ESC, a bell) "?", and the whole clipped to `max_len`."""
+    text = "".join(" " if ch in "\n\r\t" else ("?" if unicodedata.category(ch)[0] == "C" else ch)
+                   for ch in str(value))
+    return text if len(text) <= max_len else text[:max_len - 1] + "…"
+
+
 def change_text(c: dict) -> str:
     """One line for a ``slopemap.change/1`` (the monitor and the dashboard), e.g. "since
     20261216T101500Z-s1: cut 12.3 m³, fill 4.1 m³, 3 regions, machine moved 3.02 m / turned 19.8°,
     aligned on terrain ±2.1 cm", or the refusal ("since …: not compared: <reason>")."""
-    since = f"since {c.get('previous_flight') or '?'}: "
+    since = f"since {wire_text(c.get('previous_flight') or '?', 64)}: "
     status = c.get("status")
     if status == "running":
         return since + "comparing the maps…"
     if status in ("refused", "failed"):
-        return since + ("not compared: " if status == "refused" else "change failed: ") + str(c.get("reason") or "?")
+        why = wire_text(c.get("reason") or "?")
+        return since + ("not compared: " if status == "refused" else "change failed: ") + why
     h = change_headline(c)
     al = c.get("alignment") if isinstance(c.get("alignment"), dict) else {}
     machine = (f"machine moved {_num(h['machine_shift_m'], '.2f')} m / turned {_num(h['machine_turn_deg'], '.1f')}°"
                if al.get("machine_moved") else "machine still")
     rms = h["alignment_rms_m"]
-    aligned = f"aligned on {h['alignment']}" + (f" ±{rms * 100:.1f} cm" if isinstance(rms, (int, float)) else "")
+    aligned = f"aligned on {wire_text(h['alignment'], 32)}" + (f" ±{rms * 100:.1f} cm" if isinstance(rms, (int, float))
+                                                               else "")
     return since + ", ".join([f"cut {_num(h['cut_m3'], '.1f')} m³", f"fill {_num(h['fill_m3'], '.1f')} m³",
                               f"{h['regions']} region{'s' if h['regions'] != 1 else ''}", machine, aligned])
 

@@ -767,6 +767,32 @@ def preview_fields(flight_id: str, preview: dict) -> dict:
     return fields
 
 
+CHANGE_REGIONS_MAX = 100
+"""Regions a ``slopemap.change/1`` message carries (the largest by volume; ``regions_total`` counts
+them all): a noisy map's thousands of small regions would make a message of megabytes. change.json
+on disk keeps every region."""
+CHANGE_WIRE_DROPPED = ("georeference", "dod_grid_w", "picture", "grid", "threshold_m")
+"""change.json blocks the operator's views never read (the files carry them): not on the wire."""
+CHANGE_TEXT_MAX = 2000
+
+
+def change_payload(fields: dict, max_regions: int = CHANGE_REGIONS_MAX) -> dict:
+    """The ``slopemap.change/1`` fields made small whatever the change held: the `max_regions` largest
+    regions by volume (``regions_total``, ``regions_left_out`` say how many there were), the bulky
+    blocks left out (`CHANGE_WIRE_DROPPED`), the reason clipped."""
+    out = {k: v for k, v in fields.items() if k not in CHANGE_WIRE_DROPPED}
+    regions = fields.get("regions")
+    if isinstance(regions, list):
+        total = fields["regions_total"] if isinstance(fields.get("regions_total"), int) else len(regions)
+        kept = sorted((r for r in regions if isinstance(r, dict)), key=lambda r: -(_num(r.get("volume_m3")) or 0.0))
+        out["regions"] = kept[:max_regions]
+        out["regions_total"] = total
+        out["regions_left_out"] = max(0, total - len(out["regions"]))
+    if isinstance(out.get("reason"), str):
+        out["reason"] = out["reason"][:CHANGE_TEXT_MAX]
+    return out
+
+
 def change_headline(change: dict) -> dict:
     """The figures a crew reads first from a ``change.json`` or a ``slopemap.change/1``: volumes,
     regions, the machine's move (the length of its shift, m), the alignment (what is missing is None)."""
@@ -777,8 +803,10 @@ def change_headline(change: dict) -> dict:
     except (TypeError, ValueError):
         moved = None
     regions = change.get("regions")
+    count = change.get("regions_total") if isinstance(change.get("regions_total"), int) else \
+        (len(regions) if isinstance(regions, list) else 0)
     return {"cut_m3": _num(change.get("cut_m3")), "fill_m3": _num(change.get("fill_m3")),
-            "net_m3": _num(change.get("net_m3")), "regions": len(regions) if isinstance(regions, list) else 0,
+            "net_m3": _num(change.get("net_m3")), "regions": count,
             "machine_shift_m": moved, "machine_turn_deg": _num(al.get("machine_turn_deg")),
             "alignment": str(al.get("method") or "?"), "alignment_rms_m": _num(al.get("rms_m"))}
 
@@ -1157,7 +1185,7 @@ class Publisher:
         if not FLIGHT_ID_RE.fullmatch(flight_id or ""):
             log.warning("change for an unusable flight id %r not published", flight_id)
             return False
-        fields = {**fields, "flight": flight_id,
+        fields = {**change_payload(fields), "flight": flight_id,
                   "files": [f for f in product_files(Path(self._flights_real) / flight_id)
                             if f["name"].startswith("change/")]}
         payload = self._offer(self.keys.flight_change(flight_id), SCHEMA_CHANGE, fields)
@@ -1454,7 +1482,7 @@ class Publisher:
         loaded = self.load_change(flight_id) if self.load_change is not None else None
         if loaded is None:
             return None
-        return {**loaded, "flight": flight_id, "schema": SCHEMA_CHANGE, "files": [
+        return {**change_payload(loaded), "flight": flight_id, "schema": SCHEMA_CHANGE, "files": [
             f for f in product_files(Path(self._flights_real) / flight_id) if f["name"].startswith("change/")]}
 
     def _result_for(self, flight_id: str) -> dict | None:

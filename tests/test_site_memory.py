@@ -270,3 +270,51 @@ def test_a_refusal_by_the_real_change_step_reads_back_as_refused_after_a_restart
     assert [(f.id, f.change) for f in mem.history()] == [(A, "none"), (B, "refused")]
     late = change_on_disk(tmp_path / "flights", B, A)
     assert late["status"] == "refused" and late["code"] == "not_a_map" and late["reason"], late
+
+
+def _noisy_change(n: int) -> dict:
+    """A change.json of a noisy map: `n` tiny regions, and the blocks only the files need."""
+    regions = [{"id": i + 1, "kind": "fill", "area_m2": 0.5, "volume_m3": round(0.01 + i * 1e-4, 5),
+                "volume_sigma_m3": 0.01, "max_abs_m": 0.12, "centroid_w": [1.0, 2.0], "bbox_w": [0, 0, 1, 1]}
+               for i in range(n)]
+    return {**CHANGE, "status": "ok", "regions": regions, "georeference": {"crs": "x" * 5000},
+            "dod_grid_w": {"x_min": 0}, "picture": {"scale_m": 1.0}}
+
+
+def test_a_noisy_change_makes_a_small_message(tmp_path):
+    """5000 regions make no 1 MB message: the 100 largest and a count of the rest, live and from disk."""
+    from slopemap.daemon.change_jobs import change_on_disk
+
+    for fid in (B, C):
+        (_flight(tmp_path, fid) / "change").mkdir()
+    (tmp_path / "flights" / B / "change" / "change.json").write_text(json.dumps(_noisy_change(5000)))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=tmp_path,
+                    list_flights=lambda: [{"id": B}, {"id": C}],
+                    load_change=lambda fid: change_on_disk(tmp_path / "flights", fid, A)).start()
+    mon = None
+    try:
+        pub.publish_change(C, {**_noisy_change(5000), "previous_flight": B, "status": "done"})
+        mon = Monitor(KeySpace(PREFIX), ClientSettings((endpoint,))).open()
+        wait_for(lambda: mon.state.alive, 10, "the monitor to see the daemon")
+        mon.refresh(PREFIX)
+        for fid in (B, C):
+            ch = mon.state.flights[fid].change
+            assert ch is not None, fid
+            assert len(ch["regions"]) == 100 and ch["regions_total"] == 5000 and ch["regions_left_out"] == 4900
+            vols = [r["volume_m3"] for r in ch["regions"]]
+            assert vols == sorted(vols, reverse=True) and vols[0] == pytest.approx(0.01 + 4999e-4)
+            assert "georeference" not in ch and "picture" not in ch
+            assert len(json.dumps(ch)) < 64 * 1024
+            assert "5000 regions" in change_text(ch)
+    finally:
+        if mon is not None:
+            mon.close()
+        pub.close()
+
+
+def test_a_reason_off_the_wire_prints_without_control_characters():
+    line = change_text({"status": "refused", "previous_flight": "a\x1b[2Jb",
+                        "reason": "no\x1b[31m over\nlap\x07" + "x" * 5000})
+    assert "\x1b" not in line and "\n" not in line and "\x07" not in line
+    assert line.startswith("since a?[2Jb: not compared: no?[31m over lap?") and len(line) < 700
