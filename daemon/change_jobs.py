@@ -140,6 +140,13 @@ class ChangeJobs:
             return
         new_dir = self.memory.flights_dir / flight_id
         out = new_dir / CHANGE_DIR
+        try:
+            self._run_and_record(flight_id, prev, new_dir, out, published_ns)
+        except OSError as e:  # a full disk, a folder in the way: the change fails, said, not pending for ever
+            self._failed(flight_id, prev.id, "failed", f"change step: cannot write {out}: {e.strerror or e}", "failed")
+
+    def _run_and_record(self, flight_id: str, prev: SiteFlight, new_dir: Path, out: Path, published_ns: int) -> None:
+        """Run the child into an empty `out` and record its end: done, refused or failed."""
         shutil.rmtree(out, ignore_errors=True)  # a rerun starts as a first run did
         out.mkdir(parents=True, exist_ok=True)
         self.current = flight_id
@@ -196,7 +203,10 @@ class ChangeJobs:
                                           **change_headline(change), change={**change, "change_after_map_s": after}))
 
     def _failed(self, flight_id: str, previous: str, code: str, reason: str, state: str) -> None:
-        self.memory.set_change(flight_id, state)
+        try:
+            self.memory.set_change(flight_id, state)
+        except OSError as e:  # the site memory on the same full disk: still say the change failed
+            log.error("change state of %s not saved (%s): %s", flight_id, state, e)
         self.bus.publish(FlightChangeFailed(flight=flight_id, previous_flight=previous, code=code, reason=reason))
 
 

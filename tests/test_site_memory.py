@@ -318,3 +318,22 @@ def test_a_reason_off_the_wire_prints_without_control_characters():
                         "reason": "no\x1b[31m over\nlap\x07" + "x" * 5000})
     assert "\x1b" not in line and "\n" not in line and "\x07" not in line
     assert line.startswith("since a?[2Jb: not compared: no?[31m over lap?") and len(line) < 700
+
+
+def test_a_change_that_cannot_be_written_fails_and_says_why(tmp_path):
+    """The change folder cannot be made (here a file stands where it goes; a full disk alike): the change
+    fails with the reason, published, and is "failed", not "pending" for ever."""
+    _flight(tmp_path, A)
+    (_flight(tmp_path, B) / "change").write_text("in the way")
+    jobs, mem, events = _jobs(tmp_path, WRITES_CHANGE)
+    jobs.start()
+    try:
+        jobs.after_map(A, FlightState.DONE)
+        jobs.after_map(B, FlightState.DONE)
+        failed = events.wait(FlightChangeFailed)
+        assert jobs.alive  # the worker lives on for the next flight
+    finally:
+        jobs.stop()
+    assert failed.code == "failed" and failed.previous_flight == A and "cannot write" in failed.reason, failed
+    assert str(tmp_path / "flights" / B / "change") in failed.reason
+    assert mem.current().change == "failed"
