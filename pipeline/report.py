@@ -41,8 +41,8 @@ if TYPE_CHECKING:
     from .stages import StageRunner
     from .terrain_stage import TerrainResult
 
-__all__ = ["SCHEMA_VERSION", "PipelineReport", "Report", "flight_context", "operator_summary", "read_report",
-           "versions", "write_report"]
+__all__ = ["SCHEMA_VERSION", "PipelineReport", "Report", "add_change_to_report", "flight_context", "operator_summary",
+           "read_report", "versions", "write_report"]
 
 SCHEMA_VERSION = 1
 
@@ -257,6 +257,24 @@ def write_report(out: Path, report: PipelineReport, pictures: dict[str, bytes] |
     d = report.to_json_dict()
     atomic.write_text(out / "report.json", json.dumps(d, indent=1, default=_json_default, allow_nan=True))
     report.path = out / "report.json"
+    write_report_html(out / "report.html", d, pictures)
+
+
+CHANGE_IN_REPORT_DROPPED = ("georeference", "dod_grid_w", "picture", "files")
+"""change.json blocks the report's change section never reads (the map's report has its own georeference)."""
+
+
+def add_change_to_report(out: Path, change: dict) -> None:
+    """Put a flight's change since the previous flight (a change.json, done or refused) into its own
+    report: report.json gets a "change" key and report.html is rendered again with the change section,
+    each file replaced atomically; the rest of the report is left as the pipeline wrote it."""
+    out = Path(out)
+    d = json.loads((out / "report.json").read_text())
+    if not isinstance(d, dict):
+        raise ValueError(f"{out / 'report.json'}: not a report")
+    d["change"] = {k: v for k, v in change.items() if k not in CHANGE_IN_REPORT_DROPPED}
+    pictures = {k: (out / f"{k}.png").read_bytes() for k in _PICTURES if (out / f"{k}.png").exists()}
+    atomic.write_text(out / "report.json", json.dumps(d, indent=1, default=_json_default, allow_nan=True))
     write_report_html(out / "report.html", d, pictures)
 
 

@@ -368,3 +368,22 @@ def test_a_refused_rerun_leaves_no_rasters_of_the_last_run(maps, tmp_path, chang
     assert main_change([str(old), str(empty), "--out", str(out)]) == 1
     assert json.loads((out / "change.json").read_text())["status"] == "refused"
     assert sorted(p.name for p in out.iterdir()) == ["change.html", "change.json", "dod.png.keep", "notes.txt"]
+
+
+def test_the_change_step_puts_the_change_in_the_new_flights_report(maps, tmp_path):
+    """The daemon's change step (the real child) adds the change to the new flight's report.json and
+    re-renders its report.html with the change section; the map's own parts stay."""
+    old, _, dug, _ = maps
+    new = tmp_path / "new"
+    shutil.copytree(dug, new)
+    p = subprocess.run([sys.executable, "-m", "slopemap.pipeline.change_child", str(old), str(new),
+                        str(new / "change"), "fast"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads((new / "report.json").read_text())
+    assert r["change"]["status"] == "ok" and r["change"]["old_flight"]["id"] == "sim-tiny"
+    assert r["change"]["cut_m3"] == json.loads((new / "change" / "change.json").read_text())["cut_m3"]
+    assert r["status"] == json.loads((dug / "report.json").read_text())["status"]
+    page = (new / "report.html").read_text()
+    assert "What changed since sim-tiny" in page and "class='volumes'" in page
+    before = (dug / "report.html").read_text()
+    assert "What changed" not in before and page.count("base64,") >= before.count("base64,") > 0  # pictures kept
