@@ -8,7 +8,8 @@ output folder:
   alignment, the files, the site map's seam; a refusal writes it too, with ``status`` "refused", the
   code and the reason, so nothing is silent;
 - ``dod.tif``: the DEM of difference on the OLD map's DEM grid, georeferenced like its dem.tif (band 1
-  new − old height [m], band 2 changed (1) / unchanged (0), band 3 the cell's detection threshold [m]);
+  new − old height [m], band 2 changed (1) / unchanged (0), unit "flag", band 3 the cell's detection
+  threshold [m]);
 - ``dod.png``: the DoD picture, red lower (cut), blue higher (fill) (`pictures.DOD_STOPS`);
 - ``change.html``: the page (`report_html.write_change_html`), the section a flight's report shows too;
 - ``site_dem.tif`` / ``site_dem.npz``: the site map, the old map with the new flight's measured cells put
@@ -150,7 +151,7 @@ def _write_rasters(out: Path, result, old: MapBundle, max_px: int) -> tuple[dict
     names = ["height change, new minus old [m] (NaN: not compared)",
              "changed: 1 over the detection threshold, 0 under (NaN: not compared)",
              "detection threshold [m], from both maps' uncertainty and the alignment"]
-    info = write_raster(out / "dod.tif", bands, grid, geo=old.georef, bands=names, units=["m", "", "m"],
+    info = write_raster(out / "dod.tif", bands, grid, geo=old.georef, bands=names, units=["m", "flag", "m"],
                         resampling=["bilinear", "nearest", "bilinear"],
                         description="DEM of difference (new minus old) on the previous map's grid")
     scale = dod_scale_m(dod)
@@ -235,7 +236,8 @@ def _write_products(out: Path, result, old: MapBundle, new: MapBundle, alignment
            "site_map": site, "files": {"dod_tif": "dod.tif", "dod_png": "dod.png", "dod_npz": "change.npz", "page": "change.html",
                                        **site["files"]},
            "picture": {"scale_m": scale, "colours": "red lower (cut), blue higher (fill), pale under the "
-                       "detection threshold, grey not compared"},
+                       "detection threshold, grey not compared (no ground in either map, "
+                       "or under either machine's footprint)"},
            "georeference": old.georef, "dod_grid_w": files["dod"].get("grid_w")}
     atomic.write_text(out / "change.json", json.dumps(doc, indent=1, default=_json_default))
     write_change_html(out / "change.html", doc, (out / "dod.png").read_bytes())

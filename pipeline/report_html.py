@@ -11,6 +11,7 @@ from a USB stick on a site office laptop.
 from __future__ import annotations
 
 import html
+import math
 import re
 from datetime import datetime, timezone
 from pathlib import Path
@@ -692,12 +693,15 @@ def change_section(ch: dict, dod_png: bytes | None) -> list[str]:
                          ["added (fill)", f"{ch.get('fill_m3', 0):.2f}{pm} m³"],
                          ["net (fill − cut)", f"{ch.get('net_m3', 0):+.2f}{pm} m³"],
                          ["area compared", f"{ch.get('compared_area_m2', 0):.1f} m²"],
-                         ["area changed", f"{ch.get('changed_area_m2', 0):.1f} m²"]], ["", ""], cls="volumes"))
+                         ["area changed", f"{ch.get('changed_area_m2', 0):.1f} m²"]], ["since the previous flight",
+                                                                                        "how much"], cls="volumes"))
     parts += _region_rows(ch.get("regions") or [])
     parts += _machine_words(ch.get("machine")) + _over_limit_words(ch.get("slope_now_over_limit"))
     if dod_png is not None:
         parts.append("<h3>Height change</h3>" + F.figure_svg(dod_png, _change_extent(ch), "height change"))
         parts.append(F.dod_key(float((ch.get("picture") or {}).get("scale_m") or 0.5)))
+        parts.append("<p class='dod-grey'>Grey: not compared, where either map has no ground and under both "
+                     "machines' footprints (where the machine stood in either flight: it is not terrain).</p>")
     parts += _seam_words(ch.get("site_map")) + _alignment_words(ch.get("alignment"))
     return parts + ["</section>"]
 
@@ -727,8 +731,27 @@ def _machine_words(m: dict | None) -> list[str]:
         return []
     if not m.get("moved"):
         return ["<p class='machine'>The machine has not moved between the flights.</p>"]
-    return [f"<p class='machine'>The machine moved by {m.get('horizontal_shift_m', 0):.2f} m and turned by "
-            f"{m.get('turn_deg', 0):.1f}° (tilt changed by {m.get('tilt_change_deg', 0):.1f}°).</p>"]
+    turn = float(m.get("turn_deg") or 0.0)
+    way = "anticlockwise" if turn > 0 else "clockwise"  # about the vertical, seen from above
+    return [f"<p class='machine'>The machine moved {m.get('horizontal_shift_m', 0):.2f} m{_heading(m.get('shift_m'))}"
+            f" and turned {abs(turn):.1f}° {way} (tilt changed by {m.get('tilt_change_deg', 0):.1f}°).</p>"]
+
+
+_COMPASS = ("east", "north-east", "north", "north-west", "west", "south-west", "south", "south-east")
+
+
+def _heading(shift) -> str:
+    """" towards the north-west (1.5 m west, 2.6 m north)": a shift (east, north[, up]) in the previous
+    map's {W} in words ("" when it is not two numbers)."""
+    try:
+        e, n = (float(v) for v in list(shift)[:2])
+    except (TypeError, ValueError):
+        return ""
+    if not (math.isfinite(e) and math.isfinite(n)) or math.hypot(e, n) == 0:
+        return ""
+    name = _COMPASS[round(math.degrees(math.atan2(n, e)) / 45.0) % 8]
+    return (f" towards the {name} ({abs(e):.1f} m {'east' if e >= 0 else 'west'}, "
+            f"{abs(n):.1f} m {'north' if n >= 0 else 'south'})")
 
 
 def _over_limit_words(s: dict | None) -> list[str]:

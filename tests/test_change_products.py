@@ -172,6 +172,7 @@ def test_dod_tif_is_on_the_dem_tif_grid(maps, tmp_path, change_maths):
         d = dod.read(1)
         assert np.nanmin(d) < -0.6 and np.isfinite(d).sum() > 1000
         assert set(np.unique(dod.read(2)[np.isfinite(dod.read(2))])) <= {0.0, 1.0}
+        assert dod.units[0] == "m" and dod.units[2] == "m" and dod.units[1] not in ("m", "metre", "")
     with rasterio.open(old / "dem.tif") as dem, rasterio.open(tmp_path / "c" / "site_dem.tif") as site:
         assert site.crs == dem.crs and site.transform == dem.transform and site.count == dem.count
         a, b = dem.read(1), site.read(1)
@@ -387,3 +388,24 @@ def test_the_change_step_puts_the_change_in_the_new_flights_report(maps, tmp_pat
     assert "What changed since sim-tiny" in page and "class='volumes'" in page
     before = (dug / "report.html").read_text()
     assert "What changed" not in before and page.count("base64,") >= before.count("base64,") > 0  # pictures kept
+
+
+def test_the_change_page_says_where_the_machine_went_and_what_grey_is(tmp_path):
+    from slopemap.pipeline.report_html import write_change_html
+
+    doc = {"status": "ok", "old_flight": {"id": "a"}, "cut_m3": 0.0, "fill_m3": 0.5, "net_m3": 0.5,
+           "volume_sigma_m3": 0.02, "regions": [], "picture": {"scale_m": 0.5},
+           "machine": {"moved": True, "shift_m": [-1.511, 2.594, 0.248], "horizontal_shift_m": 3.002,
+                       "turn_deg": 20.0, "tilt_change_deg": 0.1}}
+    from slopemap.pipeline.pictures import png_bytes
+
+    write_change_html(tmp_path / "change.html", doc, png_bytes(np.zeros((4, 4, 3), np.uint8)))
+    page = (tmp_path / "change.html").read_text()
+    assert "3.00 m towards the north-west (1.5 m west, 2.6 m north)" in page, page
+    assert "turned 20.0° anticlockwise" in page
+    assert "<tr><th></th><th></th></tr>" not in page.replace("\n", "")
+    assert "footprint" in page
+    doc["machine"] = {**doc["machine"], "shift_m": [2.0, -0.1, 0.0], "horizontal_shift_m": 2.0, "turn_deg": -5.0}
+    write_change_html(tmp_path / "change.html", doc, None)
+    page = (tmp_path / "change.html").read_text()
+    assert "2.00 m towards the east (2.0 m east, 0.1 m south)" in page and "turned 5.0° clockwise" in page
