@@ -30,7 +30,7 @@ from .jobs import ChildWatchdog, PipelineJobs, signal_group, spawn_low_priority
 from .lifecycle import EventBus, FlightChangeDone, FlightChangeFailed, FlightChangeStarted, FlightState
 from .logs import child_line_level
 from .publisher import change_headline
-from .site_memory import SiteFlight, SiteMemory
+from .site_memory import SiteFlight, SiteMemory, read_change_dir
 
 log = logging.getLogger(__name__)
 
@@ -48,17 +48,12 @@ def change_command(old_dir: Path, new_dir: Path, out_dir: Path, preset: str) -> 
 
 def change_on_disk(flights_dir: Path, flight_id: str, previous: str) -> dict | None:
     """``slopemap.change/1`` fields of a flight's written change or refusal (late joiners after a
-    restart), or None when it has neither."""
-    folder = Path(flights_dir) / flight_id / CHANGE_DIR
-    for name, status in (("change.json", "done"), (REFUSED_FILE, "refused")):
-        try:
-            data = json.loads((folder / name).read_text())
-        except (OSError, ValueError):
-            continue
-        if isinstance(data, dict):
-            return {**data, "flight": flight_id, "previous_flight": data.get("previous_flight", previous),
-                    "status": status}
-    return None
+    restart), with ``status`` "done" or "refused" as the files say (`site_memory.read_change_dir`:
+    change.json's own status first), or None when it has neither."""
+    state, data = read_change_dir(Path(flights_dir) / flight_id / CHANGE_DIR)
+    if state is None or data is None:
+        return None
+    return {**data, "flight": flight_id, "previous_flight": data.get("previous_flight", previous), "status": state}
 
 
 class ChangeJobs:
@@ -145,6 +140,13 @@ class ChangeJobs:
             return
         new_dir = self.memory.flights_dir / flight_id
         out = new_dir / CHANGE_DIR
+        try:
+            self._run_and_record(flight_id, prev, new_dir, out, published_ns)
+        except OSError as e:  # a full disk, a folder in the way: the change fails, said, not pending for ever
+            self._failed(flight_id, prev.id, "failed", f"change step: cannot write {out}: {e.strerror or e}", "failed")
+
+    def _run_and_record(self, flight_id: str, prev: SiteFlight, new_dir: Path, out: Path, published_ns: int) -> None:
+        """Run the child into an empty `out` and record its end: done, refused or failed."""
         shutil.rmtree(out, ignore_errors=True)  # a rerun starts as a first run did
         out.mkdir(parents=True, exist_ok=True)
         self.current = flight_id
@@ -201,7 +203,10 @@ class ChangeJobs:
                                           **change_headline(change), change={**change, "change_after_map_s": after}))
 
     def _failed(self, flight_id: str, previous: str, code: str, reason: str, state: str) -> None:
-        self.memory.set_change(flight_id, state)
+        try:
+            self.memory.set_change(flight_id, state)
+        except OSError as e:  # the site memory on the same full disk: still say the change failed
+            log.error("change state of %s not saved (%s): %s", flight_id, state, e)
         self.bus.publish(FlightChangeFailed(flight=flight_id, previous_flight=previous, code=code, reason=reason))
 
 

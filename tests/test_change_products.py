@@ -172,6 +172,7 @@ def test_dod_tif_is_on_the_dem_tif_grid(maps, tmp_path, change_maths):
         d = dod.read(1)
         assert np.nanmin(d) < -0.6 and np.isfinite(d).sum() > 1000
         assert set(np.unique(dod.read(2)[np.isfinite(dod.read(2))])) <= {0.0, 1.0}
+        assert dod.units[0] == "m" and dod.units[2] == "m" and dod.units[1] not in ("m", "metre", "")
     with rasterio.open(old / "dem.tif") as dem, rasterio.open(tmp_path / "c" / "site_dem.tif") as site:
         assert site.crs == dem.crs and site.transform == dem.transform and site.count == dem.count
         a, b = dem.read(1), site.read(1)
@@ -319,3 +320,92 @@ def test_a_flight_over_half_the_site_updates_that_half_of_the_site_map(maps, tmp
     with np.load(tmp_path / "c" / "site_dem.npz") as s, np.load(old / "dem.npz") as o:
         np.testing.assert_array_equal(s["heights"][:, east], o["heights"][:, east])
     assert doc["regions"] == []
+
+
+@pytest.mark.parametrize("case", ["out_is_old", "out_is_new", "out_inside_old", "same_folder", "same_flight"])
+def test_slopemap_change_refuses_an_out_in_a_map_or_one_flight_twice(maps, tmp_path, change_maths, capsys, case):
+    """--out in either map folder would mix the change's files into a map's; one flight against itself
+    is no change between flights: each is one line, exit 1, and the map folders are left as they were."""
+    from slopemap.pipeline.cli import main_change
+
+    old, _, dug, _ = maps
+    new, out = dug, tmp_path / "c"
+    if case == "out_is_old":
+        out = old
+    elif case == "out_is_new":
+        out = Path(str(dug) + "/")
+    elif case == "out_inside_old":
+        out = old / "sub" / "c"
+    elif case == "same_folder":
+        new = Path(str(old) + "/.")
+    elif case == "same_flight":
+        new = tmp_path / "copy"
+        shutil.copytree(old, new, ignore=shutil.ignore_patterns("work", "features", "products.mcap"))
+    before = sorted(p.name for p in old.iterdir()), sorted(p.name for p in dug.iterdir())
+    assert main_change([str(old), str(new), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    if case.startswith("out_"):
+        assert err.startswith("change: bad_out: ") and "map" in err, err
+        assert not (old / "sub").exists()
+    else:
+        assert err.startswith("change: same_flight: "), err
+        assert json.loads((out / "change.json").read_text())["status"] == "refused"
+    assert (sorted(p.name for p in old.iterdir()), sorted(p.name for p in dug.iterdir())) == before
+
+
+def test_a_refused_rerun_leaves_no_rasters_of_the_last_run(maps, tmp_path, change_maths):
+    """A rerun into the same --out that is refused removes the last run's products (never leaving its DoD
+    beside a "refused" change.json) and nothing else there."""
+    from slopemap.pipeline.cli import main_change
+
+    old, _, dug, _ = maps
+    out, empty = tmp_path / "c", tmp_path / "empty"
+    empty.mkdir()
+    assert main_change([str(old), str(dug), "--out", str(out)]) == 0
+    assert (out / "dod.tif").is_file() and (out / "site_dem.npz").is_file()
+    (out / "notes.txt").write_text("the crew's own file")
+    (out / "dod.png.keep").write_text("not ours either")
+    assert main_change([str(old), str(empty), "--out", str(out)]) == 1
+    assert json.loads((out / "change.json").read_text())["status"] == "refused"
+    assert sorted(p.name for p in out.iterdir()) == ["change.html", "change.json", "dod.png.keep", "notes.txt"]
+
+
+def test_the_change_step_puts_the_change_in_the_new_flights_report(maps, tmp_path):
+    """The daemon's change step (the real child) adds the change to the new flight's report.json and
+    re-renders its report.html with the change section; the map's own parts stay."""
+    old, _, dug, _ = maps
+    new = tmp_path / "new"
+    shutil.copytree(dug, new)
+    p = subprocess.run([sys.executable, "-m", "slopemap.pipeline.change_child", str(old), str(new),
+                        str(new / "change"), "fast"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads((new / "report.json").read_text())
+    assert r["change"]["status"] == "ok" and r["change"]["old_flight"]["id"] == "sim-tiny"
+    assert r["change"]["cut_m3"] == json.loads((new / "change" / "change.json").read_text())["cut_m3"]
+    assert r["status"] == json.loads((dug / "report.json").read_text())["status"]
+    page = (new / "report.html").read_text()
+    assert "What changed since sim-tiny" in page and "class='volumes'" in page
+    before = (dug / "report.html").read_text()
+    assert "What changed" not in before and page.count("base64,") >= before.count("base64,") > 0  # pictures kept
+
+
+def test_the_change_page_says_where_the_machine_went_and_what_grey_is(tmp_path):
+    from slopemap.pipeline.report_html import write_change_html
+
+    doc = {"status": "ok", "old_flight": {"id": "a"}, "cut_m3": 0.0, "fill_m3": 0.5, "net_m3": 0.5,
+           "volume_sigma_m3": 0.02, "regions": [], "picture": {"scale_m": 0.5},
+           "machine": {"moved": True, "shift_m": [-1.511, 2.594, 0.248], "horizontal_shift_m": 3.002,
+                       "turn_deg": 20.0, "tilt_change_deg": 0.1}}
+    from slopemap.pipeline.pictures import png_bytes
+
+    write_change_html(tmp_path / "change.html", doc, png_bytes(np.zeros((4, 4, 3), np.uint8)))
+    page = (tmp_path / "change.html").read_text()
+    assert "3.00 m towards the north-west (1.5 m west, 2.6 m north)" in page, page
+    assert "turned 20.0° anticlockwise" in page
+    assert "<tr><th></th><th></th></tr>" not in page.replace("\n", "")
+    assert "footprint" in page
+    doc["machine"] = {**doc["machine"], "shift_m": [2.0, -0.1, 0.0], "horizontal_shift_m": 2.0, "turn_deg": -5.0}
+    write_change_html(tmp_path / "change.html", doc, None)
+    page = (tmp_path / "change.html").read_text()
+    assert "2.00 m towards the east (2.0 m east, 0.1 m south)" in page and "turned 5.0° clockwise" in page

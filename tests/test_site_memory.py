@@ -243,3 +243,97 @@ def test_after_a_restart_the_change_is_read_back_from_disk(tmp_path):
             mon.close()
         pub.close()
         store.close()
+
+
+def test_a_refusal_by_the_real_change_step_reads_back_as_refused_after_a_restart(tmp_path):
+    """The real `pipeline.change_child` on two folders that are no maps: it refuses, writing change.json
+    with status "refused"; the site memory rebuilt from disk and a late joiner both read "refused"."""
+    from slopemap.daemon.change_jobs import change_on_disk
+
+    _flight(tmp_path, A)
+    _flight(tmp_path, B)
+    events = _Events()
+    jobs = ChangeJobs(SiteMemory(tmp_path, "s"), bus=EventBus([events]), kill_grace_s=2)
+    jobs.start()
+    try:
+        jobs.after_map(A, FlightState.DONE)
+        jobs.after_map(B, FlightState.DONE)
+        failed = events.wait(FlightChangeFailed, timeout=60)
+    finally:
+        jobs.stop()
+    assert failed.code == "not_comparable", failed
+    written = json.loads((tmp_path / "flights" / B / "change" / "change.json").read_text())
+    assert written["status"] == "refused" and written["code"] == "not_a_map"
+    (tmp_path / "sites" / "s" / "current.json").unlink()       # a restart that rebuilds the site memory
+    mem = SiteMemory(tmp_path, "s")
+    assert mem.ensure() == 2
+    assert [(f.id, f.change) for f in mem.history()] == [(A, "none"), (B, "refused")]
+    late = change_on_disk(tmp_path / "flights", B, A)
+    assert late["status"] == "refused" and late["code"] == "not_a_map" and late["reason"], late
+
+
+def _noisy_change(n: int) -> dict:
+    """A change.json of a noisy map: `n` tiny regions, and the blocks only the files need."""
+    regions = [{"id": i + 1, "kind": "fill", "area_m2": 0.5, "volume_m3": round(0.01 + i * 1e-4, 5),
+                "volume_sigma_m3": 0.01, "max_abs_m": 0.12, "centroid_w": [1.0, 2.0], "bbox_w": [0, 0, 1, 1]}
+               for i in range(n)]
+    return {**CHANGE, "status": "ok", "regions": regions, "georeference": {"crs": "x" * 5000},
+            "dod_grid_w": {"x_min": 0}, "picture": {"scale_m": 1.0}}
+
+
+def test_a_noisy_change_makes_a_small_message(tmp_path):
+    """5000 regions make no 1 MB message: the 100 largest and a count of the rest, live and from disk."""
+    from slopemap.daemon.change_jobs import change_on_disk
+
+    for fid in (B, C):
+        (_flight(tmp_path, fid) / "change").mkdir()
+    (tmp_path / "flights" / B / "change" / "change.json").write_text(json.dumps(_noisy_change(5000)))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    pub = Publisher(PublisherSettings(PREFIX, listen=(endpoint,)), data_dir=tmp_path,
+                    list_flights=lambda: [{"id": B}, {"id": C}],
+                    load_change=lambda fid: change_on_disk(tmp_path / "flights", fid, A)).start()
+    mon = None
+    try:
+        pub.publish_change(C, {**_noisy_change(5000), "previous_flight": B, "status": "done"})
+        mon = Monitor(KeySpace(PREFIX), ClientSettings((endpoint,))).open()
+        wait_for(lambda: mon.state.alive, 10, "the monitor to see the daemon")
+        mon.refresh(PREFIX)
+        for fid in (B, C):
+            ch = mon.state.flights[fid].change
+            assert ch is not None, fid
+            assert len(ch["regions"]) == 100 and ch["regions_total"] == 5000 and ch["regions_left_out"] == 4900
+            vols = [r["volume_m3"] for r in ch["regions"]]
+            assert vols == sorted(vols, reverse=True) and vols[0] == pytest.approx(0.01 + 4999e-4)
+            assert "georeference" not in ch and "picture" not in ch
+            assert len(json.dumps(ch)) < 64 * 1024
+            assert "5000 regions" in change_text(ch)
+    finally:
+        if mon is not None:
+            mon.close()
+        pub.close()
+
+
+def test_a_reason_off_the_wire_prints_without_control_characters():
+    line = change_text({"status": "refused", "previous_flight": "a\x1b[2Jb",
+                        "reason": "no\x1b[31m over\nlap\x07" + "x" * 5000})
+    assert "\x1b" not in line and "\n" not in line and "\x07" not in line
+    assert line.startswith("since a?[2Jb: not compared: no?[31m over lap?") and len(line) < 700
+
+
+def test_a_change_that_cannot_be_written_fails_and_says_why(tmp_path):
+    """The change folder cannot be made (here a file stands where it goes; a full disk alike): the change
+    fails with the reason, published, and is "failed", not "pending" for ever."""
+    _flight(tmp_path, A)
+    (_flight(tmp_path, B) / "change").write_text("in the way")
+    jobs, mem, events = _jobs(tmp_path, WRITES_CHANGE)
+    jobs.start()
+    try:
+        jobs.after_map(A, FlightState.DONE)
+        jobs.after_map(B, FlightState.DONE)
+        failed = events.wait(FlightChangeFailed)
+        assert jobs.alive  # the worker lives on for the next flight
+    finally:
+        jobs.stop()
+    assert failed.code == "failed" and failed.previous_flight == A and "cannot write" in failed.reason, failed
+    assert str(tmp_path / "flights" / B / "change") in failed.reason
+    assert mem.current().change == "failed"
