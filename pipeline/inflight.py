@@ -92,6 +92,9 @@ class Worker:
         self.camera = self.layout = self.db = self.rec = self.attitude = None
         self.detector = self.photos_dir = None
         self.received = self.described = self.matched_pairs = 0
+        self.arrived = 0
+        """Photo lines read from stdin so far (`_read_ahead` counts them as they come); `received`
+        counts those this loop has taken, fewer while the worker is behind."""
         self.since_map = self.since_preview = 0
         self.last_preview = -math.inf
         self.warnings: list[str] = []
@@ -275,8 +278,9 @@ class Worker:
             return
         self.since_preview, self.last_preview = 0, now
         registered = self.rec.num_reg_images() if self.rec is not None else 0
-        counts = {"photos_received": self.received, "photos_described": self.described,
-                  "photos_matched": len(self.images), "behind": self.received - registered}
+        received = max(self.arrived, self.received)  # no stdin reader (tests, benchmarks): those taken
+        counts = {"photos_received": received, "photos_described": self.described,
+                  "photos_matched": len(self.images), "behind": received - registered}
         cpu = time.process_time()
         p = inflight_preview.build(self.rec, flight=str(self.ctx.get("flight", "")), counts=counts,
                                    per_image=self.markers, layout=self.layout, attitude=self.attitude,
@@ -311,12 +315,15 @@ def _parse(line: str) -> dict:
     return msg if isinstance(msg, dict) else {}
 
 
-def _read_ahead(lines, describer: Describer | None, q: queue.Queue) -> None:
-    """Stdin as it comes: each photo goes to the features child at once, every message to the worker."""
+def _read_ahead(lines, describer: Describer | None, q: queue.Queue, worker: Worker) -> None:
+    """Stdin as it comes: each photo counted as arrived (the preview's `photos_received`) and sent to
+    the features child at once, every message to the worker."""
     for line in lines:
         msg = _parse(line)
-        if msg.get("photo") and describer is not None:
-            describer.send(Path(msg["photo"]))
+        if msg.get("photo"):
+            worker.arrived += 1  # this thread is the only writer
+            if describer is not None:
+                describer.send(Path(msg["photo"]))
         q.put(msg)
     q.put(None)
 
@@ -336,7 +343,7 @@ def _serve(worker: Worker, lines, describer: Describer | None = None) -> None:
     worker.describer = describer
     q: queue.Queue = queue.Queue()
     worker.backlog = q.qsize
-    threading.Thread(target=_read_ahead, args=(lines, describer, q), name="stdin", daemon=True).start()
+    threading.Thread(target=_read_ahead, args=(lines, describer, q, worker), name="stdin", daemon=True).start()
     while (msg := _next(q, worker)) is not None:
         if "attitude" in msg and isinstance(msg["attitude"], dict):
             worker.attitude = msg["attitude"]

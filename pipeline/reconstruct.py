@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +51,8 @@ class ModelSummary:
     mean_track_length: float
     camera: dict
     unregistered: tuple[str, ...]
+    final_ba: dict = field(default_factory=dict)
+    """A resumed model's refinement after COLMAP continued it (`refine_resumed`); empty otherwise."""
 
 
 @dataclass
@@ -325,8 +328,8 @@ def mapper_options(conf: dict, refine_focal: bool, num_threads: int | None = Non
 
 def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
                input_model: Path | None = None):
-    """The best model COLMAP grows from the database; `input_model`: continue that model (the in-flight
-    one) instead of starting from a pair."""
+    """(the best model COLMAP grows from the database, the resumed model's `refine_resumed` record or
+    {}); `input_model`: continue that model (the in-flight one) instead of starting from a pair."""
     out = sfm_dir / "mapper"
     if out.exists():
         shutil.rmtree(out)
@@ -343,7 +346,46 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
             "(too few photos, too little overlap, or featureless ground)", code="too_few_images",
             details={"images": n_images})
     best = max(recs.values(), key=lambda r: r.num_reg_images())
-    return best
+    if input_model is None:
+        return best, {}
+    before = pycolmap.Reconstruction(str(input_model)).num_reg_images()
+    return best, refine_resumed(best, db, flight.images_dir, opts, before)
+
+
+def refine_resumed(rec, db: Path, images_dir: Path, opts, registered_before: int) -> dict:
+    """The end of a batch mapping, for a continued model COLMAP added no photo to.
+
+    COLMAP's pipeline continuing a model only triangulates and globally adjusts around the photos it
+    registers; with every photo registered in flight it registers none, so the pairs matched after
+    the landing are never triangulated and no final global bundle adjustment runs. Here, as COLMAP's
+    point triangulator and final refinement do: each photo's correspondences in the final database
+    triangulated, then the iterative global refinement (track completion and merging, retriangulation,
+    global BA, filtering) with the mapping's own options, so the focal policy is the batch path's."""
+    added = rec.num_reg_images() - registered_before
+    if added > 0:
+        return {"final_ba": True, "by": "colmap", "added_photos": added}  # COLMAP ran its final refinement
+    t0 = time.perf_counter()
+    points = rec.num_points3D()
+    handle = pycolmap.Database.open(db)
+    try:
+        cache_opts = pycolmap.DatabaseCacheOptions()
+        cache_opts.min_num_matches = int(opts.min_num_matches)
+        cache = pycolmap.DatabaseCache.create(handle, cache_opts)
+    finally:
+        handle.close()
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(rec)
+    tri, mo = opts.get_triangulation(), opts.get_mapper()
+    for image_id in rec.reg_image_ids():
+        mapper.triangulate_image(tri, image_id)
+    mapper.iterative_global_refinement(opts.ba_global_max_refinements, opts.ba_global_max_refinement_change,
+                                       mo, opts.get_global_bundle_adjustment(), tri)
+    mapper.filter_frames(mo)
+    mapper.end_reconstruction(False)
+    if opts.extract_colors:
+        rec.extract_colors_for_all_images(str(images_dir))
+    return {"final_ba": True, "by": "slopemap", "added_photos": 0, "points_before": points,
+            "points_after": rec.num_points3D(), "seconds": round(time.perf_counter() - t0, 2)}
 
 
 
@@ -378,7 +420,7 @@ class MappingCount:
 def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
                 input_model: Path | None = None) -> ModelSummary:
     """Map the photos, check that enough registered, and write the best model to ``sfm/model``."""
-    rec = map_images(db, flight, sfm_dir, conf, say, input_model)
+    rec, final_ba = map_images(db, flight, sfm_dir, conf, say, input_model)
     n = len(flight.images)
     min_reg = _min_registered(conf)
     reg = rec.num_reg_images()
@@ -401,7 +443,7 @@ def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: P
               "focal_change_pct": 100.0 * (cam.mean_focal_length() / flight.camera.focal_px - 1.0),
               "focal_px": float(cam.mean_focal_length()), **flight_focal_policy(flight, conf).to_json_dict()}
     return ModelSummary(reg, n, rec.num_points3D(), float(rec.compute_mean_reprojection_error()),
-                        float(rec.compute_mean_track_length()), camera, tuple(unregistered))
+                        float(rec.compute_mean_track_length()), camera, tuple(unregistered), final_ba)
 
 
 def _min_registered(conf: dict) -> int:
@@ -499,7 +541,7 @@ def _sfm_stages(conf, flight, sfm_dir, stages, cache, resume) -> tuple[dict, dic
     return feats, pairs, matching, model
 
 
-def _inflight_report(resume: Resume | str, feats: dict, matching: dict, timings: dict) -> dict:
+def _inflight_report(resume: Resume | str, feats: dict, matching: dict, model: ModelSummary, timings: dict) -> dict:
     if not isinstance(resume, Resume):
         return {"used": False, "reason": resume}
     return {"used": True, "reason": "in-flight state matches this run's settings and camera prior",
@@ -507,6 +549,7 @@ def _inflight_report(resume: Resume | str, feats: dict, matching: dict, timings:
             "added_after_landing": feats.get("photos", 0) - feats.get("from_inflight", 0),
             "pairs_matched_in_flight": matching.get("matched_in_flight"),
             "pairs_matched_after_landing": matching.get("matched_after_landing"),
+            "final_ba": bool(model.final_ba.get("final_ba")), "refinement": model.final_ba,
             "seconds": round(sum(timings.values()), 2)}
 
 
@@ -535,4 +578,4 @@ def run(conf: dict, flight: FlightInput, workdir: Path, stages: StageRunner,
     return SfmResult(sfm_dir / "model", sfm_dir / "database.db", model.registered, model.images, model.points,
                      model.mean_reproj_px, model.mean_track_length, pairs["pairs"], pairs["method"], model.camera,
                      timings, [s for s in steps if f"sfm.{s}" in stages.skipped_stages], list(model.unregistered),
-                     feats, _inflight_report(resume, feats, matching, timings))
+                     feats, _inflight_report(resume, feats, matching, model, timings))

@@ -84,6 +84,17 @@ def test_worker_protocol_previews_and_scale(inflight_run, processed):
     assert abs(d_in / d_b - 1.0) < 0.01, (d_in, d_b)
 
 
+def test_preview_counts_the_photos_sent_not_those_taken(inflight_run):
+    """`photos_received` is what has arrived on stdin: the fixture sends all 16 photos at once, so
+    the first preview (after 4 photos taken) already says 16, and `behind` is received − registered."""
+    _, msgs = inflight_run
+    previews = [m["preview"] for m in msgs if "preview" in m]
+    first = previews[0]
+    assert first["photos_received"] == 16 and first["photos_matched"] < 16, first
+    for p in previews:
+        assert p["photos_received"] == 16 and p["behind"] == 16 - p["registered"], p
+
+
 def _process(fd: Path, inflight_src: Path | None, dest: Path):
     from slopemap.pipeline.process import process_record
 
@@ -244,3 +255,49 @@ def test_reprocess_child_runs_the_batch_path(inflight_run, processed, tmp_path):
     assert sfm["inflight"]["used"] is False and "not asked" in sfm["inflight"]["reason"], sfm["inflight"]
     assert sfm["registered"] == 16
     assert child_command(fd / "flight.mcap", out, "fast")[-1] == "fast"
+
+
+def test_all_registered_in_flight_the_pipeline_triangulates_and_adjusts(processed, tiny, tmp_path):
+    """Every photo registered in flight, many pairs put off to after the landing: COLMAP continuing the
+    model registers nothing, so it triangulates none of those matches and skips its final global BA.
+    The pipeline does both (`reconstruct.refine_resumed`): more points than the in-flight model, the
+    camera refined only as the batch path would, and the map within the batch map's noise."""
+    import pycolmap
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.evaluate import evaluate
+    from slopemap.pipeline.inflight import Worker, context_from_record
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    batch_report, batch_out, rec, _ = processed
+    out = tmp_path / "flight"
+    (out / "photos").mkdir(parents=True)
+    ctx = context_from_record(rec, inflight={"match_rank": 2, "match_after": 100})
+    worker = Worker(out, get_conf("fast"), ctx, emit=lambda msg: None)
+    for line in _photo_lines(rec, out / "photos"):
+        msg = json.loads(line)
+        worker.photo(Path(msg["photo"]), msg["capture"])
+    worker.finish()
+    assert len(json.loads((out / "inflight" / "state.json").read_text())["registered"]) == 16
+    assert len(worker.pending) > 0, "no pair was left to after the landing"
+    in_flight = pycolmap.Reconstruction(str(out / "inflight" / "model"))
+    report = process_record(rec, out, "fast")
+    assert report.ok, report.failure
+    sfm = report.data["sfm"]
+    inf = sfm["inflight"]
+    assert inf["used"] is True and inf["added_after_landing"] == 0 and inf["pairs_matched_after_landing"] > 0, inf
+    assert inf["final_ba"] is True and inf["refinement"]["by"] == "slopemap", inf
+    assert inf["refinement"]["points_after"] > inf["refinement"]["points_before"], inf
+    assert sfm["registered"] == 16 and sfm["points"] > in_flight.num_points3D()
+    final = pycolmap.Reconstruction(str(out / "work" / "sfm" / "model"))
+    f_in, f_out = (next(iter(r.cameras.values())).mean_focal_length() for r in (in_flight, final))
+    if sfm["camera"]["focal_fixed"]:
+        assert f_out == pytest.approx(f_in, rel=1e-9), (f_in, f_out)
+    # The global BA moved the in-flight poses (it ran), the map agrees with the batch one.
+    moved = max(np.linalg.norm(_centres(final)[n] - c) for n, c in _centres(in_flight).items())
+    assert moved > 0.0
+    ev, ev_b = evaluate(out, d / "truth.json", write=False), evaluate(batch_out, d / "truth.json", write=False)
+    for g, gb in zip(ev["gauges"], ev_b["gauges"]):
+        assert abs(g["error_pct"]) < 1.5 and abs(g["error_pct"] - gb["error_pct"]) < 0.5, (g, gb)
+    assert abs(ev["region_slope"]["error_deg"]) < 0.3
+    assert abs(ev["region_slope"]["estimated_deg"] - ev_b["region_slope"]["estimated_deg"]) < 0.15
