@@ -762,7 +762,7 @@ PREVIEW_TEXT_MAX = 32
 """A preview's strings (frame names) are clipped to this many characters."""
 
 
-def _finite(v, kind: type = float):
+def _finite_number(v, kind: type = float):
     """`v` as a finite number of `kind` (int: whole numbers only), else None: a NaN or an infinity
     would go out as JSON no standard parser reads, a bool or a string is not a measurement."""
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -781,7 +781,7 @@ def _preview_part(v, schema: dict) -> dict | None:
         if kind is str:
             out[k] = v[k][:PREVIEW_TEXT_MAX] if isinstance(v.get(k), str) else None
         else:
-            out[k] = _finite(v.get(k), kind)
+            out[k] = _finite_number(v.get(k), kind)
     return out
 
 
@@ -792,7 +792,7 @@ def _preview_cloud(cloud) -> dict:
     raw = cloud.get("points")
     pts = []
     for pt in raw if isinstance(raw, (list, tuple)) else ():
-        xyz = [_finite(c) for c in pt] if isinstance(pt, (list, tuple)) and len(pt) == 3 else [None]
+        xyz = [_finite_number(c) for c in pt] if isinstance(pt, (list, tuple)) and len(pt) == 3 else [None]
         if None not in xyz:
             pts.append(xyz)
     return {"frame": frame[:PREVIEW_TEXT_MAX], "points": thin_cloud(pts)}
@@ -804,11 +804,11 @@ def preview_fields(flight_id: str, preview: dict) -> dict:
     `PREVIEW_CLOUD_MAX`; its own ``t_ns`` kept as ``made_t_ns`` (the envelope's is the daemon's).
     The worker is ours, but what goes on the wire must be standard JSON of a bounded size whatever
     it sent."""
-    fields: dict[str, Any] = {k: _finite(preview.get(k), int) for k in PREVIEW_COUNTS}
-    fields["cpu_s"] = _finite(preview.get("cpu_s"))
+    fields: dict[str, Any] = {k: _finite_number(preview.get(k), int) for k in PREVIEW_COUNTS}
+    fields["cpu_s"] = _finite_number(preview.get("cpu_s"))
     for name, schema in PREVIEW_PARTS.items():
         fields[name] = _preview_part(preview.get(name), schema)
-    made = _finite(preview.get("t_ns"), int)
+    made = _finite_number(preview.get("t_ns"), int)
     if made is not None:
         fields["made_t_ns"] = made
     fields["cloud"] = _preview_cloud(preview.get("cloud"))

@@ -6,8 +6,9 @@ from __future__ import annotations
 import importlib.util
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from harness.timing import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,21 +23,23 @@ def _landing():
 
 def test_the_sampler_sees_a_childs_cpu_seconds_and_peak_memory():
     landing = _landing()
-    # Named like the feature worker, so it is counted as one: 80 MB held, then ~0.6 s of CPU burnt.
-    code = ("import time; b = bytearray(80 * 2**20); b[::4096] = b'x' * len(b[::4096]); t = time.process_time()\n"
-            "while time.process_time() - t < 0.6: pass\ntime.sleep(0.6)")
+    # Named like the feature worker, so it is counted as one: 80 MB held, ~0.6 s of CPU burnt, then it
+    # waits for its stdin to close, so the sampler sees it however busy the machine is.
+    code = ("import sys, time; b = bytearray(80 * 2**20); b[::4096] = b'x' * len(b[::4096]); t = time.process_time()\n"
+            "while time.process_time() - t < 0.6: pass\nsys.stdin.read()")
     sampler = landing.TreeSampler(period_s=0.1)
     sampler.mark("start")
     sampler.start()
-    child = subprocess.Popen([sys.executable, "-c", code, "pipeline.features"])
-    deadline = time.monotonic() + 20
-    while child.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+    child = subprocess.Popen([sys.executable, "-c", code, "pipeline.features"], stdin=subprocess.PIPE)
+    try:
+        wait_for(lambda: sampler.cpu_by_role().get("worker", 0.0) >= 0.4
+                 and sampler.peak_mib_by_role().get("worker", 0.0) >= 80, 60.0,
+                 "the sampler to see the worker's 0.4 CPU s and 80 MiB")
+    finally:
+        child.stdin.close()
+    assert child.wait(30) == 0
     sampler.mark("landed")
     sampler.stop()
-    assert child.wait(5) == 0
-    assert sampler.cpu_by_role()["worker"] >= 0.4
-    assert sampler.peak_mib_by_role()["worker"] >= 80
     assert landing._in_flight_cpu(sampler)["worker"] >= 0.4
     assert landing.role_of("python -m slopemap.daemon.pipeline_child rec out fast") == "pipeline"
     assert landing.role_of("python -m slopemap.daemon.cli sim --scenario tiny") == "sim"

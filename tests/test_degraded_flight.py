@@ -37,7 +37,7 @@ def test_a_degraded_report_ends_the_job_degraded_with_its_reasons_and_missing_ph
     child = tmp_path / "child.py"
     child.write_text(CHILD)
     monkeypatch.setattr(jobs_mod, "child_command",
-                        lambda record, out, conf: [sys.executable, str(child), str(out), json.dumps(REPORT)])
+                        lambda record, out, conf, batch=False: [sys.executable, str(child), str(out), json.dumps(REPORT)])
     (tmp_path / "flights" / "F").mkdir(parents=True)
     store = Store(tmp_path / "slopemap.db")
     events = []

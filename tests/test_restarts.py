@@ -81,7 +81,7 @@ def test_a_hung_pipeline_child_is_killed_counted_and_retried_then_failed(tmp_pat
     pids = tmp_path / "pids"
     hang = tmp_path / "hang.py"
     hang.write_text(HANG)
-    monkeypatch.setattr(jobs_mod, "child_command", lambda record, out, conf: [sys.executable, str(hang), str(pids)])
+    monkeypatch.setattr(jobs_mod, "child_command", lambda record, out, conf, batch=False: [sys.executable, str(hang), str(pids)])
     (tmp_path / "flights" / "F" / "photos").mkdir(parents=True)
     store, jobs, events = _jobs(tmp_path, max_attempts=2, timeout_s=lambda photos: 1.0 + photos, kill_grace_s=0.5)
     (tmp_path / "flights" / "F" / "photos" / "0001.jpg").write_bytes(b"x")
@@ -104,7 +104,7 @@ def test_a_clean_stop_mid_processing_is_not_a_crashed_attempt(tmp_path, monkeypa
     hang = tmp_path / "hang.py"
     hang.write_text(HANG)
     monkeypatch.setattr(jobs_mod, "child_command",
-                        lambda record, out, conf: [sys.executable, str(hang), str(tmp_path / "pids")])
+                        lambda record, out, conf, batch=False: [sys.executable, str(hang), str(tmp_path / "pids")])
     store, jobs, _ = _jobs(tmp_path, kill_grace_s=0.5)
     store.upsert_flight(id="F", system_id=1, start_ns=0, state=FlightState.RECORDED)
     jobs.start()

@@ -97,6 +97,7 @@ def _timeouts_in(func, **given) -> float:
 
 def _stop_path_budget_s() -> dict[str, float]:
     """Each step of the daemon's stop path (`Service._shutdown`), with how long it may take."""
+    from slopemap.daemon.change_jobs import ChangeJobs
     from slopemap.daemon.feature_warmer import FeatureWarmer
     from slopemap.daemon.jobs import PipelineJobs
     from slopemap.daemon.photos import PhotoRetriever
@@ -114,6 +115,9 @@ def _stop_path_budget_s() -> dict[str, float]:
         # A hung child gets its kill grace (an instance setting: its constructor default) before the join.
         "jobs": _timeouts_in(PipelineJobs.stop, self=SimpleNamespace(
             kill_grace_s=inspect.signature(PipelineJobs).parameters["kill_grace_s"].default)),
+        # The change child gets its kill grace (at most the stop's timeout), then the thread its join.
+        "changes": _timeouts_in(ChangeJobs.stop, self=SimpleNamespace(
+            kill_grace_s=inspect.signature(ChangeJobs).parameters["kill_grace_s"].default)),
         "uav": _timeouts_in(PhotoRetriever.stop) + _timeouts_in(MavlinkLink.stop),
         # One feature worker at most is running: the open flight's (the others stop when processing starts).
         "warmer": _timeouts_in(FeatureWarmer.stop_flight, timeout=_timeouts_in(FeatureWarmer.stop)),

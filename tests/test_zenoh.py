@@ -118,8 +118,8 @@ def monitor(daemon):
 
 
 # -- in-process rules (no session) -------------------------------------------------------------------
-def unstarted_publisher(tmp_path, **kw) -> Publisher:
-    return Publisher(PublisherSettings(PREFIX, **kw), data_dir=tmp_path)
+def unstarted_publisher(tmp_path, clock=None, **kw) -> Publisher:
+    return Publisher(PublisherSettings(PREFIX, **kw), data_dir=tmp_path, **({"clock": clock} if clock else {}))
 
 
 def test_publish_queue_drops_the_oldest_when_full_and_counts(tmp_path):
@@ -131,9 +131,8 @@ def test_publish_queue_drops_the_oldest_when_full_and_counts(tmp_path):
 
 
 def test_attitude_and_uav_state_are_rate_limited(tmp_path, monkeypatch):
-    pub = unstarted_publisher(tmp_path, queue_size=1000)
     clock = {"t": 100.0}
-    monkeypatch.setattr(publisher_mod.time, "monotonic", lambda: clock["t"])
+    pub = unstarted_publisher(tmp_path, clock=lambda: clock["t"], queue_size=1000)
     att = uav = 0
     for _ in range(200):  # 2 s offered at 100 Hz
         att += pub.publish_attitude({"roll_deg": 1.0})
