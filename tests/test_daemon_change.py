@@ -18,8 +18,6 @@ One pair of flights serves every test of the module (two flights and their proce
 from __future__ import annotations
 
 import json
-import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -28,6 +26,7 @@ from harness.config import tiny_site_config
 from harness.daemon import Daemon
 from harness.net import free_tcp_port, free_udp_port
 from harness.timing import deadline, wait_for
+from harness.wire import Wire
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
@@ -37,32 +36,9 @@ AFTER = "tiny-after-dig"
 
 
 
-class Wire:
-    """Every sample under the site's key space, in arrival order: (monotonic time, key, payload)."""
-
-    def __init__(self, endpoint: str):
-        from slopemap.daemon.monitor import ClientSettings
-
-        self.samples: list[tuple[float, str, dict]] = []
-        self.lock = threading.Lock()
-        self.session = ClientSettings((endpoint,)).open()
-        self.sub = self.session.declare_subscriber(f"{PREFIX}/**", self._on)
-
-    def _on(self, sample) -> None:
-        try:
-            obj = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
-        with self.lock:
-            self.samples.append((time.monotonic(), str(sample.key_expr), obj))
-
-    def of(self, suffix: str) -> list[tuple[float, str, dict]]:
-        with self.lock:
-            return [s for s in self.samples if s[1].endswith(suffix)]
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        self.session.close()
+def _wire(endpoint: str) -> Wire:
+    """Every sample under the site's key space."""
+    return Wire(endpoint, (f"{PREFIX}/**",))
 
 
 def _fly(site, port: int, wire: Wire, results_before: int) -> None:
@@ -106,7 +82,7 @@ def flown(tmp_path_factory):
     wire = None
     try:
         assert daemon.wait_for("event=daemon.ready"), daemon.log()
-        wire = Wire(f"tcp/127.0.0.1:{tcp}")
+        wire = _wire(f"tcp/127.0.0.1:{tcp}")
         # The machine stands still before the UAV arms: the slope data.
         wait_for(lambda: any(a.get("stationary") for _, _, a in wire.of("/machine/attitude")), 30,
                  "the machine's attitude, standing still")

@@ -13,8 +13,6 @@ One flight serves every test of the module (a flight and its processing take min
 from __future__ import annotations
 
 import json
-import threading
-import time
 
 import pytest
 
@@ -25,6 +23,7 @@ from slopemap.drivers.sim.uav import SimulatedUav
 from harness.config import tiny_site_config
 from harness.daemon import Daemon
 from harness.net import free_tcp_port, free_udp_port
+from harness import wire as harness_wire
 from harness.timing import wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
@@ -33,26 +32,11 @@ PREFIX = "slopemap/tinysite"
 STILL_BEFORE_ARM_S = 3.0
 
 
-class Wire:
-    """Every sample under the site's flights/ key space and its machine attitude, in arrival order:
-    (monotonic time, key, payload)."""
+class Wire(harness_wire.Wire):
+    """The site's flights/ key space and its machine attitude."""
 
     def __init__(self, endpoint: str):
-        from slopemap.daemon.monitor import ClientSettings
-
-        self.samples: list[tuple[float, str, dict]] = []
-        self.lock = threading.Lock()
-        self.session = ClientSettings((endpoint,)).open()
-        self.sub = self.session.declare_subscriber(f"{PREFIX}/flights/**", self._on)
-        self.sub_attitude = self.session.declare_subscriber(f"{PREFIX}/machine/attitude", self._on)
-
-    def _on(self, sample) -> None:
-        try:
-            obj = json.loads(sample.payload.to_bytes())
-        except ValueError:
-            return
-        with self.lock:
-            self.samples.append((time.monotonic(), str(sample.key_expr), obj))
+        super().__init__(endpoint, (f"{PREFIX}/flights/**", f"{PREFIX}/machine/attitude"))
 
     def still_for(self) -> float:
         """Seconds of stillness behind the latest attitude (0 when it says the machine moves)."""
@@ -60,15 +44,6 @@ class Wire:
         if not att or not att[-1][2].get("stationary"):
             return 0.0
         return float((att[-1][2].get("gravity") or {}).get("window_s") or 0.0)
-
-    def of(self, suffix: str) -> list[tuple[float, str, dict]]:
-        with self.lock:
-            return [s for s in self.samples if s[1].endswith(suffix)]
-
-    def close(self) -> None:
-        self.sub.undeclare()
-        self.sub_attitude.undeclare()
-        self.session.close()
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +68,7 @@ def flown(tmp_path_factory):
         wait_for(lambda: wire.still_for() >= STILL_BEFORE_ARM_S, 30, "the daemon to see the machine stand still")
         uav.start()
         assert daemon.wait_for("event=flight.done", timeout=400), daemon.log()[-6000:]
-        deadline = time.monotonic() + 10
-        while not wire.of("/result") and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: wire.of("/result"), 10, "the flight's result on the wire")
         assert daemon.terminate() == 0
         yield tmp / "data", wire, daemon.log()
     finally:
