@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.atomic import write_text
+from ..core.child_messages import json_messages
 from .jobs import ChildWatchdog, PipelineJobs, signal_group, spawn_low_priority
 from .lifecycle import EventBus, FlightChangeDone, FlightChangeFailed, FlightChangeStarted, FlightState
 from .logs import child_line_level
@@ -182,12 +183,8 @@ class ChangeJobs:
         err = threading.Thread(target=_drain, args=(child.stderr, tail, new_dir.name), daemon=True)
         err.start()
         refused = None
-        for line in child.stdout:
-            try:
-                p = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(p, dict) and isinstance(p.get("refused"), dict):
+        for p in json_messages(child.stdout):
+            if isinstance(p.get("refused"), dict):
                 refused = p["refused"]
         rc = child.wait()
         watchdog.cancel()

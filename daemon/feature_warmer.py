@@ -34,6 +34,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from slopemap.core.child_messages import json_messages
+
 from .jobs import signal_group, spawn_low_priority
 from .lifecycle import (Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightPreview,
                         PhotoDownloaded)
@@ -88,13 +90,7 @@ class _Worker:
         self.reader.start()
 
     def _read(self) -> None:
-        for line in self.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
-            if not isinstance(msg, dict):
-                continue
+        for msg in json_messages(self.proc.stdout):
             if isinstance(msg.get("preview"), dict):
                 self.previews += 1
                 if self.bus is not None:

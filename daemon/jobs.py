@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..core.atomic import is_temporary
+from ..core.child_messages import json_messages
 from ..pipeline.report import operator_summary
 from .lifecycle import (PENDING_STATES, REPROCESSABLE_STATES, Event, EventBus, FlightDegraded, FlightDone, FlightFailed,
                         FlightProcessing, FlightProgress, FlightRecorded, FlightRetry, FlightState,
@@ -298,11 +299,7 @@ class PipelineJobs:
         err_thread = threading.Thread(target=self._drain, args=(child.stderr, stderr_tail, flight_id), daemon=True)
         err_thread.start()
         last = 0.0
-        for line in child.stdout:
-            try:
-                p = json.loads(line)
-            except ValueError:
-                continue
+        for p in json_messages(child.stdout):
             self._marks.setdefault("child_first_stage", time.time_ns())
             now = time.monotonic()
             if now - last >= 0.5 or p.get("frac", 0) >= 1.0:

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.child_messages import json_messages
 from .confs import get_conf
 from .errors import InputError
 from .source import _image_size as header_size
@@ -242,11 +243,7 @@ def _run_workers(todo: list[Path], fconf: dict, cache: FeatureCache, n: int, tic
     lock = threading.Lock()
 
     def read(proc) -> None:
-        for line in proc.stdout:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
+        for msg in json_messages(proc.stdout):
             with lock:
                 count[0] += 1
                 if "error" in msg:

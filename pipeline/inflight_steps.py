@@ -17,7 +17,6 @@ the photo itself (`FeatureCache.features_for` on a miss): the same features eith
 from __future__ import annotations
 
 import ctypes
-import json
 import signal
 import subprocess
 import sys
@@ -25,6 +24,8 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
+
+from ..core.child_messages import json_messages
 
 __all__ = ["Clock", "Describer"]
 
@@ -79,12 +80,8 @@ class Describer:
         self.reader.start()
 
     def _read(self) -> None:
-        for line in self.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(msg, dict) and msg.get("photo"):
+        for msg in json_messages(self.proc.stdout):
+            if msg.get("photo"):
                 with self.cond:
                     self.done.add(str(msg["photo"]))  # described or failed: either way the worker goes on
                     self.cond.notify_all()
