@@ -122,7 +122,7 @@ class TreeSampler:
             s = proc_sample(pid)
             if s is not None:
                 with self._lock:
-                    self.procs[pid] = s
+                    self.procs[pid] = _merge(self.procs.get(pid), s)
 
     def cpu_by_role(self) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -141,6 +141,14 @@ class TreeSampler:
     def mark(self, name: str) -> None:
         self.sample()
         self.marks[name] = {**self.cpu_by_role(), "daemon": round(_self_cpu_s(), 1)}
+
+
+def _merge(seen: tuple[str, float, int] | None, now: tuple[str, float, int]) -> tuple[str, float, int]:
+    """A process's sample kept across its exit: a zombie (exited, not yet waited for) reads an empty
+    command line and no VmHWM, so the command line and peak seen while it lived are kept."""
+    if seen is None:
+        return now
+    return (now[0] or seen[0], max(now[1], seen[1]), max(now[2], seen[2]))
 
 
 def _self_cpu_s() -> float:

@@ -56,3 +56,21 @@ def test_the_table_has_a_column_per_path_and_the_ratio(capsys):
     out = capsys.readouterr().out
     assert "in-flight" in out and "after landing" in out and "pycolmap defaults" in out
     assert "30.0x" in out and "20.0x" in out and "gauges ≤0.100 %, slope +0.020°" in out
+
+
+def test_a_child_that_has_exited_but_not_been_waited_for_keeps_its_role_and_peak():
+    landing = _landing()
+    # A zombie reads an empty command line and no VmHWM; the sampler must keep what it saw while it lived.
+    code = "import sys; b = bytearray(40 * 2**20); b[::4096] = b'x' * len(b[::4096]); sys.stdin.read()"
+    sampler = landing.TreeSampler(period_s=60.0)
+    child = subprocess.Popen([sys.executable, "-c", code, "pipeline.features"], stdin=subprocess.PIPE)
+    try:
+        wait_for(lambda: (sampler.sample() or True) and sampler.peak_mib_by_role().get("worker", 0.0) >= 40,
+                 60.0, "the sampler to see the worker's 40 MiB")
+    finally:
+        child.stdin.close()
+    wait_for(lambda: Path(f"/proc/{child.pid}/cmdline").read_bytes() == b"", 60.0, "the child to become a zombie")
+    sampler.sample()
+    assert sampler.peak_mib_by_role().get("worker", 0.0) >= 40
+    assert "other" not in sampler.cpu_by_role()
+    assert child.wait(30) == 0
