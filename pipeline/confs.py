@@ -113,8 +113,10 @@ _BASE: dict[str, Any] = {
         # markers.ground_z_m here): inner and outer margin of the ground ring around the footprint.
         "ground_ring_m": [0.4, 3.0],
         "prior_vertical_sigma_m": 2.0,
-        # Markers at different heights (side faces) measure the stretch directly.
-        "min_marker_height_span_m": 0.3,
+        # Markers at different heights on the machine (side faces) measure the stretch directly; markers
+        # in one plane do not, however the machine tilts them (`correct.stretch_leverage_m`: a tilted
+        # plane of top markers gives ~0.01 m, side faces 0.2–0.6 m).
+        "min_marker_stretch_leverage_m": 0.1,
         "min_marker_stretch": 0.005,
     },
     "markers": {

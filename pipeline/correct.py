@@ -682,6 +682,27 @@ def stretch_reconstruction_vertical(rec, factor: float, z0: float) -> None:
         frame.rig_from_world = pycolmap.Rigid3d(rig_from_world.rotation, -r @ centre)
 
 
+def stretch_leverage_m(layout_w: np.ndarray) -> float:
+    """How much a vertical stretch of the layout's corners (in {W}) shows once a similarity is refitted:
+    the RMS displacement, per unit of stretch, that no small scale, turn and shift undoes (metres).
+
+    It is the first-order sensitivity of `estimate_marker_vertical_stretch`. Corners at different heights
+    are not enough: markers in one plane that is only tilted (a machine on a slope) span tens of
+    centimetres in height, yet stretching them only tilts the plane a little more, which the similarity
+    absorbs; what is left is a second-order change of in-plane distances, a few tenths of a percent for
+    a 10 % stretch, the size of the map's own horizontal anisotropy. Such a layout gives ~0.01 m; side
+    faces give 0.2–0.6 m."""
+    c = np.asarray(layout_w, dtype=float)
+    c = c - c.mean(axis=0)
+    n = len(c)
+    u = np.zeros_like(c)
+    u[:, 2] = c[:, 2]
+    cols = [c.ravel()] + [np.cross(e, c).ravel() for e in np.eye(3)] + [np.tile(e, (n, 1)).ravel() for e in np.eye(3)]
+    a = np.stack(cols, axis=1)
+    x, *_ = np.linalg.lstsq(a, u.ravel(), rcond=None)
+    return float(np.sqrt(np.sum((u.ravel() - a @ x) ** 2) / max(n, 1)))
+
+
 def estimate_marker_vertical_stretch(mapped_w: np.ndarray, layout_w: np.ndarray) -> tuple[float, float]:
     """Vertical stretch ``k`` of marker corners in {W} against the layout (also in {W}): the ``k`` for
     which heights divided by ``k`` (about their mean) fit the layout best by a similarity, and its standard

@@ -216,12 +216,17 @@ def marker_decision(map_w: np.ndarray, layout_w: np.ndarray, gc: dict) -> Stretc
 
     With markers at different heights (side faces), a map stretched along gravity shows as heights that
     do not fit the layout; when the stretch is clear it is removed from the whole model."""
-    span = float(np.ptp(layout_w[:, 2]))
-    if span < gc["min_marker_height_span_m"]:
-        return StretchDecision({"note": f"marker corners span {span:.2f} m in height: the vertical scale cannot be "
-                                        "checked on the markers (side-face markers make it checkable)"})
+    span = float(np.ptp(layout_w[:, 2])) if len(layout_w) else 0.0
+    lever = correct.stretch_leverage_m(layout_w) if len(layout_w) >= 3 else 0.0
+    if lever < gc["min_marker_stretch_leverage_m"]:
+        return StretchDecision({"note": f"the marker corners span {span:.2f} m in height but a vertical stretch moves "
+                                        f"them only {lever:.3f} m per unit once the map is turned and scaled (markers "
+                                        "in one plane, tilted with the machine): the vertical scale cannot be checked "
+                                        "on the markers (side-face markers make it checkable)",
+                                "height_span_m": span, "leverage_m": lever})
     k, k_std = correct.estimate_marker_vertical_stretch(map_w, layout_w)
-    d = {"k": k, "k_std": k_std, "height_span_m": span, "corners": int(len(layout_w)), "applied": False}
+    d = {"k": k, "k_std": k_std, "height_span_m": span, "leverage_m": lever, "corners": int(len(layout_w)),
+         "applied": False}
     if abs(k - 1.0) <= max(gc["min_marker_stretch"], gc["apply_min_sigma"] * k_std):
         return StretchDecision(d)
     if not gc["enabled"] or abs(k - 1.0) > gc["max_abs_stretch"]:

@@ -647,3 +647,35 @@ def test_fit_heading_sigma_floor_stands_for_the_gnss_wander_the_residuals_miss()
     m = np.array([[10.0, 0.0], [0.0, 10.0], [-10.0, 0.0], [0.0, -10.0]])
     h = correct.fit_heading(m, m, lever_arm_m=0.0, sigma_floor_m=0.5)
     assert h.sigma_deg == pytest.approx(math.degrees(0.5 / (10.0 * 2.0)), rel=1e-9)
+
+
+def test_top_markers_tilted_with_the_machine_do_not_check_the_vertical_scale():
+    """The demo 'after-move' map: four top markers in one plane, the machine on a 7° slope, so the corners
+    span ~0.34 m in height. A 0.2 % horizontal anisotropy of the map (the size of a good map's own) read as
+    a 13 % vertical stretch and bent the map; such a layout cannot tell the two apart."""
+    from slopemap.pipeline import focal
+    from slopemap.pipeline.confs import get_conf
+
+    gc = get_conf("fast")["gravity_stretch"]
+    top = np.array([[1.25, 1.0, 1.6], [1.25, 0.5, 1.6], [0.75, 0.5, 1.6], [0.75, 1.0, 1.6],
+                    [1.25, -0.5, 1.6], [1.25, -1.0, 1.6], [0.75, -1.0, 1.6], [0.75, -0.5, 1.6],
+                    [-0.75, -1.0, 1.6], [-1.25, -1.0, 1.6], [-1.25, -0.5, 1.6], [-0.75, -0.5, 1.6],
+                    [-1.25, 0.5, 1.6], [-1.25, 1.0, 1.6], [-0.75, 1.0, 1.6], [-0.75, 0.5, 1.6]])
+    lay_w = top @ euler_to_matrix(3.0, 7.0, 40.0).T
+    assert np.ptp(lay_w[:, 2]) > 0.3  # the old check's 0.3 m height span passes
+    mapped = lay_w.copy()
+    mapped[:, 0] *= 1.002  # the map 0.2 % longer east-west than north-south
+    mapped += np.random.default_rng(5).normal(scale=0.0005, size=mapped.shape)
+    assert correct.stretch_leverage_m(lay_w) < 0.02
+    d = focal.marker_decision(mapped, lay_w, gc)
+    assert not d.applied and d.factor is None and "cannot be checked" in d.report["note"]
+    assert d.report["leverage_m"] < gc["min_marker_stretch_leverage_m"]
+    # The same top markers with two side faces can: a 5 % stretch is seen and removed.
+    side = np.array([[1.7, -0.25, 1.13], [1.7, 0.25, 1.13], [1.7, 0.25, 0.63], [1.7, -0.25, 0.63],
+                     [-1.7, 0.25, 1.13], [-1.7, -0.25, 1.13], [-1.7, -0.25, 0.63], [-1.7, 0.25, 0.63]])
+    lay_w = np.concatenate([top, side]) @ euler_to_matrix(3.0, 7.0, 40.0).T
+    assert correct.stretch_leverage_m(lay_w) > 0.3
+    stretched = lay_w.copy()
+    stretched[:, 2] = 1.5 + (stretched[:, 2] - 1.5) * 1.05
+    d = focal.marker_decision(stretched, lay_w, gc)
+    assert d.applied and d.factor == pytest.approx(1 / 1.05, rel=2e-3)
