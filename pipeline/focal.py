@@ -24,7 +24,7 @@ from . import correct
 from .correct import MarkerFit, Sim3
 
 __all__ = ["FocalCheck", "FocalPolicy", "NOMINAL_FOCAL_SIGMA", "NOMINAL_SOURCES", "StretchDecision", "apply_stretch", "focal_policy", "focal_slope_error",
-           "ground_decision", "marker_decision", "priors_check"]
+           "ground_decision", "layout_stretch_leverage_m", "marker_decision", "priors_check"]
 
 NOMINAL_FOCAL_SIGMA = {"exif_sensor_table": 0.025, "exif_focal_plane": 0.025, "exif_35mm": 0.03,
                        "camera_information": 0.025}
@@ -49,7 +49,7 @@ class FocalPolicy:
         return {"focal_fixed": self.fixed, "focal_fixed_reason": self.reason}
 
 
-def focal_policy(source: str, known: bool, has_layout: bool, prior_heights_m, conf: dict) -> FocalPolicy:
+def focal_policy(source: str, known: bool, layout_leverage_m: float | None, prior_heights_m, conf: dict) -> FocalPolicy:
     """Decided before SfM, from the camera prior and the photos' GPS/baro heights alone.
 
     * ``mapper.ba_refine_focal_length`` false: fixed.
@@ -57,10 +57,19 @@ def focal_policy(source: str, known: bool, has_layout: bool, prior_heights_m, co
       unless ``camera.refine_known``.
     * The 1.2 × long-side guess (source "default"): refined (it is only a start).
     * A nominal focal (EXIF, or MAVLink CAMERA_INFORMATION's marked lens value): nadir photos cannot tell a focal error from a vertical stretch of the map;
-      bundle adjustment then moves the focal freely (+28 % on brighton's 18 photos) and nothing shows
-      it. It is refined only when that stretch is observable — a marker layout is given (the markers'
-      heights measure it) or the photos' prior heights span at least
-      ``gravity_stretch.min_height_span_m`` (two flying heights) — and fixed otherwise.
+      bundle adjustment then moves the focal freely (+28 % on brighton's 18 photos; +2.1 % from an exact
+      nominal on the demo site, which read its mounds 3.6 % too big) and nothing shows it. It is refined
+      only when something measures that stretch better than the nominal value is known
+      (`NOMINAL_FOCAL_SIGMA`), and fixed otherwise:
+
+      - markers at different heights on the machine (`layout_leverage_m`, `layout_stretch_leverage_m`,
+        at least ``gravity_stretch.min_marker_stretch_leverage_m``): side faces do, top markers in one
+        plane do not, however the machine tilts them;
+      - camera heights of two flying levels, whose stretch is known to ``prior_vertical_sigma_m`` · √2 /
+        span (`priors_check`): refined when that is finer than the nominal's own 1σ. With consumer GNSS
+        (2 m) that needs over 100 m of height span, so in practice it takes a better height source.
+
+    `layout_leverage_m`: None without a marker layout.
     """
     if not conf["mapper"]["ba_refine_focal_length"]:
         return FocalPolicy(True, "mapper.ba_refine_focal_length is false")
@@ -70,18 +79,41 @@ def focal_policy(source: str, known: bool, has_layout: bool, prior_heights_m, co
         return FocalPolicy(True, f"a calibration ({source}): kept as given (camera.refine_known is false)")
     if source == "default":
         return FocalPolicy(False, "no focal length in the photos or a camera file: the guess is refined")
-    if has_layout:
-        return FocalPolicy(False, f"nominal focal ({source}) refined: the markers check the vertical scale")
+    gc = conf["gravity_stretch"]
+    lever_need = float(gc["min_marker_stretch_leverage_m"])
+    if layout_leverage_m is not None and layout_leverage_m >= lever_need:
+        return FocalPolicy(False, f"nominal focal ({source}) refined: markers at different heights on the machine "
+                                  "check the vertical scale")
+    markers = ("no markers" if layout_leverage_m is None else
+               f"the markers lie in one plane (stretch leverage {layout_leverage_m:.2f} m < "
+               f"gravity_stretch.min_marker_stretch_leverage_m {lever_need:g} m)")
     h = np.asarray(prior_heights_m if prior_heights_m is not None else [], dtype=float)
     h = h[np.isfinite(h)]
     span = float(np.ptp(h)) if len(h) else 0.0
-    need = float(conf["gravity_stretch"]["min_height_span_m"])
+    need = float(gc["min_height_span_m"])
+    nominal = NOMINAL_FOCAL_SIGMA.get(source, max(NOMINAL_FOCAL_SIGMA.values()))
     if span >= need:
-        return FocalPolicy(False, f"nominal focal ({source}) refined: the photos' heights span {span:.1f} m "
-                                  f"(≥ {need:g} m), so the GPS heights check the vertical scale")
-    return FocalPolicy(True, f"nominal focal ({source}) kept: no markers and the photos' heights span only "
+        k_std = math.sqrt(2.0) * float(gc["prior_vertical_sigma_m"]) / span
+        if k_std < nominal:
+            return FocalPolicy(False, f"nominal focal ({source}) refined: the photos' heights span {span:.1f} m, so "
+                                      f"the GPS heights check the vertical scale to ±{100 * k_std:.1f} %")
+        return FocalPolicy(True, f"nominal focal ({source}) kept: {markers}, and the photos' heights ({span:.1f} m "
+                                 f"apart) check the vertical scale only to ±{100 * k_std:.0f} %, coarser than the "
+                                 f"nominal value's ±{100 * nominal:.1f} %; bundle adjustment could not tell a focal "
+                                 "error from a vertical stretch")
+    return FocalPolicy(True, f"nominal focal ({source}) kept: {markers}, and the photos' heights span only "
                              f"{span:.1f} m (< gravity_stretch.min_height_span_m {need:g} m), so bundle adjustment "
                              "could not tell a focal error from a vertical stretch")
+
+
+def layout_stretch_leverage_m(layout) -> float | None:
+    """`correct.stretch_leverage_m` of a marker layout's corners in the machine frame (the machine's
+    tilt adds next to nothing); None without a layout."""
+    if layout is None:
+        return None
+    corners = np.concatenate([np.asarray(m.corners, dtype=float) for m in layout.markers]) \
+        if layout.markers else np.zeros((0, 3))
+    return correct.stretch_leverage_m(corners) if len(corners) >= 3 else 0.0
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,7 @@ from . import inflight_preview
 from .confs import get_conf
 from .errors import PipelineError
 from .features import FeatureCache
-from .focal import focal_policy
+from .focal import focal_policy, layout_stretch_leverage_m
 from .inflight_sfm import InflightDb, capture_image, state_key, write_model, STATE_SCHEMA
 from .inflight_steps import Clock, Describer
 from .markers import MarkerCache, _detector
@@ -228,7 +228,8 @@ class Worker:
         flight = self._flight()
         ok, pos = flight.local_positions()
         heights = pos[:, 2] if flight.has_gps else None
-        return focal_policy(self.camera.source, self.camera.known, self.layout is not None, heights, self.conf).fixed
+        return focal_policy(self.camera.source, self.camera.known, layout_stretch_leverage_m(self.layout), heights,
+                            self.conf).fixed
 
     def grow(self) -> None:
         """Register the new photos into the model (or start one), then write model + state atomically."""

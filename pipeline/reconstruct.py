@@ -29,7 +29,7 @@ import pycolmap
 
 from ..core.rotations import quaternion_to_matrix
 from .errors import ReconstructionError
-from .focal import FocalPolicy, focal_policy
+from .focal import FocalPolicy, focal_policy, layout_stretch_leverage_m
 from .features import FeatureCache, extract_all, write_database
 from .inflight_sfm import InflightDb, Resume, find_resume, state_key
 from .source import FlightInput
@@ -299,7 +299,8 @@ def flight_focal_policy(flight: FlightInput, conf: dict) -> FocalPolicy:
     """`focal.focal_policy` for this flight: its camera prior, its layout and its photos' prior heights."""
     ok, pos = flight.local_positions()
     heights = pos[:, 2] if flight.has_gps else None
-    return focal_policy(flight.camera.source, flight.camera.known, flight.layout is not None, heights, conf)
+    return focal_policy(flight.camera.source, flight.camera.known, layout_stretch_leverage_m(flight.layout), heights,
+                        conf)
 
 
 def mapper_options(conf: dict, refine_focal: bool, num_threads: int | None = None):

@@ -294,12 +294,13 @@ def test_no_layout_marker_seen_maps_from_gps_as_degraded(processed, tiny, tmp_pa
     assert geo["origin_height_m"] == pytest.approx(geo["takeoff_height_m"] + geo["origin_height_above_takeoff_m"])
     assert abs(geo["origin_height_above_takeoff_m"]) < 1.0  # {W}'s z = 0 is the take-off point
     assert any("attitude (imu) was not used" in w for w in report["warnings"])
-    # The simulated camera's CAMERA_INFORMATION focal is a nominal lens value (2 % off): refined because a
-    # layout was given, and with none of its markers seen nothing checked the vertical scale, so the
-    # stated slope error says the height stretch is unknown instead of a figure it cannot back.
-    assert report["sfm"]["camera"]["focal_fixed"] is False
-    assert deg["focal_slope_error_deg"] is None and deg["expected_slope_error_deg"] is None
-    assert "height stretch is unknown" in deg["reason"]
+    # The simulated camera's CAMERA_INFORMATION focal is a nominal lens value: kept, since tiny's markers
+    # lie in one plane on the cab roof and cannot check the vertical scale; the stated slope error then
+    # carries the nominal value's own ±2.5 % height stretch, on top of the GPS fit's level error.
+    cam = report["sfm"]["camera"]
+    assert cam["focal_fixed"] is True and "one plane" in cam["focal_fixed_reason"], cam
+    assert deg["expected_height_stretch_pct"] == pytest.approx(2.5)
+    assert deg["focal_slope_error_deg"] > 0 and deg["expected_slope_error_deg"] > deg["focal_slope_error_deg"]
 
 
 def test_a_given_attitude_without_a_marker_seen_keeps_the_georeference(processed, tiny, tmp_path):
