@@ -109,10 +109,17 @@ class ChangeJobs:
 
     def after_map(self, flight_id: str, state: FlightState, start_ns: int | None = None) -> None:
         """A flight's processing ended in `state`, its result published: into the site memory, and
-        its change queued when it has a map before it. Quick (one small atomic write)."""
+        its change queued when it has a map before it. An older flight reprocessed (or processed late,
+        after a newer one) also makes the next accepted flight's change stale: that one is queued
+        again. Quick (small atomic writes)."""
         entry = self.memory.record(flight_id, _STATUS.get(state, str(state)), start_ns)
         if entry is not None and entry.change == "pending":
             self._enqueue(flight_id, time.time_ns())
+        stale = self.memory.follow_up(flight_id, start_ns)
+        if stale is not None:
+            log.info("change of %s queued again: the map before it (%s) was remade", stale.id, flight_id,
+                     extra={"event": "change.requeued", "fields": {"flight": stale.id, "previous_flight": flight_id}})
+            self._enqueue(stale.id, time.time_ns())
 
     def _enqueue(self, flight_id: str, map_published_ns: int) -> None:
         with self._cond:

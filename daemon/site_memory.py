@@ -124,6 +124,24 @@ class SiteMemory:
             self._write(hist)
             return entry
 
+    def follow_up(self, flight_id: str, time_ns: int | None = None) -> SiteFlight | None:
+        """The accepted flight right after `flight_id` (by flight time), its change made stale because
+        `flight_id`'s map was just (re)made or dropped: set "pending" and returned (its change is
+        against a map that is no longer the one before it). None when no later flight is accepted;
+        a later flight with no accepted map before it any more gets "none"."""
+        with self._lock:
+            hist = self.history()
+            mine = next((f for f in hist if f.id == flight_id), None)
+            t = mine.time_ns if mine is not None else flight_time_ns(flight_id, time_ns)
+            later = [f for f in hist if f.id != flight_id and (f.time_ns, f.id) > (t, flight_id)]
+            if not later:
+                return None
+            nxt = later[0]
+            older = any((f.time_ns, f.id) < (nxt.time_ns, nxt.id) for f in hist)
+            state = "pending" if older else "none"
+            self._write([SiteFlight(**{**asdict(f), "change": state}) if f.id == nxt.id else f for f in hist])
+            return SiteFlight(**{**asdict(nxt), "change": state}) if older else None
+
     def set_change(self, flight_id: str, state: str) -> None:
         """The state of `flight_id`'s change (`CHANGE_STATES`); nothing when it left the history."""
         with self._lock:

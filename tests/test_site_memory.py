@@ -125,6 +125,29 @@ def test_a_change_after_an_accepted_map_with_one_before_it(tmp_path):
     assert mem.current().id == B and mem.current().change == "done"
 
 
+def test_an_older_flight_reprocessed_queues_the_next_flights_change_again(tmp_path):
+    """B's change is against A's map: when A is reprocessed (a new map), B's change is computed again,
+    against the new A; when A is reprocessed into a failure, B's change is against nothing before it."""
+    for f in (A, B, C):
+        _flight(tmp_path, f)
+    jobs, mem, events = _jobs(tmp_path, WRITES_CHANGE)
+    jobs.start()
+    try:
+        for f in (A, B, C):
+            jobs.after_map(f, FlightState.DONE)
+        wait_for(lambda: sum(isinstance(e, FlightChangeDone) for e in events.events) == 2, 30.0, "B's and C's change")
+        jobs.after_map(A, FlightState.DONE)  # A reprocessed
+        wait_for(lambda: sum(isinstance(e, FlightChangeDone) for e in events.events) == 3, 30.0, "B's change again")
+        started = [(e.flight, e.previous_flight) for e in events.events if isinstance(e, FlightChangeStarted)]
+        assert started == [(B, A), (C, B), (B, A)]  # C's change is against B, which did not change
+        assert {f.id: f.change for f in mem.history()} == {A: "none", B: "done", C: "done"}
+        jobs.after_map(A, FlightState.FAILED)  # A now fails: B has no map before it
+        assert {f.id: f.change for f in mem.history()} == {B: "none", C: "done"}
+    finally:
+        jobs.stop()
+    assert mem.follow_up(C) is None  # the newest flight: nothing after it
+
+
 def test_a_refusal_is_kept_with_its_reason(tmp_path):
     _flight(tmp_path, A)
     _flight(tmp_path, B)
