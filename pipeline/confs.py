@@ -64,12 +64,13 @@ _BASE: dict[str, Any] = {
     },
     "inflight": {
         # The daemon's in-flight worker (`pipeline/inflight.py`) and the pipeline resuming its model.
-        # Grow the model every this many new photos: each growth reloads the database and runs local
-        # BA over the new photos; fewer growths cost less CPU, more keep the preview fresh and leave
-        # fewer photos to register after the landing.
+        # Grow the model every this many new photos: each growth reads the matches from the database
+        # (0.1-0.5 s) and registers the new photos with local BA (`reconstruct.extend_model`); fewer
+        # growths cost less CPU, more keep the preview fresh and leave fewer photos to register after
+        # the landing.
         "map_every": 6,
-        # While photos wait (the worker fell behind), grow only every this many: a growth costs ~7 CPU s
-        # at the end of the paper flight, two photo intervals' worth of matching.
+        # While photos wait (the worker fell behind), grow only every this many: the worker catches up on
+        # matching first.
         "map_every_busy": 18,
         # Which footprint pairs to match during the flight. Early in a flight a photo's partners include
         # weak ones that later photos push out of the final list (paper: 886 matched in flight, 622 in
@@ -96,8 +97,8 @@ _BASE: dict[str, Any] = {
         "model": "OPENCV",
         # A calibration (camera file, the record's, DJI XMP) gives f: kept fixed in BA unless
         # refine_known is set. A nominal focal (EXIF, CAMERA_INFORMATION: the marked lens value) is
-        # refined where markers or two flying heights check the vertical stretch it trades with, and
-        # fixed otherwise: `focal.focal_policy`.
+        # refined where side-face markers (or camera heights finer than the nominal's own error) check
+        # the vertical stretch it trades with, and fixed otherwise: `focal.focal_policy`.
         "refine_known": False,
     },
     "gravity_stretch": {

@@ -90,6 +90,8 @@ class Worker:
         self.emit = emit or (lambda msg: print(json.dumps(msg), flush=True))
         self.images, self.markers = [], {}
         self.camera = self.layout = self.db = self.rec = self.attitude = None
+        self.last_global = 0
+        """Photos in the model at its last global refinement (`extend_model`)."""
         self.detector = self.photos_dir = None
         self.received = self.described = self.matched_pairs = 0
         self.arrived = 0
@@ -150,8 +152,9 @@ class Worker:
 
     def _grow_now(self) -> bool:
         """Every `map_every` photos; while photos wait (the worker is behind), only every
-        `map_every_busy` once a model exists: each growth reloads the database and adjusts the whole
-        model, so growing less often is how a worker that fell behind catches up."""
+        `map_every_busy` once a model exists: each growth reads every match from the database and
+        adjusts the model around the new photos, so growing less often is how a worker that fell behind
+        catches up."""
         if len(self.images) < int(self.ic["min_photos_to_map"]) or self.since_map < int(self.ic["map_every"]):
             return False
         if self.rec is None:
@@ -232,8 +235,12 @@ class Worker:
                             self.conf).fixed
 
     def grow(self) -> None:
-        """Register the new photos into the model (or start one), then write model + state atomically."""
-        from .reconstruct import mapper_options
+        """Register the new photos into the model (or start one), then write model + state atomically.
+
+        The first model comes from COLMAP's pipeline (`incremental_mapping`); later photos are added to
+        the model held in memory by `extend_model` (local BA per photo, a global refinement each time
+        the model doubles, as the batch mapper's ``ba_global_frames_ratio``), with no reload of the model."""
+        from .reconstruct import extend_model, mapper_options
 
         self.since_map = 0
         fixed = self.focal_fixed()
@@ -241,18 +248,22 @@ class Worker:
         # Colours mean decoding every registered photo at each growth; the preview has none, and the
         # pipeline's final mapping after the landing extracts them (geometry does not depend on them).
         opts.extract_colors = False
-        out = self.dir / "mapper"
-        shutil.rmtree(out, ignore_errors=True)
-        out.mkdir()
-        prev = self.dir / "model"
-        recs = pycolmap.incremental_mapping(self.db.path, self.photos_dir, out, options=opts,
-                                            input_path=str(prev) if self.rec is not None else "")
-        shutil.rmtree(out, ignore_errors=True)
-        if not recs:
-            return
-        rec = max(recs.values(), key=lambda r: r.num_reg_images())
-        if self.rec is not None and rec.num_reg_images() < self.rec.num_reg_images():
-            return  # never replace a model by a smaller one
+        if self.rec is None:
+            rec = self._first_model(opts)
+            if rec is None:
+                return
+            self.last_global = rec.num_reg_images()
+        else:
+            rec = self.rec
+            try:
+                grown = extend_model(rec, self.db.path, opts, global_ratio=float(self.conf["mapper"]["ba_global_frames_ratio"]),
+                                     last_global=self.last_global)
+            except Exception:
+                self.rec = pycolmap.Reconstruction(str(self.dir / "model"))  # the last consistent one
+                raise
+            self.last_global = grown["last_global"]
+            if not grown["added"]:
+                return
         names = sorted(rec.image(i).name for i in rec.reg_image_ids())
         state = {"schema": STATE_SCHEMA, "key": state_key(self.conf, self.camera, fixed),
                  "camera_prior": self.camera.to_json_dict(), "focal_fixed": fixed,
@@ -260,6 +271,14 @@ class Worker:
                  "pairs_matched": self.matched_pairs, "t_ns": time.time_ns()}
         write_model(self.dir, rec, state)
         self.rec = rec
+
+    def _first_model(self, opts):
+        out = self.dir / "mapper"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir()
+        recs = pycolmap.incremental_mapping(self.db.path, self.photos_dir, out, options=opts)
+        shutil.rmtree(out, ignore_errors=True)
+        return max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
 
     def finish(self) -> None:
         """The flight is over: register what is left, and a last preview."""

@@ -329,8 +329,8 @@ def mapper_options(conf: dict, refine_focal: bool, num_threads: int | None = Non
 
 def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
                input_model: Path | None = None):
-    """(the best model COLMAP grows from the database, the resumed model's `refine_resumed` record or
-    {}); `input_model`: continue that model (the in-flight one) instead of starting from a pair."""
+    """(the best model COLMAP grows from the database, {}); with `input_model` (the in-flight one), that
+    model continued and refined instead (`resume_model`), with its refinement's record."""
     out = sfm_dir / "mapper"
     if out.exists():
         shutil.rmtree(out)
@@ -338,8 +338,9 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     opts = mapper_options(conf, not flight_focal_policy(flight, conf).fixed)
     n_images = len(flight.images)
     count = MappingCount(n_images, say)
+    if input_model is not None:
+        return resume_model(db, flight.images_dir, input_model, opts, count)
     recs = pycolmap.incremental_mapping(db, flight.images_dir, out, options=opts,
-                                        input_path=str(input_model) if input_model is not None else "",
                                         initial_image_pair_callback=count.new_model, next_image_callback=count.next_image)
     if not recs:
         raise ReconstructionError(
@@ -347,34 +348,85 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
             "(too few photos, too little overlap, or featureless ground)", code="too_few_images",
             details={"images": n_images})
     best = max(recs.values(), key=lambda r: r.num_reg_images())
-    if input_model is None:
-        return best, {}
-    before = pycolmap.Reconstruction(str(input_model)).num_reg_images()
-    return best, refine_resumed(best, db, flight.images_dir, opts, before)
+    return best, {}
 
 
-def refine_resumed(rec, db: Path, images_dir: Path, opts, registered_before: int) -> dict:
-    """The end of a batch mapping, for a continued model COLMAP added no photo to.
+def resume_model(db: Path, images_dir: Path, input_model: Path, opts, count: "MappingCount | None" = None):
+    """(the in-flight model grown by the photos it lacks, then finally refined; the refinement's record).
 
-    COLMAP's pipeline continuing a model only triangulates and globally adjusts around the photos it
-    registers; with every photo registered in flight it registers none, so the pairs matched after
-    the landing are never triangulated and no final global bundle adjustment runs. Here, as COLMAP's
-    point triangulator and final refinement do: each photo's correspondences in the final database
-    triangulated, then the iterative global refinement (track completion and merging, retriangulation,
-    global BA, filtering) with the mapping's own options, so the focal policy is the batch path's."""
-    added = rec.num_reg_images() - registered_before
-    if added > 0:
-        return {"final_ba": True, "by": "colmap", "added_photos": added}  # COLMAP ran its final refinement
-    t0 = time.perf_counter()
-    points = rec.num_points3D()
+    `incremental_mapping(input_path=…)` would do the same with two global bundle adjustments more: a
+    continued pipeline counts the model's photos from one, so the first photo it adds already passes
+    ``ba_global_frames_ratio`` (paper, 74 → 81 photos: 30.8 s against 6.2 s for `extend_model`, side by
+    side, same points). The final refinement is the batch path's (`refine_resumed`)."""
+    rec = pycolmap.Reconstruction(str(input_model))
+    before = rec.num_reg_images()
+    if count is not None:
+        count.resumed(before)
+    grown = extend_model(rec, db, opts, on_image=count.next_image if count is not None else None)
+    return rec, {**refine_resumed(rec, db, images_dir, opts, before), "extend_seconds": grown["seconds"]}
+
+
+def _database_cache(db: Path, opts):
     handle = pycolmap.Database.open(db)
     try:
         cache_opts = pycolmap.DatabaseCacheOptions()
         cache_opts.min_num_matches = int(opts.min_num_matches)
-        cache = pycolmap.DatabaseCache.create(handle, cache_opts)
+        return pycolmap.DatabaseCache.create(handle, cache_opts)
     finally:
         handle.close()
-    mapper = pycolmap.IncrementalMapper(cache)
+
+
+def extend_model(rec, db: Path, opts, on_image=None, global_ratio: float | None = None,
+                 last_global: int | None = None) -> dict:
+    """Register the database's photos that `rec` lacks into it, in place, as COLMAP's incremental mapper
+    grows a model: the best next photo (``find_next_images``) registered, its points triangulated,
+    then the local bundle adjustment around it; again until no photo registers. A global refinement
+    runs each time the model grows by `global_ratio` since `last_global` photos (None: never; the
+    caller refines at the end); the returned ``last_global`` carries the count to the next call.
+
+    Driven from here rather than by `incremental_mapping(input_path=…)`, whose continuation adjusts the
+    whole model twice per call (`resume_model`): on the growing in-flight model that was most of the
+    worker's CPU."""
+    t0 = time.perf_counter()
+    mapper = pycolmap.IncrementalMapper(_database_cache(db, opts))
+    mapper.begin_reconstruction(rec)
+    mo, tri = opts.get_mapper(), opts.get_triangulation()
+    local_ba, global_ba = opts.get_local_bundle_adjustment(), opts.get_global_bundle_adjustment()
+    added, refinements = 0, 0
+    last_global = max(int(last_global if last_global is not None else rec.num_reg_images()), 1)
+    try:
+        while True:
+            image_id = next((i for i in mapper.find_next_images(mo, False) if mapper.register_next_image(mo, i)), None)
+            if image_id is None:
+                break
+            added += 1
+            mapper.triangulate_image(tri, image_id)
+            mapper.iterative_local_refinement(opts.ba_local_max_refinements, opts.ba_local_max_refinement_change, mo,
+                                              local_ba, tri, image_id)
+            if global_ratio is not None and rec.num_reg_images() >= global_ratio * last_global:
+                mapper.iterative_global_refinement(opts.ba_global_max_refinements,
+                                                   opts.ba_global_max_refinement_change, mo, global_ba, tri)
+                mapper.filter_frames(mo)
+                last_global, refinements = rec.num_reg_images(), refinements + 1
+            if on_image is not None:
+                on_image()
+    finally:
+        mapper.end_reconstruction(False)
+    return {"added": added, "global_refinements": refinements, "last_global": last_global,
+            "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def refine_resumed(rec, db: Path, images_dir: Path, opts, registered_before: int) -> dict:
+    """The end of a batch mapping, for a model continued from the in-flight one (`resume_model`).
+
+    As COLMAP's final refinement: each photo's correspondences in the final database triangulated
+    (the pairs matched after the landing, too), then the iterative global refinement (track completion
+    and merging, retriangulation, global BA, filtering) with the mapping's own options, so the focal
+    policy is the batch path's."""
+    added = rec.num_reg_images() - registered_before
+    t0 = time.perf_counter()
+    points = rec.num_points3D()
+    mapper = pycolmap.IncrementalMapper(_database_cache(db, opts))
     mapper.begin_reconstruction(rec)
     tri, mo = opts.get_triangulation(), opts.get_mapper()
     for image_id in rec.reg_image_ids():
@@ -385,7 +437,7 @@ def refine_resumed(rec, db: Path, images_dir: Path, opts, registered_before: int
     mapper.end_reconstruction(False)
     if opts.extract_colors:
         rec.extract_colors_for_all_images(str(images_dir))
-    return {"final_ba": True, "by": "slopemap", "added_photos": 0, "points_before": points,
+    return {"final_ba": True, "by": "slopemap", "added_photos": added, "points_before": points,
             "points_after": rec.num_points3D(), "seconds": round(time.perf_counter() - t0, 2)}
 
 
@@ -405,6 +457,11 @@ class MappingCount:
     def new_model(self) -> None:
         self.models += 1
         self.in_model = 2
+        self._report()
+
+    def resumed(self, registered: int) -> None:
+        """Continuing a model that already holds `registered` photos (the in-flight one)."""
+        self.models, self.in_model = 1, registered
         self._report()
 
     def next_image(self) -> None:

@@ -301,3 +301,35 @@ def test_all_registered_in_flight_the_pipeline_triangulates_and_adjusts(processe
         assert abs(g["error_pct"]) < 1.5 and abs(g["error_pct"] - gb["error_pct"]) < 0.5, (g, gb)
     assert abs(ev["region_slope"]["error_deg"]) < 0.3
     assert abs(ev["region_slope"]["estimated_deg"] - ev_b["region_slope"]["estimated_deg"]) < 0.15
+
+
+def test_extend_model_registers_the_rest_photo_by_photo(processed, tmp_path):
+    """`extend_model` grows a model of the first 8 tiny photos to all 16 from the same database, with a
+    global refinement each time the model grows by the ratio, and leaves a model as good as the batch one."""
+    import pycolmap
+
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.reconstruct import extend_model, mapper_options
+
+    _, out, _, _ = processed
+    db = tmp_path / "database.db"
+    shutil.copy(out / "work" / "sfm" / "database.db", db)
+    handle = pycolmap.Database.open(db)
+    names = sorted(im.name for im in handle.read_all_images())
+    handle.close()
+    opts = mapper_options(get_conf("fast"), False, 2)
+    opts.extract_colors = False
+    opts.image_names = names[:8]
+    (tmp_path / "m").mkdir()
+    recs = pycolmap.incremental_mapping(db, out / "work" / "images", tmp_path / "m", options=opts)
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    start = rec.num_reg_images()
+    assert start <= 8
+    opts.image_names = []
+    grown = extend_model(rec, db, opts, global_ratio=1.5, last_global=start)
+    assert grown["added"] == 16 - start and rec.num_reg_images() == 16
+    assert grown["global_refinements"] >= 1 and grown["last_global"] > start
+    assert rec.compute_mean_reprojection_error() < 1.0
+    batch = pycolmap.Reconstruction(str(out / "work" / "sfm" / "model"))
+    assert rec.num_points3D() > 0.8 * batch.num_points3D()
+    assert extend_model(rec, db, opts)["added"] == 0  # nothing left: a no-op
