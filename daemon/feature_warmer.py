@@ -18,9 +18,11 @@ flight signals the worker's process group, so both end. The pipeline resumes its
 its settings and camera prior agree, so here too nothing can make the map wrong.
 
 One child per flight, started at its first photo (with the photos already on disk, for a daemon
-restarted mid-flight). When the flight's processing starts the child is
-stopped (the pipeline, with every core, describes whatever is left); a child that dies is reported once
-and not restarted for that flight.
+restarted mid-flight). When every photo is down (`ImagesComplete`) the in-flight worker is told so
+(`{"complete": true}`) and runs the final refinement while the record is written. When the flight's
+processing starts the child is stopped (the pipeline, with every core, describes whatever is left),
+after up to `final_wait_s` for a refinement under way; a child that dies is reported once and not
+restarted for that flight.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -38,7 +41,7 @@ from slopemap.core.child_messages import json_messages
 
 from .jobs import signal_group, spawn_low_priority
 from .lifecycle import (Event, EventBus, FeaturesPrepared, FeaturesUnavailable, FeaturesWorkerDied, FlightPreview,
-                        PhotoDownloaded)
+                        ImagesComplete, PhotoDownloaded)
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +89,9 @@ class _Worker:
         self.described = 0
         self.failed = 0
         self.seconds = 0.0
+        self.refining = False
+        """The in-flight worker started its final refinement (`{"refining": true}`)."""
+        self.refined = threading.Event()
         self.reader = threading.Thread(target=self._read, name=f"features-{flight_id}", daemon=True)
         self.reader.start()
 
@@ -95,6 +101,14 @@ class _Worker:
                 self.previews += 1
                 if self.bus is not None:
                     self.bus.publish(FlightPreview(flight=self.flight_id, preview=msg["preview"]))
+                continue
+            if msg.get("refining") is True:
+                self.refining = True
+                continue
+            if isinstance(msg.get("refined"), dict):
+                self.refined.set()
+                log.info("flight %s: the in-flight model is refined (%s photos, %s s)", self.flight_id,
+                         msg["refined"].get("registered"), msg["refined"].get("seconds"))
                 continue
             if not msg.get("photo"):
                 continue  # the in-flight worker's "done" and "profile" lines
@@ -113,7 +127,7 @@ class FeatureWarmer:
                  context_of: Callable[[str], dict] | None = None,
                  capture_of: Callable[[str, Path], dict | None] | None = None,
                  attitude: Callable[[], dict | None] | None = None,
-                 preview_every: int = 8, preview_min_period_s: float = 10.0):
+                 preview_every: int = 8, preview_min_period_s: float = 10.0, final_wait_s: float = 20.0):
         """`inflight`: run the in-flight SfM worker; then `context_of(flight)` gives the record's
         camera/machine metadata (`inflight_metadata`), `capture_of(flight, photo path)` each photo's
         capture message, `attitude()` the machine's latest still attitude (roll/pitch/yaw) or None."""
@@ -123,6 +137,7 @@ class FeatureWarmer:
         self.inflight = inflight
         self.context_of, self.capture_of, self.attitude = context_of, capture_of, attitude
         self.preview_every, self.preview_min_period_s = preview_every, preview_min_period_s
+        self.final_wait_s = final_wait_s
         self._lock = threading.Lock()
         self._workers: dict[str, _Worker] = {}
         self._closed: set[str] = set()  # flights handed over to the pipeline, or whose worker died
@@ -130,6 +145,23 @@ class FeatureWarmer:
     def on_event(self, event: Event) -> None:
         if isinstance(event, PhotoDownloaded) and event.path is not None:
             self.add(event.flight, event.path)
+        elif isinstance(event, ImagesComplete):
+            self.complete(event.flight)
+
+    def complete(self, flight_id: str) -> None:
+        """Every photo of the flight is down: the in-flight worker may run its final refinement while
+        the flight record is written (`pipeline.inflight.Worker.complete`)."""
+        if not self.inflight:
+            return
+        with self._lock:
+            w = self._workers.get(flight_id)
+            if w is None or w.proc.poll() is not None:
+                return
+            try:
+                w.proc.stdin.write(json.dumps({"complete": True}) + "\n")
+                w.proc.stdin.flush()
+            except (BrokenPipeError, OSError):
+                self._report_dead(w)
 
     def add(self, flight_id: str, photo: Path) -> None:
         """A photo of `flight_id` is complete on disk: have it described (never blocks for long)."""
@@ -193,13 +225,21 @@ class FeatureWarmer:
         self._closed.add(w.flight_id)
         self.bus.publish(FeaturesWorkerDied(flight=w.flight_id, returncode=w.proc.returncode, described=w.described))
 
-    def stop_flight(self, flight_id: str, timeout: float = 5.0) -> dict | None:
-        """Stop the flight's worker (its processing is about to start); what it did, or None."""
+    def stop_flight(self, flight_id: str, timeout: float = 5.0, wait_refinement: bool = True) -> dict | None:
+        """Stop the flight's worker (its processing is about to start); what it did, or None.
+
+        A worker in its final refinement is given up to `final_wait_s` to finish it: the pipeline would
+        start with the same refinement, from the beginning."""
         with self._lock:
             w = self._workers.pop(flight_id, None)
             self._closed.add(flight_id)
         if w is None:
             return None
+        if wait_refinement and w.refining and w.proc.poll() is None and not w.refined.is_set():
+            t0 = time.monotonic()
+            done = w.refined.wait(self.final_wait_s)
+            log.info("flight %s: %s the in-flight refinement for %.1f s", flight_id,
+                     "waited on" if done else "gave up on", time.monotonic() - t0)
         if w.proc.poll() is None:
             signal_group(w.proc, signal.SIGTERM)  # the in-flight worker and its features child
         try:
@@ -219,7 +259,7 @@ class FeatureWarmer:
 
     def stop(self) -> None:
         for fid in list(self._workers):
-            self.stop_flight(fid, timeout=2.0)
+            self.stop_flight(fid, timeout=2.0, wait_refinement=False)
 
     def status(self) -> dict:
         with self._lock:

@@ -280,6 +280,39 @@ class Worker:
         shutil.rmtree(out, ignore_errors=True)
         return max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
 
+    def complete(self) -> None:
+        """Every photo of the flight is down (the daemon's ``flight.images_complete``): match the pairs
+        still waiting, register what is left, then run the final refinement the pipeline would start
+        with (`reconstruct.refine_resumed`, the same options), and mark the state ``refined`` with the
+        pairs it covered: the daemon writes the flight record meanwhile, and the pipeline, finding the
+        database unchanged, skips the refinement. A photo arriving later makes a new, unrefined state."""
+        from .reconstruct import mapper_options, refine_resumed
+
+        if self.db is None or self.rec is None:
+            return
+        self.emit({"refining": True})
+        with self.clock("matching_idle"):
+            while self.idle():
+                pass
+        if self.since_map:
+            with self.clock("grow"):
+                self.grow()
+        fixed = self.focal_fixed()
+        opts = mapper_options(self.conf, not fixed, int(self.ic["num_threads"]))
+        opts.extract_colors = False  # the pipeline extracts them (it decodes the photos anyway)
+        with self.clock("refine"):
+            info = refine_resumed(self.rec, self.db.path, self.photos_dir, opts, self.rec.num_reg_images())
+        verified, _ = self.db.pairs()
+        names = sorted(self.rec.image(i).name for i in self.rec.reg_image_ids())
+        state = {"schema": STATE_SCHEMA, "key": state_key(self.conf, self.camera, fixed),
+                 "camera_prior": self.camera.to_json_dict(), "focal_fixed": fixed,
+                 "photos_in_db": [im.name for im in self.images], "registered": names,
+                 "pairs_matched": self.matched_pairs, "t_ns": time.time_ns(),
+                 "refined": True, "pairs_verified": len(verified)}
+        write_model(self.dir, self.rec, state)
+        self.emit({"refined": {"registered": len(names), "points": self.rec.num_points3D(),
+                               "seconds": info.get("seconds")}})
+
     def finish(self) -> None:
         """The flight is over: register what is left, and a last preview."""
         if self.db is not None and self.since_map and len(self.images) >= int(self.ic["min_photos_to_map"]):
@@ -369,6 +402,11 @@ def _serve(worker: Worker, lines, describer: Describer | None = None) -> None:
             worker.attitude = msg["attitude"]
         elif msg.get("photo"):
             worker.photo(Path(msg["photo"]), msg.get("capture") or {})
+        elif msg.get("complete") is True:
+            try:
+                worker.complete()
+            except Exception as e:  # noqa: BLE001 - the pipeline refines after the landing instead
+                print(f"inflight: final refinement: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
     if describer is not None:
         describer.close()
     worker.finish()

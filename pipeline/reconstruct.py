@@ -328,7 +328,7 @@ def mapper_options(conf: dict, refine_focal: bool, num_threads: int | None = Non
 
 
 def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
-               input_model: Path | None = None):
+               input_model: Path | None = None, refined: bool = False):
     """(the best model COLMAP grows from the database, {}); with `input_model` (the in-flight one), that
     model continued and refined instead (`resume_model`), with its refinement's record."""
     out = sfm_dir / "mapper"
@@ -339,7 +339,7 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     n_images = len(flight.images)
     count = MappingCount(n_images, say)
     if input_model is not None:
-        return resume_model(db, flight.images_dir, input_model, opts, count)
+        return resume_model(db, flight.images_dir, input_model, opts, count, refined)
     recs = pycolmap.incremental_mapping(db, flight.images_dir, out, options=opts,
                                         initial_image_pair_callback=count.new_model, next_image_callback=count.next_image)
     if not recs:
@@ -351,19 +351,36 @@ def map_images(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Pr
     return best, {}
 
 
-def resume_model(db: Path, images_dir: Path, input_model: Path, opts, count: "MappingCount | None" = None):
+def resume_model(db: Path, images_dir: Path, input_model: Path, opts, count: "MappingCount | None" = None,
+                 refined: bool = False):
     """(the in-flight model grown by the photos it lacks, then finally refined; the refinement's record).
 
     `incremental_mapping(input_path=…)` would do the same with two global bundle adjustments more: a
     continued pipeline counts the model's photos from one, so the first photo it adds already passes
     ``ba_global_frames_ratio`` (paper, 74 → 81 photos: 30.8 s against 6.2 s for `extend_model`, side by
-    side, same points). The final refinement is the batch path's (`refine_resumed`)."""
+    side, same points). The final refinement is the batch path's (`refine_resumed`),
+    unless `refined`: the worker ran it on this very database (`inflight_finished`) and no photo was added."""
     rec = pycolmap.Reconstruction(str(input_model))
     before = rec.num_reg_images()
     if count is not None:
         count.resumed(before)
     grown = extend_model(rec, db, opts, on_image=count.next_image if count is not None else None)
+    if refined and grown["added"] == 0:
+        t0 = time.perf_counter()
+        if opts.extract_colors:
+            rec.extract_colors_for_all_images(str(images_dir))
+        return rec, {"final_ba": True, "by": "inflight worker", "added_photos": 0, "points_after": rec.num_points3D(),
+                     "seconds": round(time.perf_counter() - t0, 2), "extend_seconds": grown["seconds"]}
     return rec, {**refine_resumed(rec, db, images_dir, opts, before), "extend_seconds": grown["seconds"]}
+
+
+def inflight_finished(resume: Resume, feats: dict, matching: dict) -> bool:
+    """The worker's final refinement covers this run's database exactly: its state says ``refined``, no
+    photo was added after the landing, and the pair list kept every pair it had verified, no more."""
+    st = resume.state
+    return bool(st.get("refined")) and feats.get("photos") == feats.get("from_inflight") \
+        and matching.get("matched_after_landing") == 0 and matching.get("dropped_not_in_list") == 0 \
+        and st.get("pairs_verified") == matching.get("matched_in_flight")
 
 
 def _database_cache(db: Path, opts):
@@ -476,9 +493,9 @@ class MappingCount:
 
 
 def build_model(db: Path, flight: FlightInput, sfm_dir: Path, conf: dict, say: Progress,
-                input_model: Path | None = None) -> ModelSummary:
+                input_model: Path | None = None, refined: bool = False) -> ModelSummary:
     """Map the photos, check that enough registered, and write the best model to ``sfm/model``."""
-    rec, final_ba = map_images(db, flight, sfm_dir, conf, say, input_model)
+    rec, final_ba = map_images(db, flight, sfm_dir, conf, say, input_model, refined)
     n = len(flight.images)
     min_reg = _min_registered(conf)
     reg = rec.num_reg_images()
@@ -590,8 +607,9 @@ def _sfm_stages(conf, flight, sfm_dir, stages, cache, resume) -> tuple[dict, dic
                           key={"features": stages.stamp("sfm.features"), "pairs": stages.stamp("sfm.pairs"),
                                "matching": conf["matching"]},
                           cache=_file_cache(sfm_dir / "matching.json", db))
+    refined = used and inflight_finished(resume, feats, matching)
     model = stages.run("sfm.mapping", lambda: build_model(db, flight, sfm_dir, conf, stages.say,
-                                                          resume.model if used else None),
+                                                          resume.model if used else None, refined),
                        key={"matching": stages.stamp("sfm.matching"), "mapper": conf["mapper"],
                             "camera": conf["camera"], "cam": flight.camera.to_json_dict(),
                             "focal": flight_focal_policy(flight, conf).to_json_dict()},

@@ -333,3 +333,48 @@ def test_extend_model_registers_the_rest_photo_by_photo(processed, tmp_path):
     batch = pycolmap.Reconstruction(str(out / "work" / "sfm" / "model"))
     assert rec.num_points3D() > 0.8 * batch.num_points3D()
     assert extend_model(rec, db, opts)["added"] == 0  # nothing left: a no-op
+
+
+def test_a_worker_told_every_photo_is_down_refines_and_the_pipeline_keeps_its_model(processed, tiny, tmp_path):
+    """`Worker.complete` (the daemon's `ImagesComplete`): the pairs still waiting matched, the final
+    refinement run on the worker's own database, the state marked ``refined``; the pipeline, finding
+    nothing to add or match, keeps that model (colours aside) and the map agrees with the batch one."""
+    import pycolmap
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.evaluate import evaluate
+    from slopemap.pipeline.inflight import Worker, context_from_record
+    from slopemap.pipeline.process import process_record
+
+    site, d = tiny
+    batch_report, batch_out, rec, _ = processed
+    out = tmp_path / "flight"
+    (out / "photos").mkdir(parents=True)
+    msgs: list[dict] = []
+    worker = Worker(out, get_conf("fast"), context_from_record(rec, inflight={"match_rank": 2, "match_after": 100}),
+                    emit=msgs.append)
+    for line in _photo_lines(rec, out / "photos"):
+        msg = json.loads(line)
+        worker.photo(Path(msg["photo"]), msg["capture"])
+    assert worker.pending, "no pair was waiting"
+    worker.complete()
+    assert worker.pending == [] and {"refining": True} in msgs and any("refined" in m for m in msgs)
+    state = json.loads((out / "inflight" / "model" / "state.json").read_text())
+    assert state["refined"] is True and len(state["registered"]) == 16
+    refined = pycolmap.Reconstruction(str(out / "inflight" / "model"))
+    report = process_record(rec, out, "fast")
+    assert report.ok, report.failure
+    inf = report.data["sfm"]["inflight"]
+    assert inf["used"] is True and inf["pairs_matched_after_landing"] == 0, inf
+    assert inf["refinement"]["by"] == "inflight worker", inf
+    final = pycolmap.Reconstruction(str(out / "work" / "sfm" / "model"))
+    assert final.num_points3D() == refined.num_points3D()
+    ev, ev_b = evaluate(out, d / "truth.json", write=False), evaluate(batch_out, d / "truth.json", write=False)
+    for g, gb in zip(ev["gauges"], ev_b["gauges"]):
+        assert abs(g["error_pct"]) < 1.5 and abs(g["error_pct"] - gb["error_pct"]) < 0.5, (g, gb)
+    assert abs(ev["region_slope"]["estimated_deg"] - ev_b["region_slope"]["estimated_deg"]) < 0.15
+    # A refinement that did not cover this database (another pair count): the pipeline refines itself.
+    state["pairs_verified"] -= 1
+    (out / "inflight" / "model" / "state.json").write_text(json.dumps(state))
+    shutil.rmtree(out / "work")
+    again = process_record(rec, out, "fast")
+    assert again.data["sfm"]["inflight"]["refinement"]["by"] == "slopemap"

@@ -2,7 +2,8 @@
 
 A real worker process is fed eight photos of the `tiny` flight through `FeatureWarmer.add`, as the
 retriever's `PhotoDownloaded` events would; its preview lines must come back as `FlightPreview`
-events on the bus, with the captures and attitude the warmer looked up sent along.
+events on the bus, with the captures and attitude the warmer looked up sent along. Told that every
+photo is down (`ImagesComplete`), the worker refines its model, and stopping the flight waits for it.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_path):
     from slopemap.core import flight_record as fr
     from slopemap.daemon.feature_warmer import FeatureWarmer, worker_command
-    from slopemap.daemon.lifecycle import EventBus, FlightPreview
+    from slopemap.daemon.lifecycle import EventBus, FlightPreview, ImagesComplete
     from slopemap.pipeline.inflight import context_from_record
 
     _, _, rec, _ = processed
@@ -50,8 +51,16 @@ def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_p
         wait_for(lambda: any(p["registered"] >= 6 for p in previews), 400,
                  "a preview with the first model from the in-flight worker")
         wait_for(lambda: warmer.status().get("F1", {}).get("described", 0) == 8, 120, "all eight photos described")
+        warmer.on_event(ImagesComplete(flight="F1", photos=8, failed=0))
+        w = warmer._workers["F1"]
+        wait_for(lambda: w.refining, 120, "the worker to start its final refinement")
     finally:
         summary = warmer.stop_flight("F1")
+    assert w.refined.is_set()  # stop_flight waited for it
+    import json
+
+    state = json.loads((tmp_path / "flights" / "F1" / "inflight" / "model" / "state.json").read_text())
+    assert state["refined"] is True and state["pairs_verified"] > 0 and len(state["registered"]) >= 6
     assert asked == ["F1"]
     assert summary["photos_sent"] == 8 and summary["described"] == 8 and summary["failed"] == 0
     last = max(previews, key=lambda p: p["registered"])

@@ -1,8 +1,8 @@
 """The 12-megapixel scenario: `paper`'s site and flight with a 4000 × 3000 camera of the same field of view.
 
-Geometry is checked against `paper` (milliseconds); two photos are rendered at full size (about 20 s
-each on one core, into the machine's render cache) to check that the markers are found, with corners
-where the truth puts them, and that SIFT at the pipeline's 1,280 px finds its full count on the ground.
+Geometry is checked against `paper` (milliseconds); windows of two photos are rendered at full
+resolution (the same rays as the full photo) to check that the markers are found, with corners where
+the truth puts them, and that SIFT at the pipeline's scale finds its share of features on the ground.
 """
 
 from __future__ import annotations
@@ -52,27 +52,45 @@ def _low_shot_over_the_machine(site: Site):
     return max(low, key=lambda s: sum(v["detectable"] for v in marker_views(site, s)))
 
 
+def _crop_renderer(site: Site, x0: int, y0: int, w: int, h: int):
+    """A renderer of the window [x0, x0 + w) × [y0, y0 + h) of the full 4000 × 3000 photo: the same
+    focal length and distortion with the principal point moved, so each pixel sees exactly the ray it
+    sees in the full photo (a full 12 MP render is ~30 s of one core; the window a tenth of it)."""
+    from slopemap.drivers.sim.site.camera import CameraIntrinsics
+    from slopemap.drivers.sim.site.render import Renderer, ensure_textures, load_textures
+
+    i = site.intrinsics
+    crop = CameraIntrinsics(w, h, i.fx, i.fy, i.cx - x0, i.cy - y0, i.k1, i.k2, i.p1, i.p2)
+    tdir, _ = ensure_textures(site.scene_model(), site.ground_inputs(), site.cache_dir)
+    return Renderer(site.scene_model(), crop, *load_textures(tdir))
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_12mp_photos_show_the_markers_and_enough_ground_texture(sites):
     _, site = sites
-    renderer = site.renderer()
     shot = _low_shot_over_the_machine(site)
-    gray = cv2.cvtColor(renderer.render(shot), cv2.COLOR_BGR2GRAY)
+    expected = {v["id"]: np.asarray(v["corners_px"]) for v in marker_views(site, shot) if v["detectable"]}
+    assert len({0, 1, 2, 3} & set(expected)) >= 3, expected.keys()
+    # The window around the markers, with room for their white plates.
+    allc = np.concatenate(list(expected.values()))
+    x0, y0 = (np.floor(allc.min(axis=0)) - 250).clip(0).astype(int)
+    x1, y1 = np.minimum(np.ceil(allc.max(axis=0)) + 250, [site.intrinsics.width, site.intrinsics.height]).astype(int)
+    gray = cv2.cvtColor(_crop_renderer(site, x0, y0, x1 - x0, y1 - y0).render(shot), cv2.COLOR_BGR2GRAY)
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     det.setDetectorParameters(params)
     corners, ids, _ = det.detectMarkers(gray)
-    found = {int(i): c.reshape(4, 2) for i, c in zip(np.ravel(ids if ids is not None else []), corners)}
-    expected = {v["id"]: np.asarray(v["corners_px"]) for v in marker_views(site, shot) if v["detectable"]}
-    assert len({0, 1, 2, 3} & set(expected)) >= 3, expected.keys()
+    found = {int(i): c.reshape(4, 2) + (x0, y0) for i, c in zip(np.ravel(ids if ids is not None else []), corners)}
     assert set(expected) <= set(found), (sorted(found), sorted(expected))
     worst = max(float(np.abs(found[i] - expected[i]).max()) for i in expected)
     assert worst < 1.5, worst  # pixels of 1.9 mm at 5 m: the corners are where the truth puts them
 
+    # Ground texture: the central quarter of a high photo, shrunk as the pipeline shrinks the whole photo
+    # (4000 → 1280 px), holds its quarter of the 2,048 features the pipeline asks for.
     high = next(s for s in site.shots if s.centre[2] - site.terrain.point(*s.centre[:2])[2] > 15.0)
-    g = cv2.cvtColor(renderer.render(high), cv2.COLOR_BGR2GRAY)
-    small = cv2.resize(g, (1280, 960), interpolation=cv2.INTER_AREA)
-    kps = cv2.SIFT_create(nfeatures=2048).detect(small, None)
-    assert len(kps) >= 1800, len(kps)  # the pipeline asks for 2,048 at 1,280 px
+    g = cv2.cvtColor(_crop_renderer(site, 1000, 750, 2000, 1500).render(high), cv2.COLOR_BGR2GRAY)
+    small = cv2.resize(g, (640, 480), interpolation=cv2.INTER_AREA)
+    kps = cv2.SIFT_create(nfeatures=512).detect(small, None)
+    assert len(kps) >= 450, len(kps)

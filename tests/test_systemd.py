@@ -120,7 +120,9 @@ def _stop_path_budget_s() -> dict[str, float]:
             kill_grace_s=inspect.signature(ChangeJobs).parameters["kill_grace_s"].default)),
         "uav": _timeouts_in(PhotoRetriever.stop) + _timeouts_in(MavlinkLink.stop),
         # One feature worker at most is running: the open flight's (the others stop when processing starts).
-        "warmer": _timeouts_in(FeatureWarmer.stop_flight, timeout=_timeouts_in(FeatureWarmer.stop)),
+        # The stop passes wait_refinement=False: no wait on an in-flight refinement (final_wait_s).
+        "warmer": _timeouts_in(FeatureWarmer.stop_flight, timeout=_timeouts_in(FeatureWarmer.stop),
+                               self=SimpleNamespace(final_wait_s=0.0)),
         "recorder": _timeouts_in(McapRecorder.stop),
         # The zenoh session's own close has no timeout of ours; a few seconds on a quiet network.
         "publisher": _timeouts_in(Publisher.close) + 5.0,
@@ -141,3 +143,10 @@ def test_unit_stop_timeout_covers_the_daemons_stop_path():
     [value] = [line.split("=", 1)[1] for line in UNIT.read_text().splitlines() if line.startswith("TimeoutStopSec=")]
     total = sum(budget.values())
     assert float(value) >= total, f"TimeoutStopSec={value} is shorter than the stop path ({total:.0f} s): {budget}"
+
+
+def test_the_daemons_stop_never_waits_on_an_inflight_refinement():
+    """The budget above counts no `final_wait_s`: it holds only while the stop path says so."""
+    from slopemap.daemon.feature_warmer import FeatureWarmer
+
+    assert "wait_refinement=False" in inspect.getsource(FeatureWarmer.stop)
