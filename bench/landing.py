@@ -1,7 +1,7 @@
 """Landing to published map through the real daemon, side by side in one run.
 
     python bench/landing.py [--scenario paper|paper-12mp|demo|tiny|FILE] [--runs N] [--skip-baseline]
-                            [--time-scale 1] [--keep DIR] [--json FILE]
+                            [--paths inflight,after] [--time-scale 1] [--keep DIR] [--json FILE]
 
 Each column flies the scenario against the real daemon as `slopemap demo` does (the daemon in this
 process, the simulated UAV and IMU and a zenoh monitor in their own processes, sharing the cores):
@@ -338,9 +338,10 @@ def _medians(runs: list[dict]) -> dict:
 def run_all(args, work: Path) -> dict:
     site = work / "site"
     build_site(args.scenario, site)
-    runs: dict[str, list[dict]] = {"in-flight": [], "after landing": []}
+    modes = [m for m in (True, False) if ("inflight" if m else "after") in args.paths]
+    runs: dict[str, list[dict]] = {("in-flight" if m else "after landing"): [] for m in modes}
     for k in range(args.runs):
-        for inflight in (True, False):
+        for inflight in modes:
             name = "in-flight" if inflight else "after landing"
             print(f"landing: run {k + 1}/{args.runs}, {name} (pipeline.inflight = {str(inflight).lower()})",
                   flush=True)
@@ -356,7 +357,7 @@ def run_all(args, work: Path) -> dict:
         base = bp.run_baseline(site / "photos", work / "baseline-work")
         base["cameras"] = bp.camera_centre_rmse(work / "baseline-work" / "baseline", site / "truth.json") \
             if base["registered"] else None
-    last = [runs["in-flight"][-1], runs["after landing"][-1]]
+    last = [cols[-1] for cols in runs.values()]
     print_table(last, base)
     if args.runs > 1:
         for name, cols in runs.items():
@@ -370,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--runs", type=int, default=1, help="flights per column (interleaved)")
     ap.add_argument("--skip-baseline", action="store_true", help="leave out pycolmap's defaults")
+    ap.add_argument("--paths", default="inflight,after", type=lambda v: set(v.split(",")),
+                    help="which columns to fly: inflight, after, or both (the default)")
     ap.add_argument("--time-scale", type=float, default=1.0, help="the UAV flies this many times real time")
     ap.add_argument("--seconds", type=float, default=1800.0, help="give up on a flight after this long")
     ap.add_argument("--keep", type=Path, default=None, help="work folder to keep (default: a temp folder)")
@@ -377,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error("--runs must be at least 1")
+    if not args.paths or not args.paths <= {"inflight", "after"}:
+        ap.error("--paths takes inflight, after or inflight,after")
 
     import pycolmap
 
