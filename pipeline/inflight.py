@@ -286,11 +286,17 @@ class Worker:
         with (`reconstruct.refine_resumed`, the same options), and mark the state ``refined`` with the
         pairs it covered: the daemon writes the flight record meanwhile, and the pipeline, finding the
         database unchanged, skips the refinement. A photo arriving later makes a new, unrefined state."""
-        from .reconstruct import mapper_options, refine_resumed
+        from .reconstruct import choose_pairs, mapper_options, refine_resumed
 
         if self.db is None or self.rec is None:
             return
         self.emit({"refining": True})
+        # The pipeline keeps exactly the final list's pairs (`match_resumed`): pairs matched early that
+        # later photos pushed out of it go now, the ones still missing are matched.
+        final = {tuple(sorted(p)) for p in choose_pairs(self._flight(), self.conf["pairs"])[0]}
+        verified, raw = self.db.pairs()
+        self.db.drop((verified | raw) - final)
+        self.pending = sorted(final - verified)
         with self.clock("matching_idle"):
             while self.idle():
                 pass

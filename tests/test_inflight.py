@@ -336,7 +336,7 @@ def test_extend_model_registers_the_rest_photo_by_photo(processed, tmp_path):
 
 
 def test_a_worker_told_every_photo_is_down_refines_and_the_pipeline_keeps_its_model(processed, tiny, tmp_path):
-    """`Worker.complete` (the daemon's `ImagesComplete`): the pairs still waiting matched, the final
+    """`Worker.complete` (the daemon's `ImagesComplete`): pairs outside the final list dropped, the final
     refinement run on the worker's own database, the state marked ``refined``; the pipeline, finding
     nothing to add or match, keeps that model (colours aside) and the map agrees with the batch one."""
     import pycolmap
@@ -350,12 +350,12 @@ def test_a_worker_told_every_photo_is_down_refines_and_the_pipeline_keeps_its_mo
     out = tmp_path / "flight"
     (out / "photos").mkdir(parents=True)
     msgs: list[dict] = []
-    worker = Worker(out, get_conf("fast"), context_from_record(rec, inflight={"match_rank": 2, "match_after": 100}),
-                    emit=msgs.append)
+    # Every pair matched as soon as both photos are in: some are later pushed out of the final list.
+    worker = Worker(out, get_conf("fast"), context_from_record(rec, inflight={"match_rank": 0}), emit=msgs.append)
     for line in _photo_lines(rec, out / "photos"):
         msg = json.loads(line)
         worker.photo(Path(msg["photo"]), msg["capture"])
-    assert worker.pending, "no pair was waiting"
+    verified, _ = worker.db.pairs()
     worker.complete()
     assert worker.pending == [] and {"refining": True} in msgs and any("refined" in m for m in msgs)
     state = json.loads((out / "inflight" / "model" / "state.json").read_text())
@@ -366,6 +366,8 @@ def test_a_worker_told_every_photo_is_down_refines_and_the_pipeline_keeps_its_mo
     inf = report.data["sfm"]["inflight"]
     assert inf["used"] is True and inf["pairs_matched_after_landing"] == 0, inf
     assert inf["refinement"]["by"] == "inflight worker", inf
+    listed = {tuple(line.split()) for line in (out / "work" / "sfm" / "pairs.txt").read_text().splitlines()}
+    assert state["pairs_verified"] <= len(listed) < len(verified)  # those outside the final list were dropped
     final = pycolmap.Reconstruction(str(out / "work" / "sfm" / "model"))
     assert final.num_points3D() == refined.num_points3D()
     ev, ev_b = evaluate(out, d / "truth.json", write=False), evaluate(batch_out, d / "truth.json", write=False)
