@@ -374,9 +374,19 @@ def test_a_worker_told_every_photo_is_down_refines_and_the_pipeline_keeps_its_mo
     for g, gb in zip(ev["gauges"], ev_b["gauges"]):
         assert abs(g["error_pct"]) < 1.5 and abs(g["error_pct"] - gb["error_pct"]) < 0.5, (g, gb)
     assert abs(ev["region_slope"]["estimated_deg"] - ev_b["region_slope"]["estimated_deg"]) < 0.15
-    # A refinement that did not cover this database (another pair count): the pipeline refines itself.
-    state["pairs_verified"] -= 1
-    (out / "inflight" / "model" / "state.json").write_text(json.dumps(state))
-    shutil.rmtree(out / "work")
-    again = process_record(rec, out, "fast")
-    assert again.data["sfm"]["inflight"]["refinement"]["by"] == "slopemap"
+
+
+def test_the_workers_refinement_is_kept_only_for_the_database_it_covered():
+    from types import SimpleNamespace
+
+    from slopemap.pipeline.reconstruct import inflight_finished
+
+    state = {"refined": True, "pairs_verified": 40}
+    feats = {"photos": 16, "from_inflight": 16}
+    matching = {"matched_in_flight": 40, "matched_after_landing": 0, "dropped_not_in_list": 0}
+    assert inflight_finished(SimpleNamespace(state=state), feats, matching)
+    assert not inflight_finished(SimpleNamespace(state={**state, "refined": False}), feats, matching)
+    assert not inflight_finished(SimpleNamespace(state={"pairs_verified": 40}), feats, matching)
+    assert not inflight_finished(SimpleNamespace(state=state), {**feats, "from_inflight": 15}, matching)  # a photo added
+    for k, v in (("matched_after_landing", 2), ("dropped_not_in_list", 1), ("matched_in_flight", 39)):
+        assert not inflight_finished(SimpleNamespace(state=state), feats, {**matching, k: v}), k
