@@ -124,8 +124,11 @@ def test_a_flight_resumed_in_the_air_after_a_restart_is_not_ground_only():
 
 
 # -- through the real daemon ---------------------------------------------------------------------
-def run_daemon(tmp_path: Path, until: str, fly, *, pipeline: bool = False, timeout: float = 120.0) -> Daemon:
-    """The daemon, `fly(port)` against it (in a thread), until a log line with `until`; stopped cleanly."""
+def run_daemon(tmp_path: Path, until: str, fly, *, pipeline: bool = False, timeout: float = 120.0,
+               stop: threading.Event | None = None) -> Daemon:
+    """The daemon, `fly(port)` against it (in a thread), until a log line with `until`; stopped cleanly.
+    `stop` (the flight's, `fly_sim`) is set before the flight's thread is joined: a simulated UAV flies
+    on until told to stop (joining it first waited out the join's 30 s on every test)."""
     port = free_udp_port()
     daemon = Daemon(uav_config(tmp_path, port, pipeline=pipeline))
     flying = None
@@ -138,8 +141,11 @@ def run_daemon(tmp_path: Path, until: str, fly, *, pipeline: bool = False, timeo
     finally:
         if daemon.proc.poll() is None:
             daemon.kill()
+        if stop is not None:
+            stop.set()
         if flying is not None:
             flying.join(30)
+            assert not flying.is_alive(), "the simulated flight did not stop"
     return daemon
 
 
@@ -170,7 +176,8 @@ def fly_quirky_camera(tmp_path: Path, quirks: CameraQuirks, n: int = 9, until: s
     mission = survey_mission(n, photo_size_range=(20_000, 40_000), seed=3)
     stop, holder = threading.Event(), []
     try:
-        daemon = run_daemon(tmp_path, until, fly_sim(mission, stop, holder, time_scale=2.0, camera_quirks=quirks))
+        daemon = run_daemon(tmp_path, until, fly_sim(mission, stop, holder, time_scale=2.0, camera_quirks=quirks),
+                            stop=stop)
     finally:
         stop.set()
     return mission, holder[0], daemon
@@ -208,7 +215,7 @@ def test_arming_5_s_on_the_ground_is_recorded_ground_only_and_never_processed(tm
     stop, holder = threading.Event(), []
     try:
         daemon = run_daemon(tmp_path, "event=flight.ground_only",
-                            fly_sim(ground_arming_mission(5.0), stop, holder), pipeline=True)
+                            fly_sim(ground_arming_mission(5.0), stop, holder), pipeline=True, stop=stop)
     finally:
         stop.set()
     [(fid, state, reason)], caps = flight_rows(tmp_path)
@@ -225,7 +232,7 @@ def test_a_flight_without_a_camera_is_recorded_no_photos_and_never_processed(tmp
     try:
         daemon = run_daemon(tmp_path, "event=flight.no_photos",
                             fly_sim(mission, stop, holder, time_scale=2.0, camera_quirks=CameraQuirks(camera=False)),
-                            pipeline=True)
+                            pipeline=True, stop=stop)
     finally:
         stop.set()
     [(fid, state, reason)], caps = flight_rows(tmp_path)
