@@ -29,6 +29,7 @@ and ``{"preview": {...}}`` (`inflight_preview`) every `preview_every` photos, at
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import logging
@@ -255,22 +256,31 @@ class Worker:
             self.last_global = rec.num_reg_images()
         else:
             rec = self.rec
-            try:
-                grown = extend_model(rec, self.db.path, opts, global_ratio=float(self.conf["mapper"]["ba_global_frames_ratio"]),
-                                     last_global=self.last_global)
-            except Exception:
-                self.rec = pycolmap.Reconstruction(str(self.dir / "model"))  # the last consistent one
-                raise
+            ratio = float(self.conf["mapper"]["ba_global_frames_ratio"])
+            with self._reloaded_on_error():
+                grown = extend_model(rec, self.db.path, opts, global_ratio=ratio, last_global=self.last_global)
             self.last_global = grown["last_global"]
             if not grown["added"]:
                 return
-        names = sorted(rec.image(i).name for i in rec.reg_image_ids())
-        state = {"schema": STATE_SCHEMA, "key": state_key(self.conf, self.camera, fixed),
-                 "camera_prior": self.camera.to_json_dict(), "focal_fixed": fixed,
-                 "photos_in_db": [im.name for im in self.images], "registered": names,
-                 "pairs_matched": self.matched_pairs, "t_ns": time.time_ns()}
-        write_model(self.dir, rec, state)
+        write_model(self.dir, rec, self._state(rec, fixed))
         self.rec = rec
+
+    def _state(self, rec, fixed: bool, **extra) -> dict:
+        """The ``state.json`` written with `rec` (`inflight_sfm`: its key decides whether it is resumed)."""
+        return {"schema": STATE_SCHEMA, "key": state_key(self.conf, self.camera, fixed),
+                "camera_prior": self.camera.to_json_dict(), "focal_fixed": fixed,
+                "photos_in_db": [im.name for im in self.images],
+                "registered": sorted(rec.image(i).name for i in rec.reg_image_ids()),
+                "pairs_matched": self.matched_pairs, "t_ns": time.time_ns(), **extra}
+
+    @contextlib.contextmanager
+    def _reloaded_on_error(self):
+        """The model edited in place: on an error, back to the last one written (consistent)."""
+        try:
+            yield
+        except Exception:
+            self.rec = pycolmap.Reconstruction(str(self.dir / "model"))
+            raise
 
     def _first_model(self, opts):
         out = self.dir / "mapper"
@@ -306,17 +316,11 @@ class Worker:
         fixed = self.focal_fixed()
         opts = mapper_options(self.conf, not fixed, int(self.ic["num_threads"]))
         opts.extract_colors = False  # the pipeline extracts them (it decodes the photos anyway)
-        with self.clock("refine"):
+        with self.clock("refine"), self._reloaded_on_error():
             info = refine_resumed(self.rec, self.db.path, self.photos_dir, opts, self.rec.num_reg_images())
         verified, _ = self.db.pairs()
-        names = sorted(self.rec.image(i).name for i in self.rec.reg_image_ids())
-        state = {"schema": STATE_SCHEMA, "key": state_key(self.conf, self.camera, fixed),
-                 "camera_prior": self.camera.to_json_dict(), "focal_fixed": fixed,
-                 "photos_in_db": [im.name for im in self.images], "registered": names,
-                 "pairs_matched": self.matched_pairs, "t_ns": time.time_ns(),
-                 "refined": True, "pairs_verified": len(verified)}
-        write_model(self.dir, self.rec, state)
-        self.emit({"refined": {"registered": len(names), "points": self.rec.num_points3D(),
+        write_model(self.dir, self.rec, self._state(self.rec, fixed, refined=True, pairs_verified=len(verified)))
+        self.emit({"refined": {"registered": self.rec.num_reg_images(), "points": self.rec.num_points3D(),
                                "seconds": info.get("seconds")}})
 
     def finish(self) -> None:

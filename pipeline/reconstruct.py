@@ -434,7 +434,8 @@ def extend_model(rec, db: Path, opts, on_image=None, global_ratio: float | None 
 
 
 def refine_resumed(rec, db: Path, images_dir: Path, opts, registered_before: int) -> dict:
-    """The end of a batch mapping, for a model continued from the in-flight one (`resume_model`).
+    """The end of a batch mapping, for a model continued from the in-flight one (`resume_model`), and
+    the in-flight worker's last step once every photo is down (`inflight.Worker.complete`).
 
     As COLMAP's final refinement: each photo's correspondences in the final database triangulated
     (the pairs matched after the landing, too), then the iterative global refinement (track completion
