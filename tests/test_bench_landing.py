@@ -72,5 +72,6 @@ def test_a_child_that_has_exited_but_not_been_waited_for_keeps_its_role_and_peak
     wait_for(lambda: Path(f"/proc/{child.pid}/cmdline").read_bytes() == b"", 60.0, "the child to become a zombie")
     sampler.sample()
     assert sampler.peak_mib_by_role().get("worker", 0.0) >= 40
-    assert "other" not in sampler.cpu_by_role()
+    cmd, _, hwm = sampler.procs[child.pid]  # this process may have other children (a test's resource tracker)
+    assert landing.role_of(cmd) == "worker" and hwm >= 40 * 1024
     assert child.wait(30) == 0
