@@ -72,6 +72,10 @@ _BASE: dict[str, Any] = {
         # While photos wait (the worker fell behind), grow only every this many: the worker catches up on
         # matching first.
         "map_every_busy": 18,
+        # In flight, a global refinement each time the model grows by this factor (the batch mapper's
+        # `mapper.ba_global_frames_ratio` is 2.0): local BA keeps the growing model in shape, and the
+        # final refinement over every photo runs anyway once they are all down (`Worker.complete`).
+        "ba_global_frames_ratio": 4.0,
         # Which footprint pairs to match during the flight. Early in a flight a photo's partners include
         # weak ones that later photos push out of the final list (paper: 886 matched in flight, 622 in
         # the list): match at once only the pairs among the first `match_rank` partners of either photo,

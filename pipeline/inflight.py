@@ -240,7 +240,7 @@ class Worker:
 
         The first model comes from COLMAP's pipeline (`incremental_mapping`); later photos are added to
         the model held in memory by `extend_model` (local BA per photo, a global refinement each time
-        the model doubles, as the batch mapper's ``ba_global_frames_ratio``), with no reload of the model."""
+        the model grows by ``inflight.ba_global_frames_ratio``), with no reload of the model."""
         from .reconstruct import extend_model, mapper_options
 
         self.since_map = 0
@@ -256,7 +256,7 @@ class Worker:
             self.last_global = rec.num_reg_images()
         else:
             rec = self.rec
-            ratio = float(self.conf["mapper"]["ba_global_frames_ratio"])
+            ratio = float(self.ic["ba_global_frames_ratio"])
             with self._reloaded_on_error():
                 grown = extend_model(rec, self.db.path, opts, global_ratio=ratio, last_global=self.last_global)
             self.last_global = grown["last_global"]
