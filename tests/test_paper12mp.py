@@ -57,12 +57,9 @@ def _crop_renderer(site: Site, x0: int, y0: int, w: int, h: int):
     focal length and distortion with the principal point moved, so each pixel sees exactly the ray it
     sees in the full photo (a full 12 MP render is ~30 s of one core; the window a tenth of it)."""
     from slopemap.drivers.sim.site.camera import CameraIntrinsics
-    from slopemap.drivers.sim.site.render import Renderer, ensure_textures, load_textures
 
     i = site.intrinsics
-    crop = CameraIntrinsics(w, h, i.fx, i.fy, i.cx - x0, i.cy - y0, i.k1, i.k2, i.p1, i.p2)
-    tdir, _ = ensure_textures(site.scene_model(), site.ground_inputs(), site.cache_dir)
-    return Renderer(site.scene_model(), crop, *load_textures(tdir))
+    return site.renderer(CameraIntrinsics(w, h, i.fx, i.fy, i.cx - x0, i.cy - y0, i.k1, i.k2, i.p1, i.p2))
 
 
 @pytest.mark.slow

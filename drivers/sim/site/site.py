@@ -203,12 +203,13 @@ class Site:
         lat, lon, alt = s.gps_geodetic
         return with_gps_exif(self.photo_path(s).read_bytes(), lat, lon, alt, s.gps_rel_alt_m)
 
-    def renderer(self) -> Renderer:
-        """An in-process renderer (textures made or loaded from the cache), for tests and previews."""
+    def renderer(self, intrinsics: CameraIntrinsics | None = None) -> Renderer:
+        """An in-process renderer (textures made or loaded from the cache), for tests and previews;
+        `intrinsics` other than the site's camera's (a window of its photo, say) render through those."""
         tdir, _ = ensure_textures(self.scene_model(), self.ground_inputs(), self.cache_dir)
         loaded = load_textures(tdir)
         assert loaded is not None
-        return Renderer(self.scene_model(), self.intrinsics, *loaded)
+        return Renderer(self.scene_model(), intrinsics or self.intrinsics, *loaded)
 
     # -- the IMU ----------------------------------------------------------------------------------
     def imu_settings(self, *, protocol: str | None = None, seed: int | None = None) -> SimImuSettings:
