@@ -91,11 +91,20 @@ class _Worker:
         self.seconds = 0.0
         self.refining = False
         """The in-flight worker started its final refinement (`{"refining": true}`)."""
-        self.refined = threading.Event()
+        self.refined = False
+        """It ended that refinement (`{"refined": ...}`)."""
+        self.settled = threading.Event()
+        """Set when the refinement ended, or when the worker's stdout closed (it exited): nothing more to wait for."""
         self.reader = threading.Thread(target=self._read, name=f"features-{flight_id}", daemon=True)
         self.reader.start()
 
     def _read(self) -> None:
+        try:
+            self._read_messages()
+        finally:
+            self.settled.set()
+
+    def _read_messages(self) -> None:
         for msg in json_messages(self.proc.stdout):
             if isinstance(msg.get("preview"), dict):
                 self.previews += 1
@@ -106,7 +115,8 @@ class _Worker:
                 self.refining = True
                 continue
             if isinstance(msg.get("refined"), dict):
-                self.refined.set()
+                self.refined = True
+                self.settled.set()
                 log.info("flight %s: the in-flight model is refined (%s photos, %s s)", self.flight_id,
                          msg["refined"].get("registered"), msg["refined"].get("seconds"))
                 continue
@@ -235,11 +245,11 @@ class FeatureWarmer:
             self._closed.add(flight_id)
         if w is None:
             return None
-        if wait_refinement and w.refining and w.proc.poll() is None and not w.refined.is_set():
+        if wait_refinement and w.refining and not w.settled.is_set():
             t0 = time.monotonic()
-            done = w.refined.wait(self.final_wait_s)
+            w.settled.wait(self.final_wait_s)
             log.info("flight %s: %s the in-flight refinement for %.1f s", flight_id,
-                     "waited on" if done else "gave up on", time.monotonic() - t0)
+                     "waited on" if w.refined else "gave up on", time.monotonic() - t0)
         if w.proc.poll() is None:
             signal_group(w.proc, signal.SIGTERM)  # the in-flight worker and its features child
         try:

@@ -56,7 +56,7 @@ def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_p
         wait_for(lambda: w.refining, 120, "the worker to start its final refinement")
     finally:
         summary = warmer.stop_flight("F1")
-    assert w.refined.is_set()  # stop_flight waited for it
+    assert w.refined  # stop_flight waited for it
     import json
 
     state = json.loads((tmp_path / "flights" / "F1" / "inflight" / "model" / "state.json").read_text())
@@ -67,3 +67,32 @@ def test_warmer_runs_the_inflight_worker_and_publishes_previews(processed, tmp_p
     assert last["schema"] == "slopemap.preview/1" and last["flight"] == "F1" and last["photos_received"] >= 6
     assert (tmp_path / "flights" / "F1" / "inflight" / "model" / "state.json").exists()
     assert len(list((tmp_path / "flights" / "F1" / "features").glob("*/*.npz"))) == 8
+
+
+def test_a_worker_that_dies_in_its_refinement_is_not_waited_for(tmp_path):
+    """The worker said it was refining, then exited without a "refined" line (killed, crashed): stopping
+    its flight must not wait out `final_wait_s` for a line that will never come."""
+    import subprocess
+    import sys
+
+    from slopemap.daemon.feature_warmer import FeatureWarmer, _Worker
+    from slopemap.daemon.lifecycle import EventBus
+
+    warmer = FeatureWarmer(tmp_path / "flights", "fast", bus=EventBus([]), inflight=True, final_wait_s=300.0)
+    # The worker exits once the test tells it to (a line on stdin), after stop_flight has begun to wait.
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; print('{\"refining\": true}', flush=True); "
+                             "sys.stdin.readline()"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    w = _Worker("F9", proc, None)
+    warmer._workers["F9"] = w
+    wait_for(lambda: w.refining, 30, "the refining line")
+
+    waiting = threading.Event()
+    settled_wait = w.settled.wait
+    w.settled.wait = lambda timeout=None: (waiting.set(), settled_wait(timeout))[1]
+    done = threading.Event()
+    threading.Thread(target=lambda: (warmer.stop_flight("F9"), done.set()), daemon=True).start()
+    wait_for(waiting, 30, "stop_flight to wait on the refinement")
+    proc.stdin.write("exit\n")
+    proc.stdin.flush()
+    wait_for(done, 30, "stop_flight to return once the worker is gone")
+    assert not w.refined
