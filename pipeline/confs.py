@@ -17,12 +17,17 @@ _BASE: dict[str, Any] = {
     "features": {
         # Long side of the image features are extracted on. Survey photos are far larger than SfM
         # needs, and the markers are detected on the full-size photos anyway. On the paper flight
-        # (1600 × 1200) 1280 describes 27 % faster than 1600 with the same gauge and slope errors.
-        "max_image_size": 1280,
-        # SIFT keeps up to this many keypoints (each may carry two orientations, so about twice as
-        # many descriptors). On the paper flight 2048 matches in 24 s and maps in 33 s where 4096
-        # took 53 s and 70 s, with the same scale and slope errors (bench/README.md).
-        "max_num_features": 2048,
+        # (1600 × 1200) 1280 described 27 % faster than 1600 with the same gauge and slope errors, and
+        # 1024 (with 1200 features, below) 0.34 CPU s a photo instead of 0.60 at 1280 (bench/README.md).
+        "max_image_size": 1024,
+        # SIFT keeps up to this many keypoints (each may carry two orientations: paper photos give
+        # ~1.8 descriptors per keypoint). Matching costs grow with the square of it and bundle
+        # adjustment with the points it makes. On the paper flight, processed twice side by side,
+        # 1200 at 1024 px against 2048 at 1280 px: features 20.0 s / 27.8 s, matching 10.1 / 18.6 s,
+        # mapping 19.4 / 32.4 s, with the same gauge (≤ 0.048 % / ≤ 0.041 %) and slope (+0.062° /
+        # +0.054°) errors; on paper-12mp the same errors too (≤ 0.047 %, +0.132° / ≤ 0.040 %, +0.140°).
+        # The in-flight worker then keeps up with the photos on fewer cores.
+        "max_num_features": 1200,
         # SIFT on the 2× upsampled image (-1) finds several times more features on small photos but
         # costs ~5× the time; "auto": -1 below 1000 px on the long side, else 0.
         "first_octave": "auto",
