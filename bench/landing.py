@@ -2,6 +2,7 @@
 
     python bench/landing.py [--scenario paper|paper-12mp|demo|tiny|FILE] [--runs N] [--skip-baseline]
                             [--paths inflight,after] [--time-scale 1] [--keep DIR] [--json FILE]
+                            [--cpu-quota CORES] [--busy N]
 
 Each column flies the scenario against the real daemon as `slopemap demo` does (the daemon in this
 process, the simulated UAV and IMU and a zenoh monitor in their own processes, sharing the cores):
@@ -18,6 +19,12 @@ dropped), peak memory (VmHWM of the daemon process and of each child), and the m
 against the site's truth (`slopemap.pipeline.evaluate`). Then the ratios against the defaults.
 
 `--runs N` flies (a) and (b) N times each, interleaved, and prints every run and the medians.
+
+A slower day, on purpose (both for (a) and (b), so they stay side by side):
+  `--cpu-quota 1.4` holds this process and everything it starts to 1.4 cores' worth of CPU time (a
+      cgroup CPU quota: needs root and a cgroup v1 `cpu` or v2 `cpu.max` controller);
+  `--busy N` runs N busy loops at nice 0 beside each flight (another job on the machine: the daemon's
+      nice-10 children get what they leave).
 """
 
 from __future__ import annotations
@@ -39,8 +46,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+BUSY_TAG = "slopemap-bench-busy"
 ROLES = (("pipeline.features", "worker"), ("pipeline.inflight", "worker"), ("pipeline_child", "pipeline"),
-         (" sim ", "sim"), (" monitor ", "monitor"), ("sim.site._worker", "render"))
+         (" sim ", "sim"), (" monitor ", "monitor"), ("sim.site._worker", "render"), (BUSY_TAG, "busy"))
 """A child's role from its command line: the feature / in-flight worker, the after-landing pipeline, …"""
 
 
@@ -196,6 +204,81 @@ def _file_log(path: Path) -> logging.Handler:
     return handler
 
 
+def own_cgroup(proc_cgroup: str, controller: str | None) -> str:
+    """This process's cgroup path from /proc/self/cgroup's text: for v1 the line naming `controller`
+    (``4:cpu,cpuacct:/user.slice``), for v2 (None) the unified ``0::/…`` line."""
+    for line in proc_cgroup.splitlines():
+        hid, ctrls, path = line.split(":", 2)
+        if (controller is None and hid == "0" and ctrls == "") or (controller in ctrls.split(",")):
+            return path
+    return "/"
+
+
+@dataclass(frozen=True)
+class QuotaPlan:
+    folder: Path
+    """The new cgroup."""
+    files: dict[str, str]
+    """Its control files and their text."""
+    home: Path
+    """The cgroup this process is in now (it goes back there at the end)."""
+
+
+def cpu_quota_plan(cgroup_root: Path, cores: float, proc_cgroup: str) -> QuotaPlan | None:
+    """How to hold a process to `cores` of CPU time: cgroup v1's `cpu` controller (cfs quota over a 100 ms
+    period), a child of this process's own cgroup; or v2's `cpu.max`, under the root (v2 keeps processes
+    out of inner cgroups). None where neither controller is mounted."""
+    period = 100_000
+    quota = max(1000, round(cores * period))
+    name = f"slopemap-bench-{os.getpid()}"
+    if (cgroup_root / "cpu" / "cpu.cfs_quota_us").exists():
+        home = cgroup_root / "cpu" / own_cgroup(proc_cgroup, "cpu").lstrip("/")
+        return QuotaPlan(home / name, {"cpu.cfs_period_us": str(period), "cpu.cfs_quota_us": str(quota)}, home)
+    controllers = cgroup_root / "cgroup.controllers"
+    if controllers.exists() and "cpu" in controllers.read_text().split():
+        home = cgroup_root / own_cgroup(proc_cgroup, None).lstrip("/")
+        return QuotaPlan(cgroup_root / name, {"cpu.max": f"{quota} {period}"}, home)
+    return None
+
+
+class CpuQuota:
+    """This process (and what it starts from now on) in a cgroup with a CPU quota, until `close()`."""
+
+    def __init__(self, cores: float, cgroup_root: Path = Path("/sys/fs/cgroup")):
+        plan = cpu_quota_plan(cgroup_root, cores, Path("/proc/self/cgroup").read_text())
+        if plan is None:
+            raise SystemExit(f"--cpu-quota: no cgroup CPU controller under {cgroup_root} (v1 cpu/ or v2 cpu.max)")
+        self.folder, self.home = plan.folder, plan.home
+        try:
+            self.folder.mkdir()
+            for name, text in plan.files.items():
+                (self.folder / name).write_text(text)
+            (self.folder / "cgroup.procs").write_text(str(os.getpid()))
+        except OSError as e:
+            if self.folder.exists():
+                self.folder.rmdir()
+            raise SystemExit(f"--cpu-quota: cannot set up {self.folder} ({e.strerror}): it needs root") from None
+
+    def close(self) -> None:
+        try:
+            (self.home / "cgroup.procs").write_text(str(os.getpid()))
+            self.folder.rmdir()
+        except OSError as e:  # a child still inside keeps the folder: say so, do not fail the bench
+            print(f"landing: could not remove {self.folder}: {e.strerror}", file=sys.stderr)
+
+
+def start_busy(n: int) -> list[subprocess.Popen]:
+    """`n` busy loops at nice 0 (another job on the machine); their CPU is counted as role "busy"."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass", BUSY_TAG]) for _ in range(n)]
+
+
+def stop_busy(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        p.kill()
+    for p in procs:
+        p.wait()
+
+
 def fly(scenario: str, site: Path, data_dir: Path, *, inflight: bool, time_scale: float,
         seconds: float) -> dict:
     """Fly the scenario once against the daemon (in this process); the column's figures."""
@@ -345,8 +428,12 @@ def run_all(args, work: Path) -> dict:
             name = "in-flight" if inflight else "after landing"
             print(f"landing: run {k + 1}/{args.runs}, {name} (pipeline.inflight = {str(inflight).lower()})",
                   flush=True)
-            col = fly(args.scenario, site, work / f"{'a' if inflight else 'b'}{k}", inflight=inflight,
-                      time_scale=args.time_scale, seconds=args.seconds)
+            busy = start_busy(args.busy)
+            try:
+                col = fly(args.scenario, site, work / f"{'a' if inflight else 'b'}{k}", inflight=inflight,
+                          time_scale=args.time_scale, seconds=args.seconds)
+            finally:
+                stop_busy(busy)
             print(f"landing:   map {_num(col.get('after_disarm_s'))} s after disarm, status {col.get('status')}",
                   flush=True)
             runs[name].append(col)
@@ -363,7 +450,8 @@ def run_all(args, work: Path) -> dict:
         for name, cols in runs.items():
             m = _medians(cols)
             print(f"{name}: landing → map over {args.runs} runs: {m['runs']} s, median {_num(m['after_disarm_s'])} s")
-    return {"scenario": args.scenario, "runs": runs, "baseline": base, "load_average": os.getloadavg()}
+    return {"scenario": args.scenario, "runs": runs, "baseline": base, "load_average": os.getloadavg(),
+            "cpu_quota_cores": args.cpu_quota, "busy_loops": args.busy}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -377,11 +465,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=1800.0, help="give up on a flight after this long")
     ap.add_argument("--keep", type=Path, default=None, help="work folder to keep (default: a temp folder)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--cpu-quota", type=float, default=None, metavar="CORES",
+                    help="hold the bench and all it starts to this many cores of CPU time (cgroup; root)")
+    ap.add_argument("--busy", type=int, default=0, metavar="N", help="N busy loops at nice 0 beside each flight")
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error("--runs must be at least 1")
     if not args.paths or not args.paths <= {"inflight", "after"}:
         ap.error("--paths takes inflight, after or inflight,after")
+    if args.cpu_quota is not None and not 0.01 <= args.cpu_quota <= (os.cpu_count() or 1):
+        ap.error(f"--cpu-quota takes a number of cores between 0.01 and {os.cpu_count()}")
+    if args.busy < 0:
+        ap.error("--busy takes a number of loops, 0 or more")
 
     import pycolmap
 
@@ -390,12 +485,17 @@ def main(argv: list[str] | None = None) -> int:
     work = (args.keep or Path(tempfile.mkdtemp(prefix="bench-landing-"))).resolve()
     work.mkdir(parents=True, exist_ok=True)
     print(f"landing: load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at the start", flush=True)
+    quota = CpuQuota(args.cpu_quota) if args.cpu_quota is not None else None
+    if quota is not None:
+        print(f"landing: held to {args.cpu_quota:g} cores of CPU time ({quota.folder})", flush=True)
     try:
         figures = run_all(args, work)
         print(f"landing: load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at the end")
         if args.json:
             args.json.write_text(json.dumps(figures, default=str, indent=1))
     finally:
+        if quota is not None:
+            quota.close()
         if args.keep is None:
             shutil.rmtree(work, ignore_errors=True)
     return 0

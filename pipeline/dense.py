@@ -209,17 +209,19 @@ def choose_pairs(views: list[View], shared: dict[tuple[int, int], int], quads: l
     allq = np.concatenate([quads[k] for c in cands for k in c])
     x_min, y_max = allq[:, 0].min() - cell_m, allq[:, 1].max() + cell_m
     shape = (int((y_max - allq[:, 1].min()) / cell_m) + 2, int((allq[:, 0].max() - x_min) / cell_m) + 2)
-    masks = [footprint_mask([quads[a], quads[b]], x_min, y_max, cell_m, shape)[0].ravel() for a, b in cands]
+    masks = np.stack([footprint_mask([quads[a], quads[b]], x_min, y_max, cell_m, shape)[0].ravel() for a, b in cands])
     covered = np.zeros(shape[0] * shape[1], dtype=np.int32)
-    total = max(1, int(np.logical_or.reduce(masks).sum()))
+    total = max(1, int(masks.any(axis=0).sum()))
+    taken = np.zeros(len(cands), bool)
     chosen: list[tuple[int, int]] = []
     want = int(dc["cover_times"])
     while len(chosen) < dc["max_pairs"]:
-        gains = [int((m & (covered < want)).sum()) if c not in chosen else -1 for c, m in zip(cands, masks)]
+        gains = np.where(taken, -1, np.count_nonzero(masks & (covered < want), axis=1))
         k = int(np.argmax(gains))
         if gains[k] < dc["min_gain_fraction"] * total:
             break
         chosen.append(cands[k])
+        taken[k] = True
         covered += masks[k]
     return chosen
 
@@ -421,20 +423,35 @@ def rays_world(px_rect: np.ndarray, K: np.ndarray, R_rect: np.ndarray, R_cam: np
     return cam @ R_cam, norm  # R_cam.T @ ray: camera → {W}
 
 
-def measure_pair(rec, a: View, b: View, ia: int, ib: int, photos: dict, dc: dict) -> tuple[PairPoints, dict]:
+@dataclass(frozen=True)
+class Seen:
+    """What measuring a pair needs of one registered photo: its camera and its SfM observations, read from
+    the model on the caller's thread, so the pairs can be measured on other threads."""
+
+    model: str
+    params: tuple[float, ...]
+    observations: dict[int, tuple[float, float]]
+    """point3D id → (x, y) in COLMAP's full-size pixels."""
+
+    @classmethod
+    def of(cls, rec, image_id: int) -> "Seen":
+        im = rec.image(image_id)
+        cam = rec.cameras[im.camera_id]
+        return cls(cam.model.name, tuple(float(v) for v in cam.params), _observations(im))
+
+
+def measure_pair(a: View, b: View, sa: Seen, sb: Seen, photos: dict, dc: dict) -> tuple[PairPoints, dict]:
     """The ground points one pair measures: rectified, matched along rows, triangulated, filtered."""
-    im1, im2 = rec.image(ia), rec.image(ib)
     p1, p2 = photos[a.name], photos[b.name]
     info = {"a": a.name, "b": b.name, "kept": 0}
     empty = PairPoints(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
-    c1, c2 = rec.cameras[im1.camera_id], rec.cameras[im2.camera_id]
-    in1, in2 = opencv_intrinsics(c1.model.name, c1.params, p1.scale), opencv_intrinsics(c2.model.name, c2.params, p2.scale)
+    in1, in2 = opencv_intrinsics(sa.model, sa.params, p1.scale), opencv_intrinsics(sb.model, sb.params, p2.scale)
     if in1 is None or in2 is None or p1.gray.shape != p2.gray.shape:
         return empty, dict(info, skipped="camera model or photo size")
     R = b.R @ a.R.T
     size = (p1.gray.shape[1], p1.gray.shape[0])
     r, maps = rectify(*in1, *in2, size, R, b.t - R @ a.t)
-    drange = _pair_disparities(im1, im2, p1, p2, in1, in2, r, dc)
+    drange = _pair_disparities(sa.observations, sb.observations, p1, p2, in1, in2, r, dc)
     if drange is None:
         return empty, dict(info, skipped="disparity range")
     x1, x2 = match_rows(p1.gray, p2.gray, r, maps, drange, dc)
@@ -462,11 +479,8 @@ def rectified_points_inverse(x_rect: np.ndarray, maps, size: tuple[int, int]) ->
     return np.column_stack([ox, oy])
 
 
-def _pair_disparities(im1, im2, p1: "_Photo", p2: "_Photo", in1, in2, r: Rectified, dc: dict):
+def _pair_disparities(o1: dict, o2: dict, p1: "_Photo", p2: "_Photo", in1, in2, r: Rectified, dc: dict):
     """The SGBM search range from the pair's shared SfM points, in the matcher's orientation."""
-    import cv2
-
-    o1, o2 = _observations(im1), _observations(im2)
     common = sorted(set(o1) & set(o2))
     if len(common) < 8:
         return None
@@ -484,32 +498,43 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
                   dc: dict, say=None) -> tuple[list[PairPoints], list[dict]]:
     """Every chosen pair measured; each photo decoded once (reduced), a photo that cannot be read skipped.
 
-    `say(done, total)` after each pair (measured or not): the stage's progress."""
+    `say(done, total)` after each pair (measured or not), in the pairs' order: the stage's progress."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import cv2
 
     ids = {k: iid for iid, k in index.items()}
-    photos, bad = load_photos(rec, views, ids, sorted({k for pair in pairs for k in pair}), images_dir,
-                              dc["max_image_size"])
-    out, info = [], []
-    for done, (a, b) in enumerate(pairs):
-        if say is not None and done:
-            say(done, len(pairs))
+    need = sorted({k for pair in pairs for k in pair})
+    photos, bad = load_photos(rec, views, ids, need, images_dir, dc["max_image_size"])
+    seen = {k: Seen.of(rec, ids[k]) for k in need if views[k].name not in bad}
+
+    def measure(pair: tuple[int, int]) -> tuple[PairPoints | None, dict]:
+        a, b = pair
         unread = next((bad[views[k].name] for k in (a, b) if views[k].name in bad), None)
         if unread is not None:
-            info.append({"a": views[a].name, "b": views[b].name, "error": unread})
-            continue
+            return None, {"a": views[a].name, "b": views[b].name, "error": unread}
         try:
-            pts, i = measure_pair(rec, views[a], views[b], ids[a], ids[b], photos, dc)
+            return measure_pair(views[a], views[b], seen[a], seen[b], photos, dc)
         except (cv2.error, ValueError, np.linalg.LinAlgError) as e:
             # One pair OpenCV cannot rectify or match costs its points, never the map.
-            info.append({"a": views[a].name, "b": views[b].name, "error": f"{type(e).__name__}: {e}"[:200]})
-            continue
-        out.append(pts)
-        info.append(i)
+            return None, {"a": views[a].name, "b": views[b].name, "error": f"{type(e).__name__}: {e}"[:200]}
+
+    out, info = [], []
+    with ThreadPoolExecutor(PAIR_THREADS) as pool:
+        for done, (pts, i) in enumerate(pool.map(measure, pairs)):   # in the pairs' order, whatever finishes first
+            if say is not None and done:
+                say(done, len(pairs))
+            if pts is not None:
+                out.append(pts)
+            info.append(i)
     if say is not None and pairs:
         say(len(pairs), len(pairs))
     return out, info
 
+
+PAIR_THREADS = max(1, min(4, os.cpu_count() or 1))
+"""Pairs measured at once: OpenCV's rectification and matcher and numpy's array maths release the GIL, so
+threads share the cores; the model (pycolmap) is only read on the caller's thread (`Seen`)."""
 
 DECODE_THREADS = max(1, min(4, os.cpu_count() or 1))
 """Photos decoded at once: libjpeg and OpenCV's resize release the GIL, so threads share the cores

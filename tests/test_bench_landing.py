@@ -75,3 +75,38 @@ def test_a_child_that_has_exited_but_not_been_waited_for_keeps_its_role_and_peak
     cmd, _, hwm = sampler.procs[child.pid]  # this process may have other children (a test's resource tracker)
     assert landing.role_of(cmd) == "worker" and hwm >= 40 * 1024
     assert child.wait(30) == 0
+
+
+def test_a_cpu_quota_is_planned_for_cgroup_v1_beside_the_process_and_for_v2_under_the_root(tmp_path):
+    landing = _landing()
+    v1 = tmp_path / "v1"
+    (v1 / "cpu" / "user.slice").mkdir(parents=True)
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    proc = "12:memory:/x\n4:cpu,cpuacct:/user.slice\n0::/\n"
+    plan = landing.cpu_quota_plan(v1, 1.4, proc)
+    assert plan.home == v1 / "cpu" / "user.slice" and plan.folder.parent == plan.home
+    assert plan.files == {"cpu.cfs_period_us": "100000", "cpu.cfs_quota_us": "140000"}
+
+    v2 = tmp_path / "v2"
+    v2.mkdir()
+    (v2 / "cgroup.controllers").write_text("cpuset cpu io memory pids\n")
+    plan = landing.cpu_quota_plan(v2, 0.5, "0::/session-3.scope\n")
+    assert plan.folder.parent == v2 and plan.home == v2 / "session-3.scope"
+    assert plan.files == {"cpu.max": "50000 100000"}
+
+    (v2 / "cgroup.controllers").write_text("memory pids\n")      # no cpu controller: nothing to plan with
+    assert landing.cpu_quota_plan(v2, 0.5, "0::/\n") is None
+
+
+def test_busy_loops_burn_cpu_beside_the_flight_and_are_counted_apart():
+    landing = _landing()
+    sampler = landing.TreeSampler(period_s=0.1)
+    sampler.start()
+    busy = landing.start_busy(1)
+    try:
+        wait_for(lambda: sampler.cpu_by_role().get("busy", 0.0) >= 0.2, 60.0, "the busy loop to burn 0.2 CPU s")
+    finally:
+        landing.stop_busy(busy)
+        sampler.stop()
+    assert all(p.returncode is not None for p in busy)
+    assert "worker" not in sampler.cpu_by_role()

@@ -51,6 +51,32 @@ def test_tiny_dense_points_lie_on_the_true_terrain(tiny_processed):
     assert np.percentile(np.abs(dz), 90) < 0.10
 
 
+def test_pairs_measured_on_threads_give_the_points_measured_one_by_one(tiny_processed, monkeypatch):
+    import pycolmap
+
+    from slopemap.pipeline import dense
+    from slopemap.pipeline.confs import get_conf
+    from slopemap.pipeline.stages import StageRunner
+
+    _, out, _ = tiny_processed
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    runs = {}
+    for threads in (1, 4):
+        said: list[str] = []
+        monkeypatch.setattr(dense, "PAIR_THREADS", threads)
+        runner = StageRunner(progress=lambda stage, frac, msg: said.append(msg) if stage == "dense" else None)
+        runs[threads] = dense.run(get_conf("fast"), rec, out / "work" / "images", runner)
+    one, four = runs[1], runs[4]
+    assert one.summary["pairs"] >= 8
+    assert [(p["a"], p["b"], p["kept"]) for p in four.summary["per_pair"]] == \
+        [(p["a"], p["b"], p["kept"]) for p in one.summary["per_pair"]]
+    np.testing.assert_array_equal(four.xyz, one.xyz)
+    np.testing.assert_array_equal(four.rgb, one.rgb)
+    # Progress still counts the pairs up in order on the caller's thread.
+    counts = [int(m.split("/")[0]) for m in said if m.endswith("photo pairs")]
+    assert counts and counts == sorted(counts)
+
+
 def test_tiny_report_and_products_carry_the_confidence_band(tiny_processed):
     import rasterio
 
