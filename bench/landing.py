@@ -23,13 +23,15 @@ against the site's truth (`slopemap.pipeline.evaluate`). Then the ratios against
 A slower day, on purpose (both for (a) and (b), so they stay side by side):
   `--cpu-quota 1.4` holds this process and everything it starts to 1.4 cores' worth of CPU time (a
       cgroup CPU quota: needs root and a cgroup v1 `cpu` or v2 `cpu.max` controller);
-  `--busy N` runs N busy loops at nice 0 beside each flight (another job on the machine: the daemon's
-      nice-10 children get what they leave).
+  `--busy N` runs N busy loops beside each flight, at the bench's own nice level (0 when it is started
+      plainly): another job on the machine, and the daemon's nice-10 children get what they leave.
+      With `--cpu-quota` too, the loops share the quota.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib.util
 import json
 import logging
@@ -40,7 +42,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -227,48 +228,66 @@ class QuotaPlan:
 def cpu_quota_plan(cgroup_root: Path, cores: float, proc_cgroup: str) -> QuotaPlan | None:
     """How to hold a process to `cores` of CPU time: cgroup v1's `cpu` controller (cfs quota over a 100 ms
     period), a child of this process's own cgroup; or v2's `cpu.max`, under the root (v2 keeps processes
-    out of inner cgroups). None where neither controller is mounted."""
+    out of inner cgroups), where the root hands the `cpu` controller down (`cgroup.subtree_control`).
+    None where neither is there."""
     period = 100_000
     quota = max(1000, round(cores * period))
     name = f"slopemap-bench-{os.getpid()}"
     if (cgroup_root / "cpu" / "cpu.cfs_quota_us").exists():
         home = cgroup_root / "cpu" / own_cgroup(proc_cgroup, "cpu").lstrip("/")
         return QuotaPlan(home / name, {"cpu.cfs_period_us": str(period), "cpu.cfs_quota_us": str(quota)}, home)
-    controllers = cgroup_root / "cgroup.controllers"
-    if controllers.exists() and "cpu" in controllers.read_text().split():
+    subtree = cgroup_root / "cgroup.subtree_control"
+    if subtree.exists() and "cpu" in subtree.read_text().split():
         home = cgroup_root / own_cgroup(proc_cgroup, None).lstrip("/")
         return QuotaPlan(cgroup_root / name, {"cpu.max": f"{quota} {period}"}, home)
     return None
 
 
 class CpuQuota:
-    """This process (and what it starts from now on) in a cgroup with a CPU quota, until `close()`."""
+    """This process (and what it starts from now on) in a cgroup with a CPU quota, until `close()`.
 
-    def __init__(self, cores: float, cgroup_root: Path = Path("/sys/fs/cgroup")):
-        plan = cpu_quota_plan(cgroup_root, cores, Path("/proc/self/cgroup").read_text())
+    Failing to set it up ends the bench with one line naming the file and the reason."""
+
+    def __init__(self, cores: float, cgroup_root: Path = Path("/sys/fs/cgroup"), proc_cgroup: str | None = None):
+        if proc_cgroup is None:
+            proc_cgroup = Path("/proc/self/cgroup").read_text()
+        plan = cpu_quota_plan(cgroup_root, cores, proc_cgroup)
         if plan is None:
-            raise SystemExit(f"--cpu-quota: no cgroup CPU controller under {cgroup_root} (v1 cpu/ or v2 cpu.max)")
+            raise SystemExit(f"--cpu-quota: no cgroup CPU controller under {cgroup_root} (v1: cpu/cpu.cfs_quota_us; "
+                             f"v2: 'cpu' in cgroup.subtree_control)")
         self.folder, self.home = plan.folder, plan.home
+        made, step = False, self.folder
         try:
             self.folder.mkdir()
+            made = True
             for name, text in plan.files.items():
-                (self.folder / name).write_text(text)
-            (self.folder / "cgroup.procs").write_text(str(os.getpid()))
+                step = self.folder / name
+                step.write_text(text)
+            step = self.folder / "cgroup.procs"
+            step.write_text(str(os.getpid()))
         except OSError as e:
-            if self.folder.exists():
-                self.folder.rmdir()
-            raise SystemExit(f"--cpu-quota: cannot set up {self.folder} ({e.strerror}): it needs root") from None
+            if made:
+                self._remove()
+            hint = ": it needs root" if e.errno in (errno.EACCES, errno.EPERM) else ""
+            raise SystemExit(f"--cpu-quota: {step}: {e.strerror}{hint}") from None
+
+    def _remove(self) -> None:
+        try:
+            self.folder.rmdir()
+        except OSError as e:  # a process still inside keeps the folder: say so, do not fail the bench
+            print(f"landing: could not remove {self.folder}: {e.strerror}", file=sys.stderr)
 
     def close(self) -> None:
         try:
             (self.home / "cgroup.procs").write_text(str(os.getpid()))
-            self.folder.rmdir()
-        except OSError as e:  # a child still inside keeps the folder: say so, do not fail the bench
-            print(f"landing: could not remove {self.folder}: {e.strerror}", file=sys.stderr)
+        except OSError as e:
+            print(f"landing: could not move back to {self.home}: {e.strerror}", file=sys.stderr)
+        self._remove()
 
 
 def start_busy(n: int) -> list[subprocess.Popen]:
-    """`n` busy loops at nice 0 (another job on the machine); their CPU is counted as role "busy"."""
+    """`n` busy loops at the bench's own nice level (0 unless it was started niced): another job on the
+    machine. Their CPU is counted as role "busy"; under `--cpu-quota` they share the quota."""
     return [subprocess.Popen([sys.executable, "-c", "while True: pass", BUSY_TAG]) for _ in range(n)]
 
 
@@ -467,7 +486,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--cpu-quota", type=float, default=None, metavar="CORES",
                     help="hold the bench and all it starts to this many cores of CPU time (cgroup; root)")
-    ap.add_argument("--busy", type=int, default=0, metavar="N", help="N busy loops at nice 0 beside each flight")
+    ap.add_argument("--busy", type=int, default=0, metavar="N",
+                    help="N busy loops beside each flight (at the bench's nice level; inside --cpu-quota too)")
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error("--runs must be at least 1")
@@ -482,13 +502,14 @@ def main(argv: list[str] | None = None) -> int:
 
     pycolmap.logging.minloglevel = 1
     logging.getLogger().setLevel(logging.INFO)
-    work = (args.keep or Path(tempfile.mkdtemp(prefix="bench-landing-"))).resolve()
-    work.mkdir(parents=True, exist_ok=True)
-    print(f"landing: load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at the start", flush=True)
-    quota = CpuQuota(args.cpu_quota) if args.cpu_quota is not None else None
-    if quota is not None:
-        print(f"landing: held to {args.cpu_quota:g} cores of CPU time ({quota.folder})", flush=True)
+    quota = CpuQuota(args.cpu_quota) if args.cpu_quota is not None else None   # before any folder is made
+    work = None
     try:
+        work = (args.keep or Path(tempfile.mkdtemp(prefix="bench-landing-"))).resolve()
+        work.mkdir(parents=True, exist_ok=True)
+        print(f"landing: load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at the start", flush=True)
+        if quota is not None:
+            print(f"landing: held to {args.cpu_quota:g} cores of CPU time ({quota.folder})", flush=True)
         figures = run_all(args, work)
         print(f"landing: load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} at the end")
         if args.json:
@@ -496,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if quota is not None:
             quota.close()
-        if args.keep is None:
+        if args.keep is None and work is not None:
             shutil.rmtree(work, ignore_errors=True)
     return 0
 

@@ -498,7 +498,8 @@ def measure_pairs(rec, views: list[View], index: dict[int, int], pairs: list[tup
                   dc: dict, say=None) -> tuple[list[PairPoints], list[dict]]:
     """Every chosen pair measured; each photo decoded once (reduced), a photo that cannot be read skipped.
 
-    `say(done, total)` after each pair (measured or not), in the pairs' order: the stage's progress."""
+    `say(done, total)` after each pair (measured or not), in the pairs' order: the stage's progress. Stopped
+    part way (SIGTERM's SystemExit, an error), `Executor.map`'s iterator cancels the pairs not yet started."""
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from harness.timing import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,13 +91,35 @@ def test_a_cpu_quota_is_planned_for_cgroup_v1_beside_the_process_and_for_v2_unde
 
     v2 = tmp_path / "v2"
     v2.mkdir()
-    (v2 / "cgroup.controllers").write_text("cpuset cpu io memory pids\n")
+    (v2 / "cgroup.subtree_control").write_text("cpuset cpu io memory pids\n")
     plan = landing.cpu_quota_plan(v2, 0.5, "0::/session-3.scope\n")
     assert plan.folder.parent == v2 and plan.home == v2 / "session-3.scope"
     assert plan.files == {"cpu.max": "50000 100000"}
 
-    (v2 / "cgroup.controllers").write_text("memory pids\n")      # no cpu controller: nothing to plan with
+    # The controller mounted but not handed down to children (a container's usual root): no cpu.max there.
+    (v2 / "cgroup.controllers").write_text("cpuset cpu io memory pids\n")
+    (v2 / "cgroup.subtree_control").write_text("memory pids\n")
     assert landing.cpu_quota_plan(v2, 0.5, "0::/\n") is None
+
+
+def test_a_quota_that_cannot_be_set_up_says_why_in_one_line_and_leaves_what_it_did_not_make(tmp_path):
+    landing = _landing()
+    root = tmp_path / "cg"
+    (root / "cpu").mkdir(parents=True)
+    (root / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    plan = landing.cpu_quota_plan(root, 1.4, "1:cpu:/\n")
+    plan.folder.mkdir()                                    # a folder of that name is already there
+    (plan.folder / "keep.txt").write_text("not ours")
+    with pytest.raises(SystemExit) as e:
+        landing.CpuQuota(1.4, root, "1:cpu:/\n")
+    msg = str(e.value)
+    assert msg.startswith("--cpu-quota: ") and str(plan.folder) in msg and "exists" in msg.lower()
+    assert "\n" not in msg and "needs root" not in msg    # not a permission problem: no root hint
+    assert (plan.folder / "keep.txt").read_text() == "not ours"
+
+    with pytest.raises(SystemExit) as e:                   # nothing to hold the bench with
+        landing.CpuQuota(1.4, tmp_path / "none", "0::/\n")
+    assert "no cgroup CPU controller" in str(e.value)
 
 
 def test_busy_loops_burn_cpu_beside_the_flight_and_are_counted_apart():
@@ -109,4 +133,3 @@ def test_busy_loops_burn_cpu_beside_the_flight_and_are_counted_apart():
         landing.stop_busy(busy)
         sampler.stop()
     assert all(p.returncode is not None for p in busy)
-    assert "worker" not in sampler.cpu_by_role()

@@ -179,3 +179,42 @@ def test_a_rectified_pair_over_a_plane_measures_the_plane(b):
     assert good.sum() > 20_000
     z = X[good, 2]
     assert abs(np.median(z)) < 0.02 and np.percentile(np.abs(z), 95) < 0.15
+
+
+def test_choose_pairs_greedy_cover_picks_what_the_plain_loop_picks_and_stops_on_small_gains():
+    """Two flight lines of nadir photos at 20 m: the cover takes, pair by pair, the one that adds most
+    cells seen fewer than `cover_times` times, as a plain loop over the candidates does."""
+    rng = np.random.default_rng(3)
+    views, quads = [], []
+    for k in range(12):
+        c = np.array([5.0 * (k % 6) + rng.normal(0, 0.5), 12.0 * (k // 6) + rng.normal(0, 0.5), 20.0])
+        views.append(dense.View(f"p{k}", np.diag([1.0, -1.0, -1.0]), -np.diag([1.0, -1.0, -1.0]) @ c, 0.0))
+        h = 8.0 + rng.uniform(0, 3)
+        quads.append(np.array([[c[0] - h, c[1] - h], [c[0] + h, c[1] - h], [c[0] + h, c[1] + h], [c[0] - h, c[1] + h]]))
+    shared = {(a, b): int(rng.integers(20, 200)) for a in range(12) for b in range(a + 1, 12)
+              if np.linalg.norm(views[a].centre - views[b].centre) < 16}
+    dc = dict(get_conf("fast")["dense"], partners=5, max_pairs=40, cover_times=2, min_gain_fraction=0.01)
+    chosen = dense.choose_pairs(views, shared, quads, dc, 0.5)
+
+    # The plain greedy loop, over the same candidates and grid.
+    cands = set()
+    for i in range(12):
+        mine = sorted(((n, b if a == i else a) for (a, b), n in shared.items() if i in (a, b)), reverse=True)
+        mine = [(n, j) for n, j in mine if n >= dc["min_shared_points"] and dense._baseline_ok(views[i], views[j], dc)]
+        cands |= {(min(i, j), max(i, j)) for _, j in mine[:dc["partners"]]}
+    cands = sorted(cands)
+    allq = np.concatenate([quads[k] for c in cands for k in c])
+    x_min, y_max = allq[:, 0].min() - 0.5, allq[:, 1].max() + 0.5
+    shape = (int((y_max - allq[:, 1].min()) / 0.5) + 2, int((allq[:, 0].max() - x_min) / 0.5) + 2)
+    masks = [dense.footprint_mask([quads[a], quads[b]], x_min, y_max, 0.5, shape)[0].ravel() for a, b in cands]
+    covered, want, total = np.zeros(shape[0] * shape[1], int), [], int(np.logical_or.reduce(masks).sum())
+    while len(want) < dc["max_pairs"]:
+        gains = [int((m & (covered < 2)).sum()) if c not in want else -1 for c, m in zip(cands, masks)]
+        k = int(np.argmax(gains))
+        if gains[k] < 0.01 * total:
+            break
+        want.append(cands[k])
+        covered += masks[k]
+    assert len(chosen) >= 5 and chosen == want
+    assert len(chosen) < len(cands)        # it stopped when the next pair added too little
+
